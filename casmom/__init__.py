@@ -1,0 +1,26 @@
+"""casmom: moment equations of stochastic differential equations, from CasADi expressions.
+
+An Ito SDE ``dx = f dt + g dB`` (``E[dB dB^T] = Q dt``) -> closed ODEs for the mean,
+the covariance and the first two moments of scalar invariants -> CVODES.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from .closures import Closure as Closure
+from .closures import GaussianClosure as GaussianClosure
+from .closures import LinearizedClosure as LinearizedClosure
+from .generator import generator as generator
+from .invariants import NotInvariantWarning as NotInvariantWarning
+from .invariants import check_invariance as check_invariance
+from .moments import MomentSystem as MomentSystem
+from .propagate import CovarianceNotPSDWarning as CovarianceNotPSDWarning
+from .propagate import Cvodes as Cvodes
+from .propagate import IntegrationError as IntegrationError
+from .propagate import initial_moments as initial_moments
+from .propagate import propagate as propagate
+from .sde import SDE as SDE
+from .sde import Param as Param
+from .solution import InvariantMoments as InvariantMoments
+from .solution import Solution as Solution

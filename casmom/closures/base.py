@@ -1,0 +1,60 @@
+"""What a closure is: a rule turning ``E[phi(X)]`` into a function of tracked moments."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+
+__all__ = ["Closure", "ClosedExpectation", "Exactness", "MomentSymbols"]
+
+Exactness = Literal["exact", "exact_if_gaussian", "approximate"]
+"""How an expectation was closed.
+
+``exact``: the integrand has degree <= 2 in ``x``, so ``E[phi]`` depends on the first
+two moments only, whatever the distribution; ``exact_if_gaussian``: a polynomial whose
+expectation was taken exactly under ``N(mu, Sigma)``; ``approximate``: anything else.
+"""
+
+_ORDER = {"exact": 0, "exact_if_gaussian": 1, "approximate": 2}
+
+
+def worst(a: Exactness, b: Exactness) -> Exactness:
+    """The weaker of two exactness levels."""
+    return a if _ORDER[a] >= _ORDER[b] else b
+
+
+@dataclass(frozen=True)
+class MomentSymbols:
+    """The symbols a closure may use: the state ``x``, mean ``mu`` (n,1), covariance ``Sigma`` (n,n)."""
+
+    x: ca.SX
+    mu: ca.SX
+    Sigma: ca.SX
+
+
+@dataclass(frozen=True)
+class ClosedExpectation:
+    """``value[i]`` approximates ``E[vec(phi)[i]]``; ``exactness[i]`` says how; ``degree[i]`` is
+    the integrand's polynomial degree in ``x`` (``None``: not a polynomial)."""
+
+    value: ca.SX
+    exactness: tuple[Exactness, ...]
+    degree: tuple[int | None, ...]
+    rule: str
+
+
+class Closure(ABC):
+    """Abstract closure.  Subclasses are small frozen dataclasses with a ``name``."""
+
+    name: str
+
+    @abstractmethod
+    def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
+        """Approximate ``E[vec(phi(X))]`` in terms of ``sym.mu``, ``sym.Sigma`` (and any
+        other symbols in ``phi``).  ``what`` names the equation, for error messages."""
+
+    def describe(self) -> dict:
+        return {"name": self.name}

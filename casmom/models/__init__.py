@@ -1,0 +1,48 @@
+"""Built-in models, each a function returning a :class:`casmom.SDE`, and the registry
+that the command line uses (model name -> factory and default case)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..sde import SDE
+from .ornstein_uhlenbeck import ornstein_uhlenbeck as ornstein_uhlenbeck
+from .rigid_body import PAPER_CASE as _RB
+from .rigid_body import rigid_body as rigid_body
+
+
+@dataclass(frozen=True)
+class Case:
+    """A model with the default initial state and time settings of its study."""
+
+    factory: Callable[[], SDE]
+    mean0: np.ndarray
+    cov0: np.ndarray
+    t_final: float
+    dt_out: float
+    description: str = ""
+    closure: str = "gaussian"
+    extra: dict = field(default_factory=dict)
+
+
+#: name on the command line -> Case.  Other modules add their models here at import.
+MODELS: dict[str, Case] = {
+    "rigid-body": Case(
+        rigid_body, _RB["mean0"], _RB["cov0"], _RB["t_final"], _RB["dt_out"],
+        "rigid body under random torques (the paper's case: J = diag(10,12,14) kg m^2, Q = diag(0.005,0.002,0.003))",
+    ),
+    "ornstein-uhlenbeck": Case(
+        ornstein_uhlenbeck, np.ones(2), 0.1 * np.eye(2), 5.0, 0.05,
+        "2-state linear SDE dx = A x dt + B dB (A = -I, B = I, Q = I): the exact reference",
+    ),
+}
+
+
+def get_case(name: str) -> Case:
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ValueError(f"unknown model {name!r}; available: {sorted(MODELS)}") from None

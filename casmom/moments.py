@@ -1,0 +1,242 @@
+"""The closed moment system: packed moment state, right-hand side, initial and output maps.
+
+Packed state ``m`` (all column vectors, in this order)::
+
+    mu            (n)            E[X]
+    triu(Sigma)   (n(n+1)/2)     Cov X, upper triangle, column-major (i <= j)
+    per invariant U, in declared order:
+        E[U], Var U  (2)
+
+Right-hand side (the generator ``L`` of :mod:`casmom.generator`, closed by the
+chosen closure ``E_c``)::
+
+    d/dt mu     = E_c[f]
+    d/dt Sigma  = E_c[f (x-mu)^T + (x-mu) f^T + D]
+    d/dt E[U]   = E_c[L U]
+    d/dt Var U  = E_c[2 (U - E[U]) L U + U_x^T D U_x]
+
+The last line is ``d/dt E[U^2] - 2 E[U] d/dt E[U]`` with ``L(U^2) = 2 U L U + U_x^T D
+U_x``; carrying ``Var U`` rather than ``E[U^2]`` avoids the cancellation of
+``E[U^2] - E[U]^2`` when the spread is small against the mean.  For a verified
+invariant the term ``U_x^T f`` of ``L U`` is identically zero and is dropped before
+closing, so that the closure sees the true integrand.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .closures import Closure, MomentSymbols, resolve_closure
+from .closures.base import Exactness, worst
+from .closures.gaussian import gaussian_series
+from .generator import diffusion_part, drift_part
+from .invariants import InvarianceReport, check_invariance
+from .polynomial import polynomial_degree
+from .sde import SDE
+
+__all__ = ["MomentSystem", "Equation", "triu_indices"]
+
+
+def triu_indices(n: int) -> list[tuple[int, int]]:
+    """Upper-triangle index pairs ``(i, j)``, ``i <= j``, column-major: the packing of Sigma."""
+    return [(i, j) for j in range(n) for i in range(j + 1)]
+
+
+@dataclass(frozen=True)
+class Equation:
+    """One scalar moment equation: its name, how its right-hand side was closed, the
+    integrand's polynomial degree, and whether the propagated value is exact
+    (its own closure exact and every moment it depends on, transitively, too)."""
+
+    name: str
+    closure: Exactness
+    degree: int | None
+    exact: bool
+    depends_on: tuple[str, ...]
+
+
+class MomentSystem:
+    """The moment ODE of an :class:`~casmom.sde.SDE` under a closure, built once.
+
+    Attributes
+    ----------
+    rhs : casadi.Function ``(t, m, p) -> dm/dt``
+    initial : casadi.Function ``(mean0 (n), cov0 (n,n), p) -> m0`` (Gaussian initial
+        state; invariant moments exact for polynomial ``U``)
+    outputs : casadi.Function ``m -> (mean, cov, E[U]..., Var U..., E[U^2]...)``
+    equations : tuple of :class:`Equation`, one per entry of ``m``
+    """
+
+    def __init__(self, sde: SDE, closure: Closure | str = "gaussian", *, check_invariants: bool = True):
+        if not isinstance(sde, SDE):
+            raise TypeError(f"MomentSystem needs a casmom.SDE, got {type(sde).__name__}")
+        self.sde = sde
+        self.closure = resolve_closure(closure)
+        n = sde.n
+        x = sde.state
+        tri = triu_indices(n)
+        mu = ca.SX.sym("mu", n)
+        s = ca.SX.sym("S", len(tri))
+        Sigma = ca.SX.zeros(n, n)
+        for k, (i, j) in enumerate(tri):
+            Sigma[i, j] = s[k]
+            Sigma[j, i] = s[k]
+        sym = MomentSymbols(x, mu, Sigma)
+        names = list(sde.state_names)
+        self.state_names = tuple(names)
+        self.invariant_names = tuple(sde.invariants)
+        self.invariance: dict[str, InvarianceReport] = {}
+        # Integrators built for a time grid and solver options, reused across calls.
+        self._integrators: dict = {}
+
+        eq_names = [f"mean[{nm}]" for nm in names] + [f"cov[{names[i]},{names[j]}]" for i, j in tri]
+        closed = []
+        f = sde.drift
+        D = sde.diffusion_matrix
+        dx = x - mu
+        e_mean = self.closure.expectation(f, sym, what="d/dt mean")
+        cov_integrand = ca.mtimes(f, dx.T) + ca.mtimes(dx, f.T) + D
+        cov_upper = ca.vertcat(*[cov_integrand[i, j] for i, j in tri])
+        e_cov = self.closure.expectation(cov_upper, sym, what="d/dt cov")
+        closed += [e_mean, e_cov]
+
+        inv_syms = []
+        for name, u in sde.invariants.items():
+            eu = ca.SX.sym(f"E_{name}")
+            vu = ca.SX.sym(f"Var_{name}")
+            inv_syms += [eu, vu]
+            transport = drift_part(u, sde)
+            if check_invariants:
+                rep = check_invariance(sde, name, u)
+                self.invariance[name] = rep
+                if rep.invariant:
+                    transport = ca.SX(0)
+            lu = transport + diffusion_part(u, sde)
+            ux = ca.gradient(u, x)
+            e_lu = self.closure.expectation(lu, sym, what=f"d/dt E[{name}]")
+            var_integrand = 2 * (u - eu) * lu + ca.mtimes([ux.T, D, ux])
+            e_var = self.closure.expectation(var_integrand, sym, what=f"d/dt Var {name}")
+            closed += [e_lu, e_var]
+            eq_names += [f"{name}.mean", f"{name}.var"]
+
+        m = ca.vertcat(mu, s, *inv_syms)
+        rhs = ca.vertcat(*[c.value for c in closed])
+        p = sde.param_vector
+        self._m_sym = m
+        self._p_sym = p
+        self._rhs_expr = rhs
+        self.size = m.shape[0]
+        self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
+
+        # Per-equation exactness and its transitive closure through the dependencies.
+        own: list[Exactness] = [e for c in closed for e in c.exactness]
+        degs = [d for c in closed for d in c.degree]
+        dep = np.array(ca.DM(ca.jacobian(rhs, m).sparsity(), 1), dtype=bool)
+        exact = np.array([o == "exact" for o in own])
+        changed = True
+        while changed:
+            new = exact & np.array([exact[dep[i]].all() for i in range(self.size)])
+            changed = bool((new != exact).any())
+            exact = new
+        self.equations = tuple(
+            Equation(eq_names[i], own[i], degs[i], bool(exact[i]), tuple(eq_names[j] for j in np.flatnonzero(dep[i])))
+            for i in range(self.size)
+        )
+        self.names = tuple(eq_names)
+
+        # Initial moments of a Gaussian initial state.
+        mean0 = ca.SX.sym("mean0", n)
+        cov0 = ca.SX.sym("cov0", n, n)
+        cov0s = 0.5 * (cov0 + cov0.T)
+        sym0 = MomentSymbols(x, mean0, cov0s)
+        init = [mean0, ca.vertcat(*[cov0s[i, j] for i, j in tri])]
+        for name, u in sde.invariants.items():
+            init += list(self._initial_invariant(name, u, sym0))
+        self.initial = ca.Function(
+            "initial", [mean0, cov0, p], [ca.vertcat(*init)], ["mean0", "cov0", "p"], ["m0"]
+        )
+
+        # Output map m -> (mean, cov, E[U], Var U, E[U^2]).
+        outs = [mu, Sigma]
+        onames = ["mean", "cov"]
+        for k, name in enumerate(self.invariant_names):
+            eu, vu = inv_syms[2 * k], inv_syms[2 * k + 1]
+            outs += [eu, vu, vu + eu**2]
+            onames += [f"{name}_mean", f"{name}_var", f"{name}_second_moment"]
+        self.outputs = ca.Function("outputs", [m], outs, ["m"], onames)
+
+    def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX]:
+        """``E[U]`` and ``Var U`` under ``X0 ~ N(mean0, cov0)``: exact for polynomial ``U``
+        (series), else through this system's closure (with a warning)."""
+        deg = polynomial_degree(u, sym0.x)
+        centre = ca.substitute(u, sym0.x, sym0.mu)
+        if deg is not None:
+            e = gaussian_series(u, sym0, deg // 2)
+            e2 = gaussian_series((u - centre) ** 2, sym0, deg)
+        else:
+            warnings.warn(
+                f"invariant {name!r} is not a polynomial: its initial moments use the "
+                f"{self.closure.name!r} closure, not an exact Gaussian expectation",
+                stacklevel=3,
+            )
+            e = self.closure.expectation(u, sym0, what=f"initial E[{name}]").value
+            e2 = self.closure.expectation((u - centre) ** 2, sym0, what=f"initial Var {name}").value
+        var = e2 - (e - centre) ** 2
+        return e, var
+
+    # -- conveniences ------------------------------------------------------
+    def unpack(self, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """Packed moments ``M (size, nt)`` -> ``mean (nt,n)``, symmetric ``cov (nt,n,n)``,
+        ``{U: (E[U] (nt,), Var U (nt,))}`` -- the numpy twin of :attr:`outputs`."""
+        M = np.asarray(M, dtype=float)
+        if M.ndim == 1:
+            M = M[:, None]
+        n = self.n
+        nt = M.shape[1]
+        mean = M[:n].T.copy()
+        cov = np.empty((nt, n, n))
+        for k, (i, j) in enumerate(triu_indices(n)):
+            cov[:, i, j] = cov[:, j, i] = M[n + k]
+        base = n + n * (n + 1) // 2
+        inv = {name: (M[base + 2 * k].copy(), M[base + 2 * k + 1].copy()) for k, name in enumerate(self.invariant_names)}
+        return mean, cov, inv
+
+    @property
+    def n(self) -> int:
+        return self.sde.n
+
+    @property
+    def exact(self) -> bool:
+        """True when every propagated moment is exact (e.g. a linear SDE)."""
+        return all(e.exact for e in self.equations)
+
+    def exactness(self) -> dict[str, dict]:
+        """Per equation: closure status, integrand degree, exact (transitively)."""
+        return {
+            e.name: {"closure": e.closure, "degree": e.degree, "exact": e.exact} for e in self.equations
+        }
+
+    def describe(self) -> dict:
+        return {
+            "model": self.sde.name,
+            "closure": self.closure.describe(),
+            "size": self.size,
+            "state_names": list(self.state_names),
+            "invariants": list(self.invariant_names),
+            "invariance": {
+                k: {"invariant": r.invariant, "max_relative_residual": r.max_relative_residual}
+                for k, r in self.invariance.items()
+            },
+            "exact": self.exact,
+            "equations": self.exactness(),
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"MomentSystem({self.sde.name!r}, closure={self.closure.name!r}, size={self.size}, "
+            f"exact={self.exact})"
+        )

@@ -1,0 +1,268 @@
+"""Propagate a moment system with CVODES (through CasADi) over a user time grid."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .moments import MomentSystem
+from .sde import SDE, check_covariance
+from .solution import InvariantMoments, Solution
+
+__all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning", "initial_moments"]
+
+
+class IntegrationError(RuntimeError):
+    """CVODES failed; ``solution`` holds the moments up to the last time reached."""
+
+    def __init__(self, message: str, solution: Solution):
+        super().__init__(message)
+        self.solution = solution
+
+
+class CovarianceNotPSDWarning(UserWarning):
+    """The propagated covariance lost positive semi-definiteness."""
+
+
+@dataclass(frozen=True)
+class Cvodes:
+    """CVODES settings.  ``rtol``/``atol`` are CVODES' relative and absolute tolerances;
+    ``method`` is the linear multistep family (``'adams'`` suits these non-stiff moment
+    ODEs; ``'bdf'`` stiff ones); ``max_step_size`` 0 means unlimited."""
+
+    rtol: float = 1e-10
+    atol: float = 1e-14
+    max_num_steps: int = 100_000
+    max_step_size: float = 0.0
+    method: Literal["adams", "bdf"] = "adams"
+
+    def __post_init__(self) -> None:
+        for name in ("rtol", "atol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < 1):
+                raise ValueError(f"Cvodes({name}=...) must be a number in (0, 1), got {v!r}")
+        if not (isinstance(self.max_num_steps, int) and self.max_num_steps > 0):
+            raise ValueError(f"Cvodes(max_num_steps=...) must be a positive int, got {self.max_num_steps!r}")
+        if self.max_step_size < 0:
+            raise ValueError(f"Cvodes(max_step_size=...) must be >= 0 (0: unlimited), got {self.max_step_size!r}")
+        if self.method not in ("adams", "bdf"):
+            raise ValueError(f"Cvodes(method=...) must be 'adams' or 'bdf', got {self.method!r}")
+
+    def options(self) -> dict:
+        opts = {
+            "reltol": float(self.rtol),
+            "abstol": float(self.atol),
+            "max_num_steps": int(self.max_num_steps),
+            "linear_multistep_method": self.method,
+            "disable_internal_warnings": True,
+        }
+        if self.max_step_size > 0:
+            opts["max_step_size"] = float(self.max_step_size)
+        if self.method == "adams":
+            opts["nonlinear_solver_iteration"] = "functional"
+        return opts
+
+
+def _time_grid(t) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"time grid t must be a 1-D array of at least 2 times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("time grid t has NaN or inf entries")
+    if not np.all(np.diff(t) > 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(f"time grid t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
+    return t
+
+
+def _initial_state(system: MomentSystem, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
+    n = system.n
+    mean0 = np.asarray(mean0, dtype=float)
+    if mean0.shape != (n,):
+        raise ValueError(f"mean0 must have shape ({n},) for {system.sde.name!r}, got shape {mean0.shape}")
+    if not np.all(np.isfinite(mean0)):
+        raise ValueError(f"mean0 has NaN or inf entries: {mean0}")
+    cov0 = np.asarray(cov0, dtype=float)
+    if cov0.ndim == 0:
+        cov0 = float(cov0) * np.eye(n)
+    elif cov0.shape == (n,):
+        cov0 = np.diag(cov0)
+    if cov0.shape != (n, n):
+        raise ValueError(
+            f"cov0 must be a scalar (times I), {n} variances (diagonal) or an ({n}, {n}) matrix, got shape {cov0.shape}"
+        )
+    check_covariance(cov0, "initial covariance cov0", fix="pass a symmetric positive semi-definite matrix")
+    return mean0, cov0
+
+
+def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
+    """The packed initial moment vector ``m0`` for ``X0 ~ N(mean0, cov0)``."""
+    values = system.sde.resolve_params(params)
+    mean0, cov0 = _initial_state(system, mean0, cov0)
+    return np.array(system.initial(mean0, cov0, system.sde.flat_params(values))).ravel()
+
+
+def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Function:
+    key = (t.tobytes(), solver)
+    cache = system._integrators
+    if key not in cache:
+        if len(cache) >= 16:
+            cache.pop(next(iter(cache)))
+        dae = {"t": system.sde.time, "x": system._m_sym, "p": system._p_sym, "ode": system._rhs_expr}
+        cache[key] = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
+    return cache[key]
+
+
+def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
+    """One interval ``[t0, t0 + h]`` as an integrator over ``tau in [0, 1]``, parameters
+    ``(p, t0, h)``: lets the failure path find the interval where CVODES stops
+    without building one integrator per interval."""
+    key = ("stepper", solver)
+    cache = system._integrators
+    if key not in cache:
+        tau = ca.SX.sym("tau")
+        t0 = ca.SX.sym("t0")
+        h = ca.SX.sym("h")
+        ode = h * ca.substitute(system._rhs_expr, system.sde.time, t0 + h * tau)
+        dae = {"t": tau, "x": system._m_sym, "p": ca.vertcat(system._p_sym, t0, h), "ode": ode}
+        cache[key] = ca.integrator("moment_step", "cvodes", dae, 0.0, 1.0, solver.options())
+    return cache[key]
+
+
+def _likely_cause(last: np.ndarray, solver: Cvodes, casadi_msg: str) -> str:
+    if not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12:
+        return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
+    if "max_num_steps" in casadi_msg or "mxstep" in casadi_msg.lower() or "too much work" in casadi_msg.lower():
+        return f"max_num_steps={solver.max_num_steps} was reached: raise Cvodes(max_num_steps=...) or output more often"
+    return f"the tolerances (rtol={solver.rtol:g}, atol={solver.atol:g}) may be too tight for the scale of the moments, or the model is singular there"
+
+
+def propagate(
+    system: MomentSystem | SDE,
+    t,
+    *,
+    mean0,
+    cov0,
+    params: Mapping[str, object] | None = None,
+    closure: str | None = None,
+    solver: Cvodes | None = None,
+    raise_on_failure: bool = True,
+) -> Solution:
+    """Integrate the moment ODE of ``system`` from ``X(t[0]) ~ N(mean0, cov0)`` over ``t``.
+
+    Parameters
+    ----------
+    system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
+    t : increasing 1-D array of output times (``t[0]`` is the initial time)
+    mean0 : (n,) initial mean;  cov0 : scalar, (n,) variances, or (n, n) covariance
+    params : parameter values by name (defaults fill the rest)
+    solver : :class:`Cvodes` options
+    raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
+        if CVODES fails; otherwise return it with ``status='integrator_failed'``.
+
+    A covariance that stops being positive semi-definite gives
+    ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
+    first time, and the solution as computed.
+    """
+    if isinstance(system, SDE):
+        system = MomentSystem(system, closure or "gaussian")
+    elif closure is not None:
+        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
+    if not isinstance(system, MomentSystem):
+        raise TypeError(f"propagate needs a MomentSystem or an SDE, got {type(system).__name__}")
+    solver = Cvodes() if solver is None else solver
+    if not isinstance(solver, Cvodes):
+        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    sde = system.sde
+    t = _time_grid(t)
+    values = sde.resolve_params(params)
+    sde.check_noise_cov(values, float(t[0]))
+    pvec = sde.flat_params(values)
+    m0 = initial_moments(system, mean0, cov0, values)
+    meta = {
+        "model": sde.name,
+        "closure": system.closure.describe(),
+        "exact": system.exact,
+        "equations": system.exactness(),
+        "invariance": system.describe()["invariance"],
+        "params": {k: v.tolist() for k, v in values.items()},
+        "mean0": np.asarray(mean0, float).tolist(),
+        "solver": {"name": "cvodes", **asdict(solver)},
+        "versions": _versions(),
+    }
+    status, message = "success", ""
+    try:
+        out = _integrator(system, t, solver)(x0=m0, p=pvec)
+        M = np.column_stack([m0, np.array(out["xf"])])
+    except RuntimeError as exc:
+        M, message = _localize_failure(system, t, m0, pvec, solver, str(exc))
+        status = "integrator_failed"
+    sol = _solution(system, t[: M.shape[1]], M, status, message, meta)
+    if status == "integrator_failed":
+        if raise_on_failure:
+            raise IntegrationError(message, sol)
+        warnings.warn(message, RuntimeWarning, stacklevel=2)
+        return sol
+    bad = _first_not_psd(sol.cov, solver)
+    if bad is not None:
+        k, lam = bad
+        message = (
+            f"covariance lost positive semi-definiteness at t = {t[k]:g} (smallest eigenvalue "
+            f"{lam:.3g}); the {system.closure.name!r} closure is likely inadequate here, or the "
+            f"tolerances too loose for the covariance's scale"
+        )
+        warnings.warn(message, CovarianceNotPSDWarning, stacklevel=2)
+        sol = _solution(system, t, M, "covariance_not_psd", message, meta)
+    return sol
+
+
+def _localize_failure(system, t, m0, pvec, solver, casadi_msg):
+    step = _stepper(system, solver)
+    cols = [m0]
+    m = m0
+    for k in range(len(t) - 1):
+        try:
+            m = np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))["xf"]).ravel()
+        except RuntimeError as exc:
+            casadi_msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else casadi_msg
+            msg = (
+                f"CVODES failed between t = {t[k]:g} and t = {t[k + 1]:g} (last output time reached: "
+                f"t = {t[k]:g}); likely cause: {_likely_cause(m, solver, casadi_msg)}. CasADi said: {casadi_msg}"
+            )
+            return np.column_stack(cols), msg
+        if not np.all(np.isfinite(m)):
+            msg = (
+                f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: "
+                f"{_likely_cause(m, solver, '')}"
+            )
+            return np.column_stack(cols), msg
+        cols.append(m)
+    # The whole-grid call failed but stepping did not: report both facts.
+    return np.column_stack(cols), f"CVODES failed on the whole grid but not interval by interval: {casadi_msg}"
+
+
+def _first_not_psd(cov: np.ndarray, solver: Cvodes):
+    lam = np.linalg.eigvalsh(cov)
+    scale = np.maximum(np.abs(lam).max(axis=1), 1e-300)
+    tol = 100 * solver.atol + 1e3 * solver.rtol * scale
+    bad = np.flatnonzero(lam[:, 0] < -tol)
+    if bad.size == 0:
+        return None
+    return int(bad[0]), float(lam[bad[0], 0])
+
+
+def _solution(system: MomentSystem, t, M, status, message, meta) -> Solution:
+    mean, cov, inv = system.unpack(M)
+    invariants = {name: InvariantMoments(e, v, v + e**2) for name, (e, v) in inv.items()}
+    return Solution(t, mean, cov, invariants, system.state_names, status, message, meta)
+
+
+def _versions() -> dict:
+    from . import __version__
+
+    return {"casmom": __version__, "casadi": ca.__version__, "numpy": np.__version__}

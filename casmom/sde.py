@@ -1,0 +1,318 @@
+"""The stochastic differential equation a user writes, frozen and validated.
+
+An Ito SDE ``dx = f(t, x, p) dt + g(t, x, p) dB`` with ``E[dB dB^T] = Q(t, p) dt``.
+Everything symbolic is CasADi ``SX``; every numeric value a user passes is checked
+here, before it reaches CasADi, so a wrong size or a missing parameter is a
+``ValueError`` that names it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["Param", "SDE", "check_covariance"]
+
+
+def _shape_of(sym: ca.SX) -> tuple[int, ...]:
+    """User-facing shape of a CasADi symbol: (1,1) -> (), (k,1) -> (k,), else (r,c)."""
+    r, c = sym.shape
+    if (r, c) == (1, 1):
+        return ()
+    if c == 1:
+        return (r,)
+    return (r, c)
+
+
+def _hashes(expr: ca.SX) -> set[int]:
+    return {s.element_hash() for s in ca.symvar(expr)}
+
+
+@dataclass(frozen=True)
+class Param:
+    """A named model parameter: its CasADi symbol and, optionally, a default value.
+
+    ``positive=True`` declares a parameter that must be strictly positive
+    element-wise (an inertia, a gravitational parameter); ``nonnegative=True`` one
+    that must be >= 0 (a noise intensity).
+    """
+
+    name: str
+    symbol: ca.SX
+    default: np.ndarray | None = None
+    unit: str = ""
+    description: str = ""
+    positive: bool = False
+    nonnegative: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.symbol, ca.SX) or not self.symbol.is_valid_input():
+            raise TypeError(
+                f"Param {self.name!r}: symbol must be a purely symbolic casadi.SX "
+                f"(e.g. ca.SX.sym({self.name!r}, 3)), got {type(self.symbol).__name__}"
+            )
+        if not self.name.isidentifier():
+            raise ValueError(f"Param name {self.name!r} is not a Python identifier")
+        if self.default is not None:
+            object.__setattr__(self, "default", self.validate(self.default))
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return _shape_of(self.symbol)
+
+    @property
+    def size(self) -> int:
+        return int(self.symbol.numel())
+
+    def validate(self, value) -> np.ndarray:
+        """Return ``value`` as a float array of this parameter's shape, or raise."""
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"parameter {self.name!r}: expected numbers of shape {self.shape}, "
+                f"got {value!r} ({type(value).__name__})"
+            ) from exc
+        if arr.shape != self.shape:
+            if arr.size == self.size and arr.squeeze().shape == tuple(
+                d for d in self.shape if d != 1
+            ):
+                arr = arr.reshape(self.shape)
+            else:
+                raise ValueError(
+                    f"parameter {self.name!r}: expected shape {self.shape}, got shape "
+                    f"{arr.shape} (value {np.array2string(arr, threshold=12)})"
+                )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"parameter {self.name!r}: value has NaN or inf: {arr}")
+        if self.positive and np.any(arr <= 0):
+            raise ValueError(
+                f"parameter {self.name!r} must be > 0 element-wise ({self.description or 'declared positive'}), "
+                f"got {arr}"
+            )
+        if self.nonnegative and np.any(arr < 0):
+            raise ValueError(
+                f"parameter {self.name!r} must be >= 0 element-wise "
+                f"({self.description or 'declared non-negative'}), got {arr}"
+            )
+        return arr
+
+    def flat(self, value: np.ndarray) -> np.ndarray:
+        """Column-major flattening, matching ``ca.vec`` of the symbol."""
+        return np.asarray(value, dtype=float).reshape(self.symbol.shape, order="F").ravel(order="F")
+
+
+@dataclass(frozen=True, eq=False)
+class SDE:
+    """An Ito SDE ``dx = f(t,x,p) dt + g(t,x,p) dB`` with ``E[dB dB^T] = Q(t,p) dt``.
+
+    Parameters
+    ----------
+    state : SX (n, 1)
+        Purely symbolic state vector ``x``.
+    drift : SX (n, 1)
+        ``f(t, x, p)``.
+    diffusion : SX (n, m)
+        ``g(t, x, p)``.
+    noise_cov : SX or array (m, m), optional
+        ``Q(t, p)``, symmetric positive semi-definite; may not depend on ``x``.
+        Defaults to the identity.
+    time : SX scalar, optional
+        The time symbol, if ``f``, ``g`` or ``Q`` depend on time.
+    params : sequence of Param
+        Every symbol other than ``x`` and ``t`` must belong to a declared parameter.
+    invariants : mapping name -> scalar SX
+        Scalar functions ``U(x, p)``, invariants of the noise-free system
+        (``U_x^T f == 0``); their first two moments are propagated.
+    state_names, name, units : labels used in results and plots.
+    """
+
+    state: ca.SX
+    drift: ca.SX
+    diffusion: ca.SX
+    noise_cov: ca.SX | None = None
+    time: ca.SX | None = None
+    params: tuple[Param, ...] = ()
+    invariants: Mapping[str, ca.SX] = field(default_factory=dict)
+    state_names: tuple[str, ...] | None = None
+    name: str = "sde"
+    units: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        x = self.state
+        for label, val in (("state", x), ("drift", self.drift), ("diffusion", self.diffusion)):
+            if isinstance(val, ca.MX):
+                raise TypeError(
+                    f"SDE {label}: casadi.MX is not supported (moment closures need "
+                    f"element-wise symbolic operations); build the model with casadi.SX"
+                )
+        if not isinstance(x, ca.SX) or not x.is_valid_input() or x.shape[1] != 1:
+            raise TypeError(
+                "SDE state must be a purely symbolic SX column, e.g. ca.SX.sym('x', 3); "
+                f"got {type(x).__name__} of shape {getattr(x, 'shape', None)}"
+            )
+        n = x.shape[0]
+        f = ca.SX(self.drift)
+        if f.shape != (n, 1):
+            if f.shape == (1, n):
+                f = f.T
+            else:
+                raise ValueError(f"SDE drift must have shape ({n}, 1) to match the state, got {f.shape}")
+        g = ca.SX(self.diffusion)
+        if g.shape[0] != n:
+            raise ValueError(
+                f"SDE diffusion must have {n} rows (one per state), got shape {g.shape}; "
+                f"for scalar noise pass an ({n}, 1) column"
+            )
+        m = g.shape[1]
+        Q = ca.SX.eye(m) if self.noise_cov is None else ca.SX(self.noise_cov)
+        if Q.shape != (m, m):
+            raise ValueError(
+                f"SDE noise_cov Q must be ({m}, {m}) to match the {m} diffusion columns, got {Q.shape}"
+            )
+        t = ca.SX.sym("t") if self.time is None else self.time
+        if not isinstance(t, ca.SX) or not t.is_valid_input() or t.numel() != 1:
+            raise TypeError("SDE time must be a scalar symbol, e.g. ca.SX.sym('t')")
+        if ca.depends_on(Q, x):
+            raise ValueError("SDE noise_cov Q(t, p) must not depend on the state x; move that dependence into g")
+        params = tuple(self.params.values()) if isinstance(self.params, Mapping) else tuple(self.params)
+        for prm in params:
+            if not isinstance(prm, Param):
+                raise TypeError(f"SDE params must be Param objects, got {type(prm).__name__}")
+        names = [p.name for p in params]
+        dup = {nm for nm in names if names.count(nm) > 1}
+        if dup:
+            raise ValueError(f"SDE params: duplicate names {sorted(dup)}")
+        inv = {}
+        for nm, u in dict(self.invariants).items():
+            u = ca.SX(u)
+            if u.numel() != 1:
+                raise ValueError(f"invariant {nm!r} must be a scalar expression, got shape {u.shape}")
+            if not nm.isidentifier():
+                raise ValueError(f"invariant name {nm!r} is not a Python identifier")
+            if ca.depends_on(u, t):
+                raise ValueError(f"invariant {nm!r} must not depend on time t")
+            inv[nm] = u
+        allowed = _hashes(x) | _hashes(t)
+        for prm in params:
+            allowed |= _hashes(prm.symbol)
+        everything = ca.vertcat(ca.vec(f), ca.vec(g), ca.vec(Q), *inv.values())
+        free = [s for s in ca.symvar(everything) if s.element_hash() not in allowed]
+        if free:
+            raise ValueError(
+                f"SDE {self.name!r}: undeclared free symbols {[str(s) for s in free]}; declare each "
+                f"as a Param (casmom.Param(name, symbol, default)) or make it part of the state"
+            )
+        if self.state_names is None:
+            state_names = tuple(f"x{i}" for i in range(n))
+        else:
+            state_names = tuple(self.state_names)
+            if len(state_names) != n:
+                raise ValueError(f"state_names has {len(state_names)} names for {n} states")
+        set_ = object.__setattr__
+        set_(self, "drift", f)
+        set_(self, "diffusion", g)
+        set_(self, "noise_cov", Q)
+        set_(self, "time", t)
+        set_(self, "params", params)
+        set_(self, "invariants", MappingProxyType(inv))
+        set_(self, "state_names", state_names)
+        set_(self, "units", MappingProxyType(dict(self.units)))
+
+    # -- sizes and symbols -------------------------------------------------
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.state.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Noise dimension."""
+        return self.diffusion.shape[1]
+
+    @property
+    def param_vector(self) -> ca.SX:
+        """All parameter symbols, vectorized column-major and stacked in declared order."""
+        if not self.params:
+            return ca.SX(0, 1)
+        return ca.vertcat(*[ca.vec(p.symbol) for p in self.params])
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.params)
+
+    def param(self, name: str) -> Param:
+        for p in self.params:
+            if p.name == name:
+                return p
+        raise KeyError(f"unknown parameter {name!r}; {self.name!r} declares {list(self.param_names)}")
+
+    @property
+    def diffusion_matrix(self) -> ca.SX:
+        """``D = g Q g^T`` (n x n), the infinitesimal covariance of the increments."""
+        g = self.diffusion
+        return ca.mtimes([g, self.noise_cov, g.T])
+
+    # -- numeric values ------------------------------------------------------
+    def resolve_params(self, values: Mapping[str, object] | None = None) -> dict[str, np.ndarray]:
+        """Validated parameter values: defaults overridden by ``values``.
+
+        Raises ``ValueError`` naming any unknown, missing or misshapen parameter.
+        """
+        values = dict(values or {})
+        declared = {p.name: p for p in self.params}
+        unknown = sorted(set(values) - set(declared))
+        if unknown:
+            raise ValueError(
+                f"unknown parameter(s) {unknown} for {self.name!r}; declared: {sorted(declared)}"
+            )
+        out: dict[str, np.ndarray] = {}
+        missing = []
+        for nm, prm in declared.items():
+            if nm in values:
+                out[nm] = prm.validate(values[nm])
+            elif prm.default is not None:
+                out[nm] = prm.default
+            else:
+                missing.append(f"{nm} (shape {prm.shape})")
+        if missing:
+            raise ValueError(f"missing value for parameter(s) {missing} of {self.name!r}")
+        return out
+
+    def flat_params(self, values: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Stack validated parameter values the way :attr:`param_vector` stacks symbols."""
+        if not self.params:
+            return np.zeros(0)
+        return np.concatenate([p.flat(values[p.name]) for p in self.params])
+
+    def noise_cov_at(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> np.ndarray:
+        fq = ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
+        return np.array(fq(t, self.flat_params(values)), dtype=float)
+
+    def check_noise_cov(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> None:
+        """Raise if ``Q(t, p)`` is not symmetric positive semi-definite (or not finite)."""
+        Q = self.noise_cov_at(values, t)
+        check_covariance(Q, f"noise covariance Q(t={t:g}) of {self.name!r}", fix="check the noise parameters")
+
+
+def check_covariance(S: np.ndarray, what: str, *, fix: str, rtol: float = 1e-10) -> None:
+    """Raise ``ValueError`` unless ``S`` is a finite, symmetric, positive semi-definite matrix."""
+    S = np.asarray(S, dtype=float)
+    if S.ndim != 2 or S.shape[0] != S.shape[1]:
+        raise ValueError(f"{what} must be a square matrix, got shape {S.shape}")
+    if not np.all(np.isfinite(S)):
+        raise ValueError(f"{what} has NaN or inf entries: {S}; {fix}")
+    scale = max(np.max(np.abs(S)), np.finfo(float).tiny)
+    asym = np.max(np.abs(S - S.T))
+    if asym > rtol * scale:
+        raise ValueError(f"{what} is not symmetric (max |S - S^T| = {asym:.3g}); {fix}")
+    lam = np.linalg.eigvalsh(0.5 * (S + S.T))
+    if lam.size and lam[0] < -1e3 * np.finfo(float).eps * scale * S.shape[0]:
+        raise ValueError(
+            f"{what} is not positive semi-definite (smallest eigenvalue {lam[0]:.3g}); {fix}"
+        )
+

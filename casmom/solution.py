@@ -1,0 +1,137 @@
+"""Result types: a propagated (or sampled) moment history, labelled, with conversions.
+
+Shapes put time first: ``mean (nt, n)``, ``cov (nt, n, n)``,
+``invariants[name].mean (nt,)``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+__all__ = ["InvariantMoments", "Solution", "Status"]
+
+Status = Literal["success", "integrator_failed", "covariance_not_psd"]
+
+
+@dataclass(frozen=True)
+class InvariantMoments:
+    """Moments of one scalar invariant ``U`` over time: ``mean = E[U]``, ``var = Var U``,
+    ``second_moment = E[U^2]``; ``extra`` holds further named series (bounds, standard errors)."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    second_moment: np.ndarray
+    extra: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.var, 0.0))
+
+    def to_dict(self) -> dict:
+        out = {"mean": self.mean.tolist(), "var": self.var.tolist(), "second_moment": self.second_moment.tolist()}
+        out.update({k: np.asarray(v).tolist() for k, v in self.extra.items()})
+        return out
+
+
+@dataclass(frozen=True)
+class Solution:
+    """Moment history ``t (nt,)``, ``mean (nt,n)``, ``cov (nt,n,n)``, ``invariants``.
+
+    ``status`` is ``"success"`` or names what went wrong; ``message`` says more
+    (the time reached, the likely cause); ``meta`` records how it was obtained
+    (closure, exactness per equation, parameters, tolerances, versions).
+    """
+
+    t: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    invariants: Mapping[str, InvariantMoments]
+    state_names: tuple[str, ...]
+    status: Status = "success"
+    message: str = ""
+    meta: Mapping[str, object] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status == "success"
+
+    @property
+    def std(self) -> np.ndarray:
+        """Standard deviations of the states, ``(nt, n)``."""
+        return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
+
+    # -- conversions -------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {
+            "t": self.t.tolist(),
+            "state_names": list(self.state_names),
+            "mean": self.mean.tolist(),
+            "cov": self.cov.tolist(),
+            "invariants": {k: v.to_dict() for k, v in self.invariants.items()},
+            "status": self.status,
+            "message": self.message,
+            "meta": _jsonable(dict(self.meta)),
+        }
+
+    def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
+        """The JSON layout of ``casmom run``; written to ``path`` if given."""
+        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    def to_npz(self, path: str | Path) -> None:
+        """Arrays as ``t``, ``mean``, ``cov``, ``<U>_mean``, ``<U>_var``, ...; meta as JSON text."""
+        arrays = {"t": self.t, "mean": self.mean, "cov": self.cov}
+        for name, inv in self.invariants.items():
+            arrays[f"{name}_mean"] = inv.mean
+            arrays[f"{name}_var"] = inv.var
+            arrays[f"{name}_second_moment"] = inv.second_moment
+            for k, v in inv.extra.items():
+                arrays[f"{name}_{k}"] = np.asarray(v)
+        meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
+        meta["meta"] = _jsonable(dict(self.meta))
+        np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> Solution:
+        invariants = {}
+        for name, v in d.get("invariants", {}).items():
+            extra = {k: np.asarray(val, float) for k, val in v.items() if k not in ("mean", "var", "second_moment")}
+            invariants[name] = InvariantMoments(
+                np.asarray(v["mean"], float), np.asarray(v["var"], float), np.asarray(v["second_moment"], float), extra
+            )
+        return cls(
+            t=np.asarray(d["t"], float),
+            mean=np.asarray(d["mean"], float),
+            cov=np.asarray(d["cov"], float),
+            invariants=invariants,
+            state_names=tuple(d.get("state_names", ())),
+            status=d.get("status", "success"),
+            message=d.get("message", ""),
+            meta=d.get("meta", {}),
+        )
+
+    @classmethod
+    def from_json(cls, path_or_text: str | Path) -> Solution:
+        p = Path(path_or_text)
+        text = p.read_text() if p.suffix == ".json" and p.exists() else str(path_or_text)
+        return cls.from_dict(json.loads(text))
+
+
+def _jsonable(obj):
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return obj
