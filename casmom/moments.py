@@ -38,7 +38,7 @@ from .invariants import InvarianceReport, check_invariance
 from .polynomial import polynomial_degree
 from .sde import SDE
 
-__all__ = ["MomentSystem", "Equation", "triu_indices"]
+__all__ = ["MomentSystem", "Equation", "make_system", "triu_indices"]
 
 
 def triu_indices(n: int) -> list[tuple[int, int]]:
@@ -240,3 +240,18 @@ class MomentSystem:
             f"MomentSystem({self.sde.name!r}, closure={self.closure.name!r}, size={self.size}, "
             f"exact={self.exact})"
         )
+
+
+def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
+    """Build the moment system of ``sde`` under ``closure`` (an object or a name such as
+    ``'gaussian'``, ``'linearized'``, ``'cumulant:4'``).
+
+    A closure that tracks a different set of moments than ``(mu, Sigma)`` provides
+    ``build_system(sde)`` returning a :class:`MomentSystem` subclass; the others close
+    the standard ``(mu, Sigma, E[U], Var U)`` system.
+    """
+    closure = resolve_closure(closure)
+    build = getattr(closure, "build_system", None)
+    if build is not None:
+        return build(sde)
+    return MomentSystem(sde, closure)

@@ -10,7 +10,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .moments import MomentSystem
+from .moments import MomentSystem, make_system
 from .sde import SDE, check_covariance
 from .solution import InvariantMoments, Solution
 
@@ -170,7 +170,7 @@ def propagate(
     first time, and the solution as computed.
     """
     if isinstance(system, SDE):
-        system = MomentSystem(system, closure or "gaussian")
+        system = make_system(system, closure or "gaussian")
     elif closure is not None:
         raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
     if not isinstance(system, MomentSystem):

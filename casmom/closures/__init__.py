@@ -9,7 +9,17 @@ from .base import MomentSymbols as MomentSymbols
 from .gaussian import GaussianClosure as GaussianClosure
 from .linearized import LinearizedClosure as LinearizedClosure
 
-_BY_NAME = {"gaussian": GaussianClosure, "linearized": LinearizedClosure}
+#: name -> factory taking the text after ``:`` (or None), e.g. ``'cumulant:4'`` -> ``'4'``.
+#: Closure modules register themselves here.
+_BY_NAME = {
+    "gaussian": lambda arg: GaussianClosure(),
+    "linearized": lambda arg: LinearizedClosure(),
+}
+
+
+def register_closure(name: str, factory) -> None:
+    """Make ``name`` (and ``name:ARG``) resolvable; ``factory(arg_or_None) -> Closure``."""
+    _BY_NAME[name] = factory
 
 
 def closure_names() -> list[str]:
@@ -21,10 +31,8 @@ def resolve_closure(closure: "Closure | str") -> Closure:
     if isinstance(closure, Closure):
         return closure
     if isinstance(closure, str):
-        try:
-            return _BY_NAME[closure]()
-        except KeyError:
-            raise ValueError(
-                f"unknown closure {closure!r}; valid names: {closure_names()}"
-            ) from None
+        name, _, arg = closure.partition(":")
+        if name not in _BY_NAME:
+            raise ValueError(f"unknown closure {closure!r}; valid names: {closure_names()}")
+        return _BY_NAME[name](arg or None)
     raise TypeError(f"closure must be a Closure or one of {closure_names()}, got {type(closure).__name__}")
