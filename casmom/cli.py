@@ -1,0 +1,200 @@
+"""The ``casmom`` command.
+
+    casmom run MODEL [--closure NAME] [--set NAME=v1,v2,...]... [--mean0 v1,...]
+                     [--cov0 v|v1,...] [--t-final T] [--dt-out DT] [--out FILE.json|.npz] [--plot FILE.png]
+    casmom study rigid-body [--samples N] [--seed S] [--out DIR]
+    casmom models
+
+Errors are one line on stderr naming the problem and the fix, with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _floats(text: str, what: str) -> np.ndarray:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip() != ""]
+    except ValueError:
+        raise CliError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if not vals:
+        raise CliError(f"{what}: no numbers given")
+    return np.array(vals)
+
+
+def _parse_sets(items: list[str], sde) -> dict[str, np.ndarray]:
+    values: dict[str, np.ndarray] = {}
+    for item in items or []:
+        name, eq, text = item.partition("=")
+        if not eq:
+            raise CliError(f"--set {item!r}: expected NAME=v1,v2,... (e.g. --set J=10,12,14)")
+        name = name.strip()
+        if name not in sde.param_names:
+            raise CliError(f"--set {name}: unknown parameter; {sde.name!r} has {list(sde.param_names)}")
+        shape = sde.param(name).shape
+        arr = _floats(text, f"--set {name}")
+        if arr.size != int(np.prod(shape)):
+            raise CliError(f"--set {name}: expected {int(np.prod(shape))} values (shape {shape}), got {arr.size}")
+        values[name] = arr.reshape(shape) if shape else arr[0]
+    return values
+
+
+def _cov0(text: str | None, default: np.ndarray, n: int) -> np.ndarray:
+    if text is None:
+        return default
+    arr = _floats(text, "--cov0")
+    if arr.size == 1:
+        return arr[0] * np.eye(n)
+    if arr.size == n:
+        return np.diag(arr)
+    if arr.size == n * n:
+        return arr.reshape(n, n)
+    raise CliError(f"--cov0: expected 1 (times I), {n} (diagonal) or {n * n} (row-major matrix) values, got {arr.size}")
+
+
+def _time_grid(t_final: float, dt_out: float) -> np.ndarray:
+    if not (t_final > 0 and dt_out > 0):
+        raise CliError(f"--t-final and --dt-out must be > 0, got {t_final} and {dt_out}")
+    k = int(round(t_final / dt_out))
+    if k < 1 or abs(k * dt_out - t_final) > 1e-9 * max(1.0, t_final):
+        raise CliError(f"--t-final {t_final} is not a whole number of --dt-out {dt_out} steps")
+    return np.linspace(0.0, t_final, k + 1)
+
+
+def _print_summary(sol, out=sys.stdout) -> None:
+    k = len(sol.t) - 1
+    print(f"model {sol.meta.get('model')}  closure {sol.meta.get('closure', {}).get('name')}  "
+          f"status {sol.status}  t = {sol.t[0]:g} .. {sol.t[-1]:g} ({len(sol.t)} outputs)", file=out)
+    print(f"{'':>10} {'mean':>14} {'std':>14}   at t = {sol.t[k]:g}", file=out)
+    for i, nm in enumerate(sol.state_names):
+        print(f"{nm:>10} {sol.mean[k, i]:14.6e} {sol.std[k, i]:14.6e}", file=out)
+    for name, inv in sol.invariants.items():
+        print(f"{'E[' + name + ']':>10} {inv.mean[k]:14.6e} {inv.std[k]:14.6e}   Var {name} = {inv.var[k]:.6e}", file=out)
+    exact = [n for n, e in sol.meta.get("equations", {}).items() if e.get("exact")]
+    print(f"exact (no closure error): {', '.join(exact) if exact else 'none'}", file=out)
+
+
+def _cmd_run(args) -> int:
+    from .models import get_case
+    from .moments import make_system
+    from .propagate import propagate
+
+    case = get_case(args.model)
+    sde = case.factory()
+    params = _parse_sets(args.set, sde)
+    mean0 = case.mean0 if args.mean0 is None else _floats(args.mean0, "--mean0")
+    cov0 = _cov0(args.cov0, case.cov0, sde.n)
+    t = _time_grid(args.t_final or case.t_final, args.dt_out or case.dt_out)
+    system = make_system(sde, args.closure or case.closure)
+    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    _print_summary(sol)
+    if args.out:
+        path = Path(args.out)
+        if path.suffix == ".npz":
+            sol.to_npz(path)
+        elif path.suffix == ".json":
+            sol.to_json(path)
+        else:
+            raise CliError(f"--out {args.out}: use a .json or .npz file name")
+        print(f"wrote {path}")
+    if args.plot:
+        _plot_run(sol, args.plot)
+        print(f"wrote {args.plot}")
+    return 0 if sol.success else 1
+
+
+def _plot_run(sol, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plot import plot_invariant, plot_states
+
+    rows = sol.mean.shape[1] + len(sol.invariants)
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.2 * rows), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    plot_states(sol, axes=axes[: sol.mean.shape[1]])
+    for ax, name in zip(axes[sol.mean.shape[1]:], sol.invariants, strict=True):
+        plot_invariant(sol, name, ax=ax)
+    axes[-1].set_xlabel("t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _cmd_models(args) -> int:
+    from .models import MODELS
+
+    for name, case in sorted(MODELS.items()):
+        print(f"{name:20s} {case.description}")
+    return 0
+
+
+def _cmd_study(args) -> int:
+    from .study import rigid_body_study
+
+    if args.model != "rigid-body":
+        raise CliError(f"study {args.model!r}: only 'rigid-body' is available")
+    rigid_body_study(samples=args.samples, seed=args.seed, out=args.out, closure=args.closure, echo=True)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .closures import closure_names
+
+    p = argparse.ArgumentParser(prog="casmom", description="Moment equations of SDEs written in CasADi.")
+    p.add_argument("--version", action="version", version=f"casmom {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("model", help="model name (see `casmom models`)")
+    r.add_argument("--closure", default=None, help=f"closure: {', '.join(closure_names())} (default: the model's)")
+    r.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter (repeatable)")
+    r.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
+    r.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
+    r.add_argument("--t-final", type=float, default=None, help="final time (model's time unit; default: the model's)")
+    r.add_argument("--dt-out", type=float, default=None, help="output spacing (default: the model's)")
+    r.add_argument("--out", default=None, help="write the solution to FILE.json or FILE.npz")
+    r.add_argument("--plot", default=None, help="write a figure to FILE.png")
+    r.set_defaults(func=_cmd_run)
+
+    s = sub.add_parser("study", help="the paper's rigid-body study: moment ODE vs Monte Carlo, figures, table",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("model", choices=["rigid-body"])
+    s.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
+    s.add_argument("--seed", type=int, default=0, help="Monte Carlo seed")
+    s.add_argument("--closure", default="gaussian", help="closure of the moment ODE")
+    s.add_argument("--out", default="results/rigid-body", help="output folder for figures and tables")
+    s.set_defaults(func=_cmd_study)
+
+    m = sub.add_parser("models", help="list the built-in models")
+    m.set_defaults(func=_cmd_models)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, ValueError, TypeError) as exc:
+        print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,4 @@
+import matplotlib
+
+# Figures in tests are written to files, never shown.
+matplotlib.use("Agg")

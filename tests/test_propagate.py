@@ -1,0 +1,134 @@
+"""propagate(): results, failures reported as data, invariance warnings, exactness report."""
+
+import json
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import casmom
+from casmom.closures import LinearizedClosure
+from casmom.models import ornstein_uhlenbeck, rigid_body
+from casmom.models.rigid_body import PAPER_CASE
+
+
+@pytest.fixture(scope="module")
+def rb():
+    return casmom.MomentSystem(rigid_body())
+
+
+def test_initial_invariant_moments_closed_form(rb):
+    """For X ~ N(mu, S) and U = 1/2 x^T J x: E[U] = 1/2 (mu^T J mu + tr(J S)),
+    Var U = 1/2 tr(J S J S) + mu^T J S J mu (Gaussian quadratic-form moments)."""
+    rng = np.random.default_rng(3)
+    J = np.array([3.0, 5.0, 7.0])
+    mu = rng.normal(size=3)
+    C = rng.normal(size=(3, 3))
+    S = C @ C.T
+    m0 = casmom.initial_moments(rb, mu, S, {"J": J})
+    Jm = np.diag(J)
+    k = 3 + 6  # layout: mean (3), upper triangle of Sigma (6), then K: E, Var
+    np.testing.assert_allclose(m0[k], 0.5 * (mu @ Jm @ mu + np.trace(Jm @ S)), rtol=1e-13)
+    np.testing.assert_allclose(m0[k + 1], 0.5 * np.trace(Jm @ S @ Jm @ S) + mu @ Jm @ S @ Jm @ mu, rtol=1e-12)
+
+
+def test_rigid_body_exactness_report(rb):
+    eq = {e.name: e for e in rb.equations}
+    # d/dt E[K] = 1/2 tr(J^-1 Q): a constant integrand, no closure at all.
+    assert eq["K.mean"].closure == "exact" and eq["K.mean"].degree == 0 and eq["K.mean"].exact
+    assert eq["H2.mean"].exact
+    # Var K's rate tr(Q E[w w^T]) is exact given the true second moments, but Sigma is not.
+    assert eq["K.var"].closure == "exact" and not eq["K.var"].exact
+    assert eq["cov[w1,w2]"].closure == "exact_if_gaussian" and eq["cov[w1,w2]"].degree == 3
+    assert not rb.exact
+    assert all(r.invariant for r in rb.invariance.values())
+
+
+def test_integrator_reused_across_calls(rb):
+    t = np.linspace(0, 1, 11)
+    casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    n_cached = len(rb._integrators)
+    casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], params={"J": [1.0, 2.0, 3.0]})
+    assert len(rb._integrators) == n_cached
+
+
+def test_finite_escape_reports_time_reached():
+    """dx = x^2 dt + 0.1 dB from x0 = 1: the moment ODE mu' = mu^2 + S blows up before t = 1
+    (the noise-free solution 1/(1 - t) already does), so CVODES must fail before t = 1."""
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, x**2, ca.SX(0.1))
+    t = np.linspace(0, 2, 21)
+    solver = casmom.Cvodes(max_num_steps=5000)  # fail fast: the blow-up would eat the default budget
+    with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 .*likely cause") as ei:
+        casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver)
+    part = ei.value.solution
+    assert part.status == "integrator_failed"
+    assert part.t[-1] == pytest.approx(0.9) and len(part.t) == 10
+    with pytest.warns(RuntimeWarning, match="CVODES failed"):
+        sol = casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver, raise_on_failure=False)
+    assert not sol.success and sol.t[-1] == pytest.approx(0.9)
+
+
+class _NegatedNoise(LinearizedClosure):
+    """A deliberately wrong closure (noise enters the covariance with a minus sign), used to
+    check that a covariance losing positive semi-definiteness is detected and reported."""
+
+    def expectation(self, phi, sym, *, what):
+        ce = super().expectation(phi, sym, what=what)
+        if what == "d/dt cov":
+            return type(ce)(-ce.value, ce.exactness, ce.degree, ce.rule)
+        return ce
+
+
+def test_covariance_losing_psd_is_reported():
+    sde = ornstein_uhlenbeck(2)
+    system = casmom.MomentSystem(sde, _NegatedNoise(name="negated"))
+    with pytest.warns(casmom.CovarianceNotPSDWarning, match=r"lost positive semi-definiteness at t = 0\.\d+"):
+        sol = casmom.propagate(system, np.linspace(0, 2, 21), mean0=[0, 0], cov0=0.05)
+    assert sol.status == "covariance_not_psd"
+    # The closure negates the whole covariance rate: S' = -(-2 S + 1) = 2 S - 1 from S0 = 0.05, so
+    # S(t) = 0.5 - 0.45 e^{2t} (closed form) crosses zero at t = ln(10/9)/2 = 0.053; the first output
+    # past it is t = 0.1, where S = 0.5 - 0.45 e^{0.2} = -0.0496.
+    assert "t = 0.1 " in sol.message and "-0.0496" in sol.message
+
+
+def test_non_invariant_warns_and_still_propagates():
+    """U = x^2 on dx = -x dt + dB is not invariant; E[U] must still be right:
+    E[x^2](t) = m0^2 e^{-2t} + S0 e^{-2t} + (1 - e^{-2t})/2 (closed form)."""
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -x, ca.SX(1.0), invariants={"U": x**2})
+    with pytest.warns(casmom.NotInvariantWarning, match="'U' is not an invariant"):
+        system = casmom.MomentSystem(sde)
+    t = np.linspace(0, 2, 5)
+    sol = casmom.propagate(system, t, mean0=[1.5], cov0=0.2)
+    e = np.exp(-2 * t)
+    np.testing.assert_allclose(sol.invariants["U"].mean, 1.5**2 * e + 0.2 * e + (1 - e) / 2, rtol=1e-9)
+    # Var of x^2 for x ~ N(m, s): 2 s^2 + 4 m^2 s (Gaussian; exact here since X stays Gaussian).
+    m, s = sol.mean[:, 0], sol.cov[:, 0, 0]
+    np.testing.assert_allclose(sol.invariants["U"].var, 2 * s**2 + 4 * m**2 * s, rtol=1e-8)
+
+
+def test_json_and_npz_round_trip(tmp_path, rb):
+    sol = casmom.propagate(rb, np.linspace(0, 5, 6), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    text = sol.to_json(tmp_path / "s.json")
+    d = json.loads(text)
+    assert set(d) >= {"t", "mean", "cov", "invariants", "meta"}
+    assert set(d["invariants"]["K"]) == {"mean", "var", "second_moment"}
+    assert d["meta"]["closure"]["name"] == "gaussian" and "casadi" in d["meta"]["versions"]
+    back = casmom.Solution.from_json(tmp_path / "s.json")
+    np.testing.assert_array_equal(back.cov, sol.cov)
+    np.testing.assert_array_equal(back.invariants["H2"].var, sol.invariants["H2"].var)
+    sol.to_npz(tmp_path / "s.npz")
+    z = np.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(z["K_mean"], sol.invariants["K"].mean)
+    assert json.loads(str(z["meta"]))["status"] == "success"
+
+
+def test_second_moment_identity(rb):
+    sol = casmom.propagate(rb, np.linspace(0, 100, 11), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    for inv in sol.invariants.values():
+        np.testing.assert_allclose(inv.second_moment, inv.var + inv.mean**2, rtol=1e-14)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert sol.success
