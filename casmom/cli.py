@@ -90,6 +90,8 @@ def _cmd_run(args) -> int:
     from .moments import make_system
     from .propagate import propagate
 
+    if args.out and Path(args.out).suffix not in (".json", ".npz"):
+        raise CliError(f"--out {args.out}: use a .json or .npz file name")
     case = get_case(args.model)
     sde = case.factory()
     params = _parse_sets(args.set, sde)
@@ -103,10 +105,8 @@ def _cmd_run(args) -> int:
         path = Path(args.out)
         if path.suffix == ".npz":
             sol.to_npz(path)
-        elif path.suffix == ".json":
-            sol.to_json(path)
         else:
-            raise CliError(f"--out {args.out}: use a .json or .npz file name")
+            sol.to_json(path)
         print(f"wrote {path}")
     if args.plot:
         _plot_run(sol, args.plot)

@@ -1,0 +1,60 @@
+"""The command line: `casmom run` end to end, and one-line errors with exit status 2."""
+
+import json
+
+import numpy as np
+import pytest
+
+import casmom
+from casmom.cli import main
+from casmom.models.rigid_body import PAPER_CASE
+
+
+def test_run_rigid_body_defaults_are_the_paper_case(tmp_path, capsys):
+    out = tmp_path / "rb.json"
+    assert main(["run", "rigid-body", "--t-final", "10", "--out", str(out), "--plot", str(tmp_path / "rb.png")]) == 0
+    d = json.loads(out.read_text())
+    assert d["meta"]["params"] == {"J": [10.0, 12.0, 14.0], "Q": [0.005, 0.002, 0.003]}
+    assert len(d["t"]) == 101 and d["t"][1] == pytest.approx(0.1)
+    # E[K](t) = E[K](0) + t/2 tr(J^-1 Q), E[K](0) = 1/2 sum J_i (mu_i^2 + S_ii) (closed form)
+    J, Q = PAPER_CASE["J"], PAPER_CASE["Q"]
+    ek0 = 0.5 * np.sum(J * (PAPER_CASE["mean0"] ** 2 + np.diag(PAPER_CASE["cov0"])))
+    assert d["invariants"]["K"]["mean"][-1] == pytest.approx(ek0 + 5.0 * np.sum(Q / J), rel=1e-10)
+    assert (tmp_path / "rb.png").stat().st_size > 0
+    # The JSON is the library's own layout: it loads back into a Solution.
+    assert casmom.Solution.from_json(out).mean.shape == (101, 3)
+
+
+def test_run_options_set_mean0_cov0(tmp_path):
+    out = tmp_path / "o.npz"
+    argv = ["run", "ornstein-uhlenbeck", "--closure", "linearized", "--set", "A=-2,0,0,-2", "--mean0", "1,2",
+            "--cov0", "0.5", "--t-final", "1", "--dt-out", "0.5", "--out", str(out)]
+    assert main(argv) == 0
+    z = np.load(out)
+    # dx = -2 x dt + dB: mean = m0 e^{-2t}, var = 0.5 e^{-4t} + (1 - e^{-4t})/4 (closed form)
+    np.testing.assert_allclose(z["mean"][-1], np.array([1, 2]) * np.exp(-2), rtol=1e-9)
+    np.testing.assert_allclose(z["cov"][-1, 0, 0], 0.5 * np.exp(-4) + (1 - np.exp(-4)) / 4, rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["run", "rigid-bod"], "unknown model 'rigid-bod'; available:"),
+        (["run", "rigid-body", "--set", "J=1,2"], "--set J: expected 3 values (shape (3,)), got 2"),
+        (["run", "rigid-body", "--set", "K=1"], "--set K: unknown parameter"),
+        (["run", "rigid-body", "--set", "J=1,-2,3"], "'J' must be > 0"),
+        (["run", "rigid-body", "--cov0", "1,2"], "--cov0: expected 1 (times I), 3 (diagonal) or 9"),
+        (["run", "rigid-body", "--closure", "gausian"], "unknown closure 'gausian'"),
+        (["run", "rigid-body", "--t-final", "1", "--dt-out", "0.3"], "not a whole number of --dt-out"),
+        (["run", "rigid-body", "--out", "x.csv"], "use a .json or .npz"),
+    ],
+)
+def test_errors_are_one_line_with_exit_2(argv, msg, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert msg in err and err.count("\n") == 1
+
+
+def test_models_lists_rigid_body(capsys):
+    assert main(["models"]) == 0
+    assert "rigid-body" in capsys.readouterr().out
