@@ -33,15 +33,21 @@ class CovarianceNotPSDWarning(UserWarning):
 class Cvodes:
     """CVODES settings.  ``rtol``/``atol`` are CVODES' relative and absolute tolerances;
     ``method`` is the linear multistep family (``'adams'`` suits these non-stiff moment
-    ODEs; ``'bdf'`` stiff ones); ``max_step_size`` 0 means unlimited."""
+    ODEs; ``'bdf'`` stiff ones); ``max_step_size`` 0 means unlimited.  ``compiled=True``
+    evaluates the right-hand side (and its Jacobian) as C compiled with the system
+    compiler and cached on disk (see :mod:`casmom._compile`), not in CasADi's virtual
+    machine."""
 
     rtol: float = 1e-10
     atol: float = 1e-14
     max_num_steps: int = 100_000
     max_step_size: float = 0.0
     method: Literal["adams", "bdf"] = "adams"
+    compiled: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.compiled, bool):
+            raise TypeError(f"Cvodes(compiled=...) must be True or False, got {self.compiled!r}")
         for name in ("rtol", "atol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < 1):
@@ -60,6 +66,9 @@ class Cvodes:
             "max_num_steps": int(self.max_num_steps),
             "linear_multistep_method": self.method,
             "disable_internal_warnings": True,
+            # A NaN/inf right-hand side (a negative Cholesky pivot at the sigma points, a model
+            # singularity) stops CVODES at once instead of shrinking the step until max_num_steps.
+            "regularity_check": True,
         }
         if self.max_step_size > 0:
             opts["max_step_size"] = float(self.max_step_size)
@@ -113,7 +122,12 @@ def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Funct
     if key not in cache:
         if len(cache) >= 16:
             cache.pop(next(iter(cache)))
-        dae = {"t": system.sde.time, "x": system._m_sym, "p": system._p_sym, "ode": system._rhs_expr}
+        if solver.compiled:
+            from ._compile import compiled_dae  # compiles, or loads from the disk cache
+
+            dae = compiled_dae(system)
+        else:
+            dae = {"t": system.sde.time, "x": system._m_sym, "p": system._p_sym, "ode": system._rhs_expr}
         cache[key] = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
     return cache[key]
 
@@ -125,11 +139,16 @@ def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
     key = ("stepper", solver)
     cache = system._integrators
     if key not in cache:
-        tau = ca.SX.sym("tau")
-        t0 = ca.SX.sym("t0")
-        h = ca.SX.sym("h")
-        ode = h * ca.substitute(system._rhs_expr, system.sde.time, t0 + h * tau)
-        dae = {"t": tau, "x": system._m_sym, "p": ca.vertcat(system._p_sym, t0, h), "ode": ode}
+        if solver.compiled:
+            from ._compile import compiled_dae
+
+            dae = compiled_dae(system, stepper=True)
+        else:
+            tau = ca.SX.sym("tau")
+            t0 = ca.SX.sym("t0")
+            h = ca.SX.sym("h")
+            ode = h * ca.substitute(system._rhs_expr, system.sde.time, t0 + h * tau)
+            dae = {"t": tau, "x": system._m_sym, "p": ca.vertcat(system._p_sym, t0, h), "ode": ode}
         cache[key] = ca.integrator("moment_step", "cvodes", dae, 0.0, 1.0, solver.options())
     return cache[key]
 
@@ -184,6 +203,7 @@ def propagate(
     sde.check_noise_cov(values, float(t[0]))
     pvec = sde.flat_params(values)
     m0 = initial_moments(system, mean0, cov0, values)
+    _check_finite_start(system, float(t[0]), m0, pvec, mean0)
     meta = {
         "model": sde.name,
         "closure": system.closure.describe(),
@@ -230,20 +250,55 @@ def _localize_failure(system, t, m0, pvec, solver, casadi_msg):
             m = np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))["xf"]).ravel()
         except RuntimeError as exc:
             casadi_msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else casadi_msg
+            cause = _closure_cause(system, t, k, cols[-1], pvec, step) or _likely_cause(m, solver, casadi_msg)
             msg = (
                 f"CVODES failed between t = {t[k]:g} and t = {t[k + 1]:g} (last output time reached: "
-                f"t = {t[k]:g}); likely cause: {_likely_cause(m, solver, casadi_msg)}. CasADi said: {casadi_msg}"
+                f"t = {t[k]:g}); likely cause: {cause}. CasADi said: {casadi_msg}"
             )
             return np.column_stack(cols), msg
         if not np.all(np.isfinite(m)):
-            msg = (
-                f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: "
-                f"{_likely_cause(m, solver, '')}"
-            )
+            cause = _closure_cause(system, t, k, cols[-1], pvec, step) or _likely_cause(m, solver, "")
+            msg = f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: {cause}"
             return np.column_stack(cols), msg
         cols.append(m)
     # The whole-grid call failed but stepping did not: report both facts.
     return np.column_stack(cols), f"CVODES failed on the whole grid but not interval by interval: {casadi_msg}"
+
+
+def _closure_cause(system, t, k, m, pvec, step):
+    """The closure's own explanation of a failure in ``[t[k], t[k+1]]`` from the last good
+    moments ``m`` (the Gaussian closure's sigma points: a covariance that is not positive
+    definite, or a model singularity at a point), or None."""
+    explain = getattr(system.closure, "explain_failure", None)
+    if explain is None:
+        return None
+
+    def advance(t1):
+        try:
+            return np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t1 - t[k]]]))["xf"]).ravel()
+        except RuntimeError:
+            return None
+
+    return explain(system, float(t[k]), float(t[k + 1]), m, pvec, advance)
+
+
+def _check_finite_start(system, t0, m0, pvec, mean0) -> None:
+    """Raise ``ValueError`` if the initial moments, or their rates at ``t0``, are not finite:
+    the model is singular at the initial state (e.g. the two-body problem at r = 0)."""
+    names = getattr(system, "names", None) or [f"m[{i}]" for i in range(len(m0))]
+    bad = [names[i] for i in np.flatnonzero(~np.isfinite(m0))]
+    what = "initial moments"
+    if not bad:
+        rate = np.array(system.rhs(t0, m0, pvec), dtype=float).ravel()
+        bad = [f"d/dt {names[i]}" for i in np.flatnonzero(~np.isfinite(rate))]
+        what = f"moment rates at t = {t0:g}"
+    if bad:
+        more = f" (and {len(bad) - 4} more)" if len(bad) > 4 else ""
+        raise ValueError(
+            f"the {what} {bad[:4]}{more} are NaN or inf for mean0 = {np.asarray(mean0, float).tolist()}: the "
+            f"model is singular at the initial state or at the points where the {system.closure.name!r} "
+            f"closure evaluates it (e.g. a division by |r| = 0 in the two-body problem); start away from it"
+        )
 
 
 def _first_not_psd(cov: np.ndarray, solver: Cvodes):
@@ -258,7 +313,13 @@ def _first_not_psd(cov: np.ndarray, solver: Cvodes):
 
 def _solution(system: MomentSystem, t, M, status, message, meta) -> Solution:
     mean, cov, inv = system.unpack(M)
-    invariants = {name: InvariantMoments(e, v, v + e**2) for name, (e, v) in inv.items()}
+    # Optional hooks of systems that track more than (mu, Sigma) (the cumulant closure): further
+    # series per invariant (skewness, kurtosis) and, on request, the tracked higher moments.
+    extra = system.extra_outputs(M, meta.get("params")) if hasattr(system, "extra_outputs") else {}
+    invariants = {name: InvariantMoments(e, v, v + e**2, extra.get(name, {})) for name, (e, v) in inv.items()}
+    higher = system.higher_moments(M) if hasattr(system, "higher_moments") else {}
+    if higher:
+        meta = {**meta, "higher_moments": higher}
     return Solution(t, mean, cov, invariants, system.state_names, status, message, meta)
 
 
