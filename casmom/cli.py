@@ -3,6 +3,7 @@
     casmom run MODEL [--closure NAME] [--set NAME=v1,v2,...]... [--mean0 v1,...]
                      [--cov0 v|v1,...] [--t-final T] [--dt-out DT] [--out FILE.json|.npz] [--plot FILE.png]
     casmom study rigid-body [--samples N] [--seed S] [--out DIR]
+    casmom export MODEL [--closure NAME] --out DIR [--overwrite]
     casmom models
 
 Errors are one line on stderr naming the problem and the fix, with exit status 2.
@@ -151,6 +152,17 @@ def _cmd_study(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from .codegen import export_model
+
+    res = export_model(args.model, args.out, closure=args.closure, overwrite=args.overwrite,
+                       prefix=args.prefix, steps_per_output=args.steps_per_output)
+    for f in res.files:
+        print(f"wrote {f}")
+    print(f"build and run: make -C {res.directory} && {res.directory}/main")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .closures import closure_names
@@ -181,6 +193,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="results/rigid-body", help="output folder for figures and tables")
     s.set_defaults(func=_cmd_study)
 
+    e = sub.add_parser("export", help="write the moment ODE as C99 sources, a header, main.c and a Makefile",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    e.add_argument("model", help="model name (see `casmom models`)")
+    e.add_argument("--closure", default=None, help="closure (default: the model's)")
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--prefix", default=None, help="C name prefix (default: from the model name)")
+    e.add_argument("--steps-per-output", type=int, default=4, help="RK4 steps per output interval in the C propagator")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
+    e.set_defaults(func=_cmd_export)
+
     m = sub.add_parser("models", help="list the built-in models")
     m.set_defaults(func=_cmd_models)
     return p
@@ -191,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ValueError, TypeError) as exc:
+    except (CliError, ValueError, TypeError, RuntimeError) as exc:
         print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

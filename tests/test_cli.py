@@ -58,3 +58,13 @@ def test_errors_are_one_line_with_exit_2(argv, msg, capsys):
 def test_models_lists_rigid_body(capsys):
     assert main(["models"]) == 0
     assert "rigid-body" in capsys.readouterr().out
+
+
+def test_export_writes_sources_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "exp"
+    assert main(["export", "rigid-body", "--out", str(out)]) == 0
+    assert {"rigid_body.c", "rigid_body.h", "main.c", "Makefile", "README.md"} <= {p.name for p in out.iterdir()}
+    (out / "notes.txt").write_text("user file")
+    assert main(["export", "rigid-body", "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (out / "notes.txt").read_text() == "user file"
