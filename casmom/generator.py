@@ -30,15 +30,20 @@ def diffusion_part(y: ca.SX, sde: SDE) -> ca.SX:
     """``1/2 tr(y_xx D)`` entry-wise (the Ito correction of ``L y``), same shape as ``y``.
 
     Computed as ``1/2 sum_l d/dx_l (y_x D)[:, l]`` so one Jacobian of ``y_x D`` gives
-    every entry, instead of one Hessian per entry.
+    every entry, instead of one Hessian per entry.  ``D`` is held constant in that
+    derivative (a placeholder symbol, substituted afterwards): for a state-dependent
+    diffusion ``d/dx (y_x D)`` would otherwise add the spurious term ``y_x dD/dx``.
     """
     y = ca.SX(y)
     flat = ca.vec(y)
     x = sde.state
-    yd = ca.mtimes(ca.jacobian(flat, x), sde.diffusion_matrix)
+    n = sde.n
+    d_const = ca.SX.sym("D_const", n, n)
+    yd = ca.mtimes(ca.jacobian(flat, x), d_const)
     acc = ca.SX.zeros(flat.shape[0], 1)
-    for k in range(sde.n):
+    for k in range(n):
         acc += ca.jacobian(yd[:, k], x[k])
+    acc = ca.substitute(acc, d_const, ca.densify(sde.diffusion_matrix))
     return ca.reshape(0.5 * acc, y.shape[0], y.shape[1])
 
 
