@@ -12,7 +12,7 @@ from .linearized import LinearizedClosure as LinearizedClosure
 #: name -> factory taking the text after ``:`` (or None), e.g. ``'cumulant:4'`` -> ``'4'``.
 #: Closure modules register themselves here.
 _BY_NAME = {
-    "gaussian": lambda arg: GaussianClosure(),
+    "gaussian": GaussianClosure.from_name,  # 'gaussian', 'gaussian:sr3', 'gaussian:gh3', 'gaussian:isserlis', ...
     "linearized": lambda arg: LinearizedClosure(),
 }
 
@@ -20,6 +20,17 @@ _BY_NAME = {
 def register_closure(name: str, factory) -> None:
     """Make ``name`` (and ``name:ARG``) resolvable; ``factory(arg_or_None) -> Closure``."""
     _BY_NAME[name] = factory
+
+
+def _cumulant(arg):
+    # Imported on first use: casmom.closures.cumulant builds on casmom.moments, which imports
+    # this package, so an eager import here would be circular.
+    from .cumulant import cumulant_from_spec
+
+    return cumulant_from_spec(arg)
+
+
+register_closure("cumulant", _cumulant)
 
 
 def closure_names() -> list[str]:
