@@ -1,0 +1,492 @@
+"""The compiled Monte Carlo kernel: C emitted from the SX instruction list, via ctypes.
+
+Why C.  The numpy lowering (:mod:`casmom._lower`) pays one ufunc call per SX operation
+on arrays of thousands of paths, plus numpy's normal generator; on the paper's case the
+normal variates alone cost more than the arithmetic.  Here the scheme's step, written
+once as an SX expression (:mod:`casmom._mc_schemes`), is translated instruction by
+instruction into C (:func:`emit_c`): path-independent instructions (parameters, time,
+step size) run once per step, the rest as straight-line code in a loop over paths and
+steps that also draws its own normals (:mod:`casmom._mc_rng`: numpy-seeded PCG64 bits,
+ziggurat normals) and reduces each block of paths to its moments.  One ctypes call
+advances a chunk of blocks over one output interval; ctypes releases the GIL, so
+``workers`` threads run chunks in parallel.
+
+Parameters are a runtime input, so one compiled library serves every parameter value of
+a model; libraries are cached on disk by the hash of their source
+(``$CASMOM_CACHE_DIR``, else ``$XDG_CACHE_HOME/casmom`` or ``~/.cache/casmom``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ._mc_rng import PCG64_MULTIPLIER, ziggurat_tables
+
+__all__ = ["CKernel", "compiler", "CompilerUnavailable"]
+
+_FLAGS = ("-O3", "-fPIC", "-shared", "-fvisibility=hidden", "-ffp-contract=off", "-fno-math-errno")
+
+
+class CompilerUnavailable(RuntimeError):
+    """No working C compiler: the numpy backend is used instead (or this is raised)."""
+
+
+def compiler() -> str | None:
+    """The C compiler command (``$CC`` or ``cc``), or None if there is none."""
+    cc = os.environ.get("CC", "cc")
+    return shutil.which(cc)
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("CASMOM_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "casmom"
+
+
+_DRIVER = r"""
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <math.h>
+#define EXPORT __attribute__((visibility("default")))
+typedef unsigned __int128 u128;
+
+static const uint64_t ZK[256] = {%(k)s};
+static const double ZW[256] = {%(w)s};
+static const double ZF[256] = {%(f)s};
+#define ZR %(r)s
+
+typedef struct { u128 s, inc; } pcg_t;
+
+static inline void pcg_load(pcg_t *g, const uint64_t *w) {
+  g->s = ((u128)w[0] << 64) | w[1];
+  g->inc = ((u128)w[2] << 64) | w[3];
+}
+static inline void pcg_store(const pcg_t *g, uint64_t *w) {
+  w[0] = (uint64_t)(g->s >> 64); w[1] = (uint64_t)g->s;
+}
+static inline uint64_t pcg_next(pcg_t *g) {
+  const u128 mult = ((u128)%(mhi)sULL << 64) | %(mlo)sULL;
+  g->s = g->s * mult + g->inc;
+  uint64_t x = (uint64_t)(g->s >> 64) ^ (uint64_t)g->s;
+  unsigned rot = (unsigned)(g->s >> 122);
+  return (x >> rot) | (x << ((64u - rot) & 63u));
+}
+static inline double pcg_uniform(pcg_t *g) {
+  return (double)(pcg_next(g) >> 11) * (1.0 / 9007199254740992.0);
+}
+/* 256-strip ziggurat (Marsaglia & Tsang 2000); tables from casmom._mc_rng. */
+static inline double zig_normal(pcg_t *g) {
+  for (;;) {
+    uint64_t u = pcg_next(g);
+    int i = (int)(u & 0xff);
+    int neg = (int)((u >> 8) & 1u);
+    uint64_t rabs = (u >> 9) & 0x000fffffffffffffULL;
+    double x = (double)(int64_t)rabs * ZW[i];
+    const double sgn = (double)(1 - 2 * neg);  /* branch-free: the sign bit is a coin flip */
+    if (rabs < ZK[i]) return sgn * x;
+    if (i == 0) {
+      double a, b;
+      do {
+        a = -log1p(-pcg_uniform(g)) / ZR;
+        b = -log1p(-pcg_uniform(g));
+      } while (!(b + b > a * a));
+      return sgn * (ZR + a);
+    }
+    if (ZF[i] + pcg_uniform(g) * (ZF[i - 1] - ZF[i]) < exp(-0.5 * x * x)) return sgn * x;
+  }
+}
+
+EXPORT void mc_raw(uint64_t *state, int64_t count, uint64_t *out) {
+  pcg_t g; pcg_load(&g, state);
+  for (int64_t c = 0; c < count; ++c) out[c] = pcg_next(&g);
+  pcg_store(&g, state);
+}
+
+EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) {
+  pcg_t g; pcg_load(&g, state);
+  for (int64_t c = 0; c < count; ++c) out[c] = zig_normal(&g);
+  pcg_store(&g, state);
+}
+
+#define NX %(nx)d
+#define NXI %(nxi)d
+
+/* X (n, nb, L): X0 = mean0 + C0 z, z the block's first n*L normals (row-major (n, L)). */
+EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const double *mean0, const double *C0) {
+  const int64_t P = nb * L;
+  double *z = (double *)malloc(sizeof(double) * NX * L);
+  if (!z) return 1;
+  for (int64_t b = 0; b < nb; ++b) {
+    pcg_t g; pcg_load(&g, states + 4 * b);
+    for (int64_t q = 0; q < NX * L; ++q) z[q] = zig_normal(&g);
+    pcg_store(&g, states + 4 * b);
+    for (int64_t l = 0; l < L; ++l)
+      for (int i = 0; i < NX; ++i) {
+        double v = mean0[i];
+        for (int c = 0; c < NX; ++c) if (C0[i * NX + c] != 0.0) v += C0[i * NX + c] * z[c * L + l];
+        X[i * P + b * L + l] = v;
+      }
+  }
+  free(z);
+  return 0;
+}
+
+/* Advance every path of nb blocks by nsteps steps of size h from t0.  Per block and step
+   the NXI * L normals are drawn in row-major (NXI, L) order, then each path is stepped
+   by the generated code (path-independent parts once per step). */
+EXPORT int mc_advance(int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X,
+                      uint64_t *states, const double *p, const double *Lf) {
+  const int64_t P = nb * L;
+  double *z = (double *)malloc(sizeof(double) * (NXI > 0 ? NXI : 1) * L);
+  if (!z) return 1;
+  for (int64_t b = 0; b < nb; ++b) {
+    pcg_t g; pcg_load(&g, states + 4 * b);
+    for (int64_t k = 0; k < nsteps; ++k) {
+      for (int64_t q = 0; q < NXI * L; ++q) z[q] = zig_normal(&g);
+      const double t = t0 + (double)k * h;
+      (void)t;
+        %(step_pre)s
+      for (int64_t l = 0; l < L; ++l) {
+        const int64_t o = b * L + l;
+          %(step_body)s
+      }
+    }
+    pcg_store(&g, states + 4 * b);
+  }
+  free(z);
+  return 0;
+}
+
+/* One step of P paths at given draws z (NXI, P): the generated step, for tests. */
+EXPORT void mc_step_eval(int64_t P, double t, double h, double *X, const double *z, const double *p,
+                         const double *Lf) {
+  const int64_t L = P, b = 0;
+  (void)b; (void)t;
+        %(step_pre)s
+  for (int64_t l = 0; l < L; ++l) {
+    const int64_t o = l;
+          %(step_body)s
+  }
+}
+
+/* U (NU, P) = invariants(x, p) for each path of X (NX, P). */
+EXPORT int mc_invariants(int64_t P, const double *X, const double *p, double *U) {
+  (void)X; (void)p; (void)U;
+        %(inv_pre)s
+  for (int64_t l = 0; l < P; ++l) {
+      %(inv_body)s
+  }
+  return 0;
+}
+
+/* Per block: count, mean (nb, d) and co-moment sums M (4, nb, npairs) of V (d, nb, L) over
+   valid paths: two passes.  Sums run in 4 interleaved lanes (path l into lane l %% 4, the
+   lanes added as (0+1)+(2+3), then the tail): a fixed order the compiler can vectorize. */
+#define LANES 4
+static inline double lane_total(const double *a) { return (a[0] + a[1]) + (a[2] + a[3]); }
+
+EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
+                          int64_t npairs, const int64_t *I, const int64_t *J,
+                          double *count, double *mean, double *M) {
+  const int64_t P = nb * L, L4 = L - L %% LANES;
+  double *dev = (double *)malloc(sizeof(double) * (d + 1) * L);
+  if (!dev) return 1;
+  double *okf = dev + d * L;
+  for (int64_t b = 0; b < nb; ++b) {
+    const uint8_t *ok = valid + b * L;
+    double cnt = 0.0;
+    for (int64_t l = 0; l < L; ++l) { okf[l] = ok[l] ? 1.0 : 0.0; cnt += okf[l]; }
+    double safe = cnt > 0.0 ? cnt : 1.0;
+    count[b] = cnt;
+    for (int64_t v = 0; v < d; ++v) {
+      const double *row = V + v * P + b * L;
+      double acc[LANES] = {0.0, 0.0, 0.0, 0.0}, s;
+      for (int64_t l = 0; l < L4; l += LANES)
+        for (int q = 0; q < LANES; ++q) acc[q] += ok[l + q] ? row[l + q] : 0.0;
+      s = lane_total(acc);
+      for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
+      double mu = s / safe;
+      mean[b * d + v] = mu;
+      for (int64_t l = 0; l < L; ++l) dev[v * L + l] = ok[l] ? row[l] - mu : 0.0;
+    }
+    for (int64_t k = 0; k < npairs; ++k) {
+      const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
+      double a11[LANES] = {0}, a21[LANES] = {0}, a12[LANES] = {0}, a22[LANES] = {0};
+      for (int64_t l = 0; l < L4; l += LANES)
+        for (int q = 0; q < LANES; ++q) {
+          const double x = di[l + q], y = dj[l + q], z11 = x * y, z21 = z11 * x;
+          a11[q] += z11; a21[q] += z21; a12[q] += z11 * y; a22[q] += z21 * y;
+        }
+      double s11 = lane_total(a11), s21 = lane_total(a21), s12 = lane_total(a12), s22 = lane_total(a22);
+      for (int64_t l = L4; l < L; ++l) {
+        const double x = di[l], y = dj[l], z11 = x * y, z21 = z11 * x;
+        s11 += z11; s21 += z21; s12 += z11 * y; s22 += z21 * y;
+      }
+      M[(0 * nb + b) * npairs + k] = s11;
+      M[(1 * nb + b) * npairs + k] = s21;
+      M[(2 * nb + b) * npairs + k] = s12;
+      M[(3 * nb + b) * npairs + k] = s22;
+    }
+  }
+  free(dev);
+  return 0;
+}
+"""
+
+
+def _c_double(v: float) -> str:
+    v = float(v)
+    if np.isnan(v):
+        return "(0.0/0.0)"
+    if np.isinf(v):
+        return "(1.0/0.0)" if v > 0 else "(-1.0/0.0)"
+    return v.hex()
+
+
+# C spelling of each SX operation (CasADi's semantics: comparisons give 0/1).
+_C_OPS = {
+    ca.OP_ASSIGN: "{a}", ca.OP_ADD: "({a} + {b})", ca.OP_SUB: "({a} - {b})", ca.OP_MUL: "({a} * {b})",
+    ca.OP_DIV: "({a} / {b})", ca.OP_NEG: "(-{a})", ca.OP_EXP: "exp({a})", ca.OP_LOG: "log({a})",
+    ca.OP_POW: "pow({a}, {b})", ca.OP_CONSTPOW: "pow({a}, {b})", ca.OP_SQRT: "sqrt({a})",
+    ca.OP_SQ: "({a} * {a})", ca.OP_TWICE: "({a} + {a})", ca.OP_SIN: "sin({a})", ca.OP_COS: "cos({a})",
+    ca.OP_TAN: "tan({a})", ca.OP_ASIN: "asin({a})", ca.OP_ACOS: "acos({a})", ca.OP_ATAN: "atan({a})",
+    ca.OP_LT: "(double)({a} < {b})", ca.OP_LE: "(double)({a} <= {b})", ca.OP_EQ: "(double)({a} == {b})",
+    ca.OP_NE: "(double)({a} != {b})", ca.OP_NOT: "(double)(!{a})", ca.OP_AND: "(double)({a} && {b})",
+    ca.OP_OR: "(double)({a} || {b})", ca.OP_FLOOR: "floor({a})", ca.OP_CEIL: "ceil({a})",
+    ca.OP_FMOD: "fmod({a}, {b})", ca.OP_REMAINDER: "remainder({a}, {b})", ca.OP_FABS: "fabs({a})",
+    ca.OP_SIGN: "({a} < 0 ? -1.0 : ({a} > 0 ? 1.0 : {a}))", ca.OP_COPYSIGN: "copysign({a}, {b})",
+    ca.OP_IF_ELSE_ZERO: "({a} != 0 ? {b} : 0.0)", ca.OP_ERF: "erf({a})", ca.OP_FMIN: "fmin({a}, {b})",
+    ca.OP_FMAX: "fmax({a}, {b})", ca.OP_INV: "(1.0 / {a})", ca.OP_SINH: "sinh({a})", ca.OP_COSH: "cosh({a})",
+    ca.OP_TANH: "tanh({a})", ca.OP_ASINH: "asinh({a})", ca.OP_ACOSH: "acosh({a})", ca.OP_ATANH: "atanh({a})",
+    ca.OP_ATAN2: "atan2({a}, {b})", ca.OP_LOG1P: "log1p({a})", ca.OP_EXPM1: "expm1({a})",
+    ca.OP_HYPOT: "hypot({a}, {b})", ca.OP_LOGSUMEXP: "(fmax({a}, {b}) + log1p(exp(-fabs({a} - {b}))))",
+}
+
+
+def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str], list[str]]:
+    """C statements evaluating ``outputs(inputs)`` (SX): ``(prelude, body)``.
+
+    ``read[i](k)`` is the C expression of element ``k`` of input ``i``; ``write[i](k, v)``
+    the statement storing value ``v`` as element ``k`` of output ``i``; inputs with
+    ``per_path[i]`` vary per path.  Every instruction whose operands do not vary per
+    path (parameters, time, step size: e.g. ``1/J`` or ``sqrt(h)``) goes to the
+    prelude, evaluated once per step instead of once per path.  Values are named per
+    instruction (SSA), so the compiler allocates registers freely.
+    """
+    outs = [ca.densify(ca.vec(ca.SX(o))) for o in outputs]
+    fun = ca.Function(name, list(inputs), outs, {"cse": True})
+    work: dict[int, tuple[str, bool]] = {}
+    pre, reads, body, stores = [], [], [], []
+    for k in range(fun.n_instructions()):
+        op = fun.instruction_id(k)
+        ins = fun.instruction_input(k)
+        res = fun.instruction_output(k)
+        if op == ca.OP_INPUT:
+            varies = bool(per_path[ins[0]])
+            nm = f"v{k}" if varies else f"s{k}"
+            (reads if varies else pre).append(f"const double {nm} = {read[ins[0]](ins[1])};")
+            work[res[0]] = (nm, varies)
+        elif op == ca.OP_OUTPUT:
+            stores.append(write[res[0]](res[1], work[ins[0]][0]))
+        elif op == ca.OP_CONST:
+            work[res[0]] = (_c_double(fun.instruction_constant(k)), False)
+        elif op in _C_OPS:
+            args = [work[i] for i in ins]
+            varies = any(a[1] for a in args)
+            nm = f"v{k}" if varies else f"s{k}"
+            expr = _C_OPS[op].format(a=args[0][0], b=args[1][0] if len(args) > 1 else "")
+            (body if varies else pre).append(f"const double {nm} = {expr};")
+            work[res[0]] = (nm, varies)
+        else:
+            from ._lower import _OP_NAMES, UnsupportedOperation
+
+            raise UnsupportedOperation(
+                f"the C kernel has no translation of the CasADi operation {_OP_NAMES.get(op, op)} "
+                f"in {name!r}; use backend='numpy'"
+            )
+    return pre, reads + body + stores
+
+
+def _source(se, sde) -> str:
+    """The whole C source: RNG, the generated step and invariant loops, statistics."""
+    n, draws, nu = sde.n, se.xi.numel(), len(sde.invariants)
+    x_next = ca.substitute(se.x_next, ca.vec(se.L1), ca.vec(se.L0))
+    p_sym = sde.param_vector
+    Lrow = ca.vec(se.L0.T)  # row-major, as numpy passes it
+    step_pre, step_body = emit_c(
+        "step", [se.t, se.h, se.x, se.xi, p_sym, Lrow], [x_next],
+        read=[lambda k: "t", lambda k: "h", lambda k: f"X[{k} * P + o]", lambda k: f"z[{k} * L + l]",
+              lambda k: f"p[{k}]", lambda k: f"Lf[{k}]"],
+        write=[lambda k, v: f"X[{k} * P + o] = {v};"],
+        per_path=[False, False, True, True, False, False],
+    )
+    inv_pre, inv_body = [], []
+    if nu:
+        inv_pre, inv_body = emit_c(
+            "invariants", [sde.state, p_sym], [ca.vertcat(*sde.invariants.values())],
+            read=[lambda k: f"X[{k} * P + l]", lambda k: f"p[{k}]"],
+            write=[lambda k, v: f"U[{k} * P + l] = {v};"],
+            per_path=[True, False],
+        )
+    T = ziggurat_tables()
+    ind = "\n        "
+    return _DRIVER % {
+        "k": ", ".join(f"{v}ULL" for v in T.k),
+        "w": ", ".join(_c_double(v) for v in T.w),
+        "f": ", ".join(_c_double(v) for v in T.f),
+        "r": _c_double(T.r),
+        "mhi": hex(PCG64_MULTIPLIER >> 64),
+        "mlo": hex(PCG64_MULTIPLIER & ((1 << 64) - 1)),
+        "nx": n, "nxi": draws,
+        "step_pre": ind.join(step_pre), "step_body": ("\n          ").join(step_body),
+        "inv_pre": ind.join(inv_pre), "inv_body": ("\n      ").join(inv_body),
+    }
+
+
+def _compile(source: str) -> Path:
+    cc = compiler()
+    if cc is None:
+        raise CompilerUnavailable(
+            "no C compiler found (looked for $CC or 'cc'); install gcc or clang, or use backend='numpy'"
+        )
+    key = hashlib.sha256((source + " ".join(_FLAGS) + cc).encode()).hexdigest()[:24]
+    try:
+        return _build(cc, source, _cache_dir(), key)
+    except OSError:
+        # an unwritable cache (read-only home, full disk): build in the temporary directory
+        fallback = Path(tempfile.gettempdir()) / f"casmom-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+        return _build(cc, source, fallback, key)
+
+
+def _build(cc: str, source: str, cache: Path, key: str) -> Path:
+    lib = cache / f"mc_{key}.so"
+    if lib.exists():
+        return lib
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        src = Path(tmp) / "kernel.c"
+        src.write_text(source)
+        out = Path(tmp) / "kernel.so"
+        proc = subprocess.run([cc, *_FLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise CompilerUnavailable(f"compiling the Monte Carlo kernel with {cc} failed:\n{proc.stderr[-2000:]}")
+        os.replace(out, lib)  # atomic: concurrent builders write the same bytes
+    return lib
+
+
+_DP = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+_UP = np.ctypeslib.ndpointer(dtype=np.uint64, flags="C_CONTIGUOUS")
+_BP = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+_IP = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+_I64, _F64, _VP = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+
+
+@dataclass(frozen=True)
+class CKernel:
+    """Compiled kernel of one (model structure, scheme).  ``p`` (flat parameters) and
+    ``L`` (row-major noise factor) are the runtime inputs."""
+
+    n: int
+    draws: int
+    nu: int
+    p: np.ndarray
+    L: np.ndarray
+    path: Path
+    lib: ctypes.CDLL
+
+    @classmethod
+    def build(cls, sde, step_expr, values, Lnum: np.ndarray) -> CKernel:
+        path = _compile(_source(step_expr, sde))
+        lib = ctypes.CDLL(str(path))
+        lib.mc_raw.argtypes = [_UP, _I64, _UP]
+        lib.mc_raw.restype = None
+        lib.mc_normals.argtypes = [_UP, _I64, _DP]
+        lib.mc_normals.restype = None
+        lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
+        lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
+        lib.mc_step_eval.restype = None
+        # The per-interval calls take raw addresses: ndpointer's checks cost ~3 us an argument.
+        lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
+        lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
+        lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
+        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats):
+            fn.restype = ctypes.c_int
+        p = np.ascontiguousarray(sde.flat_params(values), dtype=float)
+        if p.size == 0:
+            p = np.zeros(1)
+        return cls(sde.n, step_expr.xi.numel(), len(sde.invariants), p, np.ascontiguousarray(Lnum, float).ravel(), path, lib)
+
+    @staticmethod
+    def _ok(code: int, what: str) -> None:
+        if code != 0:
+            raise MemoryError(f"the C Monte Carlo kernel could not allocate its work buffer in {what}")
+
+    def raw(self, state: np.ndarray, count: int) -> np.ndarray:
+        """``count`` raw PCG64 outputs from ``state`` (4 uint64, advanced in place)."""
+        out = np.empty(count, dtype=np.uint64)
+        self.lib.mc_raw(state, count, out)
+        return out
+
+    def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None) -> np.ndarray:
+        """``count`` ziggurat normals from ``state`` (advanced in place), into ``out`` if given."""
+        out = np.empty(count) if out is None else out[:count]
+        self.lib.mc_normals(state, count, out)
+        return out
+
+    def step_eval(self, X: np.ndarray, xi: np.ndarray, t: float, h: float) -> np.ndarray:
+        """One step from ``X (n, P)`` with the draws ``xi (n_draws, P)`` (for tests)."""
+        X = np.array(X, dtype=float, order="C")
+        self.lib.mc_step_eval(X.shape[1], t, h, X, np.ascontiguousarray(xi, float), self.p, self.L)
+        return X
+
+    def init(self, X: np.ndarray, states: np.ndarray, mean0: np.ndarray, C0: np.ndarray) -> None:
+        _, nb, L = X.shape
+        self._ok(self.lib.mc_init(nb, L, X, states, np.ascontiguousarray(mean0, float),
+                                  np.ascontiguousarray(C0, float)), "mc_init")
+
+    def advance(self, X: np.ndarray, states: np.ndarray, nsteps: int, t0: float, h: float) -> None:
+        _, nb, L = X.shape
+        _contiguous(X, states)
+        code = self.lib.mc_advance(nb, L, nsteps, t0, h, X.ctypes.data, states.ctypes.data,
+                                   self.p.ctypes.data, self.L.ctypes.data)
+        self._ok(code, "mc_advance")
+
+    def invariants(self, V: np.ndarray, X: np.ndarray) -> None:
+        """Write ``U(x)`` into ``V[n:]`` (``V (d, nb, L)`` and ``X (n, nb, L)`` C-contiguous)."""
+        if self.nu:
+            _contiguous(V, X)
+            P = X.shape[1] * X.shape[2]
+            U = V.ctypes.data + 8 * self.n * P  # rows n.. of V
+            self.lib.mc_invariants(P, X.ctypes.data, self.p.ctypes.data, U)
+
+    def block_moments_into(self, V, valid, pairs, count, mean, M) -> None:
+        """Per-block moments of ``V (d, nb, L)`` over ``valid (nb, L)`` into ``count (nb,)``,
+        ``mean (nb, d)``, ``M (4, nb, npairs)`` (all C-contiguous)."""
+        d, nb, L = V.shape
+        _contiguous(V, valid, count, mean, M, pairs.I, pairs.J)
+        if pairs.I.dtype != np.int64 or valid.dtype != np.bool_:
+            raise TypeError("block_moments_into: pair indices must be int64 and valid a bool array")
+        code = self.lib.mc_block_stats(nb, L, d, V.ctypes.data, valid.ctypes.data, pairs.I.size,
+                                       pairs.I.ctypes.data, pairs.J.ctypes.data,
+                                       count.ctypes.data, mean.ctypes.data, M.ctypes.data)
+        self._ok(code, "mc_block_stats")
+
+
+def _contiguous(*arrays) -> None:
+    # Raw addresses are only safe on C-contiguous buffers; a view here is a bug, not user error.
+    for a in arrays:
+        if not a.flags.c_contiguous:
+            raise ValueError("internal error: the C Monte Carlo kernel needs C-contiguous arrays")

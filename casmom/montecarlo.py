@@ -1,0 +1,411 @@
+"""Seeded, streaming Monte Carlo of a casmom SDE: sample moments with standard errors.
+
+:func:`monte_carlo` simulates ``samples`` paths of ``dx = f dt + g dB`` from
+``X(t[0]) ~ N(mean0, cov0)`` with a scheme of :mod:`casmom._mc_schemes`, compiled once
+from the CasADi expressions (lowered to numpy by :mod:`casmom._lower`, or to C by
+:mod:`casmom._mc_ckernel`), and returns per output time the sample mean, covariance,
+invariant moments and their standard errors (:class:`MonteCarloResult`).
+
+Reproducibility.  Paths are cut into fixed blocks of ``min(1024, samples)`` paths;
+block ``b`` draws all its variates (initial state, then per step ``n_draws x block``
+standard normals) from its own stream ``numpy.random.SeedSequence(seed).spawn(...)[b]``
+(PCG64).  ``chunk_size`` only says how many blocks are advanced together, and the
+per-block statistics are merged in block order (:mod:`casmom._mc_stats`), so the same
+seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``.
+
+Standard errors (``N`` paths, ``s^2`` the unbiased variance, ``m_k`` central moments)::
+
+    se(mean_i)   = sqrt(s_ii / N)
+    se(s^2)      = sqrt((m_4 - (N-3)/(N-1) s^4) / N)            (diagonal, invariants)
+    se(s_ij)     = sqrt(var_hat[(x_i - xbar_i)(x_j - xbar_j)] / N)   (off-diagonal)
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import _mc_stats as st
+from ._mc_engines import factor, make_engine
+from ._mc_result import InvariantStats, MonteCarloResult
+from ._mc_schemes import SCHEMES, pick_scheme
+from .sde import SDE, check_covariance
+
+__all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
+
+#: Paths per random stream; fixed so that results never depend on the chunk size.
+BLOCK_SIZE = 1024
+#: Default number of paths advanced together (a whole number of blocks).
+DEFAULT_CHUNK = 8 * BLOCK_SIZE
+#: Bytes of standard normal draws buffered per chunk (steps are drawn in groups).
+_NOISE_BUFFER = 16 * 2**20
+
+
+def monte_carlo(
+    sde: SDE,
+    t,
+    *,
+    mean0,
+    cov0,
+    samples: int,
+    seed,
+    params: Mapping[str, object] | None = None,
+    dt: float | None = None,
+    scheme: str = "auto",
+    chunk_size: int | None = None,
+    keep_paths: bool = False,
+    progress: bool = False,
+    workers: int = 1,
+    memory_limit: int | None = None,
+    backend: str = "auto",
+) -> MonteCarloResult:
+    """Sample moments of ``sde`` on the output grid ``t`` from ``samples`` seeded paths.
+
+    Parameters
+    ----------
+    sde : casmom.SDE
+    t : strictly increasing 1-D array of output times; ``X(t[0]) ~ N(mean0, cov0)``
+    mean0 : (n,);  cov0 : scalar (times I), (n,) variances or (n, n) covariance
+    samples : number of paths (>= 2)
+    seed : int >= 0 or ``numpy.random.SeedSequence``; the only source of randomness
+    params : parameter values by name (``sde.resolve_params``)
+    dt : internal step; each output interval ``t[k+1] - t[k]`` must be an integer
+        multiple of it.  Default: the output spacing, subdivided where needed so that
+        ``dt <= 0.05 / rho`` with ``rho`` the spectral radius of ``df/dx`` at ``mean0``.
+    scheme : ``'auto'`` (``'heun'`` for additive noise, else ``'platen'``, both weak
+        order 2), ``'em'``, ``'heun'`` or ``'platen'``
+    chunk_size : paths advanced together (rounded up to whole blocks of 1024);
+        bounds the memory; never changes the numbers
+    keep_paths : also return ``paths (nt, samples, n)``
+    progress : show a tqdm progress bar (``pip install tqdm``)
+    workers : threads advancing chunks concurrently; never changes the numbers
+    memory_limit : bytes the run may use (default: half the physical memory); a run
+        that would not fit raises ``MemoryError`` before any work
+    backend : ``'auto'`` (compiled C when a compiler is found and ``Q`` does not depend
+        on time, else numpy), ``'c'`` or ``'numpy'``.  The backends draw different
+        normals from the same seeded bits: a seed fixes the numbers per backend.
+
+    Returns
+    -------
+    MonteCarloResult.  A path that becomes non-finite is counted, excluded from the
+    statistics from the first output time at which it is non-finite, and reported in
+    ``status='nonfinite_paths'`` / ``message``.
+    """
+    if not isinstance(sde, SDE):
+        raise TypeError(f"monte_carlo needs a casmom.SDE, got {type(sde).__name__}")
+    t = _time_grid(t)
+    samples = _positive_int("samples", samples, minimum=2, fix="pass e.g. samples=10_000")
+    root = _seed_sequence(seed)
+    values = sde.resolve_params(params)
+    sde.check_noise_cov(values, float(t[0]))
+    mean0, cov0 = _initial(sde, mean0, cov0)
+    scheme = pick_scheme(sde, scheme)
+    workers = _positive_int("workers", workers, fix="pass workers=1 (default) or the number of threads")
+    if not isinstance(keep_paths, bool):
+        raise TypeError(f"keep_paths must be True or False, got {keep_paths!r}")
+    steps = _steps(sde, t, dt, values, mean0)
+    block = min(BLOCK_SIZE, samples)
+    nblocks = -(-samples // block)
+    if chunk_size is None:
+        chunk_blocks = max(1, DEFAULT_CHUNK // block)
+    else:
+        chunk_size = _positive_int("chunk_size", chunk_size, fix="pass e.g. chunk_size=8192 or None")
+        chunk_blocks = -(-chunk_size // block)
+    chunk_blocks = min(chunk_blocks, nblocks)
+    engine = make_engine(sde, scheme, values, backend, _NOISE_BUFFER)
+    plan = _Plan(t, steps, block, nblocks, samples, chunk_blocks, engine.draws, mean0, factor(cov0))
+    _check_memory(plan, sde, engine, keep_paths, workers, memory_limit)
+
+    pairs = st.PairSet.build(sde.n, len(sde.invariants))
+    d = sde.n + len(sde.invariants)
+    nt = t.size
+    acc = st.Moments.zeros((nt,), d, pairs.I.size)
+    paths = np.full((nt, samples, sde.n), np.nan) if keep_paths else None
+    chunks = [range(c, min(c + chunk_blocks, nblocks)) for c in range(0, nblocks, chunk_blocks)]
+    bar = _progress_bar(progress, len(chunks) * (nt - 1))
+    dead_count, dead_first = 0, None
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            run = map if workers == 1 else pool.map  # one worker: no thread hand-off
+            for start in range(0, len(chunks), workers):
+                wave = chunks[start : start + workers]
+                results = run(lambda blocks: _run_chunk(plan, engine, pairs, blocks, root, paths, bar), wave)
+                for count, mean, M, ndead, kdead in results:  # in block order
+                    acc = st.fold(acc, count, mean, M, pairs)
+                    dead_count += ndead
+                    if kdead is not None and (dead_first is None or kdead < dead_first):
+                        dead_first = kdead
+    finally:
+        if bar is not None:
+            bar.close()
+    return _result(sde, plan, engine, acc, pairs, values, root, seed, cov0, paths, dead_count, dead_first)
+
+
+# -- inputs ------------------------------------------------------------------
+def _time_grid(t) -> np.ndarray:
+    try:
+        t = np.asarray(t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"t must be a 1-D array of output times, got {t!r}") from exc
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t must be a 1-D array of at least 2 output times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"t has NaN or inf entries: {t}")
+    if not np.all(np.diff(t) > 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(f"t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
+    return t
+
+
+def _positive_int(name: str, value, *, minimum: int = 1, fix: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer >= {minimum}, got {value!r} ({type(value).__name__}); {fix}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}; {fix}")
+    return int(value)
+
+
+def _seed_sequence(seed) -> np.random.SeedSequence:
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise TypeError(
+            f"seed must be a non-negative integer or numpy.random.SeedSequence, got {seed!r}; "
+            f"pass e.g. seed=0 (every run is reproducible from its seed)"
+        )
+    return np.random.SeedSequence(int(seed))
+
+
+def _initial(sde: SDE, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
+    n = sde.n
+    mean0 = np.asarray(mean0, dtype=float)
+    if mean0.shape != (n,):
+        raise ValueError(f"mean0 must have shape ({n},) for {sde.name!r}, got shape {mean0.shape}")
+    if not np.all(np.isfinite(mean0)):
+        raise ValueError(f"mean0 has NaN or inf entries: {mean0}")
+    cov0 = np.asarray(cov0, dtype=float)
+    if cov0.ndim == 0:
+        cov0 = float(cov0) * np.eye(n)
+    elif cov0.shape == (n,):
+        cov0 = np.diag(cov0)
+    if cov0.shape != (n, n):
+        raise ValueError(
+            f"cov0 must be a scalar (times I), {n} variances or an ({n}, {n}) matrix, got shape {cov0.shape}"
+        )
+    check_covariance(cov0, "initial covariance cov0", fix="pass a symmetric positive semi-definite matrix")
+    return mean0, 0.5 * (cov0 + cov0.T)
+
+
+def _steps(sde: SDE, t: np.ndarray, dt, values, mean0) -> np.ndarray:
+    """Steps per output interval (int array, ``(nt-1,)``)."""
+    gaps = np.diff(t)
+    if dt is None:
+        jac = ca.Function("J", [sde.time, sde.state, sde.param_vector], [ca.jacobian(sde.drift, sde.state)])
+        J = np.array(jac(t[0], mean0, sde.flat_params(values)), dtype=float)
+        rho = float(np.max(np.abs(np.linalg.eigvals(J)))) if np.all(np.isfinite(J)) else 0.0
+        target = gaps.min() if rho == 0.0 else min(gaps.min(), 0.05 / rho)
+        return np.maximum(1, np.ceil(gaps / target * (1 - 1e-12))).astype(np.int64)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt must be a positive finite number (the internal step), got {dt!r}")
+    ratio = gaps / float(dt)
+    steps = np.rint(ratio)
+    bad = np.flatnonzero((steps < 1) | (np.abs(ratio - steps) > 1e-9 * np.maximum(1.0, ratio)))
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(
+            f"dt={dt!r} does not divide the output interval t[{k + 1}] - t[{k}] = {gaps[k]:.17g} "
+            f"(ratio {ratio[k]:.6g}); each interval must be a whole number of steps: use "
+            f"dt = {gaps[k]:.6g} / k for an integer k (e.g. {gaps[k] / max(1, np.ceil(ratio[k])):.6g}), or dt=None"
+        )
+    return steps.astype(np.int64)
+
+
+# -- running -----------------------------------------------------------------
+@dataclass(frozen=True)
+class _Plan:
+    t: np.ndarray
+    steps: np.ndarray
+    block: int
+    nblocks: int
+    samples: int
+    chunk_blocks: int
+    draws: int
+    mean0: np.ndarray
+    chol0: np.ndarray
+
+    def block_len(self, b: int) -> int:
+        return min(self.block, self.samples - b * self.block)
+
+
+def _run_chunk(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root, paths, bar):
+    """Advance the blocks ``blocks`` over the whole grid; per-block moments at each time.
+
+    Floating-point warnings are silenced here (``np.errstate`` is per thread): a path
+    that overflows is expected input, counted and reported by ``record``."""
+    with np.errstate(all="ignore"):
+        return _run_chunk_quiet(plan, engine, pairs, blocks, root, paths, bar)
+
+
+def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root, paths, bar):
+    nbc, L, n = len(blocks), plan.block, plan.mean0.size
+    nt = plan.t.size
+    sim = engine.start(blocks, L, root, plan.mean0, plan.chol0, int(plan.steps.max()))
+    lens = np.array([plan.block_len(b) for b in blocks])
+    alive = np.arange(L)[None, :] < lens[:, None]  # padding of the last block never counts
+    d = pairs.diag.size  # states, then invariants
+    V = np.empty((d, nbc, L))
+    count = np.empty((nt, nbc))
+    mean = np.empty((nt, nbc, d))
+    M = np.empty((nt, len(st.ORDERS), nbc, pairs.I.size))  # M[k] contiguous for the C kernel
+    ndead, kdead = 0, None
+
+    def record(k: int) -> None:
+        nonlocal ndead, kdead
+        X = sim.X
+        bad = alive & ~np.isfinite(X).all(axis=0)
+        if bad.any():
+            ndead += int(bad.sum())
+            kdead = k if kdead is None else kdead
+            alive[bad] = False
+        V[:n] = X
+        engine.invariants(V, X)
+        engine.block_moments_into(V, alive, pairs, count[k], mean[k], M[k])
+        if paths is not None:
+            for i, b in enumerate(blocks):
+                paths[k, b * L : b * L + lens[i]] = X[:, i, : lens[i]].T
+
+    record(0)
+    for k in range(nt - 1):
+        nsub = int(plan.steps[k])
+        engine.advance(sim, float(plan.t[k]), float((plan.t[k + 1] - plan.t[k]) / nsub), nsub)
+        record(k + 1)
+        if bar is not None:
+            bar.update(1)
+    return count, mean, M.transpose(1, 0, 2, 3), ndead, kdead
+
+
+# -- checks and results ------------------------------------------------------
+def _physical_memory() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return 8 * 2**30
+
+
+def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int, memory_limit) -> None:
+    if memory_limit is None:
+        memory_limit = _physical_memory() // 2
+    elif isinstance(memory_limit, bool) or not isinstance(memory_limit, (int, np.integer)) or memory_limit <= 0:
+        raise ValueError(f"memory_limit must be a positive number of bytes, got {memory_limit!r}")
+    n, nt = sde.n, plan.t.size
+    d = n + len(sde.invariants)
+    npairs = n * (n + 1) // 2 + len(sde.invariants)
+    P = plan.chunk_blocks * plan.block
+    per_chunk = 8 * P * (2 * n + d + 4 * npairs + engine.work) + min(_NOISE_BUFFER, 8 * P * engine.draws * int(plan.steps.max()))
+    per_chunk += 8 * nt * plan.chunk_blocks * (1 + d + 4 * npairs)
+    parts = {
+        f"{min(workers, -(-plan.nblocks // plan.chunk_blocks))} chunk(s) of {P} paths": per_chunk * min(workers, -(-plan.nblocks // plan.chunk_blocks)),
+        f"statistics at {nt} output times": 8 * nt * (2 + 2 * d + 4 * npairs + 2 * n * n),
+    }
+    if keep_paths:
+        parts[f"kept paths ({nt} x {plan.samples} x {n})"] = 8 * nt * plan.samples * n
+    total = sum(parts.values())
+    if total > memory_limit:
+        detail = ", ".join(f"{k}: {v / 2**20:.1f} MiB" for k, v in parts.items())
+        raise MemoryError(
+            f"monte_carlo would need about {total / 2**20:.1f} MiB ({detail}) but memory_limit is "
+            f"{memory_limit / 2**20:.1f} MiB; use a smaller chunk_size, keep_paths=False, fewer output "
+            f"times, or raise memory_limit"
+        )
+
+
+def _progress_bar(progress: bool, total: int):
+    if not progress:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        warnings.warn("progress=True needs tqdm (pip install tqdm); running without a progress bar", stacklevel=3)
+        return None
+    return tqdm(total=total, desc="monte_carlo", unit="interval")
+
+
+def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0, paths, dead_count, dead_first):
+    n, t = sde.n, plan.t
+    N = acc.count
+    with np.errstate(all="ignore"):
+        m11, _, _, m22 = acc.M
+        var = m11 / (N - 1)[:, None]  # (nt, npairs): unbiased co-variances
+        fourth = m22 / N[:, None]
+        second = m11 / N[:, None]
+        diag_se = np.sqrt(np.maximum(fourth - ((N - 3) / (N - 1))[:, None] * var**2, 0.0) / N[:, None])
+        prod_se = np.sqrt(np.maximum(fourth - second**2, 0.0) / (N - 1)[:, None])
+    is_diag = pairs.I == pairs.J
+    pair_se = np.where(is_diag[None, :], diag_se, prod_se)
+    cov = np.empty((t.size, n, n))
+    cov_se = np.empty((t.size, n, n))
+    ntri = n * (n + 1) // 2
+    for k in range(ntri):
+        i, j = pairs.I[k], pairs.J[k]
+        cov[:, i, j] = cov[:, j, i] = var[:, k]
+        cov_se[:, i, j] = cov_se[:, j, i] = pair_se[:, k]
+    mean = acc.mean[:, :n].copy()
+    mean_se = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0) / N[:, None])
+    invariants = {}
+    for u, name in enumerate(sde.invariants):
+        k = pairs.diag[n + u]
+        mu = acc.mean[:, n + u]
+        with np.errstate(all="ignore"):
+            invariants[name] = InvariantStats(
+                mean=mu.copy(), var=var[:, k].copy(), second_moment=second[:, k] + mu**2,
+                mean_se=np.sqrt(np.maximum(var[:, k], 0.0) / N), var_se=pair_se[:, k].copy(),
+                third=acc.M[1][:, k] / N, fourth=fourth[:, k].copy(),
+            )
+    status, message = "success", ""
+    if dead_count:
+        k = dead_first
+        status = "nonfinite_paths"
+        message = (
+            f"{dead_count} of {plan.samples} paths became non-finite (the first between t = {t[k - 1]:g} "
+            f"and t = {t[k]:g}); they are excluded from the statistics from the output time they were "
+            f"found on (count per time in .count); reduce dt, or check the model for finite escape"
+        )
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+    info = SCHEMES[engine.scheme]
+    h = np.diff(t) / plan.steps
+    meta = {
+        "method": "monte_carlo",
+        "model": sde.name,
+        "scheme": engine.scheme,
+        "weak_order": info.weak_order,
+        "dt": float(h[0]) if np.allclose(h, h[0], rtol=1e-12, atol=0) else h.tolist(),
+        "steps_per_output": int(plan.steps[0]) if np.all(plan.steps == plan.steps[0]) else plan.steps.tolist(),
+        "seed": seed if isinstance(seed, (int, np.integer)) else {"entropy": root.entropy, "spawn_key": list(root.spawn_key)},
+        "samples": plan.samples,
+        "chunk_size": plan.chunk_blocks * plan.block,
+        "block_size": plan.block,
+        "backend": engine.name,
+        "rng": engine.rng,
+        "params": {k: v.tolist() for k, v in values.items()},
+        "mean0": plan.mean0.tolist(),
+        "cov0": cov0.tolist(),
+        "nonfinite_paths": int(dead_count),
+        "versions": _versions(),
+    }
+    return MonteCarloResult(
+        t=t, mean=mean, cov=cov, mean_se=mean_se, cov_se=cov_se, invariants=invariants,
+        state_names=tuple(sde.state_names), samples=plan.samples, count=N.copy(),
+        status=status, message=message, meta=meta, paths=paths,
+    )
+
+
+def _versions() -> dict:
+    from . import __version__
+
+    return {"casmom": __version__, "casadi": ca.__version__, "numpy": np.__version__}

@@ -1,0 +1,264 @@
+"""Agreement of a moment solution with Monte Carlo: z-scores, verdict, likely cause.
+
+For every propagated output ``q`` (state means, the upper triangle of the covariance,
+each invariant's mean and variance) and every output time,
+
+    z(t) = (q_moment(t) - q_mc(t)) / se_mc(t)
+
+with ``se_mc`` the Monte Carlo standard error (:mod:`casmom.montecarlo`).  If the
+moment solution were exact and the sampler unbiased, each ``z`` would be close to
+N(0, 1); the verdict at ``level`` is "agree" when every ``|z| <= level``.
+
+Where an output disagrees, the report names the likely cause:
+
+- ``"sampler"`` -- the moment equation is exact (``solution.meta["equations"][q]
+  ["exact"]``), so the closure is not to blame: the time step's weak bias, too few
+  paths, or a sampler bug;
+- ``"closure"`` -- ``|z|`` grows systematically with time with one sign (the closure's
+  error accumulates along the trajectory);
+- ``"sampling"`` -- isolated excursions with no trend: chance, given how many
+  comparisons are made (see ``p_worst``), or a closure error too small to show a trend.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from ._mc_result import MonteCarloResult
+from .solution import Solution
+
+__all__ = ["validate", "ValidationReport", "Comparison", "format_table"]
+
+Cause = Literal["sampler", "closure", "sampling"]
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One output over time: the moment value, the Monte Carlo estimate and its
+    standard error, ``z``; ``worst`` = max ``|z|`` at ``worst_time``; ``exact`` from the
+    solution's equation report (None if it has none); ``cause`` when it fails."""
+
+    name: str
+    moment: np.ndarray
+    mc: np.ndarray
+    se: np.ndarray
+    z: np.ndarray
+    worst: float
+    worst_time: float
+    passed: bool
+    exact: bool | None
+    cause: Cause | None
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name, "z": self.z.tolist(), "moment": self.moment.tolist(), "mc": self.mc.tolist(),
+            "se": self.se.tolist(), "worst": self.worst, "worst_time": self.worst_time, "passed": self.passed,
+            "exact": self.exact, "cause": self.cause, "note": self.note,
+        }
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """All comparisons of :func:`validate`; ``verdict`` is ``"agree"`` or ``"disagree"``.
+
+    ``n_tests`` counts the (output, time) pairs compared after ``t[0]``; ``p_worst`` is
+    the Bonferroni bound ``min(1, n_tests * P(|N(0,1)| >= worst))`` on the chance of a
+    ``|z|`` this large under perfect agreement (the z are correlated in time, so it is
+    conservative).
+    """
+
+    t: np.ndarray
+    level: float
+    comparisons: tuple[Comparison, ...]
+    verdict: Literal["agree", "disagree"]
+    worst: float
+    worst_name: str
+    worst_time: float
+    n_tests: int
+    p_worst: float
+    meta: Mapping[str, object] = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict == "agree"
+
+    @property
+    def failures(self) -> tuple[Comparison, ...]:
+        return tuple(c for c in self.comparisons if not c.passed)
+
+    def __getitem__(self, name: str) -> Comparison:
+        for c in self.comparisons:
+            if c.name == name:
+                return c
+        raise KeyError(f"no comparison named {name!r}; have {[c.name for c in self.comparisons]}")
+
+    def to_dict(self) -> dict:
+        return {
+            "t": self.t.tolist(), "level": self.level, "verdict": self.verdict, "worst": self.worst,
+            "worst_name": self.worst_name, "worst_time": self.worst_time, "n_tests": self.n_tests,
+            "p_worst": self.p_worst, "comparisons": [c.to_dict() for c in self.comparisons],
+            "meta": dict(self.meta),
+        }
+
+    def format(self, times: Sequence[float] | None = None, *, n_times: int = 4) -> str:
+        """A readable table: z at a few times (``times``, default ``n_times`` spread over
+        the grid), the worst ``|z|`` and when, exactness and the verdict per output."""
+        idx = _chosen(self.t, times, n_times)
+        headers = ["output", "exact"] + [f"z(t={self.t[k]:g})" for k in idx] + ["worst |z|", "at t", "verdict"]
+        rows = []
+        for c in self.comparisons:
+            ex = "-" if c.exact is None else ("yes" if c.exact else "no")
+            verdict = "ok" if c.passed else f"FAIL ({c.cause})"
+            rows.append([c.name, ex] + [f"{c.z[k]:+.2f}" for k in idx] + [f"{c.worst:.2f}", f"{c.worst_time:g}", verdict])
+        head = (
+            f"{self.meta.get('model', 'model')}: closure {self.meta.get('closure', '?')} vs Monte Carlo "
+            f"({self.meta.get('samples', '?')} paths, scheme {self.meta.get('scheme', '?')}, "
+            f"dt {self.meta.get('dt', '?')}); level |z| <= {self.level:g}"
+        )
+        tail = (
+            f"verdict: {self.verdict.upper()} -- worst |z| = {self.worst:.2f} ({self.worst_name} at t = "
+            f"{self.worst_time:g}); {self.n_tests} comparisons, Bonferroni p = {self.p_worst:.2g}"
+        )
+        notes = [f"  {c.name}: {c.note}" for c in self.failures if c.note]
+        return "\n".join([head, format_table(headers, rows), tail] + notes)
+
+
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """Plain-text table with left-aligned first column and right-aligned others."""
+    cells = [[str(h) for h in headers]] + [[str(v) for v in r] for r in rows]
+    widths = [max(len(r[j]) for r in cells) for j in range(len(headers))]
+
+    def line(r):
+        return "  ".join(v.ljust(widths[j]) if j == 0 else v.rjust(widths[j]) for j, v in enumerate(r))
+
+    sep = "  ".join("-" * w for w in widths)
+    return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
+
+
+def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) -> ValidationReport:
+    """Compare a moment ``solution`` (from :func:`casmom.propagate`) with a Monte Carlo
+    result ``mc`` on the same time grid: ``z = (moment - mc) / se`` per output and time.
+
+    Outputs: ``mean[x]``, ``cov[x,y]`` (upper triangle), and ``U.mean``, ``U.var`` for
+    every invariant both carry -- the equation names of ``solution.meta["equations"]``.
+    Raises ``ValueError`` if the grids, the states or ``level`` do not fit.
+    """
+    if not isinstance(solution, Solution):
+        raise TypeError(f"validate: solution must be a casmom.Solution (from casmom.propagate), got {type(solution).__name__}")
+    if not isinstance(mc, MonteCarloResult):
+        raise TypeError(f"validate: mc must be a MonteCarloResult (from casmom.monte_carlo), got {type(mc).__name__}")
+    if isinstance(level, bool) or not isinstance(level, (int, float)) or not np.isfinite(level) or level <= 0:
+        raise ValueError(f"validate: level must be a positive number of standard errors (e.g. 4.0), got {level!r}")
+    t = np.asarray(solution.t, float)
+    if t.shape != mc.t.shape or not np.allclose(t, mc.t, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(t).max()))):
+        raise ValueError(
+            f"validate: the solution's time grid ({t.size} times, {t[0]:g}..{t[-1]:g}) differs from the Monte "
+            f"Carlo grid ({mc.t.size} times, {mc.t[0]:g}..{mc.t[-1]:g}); run both on the same t"
+        )
+    if tuple(solution.state_names) != tuple(mc.state_names):
+        raise ValueError(
+            f"validate: state names differ: solution {list(solution.state_names)} vs Monte Carlo "
+            f"{list(mc.state_names)}; compare runs of the same model"
+        )
+    eqs = dict(solution.meta.get("equations", {}) or {})
+    names = list(solution.state_names)
+    n = len(names)
+    series = [(f"mean[{names[i]}]", solution.mean[:, i], mc.mean[:, i], mc.mean_se[:, i]) for i in range(n)]
+    series += [
+        (f"cov[{names[i]},{names[j]}]", solution.cov[:, i, j], mc.cov[:, i, j], mc.cov_se[:, i, j])
+        for j in range(n) for i in range(j + 1)
+    ]
+    for u, inv in solution.invariants.items():
+        if u in mc.invariants:
+            s = mc.invariants[u]
+            series += [(f"{u}.mean", inv.mean, s.mean, s.mean_se), (f"{u}.var", inv.var, s.var, s.var_se)]
+    comps = tuple(_compare(nm, q, e, se, t, level, eqs.get(nm, {}).get("exact")) for nm, q, e, se in series)
+    worst = max(comps, key=lambda c: c.worst)
+    n_tests = len(comps) * max(t.size - 1, 1)
+    from scipy.special import erfc
+
+    p_worst = float(min(1.0, n_tests * erfc(worst.worst / np.sqrt(2.0)))) if np.isfinite(worst.worst) else 0.0
+    meta = {
+        "model": solution.meta.get("model", mc.meta.get("model")),
+        "closure": _closure_name(solution.meta.get("closure")),
+        "samples": mc.samples, "scheme": mc.meta.get("scheme"), "dt": mc.meta.get("dt"),
+        "backend": mc.meta.get("backend"), "seed": mc.meta.get("seed"),
+        "missing_invariants": sorted(set(solution.invariants) ^ set(mc.invariants)),
+    }
+    verdict = "agree" if all(c.passed for c in comps) else "disagree"
+    return ValidationReport(t, float(level), comps, verdict, worst.worst, worst.name, worst.worst_time,
+                            n_tests, p_worst, meta)
+
+
+def _closure_name(c) -> str:
+    if isinstance(c, Mapping):
+        return str(c.get("name", c))
+    return "?" if c is None else str(c)
+
+
+def _compare(name, q, e, se, t, level, exact) -> Comparison:
+    q, e, se = (np.asarray(a, float) for a in (q, e, se))
+    diff = q - e
+    scale = np.maximum(np.abs(q), np.abs(e))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = diff / se
+    # A zero standard error (a deterministic entry): equal values agree, others are infinitely off.
+    zero = ~(se > 0)
+    dz = diff[zero]
+    zz = np.where(dz < 0, -np.inf, np.inf)
+    zz[np.abs(dz) <= 1e-12 * np.maximum(scale[zero], 1e-300)] = 0.0
+    z[zero] = zz
+    z[~np.isfinite(q) | ~np.isfinite(e)] = np.inf
+    az = np.abs(z)
+    k = int(np.argmax(az))
+    passed = bool(np.all(az <= level))
+    cause, note = (None, "") if passed else _cause(z, t, level, exact)
+    return Comparison(name, q, e, se, z, float(az[k]), float(t[k]), passed,
+                      None if exact is None else bool(exact), cause, note)
+
+
+def _cause(z, t, level, exact) -> tuple[Cause, str]:
+    if exact:
+        return "sampler", (
+            "the moment equation is exact, so the closure is not the cause: suspect the Monte Carlo "
+            "(weak bias of the time step -- try a smaller dt --, too few paths, or a sampler bug)"
+        )
+    finite = np.isfinite(z)
+    zz = np.where(finite, z, np.sign(z) * 1e6)
+    third = max(1, zz.size // 3)
+    early, late = np.abs(zz[:third]).mean(), np.abs(zz[-third:]).mean()
+    bad = np.abs(zz) > level
+    same_sign = bad.any() and abs(np.sign(zz[bad]).mean()) >= 0.8
+    rho = _rank_correlation(t, np.abs(zz))
+    if same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5:
+        return "closure", (
+            f"|z| grows with time (rank correlation {rho:.2f}, mean |z| {early:.1f} -> {late:.1f}) with one "
+            f"sign: the closure's error accumulates"
+        )
+    return "sampling", (
+        f"no systematic trend (rank correlation {rho:.2f}): likely sampling fluctuation across many "
+        f"comparisons, or a small closure error; rerun with more paths to tell"
+    )
+
+
+def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rho without ties correction (enough for a trend flag)."""
+    if a.size < 3:
+        return 0.0
+    ra = np.argsort(np.argsort(a)).astype(float)
+    rb = np.argsort(np.argsort(b)).astype(float)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    den = np.sqrt((ra**2).sum() * (rb**2).sum())
+    return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def _chosen(t: np.ndarray, times, n_times: int) -> list[int]:
+    if times is None:
+        return sorted({int(round(v)) for v in np.linspace(0, t.size - 1, min(n_times, t.size))})
+    return [int(np.argmin(np.abs(t - float(v)))) for v in times]
