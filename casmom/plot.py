@@ -49,7 +49,8 @@ def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which
                                         label=f"MC ± {band:g} s.e."))
         if which == "mean":
             s = np.sqrt(np.maximum(m.var, 0))
-            arts += ax.plot(mc.t, m.mean + band * s, "C1:", mc.t, m.mean - band * s, "C1:")
+            arts += ax.plot(mc.t, m.mean + band * s, "C1:", label=f"MC ± {band:g}σ (sample)")
+            arts += ax.plot(mc.t, m.mean - band * s, "C1:")
     unit = sol.meta.get("units", {}).get(name, "") if hasattr(sol, "meta") else ""
     ax.set_ylabel(f"{'E' if which == 'mean' else 'Var'} {name}" + (f" [{unit}]" if unit else ""))
     ax.legend(fontsize=8)
@@ -72,7 +73,8 @@ def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
         if mc is not None:
             s = np.sqrt(np.maximum(mc.cov[:, i, i], 0))
             arts += ax.plot(mc.t, mc.mean[:, i], "C1--", label="Monte Carlo mean")
-            arts += ax.plot(mc.t, mc.mean[:, i] + band * s, "C1:", mc.t, mc.mean[:, i] - band * s, "C1:")
+            arts += ax.plot(mc.t, mc.mean[:, i] + band * s, "C1:", label=f"MC ± {band:g}σ (sample)")
+            arts += ax.plot(mc.t, mc.mean[:, i] - band * s, "C1:")
         ax.set_ylabel(nm)
         if i == 0:
             ax.legend(fontsize=8, ncol=2)

@@ -112,8 +112,29 @@ def _initial_state(system: MomentSystem, mean0, cov0) -> tuple[np.ndarray, np.nd
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
     """The packed initial moment vector ``m0`` for ``X0 ~ N(mean0, cov0)``."""
     values = system.sde.resolve_params(params)
+    return _initial_vector(system, mean0, cov0, system.sde.flat_params(values))
+
+
+def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
     mean0, cov0 = _initial_state(system, mean0, cov0)
-    return np.array(system.initial(mean0, cov0, system.sde.flat_params(values))).ravel()
+    return system.initial(mean0, cov0, pvec).full().ravel()
+
+
+def _run_integrator(F: ca.Function, m0: np.ndarray, pvec: np.ndarray, nt: int) -> np.ndarray:
+    """``F(x0=m0, p=pvec)['xf']`` as an array ``(size, nt - 1)``, written by CasADi straight
+    into numpy memory: converting the DM result costs more than the solve itself
+    (about 0.45 ms against 0.3 ms for the paper's case)."""
+    buf, run = F.buffer()
+    x0 = np.ascontiguousarray(m0, dtype=float)
+    p = np.ascontiguousarray(pvec, dtype=float)
+    out = np.empty((nt - 1, x0.size))  # row-major (nt-1, size) is CasADi's column-major (size, nt-1)
+    buf.set_arg(F.index_in("x0"), memoryview(x0))
+    buf.set_arg(F.index_in("p"), memoryview(p))
+    buf.set_res(F.index_out("xf"), memoryview(out))
+    run()
+    if not buf.ret():
+        return out.T
+    raise RuntimeError(f"integrator returned status {buf.ret()}")
 
 
 def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Function:
@@ -202,14 +223,10 @@ def propagate(
     values = sde.resolve_params(params)
     sde.check_noise_cov(values, float(t[0]))
     pvec = sde.flat_params(values)
-    m0 = initial_moments(system, mean0, cov0, values)
+    m0 = _initial_vector(system, mean0, cov0, pvec)
     _check_finite_start(system, float(t[0]), m0, pvec, mean0)
     meta = {
-        "model": sde.name,
-        "closure": system.closure.describe(),
-        "exact": system.exact,
-        "equations": system.exactness(),
-        "invariance": system.describe()["invariance"],
+        **_static_meta(system),
         "params": {k: v.tolist() for k, v in values.items()},
         "mean0": np.asarray(mean0, float).tolist(),
         "solver": {"name": "cvodes", **asdict(solver)},
@@ -217,8 +234,7 @@ def propagate(
     }
     status, message = "success", ""
     try:
-        out = _integrator(system, t, solver)(x0=m0, p=pvec)
-        M = np.column_stack([m0, np.array(out["xf"])])
+        M = np.column_stack([m0, _run_integrator(_integrator(system, t, solver), m0, pvec, len(t))])
     except RuntimeError as exc:
         M, message = _localize_failure(system, t, m0, pvec, solver, str(exc))
         status = "integrator_failed"
@@ -301,7 +317,35 @@ def _check_finite_start(system, t0, m0, pvec, mean0) -> None:
         )
 
 
+def _static_meta(system: MomentSystem) -> dict:
+    """The part of a solution's metadata fixed by the system (built once per system)."""
+    key = "static_meta"
+    cache = system._integrators
+    if key not in cache:
+        cache[key] = {
+            "model": system.sde.name,
+            "closure": system.closure.describe(),
+            "exact": system.exact,
+            "equations": system.exactness(),
+            "invariance": system.describe()["invariance"],
+            "units": dict(system.sde.units),
+        }
+    return cache[key]
+
+
 def _first_not_psd(cov: np.ndarray, solver: Cvodes):
+    """First output index whose covariance has an eigenvalue below ``-tol``, and that
+    eigenvalue; ``None`` if all are PSD within ``tol = 100 atol + 1e3 rtol |lambda|_max``."""
+    # Fast path: a Cholesky factor of every cov + tol I exists iff no eigenvalue is below
+    # -tol (5x cheaper than the eigenvalues, which are computed only when it fails).
+    bound = np.abs(cov).sum(axis=2).max(axis=1)  # Gershgorin bound on |lambda|_max
+    tol = 100 * solver.atol + 1e3 * solver.rtol * np.maximum(bound, 1e-300)
+    n = cov.shape[-1]
+    try:
+        np.linalg.cholesky(cov + (0.5 * tol)[:, None, None] * np.eye(n))
+        return None
+    except np.linalg.LinAlgError:
+        pass
     lam = np.linalg.eigvalsh(cov)
     scale = np.maximum(np.abs(lam).max(axis=1), 1e-300)
     tol = 100 * solver.atol + 1e3 * solver.rtol * scale
