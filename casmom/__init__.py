@@ -15,6 +15,9 @@ from .generator import generator as generator
 from .invariants import NotInvariantWarning as NotInvariantWarning
 from .invariants import check_invariance as check_invariance
 from .moments import MomentSystem as MomentSystem
+from .moments import make_system as make_system
+from .montecarlo import MonteCarloResult as MonteCarloResult
+from .montecarlo import monte_carlo as monte_carlo
 from .propagate import CovarianceNotPSDWarning as CovarianceNotPSDWarning
 from .propagate import Cvodes as Cvodes
 from .propagate import IntegrationError as IntegrationError
@@ -24,3 +27,6 @@ from .sde import SDE as SDE
 from .sde import Param as Param
 from .solution import InvariantMoments as InvariantMoments
 from .solution import Solution as Solution
+from .validate import ValidationReport as ValidationReport
+from .validate import validate as validate
+from .codegen import export_c as export_c

@@ -2,6 +2,8 @@
 
     casmom run MODEL [--closure NAME] [--set NAME=v1,v2,...]... [--mean0 v1,...]
                      [--cov0 v|v1,...] [--t-final T] [--dt-out DT] [--out FILE.json|.npz] [--plot FILE.png]
+    casmom mc MODEL --samples N --seed S [--dt DT] [--scheme NAME] [--out FILE]
+    casmom validate MODEL [--closure NAME] --samples N
     casmom study rigid-body [--samples N] [--seed S] [--out DIR]
     casmom export MODEL [--closure NAME] --out DIR [--overwrite]
     casmom models
@@ -86,12 +88,11 @@ def _print_summary(sol, out=sys.stdout) -> None:
     print(f"exact (no closure error): {', '.join(exact) if exact else 'none'}", file=out)
 
 
-def _cmd_run(args) -> int:
+def _case_inputs(args):
+    """Model, parameters, initial state and time grid from the options shared by run/mc/validate."""
     from .models import get_case
-    from .moments import make_system
-    from .propagate import propagate
 
-    if args.out and Path(args.out).suffix not in (".json", ".npz"):
+    if getattr(args, "out", None) and Path(args.out).suffix not in (".json", ".npz"):
         raise CliError(f"--out {args.out}: use a .json or .npz file name")
     case = get_case(args.model)
     sde = case.factory()
@@ -99,16 +100,28 @@ def _cmd_run(args) -> int:
     mean0 = case.mean0 if args.mean0 is None else _floats(args.mean0, "--mean0")
     cov0 = _cov0(args.cov0, case.cov0, sde.n)
     t = _time_grid(args.t_final or case.t_final, args.dt_out or case.dt_out)
+    return case, sde, params, mean0, cov0, t
+
+
+def _write(result, out: str | None) -> None:
+    if out:
+        path = Path(out)
+        if path.suffix == ".npz":
+            result.to_npz(path)
+        else:
+            result.to_json(path)
+        print(f"wrote {path}")
+
+
+def _cmd_run(args) -> int:
+    from .moments import make_system
+    from .propagate import propagate
+
+    case, sde, params, mean0, cov0, t = _case_inputs(args)
     system = make_system(sde, args.closure or case.closure)
     sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
     _print_summary(sol)
-    if args.out:
-        path = Path(args.out)
-        if path.suffix == ".npz":
-            sol.to_npz(path)
-        else:
-            sol.to_json(path)
-        print(f"wrote {path}")
+    _write(sol, args.out)
     if args.plot:
         _plot_run(sol, args.plot)
         print(f"wrote {args.plot}")
@@ -133,6 +146,47 @@ def _plot_run(sol, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _monte_carlo(args, sde, params, mean0, cov0, t):
+    from .montecarlo import monte_carlo
+
+    if args.samples < 2:
+        raise CliError(f"--samples must be >= 2, got {args.samples}")
+    return monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=args.samples, seed=args.seed, params=params,
+                       dt=args.dt, scheme=args.scheme, progress=not args.quiet)
+
+
+def _cmd_mc(args) -> int:
+    case, sde, params, mean0, cov0, t = _case_inputs(args)
+    mc = _monte_carlo(args, sde, params, mean0, cov0, t)
+    k = len(mc.t) - 1
+    print(f"model {sde.name}  Monte Carlo {mc.samples} paths  scheme {mc.meta.get('scheme')}  dt {mc.meta.get('dt')}"
+          f"  seed {args.seed}  status {mc.status}")
+    print(f"{'':>10} {'mean':>14} {'s.e.':>11} {'std':>14}   at t = {mc.t[k]:g}")
+    for i, nm in enumerate(sde.state_names):
+        print(f"{nm:>10} {mc.mean[k, i]:14.6e} {mc.mean_se[k, i]:11.3e} {np.sqrt(mc.cov[k, i, i]):14.6e}")
+    for name, inv in mc.invariants.items():
+        print(f"{'E[' + name + ']':>10} {inv.mean[k]:14.6e} {inv.mean_se[k]:11.3e}   "
+              f"Var {name} = {inv.var[k]:.6e} ± {inv.var_se[k]:.2e}")
+    if mc.message:
+        print(mc.message)
+    _write(mc, args.out)
+    return 0 if mc.status == "success" else 1
+
+
+def _cmd_validate(args) -> int:
+    from .moments import make_system
+    from .propagate import propagate
+    from .validate import validate
+
+    case, sde, params, mean0, cov0, t = _case_inputs(args)
+    system = make_system(sde, args.closure or case.closure)
+    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    mc = _monte_carlo(args, sde, params, mean0, cov0, t)
+    report = validate(sol, mc, level=args.level)
+    print(report.format())
+    return 0 if report.passed else 1
 
 
 def _cmd_models(args) -> int:
@@ -171,18 +225,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"casmom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
+    closures = f"closure: {', '.join(closure_names())}, cumulant:K (default: the model's)"
+
+    def case_options(q, closure=True, out=True):
+        q.add_argument("model", help="model name (see `casmom models`)")
+        if closure:
+            q.add_argument("--closure", default=None, help=closures)
+        q.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter (repeatable)")
+        q.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
+        q.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
+        q.add_argument("--t-final", type=float, default=None, help="final time (model's unit; default: the model's)")
+        q.add_argument("--dt-out", type=float, default=None, help="output spacing (default: the model's)")
+        if out:
+            q.add_argument("--out", default=None, help="write the result to FILE.json or FILE.npz")
+
+    def mc_options(q):
+        q.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
+        q.add_argument("--seed", type=int, default=0, help="seed of the random streams")
+        q.add_argument("--dt", type=float, default=None, help="time step (default: output spacing, refined if stiff)")
+        q.add_argument("--scheme", default="auto", help="em, heun, platen or auto (heun for additive noise)")
+        q.add_argument("--quiet", action="store_true", help="no progress bar")
+
     r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    r.add_argument("model", help="model name (see `casmom models`)")
-    r.add_argument("--closure", default=None, help=f"closure: {', '.join(closure_names())} (default: the model's)")
-    r.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter (repeatable)")
-    r.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
-    r.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
-    r.add_argument("--t-final", type=float, default=None, help="final time (model's time unit; default: the model's)")
-    r.add_argument("--dt-out", type=float, default=None, help="output spacing (default: the model's)")
-    r.add_argument("--out", default=None, help="write the solution to FILE.json or FILE.npz")
+    case_options(r)
     r.add_argument("--plot", default=None, help="write a figure to FILE.png")
     r.set_defaults(func=_cmd_run)
+
+    mc = sub.add_parser("mc", help="Monte Carlo sample moments with standard errors",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    case_options(mc, closure=False)
+    mc_options(mc)
+    mc.set_defaults(func=_cmd_mc)
+
+    v = sub.add_parser("validate", help="moment ODE against Monte Carlo: z-scores and verdicts",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    case_options(v, out=False)
+    mc_options(v)
+    v.add_argument("--level", type=float, default=4.0, help="|z| above which a comparison fails")
+    v.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("study", help="the paper's rigid-body study: moment ODE vs Monte Carlo, figures, table",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

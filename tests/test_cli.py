@@ -68,3 +68,23 @@ def test_export_writes_sources_and_refuses_to_overwrite(tmp_path, capsys):
     assert main(["export", "rigid-body", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (out / "notes.txt").read_text() == "user file"
+
+
+def test_mc_json_layout_and_exact_mean(tmp_path):
+    out = tmp_path / "mc.json"
+    argv = ["mc", "rigid-body", "--samples", "4000", "--seed", "3", "--t-final", "5", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    d = json.loads(out.read_text())
+    assert {"t", "mean", "cov", "mean_se", "cov_se", "invariants", "meta"} <= set(d)
+    assert {"mean", "var", "mean_se", "var_se"} <= set(d["invariants"]["K"]) and d["meta"]["samples"] == 4000
+    # E[K](5) closed form (see test_run_rigid_body_defaults_are_the_paper_case), z-score bound 4
+    J, Q = PAPER_CASE["J"], PAPER_CASE["Q"]
+    ek = 0.5 * np.sum(J * (PAPER_CASE["mean0"] ** 2 + np.diag(PAPER_CASE["cov0"]))) + 2.5 * np.sum(Q / J)
+    k = d["invariants"]["K"]
+    assert abs(k["mean"][-1] - ek) <= 4 * k["mean_se"][-1]
+
+
+def test_validate_prints_table_and_verdict(capsys):
+    assert main(["validate", "ornstein-uhlenbeck", "--samples", "3000", "--t-final", "1", "--quiet"]) == 0  # linear: exact, so it must agree (seed 0)
+    text = capsys.readouterr().out
+    assert "verdict:" in text and "cov[x1,x2]" in text
