@@ -38,7 +38,7 @@ from .invariants import InvarianceReport, check_invariance
 from .polynomial import polynomial_degree
 from .sde import SDE
 
-__all__ = ["MomentSystem", "Equation", "make_system", "triu_indices"]
+__all__ = ["MomentSystem", "Equation", "DerivedInputs", "make_system", "triu_indices"]
 
 
 def triu_indices(n: int) -> list[tuple[int, int]]:
@@ -57,6 +57,21 @@ class Equation:
     degree: int | None
     exact: bool
     depends_on: tuple[str, ...]
+    rule: str = ""  # how the closure evaluated it: 'isserlis', a cubature rule's label, ...
+
+
+@dataclass(frozen=True)
+class DerivedInputs:
+    """What a derived output (``SDE.derived``) receives at the output times: validated
+    ``params``; per quadrature ``phi``: ``rates[name] = E_c[phi]`` and ``integrals[name] =
+    int_{t0}^t E_c[phi] ds``; per invariant: the closure's ``mean``, ``second_moment`` and,
+    for a time-independent system, their rates ``mean_rate``, ``second_moment_rate``."""
+
+    sde: SDE
+    params: dict
+    rates: dict
+    integrals: dict
+    invariants: dict
 
 
 class MomentSystem:
@@ -119,11 +134,24 @@ class MomentSystem:
             ux = ca.gradient(u, x)
             e_lu = self.closure.expectation(lu, sym, what=f"d/dt E[{name}]")
             var_integrand = 2 * (u - eu) * lu + ca.mtimes([ux.T, D, ux])
+            if not ca.depends_on(lu, x):
+                # L U free of x (rigid-body K, two-body energy): E[2 (U - E U) L U] = 0 for any
+                # distribution, so the closure must not see (and approximate) that term.
+                var_integrand = ca.mtimes([ux.T, D, ux])
             e_var = self.closure.expectation(var_integrand, sym, what=f"d/dt Var {name}")
             closed += [e_lu, e_var]
             eq_names += [f"{name}.mean", f"{name}.var"]
 
-        m = ca.vertcat(mu, s, *inv_syms)
+        # Derived outputs (casmom.bounds): q_k(t) = int_{t0}^t E_c[phi_k] ds, integrated alongside.
+        q_syms = []
+        self.quadrature_names = tuple(qn for item in sde.derived for qn in item.quadratures())
+        for item in sde.derived:
+            for qn, phi in item.quadratures().items():
+                q_syms.append(ca.SX.sym(f"q_{qn}"))
+                closed.append(self.closure.expectation(phi, sym, what=f"quadrature {qn!r}"))
+                eq_names.append(f"quad[{qn}]")
+
+        m = ca.vertcat(mu, s, *inv_syms, *q_syms)
         rhs = ca.vertcat(*[c.value for c in closed])
         p = sde.param_vector
         self._m_sym = m
@@ -134,6 +162,7 @@ class MomentSystem:
 
         # Per-equation exactness and its transitive closure through the dependencies.
         own: list[Exactness] = [e for c in closed for e in c.exactness]
+        rules = [r for c in closed for r in (c.rules or (c.rule,) * len(c.exactness))]
         degs = [d for c in closed for d in c.degree]
         dep = np.array(ca.DM(ca.jacobian(rhs, m).sparsity(), 1), dtype=bool)
         exact = np.array([o == "exact" for o in own])
@@ -143,7 +172,10 @@ class MomentSystem:
             changed = bool((new != exact).any())
             exact = new
         self.equations = tuple(
-            Equation(eq_names[i], own[i], degs[i], bool(exact[i]), tuple(eq_names[j] for j in np.flatnonzero(dep[i])))
+            Equation(
+                eq_names[i], own[i], degs[i], bool(exact[i]),
+                tuple(eq_names[j] for j in np.flatnonzero(dep[i])), rules[i],
+            )
             for i in range(self.size)
         )
         self.names = tuple(eq_names)
@@ -156,6 +188,7 @@ class MomentSystem:
         init = [mean0, ca.vertcat(*[cov0s[i, j] for i, j in tri])]
         for name, u in sde.invariants.items():
             init += list(self._initial_invariant(name, u, sym0))
+        init += [ca.SX.zeros(len(q_syms), 1)]
         self.initial = ca.Function(
             "initial", [mean0, cov0, p], [ca.vertcat(*init)], ["mean0", "cov0", "p"], ["m0"]
         )
@@ -205,6 +238,43 @@ class MomentSystem:
         inv = {name: (M[base + 2 * k].copy(), M[base + 2 * k + 1].copy()) for k, name in enumerate(self.invariant_names)}
         return mean, cov, inv
 
+    def extra_outputs(self, M: np.ndarray, params=None) -> dict[str, dict[str, np.ndarray]]:
+        """Series of the SDE's derived outputs (``sde.derived``, e.g. the bounds of
+        :mod:`casmom.bounds`) from packed moments ``M (size, nt)``: invariant name ->
+        {series name -> (nt,)}.  Called by :func:`casmom.propagate` for ``Solution.invariants[U].extra``."""
+        if not self.sde.derived:
+            return {}
+        M = np.asarray(M, dtype=float)
+        M = M[:, None] if M.ndim == 1 else M
+        values = self.sde.resolve_params(params)
+        pvec = self.sde.flat_params(values)
+        nt = M.shape[1]
+        # Quadrature integrands do not depend on t (checked by the SDE), so t = 0 is exact for them.
+        R = np.array(self.rhs.map(nt)(0.0, M, np.repeat(pvec[:, None], nt, axis=1)), dtype=float).reshape(self.size, nt)
+        base = self.size - len(self.quadrature_names)
+        rates = {qn: R[base + k] for k, qn in enumerate(self.quadrature_names)}
+        integrals = {qn: M[base + k] for k, qn in enumerate(self.quadrature_names)}
+        timeless = not ca.depends_on(self._rhs_expr, self.sde.time)
+        inv = {}
+        off = self.n + self.n * (self.n + 1) // 2
+        for k, name in enumerate(self.invariant_names):
+            e, v = M[off + 2 * k], M[off + 2 * k + 1]
+            series = {"mean": e, "second_moment": v + e**2}
+            if timeless:  # the closure's own rates (d/dt E[U^2] = d/dt Var U + 2 E[U] d/dt E[U])
+                series["mean_rate"] = R[off + 2 * k]
+                series["second_moment_rate"] = R[off + 2 * k + 1] + 2 * e * R[off + 2 * k]
+            inv[name] = series
+        inputs = DerivedInputs(self.sde, values, rates, integrals, inv)
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for item in self.sde.derived:
+            for name, series in item.extras(inputs).items():
+                if name not in self.invariant_names:
+                    raise ValueError(
+                        f"derived output {item!r} names invariant {name!r}; declared: {self.invariant_names}"
+                    )
+                out.setdefault(name, {}).update(series)
+        return out
+
     @property
     def n(self) -> int:
         return self.sde.n
@@ -217,7 +287,7 @@ class MomentSystem:
     def exactness(self) -> dict[str, dict]:
         """Per equation: closure status, integrand degree, exact (transitively)."""
         return {
-            e.name: {"closure": e.closure, "degree": e.degree, "exact": e.exact} for e in self.equations
+            e.name: {"closure": e.closure, "degree": e.degree, "exact": e.exact, "rule": e.rule} for e in self.equations
         }
 
     def describe(self) -> dict:

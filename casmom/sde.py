@@ -129,6 +129,12 @@ class SDE:
         Scalar functions ``U(x, p)``, invariants of the noise-free system
         (``U_x^T f == 0``); their first two moments are propagated.
     state_names, name, units : labels used in results and plots.
+    derived : sequence of derived outputs, optional
+        Objects with ``quadratures() -> {name: scalar SX phi(x, p)}`` and
+        ``extras(inputs) -> {invariant: {series: array}}`` (e.g. the angular-momentum
+        bounds of :mod:`casmom.bounds`): each ``E[phi]`` is closed and integrated
+        alongside the moments, and ``extras`` turns them into further series of an
+        invariant (``Solution.invariants[U].extra``).
     """
 
     state: ca.SX
@@ -141,6 +147,7 @@ class SDE:
     state_names: tuple[str, ...] | None = None
     name: str = "sde"
     units: Mapping[str, str] = field(default_factory=dict)
+    derived: tuple = ()
 
     def __post_init__(self) -> None:
         x = self.state
@@ -197,10 +204,29 @@ class SDE:
             if ca.depends_on(u, t):
                 raise ValueError(f"invariant {nm!r} must not depend on time t")
             inv[nm] = u
+        derived = tuple(self.derived)
+        quads: dict[str, ca.SX] = {}
+        for item in derived:
+            if not (callable(getattr(item, "quadratures", None)) and callable(getattr(item, "extras", None))):
+                raise TypeError(
+                    f"SDE derived outputs need quadratures() and extras(inputs) methods (see casmom.bounds), "
+                    f"got {item!r} ({type(item).__name__})"
+                )
+            for qn, phi in item.quadratures().items():
+                phi = ca.SX(phi)
+                if qn in quads or not str(qn).isidentifier() or phi.numel() != 1:
+                    raise ValueError(
+                        f"derived quadrature {qn!r}: needs a unique identifier name and a scalar integrand"
+                    )
+                if ca.depends_on(phi, t):
+                    raise ValueError(
+                        f"derived quadrature {qn!r} must not depend on time t (it is integrated as E[phi(X)])"
+                    )
+                quads[qn] = phi
         allowed = _hashes(x) | _hashes(t)
         for prm in params:
             allowed |= _hashes(prm.symbol)
-        everything = ca.vertcat(ca.vec(f), ca.vec(g), ca.vec(Q), *inv.values())
+        everything = ca.vertcat(ca.vec(f), ca.vec(g), ca.vec(Q), *inv.values(), *quads.values())
         free = [s for s in ca.symvar(everything) if s.element_hash() not in allowed]
         if free:
             raise ValueError(
@@ -222,6 +248,7 @@ class SDE:
         set_(self, "invariants", MappingProxyType(inv))
         set_(self, "state_names", state_names)
         set_(self, "units", MappingProxyType(dict(self.units)))
+        set_(self, "derived", derived)
 
     # -- sizes and symbols -------------------------------------------------
     @property

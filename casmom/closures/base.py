@@ -38,12 +38,15 @@ class MomentSymbols:
 @dataclass(frozen=True)
 class ClosedExpectation:
     """``value[i]`` approximates ``E[vec(phi)[i]]``; ``exactness[i]`` says how; ``degree[i]`` is
-    the integrand's polynomial degree in ``x`` (``None``: not a polynomial)."""
+    the integrand's polynomial degree in ``x`` (``None``: not a polynomial); ``rule`` names
+    the method; ``rules[i]``, when given, the method of entry ``i`` (a closure that mixes
+    an exact series with a cubature rule, e.g. ``'isserlis'`` or ``'fifth (degree 5, 73 points)'``)."""
 
     value: ca.SX
     exactness: tuple[Exactness, ...]
     degree: tuple[int | None, ...]
     rule: str
+    rules: tuple[str, ...] = ()
 
 
 class Closure(ABC):

@@ -12,6 +12,8 @@ from ..sde import SDE
 from .ornstein_uhlenbeck import ornstein_uhlenbeck as ornstein_uhlenbeck
 from .rigid_body import PAPER_CASE as _RB
 from .rigid_body import rigid_body as rigid_body
+from .two_body import DEFAULT_CASE as _TB
+from .two_body import two_body as two_body
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,12 @@ MODELS: dict[str, Case] = {
     "ornstein-uhlenbeck": Case(
         ornstein_uhlenbeck, np.ones(2), 0.1 * np.eye(2), 5.0, 0.05,
         "2-state linear SDE dx = A x dt + B dB (A = -I, B = I, Q = I): the exact reference",
+    ),
+    "two-body": Case(
+        two_body, _TB["mean0"], _TB["cov0"], _TB["t_final"], _TB["dt_out"],
+        "perturbed two-body problem, canonical units (mu = 1, Q = diag(1e-5, 2e-5, 4e-5), white-noise "
+        "accelerations); invariants h = |r x v|^2 and E, with the paper's bounds on E[h], E[h^2]",
+        "gaussian",
     ),
 }
 
