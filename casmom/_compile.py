@@ -123,7 +123,13 @@ def cache_directory(cache_dir: str | os.PathLike | None = None) -> Path:
     return path
 
 
-def shared_library(source: str, *, stem: str, cache_dir: str | os.PathLike | None = None) -> Path:
+def shared_library(
+    source: str,
+    *,
+    stem: str,
+    cache_dir: str | os.PathLike | None = None,
+    flags: Sequence[str] = SHARED_FLAGS,
+) -> Path:
     """Compile C ``source`` into a shared library in the cache, unless one built from the
     same source with the same flags is already there; return its path.
 
@@ -132,7 +138,7 @@ def shared_library(source: str, *, stem: str, cache_dir: str | os.PathLike | Non
     temporary name and renamed into place, so concurrent processes never load a
     half-written file.
     """
-    key = hashlib.sha256("\0".join([source, " ".join(SHARED_FLAGS), platform.machine()]).encode()).hexdigest()
+    key = hashlib.sha256("\0".join([source, " ".join(flags), platform.machine()]).encode()).hexdigest()
     directory = cache_directory(cache_dir)
     lib = directory / f"{stem}_{key[:32]}.so"
     if lib.exists():
@@ -141,7 +147,7 @@ def shared_library(source: str, *, stem: str, cache_dir: str | os.PathLike | Non
     with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as tmp:
         src = Path(tmp) / f"{stem}.c"
         src.write_text(source)
-        out = compile_c([src], Path(tmp) / lib.name, compiler=compiler)
+        out = compile_c([src], Path(tmp) / lib.name, compiler=compiler, flags=flags)
         os.replace(out, lib)
     (directory / f"{lib.stem}.c").write_text(source)  # kept for inspection only
     return lib

@@ -19,10 +19,7 @@ a model; libraries are cached on disk by the hash of their source
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shutil
-import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +27,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ._compile import CompileError, CompilerNotFoundError, find_compiler, shared_library
 from ._mc_rng import PCG64_MULTIPLIER, ziggurat_tables
 
 __all__ = ["CKernel", "compiler", "CompilerUnavailable"]
@@ -41,18 +39,12 @@ class CompilerUnavailable(RuntimeError):
     """No working C compiler: the numpy backend is used instead (or this is raised)."""
 
 
-def compiler() -> str | None:
-    """The C compiler command (``$CC`` or ``cc``), or None if there is none."""
-    cc = os.environ.get("CC", "cc")
-    return shutil.which(cc)
-
-
-def _cache_dir() -> Path:
-    env = os.environ.get("CASMOM_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "casmom"
+def compiler() -> list[str] | None:
+    """The C compiler as an argument list (:func:`casmom._compile.find_compiler`), or None."""
+    try:
+        return find_compiler()
+    except CompilerNotFoundError:
+        return None
 
 
 _DRIVER = r"""
@@ -357,34 +349,17 @@ def _source(se, sde) -> str:
 
 
 def _compile(source: str) -> Path:
-    cc = compiler()
-    if cc is None:
-        raise CompilerUnavailable(
-            "no C compiler found (looked for $CC or 'cc'); install gcc or clang, or use backend='numpy'"
-        )
-    key = hashlib.sha256((source + " ".join(_FLAGS) + cc).encode()).hexdigest()[:24]
+    """The kernel as a cached shared library (one compile helper for the whole package:
+    :func:`casmom._compile.shared_library`); an unwritable cache falls back to the
+    temporary directory."""
     try:
-        return _build(cc, source, _cache_dir(), key)
-    except OSError:
-        # an unwritable cache (read-only home, full disk): build in the temporary directory
-        fallback = Path(tempfile.gettempdir()) / f"casmom-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
-        return _build(cc, source, fallback, key)
-
-
-def _build(cc: str, source: str, cache: Path, key: str) -> Path:
-    lib = cache / f"mc_{key}.so"
-    if lib.exists():
-        return lib
-    cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        src = Path(tmp) / "kernel.c"
-        src.write_text(source)
-        out = Path(tmp) / "kernel.so"
-        proc = subprocess.run([cc, *_FLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise CompilerUnavailable(f"compiling the Monte Carlo kernel with {cc} failed:\n{proc.stderr[-2000:]}")
-        os.replace(out, lib)  # atomic: concurrent builders write the same bytes
-    return lib
+        try:
+            return shared_library(source, stem="mc", flags=_FLAGS)
+        except OSError:
+            fallback = Path(tempfile.gettempdir()) / f"casmom-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+            return shared_library(source, stem="mc", flags=_FLAGS, cache_dir=fallback)
+    except (CompilerNotFoundError, CompileError) as exc:
+        raise CompilerUnavailable(f"the Monte Carlo kernel cannot be compiled: {exc}; or use backend='numpy'") from exc
 
 
 _DP = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")

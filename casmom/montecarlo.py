@@ -35,7 +35,7 @@ from . import _mc_stats as st
 from ._mc_engines import factor, make_engine
 from ._mc_result import InvariantStats, MonteCarloResult
 from ._mc_schemes import SCHEMES, pick_scheme
-from .sde import SDE, check_covariance
+from .sde import SDE, check_time_grid
 
 __all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
 
@@ -99,12 +99,12 @@ def monte_carlo(
     """
     if not isinstance(sde, SDE):
         raise TypeError(f"monte_carlo needs a casmom.SDE, got {type(sde).__name__}")
-    t = _time_grid(t)
+    t = check_time_grid(t)
     samples = _positive_int("samples", samples, minimum=2, fix="pass e.g. samples=10_000")
     root = _seed_sequence(seed)
     values = sde.resolve_params(params)
     sde.check_noise_cov(values, float(t[0]))
-    mean0, cov0 = _initial(sde, mean0, cov0)
+    mean0, cov0 = sde.initial_state(mean0, cov0)
     scheme = pick_scheme(sde, scheme)
     workers = _positive_int("workers", workers, fix="pass workers=1 (default) or the number of threads")
     if not isinstance(keep_paths, bool):
@@ -148,21 +148,6 @@ def monte_carlo(
 
 
 # -- inputs ------------------------------------------------------------------
-def _time_grid(t) -> np.ndarray:
-    try:
-        t = np.asarray(t, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"t must be a 1-D array of output times, got {t!r}") from exc
-    if t.ndim != 1 or t.size < 2:
-        raise ValueError(f"t must be a 1-D array of at least 2 output times, got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
-        raise ValueError(f"t has NaN or inf entries: {t}")
-    if not np.all(np.diff(t) > 0):
-        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise ValueError(f"t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
-    return t
-
-
 def _positive_int(name: str, value, *, minimum: int = 1, fix: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an integer >= {minimum}, got {value!r} ({type(value).__name__}); {fix}")
@@ -180,26 +165,6 @@ def _seed_sequence(seed) -> np.random.SeedSequence:
             f"pass e.g. seed=0 (every run is reproducible from its seed)"
         )
     return np.random.SeedSequence(int(seed))
-
-
-def _initial(sde: SDE, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
-    n = sde.n
-    mean0 = np.asarray(mean0, dtype=float)
-    if mean0.shape != (n,):
-        raise ValueError(f"mean0 must have shape ({n},) for {sde.name!r}, got shape {mean0.shape}")
-    if not np.all(np.isfinite(mean0)):
-        raise ValueError(f"mean0 has NaN or inf entries: {mean0}")
-    cov0 = np.asarray(cov0, dtype=float)
-    if cov0.ndim == 0:
-        cov0 = float(cov0) * np.eye(n)
-    elif cov0.shape == (n,):
-        cov0 = np.diag(cov0)
-    if cov0.shape != (n, n):
-        raise ValueError(
-            f"cov0 must be a scalar (times I), {n} variances or an ({n}, {n}) matrix, got shape {cov0.shape}"
-        )
-    check_covariance(cov0, "initial covariance cov0", fix="pass a symmetric positive semi-definite matrix")
-    return mean0, 0.5 * (cov0 + cov0.T)
 
 
 def _steps(sde: SDE, t: np.ndarray, dt, values, mean0) -> np.ndarray:

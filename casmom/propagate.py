@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from .moments import MomentSystem, make_system
-from .sde import SDE, check_covariance
+from .sde import SDE, check_time_grid
 from .solution import InvariantMoments, Solution
 
 __all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning", "initial_moments"]
@@ -78,35 +78,11 @@ class Cvodes:
 
 
 def _time_grid(t) -> np.ndarray:
-    t = np.asarray(t, dtype=float)
-    if t.ndim != 1 or t.size < 2:
-        raise ValueError(f"time grid t must be a 1-D array of at least 2 times, got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
-        raise ValueError("time grid t has NaN or inf entries")
-    if not np.all(np.diff(t) > 0):
-        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise ValueError(f"time grid t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
-    return t
+    return check_time_grid(t)
 
 
 def _initial_state(system: MomentSystem, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
-    n = system.n
-    mean0 = np.asarray(mean0, dtype=float)
-    if mean0.shape != (n,):
-        raise ValueError(f"mean0 must have shape ({n},) for {system.sde.name!r}, got shape {mean0.shape}")
-    if not np.all(np.isfinite(mean0)):
-        raise ValueError(f"mean0 has NaN or inf entries: {mean0}")
-    cov0 = np.asarray(cov0, dtype=float)
-    if cov0.ndim == 0:
-        cov0 = float(cov0) * np.eye(n)
-    elif cov0.shape == (n,):
-        cov0 = np.diag(cov0)
-    if cov0.shape != (n, n):
-        raise ValueError(
-            f"cov0 must be a scalar (times I), {n} variances (diagonal) or an ({n}, {n}) matrix, got shape {cov0.shape}"
-        )
-    check_covariance(cov0, "initial covariance cov0", fix="pass a symmetric positive semi-definite matrix")
-    return mean0, cov0
+    return system.sde.initial_state(mean0, cov0)
 
 
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:

@@ -15,7 +15,7 @@ from types import MappingProxyType
 import casadi as ca
 import numpy as np
 
-__all__ = ["Param", "SDE", "check_covariance"]
+__all__ = ["Param", "SDE", "check_covariance", "check_time_grid"]
 
 
 def _shape_of(sym: ca.SX) -> tuple[int, ...]:
@@ -320,10 +320,48 @@ class SDE:
         fq = ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
         return np.array(fq(t, self.flat_params(values)), dtype=float)
 
+    def initial_state(self, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
+        """Validated ``X(t0) ~ N(mean0, cov0)``: ``mean0`` (n,); ``cov0`` a scalar (times I),
+        n variances (diagonal) or an (n, n) symmetric positive semi-definite matrix."""
+        n = self.n
+        mean0 = np.asarray(mean0, dtype=float)
+        if mean0.shape != (n,):
+            raise ValueError(f"mean0 must have shape ({n},) for {self.name!r}, got shape {mean0.shape}")
+        if not np.all(np.isfinite(mean0)):
+            raise ValueError(f"mean0 has NaN or inf entries: {mean0}")
+        cov0 = np.asarray(cov0, dtype=float)
+        if cov0.ndim == 0:
+            cov0 = float(cov0) * np.eye(n)
+        elif cov0.shape == (n,):
+            cov0 = np.diag(cov0)
+        if cov0.shape != (n, n):
+            raise ValueError(
+                f"cov0 must be a scalar (times I), {n} variances (diagonal) or an ({n}, {n}) matrix, "
+                f"got shape {cov0.shape}"
+            )
+        check_covariance(cov0, "initial covariance cov0", fix="pass a symmetric positive semi-definite matrix")
+        return mean0, 0.5 * (cov0 + cov0.T)
+
     def check_noise_cov(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> None:
         """Raise if ``Q(t, p)`` is not symmetric positive semi-definite (or not finite)."""
         Q = self.noise_cov_at(values, t)
         check_covariance(Q, f"noise covariance Q(t={t:g}) of {self.name!r}", fix="check the noise parameters")
+
+
+def check_time_grid(t) -> np.ndarray:
+    """``t`` as a float array, or ``ValueError``: 1-D, at least 2 finite, strictly increasing times."""
+    try:
+        t = np.asarray(t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"time grid t must be a 1-D array of output times, got {t!r}") from exc
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"time grid t must be a 1-D array of at least 2 times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"time grid t has NaN or inf entries: {t}")
+    if not np.all(np.diff(t) > 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(f"time grid t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
+    return t
 
 
 def check_covariance(S: np.ndarray, what: str, *, fix: str, rtol: float = 1e-10) -> None:
