@@ -27,6 +27,8 @@ from .sde import SDE as SDE
 from .sde import Param as Param
 from .solution import InvariantMoments as InvariantMoments
 from .solution import Solution as Solution
+from .sweep import SweepResult as SweepResult
+from .sweep import sweep as sweep
 from .validate import ValidationReport as ValidationReport
 from .validate import validate as validate
 from .codegen import export_c as export_c

@@ -274,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="results/rigid-body", help="output folder for figures and tables")
     s.set_defaults(func=_cmd_study)
 
+    from ._cli_sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
+
     e = sub.add_parser("export", help="write the moment ODE as C99 sources, a header, main.c and a Makefile",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     e.add_argument("model", help="model name (see `casmom models`)")

@@ -1,0 +1,194 @@
+"""``casmom sweep``: a parameter sweep of a built-in model from the command line.
+
+    casmom sweep MODEL --grid NAME=start:stop:num ... [--zip NAME=v1,v2,... ...]
+                 [--outputs K.mean K.var ...] [--sensitivities NAME,...]
+                 [--backend local|dask] [--scheduler ADDRESS] [--closure NAME]
+                 [--t-final T] [--dt-out DT] [--set NAME=v1,...] --out FILE.nc|FILE.npz
+
+Chunks are checkpointed in ``FILE.parts/`` as they finish; running the same command
+again after an interruption loads them and computes only the rest.  A different sweep
+with the same ``FILE`` is an error naming what differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+__all__ = ["add_sweep_parser", "parse_grid_item"]
+
+
+def parse_grid_item(item: str, option: str = "--grid") -> tuple[str, np.ndarray]:
+    """``'NAME=start:stop:num'`` -> ``(NAME, linspace(start, stop, num))``;
+    ``'NAME=v1,v2,...'`` -> the listed values."""
+    name, eq, text = item.partition("=")
+    name = name.strip()
+    if not eq or not name or not text.strip():
+        raise ValueError(
+            f"{option} {item!r}: expected NAME=start:stop:num or NAME=v1,v2,... (e.g. {option} J[1]=10:14:5)"
+        )
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"{option} {item!r}: a range is start:stop:num, got {len(parts)} fields")
+        try:
+            start, stop = float(parts[0]), float(parts[1])
+            num = int(parts[2])
+        except ValueError:
+            raise ValueError(f"{option} {item!r}: start and stop must be numbers and num an integer") from None
+        if num < 1:
+            raise ValueError(f"{option} {item!r}: num must be >= 1 (the number of values), got {num}")
+        return name, np.linspace(start, stop, num)
+    try:
+        vals = np.array([float(v) for v in text.split(",") if v.strip()])
+    except ValueError:
+        raise ValueError(f"{option} {item!r}: expected comma-separated numbers after '='") from None
+    if vals.size == 0:
+        raise ValueError(f"{option} {item!r}: no values given")
+    return name, vals
+
+
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    """Register the ``sweep`` sub-command on ``subparsers`` (from ``add_subparsers``)."""
+    s = subparsers.add_parser(
+        "sweep",
+        help="sweep parameters / initial moments of a built-in model (checkpointed, resumable)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    s.add_argument("model", help="model name (see `casmom models`)")
+    s.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="NAME=start:stop:num",
+        help="a product axis, e.g. J[1]=10:14:5 or Q[0]=0.001,0.005 (repeatable)",
+    )
+    s.add_argument(
+        "--zip",
+        action="append",
+        default=[],
+        metavar="NAME=v1,v2,...",
+        help="lists of equal length swept together (repeatable)",
+    )
+    s.add_argument(
+        "--outputs",
+        nargs="+",
+        default=None,
+        metavar="OUT",
+        help="outputs such as K.mean K.var mean cov, optionally @T (final), @t (series) or @TIME "
+        "(default: mean, cov and every invariant's mean and variance at the final time)",
+    )
+    s.add_argument(
+        "--sensitivities",
+        default=None,
+        metavar="NAME,...",
+        help="also d(output)/d(NAME) from CVODES sensitivities, e.g. J[1],Q[0]",
+    )
+    s.add_argument("--backend", choices=["local", "dask"], default="local", help="where chunks run")
+    s.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler, e.g. tcp://HOST:8786")
+    s.add_argument("--threads", type=int, default=None, help="local threads (default: all cores)")
+    s.add_argument("--closure", default=None, help="closure (default: the model's)")
+    s.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="fix a parameter (repeatable)")
+    s.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
+    s.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
+    s.add_argument("--t-final", type=float, default=None, help="final time (default: the model's)")
+    s.add_argument(
+        "--dt-out",
+        type=float,
+        default=None,
+        help="output spacing, for series outputs (@t, @TIME); default: the model's",
+    )
+    s.add_argument("--chunk-size", type=int, default=None, help="points per chunk (and per checkpoint file)")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.add_argument("--out", required=True, metavar="FILE", help="result file, .nc (NetCDF) or .npz")
+    s.set_defaults(func=_cmd_sweep)
+    return s
+
+
+def _cmd_sweep(args) -> int:
+    from .cli import _cov0, _floats, _parse_sets, _time_grid
+    from .models import get_case
+    from .moments import make_system
+    from .sweep import LocalBackend, sweep
+
+    case = get_case(args.model)
+    sde = case.factory()
+    grid = dict(parse_grid_item(item, "--grid") for item in args.grid)
+    if len(grid) != len(args.grid):
+        raise ValueError("--grid: a name is given twice; give each swept name once")
+    zipped = dict(parse_grid_item(item, "--zip") for item in args.zip)
+    if len(zipped) != len(args.zip):
+        raise ValueError("--zip: a name is given twice; give each zipped name once")
+    if not grid and not zipped:
+        raise ValueError("nothing to sweep: give at least one --grid NAME=start:stop:num (or --zip NAME=v1,v2,...)")
+    params = _parse_sets(args.set, sde)
+    mean0 = case.mean0 if args.mean0 is None else _floats(args.mean0, "--mean0")
+    cov0 = _cov0(args.cov0, case.cov0, sde.n)
+    t_final = args.t_final or case.t_final
+    series = any("@" in o and o.split("@", 1)[1].strip() not in ("", "T") for o in (args.outputs or []))
+    t = _time_grid(t_final, args.dt_out or case.dt_out) if (series or args.dt_out) else np.array([0.0, t_final])
+    sens = False if args.sensitivities is None else [v.strip() for v in _split_names(args.sensitivities)]
+    if args.backend == "local":
+        if args.scheduler is not None:
+            raise ValueError("--scheduler needs --backend dask")
+        backend = LocalBackend(threads=args.threads) if args.threads else "local"
+    else:
+        backend = "dask"
+    system = make_system(sde, args.closure or case.closure)
+    tic = time.perf_counter()
+    try:
+        res = sweep(
+            system,
+            grid=grid,
+            zip=zipped or None,
+            outputs=args.outputs,
+            t=t,
+            mean0=mean0,
+            cov0=cov0,
+            params=params,
+            sensitivities=sens,
+            backend=backend,
+            scheduler=args.scheduler,
+            chunk_size=args.chunk_size,
+            store=args.out,
+            progress=not args.quiet,
+        )
+    except ImportError as exc:  # an optional dependency: a user error with its fix, not a traceback
+        raise ValueError(str(exc)) from exc
+    except KeyboardInterrupt:
+        print(
+            f"interrupted; the finished chunks are in {args.out}.parts/: run the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    elapsed = time.perf_counter() - tic
+    counts = {s: int((res.status == s).sum()) for s in np.unique(res.status)}
+    npts = int(np.prod(res.shape))
+    axes = " x ".join(f"{d} ({n})" for d, n in zip(res.dims, res.shape, strict=True))
+    print(
+        f"sweep {args.model}: {npts} points over {axes}; "
+        f"status {counts}; {res.meta['chunks_computed']} chunk(s) computed, {res.meta['chunks_loaded']} loaded "
+        f"from the checkpoint; {elapsed:.2f} s"
+    )
+    for index, status, message in res.failures()[:5]:
+        print(f"  point {index} {res.point(index)}: {status}: {message}", file=sys.stderr)
+    print(f"wrote {args.out}")
+    return 0 if counts.get("success", 0) == npts else 1
+
+
+def _split_names(text: str) -> list[str]:
+    """Split ``'J[1],cov0[0,1]'`` at the commas outside brackets."""
+    out, depth, cur = [], 0, ""
+    for ch in text:
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    if cur.strip():
+        out.append(cur)
+    return [o for o in out if o.strip()]

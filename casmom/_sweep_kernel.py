@@ -1,0 +1,457 @@
+"""The work of one sweep chunk, as a picklable plan and a module-level chunk function.
+
+:class:`SweepPlan` carries everything a worker needs and nothing it cannot rebuild:
+the moment system's CasADi Functions as ``Function.serialize()`` strings (right-hand
+side, initial map, output map, noise covariance), the solver options, the time grid,
+the grid axes and the base point.  On first use in a process (a Dask worker, or the
+local process) it deserializes them once and builds, once, the point function
+
+    z = (p, mean0, vec cov0)  ->  M(z) = [m0, m(t_1), ..., m(t_K)]   (size x nt)
+                                  [, (dy/dz) S  (ny x k)]               (sensitivities)
+
+with ``m0 = initial(mean0, cov0, p)`` and ``m(t_j)`` from CVODES; :func:`run_chunk`
+maps it over the chunk's points with ``Function.map(N, 'thread', threads)``: one call
+per chunk, no Python loop per point.  A failure in one point fails the whole mapped
+call, so only then the chunk is re-run point by point, and each failing point gets its
+status and message while the others keep their values.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+import threading
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .sde import check_covariance
+from .sensitivity import directional_derivatives, integrator_options
+
+__all__ = ["Axis", "OutputSel", "ChunkSpec", "SweepPlan", "run_chunk", "STATUS_NAMES"]
+
+#: Status codes of a sweep point (int8 on disk); -1: not computed.
+STATUS_NAMES = ("success", "integrator_failed", "covariance_not_psd", "invalid_input")
+SUCCESS, FAILED, NOT_PSD, INVALID = range(4)
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One swept quantity: ``values[k]`` (``nelem`` numbers) set, for element ``e``, the
+    entries ``offsets[e]`` of ``target`` (``'p'``, ``'mean0'``, or ``'cov0'`` as ``vec``
+    column-major); the axis runs along dimension ``dim`` of the sweep."""
+
+    name: str
+    dim: int
+    target: str
+    offsets: tuple[tuple[int, ...], ...]
+    values: np.ndarray
+
+
+@dataclass(frozen=True)
+class OutputSel:
+    """Output ``source`` of the system's output map, at the time indices ``times``;
+    ``series`` keeps a time dimension; ``shape`` is its shape at one time."""
+
+    var: str
+    source: str
+    index: int
+    times: tuple[int, ...]
+    series: bool
+    shape: tuple[int, ...]
+
+    @property
+    def per_point(self) -> tuple[int, ...]:
+        return ((len(self.times),) if self.series else ()) + self.shape
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    index: int
+    start: int
+    stop: int
+
+
+@dataclass(frozen=True)
+class ParamCheck:
+    """A declared sign constraint of a swept parameter (``Param.positive`` / ``nonnegative``)."""
+
+    name: str
+    start: int
+    size: int
+    positive: bool
+    nonnegative: bool
+    description: str
+
+
+class SweepPlan:
+    """Everything a chunk needs; picklable (its built CasADi objects are not pickled but
+    rebuilt once per process from the serialized Functions)."""
+
+    def __init__(
+        self,
+        *,
+        blobs: dict[str, str],
+        solver,
+        t: np.ndarray,
+        shape: tuple[int, ...],
+        axes: tuple[Axis, ...],
+        base_z: np.ndarray,
+        n: int,
+        n_p: int,
+        size: int,
+        outputs: tuple[OutputSel, ...],
+        seeds: np.ndarray | None,
+        sens_mode: str | None,
+        checks: tuple[ParamCheck, ...],
+        check_noise: bool,
+        check_cov0: bool,
+        threads: int = 1,
+    ):
+        self.blobs = dict(blobs)
+        self.solver = solver
+        self.t = np.asarray(t, float)
+        self.shape = tuple(shape)
+        self.axes = tuple(axes)
+        self.base_z = np.asarray(base_z, float)
+        self.n, self.n_p, self.size = n, n_p, size
+        self.outputs = tuple(outputs)
+        self.seeds = seeds
+        self.sens_mode = sens_mode
+        self.checks = tuple(checks)
+        self.check_noise = check_noise
+        self.check_cov0 = check_cov0
+        self.threads = int(threads)
+        self._init_runtime()
+
+    def _init_runtime(self) -> None:
+        self._lock = threading.Lock()
+        self._built: dict | None = None
+        self._maps: dict[int, ca.Function] = {}
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        for key in ("_lock", "_built", "_maps"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._init_runtime()
+
+    @property
+    def npoints(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64))
+
+    # -- the points ----------------------------------------------------------------
+    def points(self, idx: np.ndarray) -> np.ndarray:
+        """Inputs ``z`` (``nz x N``) of the flat point indices ``idx`` (C order over ``shape``)."""
+        Z = np.repeat(self.base_z[:, None], len(idx), axis=1)
+        multi = np.unravel_index(idx, self.shape)
+        base = {"p": 0, "mean0": self.n_p, "cov0": self.n_p + self.n}
+        for ax in self.axes:
+            vals = ax.values[multi[ax.dim]]  # (N, nelem)
+            for e, offs in enumerate(ax.offsets):
+                for off in offs:
+                    Z[base[ax.target] + off] = vals[:, e]
+        return Z
+
+    def split(self, Z: np.ndarray):
+        n, n_p = self.n, self.n_p
+        P = Z[:n_p]
+        C = Z[n_p + n :].reshape(n, n, -1, order="F").transpose(2, 0, 1)  # (N, n, n)
+        return P, C
+
+    # -- per-point validation -----------------------------------------------------------
+    def validate(self, Z: np.ndarray) -> dict[int, str]:
+        """Messages of the points (column indices of ``Z``) whose values a single
+        :func:`~casmom.propagate` call would reject: a sign constraint of a declared
+        parameter, a noise covariance ``Q(t0, p)`` or an initial covariance that is not
+        symmetric positive semi-definite."""
+        bad: dict[int, str] = {}
+        P, C = self.split(Z)
+        for chk in self.checks:
+            block = P[chk.start : chk.start + chk.size]
+            wrong = (block <= 0) if chk.positive else (block < 0) if chk.nonnegative else np.zeros_like(block, bool)
+            for j in np.flatnonzero(wrong.any(axis=0)):
+                rel = ">" if chk.positive else ">="
+                bad.setdefault(
+                    int(j),
+                    f"parameter {chk.name!r} must be {rel} 0 element-wise "
+                    f"({chk.description or 'declared'}), got {block[:, j]}",
+                )
+        if self.check_noise:
+            Q = self._noise(P)
+            for j in _not_psd(Q):
+                if j not in bad:
+                    bad[j] = _psd_message(Q[j], f"noise covariance Q(t={self.t[0]:g})", "check the noise parameters")
+        if self.check_cov0:
+            for j in _not_psd(C):
+                if j not in bad:
+                    bad[j] = _psd_message(
+                        C[j], "initial covariance cov0", "sweep values that keep cov0 positive semi-definite"
+                    )
+        return bad
+
+    def _noise(self, P: np.ndarray) -> np.ndarray:
+        fq = self._functions()["noise"]
+        N = P.shape[1]
+        m = fq.size1_out(0)
+        Q = np.array(fq.map(N)(self.t[0], P))  # (m, m*N), blocks per point
+        return Q.reshape(m, N, m).transpose(1, 0, 2)
+
+    # -- the CasADi objects, built once per process ------------------------------------------
+    def _functions(self) -> dict:
+        with self._lock:
+            if self._built is None:
+                self._built = self._build()
+            return self._built
+
+    def _build(self) -> dict:
+        rhs = ca.Function.deserialize(self.blobs["rhs"])
+        initial = ca.Function.deserialize(self.blobs["initial"])
+        outputs = ca.Function.deserialize(self.blobs["outputs"])
+        noise = ca.Function.deserialize(self.blobs["noise"])
+        opts = {**self.solver.options(), **integrator_options(self.sens_mode)}
+        F = ca.integrator(
+            "sweep", "cvodes", _dae(rhs, self.solver), float(self.t[0]), [float(v) for v in self.t[1:]], opts
+        )
+        n, n_p = self.n, self.n_p
+        z = ca.MX.sym("z", n_p + n + n * n)
+        p, mean0, cov0 = z[:n_p], z[n_p : n_p + n], ca.reshape(z[n_p + n :], n, n)
+        m0 = initial(mean0, cov0, p)
+        M = ca.horzcat(m0, F(x0=m0, p=p)["xf"])
+        outs = [M]
+        if self.seeds is not None:
+            ys = []
+            for sel in self.outputs:
+                cols = M[:, list(sel.times)]
+                ys.append(ca.vec(outputs.map(len(sel.times))(cols)[sel.index]))
+            outs.append(directional_derivatives(ca.vertcat(*ys), z, self.seeds, self.sens_mode))
+        point = ca.Function("sweep_point", [z], outs)
+        return {"point": point, "outputs": outputs, "noise": noise}
+
+    def _mapped(self, N: int) -> ca.Function:
+        with self._lock:
+            fn = self._maps.get(N)
+        if fn is None:
+            point = self._functions()["point"]
+            fn = point.map(N, "thread", self.threads) if self.threads > 1 else point.map(N, "serial")
+            with self._lock:
+                if len(self._maps) >= 4:
+                    self._maps.pop(next(iter(self._maps)))
+                self._maps[N] = fn
+        return fn
+
+    # -- one chunk -----------------------------------------------------------------------
+    def run(self, spec: ChunkSpec) -> dict:
+        """Status, messages and output arrays of the points ``spec.start <= i < spec.stop``."""
+        built_here = self._built is None  # reported, so that "built once per worker" can be checked
+        idx = np.arange(spec.start, spec.stop, dtype=np.int64)
+        N = len(idx)
+        Z = self.points(idx)
+        status = np.full(N, SUCCESS, np.int8)
+        messages = self.validate(Z)
+        for j in messages:
+            status[j] = INVALID
+        ok = np.flatnonzero(status == SUCCESS)
+        M = np.full((N, len(self.t), self.size), np.nan)
+        k = 0 if self.seeds is None else self.seeds.shape[1]
+        ny = sum(int(np.prod(sel.per_point, dtype=np.int64)) for sel in self.outputs)
+        D = np.full((N, k, ny), np.nan) if k else None
+        if ok.size:
+            self._integrate(Z, ok, M, D, status, messages)
+        values = self._values(M, status, messages)
+        result = {
+            "index": spec.index,
+            "start": spec.start,
+            "stop": spec.stop,
+            "status": status,
+            "messages": messages,
+            "values": values,
+            "built": built_here,
+        }
+        if D is not None:
+            result["sensitivities"] = self._split_sens(D)
+        return result
+
+    def _integrate(self, Z, ok, M, D, status, messages) -> None:
+        nt = len(self.t)
+        try:
+            with _casadi_output_captured() as captured:
+                res = self._mapped(len(ok))(Z[:, ok])
+            captured.replay()
+            res = res if isinstance(res, (list, tuple)) else [res]
+            M[ok] = np.array(res[0]).reshape(self.size, len(ok), nt).transpose(1, 2, 0)
+            if D is not None:
+                k = D.shape[1]
+                D[ok] = np.array(res[1]).reshape(-1, len(ok), k).transpose(1, 2, 0)
+        except RuntimeError:
+            # One failing point fails the whole mapped call: re-run this chunk point by point.
+            point = self._functions()["point"]
+            for j in ok:
+                try:
+                    with _casadi_output_captured() as captured:
+                        r = point(Z[:, j])
+                    captured.replay()
+                except RuntimeError as exc:
+                    status[j] = FAILED
+                    messages[int(j)] = _failure_message(str(exc), self.solver)
+                    continue
+                r = r if isinstance(r, (list, tuple)) else [r]
+                M[j] = np.array(r[0]).T
+                if D is not None:
+                    D[j] = np.array(r[1]).T
+        finite = np.isfinite(M[ok]).all(axis=(1, 2))
+        for j in ok[~finite]:
+            if status[j] == SUCCESS:
+                status[j] = FAILED
+                messages[int(j)] = (
+                    "the moments became non-finite (NaN or inf); likely cause: the closed moment "
+                    "ODE grows without bound at these parameters"
+                )
+                M[j] = np.nan
+                if D is not None:
+                    D[j] = np.nan
+
+    def _values(self, M: np.ndarray, status: np.ndarray, messages: dict[int, str]) -> dict[str, np.ndarray]:
+        N, nt, size = M.shape
+        outputs = self._functions()["outputs"]
+        cols = M.reshape(N * nt, size).T
+        res = outputs.map(N * nt)(cols)
+        res = res if isinstance(res, (list, tuple)) else [res]
+        full = {}
+        for i in range(outputs.n_out()):
+            r, c = outputs.size_out(i)
+            a = np.array(res[i])
+            full[outputs.name_out(i)] = a.reshape(r, N, nt, c).transpose(1, 2, 0, 3)  # (N, nt, r, c)
+        cov = full.get("cov")
+        if cov is not None:
+            self._check_psd(cov, status, messages)
+        values = {}
+        for sel in self.outputs:
+            a = full[sel.source][:, list(sel.times)].reshape((N, len(sel.times)) + sel.shape)
+            values[sel.var] = a if sel.series else a[:, 0]
+        return values
+
+    def _check_psd(self, cov: np.ndarray, status: np.ndarray, messages: dict[int, str]) -> None:
+        """As propagate: smallest eigenvalue below ``-(100 atol + 1e3 rtol |lambda|_max)``
+        at an output time -> ``covariance_not_psd`` (values kept)."""
+        good = np.flatnonzero(status == SUCCESS)
+        if good.size == 0:
+            return
+        lam = np.linalg.eigvalsh(cov[good])  # (G, nt, n)
+        scale = np.maximum(np.abs(lam).max(axis=-1), 1e-300)
+        tol = 100 * self.solver.atol + 1e3 * self.solver.rtol * scale
+        bad = lam[..., 0] < -tol
+        for g in np.flatnonzero(bad.any(axis=1)):
+            j, kt = int(good[g]), int(np.argmax(bad[g]))
+            status[j] = NOT_PSD
+            messages[j] = (
+                f"covariance lost positive semi-definiteness at t = {self.t[kt]:g} (smallest eigenvalue "
+                f"{lam[g, kt, 0]:.3g}); the closure is likely inadequate here, or the tolerances too "
+                f"loose for the covariance's scale"
+            )
+
+    def _split_sens(self, D: np.ndarray) -> dict[str, np.ndarray]:
+        N, k, _ = D.shape
+        out, pos = {}, 0
+        for sel in self.outputs:
+            nt = len(sel.times)
+            m = nt * int(np.prod(sel.shape, dtype=np.int64))
+            block = D[:, :, pos : pos + m]
+            pos += m
+            # vec of the (r x c*nt) output matrix, column-major: element (i, s*c + j) at i + r*(s*c + j).
+            r = sel.shape[0] if sel.shape else 1
+            c = sel.shape[1] if len(sel.shape) == 2 else 1
+            a = block.reshape(N, k, nt, c, r).transpose(0, 1, 2, 4, 3).reshape((N, k, nt) + sel.shape)
+            out[sel.var] = a if sel.series else a[:, :, 0]
+        return out
+
+
+def run_chunk(plan: SweepPlan, spec: ChunkSpec) -> dict:
+    """The chunk function the backends map: ``plan.run(spec)``."""
+    return plan.run(spec)
+
+
+def _dae(rhs: ca.Function, solver) -> dict:
+    if getattr(solver, "compiled", False):
+        from types import SimpleNamespace
+
+        from ._compile import compiled_dae
+
+        shim = SimpleNamespace(rhs=rhs, size=rhs.size1_in(1), _integrators={})
+        return compiled_dae(shim)
+    t, m, p = rhs.sx_in()
+    # Common subexpressions merged once here: each CVODES step evaluates the right-hand
+    # side, which is most of a point's cost (same operations, so the same numbers).
+    return {"t": t, "x": m, "p": p, "ode": ca.cse(rhs(t, m, p))}
+
+
+def _not_psd(S: np.ndarray) -> list[int]:
+    """Indices of the matrices in the stack ``S (N, m, m)`` that
+    :func:`casmom.sde.check_covariance` rejects (same tests, vectorized)."""
+    if S.shape[0] == 0 or S.shape[1] == 0:
+        return []
+    finite = np.isfinite(S).all(axis=(1, 2))
+    Sf = np.where(finite[:, None, None], S, 0.0)
+    scale = np.maximum(np.abs(Sf).max(axis=(1, 2)), np.finfo(float).tiny)
+    asym = np.abs(Sf - Sf.transpose(0, 2, 1)).max(axis=(1, 2))
+    lam = np.linalg.eigvalsh(0.5 * (Sf + Sf.transpose(0, 2, 1)))[:, 0]
+    bad = ~finite | (asym > 1e-10 * scale) | (lam < -1e3 * np.finfo(float).eps * scale * S.shape[1])
+    return [int(j) for j in np.flatnonzero(bad)]
+
+
+def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
+    try:
+        check_covariance(S, what, fix=fix)
+    except ValueError as exc:
+        return str(exc)
+    return f"{what} is not positive semi-definite; {fix}"
+
+
+def _failure_message(casadi_msg: str, solver) -> str:
+    last = casadi_msg.strip().splitlines()[-1] if casadi_msg.strip() else casadi_msg
+    if "TOO_MUCH_WORK" in last or "max_num_steps" in last:
+        cause = (
+            f"max_num_steps={solver.max_num_steps} was reached (fast or growing dynamics): raise "
+            f"Cvodes(max_num_steps=...)"
+        )
+    elif "CONV_FAILURE" in last or "ERR_FAILURE" in last:
+        cause = "the moment ODE is too stiff or grows without bound at these parameters"
+    else:
+        cause = "the moments may grow without bound, or the tolerances be too tight for their scale"
+    return (
+        f"CVODES failed; likely cause: {cause}. Propagate this point alone (casmom.propagate) to see "
+        f"the time reached. CasADi said: {last}"
+    )
+
+
+class _Captured:
+    def __init__(self):
+        self.buffer = io.StringIO()
+
+    def replay(self) -> None:
+        text = self.buffer.getvalue()
+        if text:
+            sys.stderr.write(text)
+
+
+@contextlib.contextmanager
+def _casadi_output_captured():
+    """CasADi prints the inputs of every mapped point when one of them fails (through
+    Python's ``sys.stdout``/``sys.stderr``): thousands of lines for a failed chunk whose
+    points are then re-run and recorded one by one.  Hold that text back; it is written
+    out (``replay``) only when the call succeeded.  Only in the main thread: the streams
+    are process-wide (text other threads print meanwhile is held back with it)."""
+    cap = _Captured()
+    if threading.current_thread() is not threading.main_thread():
+        # Swapping the process-wide streams from two threads at once can leave them swapped
+        # for good (each restores what it saw); worker threads (Dask, LocalBackend(workers>1))
+        # let CasADi's text through instead.
+        yield cap
+        return
+    with contextlib.redirect_stdout(cap.buffer), contextlib.redirect_stderr(cap.buffer):
+        yield cap

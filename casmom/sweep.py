@@ -1,0 +1,423 @@
+"""Parameter sweeps: the moment ODE over product grids and zipped lists of parameters and
+initial moments, in chunks, on local threads or a Dask cluster; failures isolated,
+checkpoints resumable, sensitivities from CVODES.
+
+A sweep evaluates, for every point ``z`` of the grid, the moments a single
+:func:`casmom.propagate` call would give,
+
+    m(t) solves dm/dt = r(t, m, p),  m(t0) = initial(mean0, cov0, p),
+
+and keeps the outputs asked for (``'K.var'`` at the final time, ``'mean@t'`` over the
+grid, ...), and optionally their derivatives ``d out / d theta`` with respect to named
+quantities (see :mod:`casmom.sensitivity`).
+
+Names of swept quantities are written as in Python: a declared parameter ``'Q'``, a
+component ``'J[1]'`` (a matrix parameter ``'A[0,1]'``, column-major inside), the initial
+mean ``'mean0[2]'`` and covariance ``'cov0[0,1]'`` (sets both symmetric entries).
+``grid`` axes form a product (C order, first name slowest); ``zip`` lists (all the same
+length) run together along one more dimension named ``'zip'``, last.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from ._sweep_backends import Backend, DaskBackend, LocalBackend, Progress, resolve_backend
+from ._sweep_kernel import STATUS_NAMES, ChunkSpec, OutputSel, ParamCheck, SweepPlan, run_chunk
+from ._sweep_result import SweepResult, plot_heatmap, plot_line
+from ._sweep_spec import build_axes, parse_output, select_outputs, target, variable_info
+from ._sweep_store import ChunkStore, parts_directory, stored_chunk_size
+from .moments import MomentSystem, make_system
+from .propagate import Cvodes, _initial_state, _time_grid
+from .sde import SDE
+from .sensitivity import choose_mode, seed_matrix
+
+__all__ = [
+    "sweep",
+    "SweepResult",
+    "Backend",
+    "LocalBackend",
+    "DaskBackend",
+    "plot_heatmap",
+    "plot_line",
+    "parse_output",
+    "estimate_bytes",
+]
+
+_DEFAULT_MEMORY_FRACTION = 0.5
+_CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments over time)
+
+
+# -- memory --------------------------------------------------------------------------------
+def estimate_bytes(
+    npoints: int, outputs: Sequence[OutputSel], *, k: int, size: int, n_out: int, nt: int, chunk: int
+) -> dict:
+    """Bytes the sweep holds: the results of every point (its outputs and ``k``
+    derivatives of each, 8 bytes a number, plus status and a message slot), and the
+    working arrays of one chunk: packed moments (``size``) and the full output map
+    (``n_out`` numbers) at the ``nt`` grid times, each twice (CasADi's result and its
+    numpy copy), and the chunk's derivatives."""
+    per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in outputs)
+    results = npoints * (8 * per_point * (1 + k) + 1 + 16)
+    working = chunk * 8 * nt * (2 * size + 2 * n_out) + chunk * 8 * per_point * k * 2
+    return {"results": int(results), "per_chunk": int(working)}
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+# -- the entry point --------------------------------------------------------------------------
+def sweep(
+    system: MomentSystem | SDE,
+    *,
+    grid: Mapping[str, object] | None = None,
+    zip: Mapping[str, object] | None = None,  # noqa: A002 -- the name the API documents
+    outputs: Sequence[str] | str | None = None,
+    t,
+    mean0,
+    cov0,
+    params: Mapping[str, object] | None = None,
+    closure: str | None = None,
+    solver: Cvodes | None = None,
+    sensitivities: bool | Sequence[str] = False,
+    sensitivity_mode: str = "auto",
+    backend: str | Backend | object = "local",
+    scheduler: str | None = None,
+    chunk_size: int | None = None,
+    store: str | os.PathLike | None = None,
+    progress: bool | object = False,
+    memory_limit: int | None = None,
+) -> SweepResult:
+    """Moments of ``system`` at every point of a parameter grid.
+
+    Parameters
+    ----------
+    system : MomentSystem, or an SDE (built with ``closure``, default ``'gaussian'``)
+    grid : name -> values; a product over the names, first name slowest
+    zip : name -> values, all the same length: one more dimension ``'zip'``, last
+    outputs : e.g. ``['K.mean', 'K.var']`` (final time), ``['mean@t']`` (series),
+        ``['cov@50']`` (a grid time); default: mean, cov and every invariant's mean and
+        variance at the final time (see :func:`parse_output`)
+    t : time grid (``t[0]`` initial), or a final time ``T`` meaning ``[0, T]``
+    mean0, cov0 : initial state as for :func:`casmom.propagate` (swept names override)
+    params : fixed parameter values (defaults fill the rest; swept names override)
+    solver : :class:`casmom.Cvodes` options (the same as propagate's)
+    sensitivities : ``True`` (w.r.t. every swept scalar name) or names (any scalar
+        quantity, swept or not): adds ``d out / d name`` from CVODES' sensitivities
+    sensitivity_mode : ``'forward'``, ``'adjoint'`` or ``'auto'`` (see :mod:`casmom.sensitivity`)
+    backend : ``'local'`` (all cores, CasADi threads), ``'dask'`` with ``scheduler=``
+        address, a ``distributed.Client``, or a :class:`Backend`
+    chunk_size : points per chunk, and per checkpoint file (default: about four chunks
+        per concurrent task, at most 4096 and what fits ``_CHUNK_BYTES``; a resumed run
+        reuses its checkpoint's)
+    store : result file (``.nc`` or ``.npz``); chunks are checkpointed in
+        ``<store>.parts/`` as they finish, and the same call resumes from them
+    progress : ``True`` for a progress bar with the time left (tqdm if installed),
+        or a callable ``f(done, total, elapsed_s, eta_s)``
+    memory_limit : bytes the sweep may hold (default half the physical memory)
+
+    Every point carries a status (``SweepResult.status``) and a message; one that cannot
+    be integrated never stops the others.  Bad input (unknown names, empty or
+    inconsistent axes, a sweep too large for the memory, an unwritable store) raises
+    ``ValueError``/``TypeError`` before any work.
+    """
+    tic = time.perf_counter()
+    if isinstance(system, SDE):
+        system = make_system(system, closure or "gaussian")
+    elif closure is not None:
+        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
+    if not isinstance(system, MomentSystem):
+        raise TypeError(f"sweep needs a MomentSystem or an SDE, got {type(system).__name__}")
+    solver = Cvodes() if solver is None else solver
+    if not isinstance(solver, Cvodes):
+        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    sde = system.sde
+    t = _time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
+    values = sde.resolve_params(params)
+    sde.check_noise_cov(values, float(t[0]))
+    mean0, cov0 = _initial_state(system, mean0, cov0)
+    axes, dims, shape, coords, coord_dims, info = build_axes(sde, grid, zip)
+    sels = select_outputs(system, outputs, t)
+    npoints = int(np.prod(shape, dtype=object))
+
+    wrt, seeds, mode = _sensitivity_setup(sde, sensitivities, sensitivity_mode, info, sels, system)
+    if chunk_size is not None and (
+        not isinstance(chunk_size, (int, np.integer)) or isinstance(chunk_size, bool) or chunk_size < 1
+    ):
+        raise ValueError(f"chunk_size must be a positive int (points per chunk), got {chunk_size!r}")
+    backend_obj, owned = resolve_backend(backend, scheduler=scheduler)
+    try:
+        chunk = _chunk_size(chunk_size, npoints, system.size, len(t), store, backend_obj.concurrency)
+        n_out = sum(system.outputs.numel_out(i) for i in range(system.outputs.n_out()))
+        est = estimate_bytes(npoints, sels, k=len(wrt), size=system.size, n_out=n_out, nt=len(t), chunk=chunk)
+        # Working arrays of the chunks in flight live in this process only for the local backend.
+        in_flight = backend_obj.concurrency if isinstance(backend_obj, LocalBackend) else 1
+        _check_memory(est, in_flight, npoints, memory_limit)
+        base_z = np.concatenate([sde.flat_params(values), mean0, cov0.ravel(order="F")])
+        swept_params = {
+            info[a.name]["param"].name: info[a.name]["param"] for a in axes if info[a.name]["param"] is not None
+        }
+        checks, start = [], 0
+        for prm in sde.params:
+            if prm.name in swept_params and (prm.positive or prm.nonnegative):
+                checks.append(ParamCheck(prm.name, start, prm.size, prm.positive, prm.nonnegative, prm.description))
+            start += prm.size
+        plan = SweepPlan(
+            blobs=_blobs(system),
+            solver=solver,
+            t=t,
+            shape=shape,
+            axes=tuple(axes),
+            base_z=base_z,
+            n=system.n,
+            n_p=len(sde.flat_params(values)),
+            size=system.size,
+            outputs=sels,
+            seeds=seeds,
+            sens_mode=mode,
+            checks=tuple(checks),
+            check_noise=bool(swept_params),
+            check_cov0=any(a.target == "cov0" for a in axes),
+            threads=backend_obj.threads_per_task,
+        )
+        specs = [ChunkSpec(i, s, min(s + chunk, npoints)) for i, s in enumerate(range(0, npoints, chunk))]
+        fingerprint = _fingerprint(system, plan, dims, sels, wrt, chunk)
+        result = _run(plan, specs, backend_obj, store, fingerprint, progress, npoints, wrt)
+        backend_info = backend_obj.describe()
+    finally:
+        if owned:
+            backend_obj.close()
+    status_codes, messages, vals, sens, counts = result
+    status = np.array(STATUS_NAMES, dtype=object)[status_codes].reshape(shape)
+    message = np.full(npoints, "", dtype=object)
+    for i, msg in messages.items():
+        message[i] = msg
+    out = SweepResult(
+        dims=dims,
+        coords=coords,
+        coord_dims=coord_dims,
+        values={k: v.reshape(shape + v.shape[1:]) for k, v in vals.items()},
+        status=status,
+        message=message.reshape(shape),
+        t=t,
+        variables={s.var: variable_info(system, s, t) for s in sels},
+        sensitivities={k: v.reshape(shape + v.shape[1:]) for k, v in sens.items()},
+        wrt=tuple(wrt),
+        meta={
+            "model": sde.name,
+            "closure": system.closure.describe(),
+            "state_names": list(system.state_names),
+            "solver": {"name": "cvodes", **asdict(solver)},
+            "backend": backend_info,
+            "chunk_size": chunk,
+            "chunks": len(specs),
+            "chunks_computed": counts[0],
+            "chunks_loaded": counts[1],
+            "function_builds": counts[2],
+            "sensitivity_mode": mode,
+            "params": {k: v.tolist() for k, v in values.items()},
+            "mean0": mean0.tolist(),
+            "cov0": cov0.tolist(),
+            "units": dict(sde.units),
+            "axis_units": {name: info[name]["unit"] for name in info},
+            "wrt_units": [(info.get(name) or target(name, sde))["unit"] for name in wrt],
+            "elapsed_s": time.perf_counter() - tic,
+        },
+    )
+    if store is not None:
+        out.save(store)
+    return out
+
+
+def _sensitivity_setup(sde, sensitivities, mode, info, sels, system):
+    if sensitivities is False or sensitivities is None:
+        if mode != "auto":
+            raise ValueError(f"sensitivity_mode={mode!r} without sensitivities=; pass sensitivities=True or names")
+        return (), None, None
+    if sensitivities is True:
+        wrt = [name for name, tgt in info.items() if tgt["shape"] == ()]
+        if not wrt:
+            raise ValueError(
+                "sensitivities=True needs a scalar swept name (e.g. 'J[1]'); whole vectors such as "
+                f"{list(info)} are swept: name the components, e.g. sensitivities=['J[0]', 'J[1]']"
+            )
+    elif isinstance(sensitivities, str):
+        wrt = [sensitivities]
+    else:
+        wrt = list(sensitivities)
+    if not wrt:
+        raise ValueError("sensitivities= is empty: pass True or names such as ['J[1]', 'Q[0]']")
+    directions = []
+    for name in wrt:
+        tgt = info.get(name) or target(name, sde)
+        if tgt["shape"] != ():
+            raise ValueError(f"sensitivity with respect to {name!r}: name one scalar, e.g. {name}[0]")
+        directions.append((tgt["target"], tgt["offsets"][0]))
+    if len(set(wrt)) != len(wrt):
+        raise ValueError(f"sensitivities= names a quantity twice: {wrt}")
+    S = seed_matrix(directions, n_p=int(sde.param_vector.numel()), n=sde.n)
+    ny = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in sels)
+    return tuple(wrt), S, choose_mode(mode, k=len(wrt), ny=ny)
+
+
+def _chunk_size(chunk_size, npoints, size, nt, store, concurrency) -> int:
+    """Points per chunk: as asked; else the size an existing checkpoint of ``store`` was
+    made with (resuming must cut the grid the same way); else about four chunks per
+    concurrent task (balance, and progress to report), at most 4096 points and at most
+    the points whose packed moments over the time grid fill ``_CHUNK_BYTES``."""
+    if chunk_size is not None:
+        return int(min(chunk_size, npoints))
+    if store is not None:
+        stored = stored_chunk_size(store)
+        if stored is not None:
+            return int(min(stored, npoints))
+    per = 8 * nt * 4 * size
+    chunk = min(4096, max(64, -(-npoints // (4 * concurrency))), max(1, _CHUNK_BYTES // max(per, 1)))
+    return int(max(1, min(chunk, npoints)))
+
+
+def _check_memory(est: dict, in_flight: int, npoints: int, memory_limit) -> None:
+    limit = memory_limit
+    if limit is None:
+        phys = _physical_memory()
+        limit = None if phys is None else int(_DEFAULT_MEMORY_FRACTION * phys)
+    elif not isinstance(limit, (int, float)) or limit <= 0:
+        raise ValueError(f"memory_limit must be a positive number of bytes, got {memory_limit!r}")
+    if limit is None:
+        return
+    need = est["results"] + in_flight * est["per_chunk"]
+    if need > limit:
+        raise ValueError(
+            f"this sweep of {npoints} points needs about {need / 2**30:.2f} GiB (results "
+            f"{est['results'] / 2**30:.2f} GiB, {in_flight} chunk(s) in flight "
+            f"{in_flight * est['per_chunk'] / 2**30:.2f} GiB), "
+            f"more than the limit of {limit / 2**30:.2f} GiB; use fewer points, fewer outputs or outputs at one time "
+            f"(not '@t'), a smaller chunk_size, or raise memory_limit="
+        )
+
+
+def _check_netcdf_writer(path: Path) -> None:
+    """Fail before any work, not after it, when the .nc result could not be written."""
+    import importlib.util
+
+    if importlib.util.find_spec("xarray") is None:
+        raise ImportError(f"writing {path} needs xarray: `pip install casmom[xarray]`, or use a .npz file name")
+    if importlib.util.find_spec("netCDF4") is None and importlib.util.find_spec("h5netcdf") is None:
+        raise ImportError(f"writing {path} needs a NetCDF engine: `pip install netCDF4` (or h5netcdf), or use .npz")
+
+
+def _blobs(system: MomentSystem) -> dict[str, str]:
+    import casadi as ca
+
+    sde = system.sde
+    noise = ca.Function("noise", [sde.time, sde.param_vector], [sde.noise_cov])
+    return {
+        "rhs": system.rhs.serialize(),
+        "initial": system.initial.serialize(),
+        "outputs": system.outputs.serialize(),
+        "noise": noise.serialize(),
+    }
+
+
+def _sha(obj) -> str:
+    h = hashlib.sha256()
+    if isinstance(obj, np.ndarray):
+        h.update(str(obj.shape).encode())
+        h.update(np.ascontiguousarray(obj, dtype=float).tobytes())
+    else:
+        h.update(json.dumps(obj, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _fingerprint(system, plan: SweepPlan, dims, sels, wrt, chunk) -> dict[str, str]:
+    """A hash per part of what the sweep computes, so that a stale checkpoint is named."""
+    model = hashlib.sha256(
+        "\0".join(plan.blobs[k] for k in ("rhs", "initial", "outputs", "noise")).encode()
+    ).hexdigest()
+    grid = hashlib.sha256()
+    for ax in plan.axes:
+        grid.update(f"{ax.name}|{ax.dim}|{ax.target}|{ax.offsets}".encode())
+        grid.update(_sha(ax.values).encode())
+    return {
+        "model": model,
+        "grid": grid.hexdigest() + _sha(list(dims))[:8],
+        "fixed values (params, mean0, cov0)": _sha(plan.base_z),
+        "time grid": _sha(plan.t),
+        "outputs": _sha([(s.var, s.times, s.series) for s in sels]),
+        "sensitivities": _sha([list(wrt), plan.sens_mode]),
+        "solver": _sha(asdict(plan.solver)),
+        "chunk_size": _sha(chunk),
+    }
+
+
+def _run(plan, specs, backend, store, fingerprint, progress, npoints, wrt):
+    status = np.full(npoints, -1, np.int8)
+    messages: dict[int, str] = {}
+    vals = {s.var: np.full((npoints,) + s.per_point, np.nan) for s in plan.outputs}
+    k = len(wrt)
+    sens = {s.var: np.full((npoints, k) + s.per_point, np.nan) for s in plan.outputs} if k else {}
+    chunk_store = None
+    done: set[int] = set()
+    if store is not None:
+        path = Path(store)
+        if path.suffix not in (".nc", ".npz"):
+            raise ValueError(f"store={str(store)!r}: the result file must end in .nc or .npz")
+        if not path.parent.exists():
+            raise ValueError(f"store={str(store)!r}: directory {path.parent} does not exist; create it first")
+        if path.suffix == ".nc":
+            _check_netcdf_writer(path)
+        chunk_store = ChunkStore(path, fingerprint, nchunks=len(specs), chunk_size=specs[0].stop - specs[0].start)
+        done = chunk_store.finished()
+
+    def absorb(spec: ChunkSpec, arrays: dict, msgs: dict[int, str]) -> None:
+        sl = slice(spec.start, spec.stop)
+        status[sl] = arrays["status"]
+        for var in vals:
+            vals[var][sl] = arrays[f"value:{var}"]
+            if k:
+                sens[var][sl] = arrays[f"sens:{var}"]
+        for j, msg in msgs.items():
+            messages[spec.start + j] = msg
+
+    for i in sorted(done):
+        arrays, msgs = chunk_store.load(i)
+        absorb(specs[i], arrays, msgs)
+    todo = [s for s in specs if s.index not in done]
+    builds = 0
+    bar = (
+        Progress(npoints, mode=progress, initial=sum(s.stop - s.start for s in specs if s.index in done))
+        if progress
+        else None
+    )
+    try:
+        for j, res in backend.map(run_chunk, todo, plan):
+            spec = todo[j]
+            builds += bool(res.get("built"))
+            arrays = {"status": res["status"]}
+            arrays.update({f"value:{v}": a for v, a in res["values"].items()})
+            arrays.update({f"sens:{v}": a for v, a in res.get("sensitivities", {}).items()})
+            if chunk_store is not None:
+                chunk_store.save(spec.index, arrays, res["messages"])
+            absorb(spec, arrays, res["messages"])
+            if bar is not None:
+                bar.update(spec.stop - spec.start)
+    finally:
+        if bar is not None:
+            bar.close()
+    return status, messages, vals, sens, (len(todo), len(done), builds)
+
+
+# Re-exported for the command line and for users who build stores by hand.
+__all__ += ["parts_directory"]

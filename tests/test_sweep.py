@@ -1,0 +1,512 @@
+"""Parameter sweeps: values against single propagate calls and exact solutions, failure
+isolation, checkpoints and resumption (also after a real kill), the Dask backend against
+the local one, labelled outputs, plots, bad input, the command line."""
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from exact import linear_moments
+
+from casmom import Cvodes, propagate
+from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
+from casmom.moments import make_system
+from casmom.sweep import Backend, LocalBackend, SweepResult, parts_directory, plot_heatmap, plot_line, sweep
+
+CASE = MODELS["rigid-body"]
+
+
+@pytest.fixture(scope="module")
+def rb():
+    return make_system(rigid_body(), "gaussian")
+
+
+def _rb_kw(**over):
+    kw = dict(t=100.0, mean0=CASE.mean0, cov0=CASE.cov0)
+    kw.update(over)
+    return kw
+
+
+# -- values ---------------------------------------------------------------------------------
+def test_sweep_equals_single_propagate_calls(rb):
+    # Provenance: each point recomputed by an independent single casmom.propagate call
+    # with the same solver and time grid.
+    t = np.linspace(0.0, 100.0, 6)
+    grid = {"J[1]": [11.0, 12.5, 13.0], "Q[0]": [0.004, 0.006]}
+    zipped = {"mean0[2]": [0.01, 0.03], "cov0[0,1]": [0.0, 5e-6]}
+    res = sweep(
+        rb,
+        grid=grid,
+        zip=zipped,
+        t=t,
+        mean0=CASE.mean0,
+        cov0=CASE.cov0,
+        outputs=["mean", "cov@60", "K.mean@t", "K.var", "H2.mean", "H2.var@t"],
+        chunk_size=5,
+    )
+    assert res.dims == ("J[1]", "Q[0]", "zip") and res.shape == (3, 2, 2)
+    assert res.success.all()
+    for i, j1 in enumerate(grid["J[1]"]):
+        for k, q0 in enumerate(grid["Q[0]"]):
+            for z in range(2):
+                mean0 = CASE.mean0.copy()
+                mean0[2] = zipped["mean0[2]"][z]
+                cov0 = CASE.cov0.copy()
+                cov0[0, 1] = cov0[1, 0] = zipped["cov0[0,1]"][z]
+                sol = propagate(rb, t, mean0=mean0, cov0=cov0, params={"J": [10.0, j1, 14.0], "Q": [q0, 0.002, 0.003]})
+                ix = (i, k, z)
+                np.testing.assert_allclose(res["mean"][ix], sol.mean[-1], rtol=1e-12, atol=0)
+                np.testing.assert_allclose(res["cov"][ix], sol.cov[3], rtol=1e-12, atol=1e-22)
+                np.testing.assert_allclose(res["K_mean"][ix], sol.invariants["K"].mean, rtol=1e-12)
+                np.testing.assert_allclose(res["K_var"][ix], sol.invariants["K"].var[-1], rtol=1e-12)
+                np.testing.assert_allclose(res["H2_mean"][ix], sol.invariants["H2"].mean[-1], rtol=1e-12)
+                np.testing.assert_allclose(res["H2_var"][ix], sol.invariants["H2"].var, rtol=1e-12)
+    assert res.variables["cov"]["t"] == 60.0 and res.variables["K_mean"]["t"] is None
+
+
+def test_linear_sde_sweep_is_exact():
+    # Provenance: closed-form moments of the linear SDE (expm and Van Loan's Gramian, tests/exact.py).
+    # A[0,1] checks the column-major layout of a matrix parameter (an upper, off-diagonal entry).
+    system = make_system(ornstein_uhlenbeck(), "gaussian")
+    a00, a01, b11 = [-2.0, -0.5], [0.0, 0.7], [0.5, 1.5]
+    t = np.linspace(0.0, 2.0, 5)
+    m0 = np.array([1.0, -0.5])
+    S0 = np.array([[0.2, 0.05], [0.05, 0.1]])
+    res = sweep(
+        system,
+        grid={"A[0,0]": a00, "A[0,1]": a01},
+        zip={"B[1,1]": b11},
+        t=t,
+        mean0=m0,
+        cov0=S0,
+        outputs=["mean@t", "cov@t"],
+        solver=Cvodes(rtol=1e-11, atol=1e-14),
+    )
+    for i, a in enumerate(a00):
+        for j, c in enumerate(a01):
+            for k, b in enumerate(b11):
+                A = np.array([[a, c], [0.0, -1.0]])
+                B = np.diag([1.0, b])
+                mean, cov = linear_moments(A, B, np.eye(2), m0, S0, t)
+                np.testing.assert_allclose(res["mean"][i, j, k], mean, rtol=1e-8, atol=1e-12)
+                np.testing.assert_allclose(res["cov"][i, j, k], cov, rtol=1e-8, atol=1e-12)
+
+
+def test_whole_vector_axis_and_fixed_params(rb):
+    # Provenance: single propagate calls at the two inertia vectors with Q fixed by params=.
+    Js = np.array([[10.0, 12.0, 14.0], [9.0, 11.0, 15.0]])
+    res = sweep(rb, grid={"J": Js}, params={"Q": [0.001, 0.002, 0.004]}, outputs=["K.var"], **_rb_kw())
+    for i, J in enumerate(Js):
+        sol = propagate(rb, [0.0, 100.0], mean0=CASE.mean0, cov0=CASE.cov0, params={"J": J, "Q": [0.001, 0.002, 0.004]})
+        np.testing.assert_allclose(res["K_var"][i], sol.invariants["K"].var[-1], rtol=1e-12)
+    np.testing.assert_array_equal(res.coords["J"], Js)
+
+
+# -- failures -------------------------------------------------------------------------------
+def test_failing_points_are_recorded_and_good_points_kept(rb):
+    # Provenance of the good values: the same points in a sweep without the bad ones.
+    # Bad points: J[1] <= 0 (declared positive -> never integrated), and a torque noise
+    # so large that CVODES exceeds max_num_steps (integrator failure, caught by CasADi).
+    solver = Cvodes(max_num_steps=2000)
+    j1 = [11.0, -1.0, 0.0, 13.0]
+    q0 = [0.005, 300.0, 0.004]
+    res = sweep(
+        rb, grid={"J[1]": j1, "Q[0]": q0}, outputs=["K.mean", "K.var", "mean"], solver=solver, chunk_size=4, **_rb_kw()
+    )
+    good = sweep(
+        rb,
+        grid={"J[1]": [11.0, 13.0], "Q[0]": [0.005, 0.004]},
+        outputs=["K.mean", "K.var", "mean"],
+        solver=solver,
+        **_rb_kw(),
+    )
+    st = res.status
+    assert (st[[1, 2], :] == "invalid_input").all()
+    assert "parameter 'J' must be > 0" in res.message[1, 0] and "-1." in res.message[1, 0]
+    assert st[0, 1] == "integrator_failed" and st[3, 1] == "integrator_failed"
+    assert "max_num_steps=2000" in res.message[0, 1] and "Cvodes(max_num_steps=...)" in res.message[0, 1]
+    assert np.isnan(res["K_var"][0, 1]) and np.isnan(res["mean"][1, 0]).all()
+    for a, ga in ((0, 0), (3, 1)):
+        for b, gb in ((0, 0), (2, 1)):
+            assert st[a, b] == "success"
+            for var in ("K_mean", "K_var", "mean"):
+                np.testing.assert_array_equal(res[var][a, b], good[var][ga, gb])
+    assert {f[1] for f in res.failures()} == {"invalid_input", "integrator_failed"}
+    assert res.point((1, 0)) == {"J[1]": -1.0, "Q[0]": 0.005}  # what to propagate alone to reproduce it
+
+
+def test_noise_and_initial_covariance_checked_per_point(rb):
+    # A negative torque-noise intensity (declared non-negative) and an indefinite cov0
+    # (|cov0[0,1]| > sqrt(cov0[0,0] cov0[1,1]) = 2e-5) are invalid points, not errors.
+    res = sweep(rb, grid={"Q[2]": [0.003, -0.001]}, zip={"cov0[0,1]": [0.0, 3e-5]}, outputs=["K.var"], **_rb_kw())
+    assert res.status.tolist() == [["success", "invalid_input"], ["invalid_input", "invalid_input"]]
+    assert "'Q' must be >= 0" in res.message[1, 0]
+    assert "initial covariance cov0 is not positive semi-definite" in res.message[0, 1]
+
+
+# -- checkpoints and resumption ---------------------------------------------------------------
+class _StopAfter(Backend):
+    """Test double: runs chunks locally and raises after ``k`` of them, as a kill would."""
+
+    name = "stop-after"
+
+    def __init__(self, k):
+        self.k = k
+
+    @property
+    def threads_per_task(self):
+        return 1
+
+    def map(self, fn, specs, shared=None):
+        for i, spec in enumerate(specs):
+            if i == self.k:
+                raise KeyboardInterrupt("simulated interruption")
+            yield i, fn(shared, spec)
+
+
+def test_interrupted_sweep_resumes_without_recomputing(rb, tmp_path):
+    # Provenance: the uninterrupted sweep (no store) of the same grid.
+    kw = dict(
+        grid={"J[1]": np.linspace(11, 13, 5), "Q[0]": [0.004, 0.005, 0.006]},
+        outputs=["K.var", "cov"],
+        chunk_size=2,
+        **_rb_kw(),
+    )
+    ref = sweep(rb, **kw)
+    out = tmp_path / "study.npz"
+    with pytest.raises(KeyboardInterrupt):
+        sweep(rb, backend=_StopAfter(3), store=out, **kw)
+    parts = parts_directory(out)
+    files = sorted(parts.glob("chunk_*.npz"))
+    assert len(files) == 3 and not out.exists()
+    stamps = {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in files}
+    res = sweep(rb, store=out, **kw)
+    assert res.meta["chunks_loaded"] == 3 and res.meta["chunks_computed"] == res.meta["chunks"] - 3 == 5
+    for f in files:  # finished chunks were read, not rewritten
+        assert (f.stat().st_ino, f.stat().st_mtime_ns) == stamps[f.name]
+    for var in ("K_var", "cov"):
+        np.testing.assert_array_equal(res[var], ref[var])
+    back = SweepResult.from_npz(out)
+    np.testing.assert_array_equal(back["K_var"], ref["K_var"])
+    assert back.dims == ref.dims and (back.status == "success").all()
+    again = sweep(rb, store=out, **kw)  # everything on disk: nothing recomputed
+    assert again.meta["chunks_computed"] == 0
+
+
+_KILL_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    from casmom.models import MODELS, rigid_body
+    from casmom.moments import make_system
+    from casmom.sweep import LocalBackend, sweep
+
+    class Slow(LocalBackend):
+        # Slows each chunk down so that the parent's kill lands mid-way.
+        def map(self, fn, specs, shared=None):
+            for i, r in super().map(fn, specs, shared):
+                yield i, r
+                time.sleep(0.4)
+
+    case = MODELS["rigid-body"]
+    sweep(make_system(rigid_body(), "gaussian"), grid={"J[1]": np.linspace(11, 13, 6), "Q[0]": [0.004, 0.006]},
+          outputs=["K.mean", "K.var"], t=100.0, mean0=case.mean0, cov0=case.cov0, chunk_size=2,
+          backend=Slow(threads=1), store=sys.argv[1])
+    """
+)
+
+
+def test_killed_process_resumes_and_equals_uninterrupted(rb, tmp_path):
+    # A real SIGKILL after the first chunk file appears; the resumed sweep must equal an
+    # uninterrupted one (provenance) and load, not recompute, what the killed run finished.
+    out = tmp_path / "killed.nc"
+    script = tmp_path / "run_sweep.py"
+    script.write_text(_KILL_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    parts = parts_directory(out)
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline and not list(parts.glob("chunk_*.npz")):
+            if proc.poll() is not None:
+                pytest.fail(f"the sweep process ended early: {proc.stderr.read().decode()[-2000:]}")
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    finished = sorted(parts.glob("chunk_*.npz"))
+    assert 1 <= len(finished) < 6 and not out.exists()
+    kw = dict(
+        grid={"J[1]": np.linspace(11, 13, 6), "Q[0]": [0.004, 0.006]},
+        outputs=["K.mean", "K.var"],
+        chunk_size=2,
+        **_rb_kw(),
+    )
+    res = sweep(rb, store=out, **kw)
+    assert res.meta["chunks_loaded"] == len(finished) and res.meta["chunks_computed"] == 6 - len(finished)
+    ref = sweep(rb, **kw)
+    for var in ("K_mean", "K_var"):
+        np.testing.assert_array_equal(res[var], ref[var])
+    xr = pytest.importorskip("xarray")
+    with xr.open_dataset(out) as ds:
+        np.testing.assert_array_equal(ds["K_var"].values, ref["K_var"])
+
+
+def test_different_grid_with_same_file_is_refused(rb, tmp_path):
+    out = tmp_path / "s.npz"
+    sweep(rb, grid={"J[1]": [11.0, 12.0]}, outputs=["K.var"], store=out, **_rb_kw())
+    with pytest.raises(ValueError, match=r"belongs to a different sweep \(differs in: grid\).*another output file"):
+        sweep(rb, grid={"J[1]": [11.0, 12.5]}, outputs=["K.var"], store=out, **_rb_kw())
+    with pytest.raises(ValueError, match=r"differs in: outputs"):
+        sweep(rb, grid={"J[1]": [11.0, 12.0]}, outputs=["K.mean"], store=out, **_rb_kw())
+
+
+# -- the Dask backend -----------------------------------------------------------------------
+def test_dask_backend_equals_local(rb):
+    distributed = pytest.importorskip("distributed")
+    # Provenance: the local backend on the same grid (same integrator, same floating point).
+    kw = dict(
+        grid={"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.005, 0.006]},
+        zip={"mean0[0]": [0.01, 0.02]},
+        outputs=["K.mean", "K.var", "mean"],
+        chunk_size=3,
+        sensitivities=["Q[0]"],
+        **_rb_kw(),
+    )
+    local = sweep(rb, **kw)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0", death_timeout=30
+    ) as cluster:
+        with distributed.Client(cluster, timeout=30) as client:
+            remote = sweep(rb, backend=client, **kw)
+            by_address = sweep(rb, backend="dask", scheduler=cluster.scheduler_address, **kw)
+    for res in (remote, by_address):
+        assert res.meta["backend"]["name"] == "dask" and res.meta["backend"]["workers"] == 2
+        assert res.meta["chunks"] == 8 and 1 <= res.meta["function_builds"] <= 2  # once per worker
+        for var in ("K_mean", "K_var", "mean"):
+            np.testing.assert_array_equal(res[var], local[var])
+        np.testing.assert_array_equal(res.sensitivities["K_var"], local.sensitivities["K_var"])
+
+
+def test_unreachable_scheduler_is_explained():
+    pytest.importorskip("distributed")
+    from casmom.sweep import DaskBackend
+
+    with pytest.raises(
+        ValueError, match=r"could not reach the Dask scheduler at 'tcp://127.0.0.1:9'.*check the address"
+    ):
+        DaskBackend(address="tcp://127.0.0.1:9", timeout=1)
+    with pytest.raises(ValueError, match="needs exactly one of client="):
+        DaskBackend()
+
+
+def test_local_process_pool_equals_threads(rb):
+    # Provenance: the default (threaded) local backend on the same grid.
+    kw = dict(
+        grid={"J[1]": np.linspace(11, 13, 5), "Q[0]": [0.004, 0.006]},
+        outputs=["K.var", "mean"],
+        chunk_size=3,
+        **_rb_kw(),
+    )
+    ref = sweep(rb, **kw)
+    with LocalBackend(workers=2, processes=True) as backend:
+        res = sweep(rb, backend=backend, **kw)
+        again = sweep(rb, backend=backend, **kw)  # the pool is reused
+    assert res.meta["backend"]["processes"] is True and res.meta["chunks"] == 4
+    for out in (res, again):
+        for var in ("K_var", "mean"):
+            np.testing.assert_array_equal(out[var], ref[var])
+
+
+def test_local_backend_maps_any_chunk_function():
+    # The backend is generic (Monte Carlo chunks use it too): results arrive by index.
+    def chunk(shared, spec):
+        rng = np.random.default_rng(spec)
+        return shared * rng.standard_normal(1000).mean()
+
+    serial = dict(LocalBackend().map(chunk, range(6), 2.0))
+    threaded = dict(LocalBackend(workers=3).map(chunk, range(6), 2.0))
+    assert sorted(threaded) == list(range(6))
+    for i in range(6):  # provenance: numpy's seeded generator evaluated directly
+        assert threaded[i] == serial[i] == 2.0 * np.random.default_rng(i).standard_normal(1000).mean()
+
+
+# -- labelled results, files, plots, progress -------------------------------------------------
+def test_xarray_netcdf_and_plots(rb, tmp_path):
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("netCDF4")
+    res = sweep(
+        rb,
+        grid={"J[1]": [11.0, 12.0, 13.0], "Q[0]": [0.004, 0.005]},
+        outputs=["K.mean@t", "K.var", "mean"],
+        t=np.linspace(0, 100, 3),
+        mean0=CASE.mean0,
+        cov0=CASE.cov0,
+        store=tmp_path / "r.nc",
+    )
+    ds = res.to_xarray()
+    assert ds["K_var"].dims == ("J[1]", "Q[0]") and ds["K_mean"].dims == ("J[1]", "Q[0]", "t")
+    assert ds["mean"].dims == ("J[1]", "Q[0]", "state") and list(ds["state"].values) == ["w1", "w2", "w3"]
+    assert ds["K_var"].attrs["units"] == "(J)^2" and ds["K_var"].attrs["t"] == 100.0
+    assert ds["J[1]"].attrs["units"] == "kg m^2" and ds["Q[0]"].attrs["units"] == "N^2 m^2 s"
+    with xr.open_dataset(tmp_path / "r.nc") as disk:
+        np.testing.assert_array_equal(disk["K_var"].values, res["K_var"])
+        np.testing.assert_array_equal(disk["J[1]"].values, [11.0, 12.0, 13.0])
+        assert (disk["status"].values == "success").all()
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2)
+    arts = plot_heatmap(res, "K_var", x="Q[0]", y="J[1]", ax=a1)
+    assert len(arts) == 2  # the mesh and its colorbar
+    np.testing.assert_array_equal(np.asarray(arts[0].get_array()).reshape(3, 2), res["K_var"])
+    lines = plot_line(res, "K_var", x="J[1]", select={"Q[0]": 1}, ax=a2)
+    np.testing.assert_array_equal(lines[0].get_ydata(), res["K_var"][:, 1])
+    with pytest.raises(ValueError, match=r"fix the other swept dimensions \['Q\[0\]'\] by index"):
+        plot_line(res, "K_var", x="J[1]", ax=a2)
+    with pytest.raises(ValueError, match="is a time series"):
+        plot_line(res, "K_mean", x="J[1]", select={"Q[0]": 0}, ax=a2)
+    plt.close(fig)
+
+
+def test_progress_reports_eta(rb):
+    calls = []
+    sweep(
+        rb,
+        grid={"J[1]": np.linspace(11, 13, 6)},
+        outputs=["K.var"],
+        chunk_size=2,
+        progress=lambda done, total, elapsed, eta: calls.append((done, total, eta)),
+        **_rb_kw(),
+    )
+    assert [c[0] for c in calls] == [2, 4, 6] and all(c[1] == 6 for c in calls)
+    assert calls[-1][2] == 0.0 and np.isfinite(calls[0][2])
+
+
+def test_progress_bar_on_stderr(rb, capsys):
+    sweep(rb, grid={"J[1]": np.linspace(11, 13, 4)}, outputs=["K.var"], chunk_size=2, progress=True, **_rb_kw())
+    err = capsys.readouterr().err
+    assert "sweep" in err and "4/4" in err  # tqdm's bar, or the plain lines without tqdm
+
+
+# -- bad input ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"grid": {"K0": [1.0]}}, r"unknown swept name 'K0'; 'rigid-body' has declared parameters \['J', 'Q'\]"),
+        ({"grid": {"J[1]": []}}, r"grid axis 'J\[1\]' is empty"),
+        ({"grid": {"J[3]": [1.0]}}, r"J\[3\]: index 3 out of range for shape \(3,\)"),
+        ({"grid": {"J[0,1]": [1.0]}}, r"has shape \(3,\), so it takes 1 index"),
+        ({"grid": {"J": [1.0, 2.0]}}, r"each value must have shape \(3,\)"),
+        ({"grid": {"J[1]": [1.0, np.nan]}}, r"NaN or inf"),
+        (
+            {"zip": {"J[1]": [1.0, 2.0], "Q[0]": [0.1]}},
+            r"zipped lists must have the same length, got \{'J\[1\]': 2, 'Q\[0\]': 1\}",
+        ),
+        ({"grid": {"J[1]": [11.0]}, "zip": {"J[1]": [1.0]}}, r"appear in both grid= and zip="),
+        ({"grid": {"J": [[10, 11, 12]], "J[1]": [11.0]}}, r"'J' and 'J\[1\]' set the same value"),
+        ({}, r"nothing to sweep"),
+        (
+            {"grid": {"J[1]": [11.0]}, "outputs": ["K.variance"]},
+            r"unknown output 'K.variance'; 'rigid-body' has \['mean', 'cov', 'K.mean'",
+        ),
+        ({"grid": {"J[1]": [11.0]}, "outputs": ["K.var@50"]}, r"time 50 is not on the time grid"),
+        ({"grid": {"J[1]": [11.0]}, "outputs": ["K.var", "K.var@t"]}, r"are the same variable 'K_var'"),
+        ({"grid": {"J[1]": [11.0]}, "chunk_size": 0}, r"chunk_size must be a positive int"),
+        ({"grid": {"J[1]": [11.0]}, "backend": "cluster"}, r"backend must be 'local', 'dask'"),
+        ({"grid": {"J[1]": [11.0]}, "backend": "dask"}, r"backend='dask' needs scheduler="),
+        ({"grid": {"J[1]": [11.0]}, "store": "out.csv"}, r"must end in .nc or .npz"),
+        ({"grid": {"J[1]": [11.0]}, "sensitivities": ["J"]}, r"name one scalar, e.g. J\[0\]"),
+        (
+            {"grid": {"J[1]": [11.0]}, "sensitivities": ["J[1]"], "sensitivity_mode": "backward"},
+            r"sensitivity_mode must be one of",
+        ),
+    ],
+)
+def test_bad_input_is_explained_before_any_work(rb, kw, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        sweep(rb, **_rb_kw(), **kw)
+
+
+def test_grid_too_large_for_memory_is_refused_before_work(rb):
+    # 10^5 x 10^5 = 10^10 points: the estimate alone (tens of GiB for the results) exceeds any limit.
+    big = np.linspace(10.0, 12.0, 100_000)
+    with pytest.raises(ValueError, match=r"sweep of 10000000000 points needs about .* GiB .* fewer points"):
+        sweep(rb, grid={"J[1]": big, "J[2]": big}, outputs=["K.var"], **_rb_kw())
+    with pytest.raises(ValueError, match=r"more than the limit of 0.00 GiB.*raise memory_limit="):
+        sweep(rb, grid={"J[1]": [11.0, 12.0]}, outputs=["K.var"], memory_limit=1000, **_rb_kw())
+
+
+# -- the command line -------------------------------------------------------------------------
+def _cli(argv):
+    from casmom._cli_sweep import add_sweep_parser
+
+    parser = argparse.ArgumentParser(prog="casmom")
+    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_cli_sweep_writes_and_resumes(tmp_path, capsys, rb):
+    out = tmp_path / "cli.npz"
+    argv = [
+        "sweep",
+        "rigid-body",
+        "--grid",
+        "J[1]=11:13:3",
+        "--zip",
+        "Q[0]=0.004,0.006",
+        "--outputs",
+        "K.mean",
+        "K.var",
+        "--chunk-size",
+        "2",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
+    assert _cli(argv) == 0
+    first = capsys.readouterr().out
+    assert "6 points" in first and "3 chunk(s) computed, 0 loaded" in first
+    res = SweepResult.from_npz(out)
+    # Provenance: the library call with the same grid (itself checked against propagate above).
+    ref = sweep(
+        rb, grid={"J[1]": np.linspace(11, 13, 3)}, zip={"Q[0]": [0.004, 0.006]}, outputs=["K.mean", "K.var"], **_rb_kw()
+    )
+    np.testing.assert_array_equal(res["K_var"], ref["K_var"])
+    assert _cli(argv) == 0
+    assert "0 chunk(s) computed, 3 loaded" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"--grid 'J\[1\]=11:13': a range is start:stop:num"):
+        _cli(["sweep", "rigid-body", "--grid", "J[1]=11:13", "--out", str(out)])
+    with pytest.raises(ValueError, match="differs in: grid"):
+        _cli(
+            [
+                "sweep",
+                "rigid-body",
+                "--grid",
+                "J[1]=11:13:4",
+                "--zip",
+                "Q[0]=0.004,0.006",
+                "--outputs",
+                "K.mean",
+                "K.var",
+                "--chunk-size",
+                "2",
+                "--quiet",
+                "--out",
+                str(out),
+            ]
+        )
+
+
+def test_outside_file_paths_are_not_touched(tmp_path, rb):
+    # The checkpoint lives next to the result file and nowhere else.
+    out = tmp_path / "only.npz"
+    sweep(rb, grid={"J[1]": [11.0]}, outputs=["K.var"], store=out, **_rb_kw())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["only.npz", "only.npz.parts"]
+    assert sorted(p.name for p in Path(parts_directory(out)).iterdir()) == ["chunk_000000.npz", "manifest.json"]
