@@ -4,7 +4,8 @@
                      [--cov0 v|v1,...] [--t-final T] [--dt-out DT] [--out FILE.json|.npz] [--plot FILE.png]
     casmom mc MODEL --samples N --seed S [--dt DT] [--scheme NAME] [--out FILE]
     casmom validate MODEL [--closure NAME] --samples N
-    casmom study rigid-body [--samples N] [--seed S] [--out DIR]
+    casmom study rigid-body|two-body [--samples N] [--seed S] [--out DIR]
+    casmom paper [--out DIR]
     casmom export MODEL [--closure NAME] --out DIR [--overwrite]
     casmom models
 
@@ -198,11 +199,22 @@ def _cmd_models(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from .study import rigid_body_study
+    from .studies import rigid_body_study, two_body_study
 
-    if args.model != "rigid-body":
-        raise CliError(f"study {args.model!r}: only 'rigid-body' is available")
-    rigid_body_study(samples=args.samples, seed=args.seed, out=args.out, closure=args.closure, echo=True)
+    if args.model == "rigid-body":
+        rigid_body_study(samples=args.samples, seed=args.seed, out=args.out or "results/rigid-body",
+                         closure=args.closure, t_final=args.t_final, echo=True)
+    else:
+        two_body_study(samples=args.samples, seed=args.seed, out=args.out or "results/two-body",
+                       t_final=args.t_final or 10.0, echo=True, halving=not args.no_halving)
+    return 0
+
+
+def _cmd_paper(args) -> int:
+    from .studies import paper
+
+    paper(out=args.out, rigid_body_samples=args.rigid_body_samples, two_body_samples=args.two_body_samples,
+          seed=args.seed, echo=True)
     return 0
 
 
@@ -265,14 +277,24 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--level", type=float, default=4.0, help="|z| above which a comparison fails")
     v.set_defaults(func=_cmd_validate)
 
-    s = sub.add_parser("study", help="the paper's rigid-body study: moment ODE vs Monte Carlo, figures, table",
+    s = sub.add_parser("study", help="one of the paper's studies: moment ODE vs Monte Carlo, figures, table",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("model", choices=["rigid-body"])
+    s.add_argument("model", choices=["rigid-body", "two-body"])
     s.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
     s.add_argument("--seed", type=int, default=0, help="Monte Carlo seed")
-    s.add_argument("--closure", default="gaussian", help="closure of the moment ODE")
-    s.add_argument("--out", default="results/rigid-body", help="output folder for figures and tables")
+    s.add_argument("--closure", default="gaussian", help="closure of the moment ODE (rigid-body)")
+    s.add_argument("--t-final", type=float, default=None, help="final time (default: 100 s / 10 TU)")
+    s.add_argument("--no-halving", action="store_true", help="two-body: skip the second Monte Carlo at 2 dt")
+    s.add_argument("--out", default=None, help="output folder (default: results/MODEL)")
     s.set_defaults(func=_cmd_study)
+
+    pp = sub.add_parser("paper", help="both of the paper's case studies: figures, tables, summary.md/json",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    pp.add_argument("--out", default="results/paper", help="output folder")
+    pp.add_argument("--rigid-body-samples", type=int, default=10_000, help="Monte Carlo paths, rigid body")
+    pp.add_argument("--two-body-samples", type=int, default=20_000, help="Monte Carlo paths, two-body")
+    pp.add_argument("--seed", type=int, default=0, help="Monte Carlo seed")
+    pp.set_defaults(func=_cmd_paper)
 
     from ._cli_sweep import add_sweep_parser
 

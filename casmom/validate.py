@@ -22,6 +22,8 @@ Where an output disagrees, the report names the likely cause:
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -180,9 +182,7 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
     comps = tuple(_compare(nm, q, e, se, t, level, eqs.get(nm, {}).get("exact")) for nm, q, e, se in series)
     worst = max(comps, key=lambda c: c.worst)
     n_tests = len(comps) * max(t.size - 1, 1)
-    from scipy.special import erfc
-
-    p_worst = float(min(1.0, n_tests * erfc(worst.worst / np.sqrt(2.0)))) if np.isfinite(worst.worst) else 0.0
+    p_worst = float(min(1.0, n_tests * math.erfc(worst.worst / math.sqrt(2.0)))) if np.isfinite(worst.worst) else 0.0
     meta = {
         "model": solution.meta.get("model", mc.meta.get("model")),
         "closure": _closure_name(solution.meta.get("closure")),

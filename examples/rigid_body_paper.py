@@ -5,7 +5,7 @@
 
 import argparse
 
-from casmom.study import rigid_body_study
+from casmom.studies import rigid_body_study
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -88,3 +88,20 @@ def test_validate_prints_table_and_verdict(capsys):
     assert main(["validate", "ornstein-uhlenbeck", "--samples", "3000", "--t-final", "1", "--quiet"]) == 0  # linear: exact, so it must agree (seed 0)
     text = capsys.readouterr().out
     assert "verdict:" in text and "cov[x1,x2]" in text
+
+
+def test_paper_runs_end_to_end(tmp_path, capsys):
+    out = tmp_path / "paper"
+    argv = ["paper", "--out", str(out), "--rigid-body-samples", "2000", "--two-body-samples", "2000"]
+    assert main(argv) == 0
+    for f in ["summary.md", "summary.json", "rigid-body/kinetic_energy.png", "rigid-body/angular_velocity.png",
+              "rigid-body/agreement.md", "two-body/two_body_study.png", "two-body/two_body_study.json"]:
+        assert (out / f).stat().st_size > 0, f
+    s = json.loads((out / "summary.json").read_text())
+    assert {"rigid_body", "two_body"} == set(s)
+    # E[K] is exact: the moment ODE must sit within 4 Monte Carlo standard errors of the samples.
+    ek = s["rigid_body"]["E[K]"]
+    assert abs(ek["moment"] - ek["mc"]) <= 4 * ek["se"]
+    eh = s["two_body"]["E[h]"]
+    assert eh["lower_bound"] <= eh["closure"] <= eh["upper_bound"]
+    assert {"ratio", "z_vs_8", "z_vs_24"} <= set(s["two_body"]["isotropic_rate_over_p_E[h|r|^2]"])
