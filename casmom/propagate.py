@@ -314,7 +314,7 @@ def _first_not_psd(cov: np.ndarray, solver: Cvodes):
     eigenvalue; ``None`` if all are PSD within ``tol = 100 atol + 1e3 rtol |lambda|_max``."""
     # Fast path: a Cholesky factor of every cov + tol I exists iff no eigenvalue is below
     # -tol (5x cheaper than the eigenvalues, which are computed only when it fails).
-    bound = np.abs(cov).sum(axis=2).max(axis=1)  # Gershgorin bound on |lambda|_max
+    bound = np.abs(np.einsum("tii->t", cov))  # the trace bounds lambda_max of a PSD matrix
     tol = 100 * solver.atol + 1e3 * solver.rtol * np.maximum(bound, 1e-300)
     n = cov.shape[-1]
     try:

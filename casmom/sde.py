@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 
 import casadi as ca
@@ -316,9 +317,15 @@ class SDE:
             return np.zeros(0)
         return np.concatenate([p.flat(values[p.name]) for p in self.params])
 
+    @cached_property
+    def _noise_cov_function(self) -> ca.Function:
+        # Built once: constructing a casadi.Function costs ~0.2 ms, more than a whole
+        # paper-case CVODES solve's share of propagate's overhead.
+        return ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
+
     def noise_cov_at(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> np.ndarray:
-        fq = ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
-        return np.array(fq(t, self.flat_params(values)), dtype=float)
+        """``Q(t, p)`` at validated parameter values."""
+        return self._noise_cov_function(t, self.flat_params(values)).full()
 
     def initial_state(self, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
         """Validated ``X(t0) ~ N(mean0, cov0)``: ``mean0`` (n,); ``cov0`` a scalar (times I),
