@@ -153,8 +153,13 @@ def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
 def _likely_cause(last: np.ndarray, solver: Cvodes, casadi_msg: str) -> str:
     if not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12:
         return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
-    if "max_num_steps" in casadi_msg or "mxstep" in casadi_msg.lower() or "too much work" in casadi_msg.lower():
-        return f"max_num_steps={solver.max_num_steps} was reached: raise Cvodes(max_num_steps=...) or output more often"
+    said = casadi_msg.lower().replace("_", " ")
+    if "max num steps" in said or "mxstep" in said or "too much work" in said:
+        return (
+            f"max_num_steps={solver.max_num_steps} was reached before the next output time: the moments may be "
+            f"growing without bound (finite escape), or the problem is stiff (try Cvodes(method='bdf')); "
+            f"otherwise raise Cvodes(max_num_steps=...)"
+        )
     return f"the tolerances (rtol={solver.rtol:g}, atol={solver.atol:g}) may be too tight for the scale of the moments, or the model is singular there"
 
 
@@ -175,12 +180,15 @@ def propagate(
     ----------
     system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
     t : increasing 1-D array of output times (``t[0]`` is the initial time)
-    mean0 : (n,) initial mean;  cov0 : scalar, (n,) variances, or (n, n) covariance
+    mean0 : (n,) initial mean
+    cov0 : scalar, (n,) variances, or (n, n) covariance
     params : parameter values by name (defaults fill the rest)
     solver : :class:`Cvodes` options
     raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
         if CVODES fails; otherwise return it with ``status='integrator_failed'``.
 
+    Notes
+    -----
     A covariance that stops being positive semi-definite gives
     ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
     first time, and the solution as computed.

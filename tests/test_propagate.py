@@ -62,6 +62,7 @@ def test_finite_escape_reports_time_reached():
     solver = casmom.Cvodes(max_num_steps=5000)  # fail fast: the blow-up would eat the default budget
     with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 .*likely cause") as ei:
         casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver)
+    assert "max_num_steps=5000 was reached" in str(ei.value) and "finite escape" in str(ei.value)
     part = ei.value.solution
     assert part.status == "integrator_failed"
     assert part.t[-1] == pytest.approx(0.9) and len(part.t) == 10
