@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .solution import InvariantMoments, Solution, _jsonable
+from .solution import InvariantMoments, Solution, jsonable
 
 __all__ = ["InvariantStats", "MonteCarloResult", "MCStatus"]
 
@@ -106,7 +106,7 @@ class MonteCarloResult:
             "invariants": {k: v.to_dict() for k, v in self.invariants.items()},
             "status": self.status,
             "message": self.message,
-            "meta": _jsonable(meta),
+            "meta": jsonable(meta),
         }
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
@@ -129,7 +129,7 @@ class MonteCarloResult:
         if self.paths is not None:
             arrays["paths"] = self.paths
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message,
-                "samples": int(self.samples), "meta": _jsonable(dict(self.meta))}
+                "samples": int(self.samples), "meta": jsonable(dict(self.meta))}
         np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
 
     @classmethod

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .solution import jsonable
+
 __all__ = ["SweepResult", "plot_heatmap", "plot_line"]
 
 
@@ -136,7 +138,7 @@ class SweepResult:
         )
         data["message"] = (self.dims, self.message.astype(str), {"description": "why a point is not a success"})
         attrs = {
-            k: json.dumps(_jsonable(v)) if not isinstance(v, (str, int, float)) else v for k, v in self.meta.items()
+            k: json.dumps(jsonable(v)) if not isinstance(v, (str, int, float)) else v for k, v in self.meta.items()
         }
         return xr.Dataset(data, coords=coords, attrs=attrs)
 
@@ -182,9 +184,9 @@ class SweepResult:
         meta = {
             "dims": list(self.dims),
             "coord_dims": dict(self.coord_dims),
-            "variables": _jsonable(dict(self.variables)),
+            "variables": jsonable(dict(self.variables)),
             "wrt": list(self.wrt),
-            "meta": _jsonable(dict(self.meta)),
+            "meta": jsonable(dict(self.meta)),
         }
         tmp = path.with_name(f".{path.name}.tmp.npz")
         np.savez(tmp, **arrays, meta=np.array(json.dumps(meta)))
@@ -312,13 +314,3 @@ def _select_status(result: SweepResult, keep, select) -> np.ndarray:
     return np.moveaxis(ok, [order.index(k) for k in keep], range(len(keep)))
 
 
-def _jsonable(obj):
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    return obj

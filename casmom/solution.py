@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["InvariantMoments", "Solution", "Status"]
+__all__ = ["InvariantMoments", "Solution", "Status", "jsonable"]
 
 Status = Literal["success", "integrator_failed", "covariance_not_psd"]
 
@@ -76,7 +76,7 @@ class Solution:
             "invariants": {k: v.to_dict() for k, v in self.invariants.items()},
             "status": self.status,
             "message": self.message,
-            "meta": _jsonable(dict(self.meta)),
+            "meta": jsonable(dict(self.meta)),
         }
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
@@ -96,7 +96,7 @@ class Solution:
             for k, v in inv.extra.items():
                 arrays[f"{name}_{k}"] = np.asarray(v)
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
-        meta["meta"] = _jsonable(dict(self.meta))
+        meta["meta"] = jsonable(dict(self.meta))
         np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
 
     @classmethod
@@ -125,11 +125,13 @@ class Solution:
         return cls.from_dict(json.loads(text))
 
 
-def _jsonable(obj):
+def jsonable(obj):
+    """``obj`` with numpy arrays and scalars turned into lists and Python numbers, recursively
+    (mappings get string keys): what ``json.dumps`` accepts."""
     if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, (np.floating, np.integer, np.bool_)):

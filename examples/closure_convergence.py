@@ -32,6 +32,7 @@ import casmom  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.moments import make_system  # noqa: E402
 from casmom.montecarlo import monte_carlo  # noqa: E402
+from casmom.solution import jsonable  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -179,18 +180,6 @@ def figure(results: list[dict], times, path: Path) -> None:
     plt.close(fig)
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo paths of the reference")
@@ -229,7 +218,7 @@ def main(argv=None) -> int:
         print(fmt_table(results[-1], times), "\n", flush=True)
     (out / "closure_convergence.md").write_text("\n\n".join(fmt_table(r, times) for r in results) + "\n")
     (out / "closure_convergence.json").write_text(
-        json.dumps(_jsonable({"times": times, "results": results}), indent=1) + "\n"
+        json.dumps(jsonable({"times": times, "results": results}), indent=1) + "\n"
     )
     figure(results, times, out / "closure_convergence.png")
     print(f"wrote {out / 'closure_convergence.json'}, .md and .png")

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..solution import jsonable
+
 __all__ = ["paper"]
 
 
@@ -47,20 +49,12 @@ def paper(
                         halving=False, out=out / "two-body", echo=False)
     t_tb = time.perf_counter() - tic
     summary = _summary(rb, tb, t_rb, t_tb)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default) + "\n")
+    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1, default=str) + "\n")
     (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
     if echo:
         print((out / "summary.md").read_text())
         print(f"wrote {out}/summary.md, summary.json, rigid-body/, two-body/")
     return summary
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    return str(o)
 
 
 def _summary(rb, tb, t_rb, t_tb) -> dict:

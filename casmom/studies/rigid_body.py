@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..solution import jsonable
+
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES"]
 
 #: Times (s) at which the agreement table is printed.
@@ -84,8 +86,8 @@ def rigid_body_study(
         files["agreement"].write_text(_markdown(sol, mc, table, timings))
         files["summary"] = outdir / "summary.json"
         files["summary"].write_text(
-            json.dumps({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
-                        "report": report.to_dict()}, indent=1, default=_default)
+            json.dumps(jsonable({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
+                                 "report": report.to_dict()}), indent=1, default=str)
         )
     if echo:
         print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
@@ -95,14 +97,6 @@ def rigid_body_study(
         for k, v in files.items():
             print(f"wrote {v}")
     return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings)
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    return str(o)
 
 
 def _markdown(sol, mc, table, timings) -> str:
