@@ -163,6 +163,10 @@ def propagate_timings(make_system, t, case_args) -> dict:
         out[f"{label}_first_call_s"] = time.perf_counter() - t0
         out[f"{label}_s"] = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv), repeat=5)
         integ = casmom.propagate.__globals__["_integrator"](system, t, solver)
+        # propagate evaluates the integrator through a numpy buffer, which keeps no stats:
+        # one direct call for the evaluation count.
+        pvec = system.sde.flat_params(system.sde.resolve_params())
+        integ(x0=casmom.initial_moments(system, kw["mean0"], kw["cov0"]), p=pvec)
         out[f"{label}_nfevals"] = int(integ.stats().get("nfevals", -1))
     system = make_system()  # fresh system: the library comes from the warm disk cache
     t0 = time.perf_counter()

@@ -128,6 +128,8 @@ def sweep(
         or a callable ``f(done, total, elapsed_s, eta_s)``
     memory_limit : bytes the sweep may hold (default half the physical memory)
 
+    Notes
+    -----
     Every point carries a status (``SweepResult.status``) and a message; one that cannot
     be integrated never stops the others.  Bad input (unknown names, empty or
     inconsistent axes, a sweep too large for the memory, an unwritable store) raises

@@ -52,6 +52,8 @@ def two_body(mu: float = DEFAULT_CASE["mu"], Q=DEFAULT_CASE["Q"]) -> SDE:
         shape (3, 3)); the shape of the value picks the parameter's shape.  Default
         ``(1e-5, 2e-5, 4e-5)``.
 
+    Notes
+    -----
     The values are the parameters' defaults, overridable at propagation time.
     """
     Qv = np.asarray(Q, dtype=float)

@@ -1,0 +1,493 @@
+"""Run every benchmark and print one table: what is compared, the baseline, both figures,
+the ratio, the machine.
+
+    python benchmarks/run.py                 # every bench_*.py at its own defaults
+    python benchmarks/run.py --quick         # the smallest sizes each benchmark offers
+    python benchmarks/run.py --no-run        # only rebuild the table from the JSON files
+    python benchmarks/run.py --only rigid_body two_body
+
+Each ``bench_*.py`` runs in its own process (so one benchmark's threads, compiled
+libraries or Dask cluster never slow the next), is left unchanged, and writes its own
+``<name>.json`` through ``_common.write_result``; this script reads those files and picks
+the headline comparisons of each (``ROWS`` below). Ratios are always *baseline time /
+casmom time*, so > 1 means casmom is faster, and both figures of a row come from the same
+run of the same process.
+
+Where the files go. A full run writes ``benchmarks/results/<name>.json`` (the files the
+docs cite). ``--quick`` writes to ``benchmarks/results/quick/`` instead, so a smoke run never
+overwrites the full figures; ``--results-dir`` chooses another folder. The table is written
+as ``benchmarks/results/summary.json`` (``--summary``) and, between the markers
+``<!-- benchmarks:begin -->`` / ``<!-- benchmarks:end -->``, into ``docs/benchmarks.md``
+(``--docs``; ``--no-docs`` to leave the page alone).
+
+Quick sizes: rigid_body ``--repeat 2``; codegen (no options: its full size); cumulant
+``--mc-samples 2000 --repeat 2`` (its own ``--quick`` skips writing the JSON, so the same
+sizes are passed explicitly, with every order K); montecarlo ``--repeat 2 --paths 2000
+--steps 200 --big 100000``; sweep ``--repeat 1 --subset 5 --no-dask``; two_body
+``--quick --repeat 1`` (no Gauss-Hermite reference, 10^4 Monte Carlo paths).
+
+Exit status: 0 when every benchmark ran and every row could be read, 1 otherwise (the
+table is still printed and written, with the failures in it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import runpy
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+SUMMARY = RESULTS / "summary.json"
+DOCS_PAGE = ROOT / "docs" / "benchmarks.md"
+BEGIN, END = "<!-- benchmarks:begin -->", "<!-- benchmarks:end -->"
+
+#: benchmark name -> (script, arguments of a full run, arguments of a --quick run)
+BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
+    "rigid_body": ("bench_rigid_body.py", [], ["--repeat", "2"]),
+    "codegen": ("bench_codegen.py", [], []),
+    "cumulant": ("bench_cumulant.py", [], ["--mc-samples", "2000", "--repeat", "2"]),
+    "montecarlo": (
+        "bench_montecarlo.py",
+        [],
+        ["--repeat", "2", "--paths", "2000", "--steps", "200", "--big", "100000"],
+    ),
+    "sweep": ("bench_sweep.py", [], ["--repeat", "1", "--subset", "5", "--no-dask"]),
+    "two_body": ("bench_two_body.py", [], ["--quick", "--repeat", "1"]),
+}
+
+
+# -- the rows: which figures of each benchmark's JSON are the headline ---------------------
+def _row(compared: str, baseline: str, casmom_s: float, baseline_s: float, unit: str = "s", note: str = "") -> dict:
+    """One comparison; figures in seconds (or ``unit`` per item), ratio = baseline / casmom."""
+    casmom_s, baseline_s = float(casmom_s), float(baseline_s)
+    return {
+        "compared": compared,
+        "baseline": baseline,
+        "casmom": casmom_s,
+        "baseline_value": baseline_s,
+        "unit": unit,
+        "ratio": baseline_s / casmom_s,
+        "note": note,
+    }
+
+
+def rows_rigid_body(d: dict) -> list[dict]:
+    s = d["seconds"]
+    base = "scipy solve_ivp RK45, numpy rhs, same tolerances"
+    acc = d["max_relative_difference"]["casmom_fair_vs_scipy_rk45"]
+    return [
+        _row(
+            "casmom.propagate, rigid body, 1001 outputs, rtol 1e-8",
+            base,
+            s["casmom_fair"],
+            s["scipy_rk45"],
+            note=f"max rel. diff. {acc:.1e}",
+        ),
+        _row("bare CVODES call (CasADi integrator), same case", base, s["cvodes_call_fair"], s["scipy_rk45"]),
+    ]
+
+
+def rows_codegen(d: dict) -> list[dict]:
+    out = []
+    for name, c in d["cases"].items():
+        model = name.split(",")[0]
+        out.append(
+            _row(
+                f"rhs evaluation compiled to C (C loop), {model}",
+                "CasADi SX virtual machine (map)",
+                c["rhs_ns"] * 1e-9,
+                c["vm_map_ns"] * 1e-9,
+                unit="s/eval",
+            )
+        )
+        out.append(
+            _row(
+                f"propagate, Cvodes(compiled=True), {model}",
+                "propagate, Cvodes() (virtual machine)",
+                c["compiled_s"],
+                c["vm_s"],
+            )
+        )
+    return out
+
+
+def rows_cumulant(d: dict) -> list[dict]:
+    out = []
+    for key, label in (("rigid_body", "rigid body"), ("lorenz96_6", "Lorenz-96, n = 6")):
+        case = d[key]
+        top = case["orders"][-1]
+        bound = ">= " if top["mc_time_is_lower_bound"] else ""
+        out.append(
+            _row(
+                f"cumulant:{top['K']} solve, {label} ({top['size']} moments)",
+                "gaussian closure solve",
+                top["solve_s"],
+                case["gaussian_solve_s"],
+                note=f"max variance error {top['max_rel_err_var']:.2%}",
+            )
+        )
+        out.append(
+            _row(
+                f"cumulant:{top['K']} solve, {label}",
+                f"Monte Carlo of the same accuracy ({bound}{top['mc_paths_same_accuracy']:.3g} paths)",
+                top["solve_s"],
+                top["mc_time_same_accuracy_s"],
+                note="Monte Carlo time estimated: paths x measured cost per path"
+                + ("; a lower bound (error unresolved)" if bound else ""),
+            )
+        )
+    return out
+
+
+def rows_montecarlo(d: dict) -> list[dict]:
+    s = d["seconds"]
+    c = d["case"]
+    size = f"{c['paths']} paths x {c['steps']} steps"
+    return [
+        _row(
+            f"casmom.monte_carlo, C, heun, end to end ({size})",
+            "vectorized numpy Euler-Maruyama + mean/cov",
+            s["casmom monte_carlo C, heun"],
+            s["baseline numpy EM + mean/cov"],
+        ),
+        _row(
+            f"casmom C sampler, em, no statistics ({size})",
+            "vectorized numpy Euler-Maruyama, paths only",
+            s["casmom C sampler, em (no statistics)"],
+            s["baseline numpy EM"],
+        ),
+    ]
+
+
+def rows_sweep(d: dict) -> list[dict]:
+    pp = d["seconds_per_point"]
+    sweeps = {k: v for k, v in pp.items() if k.startswith("sweep_")}
+    best = min(sweeps, key=sweeps.get)
+    n = d["points"]
+    base = f"Python loop over scipy solve_ivp RK45 ({d['baseline_subset_points']} points)"
+    out = [
+        _row(
+            f"casmom.sweep, {n} points, default backend, per point",
+            base,
+            pp["sweep_all_threads"],
+            pp["scipy_rk45"],
+            unit="s/point",
+        ),
+        _row(
+            f"casmom.sweep, {n} points, best variant ({best[len('sweep_') :]}), per point",
+            base,
+            sweeps[best],
+            pp["scipy_rk45"],
+            unit="s/point",
+        ),
+    ]
+    sec = d["seconds"]
+    if "dask_2_workers" in sec:
+        out.append(
+            _row(
+                "casmom.sweep on Dask, 2 workers", "the same on 1 worker", sec["dask_2_workers"], sec["dask_1_workers"]
+            )
+        )
+    return out
+
+
+def rows_two_body(d: dict) -> list[dict]:
+    fifth = next(r for r in d["closures"] if r["closure"] == "gaussian:fifth")
+    mc = d["monte_carlo"]
+    base = f"casmom.monte_carlo, {mc['samples']} paths, dt {mc['dt']}"
+    return [
+        _row("two-body moment ODE, gaussian:fifth, one solve", base, fifth["solve_ms"] * 1e-3, mc["seconds"]),
+        _row("the same, build + first solve", base, fifth["build_s"] + fifth["first_solve_s"], mc["seconds"]),
+    ]
+
+
+ROWS = {
+    "rigid_body": rows_rigid_body,
+    "codegen": rows_codegen,
+    "cumulant": rows_cumulant,
+    "montecarlo": rows_montecarlo,
+    "sweep": rows_sweep,
+    "two_body": rows_two_body,
+}
+
+
+# -- running -------------------------------------------------------------------------------
+def run_one(name: str, args: list[str], results_dir: Path, timeout: float) -> dict:
+    """Run ``BENCHMARKS[name]`` in a fresh interpreter, its JSON going to ``results_dir``."""
+    script = HERE / BENCHMARKS[name][0]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(script), str(results_dir), "--", *args]
+    t0 = time.perf_counter()
+    command = f"python benchmarks/{script.name} {' '.join(args)}".rstrip()
+    print(f"== {name}: {command}", flush=True)
+    tail: list[str] = []  # the child's output is shown as it comes, and its end kept for the table
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env={**os.environ, "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        errors="replace",
+    )
+    killed = threading.Event()
+
+    def kill() -> None:
+        killed.set()
+        proc.kill()
+
+    timer = threading.Timer(timeout, kill)
+    timer.start()
+    try:
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            if line.strip():
+                tail = [*tail[-19:], line.rstrip()]
+        rc = proc.wait()
+    finally:
+        timer.cancel()
+    wall = time.perf_counter() - t0
+    if rc == 0:
+        err = ""
+    elif killed.is_set():
+        err = f"killed after the {timeout:g} s timeout"
+    else:
+        err = f"exit status {rc}: {tail[-1] if tail else 'no output'}"
+    print(f"== {name}: {'done' if rc == 0 else 'FAILED (' + err + ')'} in {wall:.1f} s", flush=True)
+    return {"wall_s": wall, "ok": rc == 0, "error": err, "command": command, "output_tail": tail}
+
+
+def _child(script: str, results_dir: str, args: list[str]) -> None:
+    """Run one benchmark script as ``__main__`` with ``_common.RESULTS_DIR`` redirected."""
+    sys.path.insert(0, str(HERE))
+    import _common
+
+    _common.RESULTS_DIR = Path(results_dir)
+    sys.argv = [script, *args]
+    runpy.run_path(script, run_name="__main__")
+
+
+# -- the table -----------------------------------------------------------------------------
+def collect(names: list[str], results_dir: Path, runs: dict[str, dict]) -> list[dict]:
+    rows = []
+    for name in names:
+        path = results_dir / f"{name}.json"
+        run = runs.get(name, {})
+        head = {"benchmark": name, "source": _rel(path), "command": run.get("command")}
+        if run and not run["ok"]:
+            rows.append({**head, "status": "failed", "error": run["error"]})
+            continue
+        if not path.exists():
+            rows.append({**head, "status": "missing", "error": f"{_rel(path)} does not exist"})
+            continue
+        data = json.loads(path.read_text())
+        try:
+            got = ROWS[name](data)
+        except (KeyError, StopIteration, TypeError, ValueError, ZeroDivisionError) as exc:
+            rows.append({**head, "status": "unreadable", "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        machine = data.get("machine", {})
+        for r in got:
+            rows.append({**head, "status": "ok", **r, "measured": machine.get("time"), "machine": machine})
+    return rows
+
+
+def _rel(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def fmt_value(v: float, unit: str) -> str:
+    per = unit[1:] if unit.startswith("s/") else ""
+    a = abs(v)
+    if a >= 1:
+        text = f"{v:.3g} s"
+    elif a >= 1e-3:
+        text = f"{v * 1e3:.3g} ms"
+    elif a >= 1e-6:
+        text = f"{v * 1e6:.3g} µs"
+    else:
+        text = f"{v * 1e9:.3g} ns"
+    return text + per
+
+
+def fmt_ratio(r: float) -> str:
+    return f"{r:.3g}×"
+
+
+def machine_line(rows: list[dict]) -> str:
+    ms = [r["machine"] for r in rows if r.get("status") == "ok" and r.get("machine")]
+    if not ms:
+        return "machine: unknown (no results)"
+    m = ms[0]
+    same = all(
+        (x.get("platform"), x.get("cpu_count"), x.get("python"))
+        == (m.get("platform"), m.get("cpu_count"), m.get("python"))
+        for x in ms
+    )
+    text = (
+        f"{m.get('cpu_count')} CPUs, {m.get('machine')}, {m.get('platform')}; Python {m.get('python')}, "
+        f"numpy {m.get('numpy')}, scipy {m.get('scipy')}, casadi {m.get('casadi')}"
+    )
+    return text if same else text + " (rows were measured on different machines: see summary.json)"
+
+
+TABLE_HEAD = ["benchmark", "what is timed (casmom)", "baseline", "casmom time", "baseline time", "ratio", "note"]
+
+
+def table_cells(rows: list[dict]) -> list[list[str]]:
+    out = []
+    for r in rows:
+        if r["status"] != "ok":
+            what = f"**{r['status']}**: {r['error']}" + (f" (`{r['command']}`)" if r.get("command") else "")
+            out.append([r["benchmark"], what, "", "", "", "", ""])
+            continue
+        out.append(
+            [
+                r["benchmark"],
+                r["compared"],
+                r["baseline"],
+                fmt_value(r["casmom"], r["unit"]),
+                fmt_value(r["baseline_value"], r["unit"]),
+                fmt_ratio(r["ratio"]),
+                r["note"],
+            ]
+        )
+    return out
+
+
+def text_table(rows: list[dict]) -> str:
+    cells = table_cells(rows)
+    ok = [TABLE_HEAD] + [c for c, r in zip(cells, rows, strict=True) if r["status"] == "ok"]
+    widths = [max(len(c[i]) for c in ok) for i in range(len(TABLE_HEAD))]
+    lines = []
+    for c in [TABLE_HEAD, *cells]:
+        if not any(c[2:]):  # a failure: its message runs across the columns
+            lines.append(f"{c[0].ljust(widths[0])}  {c[1]}")
+        else:
+            lines.append("  ".join(c[i].ljust(widths[i]) for i in range(len(c))).rstrip())
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def markdown(summary: dict) -> str:
+    """The docs page's table (what ``docs/benchmarks.md`` holds between the markers)."""
+    rows = summary["rows"]
+    out = [
+        f"Generated by `{summary['command']}` on {summary['created']} ({summary['mode']} mode); "
+        f"ratio = baseline time / casmom time (> 1: casmom is faster).",
+        "",
+        f"Machine: {summary['machine']}.",
+        "",
+        "| " + " | ".join(TABLE_HEAD) + " |",
+        "|" + "---|" * len(TABLE_HEAD),
+    ]
+    for c in table_cells(rows):
+        out.append("| " + " | ".join(x.replace("|", "\\|") for x in c) + " |")
+    sources = dict.fromkeys(r["source"] for r in rows if r["status"] == "ok")
+    out += ["", "Sources: " + ", ".join(f"`{s}`" for s in sources) + "."]
+    return "\n".join(out)
+
+
+def write_docs(page: Path, text: str) -> None:
+    src = page.read_text()
+    if BEGIN not in src or END not in src or src.index(BEGIN) > src.index(END):
+        raise SystemExit(f"{page}: needs the markers {BEGIN} and {END} (in that order) around the table")
+    head, rest = src.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    page.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--child"]:
+        script, results_dir, sep, *rest = argv[1:]
+        _child(script, results_dir, rest)
+        return 0
+    ap = argparse.ArgumentParser(
+        description=" ".join(__doc__.split("\n\n", 1)[0].split()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    ap.add_argument("--quick", action="store_true", help="smallest sizes each benchmark offers (a smoke run)")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        choices=sorted(BENCHMARKS),
+        metavar="NAME",
+        help=f"run only these ({', '.join(BENCHMARKS)})",
+    )
+    ap.add_argument("--no-run", action="store_true", help="run nothing: rebuild the table from the JSON files")
+    ap.add_argument(
+        "--results-dir",
+        type=Path,
+        default=None,
+        help="where the benchmarks' JSON go (default benchmarks/results; --quick: .../results/quick)",
+    )
+    ap.add_argument(
+        "--summary", type=Path, default=SUMMARY, help="summary JSON (default benchmarks/results/summary.json)"
+    )
+    ap.add_argument("--docs", type=Path, default=DOCS_PAGE, help="page for the table (default docs/benchmarks.md)")
+    ap.add_argument("--no-docs", action="store_true", help="do not touch the docs page")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds allowed per benchmark (default 3600)")
+    a = ap.parse_args(argv)
+    results_dir = a.results_dir or (RESULTS / "quick" if a.quick else RESULTS)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    names = a.only or list(BENCHMARKS)
+    missing = sorted(set(BENCHMARKS) - {p.stem[len("bench_") :] for p in HERE.glob("bench_*.py")})
+    unknown = sorted({p.stem[len("bench_") :] for p in HERE.glob("bench_*.py")} - set(BENCHMARKS))
+    if unknown or missing:
+        raise SystemExit(
+            f"run.py is out of date with benchmarks/: not listed {unknown}, listed but absent {missing}; "
+            "add each bench_*.py to BENCHMARKS and ROWS"
+        )
+    runs = {}
+    t0 = time.perf_counter()
+    if not a.no_run:
+        for name in names:
+            runs[name] = run_one(name, BENCHMARKS[name][2 if a.quick else 1], results_dir, a.timeout)
+    rows = collect(names, results_dir, runs)
+    command = "python benchmarks/run.py" + (" --quick" if a.quick else "") + (" --no-run" if a.no_run else "")
+    if a.only:
+        command += " --only " + " ".join(a.only)
+    summary = {
+        "command": command,
+        "mode": "quick" if a.quick else "full",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "wall_s": time.perf_counter() - t0,
+        "results_dir": _rel(results_dir),
+        "runs": runs,
+        "machine": machine_line(rows),
+        "host": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        },
+        "ratio": "baseline / casmom (> 1: casmom faster)",
+        "rows": rows,
+    }
+    print()
+    print(f"benchmarks ({summary['mode']} mode), ratio = baseline / casmom; machine: {summary['machine']}")
+    print(text_table(rows))
+    a.summary.parent.mkdir(parents=True, exist_ok=True)
+    a.summary.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    print(f"\nwrote {_rel(a.summary)}")
+    if not a.no_docs:
+        write_docs(a.docs, markdown(summary))
+        print(f"wrote the table into {_rel(a.docs)}")
+    return 0 if all(r["status"] == "ok" for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

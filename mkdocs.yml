@@ -1,0 +1,89 @@
+# The documentation site: `python -m pip install -e '.[docs]' && mkdocs build --strict`
+# (or `mkdocs serve` for a live preview). tests/test_docs.py runs the strict build.
+site_name: casmom
+site_description: Moment equations of stochastic differential equations from CasADi expressions, integrated with CVODES
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+
+nav:
+  - Home: index.md
+  - Getting started: getting_started.md
+  - Theory: theory.md
+  - How to choose a closure: choosing_a_closure.md
+  - Tutorials:
+      - The rigid body (the paper's first study): rigid_body.md
+      - Two-body angular momentum and its bounds: two_body.md
+      - Parameter sweeps and sensitivities: sweeps.md
+      - Monte Carlo validation: montecarlo.md
+      - C export: c_export.md
+      - Cumulant closures of higher order: cumulant.md
+  - API reference:
+      - casmom: api/index.md
+      - casmom.sde: api/sde.md
+      - casmom.generator: api/generator.md
+      - casmom.closures: api/closures.md
+      - casmom.moments: api/moments.md
+      - casmom.invariants: api/invariants.md
+      - casmom.propagate: api/propagate.md
+      - casmom.solution: api/solution.md
+      - casmom.montecarlo: api/montecarlo.md
+      - casmom.validate: api/validate.md
+      - casmom.sweep: api/sweep.md
+      - casmom.codegen: api/codegen.md
+      - casmom.bounds: api/bounds.md
+      - casmom.models: api/models.md
+      - casmom.plot: api/plot.md
+  - Errata: errata.md
+  - Benchmarks: benchmarks.md
+
+# docs/figures/closure_convergence.md is a data table that examples/closure_convergence.py
+# writes beside its figure; it is linked from no page and not part of the site.
+exclude_docs: |
+  figures/*.md
+
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+  links:
+    not_found: warn
+    anchors: warn
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: numpy
+            docstring_section_style: list
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            heading_level: 2
+            members_order: source
+            filters: ["!^_"]
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            signature_crossrefs: true
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+
+markdown_extensions:
+  - tables
+  - admonition
+  - attr_list
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
