@@ -11,6 +11,7 @@ __version__ = "0.1.0"
 from .closures import Closure as Closure
 from .closures import GaussianClosure as GaussianClosure
 from .closures import LinearizedClosure as LinearizedClosure
+from .codegen import export_c as export_c
 from .generator import generator as generator
 from .invariants import NotInvariantWarning as NotInvariantWarning
 from .invariants import check_invariance as check_invariance
@@ -31,4 +32,3 @@ from .sweep import SweepResult as SweepResult
 from .sweep import sweep as sweep
 from .validate import ValidationReport as ValidationReport
 from .validate import validate as validate
-from .codegen import export_c as export_c

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from .closures import Closure, MomentSymbols, resolve_closure
-from .closures.base import Exactness, worst
+from .closures.base import Exactness
 from .closures.gaussian import gaussian_series
 from .generator import diffusion_part, drift_part
 from .invariants import InvarianceReport, check_invariance

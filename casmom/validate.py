@@ -23,7 +23,6 @@ Where an output disagrees, the report names the likely cause:
 from __future__ import annotations
 
 import math
-
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal

@@ -67,10 +67,10 @@ def test_time_dependent_drift_uses_time():
     tg = np.linspace(0, 3, 7)
     sol = casmom.propagate(sde, tg, mean0=[2.0], cov0=0.3)
 
-    def I(u):
+    def integral_a(u):
         return u + 1 - np.cos(u)
 
-    mean = 2.0 * np.exp(-I(tg))
-    var = np.array([np.exp(-2 * I(tk)) * (0.3 + s**2 * quad(lambda u: np.exp(2 * I(u)), 0, tk)[0]) for tk in tg])
+    mean = 2.0 * np.exp(-integral_a(tg))
+    var = np.array([np.exp(-2 * integral_a(tk)) * (0.3 + s**2 * quad(lambda u: np.exp(2 * integral_a(u)), 0, tk)[0]) for tk in tg])
     np.testing.assert_allclose(sol.mean[:, 0], mean, rtol=1e-8)
     np.testing.assert_allclose(sol.cov[:, 0, 0], var, rtol=1e-8)

@@ -37,7 +37,7 @@ def closure_names() -> list[str]:
     return sorted(_BY_NAME)
 
 
-def resolve_closure(closure: "Closure | str") -> Closure:
+def resolve_closure(closure: Closure | str) -> Closure:
     """A closure object from an object or a name (``'gaussian'``, ``'linearized'``)."""
     if isinstance(closure, Closure):
         return closure

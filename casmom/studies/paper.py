@@ -15,8 +15,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..solution import jsonable
 
 __all__ = ["paper"]

@@ -94,7 +94,7 @@ def rigid_body_study(
         print(f"build {timings['build_s'] * 1e3:.0f} ms, moment ODE {timings['propagate_s'] * 1e3:.1f} ms, "
               f"Monte Carlo {timings['monte_carlo_s']:.2f} s")
         print(table)
-        for k, v in files.items():
+        for v in files.values():
             print(f"wrote {v}")
     return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings)
 
