@@ -53,10 +53,12 @@ def parse_grid_item(item: str, option: str = "--grid") -> tuple[str, np.ndarray]
 
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Register the ``sweep`` sub-command on ``subparsers`` (from ``add_subparsers``)."""
+    from .cli import HelpFormatter
+
     s = subparsers.add_parser(
         "sweep",
         help="sweep parameters / initial moments of a built-in model (checkpointed, resumable)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     s.add_argument("model", help="model name (see `casmom models`)")
     s.add_argument(

@@ -23,6 +23,15 @@ import numpy as np
 __all__ = ["main"]
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows ``(default: ...)`` only where there is a default worth showing."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, [], argparse.SUPPRESS) or "default:" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
@@ -195,6 +204,11 @@ def _cmd_models(args) -> int:
 
     for name, case in sorted(MODELS.items()):
         print(f"{name:20s} {case.description}")
+        sde = case.factory()
+        for prm in sde.params:
+            default = "none" if prm.default is None else ",".join(f"{v:g}" for v in np.ravel(prm.default))
+            unit = f" [{prm.unit}]" if prm.unit else ""
+            print(f"{'':20s}   --set {prm.name}=...  shape {prm.shape}{unit} (row-major), default {default}")
     return 0
 
 
@@ -237,48 +251,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"casmom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    closures = f"closure: {', '.join(closure_names())}, cumulant:K (default: the model's)"
+    closures = ("closure: linearized, gaussian[:RULE] (RULE: fifth, sr3, ut, gh3, isserlis), cumulant:K "
+                "(default: the model's: gaussian)")
 
     def case_options(q, closure=True, out=True):
         q.add_argument("model", help="model name (see `casmom models`)")
         if closure:
             q.add_argument("--closure", default=None, help=closures)
-        q.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter (repeatable)")
-        q.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
-        q.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
-        q.add_argument("--t-final", type=float, default=None, help="final time (model's unit; default: the model's)")
-        q.add_argument("--dt-out", type=float, default=None, help="output spacing (default: the model's)")
+        q.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter, e.g. J=10,12,14 (repeatable; names, units and defaults: `casmom models`)")
+        q.add_argument("--mean0", default=None,
+                       help="initial mean, comma-separated, in the state's units (default: the model's)")
+        q.add_argument("--cov0", default=None,
+                       help="initial covariance: v (times I), n variances or n*n row-major values "
+                            "(default: the model's)")
+        q.add_argument("--t-final", type=float, default=None,
+                       help="final time in the model's time unit (default: the model's: rigid-body 100 s, "
+                            "two-body 10 TU, ornstein-uhlenbeck 5)")
+        q.add_argument("--dt-out", type=float, default=None,
+                       help="output spacing, same unit (default: the model's: 0.1 s, 0.05 TU, 0.05)")
         if out:
             q.add_argument("--out", default=None, help="write the result to FILE.json or FILE.npz")
 
     def mc_options(q):
         q.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
         q.add_argument("--seed", type=int, default=0, help="seed of the random streams")
-        q.add_argument("--dt", type=float, default=None, help="time step (default: output spacing, refined if stiff)")
+        q.add_argument("--dt", type=float, default=None,
+                       help="time step, model's time unit (default: the output spacing, refined if stiff)")
         q.add_argument("--scheme", default="auto", help="em, heun, platen or auto (heun for additive noise)")
         q.add_argument("--quiet", action="store_true", help="no progress bar")
 
     r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     case_options(r)
     r.add_argument("--plot", default=None, help="write a figure to FILE.png")
     r.set_defaults(func=_cmd_run)
 
     mc = sub.add_parser("mc", help="Monte Carlo sample moments with standard errors",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                        formatter_class=HelpFormatter)
     case_options(mc, closure=False)
     mc_options(mc)
     mc.set_defaults(func=_cmd_mc)
 
     v = sub.add_parser("validate", help="moment ODE against Monte Carlo: z-scores and verdicts",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     case_options(v, out=False)
     mc_options(v)
     v.add_argument("--level", type=float, default=4.0, help="|z| above which a comparison fails")
     v.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("study", help="one of the paper's studies: moment ODE vs Monte Carlo, figures, table",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     s.add_argument("model", choices=["rigid-body", "two-body"])
     s.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
     s.add_argument("--seed", type=int, default=0, help="Monte Carlo seed")
@@ -289,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_study)
 
     pp = sub.add_parser("paper", help="both of the paper's case studies: figures, tables, summary.md/json",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                        formatter_class=HelpFormatter)
     pp.add_argument("--out", default="results/paper", help="output folder")
     pp.add_argument("--rigid-body-samples", type=int, default=10_000, help="Monte Carlo paths, rigid body")
     pp.add_argument("--two-body-samples", type=int, default=20_000, help="Monte Carlo paths, two-body")
@@ -301,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_sweep_parser(sub)
 
     e = sub.add_parser("export", help="write the moment ODE as C99 sources, a header, main.c and a Makefile",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     e.add_argument("model", help="model name (see `casmom models`)")
     e.add_argument("--closure", default=None, help="closure (default: the model's)")
     e.add_argument("--out", required=True, help="output folder")
