@@ -8,8 +8,10 @@ instruction into C (:func:`emit_c`): path-independent instructions (parameters, 
 step size) run once per step, the rest as straight-line code in a loop over paths and
 steps that also draws its own normals (:mod:`casmom._mc_rng`: numpy-seeded PCG64 bits,
 ziggurat normals) and reduces each block of paths to its moments.  One ctypes call
-advances a chunk of blocks over one output interval; ctypes releases the GIL, so
-``workers`` threads run chunks in parallel.
+(``mc_interval``) advances a chunk of blocks over one output interval and, block by block
+while the block is in cache, checks finiteness, evaluates the invariants and reduces the
+block (count, mean, co-moment sums); numpy only merges the blocks.  ctypes releases the
+GIL, so ``workers`` threads run chunks in parallel.
 
 Parameters are a runtime input, so one compiled library serves every parameter value of
 a model; libraries are cached on disk by the hash of their source
@@ -136,28 +138,35 @@ EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const dou
   return 0;
 }
 
-/* Advance every path of nb blocks by nsteps steps of size h from t0.  Per block and step
-   the NXI * L normals are drawn in row-major (NXI, L) order, then each path is stepped
-   by the generated code (path-independent parts once per step). */
+/* Advance block b of nb by nsteps steps of size h from t0.  Per step the NXI * L normals
+   are drawn in row-major (NXI, L) order, then each path is stepped by the generated code
+   (path-independent parts once per step).  z: NXI * L scratch. */
+/* always_inline: as a call, the platen step ran 25%% slower. */
+static inline __attribute__((always_inline)) void
+advance_block(int64_t b, int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X, uint64_t *states,
+              const double *p, const double *Lf, double *z) {
+  const int64_t P = nb * L;
+  (void)P; (void)p; (void)Lf;
+  pcg_t g; pcg_load(&g, states + 4 * b);
+  for (int64_t k = 0; k < nsteps; ++k) {
+    for (int64_t q = 0; q < NXI * L; ++q) z[q] = zig_normal(&g);
+    const double t = t0 + (double)k * h;
+    (void)t;
+      %(step_pre)s
+    for (int64_t l = 0; l < L; ++l) {
+      const int64_t o = b * L + l;
+        %(step_body)s
+    }
+  }
+  pcg_store(&g, states + 4 * b);
+}
+
+/* Advance every path of nb blocks by nsteps steps of size h from t0. */
 EXPORT int mc_advance(int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X,
                       uint64_t *states, const double *p, const double *Lf) {
-  const int64_t P = nb * L;
   double *z = (double *)malloc(sizeof(double) * (NXI > 0 ? NXI : 1) * L);
   if (!z) return 1;
-  for (int64_t b = 0; b < nb; ++b) {
-    pcg_t g; pcg_load(&g, states + 4 * b);
-    for (int64_t k = 0; k < nsteps; ++k) {
-      for (int64_t q = 0; q < NXI * L; ++q) z[q] = zig_normal(&g);
-      const double t = t0 + (double)k * h;
-      (void)t;
-        %(step_pre)s
-      for (int64_t l = 0; l < L; ++l) {
-        const int64_t o = b * L + l;
-          %(step_body)s
-      }
-    }
-    pcg_store(&g, states + 4 * b);
-  }
+  for (int64_t b = 0; b < nb; ++b) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
   free(z);
   return 0;
 }
@@ -174,68 +183,234 @@ EXPORT void mc_step_eval(int64_t P, double t, double h, double *X, const double 
   }
 }
 
-/* U (NU, P) = invariants(x, p) for each path of X (NX, P). */
-EXPORT int mc_invariants(int64_t P, const double *X, const double *p, double *U) {
-  (void)X; (void)p; (void)U;
+#define NU %(nu)d
+/* U[k * LU + l] = invariant k of path o = o0 + l of X (NX, P), for l < n. */
+static inline void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU, const double *X,
+                                  const double *p, double *U) {
+  (void)X; (void)p; (void)U; (void)P; (void)LU; (void)o0;
         %(inv_pre)s
-  for (int64_t l = 0; l < P; ++l) {
+  for (int64_t l = 0; l < n; ++l) {
+    const int64_t o = o0 + l;
+    (void)o;
       %(inv_body)s
   }
+}
+
+/* U (NU, P) = invariants(x, p) for each path of X (NX, P). */
+EXPORT int mc_invariants(int64_t P, const double *X, const double *p, double *U) {
+  invariants_run(P, 0, P, P, X, p, U);
   return 0;
 }
 
-/* Per block: count, mean (nb, d) and co-moment sums M (4, nb, npairs) of V (d, nb, L) over
-   valid paths: two passes.  Sums run in 4 interleaved lanes (path l into lane l %% 4, the
-   lanes added as (0+1)+(2+3), then the tail): a fixed order the compiler can vectorize. */
+/* One block: count, mean (d) and co-moment sums (M[r * mstride + k], r the order) of the
+   rows[v] (L values each) over paths with ok[l]: two passes.  Sums run in 4 interleaved
+   lanes (path l into lane l %% 4, the lanes added as (0+1)+(2+3), then the tail
+   sequentially): a fixed order, the same as a scalar loop over the 4 lanes.
+   Invalid paths contribute +0.0 (a bit mask, so a non-finite value never leaks in).
+   For a diagonal pair z12 = z11 * y is z21 = z11 * x: summed once.  scratch: (d + 1) * L. */
 #define LANES 4
-static inline double lane_total(const double *a) { return (a[0] + a[1]) + (a[2] + a[3]); }
+/* The lanes as two native 2-lane halves (SSE2, every x86-64; 4-wide generic vectors
+   without AVX spill their accumulators to the stack) or, where the CPU has AVX, one
+   4-lane vector (a clone compiled for AVX, picked at run time).  Each lane is an ordinary
+   IEEE sum and there is no FMA (-ffp-contract=off; AVX has none), so both give the same
+   bits. */
+typedef double v2d __attribute__((vector_size(16)));
+typedef int64_t v2l __attribute__((vector_size(16)));
+typedef struct { v2d lo, hi; } q4;
+static inline q4 q_ld(const double *a) { q4 v; memcpy(&v.lo, a, 16); memcpy(&v.hi, a + 2, 16); return v; }
+static inline void q_st(double *a, q4 v) { memcpy(a, &v.lo, 16); memcpy(a + 2, &v.hi, 16); }
+static inline q4 q_keep(q4 x, const int64_t *m) {
+  v2l a, b; memcpy(&a, m, 16); memcpy(&b, m + 2, 16);
+  q4 r = {(v2d)((v2l)x.lo & a), (v2d)((v2l)x.hi & b)}; return r;
+}
+static inline q4 q_mul(q4 x, q4 y) { q4 r = {x.lo * y.lo, x.hi * y.hi}; return r; }
+static inline q4 q_sub1(q4 x, double m) { v2d m2 = {m, m}; q4 r = {x.lo - m2, x.hi - m2}; return r; }
+#define Q_ADD(acc, x) do { (acc).lo += (x).lo; (acc).hi += (x).hi; } while (0)
+static inline double lane_total(q4 a) { return (a.lo[0] + a.lo[1]) + (a.hi[0] + a.hi[1]); }
 
+typedef void (*stats_fn)(int64_t, int64_t, const double *const *, const uint8_t *, int64_t, const int64_t *,
+                         const int64_t *, double *, double *, double *, int64_t, double *);
+
+#define QATTR
+#define QNAME block_stats_sse2
+#define Q4 q4
+#define QZERO {{0.0, 0.0}, {0.0, 0.0}}
+#define QLD q_ld
+#define QST q_st
+#define QKEEP q_keep
+#define QMUL q_mul
+#define QSUB1 q_sub1
+#define QADD Q_ADD
+#define QTOT lane_total
+%(stats_fn)s
+#undef QATTR
+#undef QNAME
+#undef Q4
+#undef QZERO
+#undef QLD
+#undef QST
+#undef QKEEP
+#undef QMUL
+#undef QSUB1
+#undef QADD
+#undef QTOT
+
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX__)
+#define MC_AVX_CLONE 1
+#define AVXF __attribute__((target("avx")))
+typedef double v4d __attribute__((vector_size(32)));
+typedef int64_t v4l __attribute__((vector_size(32)));
+static inline AVXF v4d a_ld(const double *a) { v4d v; memcpy(&v, a, 32); return v; }
+static inline AVXF void a_st(double *a, v4d v) { memcpy(a, &v, 32); }
+static inline AVXF v4d a_keep(v4d x, const int64_t *m) { v4l k; memcpy(&k, m, 32); return (v4d)((v4l)x & k); }
+static inline AVXF v4d a_mul(v4d x, v4d y) { return x * y; }
+static inline AVXF v4d a_sub1(v4d x, double m) { v4d m4 = {m, m, m, m}; return x - m4; }
+#define A_ADD(acc, x) do { (acc) += (x); } while (0)
+static inline AVXF double a_total(v4d a) { return (a[0] + a[1]) + (a[2] + a[3]); }
+#define QATTR AVXF
+#define QNAME block_stats_avx
+#define Q4 v4d
+#define QZERO {0.0, 0.0, 0.0, 0.0}
+#define QLD a_ld
+#define QST a_st
+#define QKEEP a_keep
+#define QMUL a_mul
+#define QSUB1 a_sub1
+#define QADD A_ADD
+#define QTOT a_total
+%(stats_fn)s
+#endif
+
+static stats_fn pick_stats(void) {
+#ifdef MC_AVX_CLONE  /* libgcc's constructor has filled the CPU model by the time this runs */
+  if (__builtin_cpu_supports("avx")) return block_stats_avx;
+#endif
+  return block_stats_sse2;
+}
+
+/* Per block of V (d, nb, L) over valid paths: count (nb), mean (nb, d), M (4, nb, npairs). */
 EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
                           int64_t npairs, const int64_t *I, const int64_t *J,
                           double *count, double *mean, double *M) {
-  const int64_t P = nb * L, L4 = L - L %% LANES;
-  double *dev = (double *)malloc(sizeof(double) * (d + 1) * L);
-  if (!dev) return 1;
-  double *okf = dev + d * L;
+  const int64_t P = nb * L;
+  const stats_fn stats = pick_stats();
+  double *scratch = (double *)malloc(sizeof(double) * (d + 1) * L + sizeof(double *) * d);
+  if (!scratch) return 1;
+  const double **rows = (const double **)(scratch + (d + 1) * L);
   for (int64_t b = 0; b < nb; ++b) {
-    const uint8_t *ok = valid + b * L;
-    double cnt = 0.0;
-    for (int64_t l = 0; l < L; ++l) { okf[l] = ok[l] ? 1.0 : 0.0; cnt += okf[l]; }
-    double safe = cnt > 0.0 ? cnt : 1.0;
-    count[b] = cnt;
-    for (int64_t v = 0; v < d; ++v) {
-      const double *row = V + v * P + b * L;
-      double acc[LANES] = {0.0, 0.0, 0.0, 0.0}, s;
-      for (int64_t l = 0; l < L4; l += LANES)
-        for (int q = 0; q < LANES; ++q) acc[q] += ok[l + q] ? row[l + q] : 0.0;
-      s = lane_total(acc);
-      for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
-      double mu = s / safe;
-      mean[b * d + v] = mu;
-      for (int64_t l = 0; l < L; ++l) dev[v * L + l] = ok[l] ? row[l] - mu : 0.0;
+    for (int64_t v = 0; v < d; ++v) rows[v] = V + v * P + b * L;
+    stats(L, d, rows, valid + b * L, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs,
+          scratch);
+  }
+  free(scratch);
+  return 0;
+}
+
+/* One output interval of nb blocks, block by block while its paths are in cache: advance
+   nsteps steps (none for the initial time), retire paths that became non-finite (alive
+   (nb, L) cleared; their number added to *ndead), evaluate the invariants and reduce the
+   block (states then invariants) to count (nb), mean (nb, NX + NU), M (4, nb, npairs). */
+#define EXPBITS 0x7ff0000000000000ULL
+EXPORT int mc_interval(int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X,
+                       uint64_t *states, const double *p, const double *Lf, uint8_t *alive,
+                       int64_t npairs, const int64_t *I, const int64_t *J,
+                       double *count, double *mean, double *M, int64_t *ndead) {
+  const int64_t P = nb * L, d = NX + NU;
+  const stats_fn stats = pick_stats();
+  const size_t nz = (size_t)(NXI > 0 ? NXI : 1) * L, nuv = (size_t)(NU > 0 ? NU : 1) * L;
+  double *z = (double *)malloc(sizeof(double) * (nz + nuv + (d + 1) * L) + sizeof(double *) * d);
+  if (!z) return 1;
+  double *U = z + nz, *scratch = U + nuv;
+  const double **rows = (const double **)(scratch + (d + 1) * L);
+  int64_t dead = 0;
+  for (int64_t b = 0; b < nb; ++b) {
+    if (nsteps > 0) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
+    uint8_t *ok = alive + b * L;
+    uint64_t nonfinite = 0;  /* any inf/nan in the block: all exponent bits set (vectorizes) */
+    for (int i = 0; i < NX; ++i) {
+      const double *xr = X + i * P + b * L;
+      for (int64_t l = 0; l < L; ++l) {
+        uint64_t w; memcpy(&w, xr + l, sizeof w);
+        nonfinite |= (uint64_t)((w & EXPBITS) == EXPBITS);
+      }
     }
-    for (int64_t k = 0; k < npairs; ++k) {
-      const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
-      double a11[LANES] = {0}, a21[LANES] = {0}, a12[LANES] = {0}, a22[LANES] = {0};
-      for (int64_t l = 0; l < L4; l += LANES)
-        for (int q = 0; q < LANES; ++q) {
-          const double x = di[l + q], y = dj[l + q], z11 = x * y, z21 = z11 * x;
-          a11[q] += z11; a21[q] += z21; a12[q] += z11 * y; a22[q] += z21 * y;
-        }
-      double s11 = lane_total(a11), s21 = lane_total(a21), s12 = lane_total(a12), s22 = lane_total(a22);
+    if (nonfinite)
+      for (int64_t l = 0; l < L; ++l) {
+        int fin = 1;
+        for (int i = 0; i < NX; ++i) fin &= isfinite(X[i * P + b * L + l]) ? 1 : 0;
+        if (ok[l] && !fin) { ok[l] = 0; ++dead; }
+      }
+    if (NU > 0) invariants_run(P, b * L, L, L, X, p, U);
+    for (int64_t v = 0; v < NX; ++v) rows[v] = X + v * P + b * L;
+    for (int64_t v = 0; v < NU; ++v) rows[NX + v] = U + v * L;
+    stats(L, d, rows, ok, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs, scratch);
+  }
+  *ndead += dead;
+  free(z);
+  return 0;
+}
+"""
+
+#: One block's statistics, instantiated per vector flavour (macros QNAME, Q4, ... above).
+_STATS_FN = r"""
+static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const uint8_t *ok,
+                        int64_t npairs, const int64_t *I, const int64_t *J, double *count,
+                        double *mean, double *M, int64_t mstride, double *scratch) {
+  const int64_t L4 = L - L % LANES;
+  double *dev = scratch;
+  int64_t *msk = (int64_t *)(scratch + d * L);
+  double cnt = 0.0;
+  for (int64_t l = 0; l < L; ++l) { msk[l] = ok[l] ? -1 : 0; cnt += ok[l] ? 1.0 : 0.0; }
+  double safe = cnt > 0.0 ? cnt : 1.0;
+  *count = cnt;
+  for (int64_t v = 0; v < d; ++v) {
+    const double *row = rows[v];
+    Q4 acc = QZERO;
+    for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QKEEP(QLD(row + l), msk + l); QADD(acc, x); }
+    double s = QTOT(acc);
+    for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
+    const double mu = s / safe;
+    mean[v] = mu;
+    double *dv = dev + v * L;
+    for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
+    for (int64_t l = L4; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
+  }
+  for (int64_t k = 0; k < npairs; ++k) {
+    const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
+    double s11, s21, s12, s22;
+    const Q4 zero = QZERO;
+    if (I[k] == J[k]) {
+      Q4 a11 = zero, a21 = zero, a22 = zero;
+      for (int64_t l = 0; l < L4; l += LANES) {
+        const Q4 x = QLD(di + l), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
+        QADD(a11, z11); QADD(a21, z21); QADD(a22, z22);
+      }
+      s11 = QTOT(a11); s21 = QTOT(a21); s22 = QTOT(a22);
+      for (int64_t l = L4; l < L; ++l) {
+        const double x = di[l], z11 = x * x, z21 = z11 * x;
+        s11 += z11; s21 += z21; s22 += z21 * x;
+      }
+      s12 = s21;
+    } else {
+      Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero;
+      for (int64_t l = 0; l < L4; l += LANES) {
+        const Q4 x = QLD(di + l), y = QLD(dj + l), z11 = QMUL(x, y), z21 = QMUL(z11, x);
+        const Q4 z12 = QMUL(z11, y), z22 = QMUL(z21, y);
+        QADD(a11, z11); QADD(a21, z21); QADD(a12, z12); QADD(a22, z22);
+      }
+      s11 = QTOT(a11); s21 = QTOT(a21); s12 = QTOT(a12); s22 = QTOT(a22);
       for (int64_t l = L4; l < L; ++l) {
         const double x = di[l], y = dj[l], z11 = x * y, z21 = z11 * x;
         s11 += z11; s21 += z21; s12 += z11 * y; s22 += z21 * y;
       }
-      M[(0 * nb + b) * npairs + k] = s11;
-      M[(1 * nb + b) * npairs + k] = s21;
-      M[(2 * nb + b) * npairs + k] = s12;
-      M[(3 * nb + b) * npairs + k] = s22;
     }
+    M[0 * mstride + k] = s11;
+    M[1 * mstride + k] = s21;
+    M[2 * mstride + k] = s12;
+    M[3 * mstride + k] = s22;
   }
-  free(dev);
-  return 0;
 }
+
 """
 
 
@@ -329,8 +504,8 @@ def _source(se, sde) -> str:
     if nu:
         inv_pre, inv_body = emit_c(
             "invariants", [sde.state, p_sym], [ca.vertcat(*sde.invariants.values())],
-            read=[lambda k: f"X[{k} * P + l]", lambda k: f"p[{k}]"],
-            write=[lambda k, v: f"U[{k} * P + l] = {v};"],
+            read=[lambda k: f"X[{k} * P + o]", lambda k: f"p[{k}]"],
+            write=[lambda k, v: f"U[{k} * LU + l] = {v};"],
             per_path=[True, False],
         )
     T = ziggurat_tables()
@@ -342,7 +517,8 @@ def _source(se, sde) -> str:
         "r": _c_double(T.r),
         "mhi": hex(PCG64_MULTIPLIER >> 64),
         "mlo": hex(PCG64_MULTIPLIER & ((1 << 64) - 1)),
-        "nx": n, "nxi": draws,
+        "nx": n, "nxi": draws, "nu": nu,
+        "stats_fn": _STATS_FN,
         "step_pre": ind.join(step_pre), "step_body": ("\n          ").join(step_body),
         "inv_pre": ind.join(inv_pre), "inv_body": ("\n      ").join(inv_body),
     }
@@ -397,7 +573,9 @@ class CKernel:
         lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
         lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
         lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
-        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats):
+        lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
+                                    _VP, _VP, _VP, _VP]
+        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval):
             fn.restype = ctypes.c_int
         p = np.ascontiguousarray(sde.flat_params(values), dtype=float)
         if p.size == 0:
@@ -459,6 +637,42 @@ class CKernel:
                                        count.ctypes.data, mean.ctypes.data, M.ctypes.data)
         self._ok(code, "mc_block_stats")
 
+    def recorder(self, X, states, alive, pairs, count, mean, M):
+        """A function ``run(k, nsteps, t0, h) -> retired`` that advances ``X (n, nb, L)`` by
+        ``nsteps`` steps (0: none), clears ``alive (nb, L)`` for paths that became non-finite
+        and reduces each block (states, then invariants) into ``count[k] (nb,)``,
+        ``mean[k] (nb, d)``, ``M[k] (4, nb, npairs)``: one kernel call per output time,
+        block by block while the block is in cache.  ``retired`` is the number of paths
+        newly found non-finite.  The arrays are checked once and passed by address (they
+        must stay alive and in place while ``run`` is used)."""
+        _, nb, L = X.shape
+        _contiguous(X, states, alive, count, mean, M, pairs.I, pairs.J)
+        if pairs.I.dtype != np.int64 or pairs.J.dtype != np.int64 or alive.dtype != np.bool_:
+            raise TypeError("recorder: pair indices must be int64 and alive a bool array")
+        d = self.n + self.nu
+        shapes = (alive.shape, count.shape[1:], mean.shape[1:], M.shape[1:])
+        if shapes != ((nb, L), (nb,), (nb, d), (4, nb, pairs.I.size)):
+            raise ValueError("internal error: recorder arrays do not match the paths")
+        dead = np.zeros(1, dtype=np.int64)
+        fn, npairs = self.lib.mc_interval, pairs.I.size
+        fixed = (X.ctypes.data, states.ctypes.data, self.p.ctypes.data, self.L.ctypes.data, alive.ctypes.data)
+        ij = (pairs.I.ctypes.data, pairs.J.ctypes.data)
+        cb, cs = count.ctypes.data, count.strides[0]
+        mb, ms = mean.ctypes.data, mean.strides[0]
+        Mb, Ms = M.ctypes.data, M.strides[0]
+        db = dead.ctypes.data
+        nt = count.shape[0]
+
+        def run(k: int, nsteps: int, t0: float, h: float) -> int:
+            if not 0 <= k < nt:
+                raise IndexError(f"internal error: output index {k} outside 0..{nt - 1}")
+            dead[0] = 0
+            self._ok(fn(nb, L, nsteps, t0, h, *fixed, npairs, *ij, cb + k * cs, mb + k * ms, Mb + k * Ms, db),
+                     "mc_interval")
+            return int(dead[0])
+
+        run.owners = (X, states, alive, count, mean, M, pairs, dead)  # keep the addresses valid
+        return run
 
 def _contiguous(*arrays) -> None:
     # Raw addresses are only safe on C-contiguous buffers; a view here is a bug, not user error.

@@ -161,6 +161,14 @@ class CEngine:
     def block_moments_into(self, V, valid, pairs, count, mean, M) -> None:
         self.kernel.block_moments_into(V, valid, pairs, count, mean, M)
 
+    def recorder(self, sim: Sim, alive, pairs, count, mean, M):
+        """``run(k, t0, h, nsteps) -> retired``: advance ``nsteps`` (0: none) and reduce every
+        block at output time ``k`` in one kernel call, the same numbers as :meth:`advance`,
+        the finiteness check, :meth:`invariants` and :meth:`block_moments_into` in turn
+        (:meth:`casmom._mc_ckernel.CKernel.recorder`)."""
+        run = self.kernel.recorder(sim.X, sim.rng, alive, pairs, count, mean, M)
+        return lambda k, t0, h, nsteps: run(k, nsteps, t0, h)
+
 
 def make_engine(sde, scheme: str, values, backend: str, buffer_bytes: int):
     """``backend`` 'c' (compiled; needs a C compiler and a time-independent ``Q``),

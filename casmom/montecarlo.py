@@ -224,23 +224,33 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
     lens = np.array([plan.block_len(b) for b in blocks])
     alive = np.arange(L)[None, :] < lens[:, None]  # padding of the last block never counts
     d = pairs.diag.size  # states, then invariants
-    V = np.empty((d, nbc, L))
+    fused = hasattr(engine, "recorder")  # C: steps, checks, invariants and block moments in one call
+    V = None if fused else np.empty((d, nbc, L))
     count = np.empty((nt, nbc))
     mean = np.empty((nt, nbc, d))
     M = np.empty((nt, len(st.ORDERS), nbc, pairs.I.size))  # M[k] contiguous for the C kernel
     ndead, kdead = 0, None
+    if fused:
+        interval = engine.recorder(sim, alive, pairs, count, mean, M)
 
-    def record(k: int) -> None:
+    def record(k: int, t0: float = 0.0, h: float = 0.0, nsub: int = 0) -> None:
         nonlocal ndead, kdead
-        X = sim.X
-        bad = alive & ~np.isfinite(X).all(axis=0)
-        if bad.any():
-            ndead += int(bad.sum())
+        if fused:
+            bad = interval(k, t0, h, nsub)
+            X = sim.X
+        else:
+            if nsub:
+                engine.advance(sim, t0, h, nsub)
+            X = sim.X  # the numpy engine swaps its buffers
+            bad_paths = alive & ~np.isfinite(X).all(axis=0)
+            bad = int(bad_paths.sum())
+            alive[bad_paths] = False
+            V[:n] = X
+            engine.invariants(V, X)
+            engine.block_moments_into(V, alive, pairs, count[k], mean[k], M[k])
+        if bad:
+            ndead += bad
             kdead = k if kdead is None else kdead
-            alive[bad] = False
-        V[:n] = X
-        engine.invariants(V, X)
-        engine.block_moments_into(V, alive, pairs, count[k], mean[k], M[k])
         if paths is not None:
             for i, b in enumerate(blocks):
                 paths[k, b * L : b * L + lens[i]] = X[:, i, : lens[i]].T
@@ -248,8 +258,7 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
     record(0)
     for k in range(nt - 1):
         nsub = int(plan.steps[k])
-        engine.advance(sim, float(plan.t[k]), float((plan.t[k + 1] - plan.t[k]) / nsub), nsub)
-        record(k + 1)
+        record(k + 1, float(plan.t[k]), float((plan.t[k + 1] - plan.t[k]) / nsub), nsub)
         if bar is not None:
             bar.update(1)
     return count, mean, M.transpose(1, 0, 2, 3), ndead, kdead
