@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ValueError, TypeError, RuntimeError) as exc:
+    except (CliError, ValueError, TypeError, RuntimeError, ImportError) as exc:
         print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -36,6 +36,10 @@ def paper(
     and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict."""
     from . import rigid_body_study, two_body_study
 
+    try:  # fail before the first study, not after it
+        import scipy  # noqa: F401
+    except ImportError:
+        raise ImportError("casmom paper needs scipy for the two-body study: pip install 'casmom[study]'") from None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
