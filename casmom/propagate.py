@@ -91,6 +91,21 @@ def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = 
     return _initial_vector(system, mean0, cov0, system.sde.flat_params(values))
 
 
+def _system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, Cvodes]:
+    """The entry points' shared argument checks: a MomentSystem (built from an SDE with
+    ``closure``, default ``'gaussian'``) and a Cvodes solver (default ``Cvodes()``)."""
+    if isinstance(system, SDE):
+        system = make_system(system, closure or "gaussian")
+    elif closure is not None:
+        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
+    if not isinstance(system, MomentSystem):
+        raise TypeError(f"{who} needs a MomentSystem or an SDE, got {type(system).__name__}")
+    solver = Cvodes() if solver is None else solver
+    if not isinstance(solver, Cvodes):
+        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    return system, solver
+
+
 def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
     mean0, cov0 = _initial_state(system, mean0, cov0)
     return system.initial(mean0, cov0, pvec).full().ravel()
@@ -193,15 +208,7 @@ def propagate(
     ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
     first time, and the solution as computed.
     """
-    if isinstance(system, SDE):
-        system = make_system(system, closure or "gaussian")
-    elif closure is not None:
-        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
-    if not isinstance(system, MomentSystem):
-        raise TypeError(f"propagate needs a MomentSystem or an SDE, got {type(system).__name__}")
-    solver = Cvodes() if solver is None else solver
-    if not isinstance(solver, Cvodes):
-        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    system, solver = _system_and_solver(system, closure, solver, "propagate")
     sde = system.sde
     t = _time_grid(t)
     values = sde.resolve_params(params)

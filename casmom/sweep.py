@@ -35,8 +35,8 @@ from ._sweep_kernel import STATUS_NAMES, ChunkSpec, OutputSel, ParamCheck, Sweep
 from ._sweep_result import SweepResult, plot_heatmap, plot_line
 from ._sweep_spec import build_axes, parse_output, select_outputs, target, variable_info
 from ._sweep_store import ChunkStore, parts_directory, stored_chunk_size
-from .moments import MomentSystem, make_system
-from .propagate import Cvodes, _initial_state, _time_grid
+from .moments import MomentSystem
+from .propagate import Cvodes, _initial_state, _system_and_solver, _time_grid
 from .sde import SDE
 from .sensitivity import choose_mode, seed_matrix
 
@@ -136,15 +136,7 @@ def sweep(
     ``ValueError``/``TypeError`` before any work.
     """
     tic = time.perf_counter()
-    if isinstance(system, SDE):
-        system = make_system(system, closure or "gaussian")
-    elif closure is not None:
-        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
-    if not isinstance(system, MomentSystem):
-        raise TypeError(f"sweep needs a MomentSystem or an SDE, got {type(system).__name__}")
-    solver = Cvodes() if solver is None else solver
-    if not isinstance(solver, Cvodes):
-        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    system, solver = _system_and_solver(system, closure, solver, "sweep")
     sde = system.sde
     t = _time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
     values = sde.resolve_params(params)
