@@ -14,6 +14,7 @@ def test_run_rigid_body_defaults_are_the_paper_case(tmp_path, capsys):
     out = tmp_path / "rb.json"
     assert main(["run", "rigid-body", "--t-final", "10", "--out", str(out), "--plot", str(tmp_path / "rb.png")]) == 0
     d = json.loads(out.read_text())
+    # The paper's case ("Numerical Verification": J = diag(10,12,14) kg m^2, Q = diag(0.005,0.002,0.003))
     assert d["meta"]["params"] == {"J": [10.0, 12.0, 14.0], "Q": [0.005, 0.002, 0.003]}
     assert len(d["t"]) == 101 and d["t"][1] == pytest.approx(0.1)
     # E[K](t) = E[K](0) + t/2 tr(J^-1 Q), E[K](0) = 1/2 sum J_i (mu_i^2 + S_ii) (closed form)

@@ -120,6 +120,7 @@ def test_recursion_equals_set_partition_formula_and_neglect_drops_high_blocks():
         ref = moment_by_partitions(lambda b: kap.get(b, 0.0), alpha)
         assert moments_from_cumulants(kap, alpha) == pytest.approx(ref, rel=1e-12, abs=1e-12)
     K = 3
+    split_terms.cache_clear()  # the cache is global: count only this test's reuse
     tracked = {a: moments_from_cumulants(kap, a) for a in multi_indices_upto(3, K, 1)}
     hier = CumulantNeglect(3, K, tracked)
     for alpha in [(2, 1, 1), (1, 2, 2), (3, 3, 0)]:
@@ -145,7 +146,7 @@ def test_expand_polynomial_coefficients():
             cf = float(ca.Function("f", [c, p], [coef])(cv, pv))
             total += cf * np.prod(zv ** np.array(beta))
         assert total == pytest.approx(direct, rel=1e-12)
-    assert polys[1] == {(0, 0): 2.0} or float(polys[1][(0, 0)]) == 2.0
+    assert set(polys[1]) == {(0, 0)} and float(ca.DM(polys[1][(0, 0)])) == 2.0
     assert expand(ca.sin(x[0]) + x[1], x) == [None]
     assert expand(1 / x[0], x) == [None]
 
@@ -424,6 +425,9 @@ def test_error_against_monte_carlo_falls_with_order():
         zk = (sol.invariants["K"].var[-1] - k_var) / k_var_se
         zmean = (sol.invariants["K"].mean[-1] - kin.mean()) / (kin.std() / np.sqrt(n))
         zs[K] = (np.max(np.abs(zvar)), abs(zk), abs(zmean))
+    # Thresholds: empirical, from the convergence study of docs/cumulant.md (10^6-path reference):
+    # with this larger noise the Gaussian variance error is many tens of reference standard errors,
+    # and each order shrinks it; the test's own Monte Carlo resolves that.
     assert zs[2][0] > 10, zs  # Gaussian closure: the variance error is clearly resolved
     assert zs[3][0] < 0.5 * zs[2][0], zs  # and falls with the order
     assert zs[4][0] < 4 and zs[4][1] < 4 and zs[4][2] < 4, zs

@@ -1,6 +1,8 @@
 """Every example runs (reduced sizes), so the examples cannot rot."""
 
+import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -28,4 +30,40 @@ def test_example_runs(name, tmp_path):
     proc = subprocess.run([sys.executable, str(EXAMPLES / name), *args], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path, env={**os.environ, "MPLBACKEND": "Agg"})
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.strip()
+    CHECKS[name](proc.stdout, tmp_path)
+
+
+def _rigid_body_paper(out, folder):
+    # E[K] is exact for the Gaussian closure (d/dt E[K] = tr(J^-1 Q)/2): the agreement table must
+    # mark it exact and in agreement (|z| <= 4) with the example's own Monte Carlo.
+    assert re.search(r"^K\.mean\s+yes\s.*\bok$", out, re.M), out
+    assert (folder / "kinetic_energy.png").stat().st_size > 0
+
+
+def _custom_sde(out, folder):
+    # Undamped: d/dt E[E] = s^2/2 exactly (L E = s^2/2), so the two printed numbers must agree.
+    got, want = map(float, re.search(r"E\[E\]\(T\) = ([\d.eE+-]+), exact rate s\^2/2 gives ([\d.eE+-]+)", out).groups())
+    assert got == pytest.approx(want, rel=1e-6)
+
+
+def _two_body_study(out, folder):
+    # E[h] against the example's own Monte Carlo: a z-score bound.
+    rep = json.loads((folder / "two_body_study.json").read_text())
+    row = next(r for r in rep["table"] if r["quantity"] == "E[h]")
+    assert max(abs(z) for z in row["z"]) <= 4
+
+
+def _closure_convergence(out, folder):
+    # E[K] is exact for every closure: each one's z-score against the reference stays within 4.
+    rep = json.loads((folder / "closure_convergence.json").read_text())
+    for res in rep["results"]:
+        for closure, err in res["errors"].items():
+            assert max(abs(z) for z in err["K_mean"]["z"]) <= 4, closure
+
+
+CHECKS = {
+    "rigid_body_paper.py": _rigid_body_paper,
+    "custom_sde.py": _custom_sde,
+    "two_body_study.py": _two_body_study,
+    "closure_convergence.py": _closure_convergence,
+}

@@ -385,7 +385,7 @@ def test_bad_inputs_raise_clear_errors():
         monte_carlo("rigid-body", t, samples=10, **kw)
 
 
-def test_progress_bar_or_clear_message():
+def test_progress_bar_or_clear_message(capsys):
     try:
         import tqdm  # noqa: F401
     except ImportError:
@@ -394,6 +394,9 @@ def test_progress_bar_or_clear_message():
     else:
         mc = monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=True)
         assert mc.success
+        assert "%" in capsys.readouterr().err  # tqdm draws its bar on stderr
+        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=False)
+        assert capsys.readouterr().err == ""
 
 
 # -- the C kernel ---------------------------------------------------------------

@@ -544,4 +544,7 @@ def test_loose_L1_gaussian_covariance_departs_from_monte_carlo(gauss):
     for i, j in TRI:
         prod = X[:, i] * X[:, j]
         z.append((prod.mean() - sol.cov[-1, i, j]) / (prod.std(ddof=1) / np.sqrt(npaths)))
+    # Threshold: the independent 10^6-path reference of docs/cumulant.md puts the closure's Var w2
+    # error at t = 100 s at -16.6 % (113 of its standard errors); at 10^4 paths that is ~11 standard
+    # errors, so |z| > 6 holds with a wide margin and fails if the closure were right.
     assert np.max(np.abs(z)) > 6, z

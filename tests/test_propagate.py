@@ -54,12 +54,25 @@ def test_integrator_reused_across_calls(rb):
 
 
 def test_finite_escape_reports_time_reached():
-    """dx = x^2 dt + 0.1 dB from x0 = 1: the moment ODE mu' = mu^2 + S blows up before t = 1
-    (the noise-free solution 1/(1 - t) already does), so CVODES must fail before t = 1."""
+    """dx = x^2 dt + 0.1 dB from x ~ N(1, 0.01): the Gaussian-closed moment ODE is
+    mu' = mu^2 + S, S' = 4 mu S + 0.01, which escapes to infinity at t* ~ 0.902 (computed here
+    independently with scipy's DOP853 and a blow-up event), so CVODES must stop in the output
+    interval that contains t*, having reached the output time just before it."""
+    from scipy.integrate import solve_ivp
+
+    def escape(t, y):
+        return y[0] - 1e6
+
+    escape.terminal = True
+    ref = solve_ivp(lambda t, y: [y[0] ** 2 + y[1], 4 * y[0] * y[1] + 0.01], (0, 2), [1.0, 0.01],
+                    method="DOP853", rtol=1e-12, atol=1e-12, events=escape)
+    t_star = float(ref.t_events[0][0])
+    assert 0.9 < t_star < 1.0  # so the failing interval of the 0.1-spaced grid is [0.9, 1]
     x = ca.SX.sym("x")
     sde = casmom.SDE(x, x**2, ca.SX(0.1))
     t = np.linspace(0, 2, 21)
-    solver = casmom.Cvodes(max_num_steps=5000)  # fail fast: the blow-up would eat the default budget
+    # fail fast: chasing the blow-up, CVODES' step shrinks without bound and runs out of steps
+    solver = casmom.Cvodes(max_num_steps=5000)
     with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 .*likely cause") as ei:
         casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver)
     assert "max_num_steps=5000 was reached" in str(ei.value) and "finite escape" in str(ei.value)
@@ -126,10 +139,20 @@ def test_json_and_npz_round_trip(tmp_path, rb):
     assert json.loads(str(z["meta"]))["status"] == "success"
 
 
-def test_second_moment_identity(rb):
-    sol = casmom.propagate(rb, np.linspace(0, 100, 11), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
-    for inv in sol.invariants.values():
-        np.testing.assert_allclose(inv.second_moment, inv.var + inv.mean**2, rtol=1e-14)
+def test_var_k_follows_its_rate_from_the_state_moments(rb):
+    """d/dt Var K = tr(Q E[w w^T]) = tr(Q (Sigma + mu mu^T)) exactly (L(K^2) - 2 K L K =
+    K_x^T D K_x with K_x = J w, D = J^-1 Q J^-1): the propagated Var K must equal the
+    trapezoidal integral of that rate over the propagated mu, Sigma (trapezoid error
+    O(dt^2), here < 1e-5 relative)."""
+    t = np.linspace(0, 100, 2001)
     with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert sol.success
+        warnings.simplefilter("error")  # the paper's case raises no warning at all
+        sol = casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    assert sol.success
+    second = sol.cov + np.einsum("ti,tj->tij", sol.mean, sol.mean)
+    rate = np.einsum("ii,tii->t", np.diag(PAPER_CASE["Q"]), second)
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    var_k = sol.invariants["K"].var
+    np.testing.assert_allclose(var_k - var_k[0], integral, rtol=1e-5, atol=1e-12)
+    # and the reported second moment is E[K^2] = Var K + E[K]^2 (plumbing of the output)
+    np.testing.assert_allclose(sol.invariants["K"].second_moment, var_k + sol.invariants["K"].mean ** 2, rtol=1e-14)

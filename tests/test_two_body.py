@@ -56,6 +56,7 @@ def test_model_layout_and_registration():
     full = two_body(Q=np.diag(Q_DIAG))
     assert full.param("Q").shape == (3, 3)
     case = MODELS["two-body"]
+    # The default case as issue #3 specifies it (casmom run two-body with no options).
     np.testing.assert_array_equal(case.mean0, [1, 0, 0, 0, 1.1, 0.2])
     np.testing.assert_array_equal(case.cov0, 1e-6 * np.eye(6))
     assert (case.t_final, case.dt_out, case.closure) == (10.0, 0.05, "gaussian")
