@@ -209,11 +209,12 @@ _KILL_SCRIPT = textwrap.dedent(
     from casmom.sweep import LocalBackend, sweep
 
     class Slow(LocalBackend):
-        # Slows each chunk down so that the parent's kill lands mid-way.
+        # After the first chunk has been handed over (and stored), block until killed: the
+        # parent's SIGKILL then lands mid-way whatever the machine's speed.
         def map(self, fn, specs, shared=None):
             for i, r in super().map(fn, specs, shared):
                 yield i, r
-                time.sleep(0.4)
+                time.sleep(3600)
 
     case = MODELS["rigid-body"]
     sweep(make_system(rigid_body(), "gaussian"), grid={"J[1]": np.linspace(11, 13, 6), "Q[0]": [0.004, 0.006]},
@@ -231,7 +232,7 @@ def test_killed_process_resumes_and_equals_uninterrupted(rb, tmp_path):
     script.write_text(_KILL_SCRIPT)
     proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     parts = parts_directory(out)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300  # only reached if the child never writes a chunk
     try:
         while time.monotonic() < deadline and not list(parts.glob("chunk_*.npz")):
             if proc.poll() is not None:
@@ -241,7 +242,7 @@ def test_killed_process_resumes_and_equals_uninterrupted(rb, tmp_path):
     finally:
         proc.wait(timeout=30)
     finished = sorted(parts.glob("chunk_*.npz"))
-    assert 1 <= len(finished) < 6 and not out.exists()
+    assert len(finished) == 1 and not out.exists()
     kw = dict(
         grid={"J[1]": np.linspace(11, 13, 6), "Q[0]": [0.004, 0.006]},
         outputs=["K.mean", "K.var"],
@@ -298,10 +299,14 @@ def test_unreachable_scheduler_is_explained():
     pytest.importorskip("distributed")
     from casmom.sweep import DaskBackend
 
-    with pytest.raises(
-        ValueError, match=r"could not reach the Dask scheduler at 'tcp://127.0.0.1:9'.*check the address"
-    ):
-        DaskBackend(address="tcp://127.0.0.1:9", timeout=1)
+    import socket
+
+    with socket.socket() as sock:  # a loopback port that was free a moment ago: nothing listens there
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    with pytest.raises(ValueError, match=rf"could not reach the Dask scheduler at '{address}'.*check the address"):
+        DaskBackend(address=address, timeout=1)
     with pytest.raises(ValueError, match="needs exactly one of client="):
         DaskBackend()
 
