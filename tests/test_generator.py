@@ -210,14 +210,19 @@ def test_generator_against_numeric_generator(planar):
 
 
 def test_numeric_generator_is_not_trivially_agreeing(planar):
-    """The independent implementation tells Ito from a wrong Ito term: drop the 1/2 and it
-    disagrees with the closed form of test_scalar_y_state_dependent_diffusion."""
+    """The independent implementation responds to the Ito term, not only to the drift: with the
+    noise covariance doubled its answer moves by exactly the Ito term D_01 of the closed form
+    (test_scalar_y_state_dependent_diffusion), and with zero noise it is the transport alone."""
     xv, tv, k, q = PLANAR_POINTS[0]
     f, g, Q, D = planar_numeric(xv, tv, k, q)
+    assert abs(D[0, 1]) > 1e-3  # the point has a non-trivial Ito term to detect
     got = numeric_generator(lambda v: v[0] * v[1], xv, f, g, Q, noise_degree=2)
     want = xv[1] * f[0] + xv[0] * f[1] + D[0, 1]
     assert got == pytest.approx(want, rel=1e-12)
-    assert abs((want + D[0, 1]) - got) > 0.1 * abs(D[0, 1])
+    doubled = numeric_generator(lambda v: v[0] * v[1], xv, f, g, 2 * np.asarray(Q), noise_degree=2)
+    assert doubled - got == pytest.approx(D[0, 1], rel=1e-9)
+    silent = numeric_generator(lambda v: v[0] * v[1], xv, f, g, 0 * np.asarray(Q), noise_degree=2)
+    assert silent == pytest.approx(xv[1] * f[0] + xv[0] * f[1], rel=1e-12)
 
 
 def test_y_free_of_state_has_zero_generator(planar):
