@@ -9,7 +9,7 @@ here, before it reaches CasADi, so a wrong size or a missing parameter is a
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from types import MappingProxyType
 
@@ -51,9 +51,9 @@ class Param:
     nonnegative: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.symbol, ca.SX) or not self.symbol.is_valid_input():
+        if not isinstance(self.symbol, (ca.SX, ca.MX)) or not self.symbol.is_valid_input():
             raise TypeError(
-                f"Param {self.name!r}: symbol must be a purely symbolic casadi.SX "
+                f"Param {self.name!r}: symbol must be a purely symbolic casadi.SX (or MX) "
                 f"(e.g. ca.SX.sym({self.name!r}, 3)), got {type(self.symbol).__name__}"
             )
         if not self.name.isidentifier():
@@ -111,6 +111,9 @@ class Param:
 class SDE:
     """An Ito SDE ``dx = f(t,x,p) dt + g(t,x,p) dB`` with ``E[dB dB^T] = Q(t,p) dt``.
 
+    Written in casadi.SX, or entirely in casadi.MX (then expanded to SX once, here: the
+    closures work element-wise; an MX operation without an SX form is a TypeError).
+
     Parameters
     ----------
     state : SX (n, 1)
@@ -151,13 +154,9 @@ class SDE:
     derived: tuple = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.state, ca.MX):
+            self._expand_mx()
         x = self.state
-        for label, val in (("state", x), ("drift", self.drift), ("diffusion", self.diffusion)):
-            if isinstance(val, ca.MX):
-                raise TypeError(
-                    f"SDE {label}: casadi.MX is not supported (moment closures need "
-                    f"element-wise symbolic operations); build the model with casadi.SX"
-                )
         if not isinstance(x, ca.SX) or not x.is_valid_input() or x.shape[1] != 1:
             raise TypeError(
                 "SDE state must be a purely symbolic SX column, e.g. ca.SX.sym('x', 3); "
@@ -250,6 +249,49 @@ class SDE:
         set_(self, "state_names", state_names)
         set_(self, "units", MappingProxyType(dict(self.units)))
         set_(self, "derived", derived)
+
+    def _expand_mx(self) -> None:
+        """An SDE written in casadi.MX: re-express every field in SX (the closures work
+        element-wise) by calling an MX Function with SX symbols of the same shapes and names.
+        Works for every MX operation that has an SX form; others raise a TypeError."""
+        x = self.state
+        if not x.is_valid_input() or x.shape[1] != 1:
+            raise TypeError(f"SDE state must be a purely symbolic column, e.g. ca.MX.sym('x', 3); got shape {x.shape}")
+        t = ca.MX.sym("t") if self.time is None else self.time
+        params = tuple(self.params.values()) if isinstance(self.params, Mapping) else tuple(self.params)
+        mixed = [nm for nm, v in [("time", t)] + [(f"param {p.name!r}", getattr(p, "symbol", None)) for p in params]
+                 if not isinstance(v, ca.MX)]
+        if mixed:
+            raise TypeError(
+                f"SDE: the state is casadi.MX but {', '.join(mixed)} is not; write the whole model in MX or "
+                f"in SX (SX is what casmom uses inside)"
+            )
+        if self.derived:
+            raise TypeError("SDE: derived outputs are only supported for models written in SX")
+        n_inv = len(self.invariants)
+        g = ca.MX(self.diffusion)
+        outs = [ca.MX(self.drift), g, ca.MX.eye(g.shape[1]) if self.noise_cov is None else ca.MX(self.noise_cov)]
+        outs += [ca.MX(u) for u in self.invariants.values()]
+        fun = ca.Function("mx_model", [x, t, *[p.symbol for p in params]], outs)
+        xs = ca.SX.sym(x.name() if x.is_symbolic() else "x", *x.shape)
+        ts = ca.SX.sym("t")
+        ps = [ca.SX.sym(p.name, *p.symbol.shape) for p in params]
+        try:
+            sx = fun(xs, ts, *ps)
+        except RuntimeError as exc:
+            raise TypeError(
+                f"SDE: this MX model uses an operation without an SX form, so casmom cannot expand it "
+                f"({str(exc).strip().splitlines()[-1]}); write the model in casadi.SX"
+            ) from None
+        sx = list(sx) if isinstance(sx, (list, tuple)) else [sx]
+        set_ = object.__setattr__
+        set_(self, "state", xs)
+        set_(self, "time", ts)
+        set_(self, "drift", sx[0])
+        set_(self, "diffusion", sx[1])
+        set_(self, "noise_cov", sx[2])
+        set_(self, "invariants", dict(zip(self.invariants, sx[3:3 + n_inv], strict=True)))
+        set_(self, "params", tuple(replace(p, symbol=s_) for p, s_ in zip(params, ps, strict=True)))
 
     # -- sizes and symbols -------------------------------------------------
     @property

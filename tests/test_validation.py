@@ -38,8 +38,28 @@ def test_state_must_be_symbolic_sx():
     with pytest.raises(TypeError, match="purely symbolic SX"):
         casmom.SDE(2 * X, -X, ca.SX.eye(2))
     xm = ca.MX.sym("x", 2)
-    with pytest.raises(TypeError, match="MX is not supported"):
-        casmom.SDE(xm, -xm, ca.MX.eye(2))
+    k = ca.SX.sym("k")
+    with pytest.raises(TypeError, match=r"the state is casadi.MX but param 'k' is not"):
+        casmom.SDE(xm, -xm, ca.MX.eye(2), params=[casmom.Param("k", k, 1.0)])
+
+
+def test_mx_model_is_expanded_to_sx_and_equals_the_sx_model():
+    """The rigid body written in MX gives the moments of the built-in SX model (second
+    implementation), to rounding: MX is expanded to SX once, at construction."""
+    w, J, Q = ca.MX.sym("w", 3), ca.MX.sym("J", 3), ca.MX.sym("Q", 3)
+    Jm = ca.diag(J)
+    sde = casmom.SDE(
+        w, -ca.mtimes(ca.diag(1 / J), ca.cross(w, ca.mtimes(Jm, w))), ca.diag(1 / J), noise_cov=ca.diag(Q),
+        params=[casmom.Param("J", J, PAPER_CASE["J"], positive=True), casmom.Param("Q", Q, PAPER_CASE["Q"])],
+        invariants={"K": 0.5 * ca.dot(w, ca.mtimes(Jm, w))},
+    )
+    assert isinstance(sde.state, ca.SX) and isinstance(sde.param("J").symbol, ca.SX)
+    t = np.linspace(0, 100, 11)
+    a = casmom.propagate(sde, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    b = casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    # equal up to the solver tolerance (rtol 1e-10): the two expression graphs round differently
+    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-8, atol=1e-9 * np.abs(b.cov).max())
+    np.testing.assert_allclose(a.invariants["K"].var, b.invariants["K"].var, rtol=1e-9)
 
 
 def test_invariant_must_be_scalar():
