@@ -94,6 +94,11 @@ def _print_summary(sol, out=sys.stdout) -> None:
         print(f"{nm:>10} {sol.mean[k, i]:14.6e} {sol.std[k, i]:14.6e}", file=out)
     for name, inv in sol.invariants.items():
         print(f"{'E[' + name + ']':>10} {inv.mean[k]:14.6e} {inv.std[k]:14.6e}   Var {name} = {inv.var[k]:.6e}", file=out)
+        for moment in ("mean", "second_moment"):
+            lo, hi = inv.extra.get(f"{moment}_lower"), inv.extra.get(f"{moment}_upper")
+            if lo is not None and hi is not None:
+                label = f"E[{name}]" if moment == "mean" else f"E[{name}^2]"
+                print(f"{'':>10} bounds on {label}: [{lo[k]:.7g}, {hi[k]:.7g}]", file=out)
     exact = [n for n, e in sol.meta.get("equations", {}).items() if e.get("exact")]
     print(f"exact (no closure error): {', '.join(exact) if exact else 'none'}", file=out)
 
