@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -345,11 +346,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (CliError, ValueError, TypeError, RuntimeError, ImportError) as exc:
-        print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+
+    def one_line(message, category, *_args, **_kwargs):
+        print(f"casmom {args.command}: {category.__name__}: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = one_line  # restored on exit; library callers keep their own
+        try:
+            return int(args.func(args) or 0)
+        except (CliError, ValueError, TypeError, RuntimeError, ImportError) as exc:
+            print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

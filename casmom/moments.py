@@ -211,12 +211,13 @@ class MomentSystem:
             e = gaussian_series(u, sym0, deg // 2)
             e2 = gaussian_series((u - centre) ** 2, sym0, deg)
         else:
+            ce = self.closure.expectation(u, sym0, what=f"initial E[{name}]")
             warnings.warn(
-                f"invariant {name!r} is not a polynomial: its initial moments use the "
-                f"{self.closure.name!r} closure, not an exact Gaussian expectation",
+                f"invariant {name!r} is not a polynomial: its initial moments E[{name}], Var {name} "
+                f"come from the {self.closure.name!r} closure ({ce.rule}), not an exact Gaussian expectation",
                 stacklevel=3,
             )
-            e = self.closure.expectation(u, sym0, what=f"initial E[{name}]").value
+            e = ce.value
             e2 = self.closure.expectation((u - centre) ** 2, sym0, what=f"initial Var {name}").value
         var = e2 - (e - centre) ** 2
         return e, var
