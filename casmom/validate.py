@@ -234,6 +234,15 @@ def _cause(z, t, level, exact) -> tuple[Cause, str]:
     bad = np.abs(zz) > level
     same_sign = bad.any() and abs(np.sign(zz[bad]).mean()) >= 0.8
     rho = _rank_correlation(t, np.abs(zz))
+    zmax = float(np.max(np.abs(zz)))
+    # Chance of so large a |z| among this output's comparisons if only sampling were at work
+    # (Bonferroni): below 1e-6 no trend is needed to clear the sampling.
+    p_chance = min(1.0, zz.size * math.erfc(min(zmax, 38.0) / math.sqrt(2.0)))
+    if p_chance < 1e-6 and not (same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5):
+        return "closure", (
+            f"|z| reaches {zmax:.1f}, beyond sampling noise for {zz.size} comparisons (chance p = {p_chance:.1g}), "
+            f"and the equation is not exact: the closure is the likely cause (or a biased sampler: check dt)"
+        )
     if same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5:
         return "closure", (
             f"|z| grows with time (rank correlation {rho:.2f}, mean |z| {early:.1f} -> {late:.1f}) with one "

@@ -55,6 +55,17 @@ def test_z_scores_worst_and_verdict_by_hand():
     assert strict["mean[x]"].cause == "sampler" and "exact" in strict["mean[x]"].note
 
 
+def test_a_huge_z_is_never_blamed_on_sampling():
+    # z = (1 - 0.9) / 0.01 = 10 at one time only, no trend: the chance of |z| >= 10 among 3 Gaussian
+    # comparisons is 3 erfc(10 / sqrt 2) ~ 5e-23, so a non-exact equation's closure is blamed.
+    sol, mc = _pair([1.0, 0.9, 1.0], [0.1, 0.01, 0.1], exact=False)
+    rep = validate(sol, mc)
+    assert rep["mean[x]"].cause == "closure" and "beyond sampling noise" in rep["mean[x]"].note
+    # a moderate excess (|z| = 5, chance 3 erfc(5 / sqrt 2) ~ 2e-6 > 1e-6) stays "sampling"
+    sol, mc = _pair([1.0, 0.95, 1.0], [0.1, 0.01, 0.1], exact=False)
+    assert validate(sol, mc)["mean[x]"].cause == "sampling"
+
+
 def test_zero_standard_error():
     # se = 0 with equal values is agreement (z = 0); with different values it is not (|z| = inf).
     sol, mc = _pair([1.0, 1.0, 1.0], [0.0, 0.0, 0.1])
