@@ -86,9 +86,19 @@ def _time_grid(t_final: float, dt_out: float) -> np.ndarray:
     return np.linspace(0.0, t_final, k + 1)
 
 
+def _closure_label(desc: dict) -> str:
+    """'cumulant:6', 'gaussian (fifth)', 'linearized': the closure as a user would name it."""
+    rule = desc.get("rule")
+    if desc.get("spec"):
+        return str(desc["spec"])
+    if isinstance(rule, dict) and rule.get("rule"):
+        return f"{desc.get('name')} ({rule['rule']} rule for non-polynomial integrands)"
+    return str(desc.get("name"))
+
+
 def _print_summary(sol, out=sys.stdout) -> None:
     k = len(sol.t) - 1
-    print(f"model {sol.meta.get('model')}  closure {sol.meta.get('closure', {}).get('name')}  "
+    print(f"model {sol.meta.get('model')}  closure {_closure_label(sol.meta.get('closure', {}))}  "
           f"status {sol.status}  t = {sol.t[0]:g} .. {sol.t[-1]:g} ({len(sol.t)} outputs)", file=out)
     print(f"{'':>10} {'mean':>14} {'std':>14}   at t = {sol.t[k]:g}", file=out)
     for i, nm in enumerate(sol.state_names):

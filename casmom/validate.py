@@ -196,7 +196,7 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
 
 def _closure_name(c) -> str:
     if isinstance(c, Mapping):
-        return str(c.get("name", c))
+        return str(c.get("spec", c.get("name", c)))
     return "?" if c is None else str(c)
 
 
