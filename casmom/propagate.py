@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from .moments import MomentSystem, make_system
-from .sde import SDE, check_time_grid
+from .sde import SDE, check_covariance, check_time_grid
 from .solution import InvariantMoments, Solution
 
 __all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning", "initial_moments"]
@@ -212,10 +212,8 @@ def propagate(
     sde = system.sde
     t = _time_grid(t)
     values = sde.resolve_params(params)
-    sde.check_noise_cov(values, float(t[0]))
     pvec = sde.flat_params(values)
-    m0 = _initial_vector(system, mean0, cov0, pvec)
-    _check_finite_start(system, float(t[0]), m0, pvec, mean0)
+    m0 = _start(system, float(t[0]), mean0, cov0, pvec)
     meta = {
         **_static_meta(system),
         "params": {k: v.tolist() for k, v in values.items()},
@@ -289,14 +287,33 @@ def _closure_cause(system, t, k, m, pvec, step):
     return explain(system, float(t[k]), float(t[k + 1]), m, pvec, advance)
 
 
-def _check_finite_start(system, t0, m0, pvec, mean0) -> None:
+def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
+    """Validated initial moments ``m0``: ``Q(t0, p)`` symmetric PSD, ``m0`` and ``d/dt m(t0)``
+    finite -- all three from one CasADi call (``start``, built once per system), since each
+    call from Python costs tens of microseconds."""
+    mean0, cov0 = _initial_state(system, mean0, cov0)
+    cache = system._integrators
+    if "start" not in cache:
+        sde = system.sde
+        t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
+        p = ca.SX.sym("p", sde.param_vector.shape[0])
+        q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
+        m = system.initial(mu0, c0, p)
+        cache["start"] = ca.Function("start", [t, mu0, c0, p], [q, m, system.rhs(t, m, p)])
+    q, m0, rate = (v.full() for v in cache["start"](t0, mean0, cov0, pvec))
+    check_covariance(q, f"noise covariance Q(t={t0:g}) of {system.sde.name!r}", fix="check the noise parameters")
+    m0 = m0.ravel()
+    _check_finite_start(system, t0, m0, rate.ravel(), mean0)
+    return m0
+
+
+def _check_finite_start(system, t0, m0, rate, mean0) -> None:
     """Raise ``ValueError`` if the initial moments, or their rates at ``t0``, are not finite:
     the model is singular at the initial state (e.g. the two-body problem at r = 0)."""
     names = getattr(system, "names", None) or [f"m[{i}]" for i in range(len(m0))]
     bad = [names[i] for i in np.flatnonzero(~np.isfinite(m0))]
     what = "initial moments"
     if not bad:
-        rate = np.array(system.rhs(t0, m0, pvec), dtype=float).ravel()
         bad = [f"d/dt {names[i]}" for i in np.flatnonzero(~np.isfinite(rate))]
         what = f"moment rates at t = {t0:g}"
     if bad:
@@ -324,19 +341,38 @@ def _static_meta(system: MomentSystem) -> dict:
     return cache[key]
 
 
+def _all_positive_definite(a: np.ndarray) -> bool:
+    """True iff every matrix of the stack ``a (nt, n, n)`` is positive definite: a Cholesky
+    factorization vectorized over the stack (n^3/6 array operations of length nt), which for
+    the small n of moment systems beats nt separate LAPACK calls several times over."""
+    nt, n, _ = a.shape
+    if n > 6:
+        try:
+            np.linalg.cholesky(a)
+            return True
+        except np.linalg.LinAlgError:
+            return False
+    L = np.zeros_like(a)
+    for j in range(n):
+        d = a[:, j, j] - np.einsum("tk,tk->t", L[:, j, :j], L[:, j, :j])
+        if not np.all(d > 0):
+            return False
+        L[:, j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            L[:, i, j] = (a[:, i, j] - np.einsum("tk,tk->t", L[:, i, :j], L[:, j, :j])) / L[:, j, j]
+    return True
+
+
 def _first_not_psd(cov: np.ndarray, solver: Cvodes):
     """First output index whose covariance has an eigenvalue below ``-tol``, and that
     eigenvalue; ``None`` if all are PSD within ``tol = 100 atol + 1e3 rtol |lambda|_max``."""
-    # Fast path: a Cholesky factor of every cov + tol I exists iff no eigenvalue is below
-    # -tol (5x cheaper than the eigenvalues, which are computed only when it fails).
+    # Fast path: cov + tol/2 I is positive definite iff no eigenvalue is below -tol/2; the
+    # eigenvalues are computed only when that fails.
     bound = np.abs(np.einsum("tii->t", cov))  # the trace bounds lambda_max of a PSD matrix
     tol = 100 * solver.atol + 1e3 * solver.rtol * np.maximum(bound, 1e-300)
     n = cov.shape[-1]
-    try:
-        np.linalg.cholesky(cov + (0.5 * tol)[:, None, None] * np.eye(n))
+    if _all_positive_definite(cov + (0.5 * tol)[:, None, None] * np.eye(n)):
         return None
-    except np.linalg.LinAlgError:
-        pass
     lam = np.linalg.eigvalsh(cov)
     scale = np.maximum(np.abs(lam).max(axis=1), 1e-300)
     tol = 100 * solver.atol + 1e3 * solver.rtol * scale
