@@ -174,18 +174,19 @@ def _plot_run(sol, path: str) -> None:
     plt.close(fig)
 
 
-def _monte_carlo(args, sde, params, mean0, cov0, t):
+def _monte_carlo(args, case, sde, params, mean0, cov0, t):
     from .montecarlo import monte_carlo
 
     if args.samples < 2:
         raise CliError(f"--samples must be >= 2, got {args.samples}")
+    dt = args.dt if args.dt is not None else case.mc_dt
     return monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=args.samples, seed=args.seed, params=params,
-                       dt=args.dt, scheme=args.scheme, progress=not args.quiet)
+                       dt=dt, scheme=args.scheme, progress=not args.quiet)
 
 
 def _cmd_mc(args) -> int:
     case, sde, params, mean0, cov0, t = _case_inputs(args)
-    mc = _monte_carlo(args, sde, params, mean0, cov0, t)
+    mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
     k = len(mc.t) - 1
     print(f"model {sde.name}  Monte Carlo {mc.samples} paths  scheme {mc.meta.get('scheme')}  dt {mc.meta.get('dt')}"
           f"  seed {args.seed}  status {mc.status}")
@@ -209,7 +210,7 @@ def _cmd_validate(args) -> int:
     case, sde, params, mean0, cov0, t = _case_inputs(args)
     system = make_system(sde, args.closure or case.closure)
     sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
-    mc = _monte_carlo(args, sde, params, mean0, cov0, t)
+    mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
     report = validate(sol, mc, level=args.level)
     print(report.format())
     return 0 if report.passed else 1
@@ -292,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
         q.add_argument("--seed", type=int, default=0, help="seed of the random streams")
         q.add_argument("--dt", type=float, default=None,
-                       help="time step, model's time unit (default: the output spacing, refined if stiff)")
+                       help="time step, model's time unit (default: the model's validated step -- two-body "
+                            "0.05/32 TU -- else the output spacing, refined if stiff)")
         q.add_argument("--scheme", default="auto", help="em, heun, platen or auto (heun for additive noise)")
         q.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -240,7 +240,8 @@ def _cause(z, t, level, exact) -> tuple[Cause, str]:
     p_chance = min(1.0, zz.size * math.erfc(min(zmax, 38.0) / math.sqrt(2.0)))
     if p_chance < 1e-6 and not (same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5):
         return "closure", (
-            f"|z| reaches {zmax:.1f}, beyond sampling noise for {zz.size} comparisons (chance p = {p_chance:.1g}), "
+            f"|z| reaches {zmax:.1f}, beyond sampling noise for {zz.size} comparisons "
+            f"(chance {'p < 1e-300' if p_chance < 1e-300 else f'p = {p_chance:.1g}'}), "
             f"and the equation is not exact: the closure is the likely cause (or a biased sampler: check dt)"
         )
     if same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5:

@@ -106,3 +106,10 @@ def test_paper_runs_end_to_end(tmp_path, capsys):
     eh = s["two_body"]["E[h]"]
     assert eh["lower_bound"] <= eh["closure"] <= eh["upper_bound"]
     assert {"ratio", "z_vs_8", "z_vs_24"} <= set(s["two_body"]["isotropic_rate_over_p_E[h|r|^2]"])
+
+
+def test_mc_uses_the_models_validated_step(tmp_path):
+    # two-body: the step of docs/two_body.md's step study (0.05/32), not the coarse default rule
+    out = tmp_path / "tb.json"
+    assert main(["mc", "two-body", "--samples", "200", "--t-final", "0.1", "--out", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["meta"]["dt"] == pytest.approx(0.05 / 32)

@@ -28,6 +28,9 @@ class Case:
     description: str = ""
     closure: str = "gaussian"
     extra: dict = field(default_factory=dict)
+    #: Monte Carlo step whose discretization bias is below the statistical error of the
+    #: study's sample size (None: monte_carlo's default rule); `casmom mc/validate` use it.
+    mc_dt: float | None = None
 
 
 #: name on the command line -> Case.  Other modules add their models here at import.
@@ -45,6 +48,9 @@ MODELS: dict[str, Case] = {
         "perturbed two-body problem, canonical units (mu = 1, Q = diag(1e-5, 2e-5, 4e-5), white-noise "
         "accelerations); invariants h = |r x v|^2 and E, with the paper's bounds on E[h], E[h^2]",
         "gaussian",
+        # the step study of docs/two_body.md: at 0.05/32 the noise-free orbit's error is 0.29
+        # Monte Carlo standard errors of the mean at 10^5 paths (1.14 at 0.05/16)
+        mc_dt=0.0015625,
     ),
 }
 
