@@ -87,8 +87,8 @@ def _summary(rb, tb, t_rb, t_tb) -> dict:
                    "lower_bound": b["second_lower"], "upper_bound": b["second_upper"]},
         "bound_violations_beyond_3se": {"E[h]": tb["bounds"]["closure_bounds_violated_E[h]"],
                                         "E[h^2]": tb["bounds"]["closure_bounds_violated_E[h2]"]},
-        "first_time_state_mean_abs_z_over_3": tb["first_time_mean_abs_z_over_3"],
-        "first_time_state_var_abs_z_over_3": tb["first_time_var_abs_z_over_3"],
+        "first_time_state_mean_abs_z_over_5": tb["first_time_mean_abs_z_over_5"],
+        "first_time_state_var_abs_z_over_5": tb["first_time_var_abs_z_over_5"],
         "isotropic_rate_over_p_E[h|r|^2]": {k2: tb["isotropic_check"][k2] for k2 in ("ratio", "ratio_se", "z_vs_8",
                                                                                   "z_vs_24")},
     }
@@ -134,8 +134,8 @@ Gaussian closure (fifth-degree rule) against {t['samples']} Monte Carlo paths, t
 The bounds (integrated from the closure's second moments) are violated by the Monte Carlo beyond
 3 s.e. at {t['bound_violations_beyond_3se']['E[h]']} output times for E[h] and
 {t['bound_violations_beyond_3se']['E[h^2]']} for E[h²]. The Gaussian assumption breaks along the
-orbit: a state variance first leaves |z| ≤ 3 at t = {t['first_time_state_var_abs_z_over_3']:g}, a state
-mean at t = {t['first_time_state_mean_abs_z_over_3']:g}.
+orbit: a state variance first exceeds |z| = 5 (beyond chance over all output times) at
+t = {t['first_time_state_var_abs_z_over_5']}, a state mean at t = {t['first_time_state_mean_abs_z_over_5']}.
 
 Isotropic noise Q = pI: the sampled rate of E[h²] divided by p E[h|r|²] is
 {iso['ratio']:.2f} ± {iso['ratio_se']:.2f} (z = {iso['z_vs_8']:+.1f} against our 8, z = {iso['z_vs_24']:+.1f}

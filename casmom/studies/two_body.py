@@ -201,6 +201,11 @@ def two_body_study(
                      np.diagonal(mc.cov_se, axis1=1, axis2=2)))
     first = np.flatnonzero(np.nanmax(zvar, axis=1) > 3)
     report["first_time_var_abs_z_over_3"] = float(t[first[0]]) if first.size else None
+    # |z| > 5 is beyond chance over all 6 x nt comparisons (Bonferroni: 6 nt erfc(5/sqrt 2) < 1e-3
+    # for nt <= 290), so the first time it happens dates the closure's breakdown, not a fluctuation.
+    for label, zz in (("mean", zmean), ("var", zvar)):
+        first = np.flatnonzero(np.nanmax(zz, axis=1) > 5)
+        report[f"first_time_{label}_abs_z_over_5"] = float(t[first[0]]) if first.size else None
     other = {}
     for name, s in sols.items():
         other[name] = {
