@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .solution import InvariantMoments, Solution, jsonable
+from .solution import InvariantMoments, MomentHistory, Solution, jsonable
 
 __all__ = ["InvariantStats", "MonteCarloResult", "MCStatus"]
 
@@ -56,7 +56,7 @@ class InvariantStats:
 
 
 @dataclass(frozen=True)
-class MonteCarloResult:
+class MonteCarloResult(MomentHistory):
     """Monte Carlo sample moments on the output grid ``t (nt,)``.
 
     ``mean (nt, n)`` and ``cov (nt, n, n)`` (unbiased) with standard errors
@@ -80,15 +80,6 @@ class MonteCarloResult:
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
     paths: np.ndarray | None = None
-
-    @property
-    def success(self) -> bool:
-        return self.status == "success"
-
-    @property
-    def std(self) -> np.ndarray:
-        """Sample standard deviations of the states, ``(nt, n)``."""
-        return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
 
     # -- conversions -------------------------------------------------------
     def to_dict(self) -> dict:

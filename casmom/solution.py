@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["InvariantMoments", "Solution", "Status", "jsonable"]
+__all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
 
 Status = Literal["success", "integrator_failed", "covariance_not_psd"]
 
@@ -39,8 +39,21 @@ class InvariantMoments:
         return out
 
 
+class MomentHistory:
+    """What every moment history (propagated or sampled) derives from ``status`` and ``cov``."""
+
+    @property
+    def success(self) -> bool:
+        return self.status == "success"
+
+    @property
+    def std(self) -> np.ndarray:
+        """Standard deviations of the states, ``(nt, n)``."""
+        return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
+
+
 @dataclass(frozen=True)
-class Solution:
+class Solution(MomentHistory):
     """Moment history ``t (nt,)``, ``mean (nt,n)``, ``cov (nt,n,n)``, ``invariants``.
 
     ``status`` is ``"success"`` or names what went wrong; ``message`` says more
@@ -56,15 +69,6 @@ class Solution:
     status: Status = "success"
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
-
-    @property
-    def success(self) -> bool:
-        return self.status == "success"
-
-    @property
-    def std(self) -> np.ndarray:
-        """Standard deviations of the states, ``(nt, n)``."""
-        return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
 
     # -- conversions -------------------------------------------------------
     def to_dict(self) -> dict:
