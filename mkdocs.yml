@@ -47,6 +47,20 @@ nav:
 # writes beside its figure; it is linked from no page and not part of the site.
 exclude_docs: |
   figures/*.md
+  hooks/
+
+# Math: pymdownx.arithmatex (generic mode) leaves \( \) / \[ \] in arithmatex elements and
+# KaTeX typesets them in the browser, from the copy casmom ships (casmom/studies/katex/, put
+# into the site by the hook below): the site renders its equations with no network.
+hooks:
+  - docs/hooks/katex.py
+
+extra_javascript:
+  - assets/katex/katex.min.js
+  - assets/katex/render.js
+
+extra_css:
+  - assets/katex/katex.min.css
 
 validation:
   nav:
@@ -78,6 +92,12 @@ plugins:
             signature_crossrefs: true
             show_symbol_type_heading: true
             show_symbol_type_toc: true
+            # signatures wrapped by a formatter (ruff, pinned in the docs extra) at this width
+            line_length: 80
+            docstring_options:
+              ignore_init_summary: true
+            show_if_no_docstring: false
+            annotations_path: brief
 
 markdown_extensions:
   - tables
@@ -87,3 +107,5 @@ markdown_extensions:
       permalink: true
   - pymdownx.superfences
   - pymdownx.highlight
+  - pymdownx.arithmatex:
+      generic: true
