@@ -111,7 +111,9 @@ def wait_ready(driver, timeout: float = 10.0) -> None:
     from selenium.webdriver.support.ui import WebDriverWait
 
     WebDriverWait(driver, timeout).until(lambda d: d.execute_script("return document.readyState") == "complete")
-    driver.execute_async_script("const done = arguments[arguments.length - 1]; document.fonts.ready.then(() => done());")
+    driver.execute_async_script(
+        "const done = arguments[arguments.length - 1]; document.fonts.ready.then(() => done());"
+    )
     WebDriverWait(driver, timeout).until(
         lambda d: d.execute_script("return !document.querySelector('.arithmatex:not([data-typeset])')")
     )

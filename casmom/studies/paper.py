@@ -3,10 +3,12 @@
 Writes into ``out``:
 
     rigid-body/   kinetic_energy.png, angular_velocity.png (the paper's figures 1-2),
-                  agreement.md, summary.json, moments.json, monte_carlo.json
-    two-body/     two_body_study.png, two_body_study.json (E[h] with the paper's bounds,
+                  agreement.md, summary.json, moments.json, monte_carlo.json, report.html
+    two-body/     two_body_study.png, two_body_study.json, report.html (E[h] with the paper's bounds,
                   where the Gaussian closure breaks)
     summary.md, summary.json   the headline numbers of both, with their provenance
+    report.html                both studies on one self-contained page (figures, tables, model,
+                               closure, Monte Carlo settings, versions)
 """
 
 from __future__ import annotations
@@ -53,9 +55,15 @@ def paper(
     summary = _summary(rb, tb, t_rb, t_tb)
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1, default=str) + "\n")
     (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
+    from .report import paper_report
+    from .rigid_body import TABLE_TIMES
+
+    paper_report(summary, rb, tb, out / "report.html", times=[t for t in TABLE_TIMES if t <= rb.solution.t[-1]]
+                 or [float(rb.solution.t[-1])], rigid_figures=rb.files,
+                 two_body_figure=out / "two-body" / "two_body_study.png")
     if echo:
         print((out / "summary.md").read_text())
-        print(f"wrote {out}/summary.md, summary.json, rigid-body/, two-body/")
+        print(f"wrote {out}/report.html, summary.md, summary.json, rigid-body/, two-body/")
     return summary
 
 

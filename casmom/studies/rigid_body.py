@@ -46,7 +46,8 @@ def rigid_body_study(
     """Run the paper's rigid-body study and (if ``out``) write into that folder:
     ``kinetic_energy.png`` (paper fig. 1), ``angular_velocity.png`` (fig. 2),
     ``agreement.md`` / ``summary.json`` (moment value, Monte Carlo value, its standard
-    error and the z-score at :data:`TABLE_TIMES`), ``moments.json`` and ``monte_carlo.json``.
+    error and the z-score at :data:`TABLE_TIMES`), ``moments.json``, ``monte_carlo.json``
+    and ``report.html`` (all of it on one self-contained page).
     """
     from ..models import get_case
     from ..moments import make_system
@@ -89,6 +90,10 @@ def rigid_body_study(
             json.dumps(jsonable({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
                                  "report": report.to_dict()}), indent=1, default=str)
         )
+        from .report import rigid_body_report
+
+        files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings), outdir / "report.html",
+                                            times=times, figures=files)
     if echo:
         print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
         print(f"build {timings['build_s'] * 1e3:.0f} ms, moment ODE {timings['propagate_s'] * 1e3:.1f} ms, "

@@ -14,7 +14,8 @@ the mean position, and (unless ``--no-halving``) a whole second Monte Carlo at
 z-scores, the paper's bounds on E[h] and E[h^2] against the Monte Carlo, and how far
 the distribution is from Gaussian (the cloud bends along the orbit).
 
-Writes ``two_body_study.png`` and ``two_body_study.json`` into ``--out``.
+Writes ``two_body_study.png``, ``two_body_study.json`` and ``report.html`` (one self-contained page)
+into ``--out``.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from ..bounds import h_rate_coefficients
 from ..models import MODELS, two_body
 from ..montecarlo import monte_carlo
 from ..propagate import propagate
+from ..solution import jsonable
+from .report import two_body_report
 
 __all__ = ["two_body_study"]
 
@@ -128,8 +131,8 @@ def two_body_study(
     out: str | Path = "results/two-body",
     echo: bool = False,
 ) -> dict:
-    """Run the two-body study (see the module docstring); write ``two_body_study.png`` and
-    ``two_body_study.json`` into ``out`` and return the report as a dict."""
+    """Run the two-body study (see the module docstring); write ``two_body_study.png``,
+    ``two_body_study.json`` and ``report.html`` into ``out`` and return the report as a dict."""
     if solve_ivp is None:
         raise ImportError("the two-body study needs scipy for its Kepler reference: pip install 'casmom[study]'")
     out = Path(out)
@@ -254,11 +257,14 @@ def two_body_study(
     report["isotropic_check"] = isotropic_check(samples, seed, 2 * dt, min(t_final, 5.0))
     if echo:
         _print(report)
+    report["solution_meta"] = jsonable(sol.meta)
+    report["monte_carlo_meta"] = jsonable(mc.meta)
     out.mkdir(parents=True, exist_ok=True)
     (out / "two_body_study.json").write_text(json.dumps(report, indent=1) + "\n")
     _figure(out / "two_body_study.png", t, sol, sols, mc, report, kept)
+    two_body_report(report, out / "report.html", figure=out / "two_body_study.png")
     if echo:
-        print(f"wrote {out / 'two_body_study.json'} and {out / 'two_body_study.png'}")
+        print(f"wrote {out / 'two_body_study.json'}, {out / 'two_body_study.png'} and {out / 'report.html'}")
     return report
 
 

@@ -1,0 +1,602 @@
+r"""One self-contained HTML page per study (``report.html``): figures, tables, the model, the
+closure, the Monte Carlo settings and the versions, readable from disk with no network.
+
+Figures are embedded as base64 PNG; the math is typeset by the KaTeX that casmom ships
+(``casmom/studies/katex/``), inlined with its fonts as ``data:`` URIs, so the page needs no
+CDN and no file beside it. ``casmom study rigid-body``, ``casmom study two-body`` and
+``casmom paper`` write theirs through :class:`Report`.
+
+Text passed to :meth:`Report.text` (and table cells) uses a small markup: ``$...$`` is inline
+LaTeX, `` `...` `` is code, ``**...**`` is bold; everything else is escaped.
+
+>>> rep = Report("Example")
+>>> rep.section("Model")
+>>> rep.text(r"Itô SDE $dx = f\,dt + g\,dB$ with `closure='gaussian'`.")
+>>> rep.equation(r"\dot\mu = \mathbb{E}[f]")
+>>> "arithmatex" in rep.html()
+True
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import html
+import os
+import platform
+import re
+import sys
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+
+__all__ = [
+    "Report",
+    "KATEX_DIR",
+    "KATEX_VERSION",
+    "validation_table",
+    "rigid_body_report",
+    "two_body_report",
+    "paper_report",
+]
+
+KATEX_DIR = Path(__file__).resolve().parent / "katex"
+KATEX_VERSION = "0.19.1"
+
+_TOKEN = re.compile(r"(\$[^$]+\$|`[^`]+`)")
+_BOLD = re.compile(r"\*\*(.+?)\*\*")
+_ITALIC = re.compile(r"\*([^*\s][^*]*?)\*")
+
+_CSS = """
+body { font: 16px/1.5 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: #1d1d1f;
+       max-width: 62rem; margin: 2rem auto; padding: 0 1.5rem; }
+h1 { font-weight: 600; font-size: 1.9rem; margin-bottom: .2rem; }
+h2 { font-weight: 600; font-size: 1.35rem; margin-top: 2.2rem; border-bottom: 1px solid #ddd; }
+h3 { font-weight: 600; font-size: 1.12rem; margin-top: 1.6rem; }
+.subtitle { color: #555; margin-top: 0; }
+code, pre { font: .88em/1.4 ui-monospace, "SFMono-Regular", Menlo, Consolas, monospace; background: #f4f4f6; }
+code { padding: .05em .3em; border-radius: 3px; }
+pre { padding: .8rem 1rem; overflow-x: auto; border-radius: 4px; }
+table { border-collapse: collapse; margin: .8rem 0 1.2rem; font-size: .92rem; }
+p.caption { color: #444; font-size: .92rem; margin: 1rem 0 -.4rem; }
+table.kv td { text-align: left; }
+th, td { padding: .25rem .7rem; border-bottom: 1px solid #e3e3e6; text-align: right; }
+th { background: #f4f4f6; font-weight: 600; }
+th:first-child, td:first-child { text-align: left; }
+td.bad { color: #b00020; font-weight: 600; }
+figure { margin: 1rem 0 1.6rem; }
+figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
+figcaption { color: #444; font-size: .92rem; margin-top: .3rem; }
+div.arithmatex { overflow-x: auto; }
+footer { margin-top: 3rem; color: #777; font-size: .85rem; }
+"""
+
+
+def _markup(text: object) -> str:
+    """``$tex$`` -> inline math, `` `code` `` -> code, ``**b**`` -> bold; the rest escaped."""
+    out = []
+    for part in _TOKEN.split(str(text)):
+        if part.startswith("$") and part.endswith("$") and len(part) > 2:
+            out.append(f'<span class="arithmatex">\\({html.escape(part[1:-1], quote=False)}\\)</span>')
+        elif part.startswith("`") and part.endswith("`") and len(part) > 2:
+            out.append(f"<code>{html.escape(part[1:-1], quote=False)}</code>")
+        else:
+            out.append(_ITALIC.sub(r"<em>\1</em>", _BOLD.sub(r"<strong>\1</strong>", html.escape(part, quote=False))))
+    return "".join(out)
+
+
+def _cell(value: object) -> str:
+    if isinstance(value, bool) or value is None:
+        return "—" if value is None else ("yes" if value else "no")
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return _markup(value)
+
+
+def _katex_assets() -> tuple[str, str]:
+    """KaTeX's css with every font inlined as a ``data:`` URI, and its js plus casmom's
+    ``render.js``: what a report needs to typeset its math offline."""
+    css = (KATEX_DIR / "katex.min.css").read_text(encoding="utf-8")
+
+    def inline(match: re.Match) -> str:
+        font = KATEX_DIR / match.group(1)
+        return f"url(data:font/woff2;base64,{base64.b64encode(font.read_bytes()).decode('ascii')})"
+
+    css = re.sub(r"url\((fonts/[^)]+\.woff2)\)", inline, css)
+    js = (KATEX_DIR / "katex.min.js").read_text(encoding="utf-8")
+    js += "\n" + (KATEX_DIR / "render.js").read_text(encoding="utf-8")
+    return css, js.replace("</script", "<\\/script")
+
+
+class Report:
+    """An HTML report built section by section, then written as one file.
+
+    Parameters
+    ----------
+    title : str
+        The page's title and first heading.
+    subtitle : str, optional
+        One line under the title (markup as in :meth:`text`).
+    """
+
+    def __init__(self, title: str, subtitle: str = ""):
+        self.title = str(title)
+        self._depth = 0
+        self._parts: list[str] = [f"<h1>{html.escape(self.title)}</h1>"]
+        if subtitle:
+            self._parts.append(f'<p class="subtitle">{_markup(subtitle)}</p>')
+
+    def section(self, title: str) -> None:
+        """Start a section (an ``<h2>``, or an ``<h3>`` inside a :meth:`part`)."""
+        level = 2 + self._depth
+        self._parts.append(f"<h{level}>{_markup(title)}</h{level}>")
+
+    @contextlib.contextmanager
+    def part(self, title: str) -> Iterator[None]:
+        """A part holding sections of its own (``with rep.part("Part 1"): rep.section(...)``)."""
+        self.section(title)
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+
+    def text(self, text: str) -> None:
+        """A paragraph: ``$...$`` inline math, `` `...` `` code, ``**...**`` bold."""
+        self._parts.append(f"<p>{_markup(text)}</p>")
+
+    def equation(self, tex: str) -> None:
+        """A displayed LaTeX equation (``aligned`` and the like are fine)."""
+        self._parts.append(f'<div class="arithmatex">\\[{html.escape(tex, quote=False)}\\]</div>')
+
+    def pre(self, text: str) -> None:
+        """Preformatted text (a log, a plain-text table)."""
+        self._parts.append(f"<pre>{html.escape(str(text), quote=False)}</pre>")
+
+    def table(
+        self,
+        header: Sequence[object],
+        rows: Iterable[Sequence[object]],
+        caption: str = "",
+        bad: Iterable[tuple[int, int]] = (),
+        *,
+        kind: str = "",
+    ) -> None:
+        """A table; cells are formatted (floats to 6 significant digits, booleans as yes/no,
+        strings with the :meth:`text` markup). ``bad`` lists ``(row, column)`` cells to
+        flag (a failed comparison)."""
+        flagged = set(bad)
+        lines = [f'<p class="caption">{_markup(caption)}</p>'] if caption else []
+        lines.append(f'<table class="{kind}">' if kind else "<table>")
+        if any(str(h) for h in header):
+            lines.append("<tr>" + "".join(f"<th>{_markup(h)}</th>" for h in header) + "</tr>")
+        for i, row in enumerate(rows):
+            cells = "".join(
+                f'<td class="bad">{_cell(v)}</td>' if (i, j) in flagged else f"<td>{_cell(v)}</td>"
+                for j, v in enumerate(row)
+            )
+            lines.append(f"<tr>{cells}</tr>")
+        lines.append("</table>")
+        self._parts.append("\n".join(lines))
+
+    def items(self, mapping: Mapping[str, object], caption: str = "") -> None:
+        """A two-column table of ``name: value`` (nested mappings are written inline)."""
+
+        def show(v):
+            if isinstance(v, Mapping):
+                return ", ".join(f"{k} = {show(x)}" for k, x in v.items())
+            if isinstance(v, (list, tuple)):
+                return "[" + ", ".join(show(x) for x in v) + "]"
+            return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+        self.table(["", ""], [(k, f"`{show(v)}`") for k, v in mapping.items()], caption=caption, kind="kv")
+
+    def figure(self, png: str | Path | bytes, caption: str = "", alt: str = "") -> None:
+        """A PNG (a path or its bytes), embedded as a base64 ``data:`` URI."""
+        data = png if isinstance(png, bytes) else Path(png).read_bytes()
+        if not data.startswith(b"\x89PNG"):
+            raise ValueError(f"figure: expected a PNG file or its bytes, got {str(png)[:80]!r}")
+        src = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+        cap = f"<figcaption>{_markup(caption)}</figcaption>" if caption else ""
+        self._parts.append(f'<figure><img src="{src}" alt="{html.escape(alt or caption)}">{cap}</figure>')
+
+    # -- the sections every study has ------------------------------------------------
+    def closure(self, meta: Mapping[str, object]) -> None:
+        """The closure of a solution (``Solution.meta``): its name and settings, the
+        exactness of each equation, the solver, and the closure's error estimate when the
+        metadata carries one (``meta["error"]``)."""
+        closure = dict(meta.get("closure", {}))
+        self.section("Closure")
+        self.items(closure, caption="closure")
+        eqs = meta.get("equations", {})
+        if eqs:
+            rows = [
+                (f"`{k}`", v.get("closure"), v.get("degree"), v.get("rule"), v.get("exact")) for k, v in eqs.items()
+            ]
+            self.table(
+                ["equation", "closed as", "integrand degree", "rule", "propagated value exact"],
+                rows,
+                caption="How each moment equation was closed (`exact`: the integrand needs only the tracked "
+                "moments; the last column also asks that everything it reads is exact)",
+            )
+        if "error" in meta:
+            self.section("Error estimate of the closure")
+            err = meta["error"]
+            self.items(err if isinstance(err, Mapping) else {"error": err})
+        if "solver" in meta:
+            self.items(meta["solver"], caption="moment ODE solver")
+
+    def monte_carlo(self, meta: Mapping[str, object], samples: int | None = None) -> None:
+        """The Monte Carlo settings (``MonteCarloResult.meta``)."""
+        self.section("Monte Carlo")
+        keys = (
+            "scheme",
+            "weak_order",
+            "dt",
+            "steps_per_output",
+            "samples",
+            "seed",
+            "backend",
+            "rng",
+            "nonfinite_paths",
+        )
+        shown = {k: meta[k] for k in keys if k in meta}
+        if samples is not None:
+            shown.setdefault("samples", samples)
+        self.items(shown)
+
+    def versions(self, versions: Mapping[str, str] | None = None) -> None:
+        """The versions the results were computed with (``meta["versions"]``), plus Python,
+        matplotlib and the platform."""
+        import matplotlib
+
+        v = dict(versions or {})
+        v.setdefault("python", platform.python_version())
+        v.setdefault("matplotlib", matplotlib.__version__)
+        v.setdefault("platform", platform.platform())
+        v["KaTeX (math in this page)"] = KATEX_VERSION
+        self.section("Versions")
+        self.items(v)
+
+    # -- output ----------------------------------------------------------------------
+    def html(self) -> str:
+        """The whole page, self-contained (KaTeX and its fonts inlined)."""
+        css, js = _katex_assets()
+        body = "\n".join(self._parts)
+        cmd = html.escape(" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else "")
+        return (
+            '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+            '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+            f"<title>{html.escape(self.title)}</title>\n"
+            f"<style>{css}</style>\n<style>{_CSS}</style>\n</head>\n<body>\n{body}\n"
+            f"<footer>Written by casmom ({cmd}). Self-contained: figures, fonts and the math "
+            "renderer are in this file.</footer>\n"
+            f"<script>{js}</script>\n</body>\n</html>\n"
+        )
+
+    def write(self, path: str | Path) -> Path:
+        """Write the page to ``path`` (atomically: a reader never sees half a file)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(self.html(), encoding="utf-8")
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        return path
+
+
+def validation_table(rep: Report, report, times: Sequence[float]) -> None:
+    """The z-scores of a :class:`casmom.validate.ValidationReport` at ``times`` as a table,
+    the failed comparisons flagged."""
+    import numpy as np
+
+    t = np.asarray(report.t)
+    idx = [int(np.argmin(np.abs(t - tt))) for tt in times]
+    header = ["output", "exact"] + [f"$z$ at $t = {t[k]:g}$" for k in idx] + ["worst $|z|$", "at $t$", "verdict"]
+    rows, bad = [], []
+    for i, c in enumerate(report.comparisons):
+        verdict = "ok" if c.passed else f"FAIL ({c.cause})"
+        rows.append(
+            [f"`{c.name}`", c.exact]
+            + [f"{c.z[k]:+.2f}" for k in idx]
+            + [f"{c.worst:.2f}", f"{c.worst_time:g}", verdict]
+        )
+        if not c.passed:
+            bad.append((i, len(header) - 1))
+    rep.table(
+        header,
+        rows,
+        caption=f"$z = (\\text{{moment ODE}} - \\text{{Monte Carlo}}) / \\text{{s.e.}}$; agreement level "
+        f"$|z| \\le {report.level:g}$. Verdict: **{report.verdict}** (worst $|z| = {report.worst:.2f}$, "
+        f"`{report.worst_name}` at $t = {report.worst_time:g}$; {report.n_tests} comparisons, "
+        f"Bonferroni $p = {report.p_worst:.2g}$)",
+        bad=bad,
+    )
+
+
+# -- the three studies' pages -------------------------------------------------------------
+
+RIGID_BODY_MODEL = (
+    r"J\,d\omega = -\omega \times (J\omega)\,dt + dB, \qquad \mathbb{E}[dB\,dB^\top] = \operatorname{diag}(Q)\,dt,"
+    r"\qquad K = \tfrac12\,\omega^\top J\omega, \quad H_2 = |J\omega|^2"
+)
+TWO_BODY_MODEL = (
+    r"dr = v\,dt, \qquad dv = -\mu\,\frac{r}{|r|^3}\,dt + dB, \qquad \mathbb{E}[dB\,dB^\top] = Q\,dt,"
+    r"\qquad h = |r \times v|^2, \quad E = \tfrac12|v|^2 - \frac{\mu}{|r|}"
+)
+
+
+def _z(a: float, b: float, se: float) -> str:
+    return f"{(a - b) / se:+.2f}" if se > 0 else "—"
+
+
+def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: Mapping[str, str | Path]) -> None:
+    sol, mc, val = result.solution, result.monte_carlo, result.report
+    meta = sol.meta
+    k = len(sol.t) - 1
+    rep.section("Model")
+    rep.text(
+        "Euler's equations in principal axes under white-noise torques (`casmom.models.rigid_body`), "
+        "with the invariants $K$ (kinetic energy) and $H_2$ (squared angular momentum):"
+    )
+    rep.equation(RIGID_BODY_MODEL)
+    units = meta.get("units", {})
+    params = meta.get("params", {})
+    rep.table(
+        ["", "value", "unit"],
+        [(f"${'J' if name == 'J' else 'Q'}$", f"`{list(map(float, v))}`", "") for name, v in params.items()]
+        + [
+            (r"$\mu_0$", f"`{list(map(float, meta.get('mean0', [])))}`", units.get("state", "")),
+            (r"$\Sigma_0$", f"`{float(mc.meta['cov0'][0][0]):g} I`" if "cov0" in mc.meta else "—", ""),
+            ("$t$", f"0 … {float(sol.t[-1]):g}, {len(sol.t)} outputs", units.get("t", "")),
+        ],
+        caption="the case (the paper's: $J$ in kg m², $Q$ in N² m² s)",
+    )
+    rep.section("Result")
+    ek, mk = sol.invariants["K"], mc.invariants["K"]
+    rep.table(
+        ["at $t = " + f"{float(sol.t[k]):g}$ s", "moment ODE", "Monte Carlo", "s.e.", "$z$"],
+        [
+            (
+                r"$\mathbb{E}[K]$ (exact: $\mathbb{E}[K](0) + \frac t2 \operatorname{tr}(J^{-1}Q)$)",
+                float(ek.mean[k]),
+                float(mk.mean[k]),
+                float(mk.mean_se[k]),
+                _z(float(ek.mean[k]), float(mk.mean[k]), float(mk.mean_se[k])),
+            ),
+            (
+                r"$\operatorname{Var} K$",
+                float(ek.var[k]),
+                float(mk.var[k]),
+                float(mk.var_se[k]),
+                _z(float(ek.var[k]), float(mk.var[k]), float(mk.var_se[k])),
+            ),
+        ],
+    )
+    for name, caption in (
+        (
+            "kinetic_energy",
+            "Kinetic energy: $\\mathbb{E}[K]$ with its $\\pm 3\\sigma$ band and $\\operatorname{Var} K$, "
+            "moment ODE against Monte Carlo (the paper's figure 1)",
+        ),
+        (
+            "angular_velocity",
+            "Angular velocity: means with $\\pm 3\\sigma$ bands, moment ODE against Monte Carlo (the paper's figure 2)",
+        ),
+    ):
+        if name in figures:
+            rep.figure(figures[name], caption)
+    rep.section("Agreement with the Monte Carlo")
+    validation_table(rep, val, times)
+    rep.closure(meta)
+    rep.monte_carlo(mc.meta, mc.samples)
+    timings = {k2: f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s" for k2, v in result.timings.items()}
+    if timings:
+        rep.items(timings, caption="wall-clock time")
+
+
+def rigid_body_report(result, path: str | Path, *, times: Sequence[float], figures: Mapping[str, str | Path]) -> Path:
+    """``report.html`` of ``casmom study rigid-body`` from its :class:`StudyResult`."""
+    sol, mc = result.solution, result.monte_carlo
+    rep = Report(
+        "Rigid-body study (Joshi & Subbarao's case)",
+        f"closure `{sol.meta['closure']['name']}` against {mc.samples} Monte Carlo paths "
+        f"(scheme `{mc.meta.get('scheme')}`, seed {mc.meta.get('seed')})",
+    )
+    _rigid_body_sections(rep, result, times, figures)
+    rep.versions(sol.meta.get("versions"))
+    return rep.write(path)
+
+
+def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None) -> None:
+    case = study["case"]
+    rep.section("Model")
+    rep.text(
+        "The perturbed two-body problem in canonical units (`casmom.models.two_body`), white-noise "
+        "accelerations, with the invariants $h$ (squared angular momentum, a polynomial) and $E$ (energy, not one):"
+    )
+    rep.equation(TWO_BODY_MODEL)
+    rep.items(
+        {
+            "mu": case["mu"],
+            "Q": case["Q"],
+            "mean0 = (r, v)": case["mean0"],
+            "cov0 (diagonal)": case["cov0_diag"],
+            "t": f"0 … {case['t_final']:g} every {case['dt_out']:g}",
+        },
+        caption="the default case (`casmom run two-body`)",
+    )
+    if figure is not None:
+        rep.figure(
+            figure,
+            "$\\mathbb{E}[h]$ with the paper's bounds, $\\operatorname{Var} h$, "
+            "$\\operatorname{Var} E$, the state-mean $z$-scores, the position spread and the cloud "
+            "at the last time: Gaussian closure against Monte Carlo",
+        )
+    rep.section("Agreement with the Monte Carlo")
+    times = study["times"]
+    rows = []
+    bad = []
+    for i, row in enumerate(study["table"]):
+        rows.append([f"`{row['quantity']}`"] + [f"{z:+.2f}" for z in row["z"]] + [f"{row['max_abs_z']:.2f}"])
+        if row["max_abs_z"] > 5:
+            bad.append((i, len(times) + 1))
+    rep.table(
+        ["quantity"] + [f"$z$ at $t = {tt:g}$" for tt in times] + ["max $|z|$ over all $t$"],
+        rows,
+        caption="$z = (\\text{closure} - \\text{Monte Carlo}) / \\text{s.e.}$; flagged: $|z| > 5$, beyond chance "
+        "over all output times",
+        bad=bad,
+    )
+    first = {
+        k: "never"
+        if study[f"first_time_{k}_abs_z_over_5"] is None
+        else f"at $t$ = {study[f'first_time_{k}_abs_z_over_5']:g}"
+        for k in ("mean", "var")
+    }
+    rep.text(f"A state mean first exceeds $|z| = 5$ {first['mean']}; a state variance {first['var']}.")
+    rep.table(
+        ["closure", "max $|z|$ of the mean", "max $|z|$ of $\\mathbb{E}[h]$", "max rel. error of the position std"],
+        [
+            (
+                f"`{name}`",
+                f"{v['max_abs_z_mean']:.2f}",
+                f"{v['max_abs_z_E[h]']:.2f}",
+                f"{100 * v['max_rel_err_position_std']:.1f} %",
+            )
+            for name, v in study["closures"].items()
+        ],
+        caption="every closure over the whole run",
+    )
+    b = study["bounds"]
+    a = b["at_t_final"]
+    rep.section("The paper's bounds")
+    rep.table(
+        [f"at $t = {case['t_final']:g}$", "closure", "lower bound", "upper bound", "Monte Carlo", "s.e."],
+        [
+            (r"$\mathbb{E}[h]$", a["closure_E[h]"], a["mean_lower"], a["mean_upper"], a["mc_E[h]"], a["mc_E[h]_se"]),
+            (
+                r"$\mathbb{E}[h^2]$",
+                a["closure_E[h2]"],
+                a["second_lower"],
+                a["second_upper"],
+                a["mc_E[h2]"],
+                a["mc_E[h2]_se"],
+            ),
+        ],
+        caption=f"bounds integrated from the closure's moments; the Monte Carlo falls outside them by more "
+        f"than 3 s.e. at {b['closure_bounds_violated_E[h]']} output times for $\\mathbb{{E}}[h]$ and "
+        f"{b['closure_bounds_violated_E[h2]']} for $\\mathbb{{E}}[h^2]$",
+    )
+    iso = study["isotropic_check"]
+    rep.text(
+        f"Isotropic noise $Q = pI$ ($p$ = {iso['p']:g}, {iso['samples']} paths): the sampled rise of "
+        f"$\\mathbb{{E}}[h^2]$ over $p\\int \\mathbb{{E}}[h|r|^2]\\,dt$ is "
+        f"**{iso['ratio']:.2f} ± {iso['ratio_se']:.2f}**: "
+        f"$z$ = {iso['z_vs_8']:+.1f} against the derived $8$, $z$ = {iso['z_vs_24']:+.1f} against the paper's $24$."
+    )
+    rep.section("How far from Gaussian")
+    rep.table(
+        ["$t$", "outside the 99 % ellipsoid (MC's Gaussian)", "outside (closure's Gaussian)", "$E|r| - |E r|$"],
+        [
+            (r["t"], f"{100 * r['outside_99_mc']:.2f} %", f"{100 * r['outside_99_closure']:.2f} %", r["E|r|-|E r|"])
+            for r in study["shape"]["rows"]
+        ],
+        caption=f"{study['shape']['samples']} kept paths; a Gaussian puts 1 % outside",
+    )
+    rep.section("The Monte Carlo step")
+    rep.table(
+        ["step", "max position error of the noise-free orbit", "in Monte Carlo s.e. of the mean"],
+        [(k, v["max_position_error"], v["max_error_over_se"]) for k, v in study["orbit_check"].items()],
+    )
+    if "halving" in study:
+        rep.items(
+            study["halving"]["max_abs_z_coarse_vs_fine"],
+            caption=f"max $|z|$ of a second Monte Carlo at step {study['halving']['coarse_dt']:g}",
+        )
+    if "solution_meta" in study:
+        rep.closure(study["solution_meta"])
+    rep.monte_carlo(
+        study.get("monte_carlo_meta", {"samples": study["samples"], "seed": study["seed"], "dt": study["dt"]})
+    )
+    rep.items(
+        {"moment ODEs": f"{study['moment_ode_seconds']:.2f} s", "Monte Carlo": f"{study['monte_carlo_seconds']:.1f} s"},
+        caption="wall-clock time",
+    )
+
+
+def two_body_report(study: Mapping, path: str | Path, *, figure: str | Path | None = None) -> Path:
+    """``report.html`` of ``casmom study two-body`` from the study's result dict."""
+    rep = Report(
+        "Two-body study: the Gaussian closure against Monte Carlo",
+        f"{study['samples']} Monte Carlo paths, step {study['dt']:g}, seed {study['seed']}",
+    )
+    _two_body_sections(rep, study, figure)
+    rep.versions(study.get("solution_meta", {}).get("versions"))
+    return rep.write(path)
+
+
+def paper_report(
+    summary: Mapping,
+    rigid,
+    two_body: Mapping,
+    path: str | Path,
+    *,
+    times: Sequence[float],
+    rigid_figures: Mapping[str, str | Path],
+    two_body_figure: str | Path | None,
+) -> Path:
+    """``report.html`` of ``casmom paper``: the headline numbers, then both studies' pages."""
+    r, t = summary["rigid_body"], summary["two_body"]
+    rep = Report(
+        "The paper's two case studies (casmom paper)",
+        "Joshi & Subbarao, *Uncertainty quantification and analysis of dynamical systems with invariants*, "
+        "AAS 19-368, recomputed",
+    )
+    rep.section("Headline numbers")
+    ek, vk = r["E[K]"], r["Var K"]
+    eh, eh2 = t["E[h]"], t["E[h^2]"]
+    zv, nm = r["worst_state_variance_z"]
+    rep.table(
+        ["", "moment ODE / closure", "Monte Carlo", "s.e.", "$z$"],
+        [
+            (
+                f"rigid body, $\\mathbb{{E}}[K]$ at $t = {r['t_final']:g}$",
+                ek["moment"],
+                ek["mc"],
+                ek["se"],
+                _z(ek["moment"], ek["mc"], ek["se"]),
+            ),
+            (
+                f"rigid body, $\\operatorname{{Var}} K$ at $t = {r['t_final']:g}$",
+                vk["moment"],
+                vk["mc"],
+                vk["se"],
+                _z(vk["moment"], vk["mc"], vk["se"]),
+            ),
+            (
+                f"two-body, $\\mathbb{{E}}[h]$ at $t = {t['t_final']:g}$",
+                eh["closure"],
+                eh["mc"],
+                eh["se"],
+                _z(eh["closure"], eh["mc"], eh["se"]),
+            ),
+            (
+                f"two-body, $\\mathbb{{E}}[h^2]$ at $t = {t['t_final']:g}$",
+                eh2["closure"],
+                eh2["mc"],
+                eh2["se"],
+                _z(eh2["closure"], eh2["mc"], eh2["se"]),
+            ),
+        ],
+        caption=f"rigid body: {r['samples']} paths ({r['seconds']:.1f} s), worst state variance "
+        f"`Var {nm}` at $|z|$ = {zv:.1f}; two-body: {t['samples']} paths ({t['seconds']:.1f} s)",
+    )
+    with rep.part("Part 1 — the rigid body"):
+        _rigid_body_sections(rep, rigid, times, rigid_figures)
+    with rep.part("Part 2 — the two-body problem"):
+        _two_body_sections(rep, two_body, two_body_figure)
+    rep.versions(rigid.solution.meta.get("versions"))
+    return rep.write(path)
