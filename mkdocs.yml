@@ -7,6 +7,9 @@ strict: true
 
 theme:
   name: material
+  # system fonts: Material's default loads Roboto from a font CDN, and the site must read
+  # the same offline (tests/test_browser.py fails on any request that leaves the site)
+  font: false
   features:
     - navigation.sections
     - navigation.top

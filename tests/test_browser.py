@@ -1,0 +1,170 @@
+"""The documentation site and a study report, opened in a real headless browser (Debian's
+Chromium driven by Selenium, tests/chromium.py): what a reader sees, not what the HTML says.
+
+Checked on every page: no console error (KaTeX logs one for a formula it cannot parse), every
+equation typeset (no raw ``$`` / ``\\(`` / ``\\[`` left in the visible text, no KaTeX error
+box), every image loaded (``naturalWidth > 0``); on the site, the search box finds the
+``propagate`` API page; the report loads nothing from anywhere (it is one file).
+
+Without Chromium the test skips, with the reason; under ``CI=true`` it fails instead, since
+``.ci/run`` installs Chromium there.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import chromium
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+#: pages with equations, figures or API reference (the whole site's math goes through the
+#: same hook and script, so these stand for the others)
+SITE_PAGES = [
+    "",
+    "theory/",
+    "cumulant/",
+    "choosing_a_closure/",
+    "errata/",
+    "rigid_body/",
+    "two_body/",
+    "api/generator/",
+    "api/propagate/",
+    "api/closures/",
+]
+
+#: visible text that is not typeset math: code, scripts, and KaTeX's own output (whose
+#: MathML annotation keeps the TeX source on purpose)
+_RAW_MATH_JS = r"""
+const skip = "code, pre, script, style, .katex, .katex-display";
+const walker = document.createTreeWalker(document.body, NodeFilter.SHOW_TEXT);
+const raw = [];
+for (let node = walker.nextNode(); node; node = walker.nextNode()) {
+  if (node.parentElement.closest(skip)) continue;
+  const text = node.textContent;
+  if (/\$|\\\(|\\\)|\\\[|\\\]/.test(text)) raw.push(text.trim().slice(0, 120));
+}
+return {
+  raw: raw,
+  untypeset: document.querySelectorAll(".arithmatex:not(:has(.katex))").length,
+  typeset: document.querySelectorAll(".arithmatex .katex").length,
+  errors: Array.from(document.querySelectorAll(".katex-error")).map(e => e.textContent.slice(0, 120)),
+  images: Array.from(document.images).map(i => [i.currentSrc.slice(0, 80), i.complete, i.naturalWidth]),
+  resources: performance.getEntriesByType("resource").map(r => r.name.slice(0, 100)),
+};
+"""
+
+
+def _need_browser() -> None:
+    why = chromium.missing()
+    if why:
+        if IN_CI:
+            pytest.fail(f"CI=true but the browser test cannot run: {why}; .ci/run installs it with apt-get")
+        pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def driver():
+    _need_browser()
+    with chromium.browser() as drv:
+        yield drv
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """The site, built as tests/test_docs.py builds it (strict), served on 127.0.0.1."""
+    try:
+        import material  # noqa: F401
+        import mkdocs  # noqa: F401
+    except ImportError as exc:
+        if IN_CI:
+            raise
+        pytest.skip(f"{exc.name} is not installed: the site needs the docs extra (pip install -e '.[docs]')")
+    out = tmp_path_factory.mktemp("site")
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-f", str(ROOT / "mkdocs.yml"), "-d", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1", "MPLBACKEND": "Agg"},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    with chromium.serve(out) as base:
+        yield base
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    """A real ``casmom study rigid-body`` report, small: 400 paths over 20 s."""
+    from casmom.studies import rigid_body_study
+
+    out = tmp_path_factory.mktemp("rigid-body")
+    result = rigid_body_study(samples=400, seed=1, t_final=20.0, out=out)
+    return Path(result.files["report"])
+
+
+def _open(driver, url: str) -> dict:
+    driver.get_log("browser")  # drop what earlier pages logged
+    driver.get(url)
+    chromium.wait_ready(driver)
+    state = driver.execute_script(_RAW_MATH_JS)
+    state["console"] = [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    return state
+
+
+def _check_page(state: dict, where: str) -> None:
+    assert not state["console"], f"{where}: console errors {state['console']}"
+    assert not state["errors"], f"{where}: KaTeX could not typeset {state['errors']}"
+    assert state["untypeset"] == 0, f"{where}: {state['untypeset']} equations left untypeset"
+    assert not state["raw"], f"{where}: raw math left in the text: {state['raw'][:5]}"
+    broken = [src for src, complete, width in state["images"] if not (complete and width > 0)]
+    assert not broken, f"{where}: images not loaded: {broken}"
+
+
+@pytest.mark.parametrize("page", SITE_PAGES)
+def test_site_page_renders(driver, site, page):
+    state = _open(driver, site + page)
+    _check_page(state, page or "index")
+    outside = [r for r in state["resources"] if not r.startswith((site, "data:"))]
+    assert not outside, f"{page or 'index'}: fetched from outside the site: {outside}"
+    if page in ("theory/", "cumulant/", "two_body/", "errata/"):
+        assert state["typeset"] >= 10, f"{page}: only {state['typeset']} equations typeset"
+    if page in ("rigid_body/", "two_body/", "cumulant/"):
+        assert state["images"], f"{page}: its figures are missing"
+
+
+def test_site_search_finds_propagate(driver, site):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver.get(site)
+    chromium.wait_ready(driver)
+    box = WebDriverWait(driver, 10).until(ec.element_to_be_clickable((By.CSS_SELECTOR, "input.md-search__input")))
+    box.click()
+    box.send_keys("propagate")
+
+    def hrefs(d):
+        links = d.find_elements(By.CSS_SELECTOR, ".md-search-result__item a")
+        return [a.get_attribute("href") for a in links] or False
+
+    found = WebDriverWait(driver, 15).until(hrefs)
+    assert any("/api/propagate/" in h for h in found), f"search for 'propagate' returned {found}"
+
+
+def test_report_is_self_contained_and_renders(driver, report):
+    state = _open(driver, report.as_uri())
+    _check_page(state, report.name)
+    assert state["typeset"] >= 10, f"only {state['typeset']} equations typeset in the report"
+    assert len(state["images"]) == 2 and all(src.startswith("data:image/png") for src, _, _ in state["images"])
+    # one file: nothing fetched, from the network or from disk beside it
+    assert not [r for r in state["resources"] if not r.startswith("data:")], state["resources"]
+    text = driver.find_element("tag name", "body").text
+    for heading in ("Model", "Closure", "Monte Carlo", "Versions", "Agreement with the Monte Carlo"):
+        assert heading in text, heading
