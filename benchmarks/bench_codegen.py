@@ -40,7 +40,7 @@ import numpy as np
 from _common import timeit_best, write_result
 
 import casmom
-from casmom._compile import compile_c, compiled_rhs
+from casmom.codegen.compiler import compile_c, compiled_rhs
 from casmom.codegen import export_c
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 

@@ -38,8 +38,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, timeit_best, write_result  # noqa: E402
 
-from casmom._mc_engines import CEngine, block_sequence  # noqa: E402
-from casmom._mc_rng import pcg64_words  # noqa: E402
+from casmom.montecarlo.engines import CEngine, block_sequence  # noqa: E402
+from casmom.montecarlo.rng import pcg64_words  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.montecarlo import BLOCK_SIZE, monte_carlo  # noqa: E402
 

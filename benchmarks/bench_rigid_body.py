@@ -100,7 +100,7 @@ def main(repeat: int = 5) -> dict:
     sol_default = casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=default)
 
     # The bare integrator call, without propagate's validation and Solution building.
-    dae = {"t": system.sde.time, "x": system._m_sym, "p": system._p_sym, "ode": system._rhs_expr}
+    dae = system.dae()
     integ = ca.integrator("bench", "cvodes", dae, 0.0, list(t[1:]), fair.options())
     pvec = system.sde.flat_params(system.sde.resolve_params({}))
 

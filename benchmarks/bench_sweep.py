@@ -58,7 +58,7 @@ def _kw(system, solver, n_j=100):
 
 def _has_compiler() -> bool:
     try:
-        from casmom._compile import find_compiler
+        from casmom.codegen.compiler import find_compiler
 
         find_compiler()
         return True

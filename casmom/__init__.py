@@ -6,19 +6,17 @@ the covariance and the first two moments of scalar invariants -> CVODES.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
 from .closures import Closure as Closure
 from .closures import GaussianClosure as GaussianClosure
 from .closures import LinearizedClosure as LinearizedClosure
-from .codegen import export_c as export_c
+from .codegen.export import export_c as export_c
 from .generator import generator as generator
 from .invariants import NotInvariantWarning as NotInvariantWarning
 from .invariants import check_invariance as check_invariance
-from .moments import MomentSystem as MomentSystem
 from .moments import make_system as make_system
-from .montecarlo import MonteCarloResult as MonteCarloResult
-from .montecarlo import monte_carlo as monte_carlo
+from .moments.system import MomentSystem as MomentSystem
+from .montecarlo.sampler import MonteCarloResult as MonteCarloResult
+from .montecarlo.sampler import monte_carlo as monte_carlo
 from .propagate import CovarianceNotPSDWarning as CovarianceNotPSDWarning
 from .propagate import Cvodes as Cvodes
 from .propagate import IntegrationError as IntegrationError
@@ -28,7 +26,8 @@ from .sde import SDE as SDE
 from .sde import Param as Param
 from .solution import InvariantMoments as InvariantMoments
 from .solution import Solution as Solution
-from .sweep import SweepResult as SweepResult
-from .sweep import sweep as sweep
+from .sweep.driver import SweepResult as SweepResult
+from .sweep.driver import sweep as sweep
 from .validate import ValidationReport as ValidationReport
 from .validate import validate as validate
+from .versions import __version__ as __version__

@@ -10,9 +10,13 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .checks import check_covariance, check_time_grid, cvodes_failure_cause, first_not_psd
+from .codegen.compiler import compiled_dae
 from .moments import MomentSystem, make_system
-from .sde import SDE, check_covariance, check_time_grid
+from .sde import SDE
 from .solution import InvariantMoments, Solution
+from .status import Status
+from .versions import versions
 
 __all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning", "initial_moments"]
 
@@ -77,12 +81,6 @@ class Cvodes:
         return opts
 
 
-def _time_grid(t) -> np.ndarray:
-    return check_time_grid(t)
-
-
-def _initial_state(system: MomentSystem, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
-    return system.sde.initial_state(mean0, cov0)
 
 
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
@@ -91,7 +89,7 @@ def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = 
     return _initial_vector(system, mean0, cov0, system.sde.flat_params(values))
 
 
-def _system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, Cvodes]:
+def system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, Cvodes]:
     """The entry points' shared argument checks: a MomentSystem (built from an SDE with
     ``closure``, default ``'gaussian'``) and a Cvodes solver (default ``Cvodes()``)."""
     if isinstance(system, SDE):
@@ -107,7 +105,7 @@ def _system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem,
 
 
 def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
-    mean0, cov0 = _initial_state(system, mean0, cov0)
+    mean0, cov0 = system.sde.initial_state(mean0, cov0)
     return system.initial(mean0, cov0, pvec).full().ravel()
 
 
@@ -129,53 +127,30 @@ def _run_integrator(F: ca.Function, m0: np.ndarray, pvec: np.ndarray, nt: int) -
 
 
 def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Function:
-    key = (t.tobytes(), solver)
-    cache = system._integrators
-    if key not in cache:
-        if len(cache) >= 16:
-            cache.pop(next(iter(cache)))
-        if solver.compiled:
-            from ._compile import compiled_dae  # compiles, or loads from the disk cache
+    def build():
+        dae = compiled_dae(system.rhs, system.cache.compiled) if solver.compiled else system.dae()
+        return ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
 
-            dae = compiled_dae(system)
-        else:
-            dae = {"t": system.sde.time, "x": system._m_sym, "p": system._p_sym, "ode": system._rhs_expr}
-        cache[key] = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
-    return cache[key]
+    return system.cache.integrator((t.tobytes(), solver), build)
 
 
 def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
     """One interval ``[t0, t0 + h]`` as an integrator over ``tau in [0, 1]``, parameters
     ``(p, t0, h)``: lets the failure path find the interval where CVODES stops
     without building one integrator per interval."""
-    key = ("stepper", solver)
-    cache = system._integrators
-    if key not in cache:
+    steppers = system.cache.steppers
+    if solver not in steppers:
         if solver.compiled:
-            from ._compile import compiled_dae
-
-            dae = compiled_dae(system, stepper=True)
+            dae = compiled_dae(system.rhs, system.cache.compiled, stepper=True)
         else:
-            tau = ca.SX.sym("tau")
-            t0 = ca.SX.sym("t0")
-            h = ca.SX.sym("h")
-            ode = h * ca.substitute(system._rhs_expr, system.sde.time, t0 + h * tau)
-            dae = {"t": tau, "x": system._m_sym, "p": ca.vertcat(system._p_sym, t0, h), "ode": ode}
-        cache[key] = ca.integrator("moment_step", "cvodes", dae, 0.0, 1.0, solver.options())
-    return cache[key]
+            dae = system.stepper_dae()
+        steppers[solver] = ca.integrator("moment_step", "cvodes", dae, 0.0, 1.0, solver.options())
+    return steppers[solver]
 
 
 def _likely_cause(last: np.ndarray, solver: Cvodes, casadi_msg: str) -> str:
-    if not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12:
-        return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
-    said = casadi_msg.lower().replace("_", " ")
-    if "max num steps" in said or "mxstep" in said or "too much work" in said:
-        return (
-            f"max_num_steps={solver.max_num_steps} was reached before the next output time: the moments may be "
-            f"growing without bound (finite escape), or the problem is stiff (try Cvodes(method='bdf')); "
-            f"otherwise raise Cvodes(max_num_steps=...)"
-        )
-    return f"the tolerances (rtol={solver.rtol:g}, atol={solver.atol:g}) may be too tight for the scale of the moments, or the model is singular there"
+    return cvodes_failure_cause(casadi_msg, rtol=solver.rtol, atol=solver.atol,
+                                max_num_steps=solver.max_num_steps, last=last)
 
 
 def propagate(
@@ -208,9 +183,9 @@ def propagate(
     ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
     first time, and the solution as computed.
     """
-    system, solver = _system_and_solver(system, closure, solver, "propagate")
+    system, solver = system_and_solver(system, closure, solver, "propagate")
     sde = system.sde
-    t = _time_grid(t)
+    t = check_time_grid(t)
     values = sde.resolve_params(params)
     pvec = sde.flat_params(values)
     m0 = _start(system, float(t[0]), mean0, cov0, pvec)
@@ -219,21 +194,21 @@ def propagate(
         "params": {k: v.tolist() for k, v in values.items()},
         "mean0": np.asarray(mean0, float).tolist(),
         "solver": {"name": "cvodes", **asdict(solver)},
-        "versions": _versions(),
+        "versions": versions(),
     }
-    status, message = "success", ""
+    status, message = Status.SUCCESS, ""
     try:
         M = np.column_stack([m0, _run_integrator(_integrator(system, t, solver), m0, pvec, len(t))])
     except RuntimeError as exc:
         M, message = _localize_failure(system, t, m0, pvec, solver, str(exc))
-        status = "integrator_failed"
+        status = Status.INTEGRATOR_FAILED
     sol = _solution(system, t[: M.shape[1]], M, status, message, meta)
-    if status == "integrator_failed":
+    if status == Status.INTEGRATOR_FAILED:
         if raise_on_failure:
             raise IntegrationError(message, sol)
         warnings.warn(message, RuntimeWarning, stacklevel=2)
         return sol
-    bad = _first_not_psd(sol.cov, solver)
+    bad = first_not_psd(sol.cov, solver.atol, solver.rtol)
     if bad is not None:
         k, lam = bad
         message = (
@@ -242,7 +217,7 @@ def propagate(
             f"tolerances too loose for the covariance's scale"
         )
         warnings.warn(message, CovarianceNotPSDWarning, stacklevel=2)
-        sol = _solution(system, t, M, "covariance_not_psd", message, meta)
+        sol = _solution(system, t, M, Status.COVARIANCE_NOT_PSD, message, meta)
     return sol
 
 
@@ -274,33 +249,29 @@ def _closure_cause(system, t, k, m, pvec, step):
     """The closure's own explanation of a failure in ``[t[k], t[k+1]]`` from the last good
     moments ``m`` (the Gaussian closure's sigma points: a covariance that is not positive
     definite, or a model singularity at a point), or None."""
-    explain = getattr(system.closure, "explain_failure", None)
-    if explain is None:
-        return None
-
     def advance(t1):
         try:
             return np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t1 - t[k]]]))["xf"]).ravel()
         except RuntimeError:
             return None
 
-    return explain(system, float(t[k]), float(t[k + 1]), m, pvec, advance)
+    return system.closure.explain_failure(system, float(t[k]), float(t[k + 1]), m, pvec, advance)
 
 
 def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
     """Validated initial moments ``m0``: ``Q(t0, p)`` symmetric PSD, ``m0`` and ``d/dt m(t0)``
     finite -- all three from one CasADi call (``start``, built once per system), since each
     call from Python costs tens of microseconds."""
-    mean0, cov0 = _initial_state(system, mean0, cov0)
-    cache = system._integrators
-    if "start" not in cache:
+    mean0, cov0 = system.sde.initial_state(mean0, cov0)
+    cache = system.cache
+    if cache.start is None:
         sde = system.sde
         t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
         p = ca.SX.sym("p", sde.param_vector.shape[0])
         q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
         m = system.initial(mu0, c0, p)
-        cache["start"] = ca.Function("start", [t, mu0, c0, p], [q, m, system.rhs(t, m, p)])
-    q, m0, rate = (v.full() for v in cache["start"](t0, mean0, cov0, pvec))
+        cache.start = ca.Function("start", [t, mu0, c0, p], [q, m, system.rhs(t, m, p)])
+    q, m0, rate = (v.full() for v in cache.start(t0, mean0, cov0, pvec))
     check_covariance(q, f"noise covariance Q(t={t0:g}) of {system.sde.name!r}", fix="check the noise parameters")
     m0 = m0.ravel()
     _check_finite_start(system, t0, m0, rate.ravel(), mean0)
@@ -310,7 +281,7 @@ def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np
 def _check_finite_start(system, t0, m0, rate, mean0) -> None:
     """Raise ``ValueError`` if the initial moments, or their rates at ``t0``, are not finite:
     the model is singular at the initial state (e.g. the two-body problem at r = 0)."""
-    names = getattr(system, "names", None) or [f"m[{i}]" for i in range(len(m0))]
+    names = system.names
     bad = [names[i] for i in np.flatnonzero(~np.isfinite(m0))]
     what = "initial moments"
     if not bad:
@@ -327,10 +298,9 @@ def _check_finite_start(system, t0, m0, rate, mean0) -> None:
 
 def _static_meta(system: MomentSystem) -> dict:
     """The part of a solution's metadata fixed by the system (built once per system)."""
-    key = "static_meta"
-    cache = system._integrators
-    if key not in cache:
-        cache[key] = {
+    cache = system.cache
+    if cache.static_meta is None:
+        cache.static_meta = {
             "model": system.sde.name,
             "closure": system.closure.describe(),
             "exact": system.exact,
@@ -338,63 +308,16 @@ def _static_meta(system: MomentSystem) -> dict:
             "invariance": system.describe()["invariance"],
             "units": dict(system.sde.units),
         }
-    return cache[key]
-
-
-def _all_positive_definite(a: np.ndarray) -> bool:
-    """True iff every matrix of the stack ``a (nt, n, n)`` is positive definite: a Cholesky
-    factorization vectorized over the stack (n^3/6 array operations of length nt), which for
-    the small n of moment systems beats nt separate LAPACK calls several times over."""
-    nt, n, _ = a.shape
-    if n > 6:
-        try:
-            np.linalg.cholesky(a)
-            return True
-        except np.linalg.LinAlgError:
-            return False
-    L = np.zeros_like(a)
-    for j in range(n):
-        d = a[:, j, j] - np.einsum("tk,tk->t", L[:, j, :j], L[:, j, :j])
-        if not np.all(d > 0):
-            return False
-        L[:, j, j] = np.sqrt(d)
-        for i in range(j + 1, n):
-            L[:, i, j] = (a[:, i, j] - np.einsum("tk,tk->t", L[:, i, :j], L[:, j, :j])) / L[:, j, j]
-    return True
-
-
-def _first_not_psd(cov: np.ndarray, solver: Cvodes):
-    """First output index whose covariance has an eigenvalue below ``-tol``, and that
-    eigenvalue; ``None`` if all are PSD within ``tol = 100 atol + 1e3 rtol |lambda|_max``."""
-    # Fast path: cov + tol/2 I is positive definite iff no eigenvalue is below -tol/2; the
-    # eigenvalues are computed only when that fails.
-    bound = np.abs(np.einsum("tii->t", cov))  # the trace bounds lambda_max of a PSD matrix
-    tol = 100 * solver.atol + 1e3 * solver.rtol * np.maximum(bound, 1e-300)
-    n = cov.shape[-1]
-    if _all_positive_definite(cov + (0.5 * tol)[:, None, None] * np.eye(n)):
-        return None
-    lam = np.linalg.eigvalsh(cov)
-    scale = np.maximum(np.abs(lam).max(axis=1), 1e-300)
-    tol = 100 * solver.atol + 1e3 * solver.rtol * scale
-    bad = np.flatnonzero(lam[:, 0] < -tol)
-    if bad.size == 0:
-        return None
-    return int(bad[0]), float(lam[bad[0], 0])
+    return cache.static_meta
 
 
 def _solution(system: MomentSystem, t, M, status, message, meta) -> Solution:
     mean, cov, inv = system.unpack(M)
-    # Optional hooks of systems that track more than (mu, Sigma) (the cumulant closure): further
-    # series per invariant (skewness, kurtosis) and, on request, the tracked higher moments.
-    extra = system.extra_outputs(M, meta.get("params")) if hasattr(system, "extra_outputs") else {}
+    # Hooks of MomentSystem (empty by default; the cumulant system fills them): further series
+    # per invariant (bounds, skewness, kurtosis) and the tracked higher moments.
+    extra = system.extra_outputs(M, meta.get("params"))
     invariants = {name: InvariantMoments(e, v, v + e**2, extra.get(name, {})) for name, (e, v) in inv.items()}
-    higher = system.higher_moments(M) if hasattr(system, "higher_moments") else {}
+    higher = system.higher_moments(M)
     if higher:
         meta = {**meta, "higher_moments": higher}
     return Solution(t, mean, cov, invariants, system.state_names, status, message, meta)
-
-
-def _versions() -> dict:
-    from . import __version__
-
-    return {"casmom": __version__, "casadi": ca.__version__, "numpy": np.__version__}

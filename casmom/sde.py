@@ -16,7 +16,9 @@ from types import MappingProxyType
 import casadi as ca
 import numpy as np
 
-__all__ = ["Param", "SDE", "check_covariance", "check_time_grid"]
+from .checks import check_covariance
+
+__all__ = ["Param", "SDE"]
 
 
 def _shape_of(sym: ca.SX) -> tuple[int, ...]:
@@ -395,38 +397,3 @@ class SDE:
         """Raise if ``Q(t, p)`` is not symmetric positive semi-definite (or not finite)."""
         Q = self.noise_cov_at(values, t)
         check_covariance(Q, f"noise covariance Q(t={t:g}) of {self.name!r}", fix="check the noise parameters")
-
-
-def check_time_grid(t) -> np.ndarray:
-    """``t`` as a float array, or ``ValueError``: 1-D, at least 2 finite, strictly increasing times."""
-    try:
-        t = np.asarray(t, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"time grid t must be a 1-D array of output times, got {t!r}") from exc
-    if t.ndim != 1 or t.size < 2:
-        raise ValueError(f"time grid t must be a 1-D array of at least 2 times, got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
-        raise ValueError(f"time grid t has NaN or inf entries: {t}")
-    if not np.all(np.diff(t) > 0):
-        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise ValueError(f"time grid t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
-    return t
-
-
-def check_covariance(S: np.ndarray, what: str, *, fix: str, rtol: float = 1e-10) -> None:
-    """Raise ``ValueError`` unless ``S`` is a finite, symmetric, positive semi-definite matrix."""
-    S = np.asarray(S, dtype=float)
-    if S.ndim != 2 or S.shape[0] != S.shape[1]:
-        raise ValueError(f"{what} must be a square matrix, got shape {S.shape}")
-    if not np.all(np.isfinite(S)):
-        raise ValueError(f"{what} has NaN or inf entries: {S}; {fix}")
-    scale = max(np.max(np.abs(S)), np.finfo(float).tiny)
-    asym = np.max(np.abs(S - S.T))
-    if asym > rtol * scale:
-        raise ValueError(f"{what} is not symmetric (max |S - S^T| = {asym:.3g}); {fix}")
-    lam = np.linalg.eigvalsh(0.5 * (S + S.T))
-    if lam.size and lam[0] < -1e3 * np.finfo(float).eps * scale * S.shape[0]:
-        raise ValueError(
-            f"{what} is not positive semi-definite (smallest eigenvalue {lam[0]:.3g}); {fix}"
-        )
-

@@ -10,13 +10,13 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
+from .status import Status
+
 __all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
 
-Status = Literal["success", "integrator_failed", "covariance_not_psd"]
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class MomentHistory:
 
     @property
     def success(self) -> bool:
-        return self.status == "success"
+        return self.status == Status.SUCCESS
 
     @property
     def std(self) -> np.ndarray:
@@ -66,7 +66,7 @@ class Solution(MomentHistory):
     cov: np.ndarray
     invariants: Mapping[str, InvariantMoments]
     state_names: tuple[str, ...]
-    status: Status = "success"
+    status: Status = Status.SUCCESS
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
 
@@ -117,7 +117,7 @@ class Solution(MomentHistory):
             cov=np.asarray(d["cov"], float),
             invariants=invariants,
             state_names=tuple(d.get("state_names", ())),
-            status=d.get("status", "success"),
+            status=Status(d.get("status", "success")),
             message=d.get("message", ""),
             meta=d.get("meta", {}),
         )

@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from ._mc_result import MonteCarloResult
+from .montecarlo.result import MonteCarloResult
 from .solution import Solution
 
 __all__ = ["validate", "ValidationReport", "Comparison", "format_table"]

@@ -26,8 +26,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import casmom
-from casmom._compile import CompilerNotFoundError, compile_c, find_compiler
-from casmom.codegen import C_RESERVED, c_identifier, export_c, export_model, exported_functions
+from casmom.codegen.compiler import CompilerNotFoundError, compile_c, find_compiler
+from casmom.codegen.export import C_RESERVED
+from casmom.codegen import c_identifier, export_c, export_model, exported_functions
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 
 STRICT = ["-std=c99", "-O2", "-Wall", "-Werror"]
@@ -454,7 +455,7 @@ def test_c_identifier_examples():
 
 
 def test_units_of_higher_moment_entries():
-    from casmom._c_templates import _monomial_unit
+    from casmom.codegen.templates import _monomial_unit
 
     assert _monomial_unit("w1^2*w2", {"w1": "rad/s", "w2": "rad/s"}) == "(rad/s)^3"
     assert _monomial_unit("x*y^2", {"x": "m", "y": "kg m"}) == "m (kg m)^2"

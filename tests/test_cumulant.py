@@ -15,8 +15,9 @@ from exact import linear_moments
 
 import casmom
 from casmom.closures import resolve_closure
-from casmom.closures.cumulant import CumulantClosure, CumulantSystem
-from casmom.hierarchy import (
+from casmom.closures.cumulant import CumulantClosure
+from casmom.moments import CumulantSystem
+from casmom.algebra.hierarchy import (
     CumulantNeglect,
     cumulants_from_moments,
     expand,
@@ -463,7 +464,7 @@ def test_derived_quadratures_are_integrated_alongside():
     assert system.names[-1] == "quad[q]" and system.quadrature_names == ("q",)
     m0, s0, t1 = 0.8, 0.3, 1.5
     F = ca.integrator(
-        "f", "cvodes", {"x": system._m_sym, "ode": system._rhs_expr}, 0.0, t1, {"reltol": 1e-12, "abstol": 1e-14}
+        "f", "cvodes", {"x": system.dae()["x"], "ode": system.dae()["ode"]}, 0.0, t1, {"reltol": 1e-12, "abstol": 1e-14}
     )
     m_init = np.array(system.initial(m0, s0, np.zeros(0))).ravel()
     q = float(np.array(F(x0=m_init)["xf"]).ravel()[-1])

@@ -19,11 +19,11 @@ from scipy.linalg import expm
 
 import casmom
 from casmom import SDE, Param
-from casmom._lower import UnsupportedOperation, lower
+from casmom.montecarlo.lower import UnsupportedOperation, lower
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
-from casmom._mc_ckernel import compiler
-from casmom._mc_engines import CEngine, NumpyEngine, block_sequence
-from casmom._mc_rng import reference_normals, pcg64_words
+from casmom.montecarlo.ckernel import compiler
+from casmom.montecarlo.engines import CEngine, NumpyEngine, block_sequence
+from casmom.montecarlo.rng import reference_normals, pcg64_words
 from casmom.montecarlo import MonteCarloResult, monte_carlo
 
 needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler: the C backend is not built")
@@ -259,7 +259,7 @@ def test_pairwise_merge_is_exact_and_stable_far_from_zero():
     # Chan/Pebay merge of unequal, shifted pieces vs one two-pass computation on the union
     # (independent: plain numpy on the concatenated data).  Data ~ 1e8 + N(0, 1): a naive
     # sum-of-powers formula would lose every digit of M2 and M4 here.
-    from casmom import _mc_stats as st
+    from casmom.montecarlo import stats as st
 
     rng = np.random.default_rng(0)
     pairs = st.PairSet.build(2, 1)
@@ -363,7 +363,7 @@ def test_bad_inputs_raise_clear_errors():
         monte_carlo(sde, t, samples=10, dt=0.03, **kw)
     with pytest.raises(ValueError, match=r"dt must be a positive finite number.*got -0.1"):
         monte_carlo(sde, t, samples=10, dt=-0.1, **kw)
-    with pytest.raises(MemoryError, match=r"would need about .* MiB .* memory_limit is .*smaller chunk_size"):
+    with pytest.raises(MemoryError, match=r"needs about .* MiB .* memory_limit is .*smaller chunk_size"):
         monte_carlo(sde, t, samples=10, memory_limit=1000, **kw)
     with pytest.raises(MemoryError, match=r"kept paths \(3 x 100000000 x 2\)"):
         monte_carlo(sde, t, samples=10**8, keep_paths=True, memory_limit=2**30, **kw)

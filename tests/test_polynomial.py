@@ -3,7 +3,7 @@
 import casadi as ca
 import numpy as np
 
-from casmom.polynomial import polynomial_degree, polynomial_degrees
+from casmom.algebra.polynomial import polynomial_degree, polynomial_degrees
 
 x = ca.SX.sym("x", 2)
 p = ca.SX.sym("p")

@@ -48,9 +48,9 @@ def test_rigid_body_exactness_report(rb):
 def test_integrator_reused_across_calls(rb):
     t = np.linspace(0, 1, 11)
     casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
-    n_cached = len(rb._integrators)
+    n_cached = len(rb.cache.integrators)
     casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], params={"J": [1.0, 2.0, 3.0]})
-    assert len(rb._integrators) == n_cached
+    assert len(rb.cache.integrators) == n_cached
 
 
 def test_finite_escape_reports_time_reached():

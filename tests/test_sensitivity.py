@@ -122,7 +122,7 @@ def test_sensitivities_match_the_rk_integrator(rb):
     n, n_p = 3, 6
     z = ca.MX.sym("z", n_p + n + n * n)
     p, mu0, c0 = z[:n_p], z[n_p : n_p + n], ca.reshape(z[n_p + n :], n, n)
-    dae = {"t": rb.sde.time, "x": rb._m_sym, "p": rb._p_sym, "ode": rb._rhs_expr}
+    dae = rb.dae()
     rk = ca.integrator("rk", "rk", dae, 0.0, T, {"number_of_finite_elements": 4000})
     mT = rk(x0=rb.initial(mu0, c0, p), p=p)["xf"]
     y = ca.vertcat(mT[10], mT[:3])  # Var K, then the mean (the packed layout of MomentSystem)
@@ -225,7 +225,7 @@ def test_issue_4383_three_parameter_directions_are_right(mode, outputs):
 
 
 def test_issue_4383_is_still_present_in_plain_casadi():
-    # Evidence for the workaround documented in casmom.sensitivity: ca.jacobian of a CVODES
+    # Evidence for the workaround documented in casmom.sweep.sensitivity: ca.jacobian of a CVODES
     # integrator with respect to 3 parameters (reverse mode, quadratures without error
     # control) is wrong on this CasADi; the exact value is 0.5 for each.  If this fails,
     # CasADi fixed casadi#4383: update docs/sweeps.md and the note in casmom/sensitivity.py.

@@ -18,7 +18,8 @@ from exact import linear_moments
 from casmom import Cvodes, propagate
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.moments import make_system
-from casmom.sweep import Backend, LocalBackend, SweepResult, parts_directory, plot_heatmap, plot_line, sweep
+from casmom.sweep import Backend, LocalBackend, SweepResult, plot_heatmap, plot_line, sweep
+from casmom.sweep.driver import parts_directory
 
 CASE = MODELS["rigid-body"]
 
@@ -443,13 +444,13 @@ def test_grid_too_large_for_memory_is_refused_before_work(rb):
     big = np.linspace(10.0, 12.0, 100_000)
     with pytest.raises(ValueError, match=r"sweep of 10000000000 points needs about .* GiB .* fewer points"):
         sweep(rb, grid={"J[1]": big, "J[2]": big}, outputs=["K.var"], **_rb_kw())
-    with pytest.raises(ValueError, match=r"more than the limit of 0.00 GiB.*raise memory_limit="):
+    with pytest.raises(ValueError, match=r"but memory_limit is 0.0 MiB.*raise memory_limit="):
         sweep(rb, grid={"J[1]": [11.0, 12.0]}, outputs=["K.var"], memory_limit=1000, **_rb_kw())
 
 
 # -- the command line -------------------------------------------------------------------------
 def _cli(argv):
-    from casmom._cli_sweep import add_sweep_parser
+    from casmom.cli.sweep import add_sweep_parser
 
     parser = argparse.ArgumentParser(prog="casmom")
     add_sweep_parser(parser.add_subparsers(dest="command", required=True))

@@ -6,6 +6,8 @@ from .base import ClosedExpectation as ClosedExpectation
 from .base import Closure as Closure
 from .base import Exactness as Exactness
 from .base import MomentSymbols as MomentSymbols
+from .cumulant import CumulantClosure as CumulantClosure
+from .cumulant import cumulant_from_spec
 from .gaussian import GaussianClosure as GaussianClosure
 from .linearized import LinearizedClosure as LinearizedClosure
 
@@ -22,15 +24,7 @@ def register_closure(name: str, factory) -> None:
     _BY_NAME[name] = factory
 
 
-def _cumulant(arg):
-    # Imported on first use: casmom.closures.cumulant builds on casmom.moments, which imports
-    # this package, so an eager import here would be circular.
-    from .cumulant import cumulant_from_spec
-
-    return cumulant_from_spec(arg)
-
-
-register_closure("cumulant", _cumulant)
+register_closure("cumulant", cumulant_from_spec)
 
 
 def closure_names() -> list[str]:

@@ -61,3 +61,11 @@ class Closure(ABC):
 
     def describe(self) -> dict:
         return {"name": self.name}
+
+    # -- extension points (defaults; a closure overrides what it can do better) -----------
+    def explain_failure(self, system, t0: float, t1: float, m0, p, advance) -> str | None:
+        """Why the moment ODE of ``system`` failed in ``[t0, t1]`` from the last good moments
+        ``m0`` (``advance(t)`` integrates from ``t0`` to ``t``, or returns None where it
+        fails), when the closure can tell (the Gaussian closure's sigma points leaving the
+        model's domain); ``None`` leaves the diagnosis to the integrator's message."""
+        return None

@@ -21,7 +21,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from ..polynomial import polynomial_degrees
+from ..algebra.polynomial import polynomial_degrees
 from .base import ClosedExpectation, Closure, MomentSymbols
 from .sigma_points import FifthDegree, Rule, parse_rule, relative_pivots, rule_expectation, sigma_points
 

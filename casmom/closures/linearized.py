@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ..polynomial import polynomial_degrees
+from ..algebra.polynomial import polynomial_degrees
 from .base import ClosedExpectation, Closure, MomentSymbols
 from .gaussian import gaussian_series
 

@@ -5,10 +5,4 @@ from __future__ import annotations
 
 from .paper import paper as paper
 from .rigid_body import rigid_body_study as rigid_body_study
-
-
-def two_body_study(**kwargs):
-    """:func:`casmom.studies.two_body.two_body_study` (imported on use: it needs scipy)."""
-    from .two_body import two_body_study as run
-
-    return run(**kwargs)
+from .two_body import two_body_study as two_body_study

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 
 from ..solution import jsonable
+from .rigid_body import rigid_body_study
+from .two_body import two_body_study
 
 __all__ = ["paper"]
 
@@ -34,8 +36,6 @@ def paper(
     """Run the rigid-body study (:func:`casmom.studies.rigid_body_study`) and the two-body
     study (:func:`casmom.studies.two_body_study`, without its second Monte Carlo at 2 dt),
     and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict."""
-    from . import rigid_body_study, two_body_study
-
     try:  # fail before the first study, not after it
         import scipy  # noqa: F401
     except ImportError:

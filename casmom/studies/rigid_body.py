@@ -15,7 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..models import get_case
+from ..moments import make_system
+from ..montecarlo.sampler import monte_carlo
+from ..plot import plot_invariant, plot_states
+from ..propagate import propagate
 from ..solution import jsonable
+from ..validate import validate
 
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES"]
 
@@ -48,11 +54,6 @@ def rigid_body_study(
     ``agreement.md`` / ``summary.json`` (moment value, Monte Carlo value, its standard
     error and the z-score at :data:`TABLE_TIMES`), ``moments.json`` and ``monte_carlo.json``.
     """
-    from ..models import get_case
-    from ..moments import make_system
-    from ..montecarlo import monte_carlo
-    from ..propagate import propagate
-    from ..validate import validate
 
     case = get_case("rigid-body")
     sde = case.factory()
@@ -119,7 +120,6 @@ def _figure_energy(sol, mc, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import plot_invariant
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     plot_invariant(sol, "K", ax=axes[0], mc=mc, which="mean")
@@ -138,7 +138,6 @@ def _figure_states(sol, mc, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import plot_states
 
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     plot_states(sol, axes=axes, mc=mc)

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..bounds import h_rate_coefficients
 from ..models import MODELS, two_body
-from ..montecarlo import monte_carlo
+from ..montecarlo.sampler import monte_carlo
 from ..propagate import propagate
 
 __all__ = ["two_body_study"]

@@ -22,7 +22,6 @@ Standard errors (``N`` paths, ``s^2`` the unbiased variance, ``m_k`` central mom
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -31,11 +30,14 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from . import _mc_stats as st
-from ._mc_engines import factor, make_engine
-from ._mc_result import InvariantStats, MonteCarloResult
-from ._mc_schemes import SCHEMES, pick_scheme
-from .sde import SDE, check_time_grid
+from ..checks import check_memory, check_time_grid
+from ..sde import SDE
+from ..status import Status
+from ..versions import versions
+from . import stats as st
+from .engines import factor, make_engine
+from .result import InvariantStats, MonteCarloResult
+from .schemes import SCHEMES, pick_scheme
 
 __all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
 
@@ -265,18 +267,7 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
 
 
 # -- checks and results ------------------------------------------------------
-def _physical_memory() -> int:
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, ValueError, OSError):
-        return 8 * 2**30
-
-
 def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int, memory_limit) -> None:
-    if memory_limit is None:
-        memory_limit = _physical_memory() // 2
-    elif isinstance(memory_limit, bool) or not isinstance(memory_limit, (int, np.integer)) or memory_limit <= 0:
-        raise ValueError(f"memory_limit must be a positive number of bytes, got {memory_limit!r}")
     n, nt = sde.n, plan.t.size
     d = n + len(sde.invariants)
     npairs = n * (n + 1) // 2 + len(sde.invariants)
@@ -289,14 +280,8 @@ def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int,
     }
     if keep_paths:
         parts[f"kept paths ({nt} x {plan.samples} x {n})"] = 8 * nt * plan.samples * n
-    total = sum(parts.values())
-    if total > memory_limit:
-        detail = ", ".join(f"{k}: {v / 2**20:.1f} MiB" for k, v in parts.items())
-        raise MemoryError(
-            f"monte_carlo would need about {total / 2**20:.1f} MiB ({detail}) but memory_limit is "
-            f"{memory_limit / 2**20:.1f} MiB; use a smaller chunk_size, keep_paths=False, fewer output "
-            f"times, or raise memory_limit"
-        )
+    check_memory(parts, memory_limit, who="monte_carlo",
+                 fix="use a smaller chunk_size, keep_paths=False, fewer output times, or raise memory_limit")
 
 
 def _progress_bar(progress: bool, total: int):
@@ -341,10 +326,10 @@ def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0,
                 mean_se=np.sqrt(np.maximum(var[:, k], 0.0) / N), var_se=pair_se[:, k].copy(),
                 third=acc.M[1][:, k] / N, fourth=fourth[:, k].copy(),
             )
-    status, message = "success", ""
+    status, message = Status.SUCCESS, ""
     if dead_count:
         k = dead_first
-        status = "nonfinite_paths"
+        status = Status.NONFINITE_PATHS
         message = (
             f"{dead_count} of {plan.samples} paths became non-finite (the first between t = {t[k - 1]:g} "
             f"and t = {t[k]:g}); they are excluded from the statistics from the output time they were "
@@ -370,16 +355,10 @@ def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0,
         "mean0": plan.mean0.tolist(),
         "cov0": cov0.tolist(),
         "nonfinite_paths": int(dead_count),
-        "versions": _versions(),
+        "versions": versions(),
     }
     return MonteCarloResult(
         t=t, mean=mean, cov=cov, mean_se=mean_se, cov_se=cov_se, invariants=invariants,
         state_names=tuple(sde.state_names), samples=plan.samples, count=N.copy(),
         status=status, message=message, meta=meta, paths=paths,
     )
-
-
-def _versions() -> dict:
-    from . import __version__
-
-    return {"casmom": __version__, "casadi": ca.__version__, "numpy": np.__version__}

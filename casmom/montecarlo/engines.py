@@ -16,9 +16,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from . import _mc_stats as st
-from ._lower import lower
-from ._mc_schemes import n_draws, step_expression
+from . import stats as st
+from .ckernel import CKernel, CompilerUnavailable, compiler
+from .lower import UnsupportedOperation, lower
+from .rng import pcg64_words
+from .schemes import n_draws, step_expression
 
 __all__ = ["NumpyEngine", "CEngine", "make_engine", "factor"]
 
@@ -134,8 +136,6 @@ class CEngine:
     rng = "PCG64 per block (SeedSequence(seed).spawn), 256-strip ziggurat in the C kernel"
 
     def __init__(self, sde, scheme: str, values):
-        from ._mc_ckernel import CKernel
-
         se = step_expression(sde, scheme)
         p_sym, p_val = sde.param_vector, sde.flat_params(values)
         Q = ca.substitute(sde.noise_cov, p_sym, ca.DM(p_val)) if p_sym.numel() else sde.noise_cov
@@ -145,8 +145,6 @@ class CEngine:
         self.work = 0
 
     def start(self, blocks: range, L: int, root, mean0: np.ndarray, C0: np.ndarray, max_steps: int) -> Sim:
-        from ._mc_rng import pcg64_words
-
         states = np.concatenate([pcg64_words(block_sequence(root, b)) for b in blocks])
         X = np.empty((self.n, len(blocks), L))
         self.kernel.init(X, states, mean0, C0)
@@ -173,8 +171,6 @@ class CEngine:
 def make_engine(sde, scheme: str, values, backend: str, buffer_bytes: int):
     """``backend`` 'c' (compiled; needs a C compiler and a time-independent ``Q``),
     'numpy', or 'auto' (C when possible)."""
-    from ._lower import UnsupportedOperation
-    from ._mc_ckernel import CompilerUnavailable, compiler
 
     if backend not in ("auto", "c", "numpy"):
         raise ValueError(f"backend must be 'auto', 'c' or 'numpy', got {backend!r}")

@@ -13,9 +13,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ._sweep_kernel import Axis, OutputSel
-from .moments import MomentSystem
-from .sde import SDE
+from ..moments.system import MomentSystem
+from ..sde import SDE
+from .kernel import Axis, OutputSel
 
 __all__ = ["build_axes", "parse_output", "select_outputs", "target", "variable_info"]
 

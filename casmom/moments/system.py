@@ -25,20 +25,20 @@ closing, so that the closure sees the true integrand.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
-from .closures import Closure, MomentSymbols, resolve_closure
-from .closures.base import Exactness
-from .closures.gaussian import gaussian_series
-from .generator import diffusion_part, drift_part
-from .invariants import InvarianceReport, check_invariance
-from .polynomial import polynomial_degree
-from .sde import SDE
+from ..algebra.polynomial import polynomial_degree
+from ..closures import Closure, MomentSymbols, resolve_closure
+from ..closures.base import Exactness
+from ..closures.gaussian import gaussian_series
+from ..generator import diffusion_part, drift_part
+from ..invariants import InvarianceReport, check_invariance
+from ..sde import SDE
 
-__all__ = ["MomentSystem", "Equation", "DerivedInputs", "make_system", "triu_indices"]
+__all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indices"]
 
 
 def triu_indices(n: int) -> list[tuple[int, int]]:
@@ -58,6 +58,30 @@ class Equation:
     exact: bool
     depends_on: tuple[str, ...]
     rule: str = ""  # how the closure evaluated it: 'isserlis', a cubature rule's label, ...
+
+
+@dataclass
+class SolveCache:
+    """What the solvers build once per system and reuse: integrators per (time grid, solver
+    options) (at most :attr:`MAX_INTEGRATORS`, oldest dropped first), the one-interval
+    steppers of the failure search per solver, the start function of
+    :func:`casmom.propagate`, the metadata fixed by the system, and the compiled right-hand
+    side per cache directory."""
+
+    MAX_INTEGRATORS = 16
+    integrators: dict = field(default_factory=dict)
+    steppers: dict = field(default_factory=dict)
+    compiled: dict = field(default_factory=dict)
+    start: object = None
+    static_meta: dict | None = None
+
+    def integrator(self, key, build):
+        """``integrators[key]``, built by ``build()`` on first use."""
+        if key not in self.integrators:
+            if len(self.integrators) >= self.MAX_INTEGRATORS:
+                self.integrators.pop(next(iter(self.integrators)))
+            self.integrators[key] = build()
+        return self.integrators[key]
 
 
 @dataclass(frozen=True)
@@ -105,8 +129,7 @@ class MomentSystem:
         self.state_names = tuple(names)
         self.invariant_names = tuple(sde.invariants)
         self.invariance: dict[str, InvarianceReport] = {}
-        # Integrators built for a time grid and solver options, reused across calls.
-        self._integrators: dict = {}
+        self.cache = SolveCache()
 
         eq_names = [f"mean[{nm}]" for nm in names] + [f"cov[{names[i]},{names[j]}]" for i, j in tri]
         closed = []
@@ -202,6 +225,18 @@ class MomentSystem:
             onames += [f"{name}_mean", f"{name}_var", f"{name}_second_moment"]
         self.outputs = ca.Function("outputs", [m], outs, ["m"], onames)
 
+    # -- what a solver needs -------------------------------------------------------
+    def dae(self) -> dict:
+        """The moment ODE as a CasADi DAE dict ``{'t', 'x', 'p', 'ode'}`` (SX): ``dm/dt = rhs(t, m, p)``."""
+        return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
+
+    def stepper_dae(self) -> dict:
+        """One interval ``[t0, t0 + h]`` over ``tau in [0, 1]``: ``dm/dtau = h rhs(t0 + h tau, m, p)``,
+        parameters ``(p, t0, h)`` -- the failure search steps with it without one integrator per interval."""
+        tau, t0, h = ca.SX.sym("tau"), ca.SX.sym("t0"), ca.SX.sym("h")
+        ode = h * ca.substitute(self._rhs_expr, self.sde.time, t0 + h * tau)
+        return {"t": tau, "x": self._m_sym, "p": ca.vertcat(self._p_sym, t0, h), "ode": ode}
+
     def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX]:
         """``E[U]`` and ``Var U`` under ``X0 ~ N(mean0, cov0)``: exact for polynomial ``U``
         (series), else through this system's closure (with a warning)."""
@@ -276,6 +311,11 @@ class MomentSystem:
                 out.setdefault(name, {}).update(series)
         return out
 
+    def higher_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
+        """Tracked moments beyond ``(mu, Sigma)`` from packed moments ``M (size, nt)``, by name
+        (none here; :class:`~casmom.moments.CumulantSystem` returns its central moments of order >= 3)."""
+        return {}
+
     @property
     def n(self) -> int:
         return self.sde.n
@@ -311,18 +351,3 @@ class MomentSystem:
             f"MomentSystem({self.sde.name!r}, closure={self.closure.name!r}, size={self.size}, "
             f"exact={self.exact})"
         )
-
-
-def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
-    """Build the moment system of ``sde`` under ``closure`` (an object or a name such as
-    ``'gaussian'``, ``'linearized'``, ``'cumulant:4'``).
-
-    A closure that tracks a different set of moments than ``(mu, Sigma)`` provides
-    ``build_system(sde)`` returning a :class:`MomentSystem` subclass; the others close
-    the standard ``(mu, Sigma, E[U], Var U)`` system.
-    """
-    closure = resolve_closure(closure)
-    build = getattr(closure, "build_system", None)
-    if build is not None:
-        return build(sde)
-    return MomentSystem(sde, closure)

@@ -31,11 +31,12 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ._c_templates import render_layout_h, render_main_c, render_makefile, render_readme
-from ._compile import CompileError as CompileError
-from ._compile import CompilerNotFoundError as CompilerNotFoundError
-from ._compile import _renamed
-from .moments import MomentSystem, make_system
+from ..models import MODELS, get_case
+from ..moments import MomentSystem, make_system
+from .compiler import CompileError as CompileError
+from .compiler import CompilerNotFoundError as CompilerNotFoundError
+from .compiler import _renamed
+from .templates import render_layout_h, render_main_c, render_makefile, render_readme
 
 __all__ = [
     "ExportResult",
@@ -185,8 +186,6 @@ class _Case:
 def _resolve_case(system, mean0, cov0, params, t0, t_final, dt_out) -> _Case:
     """Fill what was not given from the model's registered case (casmom.models.MODELS),
     validate everything, and say where the values came from."""
-    from .models import MODELS
-    from .propagate import _initial_state
 
     given = {"mean0": mean0, "cov0": cov0, "t_final": t_final, "dt_out": dt_out}
     registered = MODELS.get(system.sde.name)
@@ -204,7 +203,7 @@ def _resolve_case(system, mean0, cov0, params, t0, t_final, dt_out) -> _Case:
         t_final = registered.t_final if t_final is None else t_final
         dt_out = registered.dt_out if dt_out is None else dt_out
     values = system.sde.resolve_params(params)
-    mean0, cov0 = _initial_state(system, mean0, cov0)
+    mean0, cov0 = system.sde.initial_state(mean0, cov0)
     for label, v in (("t0", t0), ("t_final", t_final), ("dt_out", dt_out)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
             raise ValueError(f"export_c({label}=...) must be a finite number, got {v!r}")
@@ -331,7 +330,6 @@ def export_model(
     """``casmom export MODEL [--closure C] --out DIR``: build the registered model
     ``casmom.models.MODELS[model]`` under ``closure`` (default: the case's closure) and
     :func:`export_c` it with the registered case in ``main.c``."""
-    from .models import get_case
 
     case = get_case(model)
     system = make_system(case.factory(), closure or case.closure)

@@ -153,17 +153,16 @@ def shared_library(
     return lib
 
 
-def compiled_rhs(system, *, cache_dir: str | os.PathLike | None = None) -> ca.Function:
-    """The moment right-hand side ``(t, m, p) -> dm/dt`` of ``system`` as a compiled
-    :func:`casadi.external` Function, with its Jacobian (so CasADi can differentiate it).
+def compiled_rhs(rhs_function: ca.Function, cache: dict, *, cache_dir: str | os.PathLike | None = None) -> ca.Function:
+    """A moment right-hand side ``(t, m, p) -> dm/dt`` as a compiled :func:`casadi.external`
+    Function, with its Jacobian (so CasADi can differentiate it).
 
-    Built once per system and kept in the system's integrator cache.
+    Built once and kept in ``cache`` (a system's ``cache.compiled``), keyed by ``cache_dir``.
     """
-    key = ("compiled_rhs", None if cache_dir is None else os.fspath(cache_dir))
-    cache = system._integrators
+    key = None if cache_dir is None else os.fspath(cache_dir)
     if key not in cache:
         name = "casmom_rhs"
-        rhs = _renamed(system.rhs, name)
+        rhs = _renamed(rhs_function, name)
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         cg.add(rhs)
         cg.add(rhs.jacobian())  # named jac_casmom_rhs: what external() looks up
@@ -172,16 +171,16 @@ def compiled_rhs(system, *, cache_dir: str | os.PathLike | None = None) -> ca.Fu
     return cache[key]
 
 
-def compiled_dae(system, *, stepper: bool = False) -> dict:
+def compiled_dae(rhs_function: ca.Function, cache: dict, *, stepper: bool = False) -> dict:
     """CVODES DAE dict whose ``ode`` calls the compiled right-hand side.
 
     ``stepper=False``: ``dm/dt = rhs(t, m, p)``.  ``stepper=True``: the one-interval form
     used to localize failures, ``dm/dtau = h rhs(t0 + h tau, m, p)`` for ``tau in [0, 1]``
     with parameters ``(p, t0, h)``.
     """
-    f = compiled_rhs(system)
-    m = ca.MX.sym("m", system.size)
-    p = ca.MX.sym("p", system.rhs.size1_in(2))
+    f = compiled_rhs(rhs_function, cache)
+    m = ca.MX.sym("m", rhs_function.size1_in(1))
+    p = ca.MX.sym("p", rhs_function.size1_in(2))
     if not stepper:
         t = ca.MX.sym("t")
         return {"t": t, "x": m, "p": p, "ode": f(t, m, p)}

@@ -12,15 +12,14 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
-from .solution import InvariantMoments, MomentHistory, Solution, jsonable
+from ..solution import InvariantMoments, MomentHistory, Solution, jsonable
+from ..status import Status
 
-__all__ = ["InvariantStats", "MonteCarloResult", "MCStatus"]
+__all__ = ["InvariantStats", "MonteCarloResult"]
 
-MCStatus = Literal["success", "nonfinite_paths"]
 
 _INV_FIELDS = ("mean", "var", "second_moment", "mean_se", "var_se", "third", "fourth")
 
@@ -76,7 +75,7 @@ class MonteCarloResult(MomentHistory):
     state_names: tuple[str, ...]
     samples: int
     count: np.ndarray
-    status: MCStatus = "success"
+    status: Status = Status.SUCCESS
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
     paths: np.ndarray | None = None
@@ -136,7 +135,7 @@ class MonteCarloResult(MomentHistory):
             state_names=tuple(d.get("state_names", ())),
             samples=int(meta.get("samples", 0)),
             count=np.asarray(d.get("count", []), float),
-            status=d.get("status", "success"),
+            status=Status(d.get("status", "success")),
             message=d.get("message", ""),
             meta=meta,
         )

@@ -18,6 +18,11 @@ import time
 
 import numpy as np
 
+from ..models import get_case
+from ..moments import make_system
+from ..sweep import LocalBackend, sweep
+from .common import HelpFormatter, cov0_option, floats, parse_sets, time_grid
+
 __all__ = ["add_sweep_parser", "parse_grid_item"]
 
 
@@ -53,8 +58,6 @@ def parse_grid_item(item: str, option: str = "--grid") -> tuple[str, np.ndarray]
 
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Register the ``sweep`` sub-command on ``subparsers`` (from ``add_subparsers``)."""
-    from .cli import HelpFormatter
-
     s = subparsers.add_parser(
         "sweep",
         help="sweep parameters / initial moments of a built-in model (checkpointed, resumable)",
@@ -111,10 +114,6 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _cmd_sweep(args) -> int:
-    from .cli import _cov0, _floats, _parse_sets, _time_grid
-    from .models import get_case
-    from .moments import make_system
-    from .sweep import LocalBackend, sweep
 
     case = get_case(args.model)
     sde = case.factory()
@@ -126,12 +125,12 @@ def _cmd_sweep(args) -> int:
         raise ValueError("--zip: a name is given twice; give each zipped name once")
     if not grid and not zipped:
         raise ValueError("nothing to sweep: give at least one --grid NAME=start:stop:num (or --zip NAME=v1,v2,...)")
-    params = _parse_sets(args.set, sde)
-    mean0 = case.mean0 if args.mean0 is None else _floats(args.mean0, "--mean0")
-    cov0 = _cov0(args.cov0, case.cov0, sde.n)
+    params = parse_sets(args.set, sde)
+    mean0 = case.mean0 if args.mean0 is None else floats(args.mean0, "--mean0")
+    cov0 = cov0_option(args.cov0, case.cov0, sde.n)
     t_final = args.t_final or case.t_final
     series = any("@" in o and o.split("@", 1)[1].strip() not in ("", "T") for o in (args.outputs or []))
-    t = _time_grid(t_final, args.dt_out or case.dt_out) if (series or args.dt_out) else np.array([0.0, t_final])
+    t = time_grid(t_final, args.dt_out or case.dt_out) if (series or args.dt_out) else np.array([0.0, t_final])
     sens = False if args.sensitivities is None else [v.strip() for v in _split_names(args.sensitivities)]
     if args.backend == "local":
         if args.scheduler is not None:

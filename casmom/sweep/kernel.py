@@ -27,14 +27,17 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .sde import check_covariance
+from ..checks import check_covariance, cvodes_failure_cause, not_psd, psd_tolerance
+from ..codegen.compiler import compiled_dae
+from ..status import SWEEP_CODES, Status
 from .sensitivity import directional_derivatives, integrator_options
 
 __all__ = ["Axis", "OutputSel", "ChunkSpec", "SweepPlan", "run_chunk", "STATUS_NAMES"]
 
-#: Status codes of a sweep point (int8 on disk); -1: not computed.
-STATUS_NAMES = ("success", "integrator_failed", "covariance_not_psd", "invalid_input")
-SUCCESS, FAILED, NOT_PSD, INVALID = range(4)
+#: Status codes of a sweep point (int8 on disk, indices into SWEEP_CODES); -1: not computed.
+STATUS_NAMES = tuple(str(c) for c in SWEEP_CODES)
+SUCCESS, FAILED, NOT_PSD, INVALID = (SWEEP_CODES.index(c) for c in (
+    Status.SUCCESS, Status.INTEGRATOR_FAILED, Status.COVARIANCE_NOT_PSD, Status.INVALID_INPUT))
 
 
 @dataclass(frozen=True)
@@ -184,11 +187,11 @@ class SweepPlan:
                 )
         if self.check_noise:
             Q = self._noise(P)
-            for j in _not_psd(Q):
+            for j in not_psd(Q):
                 if j not in bad:
                     bad[j] = _psd_message(Q[j], f"noise covariance Q(t={self.t[0]:g})", "check the noise parameters")
         if self.check_cov0:
-            for j in _not_psd(C):
+            for j in not_psd(C):
                 if j not in bad:
                     bad[j] = _psd_message(
                         C[j], "initial covariance cov0", "sweep values that keep cov0 positive semi-definite"
@@ -343,8 +346,7 @@ class SweepPlan:
         if good.size == 0:
             return
         lam = np.linalg.eigvalsh(cov[good])  # (G, nt, n)
-        scale = np.maximum(np.abs(lam).max(axis=-1), 1e-300)
-        tol = 100 * self.solver.atol + 1e3 * self.solver.rtol * scale
+        tol = psd_tolerance(np.abs(lam).max(axis=-1), self.solver.atol, self.solver.rtol)
         bad = lam[..., 0] < -tol
         for g in np.flatnonzero(bad.any(axis=1)):
             j, kt = int(good[g]), int(np.argmax(bad[g]))
@@ -377,31 +379,14 @@ def run_chunk(plan: SweepPlan, spec: ChunkSpec) -> dict:
 
 
 def _dae(rhs: ca.Function, solver) -> dict:
-    if getattr(solver, "compiled", False):
-        from types import SimpleNamespace
+    if solver.compiled:
 
-        from ._compile import compiled_dae
 
-        shim = SimpleNamespace(rhs=rhs, size=rhs.size1_in(1), _integrators={})
-        return compiled_dae(shim)
+        return compiled_dae(rhs, {})
     t, m, p = rhs.sx_in()
     # Common subexpressions merged once here: each CVODES step evaluates the right-hand
     # side, which is most of a point's cost (same operations, so the same numbers).
     return {"t": t, "x": m, "p": p, "ode": ca.cse(rhs(t, m, p))}
-
-
-def _not_psd(S: np.ndarray) -> list[int]:
-    """Indices of the matrices in the stack ``S (N, m, m)`` that
-    :func:`casmom.sde.check_covariance` rejects (same tests, vectorized)."""
-    if S.shape[0] == 0 or S.shape[1] == 0:
-        return []
-    finite = np.isfinite(S).all(axis=(1, 2))
-    Sf = np.where(finite[:, None, None], S, 0.0)
-    scale = np.maximum(np.abs(Sf).max(axis=(1, 2)), np.finfo(float).tiny)
-    asym = np.abs(Sf - Sf.transpose(0, 2, 1)).max(axis=(1, 2))
-    lam = np.linalg.eigvalsh(0.5 * (Sf + Sf.transpose(0, 2, 1)))[:, 0]
-    bad = ~finite | (asym > 1e-10 * scale) | (lam < -1e3 * np.finfo(float).eps * scale * S.shape[1])
-    return [int(j) for j in np.flatnonzero(bad)]
 
 
 def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
@@ -414,15 +399,7 @@ def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
 
 def _failure_message(casadi_msg: str, solver) -> str:
     last = casadi_msg.strip().splitlines()[-1] if casadi_msg.strip() else casadi_msg
-    if "TOO_MUCH_WORK" in last or "max_num_steps" in last:
-        cause = (
-            f"max_num_steps={solver.max_num_steps} was reached (fast or growing dynamics): raise "
-            f"Cvodes(max_num_steps=...)"
-        )
-    elif "CONV_FAILURE" in last or "ERR_FAILURE" in last:
-        cause = "the moment ODE is too stiff or grows without bound at these parameters"
-    else:
-        cause = "the moments may grow without bound, or the tolerances be too tight for their scale"
+    cause = cvodes_failure_cause(last, rtol=solver.rtol, atol=solver.atol, max_num_steps=solver.max_num_steps)
     return (
         f"CVODES failed; likely cause: {cause}. Propagate this point alone (casmom.propagate) to see "
         f"the time reached. CasADi said: {last}"

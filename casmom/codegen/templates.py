@@ -9,8 +9,10 @@ from typing import TYPE_CHECKING
 
 import casadi as ca
 
+from ..versions import __version__
+
 if TYPE_CHECKING:
-    from .moments import MomentSystem
+    from ..moments.system import MomentSystem
 
 __all__ = ["render_layout_h", "render_main_c", "render_makefile", "render_readme"]
 
@@ -298,8 +300,6 @@ def _shape(rc) -> str:
 def render_readme(system: MomentSystem, prefix: str, funs: dict[str, ca.Function], case, steps: int) -> str:
     """README.md of the export: files, functions, calling convention, layout of m and p
     (every entry named, with its unit and closure status), the case of main.c, accuracy."""
-    from . import __version__
-
     P = prefix.upper()
     sde = system.sde
     t_unit = sde.units.get("t", "")

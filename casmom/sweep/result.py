@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .solution import jsonable
+from ..solution import jsonable
 
 __all__ = ["SweepResult", "plot_heatmap", "plot_line"]
 

@@ -29,8 +29,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ._compile import CompileError, CompilerNotFoundError, find_compiler, shared_library
-from ._mc_rng import PCG64_MULTIPLIER, ziggurat_tables
+from ..codegen.compiler import CompileError, CompilerNotFoundError, find_compiler, shared_library
+from .lower import _OP_NAMES, UnsupportedOperation
+from .rng import PCG64_MULTIPLIER, ziggurat_tables
 
 __all__ = ["CKernel", "compiler", "CompilerUnavailable"]
 
@@ -478,8 +479,6 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
             (body if varies else pre).append(f"const double {nm} = {expr};")
             work[res[0]] = (nm, varies)
         else:
-            from ._lower import _OP_NAMES, UnsupportedOperation
-
             raise UnsupportedOperation(
                 f"the C kernel has no translation of the CasADi operation {_OP_NAMES.get(op, op)} "
                 f"in {name!r}; use backend='numpy'"

@@ -30,15 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ._sweep_backends import Backend, DaskBackend, LocalBackend, Progress, resolve_backend
-from ._sweep_kernel import STATUS_NAMES, ChunkSpec, OutputSel, ParamCheck, SweepPlan, run_chunk
-from ._sweep_result import SweepResult, plot_heatmap, plot_line
-from ._sweep_spec import build_axes, parse_output, select_outputs, target, variable_info
-from ._sweep_store import ChunkStore, parts_directory, stored_chunk_size
-from .moments import MomentSystem
-from .propagate import Cvodes, _initial_state, _system_and_solver, _time_grid
-from .sde import SDE
+from ..checks import check_memory, check_time_grid
+from ..moments.system import MomentSystem
+from ..propagate import Cvodes, system_and_solver
+from ..sde import SDE
+from .backends import Backend, DaskBackend, LocalBackend, Progress, resolve_backend
+from .kernel import STATUS_NAMES, ChunkSpec, OutputSel, ParamCheck, SweepPlan, run_chunk
+from .result import SweepResult, plot_heatmap, plot_line
 from .sensitivity import choose_mode, seed_matrix
+from .spec import build_axes, parse_output, select_outputs, target, variable_info
+from .store import ChunkStore, parts_directory, stored_chunk_size
 
 __all__ = [
     "sweep",
@@ -52,7 +53,6 @@ __all__ = [
     "estimate_bytes",
 ]
 
-_DEFAULT_MEMORY_FRACTION = 0.5
 _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments over time)
 
 
@@ -69,13 +69,6 @@ def estimate_bytes(
     results = npoints * (8 * per_point * (1 + k) + 1 + 16)
     working = chunk * 8 * nt * (2 * size + 2 * n_out) + chunk * 8 * per_point * k * 2
     return {"results": int(results), "per_chunk": int(working)}
-
-
-def _physical_memory() -> int | None:
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 # -- the entry point --------------------------------------------------------------------------
@@ -136,12 +129,12 @@ def sweep(
     ``ValueError``/``TypeError`` before any work.
     """
     tic = time.perf_counter()
-    system, solver = _system_and_solver(system, closure, solver, "sweep")
+    system, solver = system_and_solver(system, closure, solver, "sweep")
     sde = system.sde
-    t = _time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
+    t = check_time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
     values = sde.resolve_params(params)
     sde.check_noise_cov(values, float(t[0]))
-    mean0, cov0 = _initial_state(system, mean0, cov0)
+    mean0, cov0 = system.sde.initial_state(mean0, cov0)
     axes, dims, shape, coords, coord_dims, info = build_axes(sde, grid, zip)
     sels = select_outputs(system, outputs, t)
     npoints = int(np.prod(shape, dtype=object))
@@ -283,23 +276,12 @@ def _chunk_size(chunk_size, npoints, size, nt, store, concurrency) -> int:
 
 
 def _check_memory(est: dict, in_flight: int, npoints: int, memory_limit) -> None:
-    limit = memory_limit
-    if limit is None:
-        phys = _physical_memory()
-        limit = None if phys is None else int(_DEFAULT_MEMORY_FRACTION * phys)
-    elif not isinstance(limit, (int, float)) or limit <= 0:
-        raise ValueError(f"memory_limit must be a positive number of bytes, got {memory_limit!r}")
-    if limit is None:
-        return
-    need = est["results"] + in_flight * est["per_chunk"]
-    if need > limit:
-        raise ValueError(
-            f"this sweep of {npoints} points needs about {need / 2**30:.2f} GiB (results "
-            f"{est['results'] / 2**30:.2f} GiB, {in_flight} chunk(s) in flight "
-            f"{in_flight * est['per_chunk'] / 2**30:.2f} GiB), "
-            f"more than the limit of {limit / 2**30:.2f} GiB; use fewer points, fewer outputs or outputs at one time "
-            f"(not '@t'), a smaller chunk_size, or raise memory_limit="
-        )
+    check_memory(
+        {"results": est["results"], f"{in_flight} chunk(s) in flight": in_flight * est["per_chunk"]},
+        memory_limit, who=f"this sweep of {npoints} points",
+        fix="use fewer points, fewer outputs or outputs at one time (not '@t'), a smaller chunk_size, "
+            "or raise memory_limit=",
+    )
 
 
 def _check_netcdf_writer(path: Path) -> None:

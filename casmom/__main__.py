@@ -1,0 +1,5 @@
+"""``python -m casmom``: the ``casmom`` command."""
+
+from .cli import main
+
+raise SystemExit(main())

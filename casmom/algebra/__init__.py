@@ -1,0 +1,10 @@
+"""Symbolic algebra under the closures: polynomial degrees of SX expressions, multi-indices,
+moments <-> cumulants, polynomials in a multi-index basis.
+"""
+
+from __future__ import annotations
+
+from .polynomial import polynomial_degree as polynomial_degree
+from .polynomial import polynomial_degrees as polynomial_degrees
+
+__all__ = ['polynomial_degree', 'polynomial_degrees']

@@ -1,0 +1,211 @@
+"""The one version of each input and result check: time grids, covariances (one matrix, a
+stack, a trajectory), positive integers, the memory budget, and the cause of a CVODES failure.
+
+Every entry point (propagate, sweep, monte_carlo, the CLI, the C export) calls these, so a
+check and its message are written once.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = [
+    "MemoryBudgetError",
+    "check_time_grid",
+    "check_covariance",
+    "not_psd",
+    "all_positive_definite",
+    "first_not_psd",
+    "psd_tolerance",
+    "positive_int",
+    "physical_memory",
+    "check_memory",
+    "cvodes_failure_cause",
+]
+
+
+class MemoryBudgetError(MemoryError, ValueError):
+    """A run that would not fit its memory budget, raised before any work.
+
+    A ``MemoryError`` (what it is) and a ``ValueError`` (it is bad input: too many points,
+    samples or output times for the machine)."""
+
+
+# -- time grids ------------------------------------------------------------------------------
+def check_time_grid(t) -> np.ndarray:
+    """``t`` as a float array, or ``ValueError``: 1-D, at least 2 finite, strictly increasing times."""
+    try:
+        t = np.asarray(t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"time grid t must be a 1-D array of output times, got {t!r}") from exc
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"time grid t must be a 1-D array of at least 2 times, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"time grid t has NaN or inf entries: {t}")
+    if not np.all(np.diff(t) > 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(f"time grid t must be strictly increasing; t[{i}] = {t[i]} >= t[{i + 1}] = {t[i + 1]}")
+    return t
+
+
+# -- covariances -----------------------------------------------------------------------------
+#: A matrix S is accepted as symmetric when max|S - S^T| <= SYMMETRY_RTOL * max|S|, and as PSD
+#: when its smallest eigenvalue is >= -PSD_EPS_FACTOR * eps * max|S| * n (rounding of an
+#: eigen-decomposition of a PSD matrix of that scale).
+SYMMETRY_RTOL = 1e-10
+PSD_EPS_FACTOR = 1e3
+
+
+def check_covariance(S: np.ndarray, what: str, *, fix: str) -> None:
+    """Raise ``ValueError`` unless ``S`` is a finite, symmetric, positive semi-definite matrix
+    (tolerances :data:`SYMMETRY_RTOL`, :data:`PSD_EPS_FACTOR`); the message names ``what`` and ``fix``."""
+    S = np.asarray(S, dtype=float)
+    if S.ndim != 2 or S.shape[0] != S.shape[1]:
+        raise ValueError(f"{what} must be a square matrix, got shape {S.shape}")
+    bad = not_psd(S[None])
+    if not bad:
+        return
+    if not np.all(np.isfinite(S)):
+        raise ValueError(f"{what} has NaN or inf entries: {S}; {fix}")
+    scale = max(np.max(np.abs(S)), np.finfo(float).tiny)
+    asym = np.max(np.abs(S - S.T))
+    if asym > SYMMETRY_RTOL * scale:
+        raise ValueError(f"{what} is not symmetric (max |S - S^T| = {asym:.3g}); {fix}")
+    lam = np.linalg.eigvalsh(0.5 * (S + S.T))
+    raise ValueError(f"{what} is not positive semi-definite (smallest eigenvalue {lam[0]:.3g}); {fix}")
+
+
+def not_psd(S: np.ndarray) -> list[int]:
+    """Indices of the matrices of the stack ``S (N, m, m)`` that :func:`check_covariance`
+    rejects (the same tests, vectorized over the stack)."""
+    S = np.asarray(S, dtype=float)
+    if S.shape[0] == 0 or S.shape[1] == 0:
+        return []
+    finite = np.isfinite(S).all(axis=(1, 2))
+    Sf = np.where(finite[:, None, None], S, 0.0)
+    scale = np.maximum(np.abs(Sf).max(axis=(1, 2)), np.finfo(float).tiny)
+    asym = np.abs(Sf - Sf.transpose(0, 2, 1)).max(axis=(1, 2))
+    lam = np.linalg.eigvalsh(0.5 * (Sf + Sf.transpose(0, 2, 1)))[:, 0]
+    bad = ~finite | (asym > SYMMETRY_RTOL * scale) | (lam < -PSD_EPS_FACTOR * np.finfo(float).eps * scale * S.shape[1])
+    return [int(j) for j in np.flatnonzero(bad)]
+
+
+def all_positive_definite(a: np.ndarray) -> bool:
+    """True iff every matrix of the stack ``a (nt, n, n)`` is positive definite: a Cholesky
+    factorization vectorized over the stack (n^3/6 array operations of length nt), which for
+    the small n of moment systems beats nt separate LAPACK calls several times over."""
+    nt, n, _ = a.shape
+    if n > 6:
+        try:
+            np.linalg.cholesky(a)
+            return True
+        except np.linalg.LinAlgError:
+            return False
+    L = np.zeros_like(a)
+    for j in range(n):
+        d = a[:, j, j] - np.einsum("tk,tk->t", L[:, j, :j], L[:, j, :j])
+        if not np.all(d > 0):
+            return False
+        L[:, j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            L[:, i, j] = (a[:, i, j] - np.einsum("tk,tk->t", L[:, i, :j], L[:, j, :j])) / L[:, j, j]
+    return True
+
+
+def psd_tolerance(scale: np.ndarray, atol: float, rtol: float) -> np.ndarray:
+    """How negative an eigenvalue of an integrated covariance may be before it counts as a
+    loss of PSD: ``100 atol + 1e3 rtol |lambda|_max`` (the integrator's own error at that scale)."""
+    return 100 * atol + 1e3 * rtol * np.maximum(scale, 1e-300)
+
+
+def first_not_psd(cov: np.ndarray, atol: float, rtol: float) -> tuple[int, float] | None:
+    """First index of the trajectory ``cov (nt, n, n)`` whose smallest eigenvalue is below
+    ``-psd_tolerance``, with that eigenvalue; ``None`` when every one is PSD within it."""
+    n = cov.shape[-1]
+    if cov.shape[0] == 0 or n == 0:
+        return None
+    # Fast path: cov + tol/2 I is positive definite iff no eigenvalue is below -tol/2 (the
+    # trace bounds lambda_max of a PSD matrix); eigenvalues only when that fails.
+    tol = psd_tolerance(np.abs(np.einsum("tii->t", cov)), atol, rtol)
+    if np.all(np.isfinite(cov)) and all_positive_definite(cov + (0.5 * tol)[:, None, None] * np.eye(n)):
+        return None
+    finite = np.isfinite(cov).all(axis=(1, 2))
+    if not finite.all():
+        k = int(np.flatnonzero(~finite)[0])
+        return k, float("nan")
+    lam = np.linalg.eigvalsh(cov)
+    tol = psd_tolerance(np.abs(lam).max(axis=1), atol, rtol)
+    bad = np.flatnonzero(lam[:, 0] < -tol)
+    if bad.size == 0:
+        return None
+    return int(bad[0]), float(lam[bad[0], 0])
+
+
+# -- sizes -----------------------------------------------------------------------------------
+def positive_int(name: str, value, *, minimum: int = 1, fix: str = "") -> int:
+    """``value`` as an int ``>= minimum``, or ``TypeError``/``ValueError`` naming ``name``
+    (bools and floats are refused: ``samples=1e4`` is a float, not a count)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__}){'; ' + fix if fix else ''}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}{'; ' + fix if fix else ''}")
+    return int(value)
+
+
+# -- memory ----------------------------------------------------------------------------------
+def physical_memory() -> int | None:
+    """Bytes of physical memory, or None where the platform does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+#: The share of physical memory a run may plan to use when the caller sets no limit.
+DEFAULT_MEMORY_FRACTION = 0.5
+
+
+def check_memory(parts: Mapping[str, int], memory_limit, *, who: str, fix: str) -> None:
+    """Raise :class:`MemoryBudgetError` when the bytes of ``parts`` (label -> bytes) exceed
+    ``memory_limit`` (default :data:`DEFAULT_MEMORY_FRACTION` of physical memory)."""
+    limit = memory_limit
+    if limit is None:
+        phys = physical_memory()
+        limit = int(DEFAULT_MEMORY_FRACTION * (phys if phys is not None else 8 * 2**30))
+    elif isinstance(limit, bool) or not isinstance(limit, (int, float, np.integer, np.floating)) or not limit > 0:
+        raise ValueError(f"memory_limit must be a positive number of bytes, got {memory_limit!r}")
+    total = sum(int(v) for v in parts.values())
+    if total > limit:
+        detail = ", ".join(f"{k}: {_size(v)}" for k, v in parts.items())
+        raise MemoryBudgetError(
+            f"{who} needs about {_size(total)} ({detail}) but memory_limit is {_size(limit)}; {fix}"
+        )
+
+
+def _size(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+
+
+# -- integrator failures ---------------------------------------------------------------------
+def cvodes_failure_cause(casadi_msg: str, *, rtol: float, atol: float, max_num_steps: int,
+                         last: np.ndarray | None = None) -> str:
+    """The likely cause of a CVODES failure, from CasADi's message and (when known) the last
+    moments reached: the one diagnosis used by :func:`casmom.propagate` and :func:`casmom.sweep`."""
+    if last is not None and (not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12):
+        return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
+    said = casadi_msg.lower().replace("_", " ")
+    if "max num steps" in said or "mxstep" in said or "too much work" in said:
+        return (
+            f"max_num_steps={max_num_steps} was reached before the next output time: the moments may be "
+            f"growing without bound (finite escape), or the problem is stiff (try Cvodes(method='bdf')); "
+            f"otherwise raise Cvodes(max_num_steps=...)"
+        )
+    if "conv failure" in said or "err failure" in said:
+        return "the moment ODE is too stiff or grows without bound at these parameters"
+    return (
+        f"the tolerances (rtol={rtol:g}, atol={atol:g}) may be too tight for the scale of the moments, "
+        f"or the model is singular there"
+    )

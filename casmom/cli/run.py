@@ -1,0 +1,102 @@
+"""``casmom run``, ``casmom mc`` and ``casmom validate``: one model, propagated, sampled, or both and compared."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..moments import make_system
+from ..montecarlo import monte_carlo
+from ..plot import plot_invariant, plot_states
+from ..propagate import propagate
+from ..validate import validate
+from .common import CliError, HelpFormatter, add_case_options, add_mc_options, case_inputs, print_summary, write_result
+
+__all__ = ["add_run_parsers"]
+
+
+def add_run_parsers(sub) -> None:
+    """Register ``run``, ``mc`` and ``validate`` on ``sub`` (from ``add_subparsers``)."""
+    r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
+                       formatter_class=HelpFormatter)
+    add_case_options(r)
+    r.add_argument("--plot", default=None, help="write a figure to FILE.png")
+    r.set_defaults(func=_cmd_run)
+
+    mc = sub.add_parser("mc", help="Monte Carlo sample moments with standard errors",
+                        formatter_class=HelpFormatter)
+    add_case_options(mc, closure=False)
+    add_mc_options(mc)
+    mc.set_defaults(func=_cmd_mc)
+
+    v = sub.add_parser("validate", help="moment ODE against Monte Carlo: z-scores and verdicts",
+                       formatter_class=HelpFormatter)
+    add_case_options(v, out=False)
+    add_mc_options(v)
+    v.add_argument("--level", type=float, default=4.0, help="|z| above which a comparison fails")
+    v.set_defaults(func=_cmd_validate)
+
+
+def _cmd_run(args) -> int:
+    case, sde, params, mean0, cov0, t = case_inputs(args)
+    system = make_system(sde, args.closure or case.closure)
+    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    print_summary(sol)
+    write_result(sol, args.out)
+    if args.plot:
+        _plot_run(sol, args.plot)
+        print(f"wrote {args.plot}")
+    return 0 if sol.success else 1
+
+
+def _plot_run(sol, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sol.mean.shape[1] + len(sol.invariants)
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.2 * rows), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    plot_states(sol, axes=axes[: sol.mean.shape[1]])
+    for ax, name in zip(axes[sol.mean.shape[1]:], sol.invariants, strict=True):
+        plot_invariant(sol, name, ax=ax)
+    axes[-1].set_xlabel("t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _monte_carlo(args, case, sde, params, mean0, cov0, t):
+    if args.samples < 2:
+        raise CliError(f"--samples must be >= 2, got {args.samples}")
+    dt = args.dt if args.dt is not None else case.mc_dt
+    return monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=args.samples, seed=args.seed, params=params,
+                       dt=dt, scheme=args.scheme, progress=not args.quiet)
+
+
+def _cmd_mc(args) -> int:
+    case, sde, params, mean0, cov0, t = case_inputs(args)
+    mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
+    k = len(mc.t) - 1
+    print(f"model {sde.name}  Monte Carlo {mc.samples} paths  scheme {mc.meta.get('scheme')}  dt {mc.meta.get('dt')}"
+          f"  seed {args.seed}  status {mc.status}")
+    print(f"{'':>10} {'mean':>14} {'s.e.':>11} {'std':>14}   at t = {mc.t[k]:g}")
+    for i, nm in enumerate(sde.state_names):
+        print(f"{nm:>10} {mc.mean[k, i]:14.6e} {mc.mean_se[k, i]:11.3e} {np.sqrt(mc.cov[k, i, i]):14.6e}")
+    for name, inv in mc.invariants.items():
+        print(f"{'E[' + name + ']':>10} {inv.mean[k]:14.6e} {inv.mean_se[k]:11.3e}   "
+              f"Var {name} = {inv.var[k]:.6e} ± {inv.var_se[k]:.2e}")
+    if mc.message:
+        print(mc.message)
+    write_result(mc, args.out)
+    return 0 if mc.status == "success" else 1
+
+
+def _cmd_validate(args) -> int:
+    case, sde, params, mean0, cov0, t = case_inputs(args)
+    system = make_system(sde, args.closure or case.closure)
+    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
+    report = validate(sol, mc, level=args.level)
+    print(report.format())
+    return 0 if report.passed else 1

@@ -1,0 +1,55 @@
+"""One status vocabulary for every result: :class:`~casmom.Solution`,
+:class:`~casmom.MonteCarloResult` and :class:`~casmom.SweepResult` (per point).
+
+A :class:`Status` is a ``str`` enum, so ``sol.status == "success"`` holds and JSON carries
+the plain name; :attr:`Status.hint` is the one place each status's fix is written.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+__all__ = ["Status", "SWEEP_CODES"]
+
+
+class Status(StrEnum):
+    """How a propagation, a Monte Carlo run or a sweep point ended."""
+
+    SUCCESS = "success"
+    INTEGRATOR_FAILED = "integrator_failed"
+    COVARIANCE_NOT_PSD = "covariance_not_psd"
+    NOT_REALIZABLE = "not_realizable"
+    INVALID_INPUT = "invalid_input"
+    NONFINITE_PATHS = "nonfinite_paths"
+
+    @property
+    def hint(self) -> str:
+        """What a user can do about this status (empty for success)."""
+        return _HINTS[self]
+
+
+_HINTS = {
+    Status.SUCCESS: "",
+    Status.INTEGRATOR_FAILED: (
+        "CVODES stopped before the last output time; the message names the time reached and the likely cause"
+    ),
+    Status.COVARIANCE_NOT_PSD: (
+        "the closed covariance lost positive semi-definiteness: the closure is failing here "
+        "(try a mixture or a higher-order closure), or tighten rtol/atol if the violation is at their level"
+    ),
+    Status.NOT_REALIZABLE: (
+        "the tracked moments are no longer those of any distribution: the closure is the cause, not the "
+        "tolerances; use a lower cumulant order, the gaussian closure or a mixture"
+    ),
+    Status.INVALID_INPUT: "the inputs of this point were rejected before integration; the message names the input",
+    Status.NONFINITE_PATHS: "some Monte Carlo paths became non-finite; reduce dt or check the model",
+}
+
+#: The order of the integer status codes a sweep stores per point (never reorder: checkpoints hold codes).
+SWEEP_CODES: tuple[Status, ...] = (
+    Status.SUCCESS,
+    Status.INTEGRATOR_FAILED,
+    Status.COVARIANCE_NOT_PSD,
+    Status.INVALID_INPUT,
+    Status.NOT_REALIZABLE,
+)
