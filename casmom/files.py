@@ -1,0 +1,67 @@
+"""Files casmom writes: checked before the work, written atomically.
+
+Every result file (JSON, npz, NetCDF, PNG, exported C, checkpoints) goes through
+:func:`atomic_write`: the bytes go to a unique temporary name in the target's directory and
+are renamed into place, so a kill at any moment leaves the old file or the new one, never a
+torn one. :func:`check_writable` is called by the entry points before any computation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+__all__ = ["check_writable", "atomic_path", "atomic_write"]
+
+
+def check_writable(path: str | os.PathLike, *, what: str = "output file", suffixes: tuple[str, ...] = ()) -> Path:
+    """``path`` as a ``Path``, or ``ValueError`` naming the problem and the fix: a directory
+    given for a file, a missing or unwritable parent directory, a suffix not in ``suffixes``."""
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ValueError(f"{what} {str(p)!r}: use a file name ending in {' or '.join(suffixes)}")
+    if p.is_dir():
+        raise ValueError(f"{what} {str(p)!r} is a directory; give a file name inside it")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{what} {str(p)!r}: directory {str(parent)!r} does not exist; create it first")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {str(p)!r}: directory {str(parent)!r} is not writable")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{what} {str(p)!r} exists and is not writable")
+    return p
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A unique temporary path beside ``path``; renamed onto ``path`` when the block ends
+    without an exception, removed otherwise. For writers that want a file name (numpy,
+    matplotlib, netCDF)."""
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{target.suffix}", dir=target.parent or ".")
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:  # the bytes reach the disk before the rename makes them visible
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[Path], None]) -> Path:
+    """Write ``data`` (text, bytes, or a function that writes a given path) to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        if callable(data):
+            data(tmp)
+        elif isinstance(data, bytes):
+            tmp.write_bytes(data)
+        else:
+            tmp.write_text(data, encoding="utf-8")
+    return Path(path)
