@@ -18,6 +18,9 @@ import time
 from pathlib import Path
 
 from ..solution import jsonable
+from .report import paper_report
+from .rigid_body import TABLE_TIMES, rigid_body_study
+from .two_body import two_body_study
 
 __all__ = ["paper"]
 
@@ -36,8 +39,6 @@ def paper(
     """Run the rigid-body study (:func:`casmom.studies.rigid_body_study`) and the two-body
     study (:func:`casmom.studies.two_body_study`, without its second Monte Carlo at 2 dt),
     and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict."""
-    from . import rigid_body_study, two_body_study
-
     try:  # fail before the first study, not after it
         import scipy  # noqa: F401
     except ImportError:
@@ -55,9 +56,6 @@ def paper(
     summary = _summary(rb, tb, t_rb, t_tb)
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1, default=str) + "\n")
     (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
-    from .report import paper_report
-    from .rigid_body import TABLE_TIMES
-
     paper_report(summary, rb, tb, out / "report.html", times=[t for t in TABLE_TIMES if t <= rb.solution.t[-1]]
                  or [float(rb.solution.t[-1])], rigid_figures=rb.files,
                  two_body_figure=out / "two-body" / "two_body_study.png")

@@ -22,12 +22,16 @@ from __future__ import annotations
 import base64
 import contextlib
 import html
-import os
 import platform
 import re
 import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
+
+import matplotlib
+import numpy as np
+
+from ..files import atomic_write
 
 __all__ = [
     "Report",
@@ -247,8 +251,6 @@ class Report:
     def versions(self, versions: Mapping[str, str] | None = None) -> None:
         """The versions the results were computed with (``meta["versions"]``), plus Python,
         matplotlib and the platform."""
-        import matplotlib
-
         v = dict(versions or {})
         v.setdefault("python", platform.python_version())
         v.setdefault("matplotlib", matplotlib.__version__)
@@ -277,21 +279,12 @@ class Report:
         """Write the page to ``path`` (atomically: a reader never sees half a file)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            tmp.write_text(self.html(), encoding="utf-8")
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, self.html())
 
 
 def validation_table(rep: Report, report, times: Sequence[float]) -> None:
     """The z-scores of a :class:`casmom.validate.ValidationReport` at ``times`` as a table,
     the failed comparisons flagged."""
-    import numpy as np
-
     t = np.asarray(report.t)
     idx = [int(np.argmin(np.abs(t - tt))) for tt in times]
     header = ["output", "exact"] + [f"$z$ at $t = {t[k]:g}$" for k in idx] + ["worst $|z|$", "at $t$", "verdict"]

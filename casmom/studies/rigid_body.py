@@ -15,7 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..models import get_case
+from ..moments import make_system
+from ..montecarlo.sampler import monte_carlo
+from ..plot import plot_invariant, plot_states
+from ..propagate import propagate
 from ..solution import jsonable
+from ..validate import validate
+from .report import rigid_body_report
 
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES"]
 
@@ -49,11 +56,6 @@ def rigid_body_study(
     error and the z-score at :data:`TABLE_TIMES`), ``moments.json``, ``monte_carlo.json``
     and ``report.html`` (all of it on one self-contained page).
     """
-    from ..models import get_case
-    from ..moments import make_system
-    from ..montecarlo import monte_carlo
-    from ..propagate import propagate
-    from ..validate import validate
 
     case = get_case("rigid-body")
     sde = case.factory()
@@ -90,8 +92,6 @@ def rigid_body_study(
             json.dumps(jsonable({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
                                  "report": report.to_dict()}), indent=1, default=str)
         )
-        from .report import rigid_body_report
-
         files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings), outdir / "report.html",
                                             times=times, figures=files)
     if echo:
@@ -124,7 +124,6 @@ def _figure_energy(sol, mc, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import plot_invariant
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     plot_invariant(sol, "K", ax=axes[0], mc=mc, which="mean")
@@ -143,7 +142,6 @@ def _figure_states(sol, mc, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import plot_states
 
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     plot_states(sol, axes=axes, mc=mc)
