@@ -33,6 +33,7 @@ nav:
       - casmom.generator: api/generator.md
       - casmom.closures: api/closures.md
       - casmom.moments: api/moments.md
+      - casmom.algebra: api/algebra.md
       - casmom.invariants: api/invariants.md
       - casmom.propagate: api/propagate.md
       - casmom.solution: api/solution.md

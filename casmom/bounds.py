@@ -1,33 +1,45 @@
-"""Bounds on an invariant's moments from time integrals of closed expectations.
+r"""Bounds on an invariant's moments from time integrals of closed expectations.
 
-The general mechanism (:class:`RateBound`): when a pointwise inequality
+The general mechanism (`RateBound`): when a pointwise inequality
 
-    c_lo phi(x) <= L(U^k)(x) <= c_hi phi(x)            (constants c_lo, c_hi)
+$$
+c_{\mathrm{lo}}\,\varphi(x) \le L(U^k)(x) \le c_{\mathrm{hi}}\,\varphi(x)
+\qquad (\text{constants } c_{\mathrm{lo}}, c_{\mathrm{hi}})
+$$
 
 holds, taking expectations under any probability law gives the rate bounds
-``c_lo E[phi] <= d/dt E[U^k] <= c_hi E[phi]`` and, integrating,
+$c_{\mathrm{lo}}\,\mathbb{E}[\varphi] \le \frac{d}{dt}\mathbb{E}[U^k] \le c_{\mathrm{hi}}\,\mathbb{E}[\varphi]$
+and, integrating,
 
-    E[U^k](t0) + c_lo int_{t0}^t E[phi] ds  <=  E[U^k](t)  <=  E[U^k](t0) + c_hi int_{t0}^t E[phi] ds.
+$$
+\mathbb{E}[U^k](t_0) + c_{\mathrm{lo}} \int_{t_0}^t \mathbb{E}[\varphi]\,ds \;\le\; \mathbb{E}[U^k](t)
+\;\le\; \mathbb{E}[U^k](t_0) + c_{\mathrm{hi}} \int_{t_0}^t \mathbb{E}[\varphi]\,ds .
+$$
 
-``E[phi]`` is closed like every other moment and integrated alongside the moment
-ODE (a quadrature state of :class:`casmom.MomentSystem`); the series appear in
-``Solution.invariants[U].extra`` as ``<moment>_lower``, ``<moment>_upper``,
-``<moment>_lower_rate``, ``<moment>_upper_rate`` next to the closure's own
-``<moment>_rate`` (``<moment>`` is ``mean`` or ``second_moment``).
+$\mathbb{E}[\varphi]$ is closed like every other moment and integrated alongside the moment
+ODE (a quadrature state of `casmom.MomentSystem`); the series appear in
+`Solution.invariants[U].extra` as `<moment>_lower`, `<moment>_upper`, `<moment>_lower_rate`,
+`<moment>_upper_rate` next to the closure's own `<moment>_rate` (`<moment>` is `mean` or
+`second_moment`).
 
-The paper's case (:func:`angular_momentum_bounds`): the two-body problem with noise
-in the velocity only (``g = [0; I3]``, noise covariance ``Q``), ``h = |r x v|^2``,
-``w := |r|^2 v - (r.v) r`` (the paper's bold v), ``lambda_min``, ``lambda_max`` the
-extreme eigenvalues of ``Q``::
+The paper's case (`angular_momentum_bounds`): the two-body problem with noise in the
+velocity only ($g = [0;\ I_3]$, noise covariance $Q$), $h = |r \times v|^2$,
+$w := |r|^2 v - (r \cdot v)\,r$ (the paper's bold $\mathbf{v}$), $\lambda_{\min}$,
+$\lambda_{\max}$ the extreme eigenvalues of $Q$:
 
-    L h      = tr(Q)|r|^2 - r^T Q r
-    L(h^2)   = 2 h L h + h_v^T Q h_v = 2 h (tr(Q)|r|^2 - r^T Q r) + 4 w^T Q w
-    (tr Q - lambda_max) |r|^2        <= L h    <= (tr Q - lambda_min) |r|^2
-    2 (tr Q + 2 lambda_min - lambda_max) h|r|^2 <= L(h^2) <= 2 (tr Q + 2 lambda_max - lambda_min) h|r|^2
+$$
+\begin{aligned}
+Lh &= \operatorname{tr}(Q)\,|r|^2 - r^\top Q r,\\
+L(h^2) &= 2h\,Lh + h_v^\top Q h_v = 2h\big(\operatorname{tr}(Q)|r|^2 - r^\top Q r\big) + 4\,w^\top Q w,\\
+(\operatorname{tr}Q - \lambda_{\max})\,|r|^2 &\le Lh \le (\operatorname{tr}Q - \lambda_{\min})\,|r|^2,\\
+2(\operatorname{tr}Q + 2\lambda_{\min} - \lambda_{\max})\,h|r|^2 &\le L(h^2)
+  \le 2(\operatorname{tr}Q + 2\lambda_{\max} - \lambda_{\min})\,h|r|^2
+\end{aligned}
+$$
 
-(``|w|^2 = h |r|^2``); for ``Q = p I`` both sides of the second line are ``8 p h |r|^2``
-(the paper's summary states ``24 p``: see docs/two_body.md for the derivation and
-the numerical evidence).  Both inequalities are sharp pointwise.
+($|w|^2 = h|r|^2$); for $Q = pI$ both sides of the last line are $8p\,h|r|^2$ (the paper's
+summary states $24p$: see docs/two_body.md for the derivation and the numerical evidence).
+Both inequalities are sharp pointwise.
 """
 
 from __future__ import annotations
@@ -50,27 +62,28 @@ __all__ = [
 
 
 class DerivedOutput(ABC):
-    """Something computed alongside the moments (``SDE.derived``): expectations
-    ``E[phi]`` to integrate, and how to turn them into series of an invariant."""
+    r"""Something computed alongside the moments (`SDE.derived`): expectations $\mathbb{E}[\varphi]$
+    to integrate, and how to turn them into series of an invariant."""
 
     @abstractmethod
     def quadratures(self) -> Mapping[str, ca.SX]:
-        """Name -> scalar integrand ``phi(x, p)`` (no time dependence)."""
+        """Name -> scalar integrand `phi(x, p)` (no time dependence)."""
 
     @abstractmethod
     def extras(self, inputs) -> dict[str, dict[str, np.ndarray]]:
-        """Invariant name -> {series name -> (nt,)} from a :class:`casmom.moments.DerivedInputs`."""
+        """Invariant name -> {series name -> (nt,)} from a `casmom.moments.DerivedInputs`."""
 
 
 @dataclass(frozen=True, eq=False)
 class RateBound(DerivedOutput):
-    """``c_lo E[phi] <= d/dt E[U^k] <= c_hi E[phi]`` and its time integral (module docstring).
+    r"""The rate bound on $\frac{d}{dt}\mathbb{E}[U^k]$ and its time integral (module docstring):
+    $c_{\mathrm{lo}}\,\mathbb{E}[\varphi] \le \frac{d}{dt}\mathbb{E}[U^k] \le c_{\mathrm{hi}}\,\mathbb{E}[\varphi]$.
 
-    ``coefficients(sde, params) -> (c_lo, c_hi)`` from validated parameter values; they
-    must not depend on time.  ``name`` names the quadrature of ``phi`` (unique per SDE).
-    The bound holds for the closure's values whenever the closure's expectation of
-    ``phi`` and of ``L(U^k)`` is a positive functional: true for the Gaussian closure of
-    polynomial integrands (an exact Gaussian expectation), as here.
+    `coefficients(sde, params) -> (c_lo, c_hi)` from validated parameter values; they must not
+    depend on time. `name` names the quadrature of $\varphi$ (unique per SDE). The bound holds
+    for the closure's values whenever the closure's expectation of $\varphi$ and of $L(U^k)$ is
+    a positive functional: true for the Gaussian closure of polynomial integrands (an exact
+    Gaussian expectation), as here.
     """
 
     invariant: str
@@ -112,7 +125,7 @@ class RateBound(DerivedOutput):
 
 
 def noise_cov_eigen_bounds(Q) -> tuple[float, float, float]:
-    """``(tr Q, lambda_min, lambda_max)`` of a symmetric noise covariance ``Q`` (numpy)."""
+    r"""$(\operatorname{tr} Q, \lambda_{\min}, \lambda_{\max})$ of a symmetric noise covariance $Q$ (numpy)."""
     Q = np.asarray(Q, dtype=float)
     if Q.ndim != 2 or Q.shape[0] != Q.shape[1] or not np.all(np.isfinite(Q)):
         raise ValueError(f"noise covariance Q must be a finite square matrix, got {Q!r}")
@@ -123,10 +136,16 @@ def noise_cov_eigen_bounds(Q) -> tuple[float, float, float]:
 
 
 def h_rate_coefficients(Q) -> dict[str, tuple[float, float]]:
-    """The constants of the two-body bounds for ``h = |r x v|^2`` (module docstring)::
+    r"""The constants of the two-body bounds for $h = |r \times v|^2$ (module docstring).
 
-        'mean':          (tr Q - lambda_max,                  tr Q - lambda_min)           times E|r|^2
-        'second_moment': (2 (tr Q + 2 lambda_min - lambda_max), 2 (tr Q + 2 lambda_max - lambda_min))  times E[h|r|^2]
+    Returns
+    -------
+    dict
+        `'mean'`: $(\operatorname{tr}Q - \lambda_{\max},\ \operatorname{tr}Q - \lambda_{\min})$, the
+        factors of $\mathbb{E}|r|^2$; `'second_moment'`:
+        $\big(2(\operatorname{tr}Q + 2\lambda_{\min} - \lambda_{\max}),
+        2(\operatorname{tr}Q + 2\lambda_{\max} - \lambda_{\min})\big)$,
+        the factors of $\mathbb{E}[h|r|^2]$.
     """
     tr, lmin, lmax = noise_cov_eigen_bounds(Q)
     return {
@@ -146,12 +165,19 @@ def _h_coefficients(moment: str):
 
 
 def angular_momentum_bounds(r: ca.SX, v: ca.SX, invariant: str = "h") -> tuple[RateBound, RateBound]:
-    """The two :class:`RateBound` objects of the paper's two-body study, for an SDE with
-    position ``r`` and velocity ``v`` (3-vectors of its state), noise entering ``v`` only
-    with covariance ``Q``, and invariant ``invariant = |r x v|^2``:
+    r"""The two `RateBound` objects of the paper's two-body study.
 
-    ``E|r|^2 (tr Q - lambda_max) <= d/dt E[h] <= E|r|^2 (tr Q - lambda_min)`` and
-    ``2 (tr Q + 2 lambda_min - lambda_max) E[h|r|^2] <= d/dt E[h^2] <= 2 (tr Q + 2 lambda_max - lambda_min) E[h|r|^2]``.
+    For an SDE with position $r$ and velocity $v$ (3-vectors of its state), noise entering $v$
+    only with covariance $Q$, and the invariant `invariant` $= h = |r \times v|^2$:
+
+    $$
+    \begin{aligned}
+    (\operatorname{tr}Q - \lambda_{\max})\,\mathbb{E}|r|^2 &\le \tfrac{d}{dt}\mathbb{E}[h]
+      \le (\operatorname{tr}Q - \lambda_{\min})\,\mathbb{E}|r|^2,\\
+    2(\operatorname{tr}Q + 2\lambda_{\min} - \lambda_{\max})\,\mathbb{E}[h|r|^2] &\le \tfrac{d}{dt}\mathbb{E}[h^2]
+      \le 2(\operatorname{tr}Q + 2\lambda_{\max} - \lambda_{\min})\,\mathbb{E}[h|r|^2].
+    \end{aligned}
+    $$
     """
     r = ca.SX(r)
     v = ca.SX(v)

@@ -1,12 +1,14 @@
-"""The Ito generator of an SDE, applied symbolically.
+r"""The Itô generator of an SDE, applied symbolically.
 
-For ``dx = f dt + g dB`` with ``E[dB dB^T] = Q dt`` and ``D = g Q g^T``::
+For $dx = f\,dt + g\,dB$ with $\mathbb{E}[dB\,dB^\top] = Q\,dt$ and $D = gQg^\top$,
 
-    (L y)(x) = y_x(x)^T f(t, x, p) + 1/2 tr( y_xx(x) D(t, x, p) )
-    d/dt E[y(X)] = E[(L y)(X)]
+$$
+(Ly)(x) = y_x(x)^\top f(t, x, p) + \tfrac12 \operatorname{tr}\big(y_{xx}(x)\,D(t, x, p)\big),
+\qquad \frac{d}{dt}\,\mathbb{E}[y(X)] = \mathbb{E}[(Ly)(X)]
+$$
 
-(Theorem 1 of Joshi & Subbarao; the paper writes ``H_y = 1/2 y_xx``.)  ``y`` may be a
-scalar, a vector or a matrix; ``L`` acts entry by entry.
+(Theorem 1 of Joshi & Subbarao; the paper writes $H_y = \frac12 y_{xx}$). `y` may be a
+scalar, a vector or a matrix; $L$ acts entry by entry.
 """
 
 from __future__ import annotations
@@ -19,7 +21,20 @@ __all__ = ["generator", "drift_part", "diffusion_part"]
 
 
 def drift_part(y: ca.SX, sde: SDE) -> ca.SX:
-    """``y_x^T f`` entry-wise (the transport term of ``L y``), same shape as ``y``."""
+    r"""The transport term $y_x^\top f$ of $Ly$, entry by entry.
+
+    Parameters
+    ----------
+    y : casadi.SX
+        Scalar, vector or matrix expression in the state of `sde`.
+    sde : SDE
+        The SDE whose drift $f$ is used.
+
+    Returns
+    -------
+    casadi.SX
+        Same shape as `y`: one Jacobian, $\operatorname{vec}(y)_x\, f$, reshaped.
+    """
     y = ca.SX(y)
     flat = ca.vec(y)
     out = ca.mtimes(ca.jacobian(flat, sde.state), sde.drift)
@@ -27,12 +42,33 @@ def drift_part(y: ca.SX, sde: SDE) -> ca.SX:
 
 
 def diffusion_part(y: ca.SX, sde: SDE) -> ca.SX:
-    """``1/2 tr(y_xx D)`` entry-wise (the Ito correction of ``L y``), same shape as ``y``.
+    r"""The Itô correction $\frac12 \operatorname{tr}(y_{xx} D)$ of $Ly$, entry by entry.
 
-    Computed as ``1/2 sum_l d/dx_l (y_x D)[:, l]`` so one Jacobian of ``y_x D`` gives
-    every entry, instead of one Hessian per entry.  ``D`` is held constant in that
-    derivative (a placeholder symbol, substituted afterwards): for a state-dependent
-    diffusion ``d/dx (y_x D)`` would otherwise add the spurious term ``y_x dD/dx``.
+    Parameters
+    ----------
+    y : casadi.SX
+        Scalar, vector or matrix expression in the state of `sde`.
+    sde : SDE
+        The SDE whose $D = gQg^\top$ is used.
+
+    Returns
+    -------
+    casadi.SX
+        Same shape as `y`.
+
+    Notes
+    -----
+    Computed as
+
+    $$
+    \tfrac12 \operatorname{tr}(y_{xx} D) = \tfrac12 \sum_l \frac{\partial}{\partial x_l}\,(y_x \bar D)_{:,l}
+    \Big|_{\bar D = D},
+    $$
+
+    so one Jacobian of $y_x \bar D$ gives every entry, instead of one Hessian per entry.
+    $\bar D$ is a placeholder symbol, held constant in that derivative and substituted
+    afterwards: for a state-dependent diffusion, differentiating $y_x D(x)$ would add the
+    spurious term $y_x\,\partial D/\partial x$.
     """
     y = ca.SX(y)
     flat = ca.vec(y)
@@ -48,5 +84,27 @@ def diffusion_part(y: ca.SX, sde: SDE) -> ca.SX:
 
 
 def generator(y: ca.SX, sde: SDE) -> ca.SX:
-    """``L y = y_x^T f + 1/2 tr(y_xx g Q g^T)``, entry-wise, same shape as ``y``."""
+    r"""The generator $Ly = y_x^\top f + \frac12 \operatorname{tr}(y_{xx}\, gQg^\top)$, entry by entry.
+
+    Parameters
+    ----------
+    y : casadi.SX
+        Scalar, vector or matrix expression in the state, time and parameters of `sde`.
+    sde : SDE
+        The Itô SDE $dx = f\,dt + g\,dB$, $\mathbb{E}[dB\,dB^\top] = Q\,dt$.
+
+    Returns
+    -------
+    casadi.SX
+        $Ly$, same shape as `y`: [`drift_part`][casmom.generator.drift_part] plus
+        [`diffusion_part`][casmom.generator.diffusion_part].
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> from casmom.models import ornstein_uhlenbeck
+    >>> sde = ornstein_uhlenbeck()
+    >>> generator(sde.state[0] ** 2, sde).shape
+    (1, 1)
+    """
     return drift_part(y, sde) + diffusion_part(y, sde)

@@ -22,7 +22,7 @@ __all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning",
 
 
 class IntegrationError(RuntimeError):
-    """CVODES failed; ``solution`` holds the moments up to the last time reached."""
+    """CVODES failed; `solution` holds the moments up to the last time reached."""
 
     def __init__(self, message: str, solution: Solution):
         super().__init__(message)
@@ -35,12 +35,23 @@ class CovarianceNotPSDWarning(UserWarning):
 
 @dataclass(frozen=True)
 class Cvodes:
-    """CVODES settings.  ``rtol``/``atol`` are CVODES' relative and absolute tolerances;
-    ``method`` is the linear multistep family (``'adams'`` suits these non-stiff moment
-    ODEs; ``'bdf'`` stiff ones); ``max_step_size`` 0 means unlimited.  ``compiled=True``
-    evaluates the right-hand side (and its Jacobian) as C compiled with the system
-    compiler and cached on disk (see :mod:`casmom._compile`), not in CasADi's virtual
-    machine."""
+    """CVODES settings.
+
+    Parameters
+    ----------
+    rtol, atol : float
+        CVODES' relative and absolute tolerances.
+    max_num_steps : int
+        Most internal steps between two output times.
+    max_step_size : float
+        Largest internal step; 0 means unlimited.
+    method : {'adams', 'bdf'}
+        The linear multistep family: `'adams'` suits these non-stiff moment ODEs, `'bdf'`
+        stiff ones.
+    compiled : bool
+        Evaluate the right-hand side (and its Jacobian) as C compiled with the system compiler
+        and cached on disk (`casmom.codegen.compiler`), not in CasADi's virtual machine.
+    """
 
     rtol: float = 1e-10
     atol: float = 1e-14
@@ -84,14 +95,14 @@ class Cvodes:
 
 
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
-    """The packed initial moment vector ``m0`` for ``X0 ~ N(mean0, cov0)``."""
+    r"""The packed initial moment vector `m0` for $X_0 \sim N(\mu_0, \Sigma_0)$ (`mean0`, `cov0`)."""
     values = system.sde.resolve_params(params)
     return _initial_vector(system, mean0, cov0, system.sde.flat_params(values))
 
 
 def system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, Cvodes]:
     """The entry points' shared argument checks: a MomentSystem (built from an SDE with
-    ``closure``, default ``'gaussian'``) and a Cvodes solver (default ``Cvodes()``)."""
+    `closure`, default `'gaussian'`) and a Cvodes solver (default `Cvodes()`)."""
     if isinstance(system, SDE):
         system = make_system(system, closure or "gaussian")
     elif closure is not None:
@@ -110,7 +121,7 @@ def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.n
 
 
 def _run_integrator(F: ca.Function, m0: np.ndarray, pvec: np.ndarray, nt: int) -> np.ndarray:
-    """``F(x0=m0, p=pvec)['xf']`` as an array ``(size, nt - 1)``, written by CasADi straight
+    """`F(x0=m0, p=pvec)['xf']` as an array `(size, nt - 1)`, written by CasADi straight
     into numpy memory: converting the DM result costs more than the solve itself
     (about 0.45 ms against 0.3 ms for the paper's case)."""
     buf, run = F.buffer()
@@ -135,8 +146,8 @@ def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Funct
 
 
 def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
-    """One interval ``[t0, t0 + h]`` as an integrator over ``tau in [0, 1]``, parameters
-    ``(p, t0, h)``: lets the failure path find the interval where CVODES stops
+    """One interval `[t0, t0 + h]` as an integrator over `tau in [0, 1]`, parameters
+    `(p, t0, h)`: lets the failure path find the interval where CVODES stops
     without building one integrator per interval."""
     steppers = system.cache.steppers
     if solver not in steppers:
@@ -164,24 +175,49 @@ def propagate(
     solver: Cvodes | None = None,
     raise_on_failure: bool = True,
 ) -> Solution:
-    """Integrate the moment ODE of ``system`` from ``X(t[0]) ~ N(mean0, cov0)`` over ``t``.
+    r"""Integrate the moment ODE of `system` from $X(t_0) \sim N(\mu_0, \Sigma_0)$ over `t`.
 
     Parameters
     ----------
-    system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
-    t : increasing 1-D array of output times (``t[0]`` is the initial time)
-    mean0 : (n,) initial mean
-    cov0 : scalar, (n,) variances, or (n, n) covariance
-    params : parameter values by name (defaults fill the rest)
-    solver : :class:`Cvodes` options
-    raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
-        if CVODES fails; otherwise return it with ``status='integrator_failed'``.
+    system : MomentSystem or SDE
+        The closed moment system; an SDE is built into one with `closure`.
+    t : array_like
+        Increasing 1-D array of output times; `t[0]` is the initial time $t_0$.
+    mean0 : array_like
+        The initial mean $\mu_0$, shape `(n,)`.
+    cov0 : float or array_like
+        The initial covariance $\Sigma_0$: a scalar (times $I$), `(n,)` variances, or an
+        `(n, n)` symmetric positive semi-definite matrix.
+    params : Mapping, optional
+        Parameter values by name; the SDE's defaults fill the rest.
+    closure : Closure or str, optional
+        Only with an SDE: the closure to build with (default `'gaussian'`).
+    solver : Cvodes, optional
+        CVODES options (default `Cvodes()`).
+    raise_on_failure : bool
+        If CVODES fails, raise `IntegrationError` (holding the partial solution); with
+        `False`, return it with `status='integrator_failed'`. Default `True`.
+
+    Returns
+    -------
+    Solution
+        `mean (nt, n)`, `cov (nt, n, n)`, `invariants[U].mean`, `.var`, `.second_moment`
+        `(nt,)`, the status and the metadata (closure, exactness per equation, solver, versions).
 
     Notes
     -----
-    A covariance that stops being positive semi-definite gives
-    ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
-    first time, and the solution as computed.
+    The moment ODE is $\dot m = \mathrm{rhs}(t, m, p)$ with $m = (\mu, \operatorname{triu}\Sigma,
+    \mathbb{E}[U], \operatorname{Var} U, \dots)$ (see `casmom.moments.system`). A covariance that
+    stops being positive semi-definite gives `status='covariance_not_psd'`, a
+    `CovarianceNotPSDWarning` naming the first time, and the solution as computed.
+
+    Examples
+    --------
+    >>> import numpy as np, casmom
+    >>> from casmom.models import rigid_body
+    >>> sol = casmom.propagate(rigid_body(), np.linspace(0, 10, 11), mean0=[0.02] * 3, cov0=2e-5)
+    >>> sol.success, sol.mean.shape
+    (True, (11, 3))
     """
     system, solver = system_and_solver(system, closure, solver, "propagate")
     sde = system.sde
@@ -246,8 +282,8 @@ def _localize_failure(system, t, m0, pvec, solver, casadi_msg):
 
 
 def _closure_cause(system, t, k, m, pvec, step):
-    """The closure's own explanation of a failure in ``[t[k], t[k+1]]`` from the last good
-    moments ``m`` (the Gaussian closure's sigma points: a covariance that is not positive
+    """The closure's own explanation of a failure in `[t[k], t[k+1]]` from the last good
+    moments `m` (the Gaussian closure's sigma points: a covariance that is not positive
     definite, or a model singularity at a point), or None."""
     def advance(t1):
         try:
@@ -259,8 +295,8 @@ def _closure_cause(system, t, k, m, pvec, step):
 
 
 def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
-    """Validated initial moments ``m0``: ``Q(t0, p)`` symmetric PSD, ``m0`` and ``d/dt m(t0)``
-    finite -- all three from one CasADi call (``start``, built once per system), since each
+    """Validated initial moments `m0`: `Q(t0, p)` symmetric PSD, `m0` and `d/dt m(t0)`
+    finite -- all three from one CasADi call (`start`, built once per system), since each
     call from Python costs tens of microseconds."""
     mean0, cov0 = system.sde.initial_state(mean0, cov0)
     cache = system.cache
@@ -279,7 +315,7 @@ def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np
 
 
 def _check_finite_start(system, t0, m0, rate, mean0) -> None:
-    """Raise ``ValueError`` if the initial moments, or their rates at ``t0``, are not finite:
+    """Raise `ValueError` if the initial moments, or their rates at `t0`, are not finite:
     the model is singular at the initial state (e.g. the two-body problem at r = 0)."""
     names = system.names
     bad = [names[i] for i in np.flatnonzero(~np.isfinite(m0))]

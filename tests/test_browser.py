@@ -36,6 +36,9 @@ SITE_PAGES = [
     "api/generator/",
     "api/propagate/",
     "api/closures/",
+    "api/moments/",
+    "api/algebra/",
+    "api/bounds/",
 ]
 
 #: visible text that is not typeset math: code, scripts, and KaTeX's own output (whose
@@ -133,7 +136,7 @@ def test_site_page_renders(driver, site, page):
     _check_page(state, page or "index")
     outside = [r for r in state["resources"] if not r.startswith((site, "data:"))]
     assert not outside, f"{page or 'index'}: fetched from outside the site: {outside}"
-    if page in ("theory/", "cumulant/", "two_body/", "errata/"):
+    if page in ("theory/", "cumulant/", "two_body/", "errata/", "api/closures/", "api/moments/", "api/algebra/"):
         assert state["typeset"] >= 10, f"{page}: only {state['typeset']} equations typeset"
     if page in ("rigid_body/", "two_body/", "cumulant/"):
         assert state["images"], f"{page}: its figures are missing"

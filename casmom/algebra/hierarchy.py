@@ -1,38 +1,42 @@
-"""The moment hierarchy: multi-indices, moments <-> cumulants, polynomials in a multi-index basis.
+r"""The moment hierarchy: multi-indices, moments $\leftrightarrow$ cumulants, polynomials in a multi-index basis.
 
-Multi-indices
-    A moment of ``X in R^n`` is labelled by ``alpha in N^n``: ``E[X^alpha] = E[prod_i X_i^alpha_i]``,
-    of order ``|alpha| = sum_i alpha_i``.  :func:`multi_indices` lists those of one order in a
-    fixed graded order.
+**Multi-indices.** A moment of $X \in \mathbb{R}^n$ is labelled by $\alpha \in \mathbb{N}^n$:
+$\mathbb{E}[X^\alpha] = \mathbb{E}[\prod_i X_i^{\alpha_i}]$, of order $|\alpha| = \sum_i \alpha_i$.
+`multi_indices` lists those of one order in a fixed graded order.
 
-Moments and cumulants (the exponential formula)
-    The moment generating function is the exponential of the cumulant generating function,
-    ``E[exp(s.X)] = exp(K(s))``.  Expanding both sides gives the set-partition formula
+**Moments and cumulants (the exponential formula).** The moment generating function is the
+exponential of the cumulant generating function, $\mathbb{E}[e^{s \cdot X}] = e^{K(s)}$.
+Expanding both sides gives the set-partition formula
 
-        E[X_{i_1} ... X_{i_k}] = sum over set partitions pi of {1..k}  prod_{B in pi} kappa(X_{i_b}: b in B)
+$$
+\mathbb{E}[X_{i_1} \cdots X_{i_k}] = \sum_{\pi \in \Pi(\{1..k\})}\ \prod_{B \in \pi} \kappa(X_{i_b} : b \in B)
+$$
 
-    (:func:`moment_by_partitions`, Bell(k) terms: the definition, used to check the rest).
-    Differentiating ``M = exp(K)`` once, ``d_j M = M d_j K``, groups the partitions by the block
-    that holds one copy of index ``j`` and gives the recursion that this module evaluates:
+(`moment_by_partitions`, $\mathrm{Bell}(k)$ terms: the definition, used to check the rest).
+Differentiating $M = e^K$ once, $\partial_j M = M\,\partial_j K$, groups the partitions by the
+block that holds one copy of index $j$ and gives the recursion that this module evaluates:
 
-        m_alpha = sum_{gamma <= alpha - e_j}  C(alpha - e_j, gamma)  kappa_{gamma + e_j}  m_{alpha - e_j - gamma}
+$$
+m_\alpha = \sum_{\gamma \le \alpha - e_j} \binom{\alpha - e_j}{\gamma}\,
+\kappa_{\gamma + e_j}\, m_{\alpha - e_j - \gamma},
+\qquad \binom{a}{g} = \prod_i \binom{a_i}{g_i},
+$$
 
-    with ``C(a, g) = prod_i binom(a_i, g_i)`` and ``j`` the first index with ``alpha_j > 0``
-    (:func:`split_terms`, memoized).  Read backwards, the same recursion gives the cumulants from
-    the moments.  Because cumulants of order >= 2 do not depend on the mean, the identical
-    formulas hold for *central* moments ``c_alpha = E[(X - mu)^alpha]`` with ``kappa_{e_i} = 0``.
+with $j$ the first index with $\alpha_j > 0$ (`split_terms`, memoized). Read backwards, the
+same recursion gives the cumulants from the moments. Because cumulants of order $\ge 2$ do
+not depend on the mean, the identical formulas hold for *central* moments
+$c_\alpha = \mathbb{E}[(X - \mu)^\alpha]$ with $\kappa_{e_i} = 0$.
 
-Cumulant neglect of order K
-    :class:`CumulantNeglect` takes the moments of orders ``1..K`` (raw, or central with the
-    first-order ones zero), computes the cumulants up to ``K`` from them, sets every cumulant
-    above ``K`` to zero, and returns every higher moment from the recursion.  Values may be
-    floats or CasADi ``SX``: only ``+`` and ``*`` are used, and exact zeros are skipped so that
-    symbolic expressions stay small.
+**Cumulant neglect of order $K$.** `CumulantNeglect` takes the moments of orders $1..K$ (raw,
+or central with the first-order ones zero), computes the cumulants up to $K$ from them, sets
+every cumulant above $K$ to zero, and returns every higher moment from the recursion.
+Values may be floats or CasADi `SX`: only `+` and `*` are used, and exact zeros are skipped
+so that symbolic expressions stay small.
 
-Polynomials
-    :func:`expand` writes a CasADi expression ``p(x)`` as a polynomial in ``z = x - centre``,
-    ``{beta: coefficient}``, by walking the expression graph, so that ``E[p(X)] = sum_beta
-    p_beta E[(X - centre)^beta]`` can be closed moment by moment.
+**Polynomials.** `expand` writes a CasADi expression $p(x)$ as a polynomial in
+$z = x - \text{centre}$, `{beta: coefficient}`, by walking the expression graph, so that
+$\mathbb{E}[p(X)] = \sum_\beta p_\beta\, \mathbb{E}[(X - \text{centre})^\beta]$ can be closed
+moment by moment.
 """
 
 from __future__ import annotations
@@ -68,19 +72,19 @@ Poly = dict[MultiIndex, ca.SX]
 
 # -- multi-index bookkeeping -------------------------------------------------------------
 def order(alpha: MultiIndex) -> int:
-    """``|alpha| = sum_i alpha_i``."""
+    """`|alpha| = sum_i alpha_i`."""
     return sum(alpha)
 
 
 def unit(n: int, i: int) -> MultiIndex:
-    """``e_i`` in ``N^n``."""
+    """`e_i` in `N^n`."""
     return tuple(1 if k == i else 0 for k in range(n))
 
 
 @cache
 def multi_indices(n: int, k: int) -> tuple[MultiIndex, ...]:
-    """All ``alpha in N^n`` with ``|alpha| = k``, in decreasing lexicographic order
-    (``(k,0,..), (k-1,1,0,..), ...``); there are ``binom(n + k - 1, k)`` of them."""
+    """All `alpha in N^n` with `|alpha| = k`, in decreasing lexicographic order
+    (`(k,0,..), (k-1,1,0,..), ...`); there are `binom(n + k - 1, k)` of them."""
     if n < 1 or k < 0:
         raise ValueError(f"multi_indices needs n >= 1 and k >= 0, got n={n!r}, k={k!r}")
     if n == 1:
@@ -92,15 +96,17 @@ def multi_indices(n: int, k: int) -> tuple[MultiIndex, ...]:
 
 
 def multi_indices_upto(n: int, kmax: int, kmin: int = 0) -> tuple[MultiIndex, ...]:
-    """All multi-indices of orders ``kmin..kmax``, graded."""
+    """All multi-indices of orders `kmin..kmax`, graded."""
     return tuple(a for k in range(kmin, kmax + 1) for a in multi_indices(n, k))
 
 
 @cache
 def split_terms(alpha: MultiIndex) -> tuple[tuple[int, MultiIndex, MultiIndex], ...]:
-    """The terms ``(C(alpha - e_j, gamma), block = gamma + e_j, rest = alpha - e_j - gamma)`` of
-    the moment/cumulant recursion for ``alpha`` (see the module docstring), ``j`` the first
-    non-zero index; the term with ``rest = 0`` (the block is ``alpha`` itself) comes last.
+    r"""The terms of the moment/cumulant recursion for $\alpha$:
+    $\big(\binom{\alpha - e_j}{\gamma},\ \text{block} = \gamma + e_j,\ \text{rest} = \alpha - e_j - \gamma\big)$.
+
+    See the module docstring; $j$ is the first non-zero index; the term with rest $= 0$ (the
+    block is $\alpha$ itself) comes last.
 
     A pure function of a tuple of ints, memoized: every moment system, every order and every
     state dimension reuses it.
@@ -122,7 +128,7 @@ def split_terms(alpha: MultiIndex) -> tuple[tuple[int, MultiIndex, MultiIndex], 
 
 
 def _below(a: MultiIndex) -> Iterable[MultiIndex]:
-    """Every ``gamma`` with ``0 <= gamma <= a`` component-wise."""
+    """Every `gamma` with `0 <= gamma <= a` component-wise."""
     if not a:
         yield ()
         return
@@ -133,7 +139,7 @@ def _below(a: MultiIndex) -> Iterable[MultiIndex]:
 
 @cache
 def set_partitions(k: int) -> tuple[tuple[tuple[int, ...], ...], ...]:
-    """All set partitions of ``{0, ..., k-1}`` (Bell(k) of them), each a tuple of blocks."""
+    """All set partitions of `{0, ..., k-1}` (Bell(k) of them), each a tuple of blocks."""
     if k == 0:
         return ((),)
     out = []
@@ -146,9 +152,12 @@ def set_partitions(k: int) -> tuple[tuple[tuple[int, ...], ...], ...]:
 
 
 def moment_by_partitions(kappa: Callable[[MultiIndex], float], alpha: MultiIndex) -> float:
-    """``E[X^alpha]`` straight from the set-partition formula: ``sum_pi prod_{B in pi}
-    kappa(B)``, with ``kappa`` a function of a multi-index.  Exponential cost (Bell(|alpha|)
-    terms): the definition, kept as an independent check of the recursion."""
+    r"""$\mathbb{E}[X^\alpha]$ straight from the set-partition formula $\sum_\pi \prod_{B \in \pi} \kappa(B)$,
+    with `kappa` a function of a multi-index.
+
+    Exponential cost ($\mathrm{Bell}(|\alpha|)$ terms): the definition, kept as an independent
+    check of the recursion.
+    """
     n = len(alpha)
     labels = [i for i, a in enumerate(alpha) for _ in range(a)]
     total = 0.0
@@ -171,9 +180,9 @@ def _is_zero(v) -> bool:
 
 
 def moments_from_cumulants(kappa: Mapping[MultiIndex, object], alpha: MultiIndex, memo: dict | None = None):
-    """``E[X^alpha]`` from the cumulants ``kappa`` (a mapping; missing entries are zero) by the
+    """`E[X^alpha]` from the cumulants `kappa` (a mapping; missing entries are zero) by the
     recursion of the module docstring.  Gives raw moments from all cumulants, or central moments
-    when the first-order cumulants are absent or zero.  ``memo`` (a dict, filled in place)
+    when the first-order cumulants are absent or zero.  `memo` (a dict, filled in place)
     shares the intermediate moments between calls on the same cumulants."""
     memo = {} if memo is None else memo
     return _moment(alpha, lambda b: kappa.get(b, 0), memo)
@@ -198,10 +207,16 @@ def _moment(alpha: MultiIndex, kap: Callable[[MultiIndex], object], memo: dict):
 
 
 def cumulants_from_moments(moments: Mapping[MultiIndex, object], alpha: MultiIndex, memo: dict | None = None):
-    """The cumulant ``kappa_alpha`` from the moments of orders ``1..|alpha|`` (raw; or central,
-    first-order entries zero or absent), inverting the recursion:
-    ``kappa_alpha = m_alpha - sum_{rest != 0} C(alpha - e_j, gamma) kappa_{gamma + e_j} m_rest``.
-    ``memo`` (a dict, filled in place) shares the lower cumulants between calls."""
+    r"""The cumulant $\kappa_\alpha$ from the moments of orders $1..|\alpha|$, inverting the recursion.
+
+    $$
+    \kappa_\alpha = m_\alpha - \sum_{\text{rest} \ne 0} \binom{\alpha - e_j}{\gamma}\,
+    \kappa_{\gamma + e_j}\, m_{\text{rest}}
+    $$
+
+    The moments are raw, or central (first-order entries zero or absent). `memo` (a dict,
+    filled in place) shares the lower cumulants between calls.
+    """
     memo = {} if memo is None else memo
 
     def kap(a: MultiIndex):
@@ -225,13 +240,14 @@ def cumulants_from_moments(moments: Mapping[MultiIndex, object], alpha: MultiInd
 
 
 class CumulantNeglect:
-    """The distribution whose moments up to order ``K`` are ``tracked`` and whose cumulants
-    above ``K`` vanish: :meth:`moment` of any order, :meth:`cumulant` of any order.
+    r"""The distribution whose moments up to order $K$ are `tracked` and whose cumulants above $K$ vanish.
 
-    ``tracked`` maps every multi-index of order ``1..K`` to a value (float or SX); absent
-    entries count as zero, which is how central moments (first order zero) are passed.
-    Moments up to ``K`` are returned as given; above ``K`` they come from the recursion with
-    ``kappa_beta = 0`` for ``|beta| > K``.  Every value is computed once (memoized on the object).
+    `moment` gives a moment of any order, `cumulant` a cumulant of any order.
+
+    `tracked` maps every multi-index of order $1..K$ to a value (float or SX); absent entries
+    count as zero, which is how central moments (first order zero) are passed. Moments up to $K$
+    are returned as given; above $K$ they come from the recursion with $\kappa_\beta = 0$ for
+    $|\beta| > K$. Every value is computed once (memoized on the object).
     """
 
     def __init__(self, n: int, K: int, tracked: Mapping[MultiIndex, object]):
@@ -250,13 +266,13 @@ class CumulantNeglect:
         self._moments: dict[MultiIndex, object] = {}
 
     def cumulant(self, alpha: MultiIndex):
-        """``kappa_alpha``: from the tracked moments for ``|alpha| <= K``, zero above."""
+        """`kappa_alpha`: from the tracked moments for `|alpha| <= K`, zero above."""
         if order(alpha) > self.K or order(alpha) == 0:
             return 0
         return cumulants_from_moments(self._tracked, alpha, self._kappa)
 
     def moment(self, alpha: MultiIndex):
-        """``E[X^alpha]`` (or the central moment, if central moments were tracked)."""
+        """`E[X^alpha]` (or the central moment, if central moments were tracked)."""
         k = order(alpha)
         if k == 0:
             return 1
@@ -281,7 +297,7 @@ class CumulantNeglect:
 
 # -- polynomials in a multi-index basis -----------------------------------------------------
 def poly_add(a: Poly, b: Poly, scale: float = 1.0) -> Poly:
-    """``a + scale * b``, dropping structural zeros."""
+    """`a + scale * b`, dropping structural zeros."""
     out = dict(a)
     for k, v in b.items():
         out[k] = out[k] + scale * v if k in out else scale * v
@@ -289,7 +305,7 @@ def poly_add(a: Poly, b: Poly, scale: float = 1.0) -> Poly:
 
 
 def poly_mul(a: Poly, b: Poly) -> Poly:
-    """The product of two polynomials ``{beta: coefficient}``."""
+    """The product of two polynomials `{beta: coefficient}`."""
     out: dict[MultiIndex, ca.SX] = {}
     for ka, va in a.items():
         for kb, vb in b.items():
@@ -311,14 +327,15 @@ _PASS = {ca.OP_ASSIGN}
 
 
 def expand(expr: ca.SX, x: ca.SX, centre: ca.SX | None = None) -> list[Poly | None]:
-    """Each entry of ``vec(expr)`` as a polynomial in ``z = x - centre``: ``{beta: p_beta}``
-    with ``p(x) = sum_beta p_beta z^beta``; the coefficients are SX in every symbol other than
-    ``x`` (the centre, parameters, time).  ``None`` marks an entry that is not a polynomial
-    in ``x``.
+    r"""Each entry of `vec(expr)` as a polynomial in $z = x - \text{centre}$: `{beta: p_beta}`
+    with $p(x) = \sum_\beta p_\beta z^\beta$.
+
+    The coefficients are SX in every symbol other than `x` (the centre, parameters, time).
+    `None` marks an entry that is not a polynomial in `x`.
 
     The expression graph is evaluated instruction by instruction with polynomial arithmetic
-    (``x_i -> centre_i + z_i``); any operation on ``x``-free operands is applied to the
-    coefficients, so ``sin(p) x^2`` is a polynomial and ``sin(x)``, ``1/x`` are not.
+    ($x_i \to \text{centre}_i + z_i$); any operation on $x$-free operands is applied to the
+    coefficients, so $\sin(p)\,x^2$ is a polynomial and $\sin(x)$, $1/x$ are not.
     """
     expr = ca.densify(ca.vec(ca.SX(expr)))
     n = x.shape[0]
@@ -397,7 +414,7 @@ def _apply(op: int, args: list[Poly | None], zero: MultiIndex) -> Poly | None:
 
 
 def monomial_label(alpha: MultiIndex, names: Iterable[str]) -> str:
-    """``(2, 0, 1)`` with names ``w1, w2, w3`` -> ``'w1^2*w3'``."""
+    """`(2, 0, 1)` with names `w1, w2, w3` -> `'w1^2*w3'`."""
     parts = []
     for a, nm in zip(alpha, names, strict=True):
         if a == 1:

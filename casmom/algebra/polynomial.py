@@ -1,10 +1,10 @@
-"""Polynomial degree of a CasADi SX expression in a chosen set of symbols.
+r"""Polynomial degree of a CasADi SX expression in a chosen set of symbols.
 
 The Gaussian closure takes exact expectations of polynomial integrands through
-``E[p(X)] = (exp(1/2 Sigma : grad grad) p)(mu)``, a series that stops after
-``deg(p) // 2`` terms; the exactness report needs the same degree.  We read it off
-the expression graph (CasADi's instruction list) rather than by differentiating
-until the result vanishes, which never terminates for a non-polynomial integrand.
+$\mathbb{E}[p(X)] = (e^{T} p)(\mu)$, a series that stops after $\lfloor \deg p / 2 \rfloor$
+terms; the exactness report needs the same degree. We read it off the expression graph
+(CasADi's instruction list) rather than by differentiating until the result vanishes, which
+never terminates for a non-polynomial integrand.
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ _INPUT, _OUTPUT, _CONST = ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST
 
 
 def polynomial_degree(expr: ca.SX, x: ca.SX) -> int | None:
-    """Total degree of ``expr`` (any shape) as a polynomial in the symbols ``x``.
+    """Total degree of `expr` (any shape) as a polynomial in the symbols `x`.
 
-    Every other symbol counts as a constant.  Returns ``None`` when some entry is
-    not a polynomial in ``x`` (``sin(x)``, ``1/x``, ``x**0.5``, ...).
+    Every other symbol counts as a constant.  Returns `None` when some entry is
+    not a polynomial in `x` (`sin(x)`, `1/x`, `x**0.5`, ...).
     """
     degs = polynomial_degrees(expr, x)
     if any(d is None for d in degs):
@@ -31,9 +31,9 @@ def polynomial_degree(expr: ca.SX, x: ca.SX) -> int | None:
 
 
 def polynomial_degrees(expr: ca.SX, x: ca.SX) -> list[int | None]:
-    """Degree in ``x`` of each entry of ``ca.vec(expr)`` (``None``: not a polynomial).
+    """Degree in `x` of each entry of `ca.vec(expr)` (`None`: not a polynomial).
 
-    Structural: ``x - x`` has degree 1, an upper bound, which is all the closures
+    Structural: `x - x` has degree 1, an upper bound, which is all the closures
     need; a structurally zero entry has degree 0.
     """
     expr = ca.densify(ca.vec(ca.SX(expr)))

@@ -1,4 +1,11 @@
-"""Moment closures: how ``E[phi(X)]`` is written in terms of the tracked moments."""
+r"""Moment closures: how $\mathbb{E}[\varphi(X)]$ is written in terms of the tracked moments.
+
+| closure | assumes | exact for |
+|---|---|---|
+| `LinearizedClosure` | $\mathbb{E}[\varphi] \approx \varphi(\mu) + \frac12\Sigma:\varphi_{xx}(\mu)$ | degree $\le 2$ |
+| `GaussianClosure` | $X \sim N(\mu, \Sigma)$ | polynomial integrands under that law |
+| `CumulantClosure` | cumulants above order $K$ vanish | equations that need no moment above $K$ |
+"""
 
 from __future__ import annotations
 
@@ -20,7 +27,7 @@ _BY_NAME = {
 
 
 def register_closure(name: str, factory) -> None:
-    """Make ``name`` (and ``name:ARG``) resolvable; ``factory(arg_or_None) -> Closure``."""
+    """Make `name` (and `name:ARG`) resolvable; `factory(arg_or_None) -> Closure`."""
     _BY_NAME[name] = factory
 
 
@@ -32,7 +39,7 @@ def closure_names() -> list[str]:
 
 
 def resolve_closure(closure: Closure | str) -> Closure:
-    """A closure object from an object or a name (``'gaussian'``, ``'linearized'``)."""
+    """A closure object from an object or a name (`'gaussian'`, `'linearized'`)."""
     if isinstance(closure, Closure):
         return closure
     if isinstance(closure, str):

@@ -1,4 +1,4 @@
-"""What a closure is: a rule turning ``E[phi(X)]`` into a function of tracked moments."""
+r"""What a closure is: a rule turning $\mathbb{E}[\varphi(X)]$ into a function of tracked moments."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def worst(a: Exactness, b: Exactness) -> Exactness:
 
 @dataclass(frozen=True)
 class MomentSymbols:
-    """The symbols a closure may use: the state ``x``, mean ``mu`` (n,1), covariance ``Sigma`` (n,n)."""
+    """The symbols a closure may use: the state `x`, the mean `mu` $(n, 1)$ and the covariance `Sigma` $(n, n)$."""
 
     x: ca.SX
     mu: ca.SX
@@ -37,10 +37,22 @@ class MomentSymbols:
 
 @dataclass(frozen=True)
 class ClosedExpectation:
-    """``value[i]`` approximates ``E[vec(phi)[i]]``; ``exactness[i]`` says how; ``degree[i]`` is
-    the integrand's polynomial degree in ``x`` (``None``: not a polynomial); ``rule`` names
-    the method; ``rules[i]``, when given, the method of entry ``i`` (a closure that mixes
-    an exact series with a cubature rule, e.g. ``'isserlis'`` or ``'fifth (degree 5, 73 points)'``)."""
+    r"""A closed expectation, entry by entry.
+
+    Attributes
+    ----------
+    value : casadi.SX
+        `value[i]` approximates $\mathbb{E}[\operatorname{vec}(\varphi)_i]$ in the tracked moments.
+    exactness : tuple of str
+        `exactness[i]`: `'exact'` (degree $\le 2$: any law), `'exact_if_gaussian'` or `'approximate'`.
+    degree : tuple of int or None
+        The integrand's polynomial degree in $x$ (`None`: not a polynomial).
+    rule : str
+        The method.
+    rules : tuple of str, optional
+        The method of each entry, when the closure mixes an exact series with a cubature rule
+        (e.g. `'isserlis'` or `'fifth (degree 5, 73 points)'`).
+    """
 
     value: ca.SX
     exactness: tuple[Exactness, ...]
@@ -50,22 +62,35 @@ class ClosedExpectation:
 
 
 class Closure(ABC):
-    """Abstract closure.  Subclasses are small frozen dataclasses with a ``name``."""
+    """Abstract closure.  Subclasses are small frozen dataclasses with a `name`."""
 
     name: str
 
     @abstractmethod
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
-        """Approximate ``E[vec(phi(X))]`` in terms of ``sym.mu``, ``sym.Sigma`` (and any
-        other symbols in ``phi``).  ``what`` names the equation, for error messages."""
+        r"""Approximate $\mathbb{E}[\operatorname{vec}(\varphi(X))]$ in terms of `sym.mu`, `sym.Sigma`.
+
+        Parameters
+        ----------
+        phi : casadi.SX
+            The integrand, in `sym.x` and any other symbols (parameters, time, the mean).
+        sym : MomentSymbols
+            The state, mean and covariance symbols.
+        what : str
+            Names the equation, for error messages.
+
+        Returns
+        -------
+        ClosedExpectation
+        """
 
     def describe(self) -> dict:
         return {"name": self.name}
 
     # -- extension points (defaults; a closure overrides what it can do better) -----------
     def explain_failure(self, system, t0: float, t1: float, m0, p, advance) -> str | None:
-        """Why the moment ODE of ``system`` failed in ``[t0, t1]`` from the last good moments
-        ``m0`` (``advance(t)`` integrates from ``t0`` to ``t``, or returns None where it
+        """Why the moment ODE of `system` failed in `[t0, t1]` from the last good moments
+        `m0` (`advance(t)` integrates from `t0` to `t`, or returns None where it
         fails), when the closure can tell (the Gaussian closure's sigma points leaving the
-        model's domain); ``None`` leaves the diagnosis to the integrator's message."""
+        model's domain); `None` leaves the diagnosis to the integrator's message."""
         return None

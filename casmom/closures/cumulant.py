@@ -1,28 +1,33 @@
-"""Cumulant-neglect closure of order K: track every central moment up to order K.
+r"""Cumulant-neglect closure of order $K$: track every central moment up to order $K$.
 
-Tracked state (``z = x - mu``, ``c_alpha = E[z^alpha]``, ``2 <= |alpha| <= K``)::
+Tracked state, with $z = x - \mu$ and $c_\alpha = \mathbb{E}[z^\alpha]$, $2 \le |\alpha| \le K$:
 
-    mu             (n)              d/dt mu_i    = E[f_i]
-    c, |alpha| = 2 (n(n+1)/2)       the covariance, upper triangle column-major (as MomentSystem)
-    per invariant U:  E[U], Var U   as MomentSystem: E[L U] and E[2 (U - E U) L U + U_x^T D U_x]
-    c, 3 <= |alpha| <= K            graded, see :func:`casmom.hierarchy.multi_indices`
+| block | size | equation |
+|---|---|---|
+| $\mu$ | $n$ | $\dot\mu_i = \mathbb{E}[f_i]$ |
+| $c_\alpha$, $\lvert\alpha\rvert = 2$ | $n(n+1)/2$ | the covariance, upper triangle column-major (as `MomentSystem`) |
+| per invariant $U$: $\mathbb{E}[U]$, $\operatorname{Var} U$ | 2 | as `MomentSystem` |
+| $c_\alpha$, $3 \le \lvert\alpha\rvert \le K$ | | graded, see `casmom.algebra.hierarchy.multi_indices` |
 
-The central-moment equations are the generator applied to ``z^alpha`` with ``mu`` held fixed,
-plus the motion of the centre::
+The central-moment equations are the generator applied to $z^\alpha$ with $\mu$ held fixed,
+plus the motion of the centre:
 
-    d/dt c_alpha = E[L z^alpha] - sum_i alpha_i c_{alpha - e_i} d/dt mu_i
+$$
+\dot c_\alpha = \mathbb{E}[L z^\alpha] - \sum_i \alpha_i\, c_{\alpha - e_i}\, \dot\mu_i
+$$
 
-(``casmom.generator`` on the monomials, then :func:`casmom.hierarchy.expand` in ``z``).  For a
-drift of degree ``df`` and ``D = g Q g^T`` of degree ``dD`` the integrand has degree
-``|alpha| + max(df - 1, dD - 2)``: every moment above ``K`` it needs is written in the tracked
-ones by setting the cumulants above ``K`` to zero (:class:`casmom.hierarchy.CumulantNeglect`).
-An equation that needs no moment above ``K`` is closed exactly; the others are ``approximate``
-(``exact_if_gaussian`` for ``K = 2``, where the neglect is the Gaussian closure).
+(`casmom.generator` on the monomials, then `casmom.algebra.hierarchy.expand` in $z$). For a
+drift of degree $d_f$ and $D = gQg^\top$ of degree $d_D$ the integrand has degree
+$|\alpha| + \max(d_f - 1, d_D - 2)$: every moment above $K$ it needs is written in the
+tracked ones by setting the cumulants above $K$ to zero
+(`casmom.algebra.hierarchy.CumulantNeglect`). An equation that needs no moment above $K$ is
+closed exactly; the others are `approximate` (`exact_if_gaussian` for $K = 2$, where the
+neglect is the Gaussian closure).
 
 Central rather than raw moments: with a spread small against the mean (the rigid body:
-``sigma/mu ~ 0.2``) raw moments of order 6 are dominated by ``mu^6`` and their central
+$\sigma/\mu \approx 0.2$) raw moments of order 6 are dominated by $\mu^6$ and their central
 information is lost to cancellation; central moments carry it directly, and the cumulants of
-order >= 2 are the same for both.
+order $\ge 2$ are the same for both.
 """
 
 from __future__ import annotations
@@ -51,7 +56,7 @@ FITS_NON_POLYNOMIAL = (
 
 
 def cumulant_from_spec(arg: str | None) -> CumulantClosure:
-    """The factory behind the name ``'cumulant:K'``: ``arg`` is the text after the colon."""
+    """The factory behind the name `'cumulant:K'`: `arg` is the text after the colon."""
     form = "write 'cumulant:K' with K an integer >= 2, e.g. 'cumulant:4'"
     if arg is None:
         raise ValueError(f"closure 'cumulant' needs its order K: {form}; got 'cumulant'")
@@ -66,10 +71,16 @@ def cumulant_from_spec(arg: str | None) -> CumulantClosure:
 
 @dataclass(frozen=True)
 class CumulantClosure(Closure):
-    """Track all central moments up to ``order`` K; set the cumulants above K to zero.
+    r"""Track all central moments up to `order` $K$; set the cumulants above $K$ to zero (name `'cumulant:K'`).
 
-    ``higher_moments=True`` also returns the tracked central moments of orders 3..K,
-    ``Solution.meta["higher_moments"][name]`` (nt,), named like ``'central[w1^2*w3]'``.
+    Parameters
+    ----------
+    order : int
+        $K \ge 2$; $K = 2$ is the Gaussian closure again.
+    higher_moments : bool
+        Also return the tracked central moments of orders $3..K$ as
+        `Solution.meta["higher_moments"][name]` `(nt,)`, named like `'central[w1^2*w3]'`.
+        Default `False`.
     """
 
     order: int
@@ -93,8 +104,8 @@ class CumulantClosure(Closure):
 
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
-        """``E[phi(X)]`` from ``(mu, Sigma)`` alone: only defined for ``K = 2`` (the Gaussian
-        closure); higher orders track moments a ``(mu, Sigma)`` system does not carry."""
+        r"""$\mathbb{E}[\varphi(X)]$ from $(\mu, \Sigma)$ alone: only defined for $K = 2$ (the Gaussian
+        closure); higher orders track moments a $(\mu, \Sigma)$ system does not carry."""
         if self.order != 2:
             raise ValueError(
                 f"closure 'cumulant:{self.order}' tracks central moments up to order {self.order}, which a "
@@ -128,8 +139,11 @@ def second_order_indices(n: int) -> list[tuple[MultiIndex, tuple[int, int]]]:
 
 
 class NeglectCloser:
-    """``E[p]`` for a polynomial ``p = {beta: p_beta}`` in ``z``: ``sum_beta p_beta c_beta`` with
-    ``c_beta`` tracked (``|beta| <= K``) or from cumulant neglect; also how it was closed."""
+    r"""$\mathbb{E}[p]$ for a polynomial $p = \sum_\beta p_\beta z^\beta$ (a dict `{beta: p_beta}`) in $z$.
+
+    $\mathbb{E}[p] = \sum_\beta p_\beta\, c_\beta$ with $c_\beta$ tracked ($|\beta| \le K$) or from the
+    cumulant neglect; also records how it was closed.
+    """
 
     def __init__(self, hier: CumulantNeglect, K: int):
         self.hier = hier

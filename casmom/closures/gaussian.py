@@ -1,16 +1,17 @@
-"""Gaussian closure: expectations under ``X ~ N(mu, Sigma)``.
+r"""Gaussian closure: expectations under $X \sim N(\mu, \Sigma)$.
 
 Polynomial integrands get the exact Gaussian expectation, the finite series
 
-    E[p(X)] = (exp(1/2 Sigma : grad grad) p)(mu) = sum_{k <= d/2} (T^k p)(mu) / k!,
-    T p := 1/2 sum_{ij} Sigma_ij d^2 p / dx_i dx_j,
+$$
+\mathbb{E}[p(X)] = \big(e^{T} p\big)(\mu) = \sum_{k \le d/2} \frac{(T^k p)(\mu)}{k!},
+\qquad T p = \frac12 \sum_{ij} \Sigma_{ij}\,\frac{\partial^2 p}{\partial x_i\,\partial x_j},
+$$
 
-exact term by term (Isserlis' theorem in operator form).  Every other integrand
-(gravity ``r/|r|^3``, drag ``exp(-h)``, ...) is integrated by a sigma-point or
-cubature ``rule`` (:mod:`casmom.closures.sigma_points`) at the points ``mu + L xi_i``
-of a symbolic Cholesky factor ``L`` of ``Sigma``.  The split is entry by entry: in
-one equation vector the polynomial entries stay exact and only the others use the
-rule; :class:`~casmom.closures.base.ClosedExpectation` says which is which.
+exact term by term (Isserlis' theorem in operator form; $d = \deg p$). Every other integrand
+(gravity $r/|r|^3$, drag $e^{-h}$, ...) is integrated by a sigma-point or cubature `rule`
+(`casmom.closures.sigma_points`) at the points $\mu + L\xi_i$ of a symbolic Cholesky factor
+$L$ of $\Sigma$. The split is entry by entry: in one equation vector the polynomial entries
+stay exact and only the others use the rule; `ClosedExpectation` says which is which.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ ISSERLIS = "isserlis"
 
 
 def _t_operator(vec: ca.SX, x: ca.SX, Sigma: ca.SX) -> ca.SX:
-    """``T v = 1/2 sum_ij Sigma_ij d^2 v / dx_i dx_j`` for a column ``v`` (one Jacobian pass)."""
+    """`T v = 1/2 sum_ij Sigma_ij d^2 v / dx_i dx_j` for a column `v` (one Jacobian pass)."""
     js = ca.mtimes(ca.jacobian(vec, x), Sigma)
     acc = ca.SX.zeros(vec.shape[0], 1)
     for k in range(x.shape[0]):
@@ -47,7 +48,10 @@ def _t_operator(vec: ca.SX, x: ca.SX, Sigma: ca.SX) -> ca.SX:
 
 
 def gaussian_series(phi: ca.SX, sym: MomentSymbols, kmax: int) -> ca.SX:
-    """``sum_{k=0}^{kmax} (T^k vec(phi))(mu) / k!`` -- exact for degree <= 2*kmax+1."""
+    r"""The truncated Gaussian series $\sum_{k=0}^{k_{\max}} (T^k \operatorname{vec}\varphi)(\mu) / k!$.
+
+    Exact for an integrand of degree $\le 2k_{\max} + 1$ (see the module docstring for $T$).
+    """
     v = ca.densify(ca.vec(ca.SX(phi)))
     total = v
     term = v
@@ -61,8 +65,8 @@ def gaussian_series(phi: ca.SX, sym: MomentSymbols, kmax: int) -> ca.SX:
 
 def _exactness(degree: int | None, by_rule: bool, rule: Rule | None) -> str:
     """Exactness of one entry: a polynomial of degree <= 2 needs only the first two moments
-    (``exact``); a polynomial integrated exactly under N(mu, Sigma) -- by the series, or by
-    a rule of at least its degree -- is ``exact_if_gaussian``; everything else ``approximate``."""
+    (`exact`); a polynomial integrated exactly under N(mu, Sigma) -- by the series, or by
+    a rule of at least its degree -- is `exact_if_gaussian`; everything else `approximate`."""
     if degree is None or (by_rule and degree > rule.degree):
         return "approximate"
     return "exact" if degree <= 2 else "exact_if_gaussian"
@@ -70,17 +74,25 @@ def _exactness(degree: int | None, by_rule: bool, rule: Rule | None) -> str:
 
 @dataclass(frozen=True)
 class GaussianClosure(Closure):
-    """``E[phi(X)]`` under ``X ~ N(mu, Sigma)``.
+    r"""$\mathbb{E}[\varphi(X)]$ under $X \sim N(\mu, \Sigma)$.
 
-    Polynomial integrands: the exact series (:func:`gaussian_series`).  Others: the
-    cubature ``rule`` (default :data:`DEFAULT_RULE`, the fifth-degree rule); with
-    ``rule=None`` a non-polynomial integrand is an error instead.
+    Polynomial integrands: the exact series (`gaussian_series`). Others: the cubature `rule`.
 
-    ``GaussianClosure(rule=UnscentedTransform(alpha=1, beta=2, kappa=0))``, or by name
-    ``'gaussian:ut'``, ``'gaussian:sr3'``, ``'gaussian:fifth'``, ``'gaussian:gh3'``,
-    ``'gaussian:isserlis'`` (no rule).  ``polynomials='rule'`` sends polynomial integrands
-    through the rule too (the classical sigma-point moment propagation, exact only up to
-    the rule's degree); the default ``'exact'`` keeps the exact series for them.
+    Parameters
+    ----------
+    rule : Rule or None
+        The sigma-point / cubature rule for non-polynomial integrands; default `DEFAULT_RULE`,
+        the fifth-degree rule. With `rule=None` a non-polynomial integrand is an error instead.
+    polynomials : {'exact', 'rule'}
+        `'exact'` (default) keeps the exact series for polynomial integrands; `'rule'` sends
+        them through the rule too (the classical sigma-point moment propagation, exact only up
+        to the rule's degree).
+
+    Examples
+    --------
+    `GaussianClosure(rule=UnscentedTransform(alpha=1, beta=2, kappa=0))`, or by name
+    `'gaussian:ut'`, `'gaussian:sr3'`, `'gaussian:fifth'`, `'gaussian:gh3'`,
+    `'gaussian:isserlis'` (no rule).
     """
 
     name: str = "gaussian"
@@ -104,8 +116,8 @@ class GaussianClosure(Closure):
 
     @classmethod
     def from_name(cls, arg: str | None) -> GaussianClosure:
-        """``'gaussian'`` -> default rule; ``'gaussian:<rule>'`` -> that rule (see
-        :func:`~casmom.closures.sigma_points.parse_rule`); ``'gaussian:isserlis'`` -> no rule."""
+        """`'gaussian'` -> default rule; `'gaussian:<rule>'` -> that rule (see
+        `parse_rule`); `'gaussian:isserlis'` -> no rule."""
         if arg is None or arg == "":
             return cls()
         if arg.strip().lower() in (ISSERLIS, "none", "exact"):
@@ -152,14 +164,14 @@ class GaussianClosure(Closure):
 
     # -- failure diagnosis, called by casmom.propagate when CVODES stops -------------
     def explain_failure(self, system, t0: float, t1: float, m0: np.ndarray, p: np.ndarray, advance) -> str | None:
-        """Why the moment ODE stopped between ``t0`` and ``t1``, if the sigma points explain it.
+        """Why the moment ODE stopped between `t0` and `t1`, if the sigma points explain it.
 
-        ``advance(t)`` integrates from ``(t0, m0)`` to ``t`` and returns the moments, or
-        ``None`` if that fails.  Bisects for the last time the moments are finite, then
+        `advance(t)` integrates from `(t0, m0)` to `t` and returns the moments, or
+        `None` if that fails.  Bisects for the last time the moments are finite, then
         checks there (1) the Cholesky pivots of the covariance (a pivot through zero:
         the covariance is not positive definite at the sigma points) and (2) the drift at
-        the sigma points (a model singularity, e.g. ``r = 0`` in the two-body problem).
-        Returns ``None`` when neither applies (the caller then gives its generic cause).
+        the sigma points (a model singularity, e.g. `r = 0` in the two-body problem).
+        Returns `None` when neither applies (the caller then gives its generic cause).
         """
         uses_rule = any(getattr(e, "rule", ISSERLIS) not in (ISSERLIS, "") for e in getattr(system, "equations", ()))
         if self.rule is None or not uses_rule:

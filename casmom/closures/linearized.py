@@ -1,13 +1,15 @@
-"""Linearized closure: a second-order Taylor expansion of each integrand about the mean.
+r"""Linearized closure: a second-order Taylor expansion of each integrand about the mean,
 
-    E[phi(X)] ~= phi(mu) + 1/2 Sigma : phi_xx(mu)
+$$
+\mathbb{E}[\varphi(X)] \approx \varphi(\mu) + \tfrac12\,\Sigma : \varphi_{xx}(\mu).
+$$
 
-This is the first two terms of the Gaussian series, and the lowest order that lets
-the covariance feel the dynamics: for the covariance integrand ``f(x)(x-mu)^T`` it
-gives ``A Sigma`` with ``A = f_x(mu)``, the classical linear covariance equation
-``dSigma/dt = A Sigma + Sigma A^T + D``.  It needs no polynomial structure, and it is
-exact for every integrand of degree <= 2, whatever the distribution: in particular
-for linear drift with state-independent diffusion.
+This is the first two terms of the Gaussian series, and the lowest order that lets the
+covariance feel the dynamics: for the covariance integrand $f(x)(x-\mu)^\top$ it gives
+$A\Sigma$ with $A = f_x(\mu)$, the classical linear covariance equation
+$\dot\Sigma = A\Sigma + \Sigma A^\top + D$. It needs no polynomial structure, and it is exact
+for every integrand of degree $\le 2$, whatever the distribution: in particular for linear
+drift with state-independent diffusion.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ __all__ = ["LinearizedClosure"]
 
 @dataclass(frozen=True)
 class LinearizedClosure(Closure):
-    """``E[phi(X)] ~= phi(mu) + 1/2 Sigma : phi_xx(mu)`` for any smooth integrand."""
+    r"""$\mathbb{E}[\varphi(X)] \approx \varphi(\mu) + \frac12\,\Sigma : \varphi_{xx}(\mu)$ for any smooth
+    integrand (name `'linearized'`)."""
 
     name: str = "linearized"
 

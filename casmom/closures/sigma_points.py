@@ -1,25 +1,25 @@
-"""Sigma-point and cubature rules for Gaussian expectations of non-polynomial integrands.
+r"""Sigma-point and cubature rules for Gaussian expectations of non-polynomial integrands.
 
-A rule is a set of nodes ``xi_i`` and weights ``w_i`` for the standard normal
-``N(0, I_n)``; for ``X ~ N(mu, Sigma)`` with ``Sigma = L L^T``::
+A rule is a set of nodes $\xi_i$ and weights $w_i$ for the standard normal $N(0, I_n)$; for
+$X \sim N(\mu, \Sigma)$ with $\Sigma = LL^\top$,
 
-    E[phi(X)] ~= sum_i w_i phi(mu + L xi_i)
+$$
+\mathbb{E}[\varphi(X)] \approx \sum_i w_i\, \varphi(\mu + L\xi_i).
+$$
 
-The rule has *degree* ``d`` when this is exact for every polynomial ``phi`` of total
-degree <= ``d`` (for every ``mu``, ``Sigma``: the affine map ``mu + L xi`` keeps the
-degree).  ``L`` is a Cholesky factor of the covariance built symbolically inside the
-CasADi graph (:func:`cholesky_sx`), so the closed moment ODE stays one expression.
+The rule has *degree* $d$ when this is exact for every polynomial $\varphi$ of total degree
+$\le d$ (for every $\mu$, $\Sigma$: the affine map $\mu + L\xi$ keeps the degree). $L$ is a
+Cholesky factor of the covariance built symbolically inside the CasADi graph
+(`cholesky_sx`), so the closed moment ODE stays one expression.
 
 Rules (frozen, comparable option objects):
 
-========================  ===========  ================  ==================================
-rule                      degree       points            weights
-========================  ===========  ================  ==================================
-UnscentedTransform        3            2n + 1            ``lambda/(n+lambda)``, ``1/(2(n+lambda))``
-SphericalRadial3          3            2n                ``1/(2n)``, all positive
-FifthDegree               5            2n^2 + 1          negative off-centre weight for n >= 5
-GaussHermite(p)           2p - 1       p^n               products of 1-D Gauss-Hermite weights
-========================  ===========  ================  ==================================
+| rule | degree | points | weights |
+|---|---|---|---|
+| `UnscentedTransform` | 3 | $2n + 1$ | $\frac{\lambda}{n+\lambda}$, $\frac{1}{2(n+\lambda)}$ |
+| `SphericalRadial3` | 3 | $2n$ | $\frac{1}{2n}$, all positive |
+| `FifthDegree` | 5 | $2n^2 + 1$ | negative off-centre weight for $n \ge 5$ |
+| `GaussHermite(p)` | $2p - 1$ | $p^n$ | products of 1-D Gauss–Hermite weights |
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ PIVOT_RTOL = 1e-10
 
 
 class Rule(ABC):
-    """A cubature rule for ``N(0, I_n)``; subclasses are small frozen dataclasses."""
+    """A cubature rule for $N(0, I_n)$; subclasses are small frozen dataclasses."""
 
     #: Short name used in closure strings ('gaussian:sr3') and in the exactness report.
     key: str = ""
@@ -63,25 +63,25 @@ class Rule(ABC):
 
     @abstractmethod
     def num_points(self, n: int) -> int:
-        """Number of nodes in dimension ``n`` (raises if the rule is not defined there)."""
+        """Number of nodes in dimension `n` (raises if the rule is not defined there)."""
 
     @abstractmethod
     def _nodes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes ``(N, n)`` and weights ``(N,)`` for dimension ``n`` (already validated)."""
+        """Nodes `(N, n)` and weights `(N,)` for dimension `n` (already validated)."""
 
     def check_dimension(self, n: int) -> None:
-        """Raise ``ValueError`` if the rule is not defined in dimension ``n``."""
+        """Raise `ValueError` if the rule is not defined in dimension `n`."""
         if not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"{self!r}: the state dimension must be a positive integer, got {n!r}")
 
     def nodes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes ``xi (N, n)`` and weights ``w (N,)`` with ``sum_i w_i p(xi_i) = E[p(Z)]``,
-        ``Z ~ N(0, I_n)``, for every polynomial ``p`` of degree <= :attr:`degree`."""
+        """Nodes `xi (N, n)` and weights `w (N,)` with `sum_i w_i p(xi_i) = E[p(Z)]`,
+        `Z ~ N(0, I_n)`, for every polynomial `p` of degree <= `degree`."""
         self.check_dimension(n)
         return self._nodes(int(n))
 
     def label(self, n: int) -> str:
-        """``'<key> (degree d, N points)'``: what the exactness report prints per equation."""
+        """`'<key> (degree d, N points)'`: what the exactness report prints per equation."""
         return f"{self.key} (degree {self.degree}, {self.num_points(n)} points)"
 
     def describe(self) -> dict:
@@ -92,19 +92,19 @@ class Rule(ABC):
 
 @dataclass(frozen=True)
 class UnscentedTransform(Rule):
-    """The unscented transform (Julier & Uhlmann; scaled form of Wan & van der Merwe).
+    r"""The unscented transform (Julier & Uhlmann; scaled form of Wan & van der Merwe).
 
-    With ``lambda = alpha^2 (n + kappa) - n`` and ``c = n + lambda = alpha^2 (n + kappa)``
-    the nodes are ``0`` and ``+-sqrt(c) e_i``, the mean weights ``W0 = lambda / c`` and
-    ``Wi = 1 / (2 c)``.  Degree 3 (odd moments vanish by symmetry, ``E[Z_i^2] = 2 c Wi = 1``).
-    ``kappa = 3 - n`` also matches ``E[Z_i^4] = 3`` (Julier's choice) but not the mixed
-    fourth moments, so the degree stays 3.
+    With $\lambda = \alpha^2(n + \kappa) - n$ and $c = n + \lambda = \alpha^2(n + \kappa)$ the nodes
+    are $0$ and $\pm\sqrt{c}\,e_i$, the mean weights $W_0 = \lambda/c$ and $W_i = 1/(2c)$.
+    Degree 3 (odd moments vanish by symmetry, $\mathbb{E}[Z_i^2] = 2cW_i = 1$). $\kappa = 3 - n$
+    also matches $\mathbb{E}[Z_i^4] = 3$ (Julier's choice) but not the mixed fourth moments, so
+    the degree stays 3.
 
-    Every expectation in a moment ODE is of the form ``E[phi(X)]`` and uses the mean
-    weights; ``beta`` only enters the UT estimate of a *transformed* covariance
-    (:meth:`transform`), through the centre weight ``W0c = W0 + 1 - alpha^2 + beta``.
-    Defaults ``alpha = 1, beta = 2, kappa = 0`` keep every weight >= 0 (``W0 = 0``); the
-    popular ``alpha = 1e-3`` gives ``W0 ~ -1e6`` and cancellation in the moment ODE.
+    Every expectation in a moment ODE is of the form $\mathbb{E}[\varphi(X)]$ and uses the mean
+    weights; `beta` only enters the UT estimate of a *transformed* covariance (`transform`),
+    through the centre weight $W_0^c = W_0 + 1 - \alpha^2 + \beta$. The defaults $\alpha = 1$,
+    $\beta = 2$, $\kappa = 0$ keep every weight $\ge 0$ ($W_0 = 0$); the popular
+    $\alpha = 10^{-3}$ gives $W_0 \approx -10^6$ and cancellation in the moment ODE.
     """
 
     alpha: float = 1.0
@@ -150,17 +150,17 @@ class UnscentedTransform(Rule):
         return xi, w
 
     def covariance_weights(self, n: int) -> np.ndarray:
-        """Weights ``W^c`` of the transformed covariance: the mean weights with
-        ``W0c = W0 + 1 - alpha^2 + beta`` at the centre."""
+        """Weights `W^c` of the transformed covariance: the mean weights with
+        `W0c = W0 + 1 - alpha^2 + beta` at the centre."""
         _, w = self.nodes(n)
         wc = w.copy()
         wc[0] += 1.0 - self.alpha**2 + self.beta
         return wc
 
     def transform(self, fun, mean, cov) -> tuple[np.ndarray, np.ndarray]:
-        """The classical UT of ``y = fun(x)`` (numpy): ``(E_ut[y], Cov_ut[y])`` with
-        ``Cov_ut = sum_i W^c_i (y_i - ybar)(y_i - ybar)^T``.  ``fun`` maps an ``(n,)`` array
-        to an ``(m,)`` array."""
+        """The classical UT of `y = fun(x)` (numpy): `(E_ut[y], Cov_ut[y])` with
+        `Cov_ut = sum_i W^c_i (y_i - ybar)(y_i - ybar)^T`.  `fun` maps an `(n,)` array
+        to an `(m,)` array."""
         mean = np.asarray(mean, dtype=float)
         cov = np.asarray(cov, dtype=float)
         xi, w = self.nodes(mean.size)
@@ -173,11 +173,11 @@ class UnscentedTransform(Rule):
 
 @dataclass(frozen=True)
 class SphericalRadial3(Rule):
-    """Third-degree spherical-radial cubature (Arasaratnam & Haykin's CKF rule).
+    r"""Third-degree spherical-radial cubature (Arasaratnam & Haykin's CKF rule).
 
-    Nodes ``+-sqrt(n) e_i``, weights ``1/(2n)``: ``2n`` points, all weights positive,
-    so the closed expectation is a positive functional (an inequality that holds
-    pointwise survives it).  Degree 3.
+    Nodes $\pm\sqrt{n}\,e_i$, weights $1/(2n)$: $2n$ points, all weights positive, so the closed
+    expectation is a positive functional (an inequality that holds pointwise survives it).
+    Degree 3.
     """
 
     key = "sr3"
@@ -197,15 +197,21 @@ class SphericalRadial3(Rule):
 
 @dataclass(frozen=True)
 class FifthDegree(Rule):
-    """Fully symmetric fifth-degree rule with ``2n^2 + 1`` points (McNamee & Stenger 1967;
-    the point set of the fifth-degree cubature Kalman filter).
+    r"""Fully symmetric fifth-degree rule with $2n^2 + 1$ points (McNamee & Stenger 1967; the point
+    set of the fifth-degree cubature Kalman filter).
 
-    With ``u = sqrt(3)``: the centre, weight ``1 + (n^2 - 7n)/18``; ``+-u e_i`` (2n points),
-    weight ``(4 - n)/18``; ``+-u e_i +- u e_j``, ``i < j`` (2n(n-1) points), weight ``1/36``.
-    Moment conditions (all verified in the tests): the weights sum to 1,
-    ``E[Z_i^2] = 6(4-n)/18 + 12(n-1)/36 = 1``, ``E[Z_i^4] = 18(4-n)/18 + 36(n-1)/36 = 3``,
-    ``E[Z_i^2 Z_j^2] = 4 * 9/36 = 1``; odd moments vanish by symmetry.  For ``n = 1`` it is
-    the 3-point Gauss-Hermite rule.  For ``n >= 5`` the axis weight is negative.
+    With $u = \sqrt3$: the centre, weight $1 + (n^2 - 7n)/18$; $\pm u\,e_i$ ($2n$ points), weight
+    $(4 - n)/18$; $\pm u\,e_i \pm u\,e_j$, $i < j$ ($2n(n-1)$ points), weight $1/36$. Moment
+    conditions (all verified in the tests): the weights sum to 1,
+
+    $$
+    \mathbb{E}[Z_i^2] = \tfrac{6(4-n)}{18} + \tfrac{12(n-1)}{36} = 1, \quad
+    \mathbb{E}[Z_i^4] = \tfrac{18(4-n)}{18} + \tfrac{36(n-1)}{36} = 3, \quad
+    \mathbb{E}[Z_i^2 Z_j^2] = 4 \cdot \tfrac{9}{36} = 1;
+    $$
+
+    odd moments vanish by symmetry. For $n = 1$ it is the 3-point Gauss–Hermite rule. For
+    $n \ge 5$ the axis weight is negative.
     """
 
     key = "fifth"
@@ -239,12 +245,12 @@ class FifthDegree(Rule):
 
 @dataclass(frozen=True)
 class GaussHermite(Rule):
-    """Tensor-product Gauss-Hermite rule of ``order`` p points per axis (``p^n`` points).
+    r"""Tensor-product Gauss–Hermite rule of `order` $p$ points per axis ($p^n$ points).
 
-    1-D nodes and weights of ``hermegauss`` (weight ``exp(-z^2/2)``) divided by
-    ``sqrt(2 pi)``; exact for every polynomial of degree <= ``2p - 1`` in each variable,
-    hence of total degree ``2p - 1``.  ``max_points`` guards against the ``p^n`` growth
-    (each point is a copy of the integrand in the CasADi graph).
+    1-D nodes and weights of `hermegauss` (weight $e^{-z^2/2}$) divided by $\sqrt{2\pi}$; exact
+    for every polynomial of degree $\le 2p - 1$ in each variable, hence of total degree
+    $2p - 1$. `max_points` guards against the $p^n$ growth (each point is a copy of the
+    integrand in the CasADi graph).
     """
 
     order: int = 3
@@ -289,21 +295,26 @@ class GaussHermite(Rule):
 
 
 def cholesky_sx(S: ca.SX, *, rtol: float = PIVOT_RTOL) -> ca.SX:
-    """Lower-triangular ``L`` with ``S = L L^T``, as a CasADi ``SX`` expression.
+    r"""Lower-triangular $L$ with $S = LL^\top$, as a CasADi `SX` expression.
 
-    The Cholesky-Banachiewicz recurrence, column by column::
+    The Cholesky–Banachiewicz recurrence, column by column:
 
-        d_j  = S_jj - sum_{k<j} L_jk^2                      (the pivot)
-        L_jj = sqrt(d_j)                                    (0 if |d_j| <= rtol |S_jj|)
-        L_ij = (S_ij - sum_{k<j} L_ik L_jk) / L_jj,  i > j  (0 where L_jj = 0)
+    $$
+    \begin{aligned}
+    d_j &= S_{jj} - \textstyle\sum_{k<j} L_{jk}^2 && \text{(the pivot)}\\
+    L_{jj} &= \sqrt{d_j} && (0 \text{ if } |d_j| \le \mathrm{rtol}\,|S_{jj}|)\\
+    L_{ij} &= \big(S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}\big) / L_{jj}, \quad i > j
+      && (0 \text{ where } L_{jj} = 0)
+    \end{aligned}
+    $$
 
-    A zero pivot is a direction of zero variance (a semidefinite ``S``, e.g. a state
-    known exactly at the initial time): its column is zero, which is the correct
-    factor of a positive semi-definite matrix.  A negative pivot (``S`` not positive
-    semi-definite) gives ``sqrt(d_j) = NaN`` on purpose, so that no number computed
-    from an invalid factor is passed on; :func:`casmom.propagate` reports it with the
-    time.  ``ca.chol`` exists for SX too, but divides by a zero pivot.
-    Only the upper triangle of ``S`` is read (the packing of the moment state).
+    A zero pivot is a direction of zero variance (a semidefinite $S$, e.g. a state known
+    exactly at the initial time): its column is zero, which is the correct factor of a positive
+    semi-definite matrix. A negative pivot ($S$ not positive semi-definite) gives
+    $\sqrt{d_j} = \mathrm{NaN}$ on purpose, so that no number computed from an invalid factor is
+    passed on; `casmom.propagate` reports it with the time. `ca.chol` exists for SX too, but
+    divides by a zero pivot. Only the upper triangle of $S$ is read (the packing of the moment
+    state).
     """
     S = ca.SX(S)
     n = S.shape[0]
@@ -325,8 +336,8 @@ def cholesky_sx(S: ca.SX, *, rtol: float = PIVOT_RTOL) -> ca.SX:
 
 
 def relative_pivots(S: np.ndarray) -> np.ndarray:
-    """Numeric Cholesky pivots ``d_j / |S_jj|`` of the same recurrence as :func:`cholesky_sx`
-    (``nan`` where ``S_jj = 0``); a value below ``-PIVOT_RTOL`` means not positive semi-definite."""
+    """Numeric Cholesky pivots `d_j / |S_jj|` of the same recurrence as `cholesky_sx`
+    (`nan` where `S_jj = 0`); a value below `-PIVOT_RTOL` means not positive semi-definite."""
     S = np.asarray(S, dtype=float)
     n = S.shape[0]
     L = np.zeros((n, n))
@@ -342,7 +353,7 @@ def relative_pivots(S: np.ndarray) -> np.ndarray:
 
 
 def sigma_points(mu: ca.SX, Sigma: ca.SX, rule: Rule) -> tuple[ca.SX, np.ndarray]:
-    """Sigma points ``X (n, N)`` with columns ``mu + L xi_i`` and the rule's weights ``(N,)``."""
+    """Sigma points `X (n, N)` with columns `mu + L xi_i` and the rule's weights `(N,)`."""
     n = mu.shape[0]
     xi, w = rule.nodes(n)
     L = cholesky_sx(Sigma)
@@ -351,9 +362,11 @@ def sigma_points(mu: ca.SX, Sigma: ca.SX, rule: Rule) -> tuple[ca.SX, np.ndarray
 
 
 def rule_expectation(phi: ca.SX, x: ca.SX, mu: ca.SX, Sigma: ca.SX, rule: Rule) -> ca.SX:
-    """``sum_i w_i vec(phi)(mu + L xi_i)``: the rule's approximation of ``E[vec(phi(X))]``,
-    ``X ~ N(mu, Sigma)``, as an SX column.  Symbols of ``phi`` other than ``x`` (parameters,
-    tracked moments) are passed through unchanged."""
+    r"""The rule's approximation $\sum_i w_i \operatorname{vec}(\varphi)(\mu + L\xi_i)$ of
+    $\mathbb{E}[\operatorname{vec}(\varphi(X))]$, $X \sim N(\mu, \Sigma)$, as an SX column.
+
+    Symbols of `phi` other than `x` (parameters, tracked moments) are passed through unchanged.
+    """
     v = ca.densify(ca.vec(ca.SX(phi)))
     others = [s for s in ca.symvar(v) if not ca.depends_on(s, x)]
     extra = ca.vertcat(*others) if others else ca.SX(0, 1)
@@ -378,8 +391,8 @@ def _number(text: str, what: str):
 
 
 def parse_rule(text: str) -> Rule:
-    """A rule from its name: ``'ut'``, ``'ut(alpha=1,beta=2,kappa=0)'``, ``'sr3'``
-    (alias ``'cubature'``), ``'fifth'``, ``'gh3'`` / ``'gh(order=3)'``."""
+    """A rule from its name: `'ut'`, `'ut(alpha=1,beta=2,kappa=0)'`, `'sr3'`
+    (alias `'cubature'`), `'fifth'`, `'gh3'` / `'gh(order=3)'`."""
     if not isinstance(text, str):
         raise TypeError(f"a rule name must be a string, got {type(text).__name__}")
     s = text.strip().lower().replace(" ", "")

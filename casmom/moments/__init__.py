@@ -1,7 +1,9 @@
-"""Closed moment systems: the packed moment state, its right-hand side, initial and output maps.
+r"""Closed moment systems: the packed moment state, its right-hand side, initial and output maps.
 
-:class:`MomentSystem` tracks ``(mu, Sigma, E[U], Var U)``; :class:`CumulantSystem` tracks
-every central moment up to order K. :func:`make_system` picks the one a closure needs.
+[`MomentSystem`][casmom.moments.MomentSystem] tracks $(\mu, \Sigma, \mathbb{E}[U], \operatorname{Var} U)$
+(the equations are in `casmom.moments.system`, below);
+[`CumulantSystem`][casmom.moments.CumulantSystem] tracks every central moment up to order
+$K$. [`make_system`][casmom.moments.make_system] picks the one a closure needs.
 """
 
 from __future__ import annotations
@@ -19,12 +21,21 @@ __all__ = ["MomentSystem", "CumulantSystem", "Equation", "DerivedInputs", "make_
 
 
 def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
-    """Build the moment system of ``sde`` under ``closure`` (an object or a name such as
-    ``'gaussian'``, ``'linearized'``, ``'cumulant:4'``).
+    r"""Build the moment system of `sde` under `closure`.
 
-    The system class follows the closure's type: a cumulant closure of order K tracks the
-    central moments up to K (:class:`CumulantSystem`); every other closure closes the
-    standard ``(mu, Sigma, E[U], Var U)`` system (:class:`MomentSystem`).
+    Parameters
+    ----------
+    sde : SDE
+        The Itô SDE.
+    closure : Closure or str
+        An object or a name such as `'gaussian'`, `'linearized'`, `'cumulant:4'`.
+
+    Returns
+    -------
+    MomentSystem
+        A [`CumulantSystem`][casmom.moments.CumulantSystem] (every central moment up to $K$)
+        for a cumulant closure of order $K$; for every other closure the standard
+        $(\mu, \Sigma, \mathbb{E}[U], \operatorname{Var} U)$ system.
     """
     closure = resolve_closure(closure)
     if isinstance(closure, CumulantClosure):

@@ -1,8 +1,8 @@
-"""The moment system of a cumulant-neglect closure: every central moment up to order K.
+"""The moment system of a cumulant-neglect closure: every central moment up to order $K$.
 
-The closure itself (how a moment above K is written in the tracked ones) is
-:mod:`casmom.closures.cumulant`; this module builds the packed state, the right-hand side,
-the initial and output maps from it.
+The closure itself (how a moment above $K$ is written in the tracked ones) is
+`casmom.closures.cumulant`; this module builds the packed state, the right-hand side, the
+initial and output maps from it.
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ __all__ = ["CumulantSystem"]
 class CumulantSystem(MomentSystem):
     """The central-moment system of order K of a polynomial SDE (see the module docstring).
 
-    Same interface as :class:`~casmom.moments.MomentSystem` (``rhs``, ``initial``,
-    ``outputs``, ``unpack``, ``equations``, ``exactness()``, ``describe()``), a longer packed
-    state, and two more maps: :meth:`extra_outputs` (third and fourth central moments,
-    skewness and kurtosis of each invariant) and :meth:`higher_moments`.
+    Same interface as `MomentSystem` (`rhs`, `initial`,
+    `outputs`, `unpack`, `equations`, `exactness()`, `describe()`), a longer packed
+    state, and two more maps: `extra_outputs` (third and fourth central moments,
+    skewness and kurtosis of each invariant) and `higher_moments`.
     """
 
     def __init__(self, sde, closure: CumulantClosure, *, check_invariants: bool = True):
@@ -160,9 +160,9 @@ class CumulantSystem(MomentSystem):
 
     # -- construction helpers ---------------------------------------------------------
     def _initial_map(self, mu_sym: ca.SX, second, high) -> ca.Function:
-        """``(mean0, cov0, p) -> m0`` for ``X0 ~ N(mean0, cov0)``: Gaussian central moments
+        """`(mean0, cov0, p) -> m0` for `X0 ~ N(mean0, cov0)`: Gaussian central moments
         (Isserlis, through the neglect of the cumulants above 2) and the exact Gaussian
-        ``E[U]``, ``Var U`` of each polynomial invariant."""
+        `E[U]`, `Var U` of each polynomial invariant."""
         sde = self.sde
         n = sde.n
         zero = (0,) * n
@@ -230,15 +230,29 @@ class CumulantSystem(MomentSystem):
 
     # -- the additive interface propagate uses ------------------------------------------------
     def extra_outputs(self, M: np.ndarray, params=None) -> dict[str, Mapping[str, np.ndarray]]:
-        """``{U: {'third_central', 'fourth_central', 'skewness', 'kurtosis': (nt,)}}`` from the
-        packed moments ``M (size, nt)`` and the parameter values ``params`` (name -> value;
-        defaults fill the rest).  ``kurtosis = E[(U - E U)^4] / Var(U)^2`` (3 for a
-        Gaussian).  From the tracked moments when ``3 deg U <= K`` (resp. ``4 deg U``),
-        through the cumulant neglect otherwise (see :meth:`describe`).
+        r"""Third and fourth central moments, skewness and kurtosis of each invariant.
 
+        Parameters
+        ----------
+        M : numpy.ndarray
+            Packed moments, shape `(size, nt)`.
+        params : Mapping, optional
+            Parameter values by name; defaults fill the rest.
+
+        Returns
+        -------
+        dict
+            `{U: {'third_central', 'fourth_central', 'skewness', 'kurtosis': (nt,)}}` with
+            $\mathrm{kurtosis} = \mathbb{E}[(U - \mathbb{E}U)^4] / \operatorname{Var}(U)^2$ (3 for a
+            Gaussian). From the tracked moments when $3 \deg U \le K$ (resp. $4 \deg U \le K$),
+            through the cumulant neglect otherwise (see `describe`).
+
+        Notes
+        -----
         The series are evaluated on first access (one CasADi call for all of them): their
-        expressions need moments up to order ``4 deg U`` and cost more than the solve itself,
-        which a user who never looks at them should not pay."""
+        expressions need moments up to order $4 \deg U$ and cost more than the solve itself, which
+        a user who never looks at them should not pay.
+        """
         # The SDE's derived outputs (bounds), evaluated by MomentSystem from the same layout.
         out: dict[str, Mapping[str, np.ndarray]] = dict(super().extra_outputs(M, params))
         if self._extra is None:
@@ -254,14 +268,14 @@ class CumulantSystem(MomentSystem):
         return out
 
     def higher_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
-        """The tracked central moments of orders 3..K, ``{'central[w1^2*w3]': (nt,)}``, when the
-        closure asked for them (``CumulantClosure(K, higher_moments=True)``); else ``{}``."""
+        """The tracked central moments of orders 3..K, `{'central[w1^2*w3]': (nt,)}`, when the
+        closure asked for them (`CumulantClosure(K, higher_moments=True)`); else `{}`."""
         if not self.closure.higher_moments:
             return {}
         return self.central_moments(M)
 
     def central_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
-        """Every tracked central moment of order 3..K from ``M (size, nt)``, by name."""
+        """Every tracked central moment of order 3..K from `M (size, nt)`, by name."""
         M = np.asarray(M, dtype=float)
         if M.ndim == 1:
             M = M[:, None]
@@ -283,7 +297,7 @@ _INVARIANT_STATS = ("third_central", "fourth_central", "skewness", "kurtosis")
 
 
 class _LazySeries:
-    """``fun(M, p)`` evaluated once, on first use, into ``{(invariant, stat): (nt,)}``."""
+    """`fun(M, p)` evaluated once, on first use, into `{(invariant, stat): (nt,)}`."""
 
     def __init__(self, fun: ca.Function, M: np.ndarray, p: np.ndarray, keys):
         self._fun, self._M, self._p, self._keys = fun, M, p, list(keys)
@@ -299,7 +313,7 @@ class _LazySeries:
 
 
 class _InvariantView(Mapping):
-    """One invariant's series of a :class:`_LazySeries`, as a read-only mapping."""
+    """One invariant's series of a `_LazySeries`, as a read-only mapping."""
 
     def __init__(self, series: _LazySeries, name: str):
         self._series, self._name = series, name
@@ -364,7 +378,7 @@ def _mat_from_triu(s: ca.SX, n: int) -> ca.SX:
     return S
 
 def _central_powers(v: Poly, vbar: ca.SX, kmax: int, zero: MultiIndex) -> list[Poly]:
-    """``(V - vbar)^k`` for ``k = 0..kmax`` as polynomials in ``z``."""
+    """`(V - vbar)^k` for `k = 0..kmax` as polynomials in `z`."""
     shifted = poly_add(v, {zero: vbar}, -1.0)
     out = [{zero: ca.SX(1)}]
     for _ in range(kmax):

@@ -1,25 +1,30 @@
-"""The closed moment system: packed moment state, right-hand side, initial and output maps.
+r"""The closed moment system: packed moment state, right-hand side, initial and output maps.
 
-Packed state ``m`` (all column vectors, in this order)::
+Packed state `m` (a column vector, in this order):
 
-    mu            (n)            E[X]
-    triu(Sigma)   (n(n+1)/2)     Cov X, upper triangle, column-major (i <= j)
-    per invariant U, in declared order:
-        E[U], Var U  (2)
+| block | size | content |
+|---|---|---|
+| $\mu$ | $n$ | $\mathbb{E}[X]$ |
+| $\operatorname{triu}(\Sigma)$ | $n(n+1)/2$ | $\operatorname{Cov} X$, upper triangle, column-major ($i \le j$) |
+| per invariant $U$, in declared order | 2 | $\mathbb{E}[U]$, $\operatorname{Var} U$ |
 
-Right-hand side (the generator ``L`` of :mod:`casmom.generator`, closed by the
-chosen closure ``E_c``)::
+Right-hand side: the generator $L$ of [`casmom.generator`][casmom.generator.generator], closed
+by the chosen closure $\mathbb{E}_c$,
 
-    d/dt mu     = E_c[f]
-    d/dt Sigma  = E_c[f (x-mu)^T + (x-mu) f^T + D]
-    d/dt E[U]   = E_c[L U]
-    d/dt Var U  = E_c[2 (U - E[U]) L U + U_x^T D U_x]
+$$
+\begin{aligned}
+\dot\mu &= \mathbb{E}_c[f],\\
+\dot\Sigma &= \mathbb{E}_c\big[f\,(x-\mu)^\top + (x-\mu)\,f^\top + D\big],\\
+\tfrac{d}{dt}\,\mathbb{E}[U] &= \mathbb{E}_c[LU],\\
+\tfrac{d}{dt}\operatorname{Var} U &= \mathbb{E}_c\big[2\,(U - \mathbb{E}[U])\,LU + U_x^\top D\,U_x\big].
+\end{aligned}
+$$
 
-The last line is ``d/dt E[U^2] - 2 E[U] d/dt E[U]`` with ``L(U^2) = 2 U L U + U_x^T D
-U_x``; carrying ``Var U`` rather than ``E[U^2]`` avoids the cancellation of
-``E[U^2] - E[U]^2`` when the spread is small against the mean.  For a verified
-invariant the term ``U_x^T f`` of ``L U`` is identically zero and is dropped before
-closing, so that the closure sees the true integrand.
+The last line is $\frac{d}{dt}\mathbb{E}[U^2] - 2\,\mathbb{E}[U]\,\frac{d}{dt}\mathbb{E}[U]$ with
+$L(U^2) = 2U\,LU + U_x^\top D\,U_x$; carrying $\operatorname{Var} U$ rather than $\mathbb{E}[U^2]$
+avoids the cancellation of $\mathbb{E}[U^2] - \mathbb{E}[U]^2$ when the spread is small against
+the mean. For a verified invariant the term $U_x^\top f$ of $LU$ is identically zero and is
+dropped before closing, so that the closure sees the true integrand.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indi
 
 
 def triu_indices(n: int) -> list[tuple[int, int]]:
-    """Upper-triangle index pairs ``(i, j)``, ``i <= j``, column-major: the packing of Sigma."""
+    """Upper-triangle index pairs `(i, j)`, `i <= j`, column-major: the packing of Sigma."""
     return [(i, j) for j in range(n) for i in range(j + 1)]
 
 
@@ -63,9 +68,9 @@ class Equation:
 @dataclass
 class SolveCache:
     """What the solvers build once per system and reuse: integrators per (time grid, solver
-    options) (at most :attr:`MAX_INTEGRATORS`, oldest dropped first), the one-interval
+    options) (at most `MAX_INTEGRATORS`, oldest dropped first), the one-interval
     steppers of the failure search per solver, the start function of
-    :func:`casmom.propagate`, the metadata fixed by the system, and the compiled right-hand
+    `casmom.propagate`, the metadata fixed by the system, and the compiled right-hand
     side per cache directory."""
 
     MAX_INTEGRATORS = 16
@@ -76,7 +81,7 @@ class SolveCache:
     static_meta: dict | None = None
 
     def integrator(self, key, build):
-        """``integrators[key]``, built by ``build()`` on first use."""
+        """`integrators[key]`, built by `build()` on first use."""
         if key not in self.integrators:
             if len(self.integrators) >= self.MAX_INTEGRATORS:
                 self.integrators.pop(next(iter(self.integrators)))
@@ -86,10 +91,10 @@ class SolveCache:
 
 @dataclass(frozen=True)
 class DerivedInputs:
-    """What a derived output (``SDE.derived``) receives at the output times: validated
-    ``params``; per quadrature ``phi``: ``rates[name] = E_c[phi]`` and ``integrals[name] =
-    int_{t0}^t E_c[phi] ds``; per invariant: the closure's ``mean``, ``second_moment`` and,
-    for a time-independent system, their rates ``mean_rate``, ``second_moment_rate``."""
+    """What a derived output (`SDE.derived`) receives at the output times: validated
+    `params`; per quadrature `phi`: `rates[name] = E_c[phi]` and ``integrals[name] =
+    int_{t0}^t E_c[phi] ds`; per invariant: the closure's `mean`, `second_moment`` and,
+    for a time-independent system, their rates `mean_rate`, `second_moment_rate`."""
 
     sde: SDE
     params: dict
@@ -99,15 +104,31 @@ class DerivedInputs:
 
 
 class MomentSystem:
-    """The moment ODE of an :class:`~casmom.sde.SDE` under a closure, built once.
+    r"""The moment ODE of an [`SDE`][casmom.sde.SDE] under a closure, built once.
+
+    Parameters
+    ----------
+    sde : SDE
+        The Itô SDE $dx = f\,dt + g\,dB$, $\mathbb{E}[dB\,dB^\top] = Q\,dt$.
+    closure : Closure or str
+        How $\mathbb{E}[\varphi(X)]$ is written in the tracked moments: an object or a name
+        (`'gaussian'`, `'linearized'`, `'gaussian:ut'`, ...). Default `'gaussian'`.
+    check_invariants : bool
+        Check $U_x^\top f \equiv 0$ for each declared invariant at random points (a `U` that
+        fails is warned about and keeps its transport term). Default `True`.
 
     Attributes
     ----------
-    rhs : casadi.Function ``(t, m, p) -> dm/dt``
-    initial : casadi.Function ``(mean0 (n), cov0 (n,n), p) -> m0`` (Gaussian initial
-        state; invariant moments exact for polynomial ``U``)
-    outputs : casadi.Function ``m -> (mean, cov, E[U]..., Var U..., E[U^2]...)``
-    equations : tuple of :class:`Equation`, one per entry of ``m``
+    rhs : casadi.Function
+        `(t, m, p) -> dm/dt`, the closed right-hand side (module docstring).
+    initial : casadi.Function
+        `(mean0 (n), cov0 (n, n), p) -> m0` for $X_0 \sim N(\mu_0, \Sigma_0)$; the invariant
+        moments are exact for a polynomial $U$.
+    outputs : casadi.Function
+        `m -> (mean, cov, E[U]..., Var U..., E[U^2]...)`.
+    equations : tuple of Equation
+        One per entry of `m`: how it was closed, the integrand's degree, and whether the
+        propagated value is exact.
     """
 
     def __init__(self, sde: SDE, closure: Closure | str = "gaussian", *, check_invariants: bool = True):
@@ -227,18 +248,18 @@ class MomentSystem:
 
     # -- what a solver needs -------------------------------------------------------
     def dae(self) -> dict:
-        """The moment ODE as a CasADi DAE dict ``{'t', 'x', 'p', 'ode'}`` (SX): ``dm/dt = rhs(t, m, p)``."""
+        """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}` (SX): `dm/dt = rhs(t, m, p)`."""
         return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
 
     def stepper_dae(self) -> dict:
-        """One interval ``[t0, t0 + h]`` over ``tau in [0, 1]``: ``dm/dtau = h rhs(t0 + h tau, m, p)``,
-        parameters ``(p, t0, h)`` -- the failure search steps with it without one integrator per interval."""
+        """One interval `[t0, t0 + h]` over `tau in [0, 1]`: `dm/dtau = h rhs(t0 + h tau, m, p)`,
+        parameters `(p, t0, h)` -- the failure search steps with it without one integrator per interval."""
         tau, t0, h = ca.SX.sym("tau"), ca.SX.sym("t0"), ca.SX.sym("h")
         ode = h * ca.substitute(self._rhs_expr, self.sde.time, t0 + h * tau)
         return {"t": tau, "x": self._m_sym, "p": ca.vertcat(self._p_sym, t0, h), "ode": ode}
 
     def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX]:
-        """``E[U]`` and ``Var U`` under ``X0 ~ N(mean0, cov0)``: exact for polynomial ``U``
+        """`E[U]` and `Var U` under `X0 ~ N(mean0, cov0)`: exact for polynomial `U`
         (series), else through this system's closure (with a warning)."""
         deg = polynomial_degree(u, sym0.x)
         centre = ca.substitute(u, sym0.x, sym0.mu)
@@ -259,8 +280,8 @@ class MomentSystem:
 
     # -- conveniences ------------------------------------------------------
     def unpack(self, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
-        """Packed moments ``M (size, nt)`` -> ``mean (nt,n)``, symmetric ``cov (nt,n,n)``,
-        ``{U: (E[U] (nt,), Var U (nt,))}`` -- the numpy twin of :attr:`outputs`."""
+        """Packed moments `M (size, nt)` -> `mean (nt,n)`, symmetric `cov (nt,n,n)`,
+        `{U: (E[U] (nt,), Var U (nt,))}` -- the numpy twin of `outputs`."""
         M = np.asarray(M, dtype=float)
         if M.ndim == 1:
             M = M[:, None]
@@ -275,9 +296,9 @@ class MomentSystem:
         return mean, cov, inv
 
     def extra_outputs(self, M: np.ndarray, params=None) -> dict[str, dict[str, np.ndarray]]:
-        """Series of the SDE's derived outputs (``sde.derived``, e.g. the bounds of
-        :mod:`casmom.bounds`) from packed moments ``M (size, nt)``: invariant name ->
-        {series name -> (nt,)}.  Called by :func:`casmom.propagate` for ``Solution.invariants[U].extra``."""
+        """Series of the SDE's derived outputs (`sde.derived`, e.g. the bounds of
+        `casmom.bounds`) from packed moments `M (size, nt)`: invariant name ->
+        {series name -> (nt,)}.  Called by `casmom.propagate` for `Solution.invariants[U].extra`."""
         if not self.sde.derived:
             return {}
         M = np.asarray(M, dtype=float)
@@ -312,8 +333,8 @@ class MomentSystem:
         return out
 
     def higher_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
-        """Tracked moments beyond ``(mu, Sigma)`` from packed moments ``M (size, nt)``, by name
-        (none here; :class:`~casmom.moments.CumulantSystem` returns its central moments of order >= 3)."""
+        """Tracked moments beyond `(mu, Sigma)` from packed moments `M (size, nt)`, by name
+        (none here; `CumulantSystem` returns its central moments of order >= 3)."""
         return {}
 
     @property
