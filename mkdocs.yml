@@ -82,6 +82,9 @@ plugins:
         python:
           paths: [.]
           options:
+            # reStructuredText roles left in docstrings render as Markdown code
+            extensions:
+              - docs/hooks/rst_roles.py
             docstring_style: numpy
             docstring_section_style: list
             show_source: false
