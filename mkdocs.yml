@@ -41,6 +41,7 @@ nav:
       - casmom.models: api/models.md
       - casmom.plot: api/plot.md
   - Errata: errata.md
+  - Conventions: conventions.md
   - Benchmarks: benchmarks.md
 
 # docs/figures/closure_convergence.md is a data table that examples/closure_convergence.py

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import atomic_write
 from .status import Status
 
 __all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
@@ -51,6 +52,14 @@ class MomentHistory:
         """Standard deviations of the states, ``(nt, n)``."""
         return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
 
+    def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
+        """The JSON text of ``to_dict()`` (the layout of ``casmom run`` / ``casmom mc``);
+        written atomically to ``path`` if given."""
+        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
+        if path is not None:
+            atomic_write(path, text)
+        return text
+
 
 @dataclass(frozen=True)
 class Solution(MomentHistory):
@@ -82,13 +91,6 @@ class Solution(MomentHistory):
             "message": self.message,
             "meta": jsonable(dict(self.meta)),
         }
-
-    def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
-        """The JSON layout of ``casmom run``; written to ``path`` if given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
-        if path is not None:
-            Path(path).write_text(text)
-        return text
 
     def to_npz(self, path: str | Path) -> None:
         """Arrays as ``t``, ``mean``, ``cov``, ``<U>_mean``, ``<U>_var``, ...; meta as JSON text."""

@@ -99,13 +99,6 @@ class MonteCarloResult(MomentHistory):
             "meta": jsonable(meta),
         }
 
-    def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
-        """The JSON text of :meth:`to_dict`; written to ``path`` if given."""
-        text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
-        if path is not None:
-            Path(path).write_text(text)
-        return text
-
     def to_npz(self, path: str | Path) -> None:
         """Arrays ``t, mean, cov, mean_se, cov_se, count, <U>_<stat>`` (and ``paths`` if
         kept); the rest as JSON text under ``meta``."""
