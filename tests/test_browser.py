@@ -27,6 +27,7 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 #: same hook and script, so these stand for the others)
 SITE_PAGES = [
     "",
+    "getting_started/",
     "theory/",
     "cumulant/",
     "choosing_a_closure/",
@@ -138,7 +139,7 @@ def test_site_page_renders(driver, site, page):
     assert not outside, f"{page or 'index'}: fetched from outside the site: {outside}"
     if page in ("theory/", "cumulant/", "two_body/", "errata/", "api/closures/", "api/moments/", "api/algebra/"):
         assert state["typeset"] >= 10, f"{page}: only {state['typeset']} equations typeset"
-    if page in ("rigid_body/", "two_body/", "cumulant/"):
+    if page in ("getting_started/", "rigid_body/", "two_body/", "cumulant/"):
         assert state["images"], f"{page}: its figures are missing"
 
 
