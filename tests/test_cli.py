@@ -96,7 +96,8 @@ def test_paper_runs_end_to_end(tmp_path, capsys):
     argv = ["paper", "--out", str(out), "--rigid-body-samples", "2000", "--two-body-samples", "2000"]
     assert main(argv) == 0
     for f in ["summary.md", "summary.json", "rigid-body/kinetic_energy.png", "rigid-body/angular_velocity.png",
-              "rigid-body/agreement.md", "two-body/two_body_study.png", "two-body/two_body_study.json"]:
+              "rigid-body/agreement.md", "two-body/two_body_study.png", "two-body/two_body_study.json",
+              "report.html", "rigid-body/report.html", "two-body/report.html"]:
         assert (out / f).stat().st_size > 0, f
     s = json.loads((out / "summary.json").read_text())
     assert {"rigid_body", "two_body"} == set(s)
