@@ -16,6 +16,7 @@ from types import MappingProxyType
 import casadi as ca
 import numpy as np
 
+from .algebra.linalg import cholesky_sx
 from .checks import check_covariance
 
 __all__ = ["Param", "SDE"]
@@ -121,12 +122,29 @@ class SDE:
     state : SX (n, 1)
         Purely symbolic state vector ``x``.
     drift : SX (n, 1)
-        ``f(t, x, p)``.
-    diffusion : SX (n, m)
-        ``g(t, x, p)``.
+        ``f(t, x, p)``; for a jump process (``jumps``) it may be None (then ``sum_r a_r s_r``).
+    diffusion : SX (n, m), optional
+        ``g(t, x, p)``. May be None when ``diffusion_matrix`` is given; the Monte Carlo then
+        samples with a Cholesky factor of ``D`` evaluated along each path
+        (:func:`casmom.algebra.linalg.cholesky_sx`; ``diffusion_source`` says which).
     noise_cov : SX or array (m, m), optional
         ``Q(t, p)``, symmetric positive semi-definite; may not depend on ``x``.
         Defaults to the identity.
+    diffusion_matrix : SX (n, n), optional
+        ``D(t, x, p)``, the infinitesimal covariance of the increments, used by every closure.
+        Defaults to ``g Q g^T``. Give it when ``D`` has a simpler (polynomial) form than
+        ``g Q g^T`` -- the chemical Langevin equation's ``S diag(a(x)) S^T`` against
+        ``g = S diag(sqrt(a(x)))`` -- or when no square root is at hand. It must be symmetric
+        and positive semi-definite where the process lives (checked at the initial mean by
+        :func:`casmom.propagate`). With both ``g`` and ``D``, ``g Q g^T = D`` is checked at a
+        test point where ``D`` is positive definite.
+    jumps : sequence of (stoichiometry (n,), propensity SX scalar), optional
+        A pure-jump Markov process (a reaction network): each jump ``x -> x + s_r`` fires at
+        rate ``a_r(t, x, p)``. Its generator ``L phi = sum_r a_r (phi(x + s_r) - phi(x))``
+        (:func:`casmom.generator.generator`) replaces the Ito one, so the moment equations are
+        those of the chemical master equation; ``drift`` and ``diffusion_matrix`` are then
+        ``sum_r a_r s_r`` and ``sum_r a_r s_r s_r^T`` (the first two moment equations of the
+        master equation and of its Langevin approximation coincide; the higher ones do not).
     time : SX scalar, optional
         The time symbol, if ``f``, ``g`` or ``Q`` depend on time.
     params : sequence of Param
@@ -144,8 +162,8 @@ class SDE:
     """
 
     state: ca.SX
-    drift: ca.SX
-    diffusion: ca.SX
+    drift: ca.SX | None
+    diffusion: ca.SX | None = None
     noise_cov: ca.SX | None = None
     time: ca.SX | None = None
     params: tuple[Param, ...] = ()
@@ -154,6 +172,10 @@ class SDE:
     name: str = "sde"
     units: Mapping[str, str] = field(default_factory=dict)
     derived: tuple = ()
+    diffusion_matrix: ca.SX | None = None
+    jumps: tuple = ()
+    #: How the Monte Carlo gets its noise factor: 'g' (given) or 'cholesky(D)' (per path).
+    diffusion_source: str = field(default="g", init=False)
 
     def __post_init__(self) -> None:
         if isinstance(self.state, ca.MX):
@@ -165,13 +187,41 @@ class SDE:
                 f"got {type(x).__name__} of shape {getattr(x, 'shape', None)}"
             )
         n = x.shape[0]
-        f = ca.SX(self.drift)
+        jumps = _jumps(self.jumps, n)
+        D_given = None if self.diffusion_matrix is None else ca.SX(self.diffusion_matrix)
+        if jumps:
+            f_jump = sum((a * ca.DM(s) for s, a in jumps), ca.SX.zeros(n, 1))
+            D_jump = sum((a * ca.DM(np.outer(s, s)) for s, a in jumps), ca.SX.zeros(n, n))
+            if self.drift is not None or D_given is not None:
+                raise ValueError(
+                    "SDE with jumps: the drift and diffusion_matrix follow from the jumps (sum_r a_r s_r and "
+                    "sum_r a_r s_r s_r^T); pass drift=None and no diffusion_matrix"
+                )
+            f, D_given = f_jump, D_jump
+        elif self.drift is None:
+            raise ValueError("SDE drift is required (None only for a jump process given by jumps=...)")
+        else:
+            f = ca.SX(self.drift)
         if f.shape != (n, 1):
             if f.shape == (1, n):
                 f = f.T
             else:
                 raise ValueError(f"SDE drift must have shape ({n}, 1) to match the state, got {f.shape}")
-        g = ca.SX(self.diffusion)
+        if D_given is not None and D_given.shape != (n, n):
+            raise ValueError(f"SDE diffusion_matrix D must be ({n}, {n}), got shape {D_given.shape}")
+        source = "g"
+        if self.diffusion is None:
+            if D_given is None:
+                raise ValueError(
+                    "SDE needs a diffusion: g (with noise_cov Q) or diffusion_matrix D = g Q g^T; "
+                    "for a noise-free model pass g = ca.SX.zeros(n, 1)"
+                )
+            if self.noise_cov is not None:
+                raise ValueError("SDE noise_cov Q goes with a diffusion g; with diffusion_matrix D alone leave it out")
+            g = cholesky_sx(D_given)
+            source = "cholesky(D)"
+        else:
+            g = ca.SX(self.diffusion)
         if g.shape[0] != n:
             raise ValueError(
                 f"SDE diffusion must have {n} rows (one per state), got shape {g.shape}; "
@@ -183,6 +233,7 @@ class SDE:
             raise ValueError(
                 f"SDE noise_cov Q must be ({m}, {m}) to match the {m} diffusion columns, got {Q.shape}"
             )
+        D = ca.mtimes([g, Q, g.T]) if D_given is None else D_given
         t = ca.SX.sym("t") if self.time is None else self.time
         if not isinstance(t, ca.SX) or not t.is_valid_input() or t.numel() != 1:
             raise TypeError("SDE time must be a scalar symbol, e.g. ca.SX.sym('t')")
@@ -228,7 +279,7 @@ class SDE:
         allowed = _hashes(x) | _hashes(t)
         for prm in params:
             allowed |= _hashes(prm.symbol)
-        everything = ca.vertcat(ca.vec(f), ca.vec(g), ca.vec(Q), *inv.values(), *quads.values())
+        everything = ca.vertcat(ca.vec(f), ca.vec(g), ca.vec(Q), ca.vec(D), *inv.values(), *quads.values())
         free = [s for s in ca.symvar(everything) if s.element_hash() not in allowed]
         if free:
             raise ValueError(
@@ -251,6 +302,11 @@ class SDE:
         set_(self, "state_names", state_names)
         set_(self, "units", MappingProxyType(dict(self.units)))
         set_(self, "derived", derived)
+        set_(self, "diffusion_matrix", D)
+        set_(self, "jumps", jumps)
+        set_(self, "diffusion_source", source)
+        if D_given is not None:
+            self._check_diffusion_matrix(g, Q, D_given, given_g=self.diffusion is not None)
 
     def _expand_mx(self) -> None:
         """An SDE written in casadi.MX: re-express every field in SX (the closures work
@@ -268,8 +324,10 @@ class SDE:
                 f"SDE: the state is casadi.MX but {', '.join(mixed)} is not; write the whole model in MX or "
                 f"in SX (SX is what casmom uses inside)"
             )
-        if self.derived:
-            raise TypeError("SDE: derived outputs are only supported for models written in SX")
+        if self.derived or self.jumps or self.diffusion_matrix is not None or self.diffusion is None:
+            raise TypeError(
+                "SDE: derived outputs, jumps and diffusion_matrix are only supported for models written in SX"
+            )
         n_inv = len(self.invariants)
         g = ca.MX(self.diffusion)
         outs = [ca.MX(self.drift), g, ca.MX.eye(g.shape[1]) if self.noise_cov is None else ca.MX(self.noise_cov)]
@@ -323,11 +381,37 @@ class SDE:
                 return p
         raise KeyError(f"unknown parameter {name!r}; {self.name!r} declares {list(self.param_names)}")
 
-    @property
-    def diffusion_matrix(self) -> ca.SX:
-        """``D = g Q g^T`` (n x n), the infinitesimal covariance of the increments."""
-        g = self.diffusion
-        return ca.mtimes([g, self.noise_cov, g.T])
+    def _check_diffusion_matrix(self, g: ca.SX, Q: ca.SX, D: ca.SX, *, given_g: bool) -> None:
+        """A given ``D`` is symmetric (at test points) and, with a given ``g``, equals
+        ``g Q g^T`` at one test point at least where both are finite and ``D`` is positive
+        definite. Only "at least one": a ``g`` that clips a negative propensity to zero (the
+        chemical Langevin equation) differs from ``D`` where the propensity is negative,
+        while a wrong formula (a factor 2, a missing column) differs everywhere."""
+        params = self.params
+        if any(p.default is None for p in params):
+            return  # no values to test at
+        rng = np.random.default_rng(12345)  # a fixed test set: the check must not flake
+        pvec = np.concatenate([p.flat(p.default) for p in params]) if params else np.zeros(0)
+        fun = ca.Function("dcheck", [self.time, self.state, self.param_vector], [D, ca.mtimes([g, Q, g.T])])
+        points = [rng.uniform(-1.0, 1.0, self.n) for _ in range(4)] + [rng.uniform(3.0, 30.0, self.n) for _ in range(4)]
+        compared, worst = 0, 0.0
+        for x in points:
+            Dn, Gn = (v.full() for v in fun(0.0, x, pvec))
+            if not np.all(np.isfinite(Dn)):
+                continue
+            scale = max(np.abs(Dn).max(), 1e-300)
+            if np.abs(Dn - Dn.T).max() > 1e-9 * scale:
+                raise ValueError(f"SDE diffusion_matrix D of {self.name!r} is not symmetric (at x = {x.round(3)})")
+            if given_g and np.all(np.isfinite(Gn)) and np.linalg.eigvalsh(0.5 * (Dn + Dn.T))[0] > 1e-9 * scale:
+                err = np.abs(Dn - Gn).max() / scale
+                if err <= 1e-8:
+                    return
+                compared, worst = compared + 1, max(worst, err)
+        if compared:
+            raise ValueError(
+                f"SDE {self.name!r}: diffusion_matrix D differs from g Q g^T at every test point (relative "
+                f"difference up to {worst:.3g}); give one of them, or both consistent"
+            )
 
     # -- numeric values ------------------------------------------------------
     def resolve_params(self, values: Mapping[str, object] | None = None) -> dict[str, np.ndarray]:
@@ -397,3 +481,21 @@ class SDE:
         """Raise if ``Q(t, p)`` is not symmetric positive semi-definite (or not finite)."""
         Q = self.noise_cov_at(values, t)
         check_covariance(Q, f"noise covariance Q(t={t:g}) of {self.name!r}", fix="check the noise parameters")
+
+
+def _jumps(jumps, n: int) -> tuple[tuple[np.ndarray, ca.SX], ...]:
+    """Validated ``(s_r, a_r)`` pairs: integer stoichiometry vectors of length ``n``, scalar propensities."""
+    out = []
+    for k, item in enumerate(jumps or ()):
+        try:
+            s, a = item
+        except (TypeError, ValueError):
+            raise TypeError(f"SDE jumps[{k}] must be a pair (stoichiometry, propensity), got {item!r}") from None
+        s = np.asarray(s, dtype=float).ravel()
+        if s.shape != (n,) or not np.all(s == np.round(s)) or not np.any(s):
+            raise ValueError(f"SDE jumps[{k}]: stoichiometry must be {n} integers, not all zero; got {s}")
+        a = ca.SX(a)
+        if a.numel() != 1:
+            raise ValueError(f"SDE jumps[{k}]: the propensity must be a scalar expression, got shape {a.shape}")
+        out.append((s, a))
+    return tuple(out)

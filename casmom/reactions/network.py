@@ -1,0 +1,140 @@
+"""A reaction network and the two processes it defines: the master equation (jumps) and
+its Langevin approximation (a diffusion)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from math import prod
+
+import casadi as ca
+import numpy as np
+
+from ..sde import SDE, Param
+from .ssa import ssa
+
+__all__ = ["Reaction", "ReactionNetwork"]
+
+
+@dataclass(frozen=True)
+class Reaction:
+    """One reaction ``sum_i nu_i X_i -> sum_i nu'_i X_i`` at rate ``rate``.
+
+    ``reactants`` / ``products``: species name -> count (any non-negative integers, e.g.
+    ``{'A': 2}`` for ``2A``). ``rate``: a number, a parameter name of the network, or a
+    CasADi expression of the parameters. ``propensity``: a CasADi expression of the state
+    (the network's species symbols) and parameters replacing mass action, e.g. a Hill
+    function; by default mass action on molecule numbers with system size ``Omega``::
+
+        a(x) = k Omega^(1 - order) prod_i x_i (x_i - 1) ... (x_i - nu_i + 1),  order = sum_i nu_i
+    """
+
+    reactants: Mapping[str, int]
+    products: Mapping[str, int]
+    rate: object
+    propensity: ca.SX | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        for side, counts in (("reactants", self.reactants), ("products", self.products)):
+            for sp, c in dict(counts).items():
+                if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 0:
+                    raise ValueError(f"Reaction {self.name or ''} {side}[{sp!r}] must be a non-negative int, got {c!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class ReactionNetwork:
+    """Species, reactions, parameters and the system size ``omega`` (a number, a
+    parameter name, or None for 1).
+
+    ``x`` is the vector of molecule numbers (the species symbols, in ``species`` order);
+    ``stoichiometry`` is the ``(n, R)`` integer matrix ``S`` with ``S[:, r] = nu'_r - nu_r``.
+    """
+
+    species: Sequence[str]
+    reactions: Sequence[Reaction]
+    params: Sequence[Param] = ()
+    omega: object = None
+    name: str = "network"
+    state: ca.SX = field(init=False)
+
+    def __post_init__(self) -> None:
+        species = tuple(self.species)
+        if len(set(species)) != len(species) or not species:
+            raise ValueError(f"ReactionNetwork species must be unique names, got {species}")
+        if not self.reactions:
+            raise ValueError("ReactionNetwork needs at least one reaction")
+        for r in self.reactions:
+            unknown = (set(r.reactants) | set(r.products)) - set(species)
+            if unknown:
+                raise ValueError(f"reaction {r.name or r}: unknown species {sorted(unknown)}; declared {species}")
+        object.__setattr__(self, "species", species)
+        object.__setattr__(self, "reactions", tuple(self.reactions))
+        object.__setattr__(self, "params", tuple(self.params))
+        object.__setattr__(self, "state", ca.SX.sym("x", len(species)))
+
+    # -- structure -------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return len(self.species)
+
+    @property
+    def stoichiometry(self) -> np.ndarray:
+        """``S (n, R)``: net change of each species in each reaction."""
+        S = np.zeros((self.n, len(self.reactions)), dtype=int)
+        for k, r in enumerate(self.reactions):
+            for i, sp in enumerate(self.species):
+                S[i, k] = int(r.products.get(sp, 0)) - int(r.reactants.get(sp, 0))
+        return S
+
+    def _value(self, v) -> ca.SX:
+        if isinstance(v, str):
+            for p in self.params:
+                if p.name == v:
+                    return p.symbol
+            raise ValueError(f"{self.name}: unknown parameter {v!r}; declared {[p.name for p in self.params]}")
+        return ca.SX(v)
+
+    def propensities(self) -> ca.SX:
+        """``a (R, 1)``: each reaction's propensity (mass action unless the reaction gives one)."""
+        x = self.state
+        omega = ca.SX(1) if self.omega is None else self._value(self.omega)
+        out = []
+        for r in self.reactions:
+            if r.propensity is not None:
+                out.append(ca.SX(r.propensity))
+                continue
+            order = sum(int(c) for c in r.reactants.values())
+            terms = [x[self.species.index(sp)] - j for sp, c in r.reactants.items() for j in range(int(c))]
+            out.append(self._value(r.rate) * omega ** (1 - order) * prod(terms, start=ca.SX(1)))
+        return ca.vertcat(*out)
+
+    # -- the two processes -----------------------------------------------------------------
+    def cme(self, *, invariants: Mapping[str, ca.SX] | None = None) -> SDE:
+        """The chemical master equation as a jump process: its moment equations (through
+        :func:`casmom.make_system`) are the master equation's, exact for polynomial
+        propensities up to the closure of the moments above the tracked order."""
+        a = self.propensities()
+        S = self.stoichiometry
+        jumps = tuple((S[:, r], a[r]) for r in range(S.shape[1]))
+        return SDE(self.state, None, params=self.params, jumps=jumps, state_names=self.species,
+                   name=f"{self.name} (CME)", invariants=dict(invariants or {}))
+
+    def cle(self, *, invariants: Mapping[str, ca.SX] | None = None) -> SDE:
+        """The chemical Langevin equation ``dx = S a dt + S diag(sqrt(a)) dB``.
+
+        Its ``diffusion_matrix`` is the polynomial ``S diag(a) S^T`` (what every closure
+        uses); its ``g`` takes ``sqrt(max(a, 0))``, so the Monte Carlo can sample states where
+        the approximation drives a propensity below zero (where the CLE itself is undefined:
+        such paths are an artefact of the approximation, not of the network)."""
+        a = self.propensities()
+        S = ca.DM(self.stoichiometry)
+        g = ca.mtimes(S, ca.diag(ca.sqrt(ca.fmax(a, 0))))
+        D = ca.mtimes([S, ca.diag(a), S.T])
+        return SDE(self.state, ca.mtimes(S, a), g, params=self.params, diffusion_matrix=D,
+                   state_names=self.species, name=f"{self.name} (CLE)", invariants=dict(invariants or {}))
+
+    def ssa(self, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
+            max_events: int = 10**8):
+        """Exact stochastic simulation (Gillespie's direct method), see :func:`casmom.reactions.ssa`."""
+        return ssa(self, t, x0=x0, samples=samples, seed=seed, params=params, max_events=max_events)

@@ -1,0 +1,211 @@
+"""Reaction networks and diffusions given as D(x): the peers' moment equations re-derived,
+the master equation against exact solutions, and the SSA against both.
+
+Provenance of the expected values:
+* CIR, Schloegl and the two-species network: the analytic moment equations written in
+  MomentClosure.jl's own test file ``test/moment_equations_SDE_tests.jl``
+  (augustinas1/MomentClosure.jl), transcribed below and evaluated at random moments.
+* Birth-death: the master equation's solution from X(0) = 0 is Poisson with mean
+  lambda(t) = k/g (1 - exp(-g t)), so every central moment of order 2 and 3 equals lambda;
+  the Langevin approximation's third central moment solves c3' = -3 g c3 + 3 g c2 (derived
+  in the test's docstring) with c2 = lambda.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import casmom
+from casmom import SDE, Param
+from casmom.reactions import Reaction, ReactionNetwork
+
+RNG = np.random.default_rng(20261215)
+
+
+def _rates(system, values: dict, params: dict) -> dict:
+    """d/dt of every packed moment of ``system`` at the moments ``values`` (name -> number)."""
+    m = np.array([values[nm] for nm in system.names])
+    p = system.sde.flat_params(system.sde.resolve_params(params))
+    r = np.array(system.rhs(0.0, m, p)).ravel()
+    return dict(zip(system.names, r, strict=True))
+
+
+def test_cir_diffusion_matrix_keeps_the_closed_hierarchy_exact():
+    # dx = kappa (theta - x) dt + sigma sqrt(x) dB: D = sigma^2 x is polynomial though g is not.
+    x = ca.SX.sym("x")
+    kap, th, sig = ca.SX.sym("kappa"), ca.SX.sym("theta"), ca.SX.sym("sigma")
+    prm = [Param("kappa", kap, 0.7), Param("theta", th, 2.0), Param("sigma", sig, 0.4)]
+    sde = SDE(x, kap * (th - x), None, params=prm, diffusion_matrix=sig**2 * x, name="cir")
+    system = casmom.make_system(sde, "gaussian")
+    assert system.exact  # mean and variance equations close by themselves (MomentClosure.jl: "naturally closed")
+    mu, M2 = 1.3, 0.21
+    r = _rates(system, {"mean[x0]": mu, "cov[x0,x0]": M2}, {})
+    # MomentClosure.jl test/moment_equations_SDE_tests.jl: d mu = kappa (theta - mu), d M2 = sigma^2 mu - 2 kappa M2
+    assert r["mean[x0]"] == pytest.approx(0.7 * (2.0 - mu), rel=1e-12)
+    assert r["cov[x0,x0]"] == pytest.approx(0.4**2 * mu - 2 * 0.7 * M2, rel=1e-12)
+    # the same model written with g = sigma sqrt(x) is not polynomial: the Gaussian closure must fall back
+    assert not casmom.make_system(SDE(x, kap * (th - x), sig * ca.sqrt(x), params=prm), "gaussian").exact
+    # the Monte Carlo samples a D-only model through a Cholesky factor of D, and says so
+    assert sde.diffusion_source == "cholesky(D)"
+
+
+def _schloegl():
+    k1, k2 = ca.SX.sym("k1"), ca.SX.sym("k2")
+    return ReactionNetwork(
+        ["X"],
+        [Reaction({"X": 2}, {"X": 3}, 1.0), Reaction({"X": 3}, {"X": 2}, 1.0),
+         Reaction({}, {"X": 1}, "k1"), Reaction({"X": 1}, {}, "k2")],
+        params=[Param("k1", k1, 1.7), Param("k2", k2, 0.6)], name="schloegl",
+    )
+
+
+def test_schloegl_langevin_central_moment_equations_match_momentclosure():
+    system = casmom.make_system(_schloegl().cle(), "cumulant:4")
+    mu, M2, M3, M4 = 2.3, 0.8, 0.35, 2.1
+    k1, k2 = 1.7, 0.6
+    r = _rates(system, {"mean[X]": mu, "cov[X,X]": M2, "central[X^3]": M3, "central[X^4]": M4}, {})
+    # transcribed from MomentClosure.jl test/moment_equations_SDE_tests.jl (langevin = true)
+    e1 = k1 + 4 * mu**2 + 4 * M2 - mu**3 - M3 - 3 * mu - k2 * mu - 3 * M2 * mu
+    e2 = (k1 + 9 * M3 + k2 * mu + mu**3 + 19 * M2 * mu + mu - 2 * mu**2 - 2 * M4 - 8 * M2 - 2 * k2 * M2
+          - 6 * mu**2 * M2 - 6 * M3 * mu)
+    assert r["mean[X]"] == pytest.approx(e1, rel=1e-12)
+    assert r["cov[X,X]"] == pytest.approx(e2, rel=1e-12)
+
+
+def _two_species():
+    c = [ca.SX.sym(f"c{i}") for i in range(1, 5)]
+    return ReactionNetwork(
+        ["X", "Y"],
+        [Reaction({"X": 2, "Y": 1}, {"X": 3}, "c1"), Reaction({"X": 1}, {"Y": 1}, "c2"),
+         Reaction({}, {"X": 1}, "c3"), Reaction({"X": 1}, {}, "c4")],
+        params=[Param(f"c{i}", ci, v) for i, (ci, v) in enumerate(zip(c, [0.3, 1.1, 2.0, 0.7], strict=True), 1)],
+        name="two-species",
+    )
+
+
+def _raw_from_central(mu, central, i, j):
+    """E[x^i y^j] from the mean and the central moments E[zx^a zy^b] (binomial expansion)."""
+    tot = 0.0
+    for a in range(i + 1):
+        for b in range(j + 1):
+            c = 1.0 if a + b == 0 else central.get((a, b), 0.0)
+            tot += math.comb(i, a) * math.comb(j, b) * mu[0] ** (i - a) * mu[1] ** (j - b) * c
+    return tot
+
+
+def test_two_species_langevin_raw_moment_equations_match_momentclosure():
+    system = casmom.make_system(_two_species().cle(), "cumulant:4")
+    c1, c2, c3, c4 = 0.3, 1.1, 2.0, 0.7
+    mu = (3.1, 1.7)
+    central = {(2, 0): 0.9, (1, 1): 0.2, (0, 2): 0.6}
+    for a, b in itertools.product(range(5), repeat=2):
+        if 3 <= a + b <= 4:
+            central[(a, b)] = float(RNG.uniform(-0.3, 0.6)) if a + b == 3 else float(RNG.uniform(0.5, 2.0))
+    label = {(1, 0): "X", (0, 1): "Y"}
+
+    def name(a, b):
+        parts = [f"X^{a}" if a > 1 else ("X" if a == 1 else ""), f"Y^{b}" if b > 1 else ("Y" if b == 1 else "")]
+        return "central[" + "*".join(p for p in parts if p) + "]"
+
+    values = {"mean[X]": mu[0], "mean[Y]": mu[1], "cov[X,X]": central[(2, 0)], "cov[X,Y]": central[(1, 1)],
+              "cov[Y,Y]": central[(0, 2)]}
+    values.update({name(a, b): v for (a, b), v in central.items() if a + b >= 3})
+    r = _rates(system, values, {})
+    raw = {(i, j): _raw_from_central(mu, central, i, j) for i in range(7) for j in range(7) if i + j <= 4}
+
+    def peer(i, j):  # rhs(i, j) of MomentClosure.jl test/moment_equations_SDE_tests.jl
+        m = lambda a, b: raw.get((a, b), 0.0) if a >= 0 and b >= 0 else 0.0  # noqa: E731
+        out = 0.0
+        if i >= 1:
+            out += i * (c1 * (m(i + 1, j + 1) - m(i, j + 1)) - (c2 + c4) * m(i, j) + c3 * m(i - 1, j))
+        if j >= 1:
+            out += j * (-c1 * (m(i + 2, j) - m(i + 1, j)) + c2 * m(i + 1, j - 1))
+        half = 0.0
+        if i >= 2:
+            half += i * (i - 1) * (c1 * (m(i, j + 1) - m(i - 1, j + 1)) + (c2 + c4) * m(i - 1, j) + c3 * m(i - 2, j))
+        if i >= 1 and j >= 1:
+            half += 2 * i * j * (-c1 * (m(i + 1, j) - m(i, j)) - c2 * m(i, j - 1))
+        if j >= 2:
+            half += j * (j - 1) * (c1 * (m(i + 2, j - 1) - m(i + 1, j - 1)) + c2 * m(i + 1, j - 2))
+        return out + 0.5 * half
+
+    dmu = (r["mean[X]"], r["mean[Y]"])
+    assert dmu[0] == pytest.approx(peer(1, 0), rel=1e-11)
+    assert dmu[1] == pytest.approx(peer(0, 1), rel=1e-11)
+    # raw second moments: d/dt E[x_a x_b] = d/dt Sigma_ab + d/dt (mu_a mu_b)
+    assert r["cov[X,X]"] + 2 * mu[0] * dmu[0] == pytest.approx(peer(2, 0), rel=1e-11)
+    assert r["cov[X,Y]"] + mu[0] * dmu[1] + mu[1] * dmu[0] == pytest.approx(peer(1, 1), rel=1e-11)
+    assert r["cov[Y,Y]"] + 2 * mu[1] * dmu[1] == pytest.approx(peer(0, 2), rel=1e-11)
+    assert label  # (names above follow casmom's monomial labels)
+
+
+def _birth_death(k=10.0, g=1.0):
+    ks, gs = ca.SX.sym("k"), ca.SX.sym("g")
+    return ReactionNetwork(["X"], [Reaction({}, {"X": 1}, "k"), Reaction({"X": 1}, {}, "g")],
+                           params=[Param("k", ks, k), Param("g", gs, g)], name="birth-death")
+
+
+def test_birth_death_master_equation_is_poisson_and_differs_from_langevin_at_third_order():
+    """Master equation: c3' = k - g mu - 3 g c3 + 3 g c2 (jump generator on z^3), solved by the
+    Poisson law c2 = c3 = lambda. Langevin: L z^3 = 3 z^2 f + 3 z D with f = k - g x,
+    D = k + g x gives c3' = -3 g c3 + 3 g c2; with c2 = lambda = 10 (1 - e^-t) (g = 1) and
+    c3(0) = 0: c3 = 10 (1 - 3/2 e^-t + 1/2 e^-3t)."""
+    net = _birth_death()
+    t = np.linspace(0.0, 4.0, 9)
+    lam = 10.0 * (1 - np.exp(-t))
+    closure = casmom.closures.CumulantClosure(3, higher_moments=True)
+    cme = casmom.propagate(net.cme(), t, mean0=[0.0], cov0=0.0, closure=closure,
+                           solver=casmom.Cvodes(rtol=1e-10, atol=1e-12))
+    cle = casmom.propagate(net.cle(), t, mean0=[0.0], cov0=0.0, closure=closure,
+                           solver=casmom.Cvodes(rtol=1e-10, atol=1e-12))
+    for sol in (cme, cle):  # first two moments agree for both processes
+        np.testing.assert_allclose(sol.mean[:, 0], lam, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(sol.cov[:, 0, 0], lam, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cme.meta["higher_moments"]["central[X^3]"], lam, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cle.meta["higher_moments"]["central[X^3]"],
+                               10 * (1 - 1.5 * np.exp(-t) + 0.5 * np.exp(-3 * t)), rtol=1e-7, atol=1e-9)
+
+
+def test_ssa_samples_the_master_equation():
+    net = _birth_death()
+    t = np.linspace(0.0, 3.0, 7)
+    mc = net.ssa(t, x0=[0], samples=4000, seed=3)
+    lam = 10.0 * (1 - np.exp(-t))
+    z = (mc.mean[1:, 0] - lam[1:]) / mc.mean_se[1:, 0]
+    assert np.all(np.abs(z) < 4.5), z  # 6 comparisons: P(max |z| > 4.5) < 4e-5
+    zv = (mc.cov[1:, 0, 0] - lam[1:]) / mc.cov_se[1:, 0, 0]
+    assert np.all(np.abs(zv) < 4.5), zv
+    # seeded: the same seed gives the same paths; another seed does not
+    again = net.ssa(t, x0=[0], samples=4000, seed=3)
+    np.testing.assert_array_equal(again.paths, mc.paths)
+    assert not np.array_equal(net.ssa(t, x0=[0], samples=4000, seed=4).paths, mc.paths)
+
+
+def test_cle_monte_carlo_and_validate_run_on_a_network():
+    net = _birth_death()
+    t = np.linspace(0.0, 2.0, 5)
+    sol = casmom.propagate(net.cle(), t, mean0=[5.0], cov0=0.5)
+    mc = casmom.monte_carlo(net.cle(), t, mean0=[5.0], cov0=0.5, samples=2000, seed=1)
+    assert mc.count[-1] == 2000  # sqrt(max(a, 0)) keeps every path finite
+    assert casmom.validate(sol, mc).passed
+
+
+def test_bad_networks_and_jump_models_are_refused():
+    x = ca.SX.sym("x", 2)
+    with pytest.raises(ValueError, match="unknown species"):
+        ReactionNetwork(["A"], [Reaction({"B": 1}, {}, 1.0)])
+    with pytest.raises(ValueError, match="non-negative int"):
+        Reaction({"A": -1}, {}, 1.0)
+    with pytest.raises(ValueError, match="stoichiometry must be 2 integers"):
+        SDE(x, None, jumps=[([0.5, 0], x[0])])
+    with pytest.raises(ValueError, match="follow from the jumps"):
+        SDE(x, x, jumps=[([1, 0], x[0])])
+    with pytest.raises(ValueError, match="differs from g Q g"):
+        SDE(x, -x, ca.SX.eye(2), diffusion_matrix=2 * ca.SX.eye(2))
+    with pytest.raises(ValueError, match="x0 must be 1 non-negative integers"):
+        _birth_death().ssa([0.0, 1.0], x0=[0.5], samples=10, seed=0)
