@@ -209,3 +209,80 @@ def test_bad_networks_and_jump_models_are_refused():
         SDE(x, -x, ca.SX.eye(2), diffusion_matrix=2 * ca.SX.eye(2))
     with pytest.raises(ValueError, match="x0 must be 1 non-negative integers"):
         _birth_death().ssa([0.0, 1.0], x0=[0.5], samples=10, seed=0)
+
+
+# -- closures for positive quantities: MomentClosure.jl's closure_tests.jl, evaluated --------------
+def _expect(closure, phi, x, mu, S):
+    from casmom.closures import MomentSymbols
+
+    mus, Ss = ca.SX.sym("mu", 2), ca.SX.sym("S", 2, 2)
+    Ssym = 0.5 * (Ss + Ss.T)
+    ce = closure.expectation(phi, MomentSymbols(x, mus, Ssym), what="test")
+    return float(ca.Function("e", [mus, Ss], [ce.value])(mu, S))
+
+
+MU = np.array([2.3, 1.4])
+SIG = np.array([[0.9, 0.25], [0.25, 0.6]])
+
+
+def test_lognormal_closure_matches_momentclosure():
+    x = ca.SX.sym("x", 2)
+    mx, my = MU
+    M20, M11, M02 = SIG[0, 0], SIG[0, 1], SIG[1, 1]
+    ln = casmom.closures.LogNormalClosure()
+    # central M[1,2] (closure_tests.jl, central equations, "log-normal")
+    want = (mx * my**2 * (1 + M02 / my**2) * (1 + M11 / (my * mx)) ** 2 - M02 * mx - mx * my**2 - 2 * M11 * my)
+    got = _expect(ln, (x[0] - mx) * (x[1] - my) ** 2, x, MU, SIG)
+    assert got == pytest.approx(want, rel=1e-12)
+    # raw mu[1,3] = mu01^-6 mu02^3 mu10^-2 mu11^3 (raw equations, "log-normal")
+    r02, r11 = M02 + my**2, M11 + mx * my
+    assert _expect(ln, x[0] * x[1] ** 3, x, MU, SIG) == pytest.approx(my**-6 * r02**3 * mx**-2 * r11**3, rel=1e-12)
+    # and the law is a true log-normal: a sample of exp(N(m, S)) has these moments (z-bound)
+    S_log = np.log(1 + SIG / np.outer(MU, MU))
+    m_log = np.log(MU) - 0.5 * np.diag(S_log)
+    smp = np.exp(np.random.default_rng(5).multivariate_normal(m_log, S_log, 400_000))
+    val = smp[:, 0] * smp[:, 1] ** 3
+    assert abs(val.mean() - _expect(ln, x[0] * x[1] ** 3, x, MU, SIG)) < 5 * val.std() / np.sqrt(val.size)
+
+
+def test_gamma_closure_matches_momentclosure():
+    x = ca.SX.sym("x", 2)
+    mx, my = MU
+    M20, M11, M02 = SIG[0, 0], SIG[0, 1], SIG[1, 1]
+    gm = casmom.closures.GammaClosure()
+    # central M[2,1] = 2 M11 M20 / mu10 (closure_tests.jl, central equations, "gamma")
+    got = _expect(gm, (x[0] - mx) ** 2 * (x[1] - my), x, MU, SIG)
+    assert got == pytest.approx(2 * M11 * M20 / mx, rel=1e-12)
+    # raw mu[0,3] = mu01^3 + 3 mu01 (mu02 - mu01^2) + 2 mu01^-1 (mu02 - mu01^2)^2 (raw equations, "gamma")
+    r02 = M02 + my**2
+    want = my**3 + 3 * my * (r02 - my**2) + 2 / my * (r02 - my**2) ** 2
+    assert _expect(gm, x[1] ** 3, x, MU, SIG) == pytest.approx(want, rel=1e-12)
+    # both laws keep the tracked moments: degree <= 2 is exact
+    for cl in (gm, casmom.closures.LogNormalClosure()):
+        assert _expect(cl, x[0] * x[1], x, MU, SIG) == pytest.approx(M11 + mx * my, rel=1e-12)
+
+
+def test_positive_closures_refuse_non_polynomials_and_flag_a_negative_mean():
+    x = ca.SX.sym("x")
+    sde = SDE(x, -ca.sin(x), ca.SX(0.1))
+    with pytest.raises(ValueError, match="closes polynomial integrands only"):
+        casmom.make_system(sde, "lognormal")
+    msg = casmom.closures.GammaClosure().check_moments(np.array([0.0, 1.0]), np.array([[1.0], [-0.5]]),
+                                                       np.ones((2, 1, 1)))
+    assert "positive mean" in msg and "t = 1" in msg
+
+
+def test_linearized_taylor_order():
+    # E[x^4] under N(mu, s): mu^4 + 6 mu^2 s + 3 s^2 (Isserlis); order 2 keeps mu^4 + 6 mu^2 s, order 4 all of it
+    x = ca.SX.sym("x")
+    from casmom.closures import MomentSymbols
+
+    mu, S = ca.SX.sym("mu"), ca.SX.sym("S")
+    f2 = casmom.closures.resolve_closure("linearized").expectation(x**4, MomentSymbols(x, mu, S), what="t")
+    f4 = casmom.closures.resolve_closure("linearized:4").expectation(x**4, MomentSymbols(x, mu, S), what="t")
+    ev = lambda ce: float(ca.Function("e", [mu, S], [ce.value])(1.5, 0.3))  # noqa: E731
+    assert ev(f2) == pytest.approx(1.5**4 + 6 * 1.5**2 * 0.3, rel=1e-13)
+    assert ev(f4) == pytest.approx(1.5**4 + 6 * 1.5**2 * 0.3 + 3 * 0.3**2, rel=1e-13)
+    assert f4.exactness == ("exact_if_gaussian",)
+    with pytest.raises(ValueError, match="Taylor order q"):
+        casmom.closures.resolve_closure("linearized:0")

@@ -10,13 +10,23 @@ from .cumulant import CumulantClosure as CumulantClosure
 from .cumulant import cumulant_from_spec
 from .gaussian import GaussianClosure as GaussianClosure
 from .linearized import LinearizedClosure as LinearizedClosure
+from .positive import GammaClosure as GammaClosure
+from .positive import LogNormalClosure as LogNormalClosure
 
 #: name -> factory taking the text after ``:`` (or None), e.g. ``'cumulant:4'`` -> ``'4'``.
 #: Closure modules register themselves here.
 _BY_NAME = {
     "gaussian": GaussianClosure.from_name,  # 'gaussian', 'gaussian:sr3', 'gaussian:gh3', 'gaussian:isserlis', ...
-    "linearized": lambda arg: LinearizedClosure(),
+    "linearized": LinearizedClosure.from_name,  # 'linearized', 'linearized:q' (Taylor order q)
+    "lognormal": lambda arg: _no_argument("lognormal", arg, LogNormalClosure),
+    "gamma": lambda arg: _no_argument("gamma", arg, GammaClosure),
 }
+
+
+def _no_argument(name: str, arg, cls):
+    if arg:
+        raise ValueError(f"closure {name!r} takes no ':' argument, got {name}:{arg}")
+    return cls()
 
 
 def register_closure(name: str, factory) -> None:

@@ -69,3 +69,10 @@ class Closure(ABC):
         fails), when the closure can tell (the Gaussian closure's sigma points leaving the
         model's domain); ``None`` leaves the diagnosis to the integrator's message."""
         return None
+
+    def check_moments(self, t, mean, cov) -> str | None:
+        """Whether propagated moments ``mean (nt, n)``, ``cov (nt, n, n)`` at ``t`` lie where
+        the closure's assumed law exists (a log-normal or gamma law needs a positive mean):
+        a message naming the first time they do not, or ``None``. Called by
+        :func:`casmom.propagate` after the solve."""
+        return None

@@ -1,6 +1,10 @@
-"""Linearized closure: a second-order Taylor expansion of each integrand about the mean.
+"""Linearized closure: a Taylor expansion of each integrand about the mean, of order q
+(default 2), integrated exactly under N(mu, Sigma)::
 
-    E[phi(X)] ~= phi(mu) + 1/2 Sigma : phi_xx(mu)
+    E[phi(X)] ~= sum_{k <= q/2} (T^k phi)(mu) / k!,   T = 1/2 Sigma : d^2/dx^2
+
+(odd Taylor terms have zero Gaussian mean, so ``q = 2`` and ``q = 3`` agree:
+``phi(mu) + 1/2 Sigma : phi_xx(mu)``; ``linearized:4`` adds the fourth-order term).
 
 This is the first two terms of the Gaussian series, and the lowest order that lets
 the covariance feel the dynamics: for the covariance integrand ``f(x)(x-mu)^T`` it
@@ -25,12 +29,38 @@ __all__ = ["LinearizedClosure"]
 
 @dataclass(frozen=True)
 class LinearizedClosure(Closure):
-    """``E[phi(X)] ~= phi(mu) + 1/2 Sigma : phi_xx(mu)`` for any smooth integrand."""
+    """Taylor polynomial of order ``order`` (the peers' ``q``) of each integrand about the
+    mean, integrated exactly under N(mu, Sigma); ``order=2``: ``phi(mu) + 1/2 Sigma : phi_xx(mu)``."""
 
     name: str = "linearized"
+    order: int = 2
+
+    def __post_init__(self) -> None:
+        if isinstance(self.order, bool) or not isinstance(self.order, int) or not 1 <= self.order <= 12:
+            raise ValueError(f"linearized closure: the Taylor order q must be an int in 1..12, got {self.order!r}")
+
+    @classmethod
+    def from_name(cls, arg: str | None) -> LinearizedClosure:
+        """``'linearized'`` (q = 2) or ``'linearized:q'``."""
+        if not arg:
+            return cls()
+        try:
+            q = int(arg.strip())
+        except ValueError:
+            raise ValueError(f"closure 'linearized:{arg}': write 'linearized:q' with the Taylor order q an integer 1..12") from None
+        return cls(order=q)
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
         degs = polynomial_degrees(phi, sym.x)
-        value = gaussian_series(phi, sym, 1)
-        exactness = tuple("exact" if d is not None and d <= 2 else "approximate" for d in degs)
-        return ClosedExpectation(value, exactness, tuple(degs), "taylor2")
+        kmax = self.order // 2
+        value = gaussian_series(phi, sym, kmax)
+
+        def level(d):
+            if d is not None and d <= 2:
+                return "exact"
+            return "exact_if_gaussian" if d is not None and d <= 2 * kmax + 1 else "approximate"
+
+        return ClosedExpectation(value, tuple(level(d) for d in degs), tuple(degs), f"taylor{self.order}")
+
+    def describe(self) -> dict:
+        return {**super().describe(), "order": self.order}

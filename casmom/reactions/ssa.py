@@ -15,12 +15,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import casadi as ca
 import numpy as np
 
 from ..checks import check_time_grid, positive_int
 from ..montecarlo.lower import lower
-from ..montecarlo.result import InvariantStats, MonteCarloResult
+from ..montecarlo.result import MonteCarloResult
 from ..versions import versions
 
 __all__ = ["ssa", "SSA_BLOCK"]
