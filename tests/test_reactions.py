@@ -228,7 +228,7 @@ SIG = np.array([[0.9, 0.25], [0.25, 0.6]])
 def test_lognormal_closure_matches_momentclosure():
     x = ca.SX.sym("x", 2)
     mx, my = MU
-    M20, M11, M02 = SIG[0, 0], SIG[0, 1], SIG[1, 1]
+    M11, M02 = SIG[0, 1], SIG[1, 1]
     ln = casmom.closures.LogNormalClosure()
     # central M[1,2] (closure_tests.jl, central equations, "log-normal")
     want = (mx * my**2 * (1 + M02 / my**2) * (1 + M11 / (my * mx)) ** 2 - M02 * mx - mx * my**2 - 2 * M11 * my)

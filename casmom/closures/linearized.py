@@ -47,7 +47,9 @@ class LinearizedClosure(Closure):
         try:
             q = int(arg.strip())
         except ValueError:
-            raise ValueError(f"closure 'linearized:{arg}': write 'linearized:q' with the Taylor order q an integer 1..12") from None
+            raise ValueError(
+                f"closure 'linearized:{arg}': write 'linearized:q' with the Taylor order q an integer 1..12"
+            ) from None
         return cls(order=q)
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:

@@ -74,7 +74,8 @@ def _positive_message(name: str, mean: np.ndarray, cov: np.ndarray, t: np.ndarra
     if bad.size:
         k = int(bad[0])
         return (f"the {name} closure needs a positive mean, but E[x] = {np.asarray(mean)[k].round(6).tolist()} "
-                f"at t = {t[k]:g}: its closed moments are meaningless from there on; use 'gaussian' or a cumulant closure")
+                f"at t = {t[k]:g}: its closed moments are meaningless from there on; use 'gaussian' or a "
+                f"cumulant closure")
     return None
 
 

@@ -51,7 +51,6 @@ def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object]
     a_sym = network.propensities()
     prop = lower("propensities", [network.state, sde.param_vector], [a_sym])
     S = network.stoichiometry.astype(float)  # (n, R)
-    R = S.shape[1]
     out = np.empty((len(t), samples, n))
     fired = 0
     for start in range(0, samples, SSA_BLOCK):
