@@ -286,3 +286,62 @@ def test_linearized_taylor_order():
     assert f4.exactness == ("exact_if_gaussian",)
     with pytest.raises(ValueError, match="Taylor order q"):
         casmom.closures.resolve_closure("linearized:0")
+
+
+# -- MEANS: central moment equations of the master equation to third order ---------------------
+def _means_check(species, stoich, props, params, lhs, expected, point):
+    """casmom's cumulant:3 system of the master equation against MEANS' expected right-hand sides
+    (tests/peer_means_mea.py) at the moments ``point`` (MEANS symbols -> values)."""
+    from peer_means_mea import __doc__ as _  # noqa: F401  (the provenance lives there)
+
+    x = ca.SX.sym("y", len(species))
+    c = [ca.SX.sym(f"c_{i}") for i in range(len(params))]
+    a = [p(x, c) for p in props]
+    sde = SDE(x, None, params=[Param(f"c_{i}", ci, v) for i, (ci, v) in enumerate(zip(c, params, strict=True))],
+              jumps=[(np.asarray(stoich)[:, r], a[r]) for r in range(len(a))], state_names=species)
+    system = casmom.make_system(sde, "cumulant:3")
+
+    def casmom_name(sym):
+        if sym in species:
+            return f"mean[{sym}]"
+        e = [int(v) for v in sym.split("_")[1:]]
+        if len(species) == 1:
+            e = [e[0]]
+        if sum(e) == 2:
+            idx = [i for i, k in enumerate(e) for _ in range(k)]
+            return f"cov[{species[idx[0]]},{species[idx[1]]}]"
+        parts = [species[i] + (f"^{k}" if k > 1 else "") for i, k in enumerate(e) if k]
+        return "central[" + "*".join(parts) + "]"
+
+    values = {casmom_name(s): v for s, v in point.items()}
+    r = _rates(system, values, {})
+    ns = {f"c_{i}": v for i, v in enumerate(params)} | point
+    return {s: (r[casmom_name(s)], eval(expr, {}, ns)) for s, expr in zip(lhs, expected, strict=True)}  # noqa: S307
+
+
+def test_means_dimer_and_michaelis_menten_third_order():
+    from peer_means_mea import DIMER, DIMER_LHS, MM, MM_LHS
+
+    dimer = dict(species=["y_0"], stoich=[[-2, 2]], params=[0.8, 1.3, 40.0],
+                 props=[lambda x, c: c[0] * x[0] * (x[0] - 1), lambda x, c: c[1] * (0.5 * (c[2] - x[0]))])
+    full = {"y_0": 12.5, "M_2": 3.1, "M_3": 0.7}
+    got = _means_check(**dimer, lhs=DIMER_LHS, expected=DIMER, point=full)
+    for s in ("y_0", "M_2"):  # no moment above order 3 enters these: exact comparison at any moments
+        assert got[s][0] == pytest.approx(got[s][1], rel=1e-12), s
+    # MEANS sets central moments above 3 to zero, casmom's cumulant:3 sets cumulants above 3 to zero;
+    # the two agree where the second-order moments vanish (then every fourth central moment is 0 in both)
+    got = _means_check(**dimer, lhs=DIMER_LHS, expected=DIMER, point={"y_0": 12.5, "M_2": 0.0, "M_3": 0.7})
+    assert got["M_3"][0] == pytest.approx(got["M_3"][1], rel=1e-12)
+
+    mm = dict(species=["y_0", "y_1"], stoich=[[-1, 1, 0], [0, 0, 1]], params=[0.01, 0.2, 0.05],
+              props=[lambda x, c: c[0] * x[0] * (120 - 301 + x[0] + x[1]),
+                     lambda x, c: c[1] * (301 - (x[0] + x[1])), lambda x, c: c[2] * (301 - (x[0] + x[1]))])
+    point = {"y_0": 80.0, "y_1": 60.0, "M_0_2": 9.0, "M_1_1": -2.0, "M_2_0": 11.0,
+             "M_0_3": 1.5, "M_1_2": -0.4, "M_2_1": 0.9, "M_3_0": 2.2}
+    got = _means_check(**mm, lhs=MM_LHS, expected=MM, point=point)
+    for s in MM_LHS[:5]:
+        assert got[s][0] == pytest.approx(got[s][1], rel=1e-11), s
+    point0 = point | {"M_0_2": 0.0, "M_1_1": 0.0, "M_2_0": 0.0}
+    got = _means_check(**mm, lhs=MM_LHS, expected=MM, point=point0)
+    for s in MM_LHS[5:]:
+        assert got[s][0] == pytest.approx(got[s][1], rel=1e-10, abs=1e-9), s
