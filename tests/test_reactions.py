@@ -345,3 +345,67 @@ def test_means_dimer_and_michaelis_menten_third_order():
     got = _means_check(**mm, lhs=MM_LHS, expected=MM, point=point0)
     for s in MM_LHS[5:]:
         assert got[s][0] == pytest.approx(got[s][1], rel=1e-10, abs=1e-9), s
+
+
+# -- MomentClosure.jl: the Brusselator's master equation and the P53 oscillator ----------------
+def _brusselator(omega=1.0):
+    c = {f"c{i}": ca.SX.sym(f"c{i}") for i in range(1, 5)}
+    om = ca.SX.sym("Omega")
+    return ReactionNetwork(
+        ["X", "Y"],
+        [Reaction({"X": 2, "Y": 1}, {"X": 3}, "c1"), Reaction({"X": 1}, {"Y": 1}, "c2"),
+         Reaction({}, {"X": 1}, "c3"), Reaction({"X": 1}, {}, "c4")],
+        params=[Param(k, v, d) for (k, v), d in zip(c.items(), [0.9, 2.0, 1.0, 1.0], strict=True)]
+        + [Param("Omega", om, omega)],
+        omega="Omega", name="brusselator",
+    )
+
+
+def test_brusselator_master_equation_matches_momentclosure():
+    # test/moment_equations_tests.jl: a = [c1 X Y (X-1)/Omega^2, c2 X, c3 Omega, c4 X], S = [1 -1 1 -1; -1 1 0 0]
+    net = _brusselator(omega=3.0)
+    system = casmom.make_system(net.cme(), "cumulant:4")
+    c1, c2, c3, c4, Om = 0.9, 2.0, 1.0, 1.0, 3.0
+    mu = (4.2, 2.9)
+    central = {(2, 0): 1.3, (1, 1): -0.4, (0, 2): 0.8, (3, 0): 0.3, (2, 1): -0.2, (1, 2): 0.15, (0, 3): 0.1,
+               (4, 0): 5.5, (3, 1): -1.1, (2, 2): 1.6, (1, 3): -0.5, (0, 4): 2.2}
+
+    def name(a, b):
+        parts = [f"X^{a}" if a > 1 else ("X" if a == 1 else ""), f"Y^{b}" if b > 1 else ("Y" if b == 1 else "")]
+        return "central[" + "*".join(p for p in parts if p) + "]"
+
+    values = {"mean[X]": mu[0], "mean[Y]": mu[1], "cov[X,X]": central[(2, 0)], "cov[X,Y]": central[(1, 1)],
+              "cov[Y,Y]": central[(0, 2)]} | {name(a, b): v for (a, b), v in central.items() if a + b >= 3}
+    r = _rates(system, values, {})
+    M = central
+    # central d mu_Y / dt (eqs[2] of generate_central_moment_eqs(rn, 2, 4))
+    want = (c2 * mu[0] + c1 * M[(1, 1)] / Om**2 + c1 * mu[1] * mu[0] / Om**2 - c1 * M[(2, 1)] / Om**2
+            - 2 * c1 * M[(1, 1)] * mu[0] / Om**2 - c1 * M[(2, 0)] * mu[1] / Om**2 - c1 * mu[1] * mu[0] ** 2 / Om**2)
+    assert r["mean[Y]"] == pytest.approx(want, rel=1e-12)
+    # raw d E[XY] / dt (eqs[4] of generate_raw_moment_eqs(rn, 2))
+    m = lambda i, j: _raw_from_central(mu, central, i, j)  # noqa: E731
+    want = (c2 * m(2, 0) + c1 * m(1, 1) / Om**2 - c1 * m(3, 1) / Om**2 - c2 * (m(1, 0) + m(1, 1)) + c3 * m(0, 1) * Om
+            - c4 * m(1, 1) - c1 * m(1, 2) / Om**2 + c1 * m(2, 2) / Om**2)
+    got = r["cov[X,Y]"] + mu[0] * r["mean[Y]"] + mu[1] * r["mean[X]"]
+    assert got == pytest.approx(want, rel=1e-11)
+
+
+def test_p53_means_match_momentclosure():
+    """test/moment_ODE_tests.jl: central moment equations of order 2 with the non-polynomial
+    propensity expanded to order 3, normal closure, Tsit5 at 1e-10; E[x] at t = 10..50 to 1e-6.
+    casmom's linearized closure is that expansion (Taylor order 3 of each integrand, Gaussian
+    expectation: the odd third-order terms vanish)."""
+    k = {f"k{i}": v for i, v in enumerate([90, 0.002, 1.7, 1.1, 0.93, 0.96, 0.01], 1)}
+    net = ReactionNetwork(
+        ["x", "y", "y0"],
+        [Reaction({}, {"x": 1}, "k1"), Reaction({"x": 1}, {}, "k2"),
+         Reaction({"x": 1}, {}, None, propensity=lambda s, p: p["k3"] * s["x"] * s["y"] / (s["x"] + p["k7"])),
+         Reaction({}, {"y0": 1}, None, propensity=lambda s, p: p["k4"] * s["x"]),
+         Reaction({"y0": 1}, {"y": 1}, "k5"), Reaction({"y": 1}, {}, "k6")],
+        params=[Param(n, ca.SX.sym(n), v) for n, v in k.items()], name="p53",
+    )
+    t = np.array([0.0, 10, 20, 30, 40, 50])
+    sol = casmom.propagate(net.cme(), t, mean0=[70, 60, 30], cov0=0.0, closure="linearized:3",
+                           solver=casmom.Cvodes(rtol=1e-11, atol=1e-11))
+    res = [35.156249675, 60.255177096, 29.237221341, 65.59590462, 24.900095364]
+    np.testing.assert_allclose(sol.mean[1:, 0], res, atol=1e-6)

@@ -22,9 +22,10 @@ class Reaction:
 
     ``reactants`` / ``products``: species name -> count (any non-negative integers, e.g.
     ``{'A': 2}`` for ``2A``). ``rate``: a number, a parameter name of the network, or a
-    CasADi expression of the parameters. ``propensity``: a CasADi expression of the state
-    (the network's species symbols) and parameters replacing mass action, e.g. a Hill
-    function; by default mass action on molecule numbers with system size ``Omega``::
+    CasADi expression of the parameters. ``propensity``: replaces mass action, e.g. a Hill
+    function: a function ``(species, params) -> SX`` of two mappings (species name -> its
+    symbol, parameter name -> its symbol); by default mass action on molecule numbers with
+    system size ``Omega``::
 
         a(x) = k Omega^(1 - order) prod_i x_i (x_i - 1) ... (x_i - nu_i + 1),  order = sum_i nu_i
     """
@@ -32,7 +33,7 @@ class Reaction:
     reactants: Mapping[str, int]
     products: Mapping[str, int]
     rate: object
-    propensity: ca.SX | None = None
+    propensity: object = None
     name: str = ""
 
     def __post_init__(self) -> None:
@@ -102,7 +103,14 @@ class ReactionNetwork:
         out = []
         for r in self.reactions:
             if r.propensity is not None:
-                out.append(ca.SX(r.propensity))
+                if not callable(r.propensity):
+                    raise TypeError(
+                        f"reaction {r.name or r}: propensity must be a function (species, params) -> SX, "
+                        f"got {type(r.propensity).__name__}"
+                    )
+                species = {sp: x[i] for i, sp in enumerate(self.species)}
+                params = {p.name: p.symbol for p in self.params}
+                out.append(ca.SX(r.propensity(species, params)))
                 continue
             order = sum(int(c) for c in r.reactants.values())
             terms = [x[self.species.index(sp)] - j for sp, c in r.reactants.items() for j in range(int(c))]
