@@ -24,6 +24,7 @@ nav:
       - Monte Carlo validation: montecarlo.md
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
+      - Reaction networks (CME, CLE, SSA): reactions.md
   - API reference:
       - casmom: api/index.md
       - casmom.sde: api/sde.md
@@ -41,6 +42,7 @@ nav:
       - casmom.models: api/models.md
       - casmom.plot: api/plot.md
   - Errata: errata.md
+  - casmom and the peers: peers.md
   - Conventions: conventions.md
   - Benchmarks: benchmarks.md
 

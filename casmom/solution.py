@@ -6,7 +6,9 @@ Shapes put time first: ``mean (nt, n)``, ``cov (nt, n, n)``,
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +53,53 @@ class MomentHistory:
     def std(self) -> np.ndarray:
         """Standard deviations of the states, ``(nt, n)``."""
         return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
+
+    def raw_moment(self, alpha) -> np.ndarray:
+        """``E[X^alpha] (nt,)``, the raw moment of the multi-index ``alpha`` (``n`` non-negative
+        ints, or a mapping state name -> power), by the binomial expansion about the mean::
+
+            E[X^alpha] = sum_{beta <= alpha} prod_i C(alpha_i, beta_i) mu_i^(alpha_i - beta_i)  E[(X - mu)^beta]
+
+        Central moments of order 2 come from ``cov``; of order >= 3 from the tracked ones in
+        ``meta['higher_moments']`` (a cumulant closure built with ``higher_moments=True``);
+        a moment that is not there is a ``ValueError`` naming what to track."""
+        names = tuple(self.state_names)
+        if isinstance(alpha, Mapping):
+            unknown = sorted(set(alpha) - set(names))
+            if unknown:
+                raise ValueError(f"raw_moment: unknown state names {unknown}; states: {list(names)}")
+            alpha = tuple(int(alpha.get(nm, 0)) for nm in names)
+        alpha = tuple(int(a) for a in alpha)
+        if len(alpha) != len(names) or any(a < 0 for a in alpha):
+            raise ValueError(f"raw_moment: alpha must be {len(names)} non-negative ints, got {alpha}")
+        higher = dict(self.meta.get("higher_moments", {})) if isinstance(self.meta, Mapping) else {}
+        nt = len(self.t)
+        total = np.zeros(nt)
+        for beta in itertools.product(*[range(a + 1) for a in alpha]):
+            coef = np.prod([math.comb(a, b) for a, b in zip(alpha, beta, strict=True)])
+            centre = np.prod([self.mean[:, i] ** (a - b) for i, (a, b) in enumerate(zip(alpha, beta, strict=True))],
+                             axis=0)
+            total += coef * centre * self._central(beta, names, higher)
+        return total
+
+    def _central(self, beta, names, higher) -> np.ndarray:
+        order = sum(beta)
+        nt = len(self.t)
+        if order == 0:
+            return np.ones(nt)
+        if order == 1:
+            return np.zeros(nt)
+        if order == 2:
+            i, j = [k for k, b in enumerate(beta) for _ in range(b)]
+            return self.cov[:, i, j]
+        parts = [nm if b == 1 else f"{nm}^{b}" for nm, b in zip(names, beta, strict=True) if b]
+        label = "central[" + "*".join(parts) + "]"
+        if label not in higher:
+            raise ValueError(
+                f"raw_moment needs the central moment {label}, which this result does not carry; propagate with "
+                f"casmom.closures.CumulantClosure({order}, higher_moments=True) (or a higher order)"
+            )
+        return np.asarray(higher[label], dtype=float)
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
         """The JSON text of ``to_dict()`` (the layout of ``casmom run`` / ``casmom mc``);

@@ -1,3 +1,4 @@
+# ruff: noqa: E501 -- expressions transcribed verbatim from the peer's test file
 """Expected moment equations transcribed from MEANS' test suite (theosysbio/means,
 ``src/means/tests/test_moment_expansion_approximation.py``,
 ``TestMomentExpansionApproximationOnMaxOrderIsThree``: ``test_run_dimer`` and ``test_run_mm``),

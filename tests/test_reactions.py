@@ -409,3 +409,18 @@ def test_p53_means_match_momentclosure():
                            solver=casmom.Cvodes(rtol=1e-11, atol=1e-11))
     res = [35.156249675, 60.255177096, 29.237221341, 65.59590462, 24.900095364]
     np.testing.assert_allclose(sol.mean[1:, 0], res, atol=1e-6)
+
+
+def test_raw_moments_from_central_ones():
+    # birth-death from 0: Poisson(lambda); raw moments E[X^2] = lambda + lambda^2, E[X^3] = lambda^3 + 3 lambda^2 + lambda
+    net = _birth_death()
+    t = np.linspace(0.0, 2.0, 5)
+    lam = 10.0 * (1 - np.exp(-t))
+    sol = casmom.propagate(net.cme(), t, mean0=[0.0], cov0=0.0,
+                           closure=casmom.closures.CumulantClosure(3, higher_moments=True),
+                           solver=casmom.Cvodes(rtol=1e-10, atol=1e-12))
+    np.testing.assert_allclose(sol.raw_moment((2,)), lam + lam**2, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(sol.raw_moment({"X": 3}), lam**3 + 3 * lam**2 + lam, rtol=1e-7, atol=1e-8)
+    gauss = casmom.propagate(net.cme(), t, mean0=[0.0], cov0=0.0)
+    with pytest.raises(ValueError, match="CumulantClosure"):
+        gauss.raw_moment((3,))
