@@ -1,8 +1,13 @@
-r"""Linearized closure: a second-order Taylor expansion of each integrand about the mean,
+r"""Linearized closure: a Taylor expansion of order $q$ (default 2) of each integrand about
+the mean, integrated exactly under $N(\mu, \Sigma)$,
 
 $$
-\mathbb{E}[\varphi(X)] \approx \varphi(\mu) + \tfrac12\,\Sigma : \varphi_{xx}(\mu).
+\mathbb{E}[\varphi(X)] \approx \sum_{k \le q/2} \frac{(T^k \varphi)(\mu)}{k!},
+\qquad T = \tfrac12\,\Sigma : \partial_{xx}.
 $$
+
+Odd Taylor terms have zero Gaussian mean, so $q = 2$ and $q = 3$ agree:
+$\varphi(\mu) + \tfrac12\,\Sigma : \varphi_{xx}(\mu)$; `linearized:4` adds the fourth-order term.
 
 This is the first two terms of the Gaussian series, and the lowest order that lets the
 covariance feel the dynamics: for the covariance integrand $f(x)(x-\mu)^\top$ it gives
@@ -27,13 +32,41 @@ __all__ = ["LinearizedClosure"]
 
 @dataclass(frozen=True)
 class LinearizedClosure(Closure):
-    r"""$\mathbb{E}[\varphi(X)] \approx \varphi(\mu) + \frac12\,\Sigma : \varphi_{xx}(\mu)$ for any smooth
-    integrand (name `'linearized'`)."""
+    r"""Taylor polynomial of order `order` (the peers' $q$) of each integrand about the mean,
+    integrated exactly under $N(\mu, \Sigma)$; `order=2` (name `'linearized'`):
+    $\varphi(\mu) + \frac12\,\Sigma : \varphi_{xx}(\mu)$."""
 
     name: str = "linearized"
+    order: int = 2
+
+    def __post_init__(self) -> None:
+        if isinstance(self.order, bool) or not isinstance(self.order, int) or not 1 <= self.order <= 12:
+            raise ValueError(f"linearized closure: the Taylor order q must be an int in 1..12, got {self.order!r}")
+
+    @classmethod
+    def from_name(cls, arg: str | None) -> LinearizedClosure:
+        """``'linearized'`` (q = 2) or ``'linearized:q'``."""
+        if not arg:
+            return cls()
+        try:
+            q = int(arg.strip())
+        except ValueError:
+            raise ValueError(
+                f"closure 'linearized:{arg}': write 'linearized:q' with the Taylor order q an integer 1..12"
+            ) from None
+        return cls(order=q)
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
         degs = polynomial_degrees(phi, sym.x)
-        value = gaussian_series(phi, sym, 1)
-        exactness = tuple("exact" if d is not None and d <= 2 else "approximate" for d in degs)
-        return ClosedExpectation(value, exactness, tuple(degs), "taylor2")
+        kmax = self.order // 2
+        value = gaussian_series(phi, sym, kmax)
+
+        def level(d):
+            if d is not None and d <= 2:
+                return "exact"
+            return "exact_if_gaussian" if d is not None and d <= 2 * kmax + 1 else "approximate"
+
+        return ClosedExpectation(value, tuple(level(d) for d in degs), tuple(degs), f"taylor{self.order}")
+
+    def describe(self) -> dict:
+        return {**super().describe(), "order": self.order}

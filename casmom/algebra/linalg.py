@@ -1,0 +1,51 @@
+"""Symbolic linear algebra on CasADi SX: the Cholesky factor used by the sigma-point
+rules (of the tracked covariance) and by the Monte Carlo (of a diffusion matrix given as ``D``)."""
+
+from __future__ import annotations
+
+import casadi as ca
+
+__all__ = ["PIVOT_RTOL", "cholesky_sx"]
+
+#: A Cholesky pivot with ``|d_j| <= PIVOT_RTOL |S_jj|`` is a direction of zero variance.
+PIVOT_RTOL = 1e-10
+
+def cholesky_sx(S: ca.SX, *, rtol: float = PIVOT_RTOL) -> ca.SX:
+    r"""Lower-triangular $L$ with $S = LL^\top$, as a CasADi `SX` expression.
+
+    The Cholesky–Banachiewicz recurrence, column by column:
+
+    $$
+    \begin{aligned}
+    d_j &= S_{jj} - \textstyle\sum_{k<j} L_{jk}^2 && \text{(the pivot)}\\
+    L_{jj} &= \sqrt{d_j} && (0 \text{ if } |d_j| \le \mathrm{rtol}\,|S_{jj}|)\\
+    L_{ij} &= \big(S_{ij} - \textstyle\sum_{k<j} L_{ik} L_{jk}\big) / L_{jj}, \quad i > j
+      && (0 \text{ where } L_{jj} = 0)
+    \end{aligned}
+    $$
+
+    A zero pivot is a direction of zero variance (a semidefinite $S$, e.g. a state known
+    exactly at the initial time): its column is zero, which is the correct factor of a positive
+    semi-definite matrix. A negative pivot ($S$ not positive semi-definite) gives
+    $\sqrt{d_j} = \mathrm{NaN}$ on purpose, so that no number computed from an invalid factor is
+    passed on; `casmom.propagate` reports it with the time. `ca.chol` exists for SX too, but
+    divides by a zero pivot. Only the upper triangle of $S$ is read (the packing of the moment
+    state).
+    """
+    S = ca.SX(S)
+    n = S.shape[0]
+    if S.shape != (n, n):
+        raise ValueError(f"cholesky_sx needs a square matrix, got shape {S.shape}")
+    L = ca.SX.zeros(n, n)
+    for j in range(n):
+        d = S[j, j]
+        for k in range(j):
+            d = d - L[j, k] ** 2
+        ljj = ca.if_else(ca.fabs(d) <= rtol * ca.fabs(S[j, j]), 0, ca.sqrt(d))
+        L[j, j] = ljj
+        for i in range(j + 1, n):
+            acc = S[j, i]  # upper triangle: S[j, i] == S[i, j]
+            for k in range(j):
+                acc = acc - L[i, k] * L[j, k]
+            L[i, j] = ca.if_else(ljj > 0, acc / ljj, 0)
+    return L
