@@ -62,9 +62,11 @@ class LinearizedClosure(Closure):
         value = gaussian_series(phi, sym, kmax)
 
         def level(d):
+            # q <= 3 uses only the first two moments (no distribution assumed): exact to degree 2.
+            # q >= 4 uses Gaussian moments of order 4 and up: exact under a Gaussian to degree 2 kmax + 1.
             if d is not None and d <= 2:
                 return "exact"
-            return "exact_if_gaussian" if d is not None and d <= 2 * kmax + 1 else "approximate"
+            return "exact_if_gaussian" if d is not None and kmax >= 2 and d <= 2 * kmax + 1 else "approximate"
 
         return ClosedExpectation(value, tuple(level(d) for d in degs), tuple(degs), f"taylor{self.order}")
 
