@@ -4,13 +4,30 @@ Every function takes ``ax=`` (or ``axes=``), draws, and returns the artists; non
 calls ``show()``.  Monte Carlo results (anything with ``t``, ``mean``, ``cov`` and
 ``invariants[name].mean / .var``, optionally ``mean_se`` / ``var_se``) are drawn
 beside the moment solution with their confidence bands.
+
+Bands.  A quantity of mean ``m`` and variance ``v`` gets the band ``m +- b sqrt(v)``
+(``b = band``), the central ``2 Phi(b) - 1`` of a Gaussian of those moments.  For a
+quantity known to be non-negative (``nonnegative=True``; :func:`nonnegative_invariants`
+proves it from the SDE) that band can reach below zero, where the quantity never goes, so
+the band is instead the same central probability of the log-normal with the same mean and
+variance:  ``s^2 = ln(1 + v / m^2)``, ``mu = ln m - s^2 / 2``, band
+``[exp(mu - b s), exp(mu + b s)]`` -- positive, and wider above the mean than below, as a
+skewed non-negative quantity is.  A Gaussian band of a quantity not known to be
+non-negative that crosses zero says so in its legend.
+
+Labels read ``E[K] [J]``, ``Var K [(J)^2]``, ``w1 [rad/s]``, ``t [s]``: the units are the
+SDE's (``sde.units``, carried in ``Solution.meta["units"]``).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
+
+import casadi as ca
 import numpy as np
 
-__all__ = ["plot_invariant", "plot_states"]
+__all__ = ["plot_invariant", "plot_states", "nonnegative_invariants", "moment_band", "state_units", "time_label"]
 
 
 def _axes(ax, n=1):
@@ -22,23 +39,147 @@ def _axes(ax, n=1):
     return axs[:, 0] if n > 1 else axs[0, 0]
 
 
-def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which: str = "mean"):
-    """``which='mean'``: E[U] with a +-``band`` sigma band (sigma = sqrt(Var U));
-    ``which='var'``: Var U.  With ``mc``: the Monte Carlo estimate and its
-    +-``band`` standard-error band.  Returns the list of artists."""
+# -- units -------------------------------------------------------------------------------------
+def _units(sol) -> Mapping[str, str]:
+    meta = getattr(sol, "meta", None) or {}
+    return dict(meta.get("units", {}) or {})
+
+
+def state_units(sol) -> list[str]:
+    """The unit of each state: ``units[state name]`` if given, else ``units["state"]`` split at
+    commas into equal blocks over the states (``"DU, DU/TU"`` over 6 states: 3 in DU, 3 in
+    DU/TU), else ``""``. A ``"state"`` entry whose parts do not divide the states evenly is
+    not guessed at: those states get no unit."""
+    units = _units(sol)
+    names = list(sol.state_names) if sol.state_names else [f"x{i}" for i in range(sol.mean.shape[1])]
+    parts = [p.strip() for p in str(units.get("state", "")).split(",") if p.strip()]
+    n = len(names)
+    block = n // len(parts) if parts and n % len(parts) == 0 else None
+    return [units.get(nm) or (parts[i // block] if block else "") for i, nm in enumerate(names)]
+
+
+def time_label(sol) -> str:
+    """``'t [s]'`` from ``units["t"]``, else ``'t'``."""
+    unit = _units(sol).get("t", "")
+    return f"t [{unit}]" if unit else "t"
+
+
+def _with_unit(label: str, unit: str, power: int = 1) -> str:
+    if not unit:
+        return label
+    return f"{label} [{unit}]" if power == 1 else f"{label} [({unit})^{power}]"
+
+
+# -- which invariants are non-negative -----------------------------------------------------------
+def nonnegative_invariants(sde, params: Mapping | None = None) -> frozenset[str]:
+    """The invariants of ``sde`` that are provably ``>= 0`` for every state, at the parameter
+    values ``params`` (default: the SDE's defaults).
+
+    The proof walks the expression after substituting the parameter values: constants ``>= 0``,
+    ``sq``, ``sqrt``, ``exp``, ``fabs`` and sums of non-negative terms are non-negative, and so is
+    a product (or quotient) whose factors that occur an odd number of times are all
+    non-negative (``w*(J*w)`` with ``J >= 0``; ``a*a``). It never claims what it cannot show:
+    an invariant it cannot prove (``E = v^2/2 - mu/|r|``) is left out."""
+    values = sde.resolve_params(params or None)
+    syms = [ca.vec(p.symbol) for p in sde.params]
+    vals = [ca.DM(np.asarray(values[p.name], float).reshape(-1, order="F")) for p in sde.params]
+    out = set()
+    for name, u in sde.invariants.items():
+        e = ca.substitute(ca.SX(u), ca.vertcat(*syms), ca.vertcat(*vals)) if syms else ca.SX(u)
+        if e.numel() == 1 and _nonneg(e[0], {}):
+            out.add(name)
+    return frozenset(out)
+
+
+_ALWAYS_NONNEG = (ca.OP_SQ, ca.OP_SQRT, ca.OP_EXP, ca.OP_FABS)
+
+
+def _nonneg(e, memo: dict) -> bool:
+    key = e.element_hash()
+    if key in memo:
+        return memo[key]
+    memo[key] = False  # a cycle cannot occur in an SX graph; this only guards re-entry
+    if e.is_constant():
+        res = float(e) >= 0
+    elif e.is_symbolic():
+        res = False
+    elif any(e.is_op(op) for op in _ALWAYS_NONNEG):
+        res = True
+    elif e.is_op(ca.OP_ADD):
+        res = _nonneg(e.dep(0), memo) and _nonneg(e.dep(1), memo)
+    elif e.is_op(ca.OP_TWICE):
+        res = _nonneg(e.dep(0), memo)
+    elif e.is_op(ca.OP_MUL) or e.is_op(ca.OP_DIV):
+        factors: dict[int, list] = {}
+        for f in _factors(e):
+            factors.setdefault(f.element_hash(), []).append(f)
+        res = all(len(fs) % 2 == 0 or _nonneg(fs[0], memo) for fs in factors.values())
+    elif e.is_op(ca.OP_CONSTPOW) and e.dep(1).is_constant():
+        p = float(e.dep(1))
+        res = (p.is_integer() and int(p) % 2 == 0) or _nonneg(e.dep(0), memo)
+    else:
+        res = False
+    memo[key] = res
+    return res
+
+
+def _factors(e) -> list:
+    """The factors of a chain of products and quotients (the sign of ``1/b`` is that of ``b``)."""
+    if e.is_op(ca.OP_MUL) or e.is_op(ca.OP_DIV):
+        return _factors(e.dep(0)) + _factors(e.dep(1))
+    return [e]
+
+
+# -- bands -------------------------------------------------------------------------------------
+def moment_band(mean, var, band: float, nonnegative: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper edges of the central ``2 Phi(band) - 1`` probability band of a quantity of
+    moments ``mean``, ``var``: Gaussian ``mean +- band sqrt(var)``, or (``nonnegative``) the
+    moment-matched log-normal's ``exp(mu +- band s)`` with ``s^2 = ln(1 + var/mean^2)``,
+    ``mu = ln mean - s^2/2`` (a zero mean gives the band ``[0, 0]``)."""
+    mean = np.asarray(mean, float)
+    sd = np.sqrt(np.maximum(np.asarray(var, float), 0.0))
+    if not nonnegative:
+        return mean - band * sd, mean + band * sd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pos = mean > 0
+        m = np.where(pos, mean, 1.0)
+        s2 = np.log1p((sd / m) ** 2)
+        mu = np.log(m) - 0.5 * s2
+        lo = np.where(pos, np.exp(mu - band * np.sqrt(s2)), 0.0)
+        hi = np.where(pos, np.exp(mu + band * np.sqrt(s2)), 0.0)
+    return lo, hi
+
+
+def _coverage(band: float) -> str:
+    return f"{100 * math.erf(band / math.sqrt(2)):.3g}%"
+
+
+def _band_label(what: str, band: float, nonnegative: bool, lo: np.ndarray) -> str:
+    if nonnegative:
+        return f"{what}: central {_coverage(band)} of the moment-matched log-normal (≥ 0)"
+    note = "; its lower edge is below 0" if np.any(lo < 0) else ""
+    return f"{what} ± {band:g}σ{note}"
+
+
+# -- figures -----------------------------------------------------------------------------------
+def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which: str = "mean",
+                   nonnegative: bool = False):
+    """``which='mean'``: E[U] with a ``band`` band (see the module docstring: Gaussian
+    ``+- band`` sigma, sigma = sqrt(Var U), or with ``nonnegative=True`` the moment-matched
+    log-normal's band of the same probability); ``which='var'``: Var U.  With ``mc``: the Monte
+    Carlo estimate, its +-``band`` standard-error band and the sample band.  Returns the artists."""
+    if which not in ("mean", "var"):
+        raise ValueError(f"plot_invariant: which must be 'mean' or 'var', got {which!r}")
     ax = _axes(ax)
     inv = sol.invariants[name]
     arts = []
     if which == "mean":
         arts += ax.plot(sol.t, inv.mean, "C0", label=f"E[{name}] (moment ODE)")
-        arts.append(
-            ax.fill_between(sol.t, inv.mean - band * inv.std, inv.mean + band * inv.std, color="C0", alpha=0.15,
-                            label=f"E[{name}] ± {band:g}σ (moment ODE)")
-        )
-    elif which == "var":
-        arts += ax.plot(sol.t, inv.var, "C0", label=f"Var {name} (moment ODE)")
+        lo, hi = moment_band(inv.mean, inv.var, band, nonnegative)
+        arts.append(ax.fill_between(sol.t, lo, hi, color="C0", alpha=0.15,
+                                    label=_band_label(f"{name} (moment ODE)", band, nonnegative, lo)))
     else:
-        raise ValueError(f"plot_invariant: which must be 'mean' or 'var', got {which!r}")
+        arts += ax.plot(sol.t, inv.var, "C0", label=f"Var {name} (moment ODE)")
     if mc is not None:
         m = mc.invariants[name]
         y = m.mean if which == "mean" else m.var
@@ -48,23 +189,25 @@ def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which
             arts.append(ax.fill_between(mc.t, y - band * se, y + band * se, color="C1", alpha=0.3,
                                         label=f"MC ± {band:g} s.e."))
         if which == "mean":
-            s = np.sqrt(np.maximum(m.var, 0))
-            arts += ax.plot(mc.t, m.mean + band * s, "C1:", label=f"MC ± {band:g}σ (sample)")
-            arts += ax.plot(mc.t, m.mean - band * s, "C1:")
-    unit = sol.meta.get("units", {}).get(name, "") if hasattr(sol, "meta") else ""
-    ax.set_ylabel(f"{'E' if which == 'mean' else 'Var'} {name}" + (f" [{unit}]" if unit else ""))
+            lo, hi = moment_band(m.mean, m.var, band, nonnegative)
+            arts += ax.plot(mc.t, hi, "C1:", label=_band_label(f"{name} (MC sample)", band, nonnegative, lo))
+            arts += ax.plot(mc.t, lo, "C1:")
+    unit = _units(sol).get(name, "")
+    ax.set_ylabel(_with_unit(f"E[{name}]", unit) if which == "mean" else _with_unit(f"Var {name}", unit, 2))
     ax.legend(fontsize=8)
     return arts
 
 
 def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
     """One panel per state: mean +- ``band`` sigma from the moment ODE, and the Monte Carlo
-    mean and +- ``band`` sample-sigma lines.  Returns the list of artists."""
+    mean and +- ``band`` sample-sigma lines; y labels carry the state's unit
+    (:func:`state_units`).  Returns the list of artists."""
     n = sol.mean.shape[1]
     axes = _axes(axes, n)
     axes = np.atleast_1d(axes)
     arts = []
     std = sol.std
+    units = state_units(sol)
     for i, ax in enumerate(axes):
         nm = sol.state_names[i] if sol.state_names else f"x{i}"
         arts += ax.plot(sol.t, sol.mean[:, i], "C0", label=f"E[{nm}] (moment ODE)")
@@ -75,8 +218,8 @@ def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
             arts += ax.plot(mc.t, mc.mean[:, i], "C1--", label="Monte Carlo mean")
             arts += ax.plot(mc.t, mc.mean[:, i] + band * s, "C1:", label=f"MC ± {band:g}σ (sample)")
             arts += ax.plot(mc.t, mc.mean[:, i] - band * s, "C1:")
-        ax.set_ylabel(nm)
+        ax.set_ylabel(_with_unit(nm, units[i]))
         if i == 0:
             ax.legend(fontsize=8, ncol=2)
-    axes[-1].set_xlabel("t")
+    axes[-1].set_xlabel(time_label(sol))
     return arts

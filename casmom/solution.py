@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import atomic_write
 from .status import Status
 
 __all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
@@ -87,7 +88,7 @@ class Solution(MomentHistory):
         """The JSON layout of ``casmom run``; written to ``path`` if given."""
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
         if path is not None:
-            Path(path).write_text(text)
+            atomic_write(path, text)
         return text
 
     def to_npz(self, path: str | Path) -> None:
@@ -101,7 +102,12 @@ class Solution(MomentHistory):
                 arrays[f"{name}_{k}"] = np.asarray(v)
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
         meta["meta"] = jsonable(dict(self.meta))
-        np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+        atomic_write(path, write)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Solution:
@@ -124,9 +130,16 @@ class Solution(MomentHistory):
 
     @classmethod
     def from_json(cls, path_or_text: str | Path) -> Solution:
+        """A Solution from the JSON text of :meth:`to_json` (a string starting with ``{``) or
+        from the file it names; ``FileNotFoundError`` naming a file that does not exist."""
+        if isinstance(path_or_text, str) and path_or_text.lstrip().startswith("{"):
+            return cls.from_dict(json.loads(path_or_text))
         p = Path(path_or_text)
-        text = p.read_text() if p.suffix == ".json" and p.exists() else str(path_or_text)
-        return cls.from_dict(json.loads(text))
+        if not p.is_file():
+            what = "is a directory, not a file" if p.is_dir() else "does not exist"
+            raise FileNotFoundError(f"Solution.from_json: {str(p)!r} {what}; pass the path of a file "
+                                    f"written by Solution.to_json, or its JSON text")
+        return cls.from_dict(json.loads(p.read_text()))
 
 
 def jsonable(obj):

@@ -16,8 +16,11 @@ Where an output disagrees, the report names the likely cause:
   paths, or a sampler bug;
 - ``"closure"`` -- ``|z|`` grows systematically with time with one sign (the closure's
   error accumulates along the trajectory);
-- ``"sampling"`` -- isolated excursions with no trend: chance, given how many
+- ``"sampling"`` -- excursions without that signature: chance, given how many
   comparisons are made (see ``p_worst``), or a closure error too small to show a trend.
+  The note says which: "no systematic trend" only when the rank correlation of ``|z|``
+  with time is at most :data:`TREND_RHO` in size; otherwise it names the trend and what
+  of the closure's signature is missing (one sign, growth).
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ from .solution import Solution
 __all__ = ["validate", "ValidationReport", "Comparison", "format_table"]
 
 Cause = Literal["sampler", "closure", "sampling"]
+
+#: A rank correlation of |z| with time above this (in absolute value) is a trend: the report
+#: never calls it "no systematic trend".
+TREND_RHO = 0.5
 
 
 @dataclass(frozen=True)
@@ -119,7 +126,7 @@ class ValidationReport:
         head = (
             f"{self.meta.get('model', 'model')}: closure {self.meta.get('closure', '?')} vs Monte Carlo "
             f"({self.meta.get('samples', '?')} paths, scheme {self.meta.get('scheme', '?')}, "
-            f"dt {self.meta.get('dt', '?')}); level |z| <= {self.level:g}"
+            f"dt {_number(self.meta.get('dt', '?'))}); level |z| <= {self.level:g}"
         )
         tail = (
             f"verdict: {self.verdict.upper()} -- worst |z| = {self.worst:.2f} ({self.worst_name} at t = "
@@ -238,20 +245,31 @@ def _cause(z, t, level, exact) -> tuple[Cause, str]:
     # Chance of so large a |z| among this output's comparisons if only sampling were at work
     # (Bonferroni): below 1e-6 no trend is needed to clear the sampling.
     p_chance = min(1.0, zz.size * math.erfc(min(zmax, 38.0) / math.sqrt(2.0)))
-    if p_chance < 1e-6 and not (same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5):
+    if p_chance < 1e-6 and not (same_sign and late > 2.0 * max(early, 0.5) and rho > TREND_RHO):
         return "closure", (
             f"|z| reaches {zmax:.1f}, beyond sampling noise for {zz.size} comparisons "
             f"(chance {'p < 1e-300' if p_chance < 1e-300 else f'p = {p_chance:.1g}'}), "
             f"and the equation is not exact: the closure is the likely cause (or a biased sampler: check dt)"
         )
-    if same_sign and late > 2.0 * max(early, 0.5) and rho > 0.5:
+    if same_sign and late > 2.0 * max(early, 0.5) and rho > TREND_RHO:
         return "closure", (
             f"|z| grows with time (rank correlation {rho:.2f}, mean |z| {early:.1f} -> {late:.1f}) with one "
             f"sign: the closure's error accumulates"
         )
+    if abs(rho) <= TREND_RHO:
+        return "sampling", (
+            f"no systematic trend (rank correlation {rho:.2f}): likely sampling fluctuation across many "
+            f"comparisons, or a small closure error; rerun with more paths to tell"
+        )
+    # A trend in |z| without the rest of the closure signature: say what is seen, not "no trend".
+    missing = [why for ok, why in ((rho > 0, "|z| falls with time"),
+                                   (same_sign, "the large z change sign"),
+                                   (late > 2.0 * max(early, 0.5), f"mean |z| only goes {early:.1f} -> {late:.1f}"))
+               if not ok]
     return "sampling", (
-        f"no systematic trend (rank correlation {rho:.2f}): likely sampling fluctuation across many "
-        f"comparisons, or a small closure error; rerun with more paths to tell"
+        f"|z| trends with time (rank correlation {rho:.2f}) but {', '.join(missing)}: not the signature of an "
+        f"accumulating closure error; likely sampling fluctuation or a small closure error; rerun with more "
+        f"paths to tell"
     )
 
 
@@ -265,6 +283,12 @@ def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
     rb -= rb.mean()
     den = np.sqrt((ra**2).sum() * (rb**2).sum())
     return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def _number(v) -> str:
+    """A float as 6 significant digits (``0.05``, not the ``0.050000000000000044`` of
+    interval / steps); anything else as it is."""
+    return f"{v:.6g}" if isinstance(v, (float, np.floating)) else str(v)
 
 
 def _chosen(t: np.ndarray, times, n_times: int) -> list[int]:

@@ -12,7 +12,8 @@
 
 One module per subcommand group (``run``, ``sweep``, ``study``, ``export``) registers its
 parsers; ``common`` holds what they share. Errors are one line on stderr naming the problem
-and the fix, with exit status 2.
+and the fix, with exit status 2, and every check that needs no computation (numbers, sizes,
+output paths, options the subcommand would ignore) is made before any work.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import sys
 import warnings
 
 from ..versions import __version__
-from .common import CliError
+from .common import ArgumentParser, CliError
 from .export import add_export_parsers
 from .run import add_run_parsers
 from .study import add_study_parsers
@@ -32,7 +33,7 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="casmom", description="Moment equations of SDEs written in CasADi.")
+    p = ArgumentParser(prog="casmom", description="Moment equations of SDEs written in CasADi.")
     p.add_argument("--version", action="version", version=f"casmom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     add_run_parsers(sub)
@@ -44,7 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a usage error (one line, already printed), --help or --version
+        return exc.code if isinstance(exc.code, int) else 2
 
     def one_line(message, category, *_args, **_kwargs):
         print(f"casmom {args.command}: {category.__name__}: {message}", file=sys.stderr)
@@ -53,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = one_line  # restored on exit; library callers keep their own
         try:
             return int(args.func(args) or 0)
-        except (CliError, ValueError, TypeError, RuntimeError, ImportError) as exc:
-            print(f"casmom {args.command}: error: {exc}", file=sys.stderr)
+        except (CliError, ValueError, TypeError, RuntimeError, ImportError, MemoryError, OSError) as exc:
+            text = " ".join(str(exc).split()) or type(exc).__name__  # one line, whatever the message holds
+            print(f"casmom {args.command}: error: {text}", file=sys.stderr)
             return 2
 
 

@@ -1,21 +1,59 @@
-"""What the ``casmom`` subcommands share: the help formatter, ``CliError``, the parsers of
-numbers, parameters, initial states and time grids, and the options of a model run."""
+"""What the ``casmom`` subcommands share: the argument parser (one-line errors), the
+``type=`` functions that check numbers where they are parsed, ``CliError``, the parsers of
+parameters, initial states and time grids, the checks made before any work (output paths,
+grid, Monte Carlo and closure sizes), and the options of a model run.
+
+Every number of every subcommand is checked when it is parsed (:func:`finite_float`,
+:func:`positive_float`, :func:`count`): ``0``, ``inf``, ``nan``, negative values and counts
+that are not whole numbers are one-line errors with exit status 2, before any work.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..checks import MemoryBudgetError, check_memory
+from ..closures import CumulantClosure, closure_names, resolve_closure
+from ..closures.sigma_points import _ALIASES as _RULE_ALIASES  # the rule table itself, so --help cannot drift
+from ..closures.sigma_points import _RULES as _RULE_CLASSES
+from ..files import atomic_path, check_writable
 from ..models import get_case
+from ..moments import make_system
 
-__all__ = ["HelpFormatter", "CliError", "floats", "parse_sets", "cov0_option", "time_grid", "closure_label",
-           "print_summary", "case_inputs", "write_result", "add_case_options", "add_mc_options", "CLOSURE_HELP"]
+__all__ = ["ArgumentParser", "HelpFormatter", "CliError", "finite_float", "positive_float", "count", "closure_spec",
+           "rule_names", "closure_help", "check_closure_size", "build_system", "floats", "parse_sets",
+           "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "check_out_dir", "out_file",
+           "closure_label", "print_summary", "case_inputs", "write_result", "save_figure", "progress_wanted",
+           "format_dt", "add_case_options", "add_mc_options", "MAX_SAMPLES", "MAX_PATH_STEPS",
+           "MAX_TRACKED_MOMENTS", "OUT_SUFFIXES", "PLOT_SUFFIXES"]
 
-CLOSURE_HELP = ("closure: linearized, gaussian[:RULE] (RULE: fifth, sr3, ut, gh3, isserlis), cumulant:K "
-                "(default: the model's: gaussian)")
+#: Largest ``--samples``: 10^9 paths give a relative standard error of 3e-5 and take hours;
+#: more is a typo (``1e12``), not a run.
+MAX_SAMPLES = 10**9
+#: Largest Monte Carlo work (paths x internal steps) the command line starts: about three
+#: hours at 10^8 path-steps per second.
+MAX_PATH_STEPS = 10**12
+#: Largest moment state a closure may build from the command line: ``cumulant:K`` tracks
+#: ``C(n + K, n) - 1`` moments of n states; building 455 of them (rigid body, K = 12) takes
+#: ~25 s on one core, and the cost grows faster than the count.
+MAX_TRACKED_MOMENTS = 1000
+OUT_SUFFIXES = (".json", ".npz")
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse`` with its errors on one line (``casmom run: error: ...``), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -27,17 +65,116 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
-class CliError(Exception):
-    """A user error: printed as one line, exit status 2."""
+class CliError(ValueError):
+    """A user error: printed as one line, exit status 2 (a ``ValueError``: bad input)."""
 
 
-def floats(text: str, what: str) -> np.ndarray:
+# -- numbers, checked where they are parsed (argparse ``type=``) -----------------------------
+def finite_float(text: str) -> float:
+    """``text`` as a finite float (``nan``, ``inf`` refused)."""
     try:
-        vals = [float(v) for v in text.split(",") if v.strip() != ""]
+        v = float(text)
     except ValueError:
-        raise CliError(f"{what}: expected comma-separated numbers, got {text!r}") from None
-    if not vals:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """``text`` as a finite float ``> 0`` (``0``, negatives, ``nan``, ``inf`` refused)."""
+    v = finite_float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def count(minimum: int = 1, maximum: int | None = None):
+    """An argparse ``type=``: a whole number in ``[minimum, maximum]``. ``'1e4'`` is read as
+    10000 (a float with no fractional part); ``'2.5'``, ``'nan'``, ``'inf'`` are refused."""
+
+    def whole_number(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            try:
+                f = float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+            if not (math.isfinite(f) and f.is_integer()):
+                raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+            v = int(f)
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}")
+        if maximum is not None and v > maximum:
+            raise argparse.ArgumentTypeError(f"expected a whole number <= {maximum:.0e}, got {text!r}")
+        return v
+
+    return whole_number
+
+
+# -- closures --------------------------------------------------------------------------------
+def rule_names() -> list[str]:
+    """The rules ``gaussian:RULE`` accepts: the table of :mod:`casmom.closures.sigma_points`
+    (``gh`` as ``gh<p>``), its aliases, and ``isserlis`` (no rule: the exact series)."""
+    names = [("gh<p>" if r == "gh" else r) for r in sorted(_RULE_CLASSES)]
+    return names + sorted(_RULE_ALIASES) + ["isserlis"]
+
+
+def closure_help(default: str = "the model's") -> str:
+    """The ``--closure`` help: every registered closure name and every accepted rule."""
+    return (f"closure: {', '.join(closure_names())}; gaussian:RULE with RULE one of {', '.join(rule_names())} "
+            f"(gh<p>: p Gauss-Hermite points per axis, e.g. gh3, gh5; ut(alpha=..,beta=..,kappa=..) sets the "
+            f"unscented transform's options); cumulant:K with K >= 2 (default: {default})")
+
+
+def closure_spec(text: str) -> str:
+    """An argparse ``type=``: ``text`` if :func:`casmom.closures.resolve_closure` accepts it
+    (any registered name, including ones registered later), else the resolver's message."""
+    try:
+        resolve_closure(text)
+    except (ValueError, TypeError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def check_closure_size(sde, spec: str) -> None:
+    """Refuse a closure whose moment state exceeds :data:`MAX_TRACKED_MOMENTS`
+    (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments)."""
+    closure = resolve_closure(spec)
+    if isinstance(closure, CumulantClosure):
+        n, k = sde.n, closure.order
+        tracked = math.comb(n + k, n) - 1
+        if tracked > MAX_TRACKED_MOMENTS:
+            fit = max((j for j in range(2, k) if math.comb(n + j, n) - 1 <= MAX_TRACKED_MOMENTS), default=2)
+            raise CliError(
+                f"--closure {spec}: tracks {tracked:,} moments of {n} states (C(n+K, n) - 1), more than the "
+                f"{MAX_TRACKED_MOMENTS} the command line builds; use cumulant:K with K <= {fit}"
+            )
+
+
+def build_system(sde, spec: str):
+    """``make_system(sde, spec)`` after :func:`check_closure_size`."""
+    check_closure_size(sde, spec)
+    return make_system(sde, spec)
+
+
+# -- values ----------------------------------------------------------------------------------
+def floats(text: str, what: str) -> np.ndarray:
+    """Comma-separated finite numbers; an empty entry (``1,,0``), ``nan`` or ``inf`` is an error."""
+    items = [v.strip() for v in text.split(",")]
+    if all(v == "" for v in items):
         raise CliError(f"{what}: no numbers given")
+    vals = []
+    for i, v in enumerate(items, start=1):
+        if v == "":
+            raise CliError(f"{what} {text!r}: entry {i} is empty; write every value, e.g. 1,0,0")
+        try:
+            vals.append(float(v))
+        except ValueError:
+            raise CliError(f"{what} {text!r}: entry {i} ({v!r}) is not a number") from None
+        if not math.isfinite(vals[-1]):
+            raise CliError(f"{what} {text!r}: entry {i} is {v}; every value must be finite")
     return np.array(vals)
 
 
@@ -50,6 +187,8 @@ def parse_sets(items: list[str], sde) -> dict[str, np.ndarray]:
         name = name.strip()
         if name not in sde.param_names:
             raise CliError(f"--set {name}: unknown parameter; {sde.name!r} has {list(sde.param_names)}")
+        if name in values:
+            raise CliError(f"--set {name}: given twice; give each parameter once")
         shape = sde.param(name).shape
         arr = floats(text, f"--set {name}")
         if arr.size != int(np.prod(shape)):
@@ -71,15 +210,84 @@ def cov0_option(text: str | None, default: np.ndarray, n: int) -> np.ndarray:
     raise CliError(f"--cov0: expected 1 (times I), {n} (diagonal) or {n * n} (row-major matrix) values, got {arr.size}")
 
 
-def time_grid(t_final: float, dt_out: float) -> np.ndarray:
-    if not (t_final > 0 and dt_out > 0):
-        raise CliError(f"--t-final and --dt-out must be > 0, got {t_final} and {dt_out}")
-    k = int(round(t_final / dt_out))
+# -- sizes and paths, checked before any work ------------------------------------------------
+def check_grid_size(sde, nt: int, *, who: str) -> None:
+    """A ``CliError`` when ``nt`` output times of ``sde`` would not fit the memory budget of
+    :func:`casmom.checks.check_memory`: the result holds ``t``, ``mean``, ``cov`` and three
+    series per invariant (8 bytes each), and the integrator and conversions about two copies more."""
+    n, m = sde.n, len(sde.invariants)
+    per_time = 1 + n + n * n + 3 * m
+    try:
+        check_memory({f"{nt:,} output times x {per_time} values x 3 copies": 24 * nt * per_time}, None,
+                     who=who, fix="use a larger --dt-out or a smaller --t-final")
+    except MemoryBudgetError as exc:
+        raise CliError(str(exc)) from None
+
+
+def time_grid(t_final: float, dt_out: float, sde=None, *, who: str = "casmom") -> np.ndarray:
+    """``0, dt_out, ..., t_final``: both finite and > 0, ``t_final`` a whole number of steps,
+    and (given ``sde``) the result's arrays within the memory budget -- before allocating it."""
+    if not (math.isfinite(t_final) and math.isfinite(dt_out) and t_final > 0 and dt_out > 0):
+        raise CliError(f"--t-final and --dt-out must be finite and > 0, got {t_final:g} and {dt_out:g}")
+    k = round(t_final / dt_out)
     if k < 1 or abs(k * dt_out - t_final) > 1e-9 * max(1.0, t_final):
-        raise CliError(f"--t-final {t_final} is not a whole number of --dt-out {dt_out} steps")
+        raise CliError(f"--t-final {t_final:g} is not a whole number of --dt-out {dt_out:g} steps")
+    if sde is not None:
+        check_grid_size(sde, k + 1, who=who)
     return np.linspace(0.0, t_final, k + 1)
 
 
+def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
+    """Refuse ``samples x ceil(t_final / dt)`` path-steps above :data:`MAX_PATH_STEPS`
+    (when the step is known before the run)."""
+    if dt is None:
+        return
+    steps = math.ceil(t_final / dt * (1 - 1e-12))
+    if samples * steps > MAX_PATH_STEPS:
+        raise CliError(
+            f"Monte Carlo of {samples:,} paths x {steps:,} steps (t_final {t_final:g} / dt {dt:g}) = "
+            f"{samples * steps:.2g} path-steps, more than the {MAX_PATH_STEPS:.0e} the command line runs; "
+            f"use fewer --samples, a larger --dt or a smaller --t-final"
+        )
+
+
+def check_out_dir(path: str, option: str = "--out") -> Path:
+    """An output folder that exists and is writable, or that can be created (its nearest
+    existing ancestor is a writable folder)."""
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise CliError(f"{option} {path}: exists and is not a folder; give a folder name")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise CliError(f"{option} {path}: the folder is not writable")
+        return p
+    anc = p.absolute().parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+        raise CliError(f"{option} {path}: cannot be created, {str(anc)!r} is not a writable folder")
+    return p
+
+
+def out_file(path: str | None, option: str, suffixes: tuple[str, ...]) -> Path | None:
+    """:func:`casmom.files.check_writable` for a file option, its message as a ``CliError``."""
+    if path is None:
+        return None
+    if Path(path).suffix.lower() not in suffixes:
+        raise CliError(f"{option} {path}: use a {' or '.join(suffixes)} file name")
+    try:
+        p = check_writable(path, what=option)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:  # permissions can say yes where the file system says no (root, read-only mounts, /proc)
+        with tempfile.TemporaryFile(dir=p.parent if str(p.parent) else "."):
+            pass
+    except OSError as exc:
+        raise CliError(f"{option} {path}: cannot create a file in {str(p.parent)!r} ({exc.strerror or exc})") from None
+    return p
+
+
+# -- output ----------------------------------------------------------------------------------
 def closure_label(desc: dict) -> str:
     """'cumulant:6', 'gaussian (fifth)', 'linearized': the closure as a user would name it."""
     rule = desc.get("rule")
@@ -109,19 +317,31 @@ def print_summary(sol, out=sys.stdout) -> None:
 
 
 def case_inputs(args):
-    """Model, parameters, initial state and time grid from the options shared by run/mc/validate."""
-    if getattr(args, "out", None) and Path(args.out).suffix not in (".json", ".npz"):
-        raise CliError(f"--out {args.out}: use a .json or .npz file name")
+    """Model, parameters, initial state and time grid from the options shared by run/mc/validate,
+    after every check that needs no computation: output paths (``--out``, ``--plot``), the
+    closure's name and size, the grid's memory and the Monte Carlo work."""
+    who = f"casmom {args.command}"
+    out_file(getattr(args, "out", None), "--out", OUT_SUFFIXES)
+    out_file(getattr(args, "plot", None), "--plot", PLOT_SUFFIXES)
     case = get_case(args.model)
     sde = case.factory()
     params = parse_sets(args.set, sde)
     mean0 = case.mean0 if args.mean0 is None else floats(args.mean0, "--mean0")
+    if np.size(mean0) != sde.n:
+        raise CliError(f"--mean0: expected {sde.n} values (one per state {list(sde.state_names)}), got {np.size(mean0)}")
     cov0 = cov0_option(args.cov0, case.cov0, sde.n)
-    t = time_grid(args.t_final or case.t_final, args.dt_out or case.dt_out)
+    t_final = case.t_final if args.t_final is None else args.t_final
+    dt_out = case.dt_out if args.dt_out is None else args.dt_out
+    t = time_grid(t_final, dt_out, sde, who=who)
+    if getattr(args, "closure", "absent") != "absent":
+        check_closure_size(sde, args.closure or case.closure)
+    if getattr(args, "samples", None) is not None:
+        check_mc_work(args.samples, t_final, args.dt if args.dt is not None else case.mc_dt)
     return case, sde, params, mean0, cov0, t
 
 
 def write_result(result, out: str | None) -> None:
+    """``result.to_npz`` or ``.to_json`` (both atomic: see :mod:`casmom.files`)."""
     if out:
         path = Path(out)
         if path.suffix == ".npz":
@@ -131,21 +351,49 @@ def write_result(result, out: str | None) -> None:
         print(f"wrote {path}")
 
 
+def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
+    """``fig.savefig`` to a temporary name beside ``path``, renamed into place (atomic)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".").lower() or "png", dpi=dpi)
+    return path
+
+
+def progress_wanted(args) -> bool:
+    """``--progress``: a bar (and a hint if tqdm is missing); ``--quiet``: none; neither: a bar
+    only when stderr is a terminal and tqdm is installed, never a hint."""
+    if args.progress:
+        return True
+    if args.quiet:
+        return False
+    return sys.stderr.isatty() and importlib.util.find_spec("tqdm") is not None
+
+
+def format_dt(asked: float | None, used) -> str:
+    """The Monte Carlo step for a summary line: as asked when that is the step used (``0.05``,
+    not the ``0.050000000000000044`` of interval / steps), else the step used, 6 digits."""
+    if not isinstance(used, (int, float)):
+        return str(used)
+    if asked is not None and math.isclose(asked, used, rel_tol=1e-9):
+        return f"{asked:g}"
+    return f"{used:.6g}" + ("" if asked is None else f" (asked {asked:g}; a whole number of steps per output)")
+
+
 def add_case_options(q, closure=True, out=True) -> None:
     """The options every model run takes: model, closure, parameters, initial state, time grid, output."""
     q.add_argument("model", help="model name (see `casmom models`)")
     if closure:
-        q.add_argument("--closure", default=None, help=CLOSURE_HELP)
+        q.add_argument("--closure", default=None, type=closure_spec, help=closure_help())
     q.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="set a parameter, e.g. J=10,12,14 (repeatable; names, units and defaults: `casmom models`)")
     q.add_argument("--mean0", default=None,
                    help="initial mean, comma-separated, in the state's units (default: the model's)")
     q.add_argument("--cov0", default=None,
                    help="initial covariance: v (times I), n variances or n*n row-major values "
                         "(default: the model's)")
-    q.add_argument("--t-final", type=float, default=None,
+    q.add_argument("--t-final", type=positive_float, default=None,
                    help="final time in the model's time unit (default: the model's: rigid-body 100 s, "
                         "two-body 10 TU, ornstein-uhlenbeck 5)")
-    q.add_argument("--dt-out", type=float, default=None,
+    q.add_argument("--dt-out", type=positive_float, default=None,
                    help="output spacing, same unit (default: the model's: 0.1 s, 0.05 TU, 0.05)")
     if out:
         q.add_argument("--out", default=None, help="write the result to FILE.json or FILE.npz")
@@ -153,10 +401,13 @@ def add_case_options(q, closure=True, out=True) -> None:
 
 def add_mc_options(q) -> None:
     """The Monte Carlo options of ``mc`` and ``validate``."""
-    q.add_argument("--samples", type=int, default=10_000, help="Monte Carlo paths")
-    q.add_argument("--seed", type=int, default=0, help="seed of the random streams")
-    q.add_argument("--dt", type=float, default=None,
+    q.add_argument("--samples", type=count(2, MAX_SAMPLES), default=10_000, help="Monte Carlo paths (2 .. 1e9)")
+    q.add_argument("--seed", type=count(0), default=0, help="seed of the random streams (an integer >= 0)")
+    q.add_argument("--dt", type=positive_float, default=None,
                    help="time step, model's time unit (default: the model's validated step -- two-body "
                         "0.05/32 TU -- else the output spacing, refined if stiff)")
     q.add_argument("--scheme", default="auto", help="em, heun, platen or auto (heun for additive noise)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    bar = q.add_mutually_exclusive_group()
+    bar.add_argument("--progress", action="store_true", help="a progress bar (needs tqdm)")
+    bar.add_argument("--quiet", action="store_true",
+                     help="no progress bar (default: a bar only on a terminal with tqdm installed)")

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..codegen import export_model
 from ..models import MODELS
-from .common import HelpFormatter
+from .common import HelpFormatter, closure_help, closure_spec, count
 
 __all__ = ["add_export_parsers"]
 
@@ -16,10 +16,10 @@ def add_export_parsers(sub) -> None:
     e = sub.add_parser("export", help="write the moment ODE as C99 sources, a header, main.c and a Makefile",
                        formatter_class=HelpFormatter)
     e.add_argument("model", help="model name (see `casmom models`)")
-    e.add_argument("--closure", default=None, help="closure (default: the model's)")
+    e.add_argument("--closure", default=None, type=closure_spec, help=closure_help())
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--prefix", default=None, help="C name prefix (default: from the model name)")
-    e.add_argument("--steps-per-output", type=int, default=4, help="RK4 steps per output interval in the C propagator")
+    e.add_argument("--steps-per-output", type=count(1, 10**6), default=4, help="RK4 steps per output interval in the C propagator")
     e.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
     e.set_defaults(func=_cmd_export)
 

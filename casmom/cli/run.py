@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..moments import make_system
 from ..montecarlo import monte_carlo
-from ..plot import plot_invariant, plot_states
+from ..plot import nonnegative_invariants, plot_invariant, plot_states, time_label
 from ..propagate import propagate
 from ..validate import validate
-from .common import CliError, HelpFormatter, add_case_options, add_mc_options, case_inputs, print_summary, write_result
+from .common import (
+    HelpFormatter,
+    PLOT_SUFFIXES,
+    add_case_options,
+    add_mc_options,
+    build_system,
+    case_inputs,
+    format_dt,
+    positive_float,
+    print_summary,
+    progress_wanted,
+    save_figure,
+    write_result,
+)
 
 __all__ = ["add_run_parsers"]
 
@@ -19,7 +31,7 @@ def add_run_parsers(sub) -> None:
     r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
                        formatter_class=HelpFormatter)
     add_case_options(r)
-    r.add_argument("--plot", default=None, help="write a figure to FILE.png")
+    r.add_argument("--plot", default=None, help=f"write a figure to FILE ({', '.join(PLOT_SUFFIXES)})")
     r.set_defaults(func=_cmd_run)
 
     mc = sub.add_parser("mc", help="Monte Carlo sample moments with standard errors",
@@ -32,23 +44,23 @@ def add_run_parsers(sub) -> None:
                        formatter_class=HelpFormatter)
     add_case_options(v, out=False)
     add_mc_options(v)
-    v.add_argument("--level", type=float, default=4.0, help="|z| above which a comparison fails")
+    v.add_argument("--level", type=positive_float, default=4.0, help="|z| above which a comparison fails")
     v.set_defaults(func=_cmd_validate)
 
 
 def _cmd_run(args) -> int:
     case, sde, params, mean0, cov0, t = case_inputs(args)
-    system = make_system(sde, args.closure or case.closure)
+    system = build_system(sde, args.closure or case.closure)
     sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
     print_summary(sol)
     write_result(sol, args.out)
     if args.plot:
-        _plot_run(sol, args.plot)
+        _plot_run(sol, args.plot, nonnegative_invariants(sde, sol.meta.get("params")))
         print(f"wrote {args.plot}")
     return 0 if sol.success else 1
 
 
-def _plot_run(sol, path: str) -> None:
+def _plot_run(sol, path: str, nonnegative=frozenset()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -58,27 +70,29 @@ def _plot_run(sol, path: str) -> None:
     fig, axes = plt.subplots(rows, 1, figsize=(7, 2.2 * rows), sharex=True, squeeze=False)
     axes = axes[:, 0]
     plot_states(sol, axes=axes[: sol.mean.shape[1]])
+    axes[sol.mean.shape[1] - 1].set_xlabel("")  # the time axis is labelled once, at the bottom
     for ax, name in zip(axes[sol.mean.shape[1]:], sol.invariants, strict=True):
-        plot_invariant(sol, name, ax=ax)
-    axes[-1].set_xlabel("t")
+        plot_invariant(sol, name, ax=ax, nonnegative=name in nonnegative)
+    axes[-1].set_xlabel(time_label(sol))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
 
 
 def _monte_carlo(args, case, sde, params, mean0, cov0, t):
-    if args.samples < 2:
-        raise CliError(f"--samples must be >= 2, got {args.samples}")
     dt = args.dt if args.dt is not None else case.mc_dt
     return monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=args.samples, seed=args.seed, params=params,
-                       dt=dt, scheme=args.scheme, progress=not args.quiet)
+                       dt=dt, scheme=args.scheme, progress=progress_wanted(args))
 
 
 def _cmd_mc(args) -> int:
     case, sde, params, mean0, cov0, t = case_inputs(args)
     mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
     k = len(mc.t) - 1
-    print(f"model {sde.name}  Monte Carlo {mc.samples} paths  scheme {mc.meta.get('scheme')}  dt {mc.meta.get('dt')}"
+    dt = format_dt(args.dt if args.dt is not None else case.mc_dt, mc.meta.get("dt"))
+    print(f"model {sde.name}  Monte Carlo {mc.samples} paths  scheme {mc.meta.get('scheme')}  dt {dt}"
           f"  seed {args.seed}  status {mc.status}")
     print(f"{'':>10} {'mean':>14} {'s.e.':>11} {'std':>14}   at t = {mc.t[k]:g}")
     for i, nm in enumerate(sde.state_names):
@@ -94,7 +108,7 @@ def _cmd_mc(args) -> int:
 
 def _cmd_validate(args) -> int:
     case, sde, params, mean0, cov0, t = case_inputs(args)
-    system = make_system(sde, args.closure or case.closure)
+    system = build_system(sde, args.closure or case.closure)
     sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
     mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
     report = validate(sol, mc, level=args.level)

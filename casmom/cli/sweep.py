@@ -19,11 +19,28 @@ import time
 import numpy as np
 
 from ..models import get_case
-from ..moments import make_system
 from ..sweep import LocalBackend, sweep
-from .common import HelpFormatter, cov0_option, floats, parse_sets, time_grid
+from ..sweep.spec import target
+from .common import (
+    CliError,
+    HelpFormatter,
+    build_system,
+    closure_help,
+    closure_spec,
+    count,
+    cov0_option,
+    floats,
+    out_file,
+    parse_sets,
+    positive_float,
+    time_grid,
+)
 
-__all__ = ["add_sweep_parser", "parse_grid_item"]
+__all__ = ["add_sweep_parser", "parse_grid_item", "MAX_AXIS_VALUES"]
+
+#: Most values one ``--grid`` range may give (``num`` of ``start:stop:num``); the sweep's own
+#: memory guard then checks the product of the axes.
+MAX_AXIS_VALUES = 10**7
 
 
 def parse_grid_item(item: str, option: str = "--grid") -> tuple[str, np.ndarray]:
@@ -44,16 +61,14 @@ def parse_grid_item(item: str, option: str = "--grid") -> tuple[str, np.ndarray]
             num = int(parts[2])
         except ValueError:
             raise ValueError(f"{option} {item!r}: start and stop must be numbers and num an integer") from None
+        if not (np.isfinite(start) and np.isfinite(stop)):
+            raise ValueError(f"{option} {item!r}: start and stop must be finite numbers")
         if num < 1:
             raise ValueError(f"{option} {item!r}: num must be >= 1 (the number of values), got {num}")
+        if num > MAX_AXIS_VALUES:
+            raise ValueError(f"{option} {item!r}: num must be <= {MAX_AXIS_VALUES:.0e} values per axis, got {num}")
         return name, np.linspace(start, stop, num)
-    try:
-        vals = np.array([float(v) for v in text.split(",") if v.strip()])
-    except ValueError:
-        raise ValueError(f"{option} {item!r}: expected comma-separated numbers after '='") from None
-    if vals.size == 0:
-        raise ValueError(f"{option} {item!r}: no values given")
-    return name, vals
+    return name, floats(text, f"{option} {name}")
 
 
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
@@ -94,19 +109,19 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     )
     s.add_argument("--backend", choices=["local", "dask"], default="local", help="where chunks run")
     s.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler, e.g. tcp://HOST:8786")
-    s.add_argument("--threads", type=int, default=None, help="local threads (default: all cores)")
-    s.add_argument("--closure", default=None, help="closure (default: the model's)")
+    s.add_argument("--threads", type=count(1, 4096), default=None, help="local threads (default: all cores)")
+    s.add_argument("--closure", default=None, type=closure_spec, help=closure_help())
     s.add_argument("--set", action="append", metavar="NAME=v1,v2,...", help="fix a parameter (repeatable)")
     s.add_argument("--mean0", default=None, help="initial mean, comma-separated (default: the model's)")
     s.add_argument("--cov0", default=None, help="initial covariance: v (times I), n variances or n*n values")
-    s.add_argument("--t-final", type=float, default=None, help="final time (default: the model's)")
+    s.add_argument("--t-final", type=positive_float, default=None, help="final time (default: the model's)")
     s.add_argument(
         "--dt-out",
-        type=float,
+        type=positive_float,
         default=None,
         help="output spacing, for series outputs (@t, @TIME); default: the model's",
     )
-    s.add_argument("--chunk-size", type=int, default=None, help="points per chunk (and per checkpoint file)")
+    s.add_argument("--chunk-size", type=count(1), default=None, help="points per chunk (and per checkpoint file)")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
     s.add_argument("--out", required=True, metavar="FILE", help="result file, .nc (NetCDF) or .npz")
     s.set_defaults(func=_cmd_sweep)
@@ -114,7 +129,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _cmd_sweep(args) -> int:
-
+    out_file(args.out, "--out", (".nc", ".npz"))
     case = get_case(args.model)
     sde = case.factory()
     grid = dict(parse_grid_item(item, "--grid") for item in args.grid)
@@ -125,20 +140,30 @@ def _cmd_sweep(args) -> int:
         raise ValueError("--zip: a name is given twice; give each zipped name once")
     if not grid and not zipped:
         raise ValueError("nothing to sweep: give at least one --grid NAME=start:stop:num (or --zip NAME=v1,v2,...)")
+    for option, names in (("--grid", grid), ("--zip", zipped)):
+        for name in names:
+            _scalar_axis(name, sde, option)
     params = parse_sets(args.set, sde)
     mean0 = case.mean0 if args.mean0 is None else floats(args.mean0, "--mean0")
     cov0 = cov0_option(args.cov0, case.cov0, sde.n)
-    t_final = args.t_final or case.t_final
+    t_final = case.t_final if args.t_final is None else args.t_final
+    dt_out = case.dt_out if args.dt_out is None else args.dt_out
     series = any("@" in o and o.split("@", 1)[1].strip() not in ("", "T") for o in (args.outputs or []))
-    t = time_grid(t_final, args.dt_out or case.dt_out) if (series or args.dt_out) else np.array([0.0, t_final])
+    if series or args.dt_out is not None:
+        t = time_grid(t_final, dt_out, sde, who="casmom sweep")
+    else:
+        t = np.array([0.0, t_final])
     sens = False if args.sensitivities is None else [v.strip() for v in _split_names(args.sensitivities)]
     if args.backend == "local":
         if args.scheduler is not None:
             raise ValueError("--scheduler needs --backend dask")
         backend = LocalBackend(threads=args.threads) if args.threads else "local"
     else:
+        if args.threads is not None:
+            raise CliError("--threads sets the local backend's threads; with --backend dask the workers are the "
+                           "scheduler's (size them there), so drop --threads")
         backend = "dask"
-    system = make_system(sde, args.closure or case.closure)
+    system = build_system(sde, args.closure or case.closure)
     tic = time.perf_counter()
     try:
         res = sweep(
@@ -178,6 +203,21 @@ def _cmd_sweep(args) -> int:
         print(f"  point {index} {res.point(index)}: {status}: {message}", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0 if counts.get("success", 0) == npts else 1
+
+
+def _scalar_axis(name: str, sde, option: str) -> None:
+    """A product axis of ``start:stop:num`` values must be one number per point: a whole
+    vector parameter (``J=10:14:3``) would be read as the single point ``J = (10, 12, 14)``."""
+    try:
+        shape = target(name, sde)["shape"]
+    except ValueError:
+        return  # the sweep names the unknown name with the valid ones
+    if shape:
+        example = f"{name}[1]" if len(shape) == 1 else f"{name}[0,1]"
+        raise CliError(
+            f"{option} {name}=...: {name!r} has shape {shape}, so its values would make one point, not an axis; "
+            f"name a component, e.g. {option} {example}=10:14:3 (one axis per component)"
+        )
 
 
 def _split_names(text: str) -> list[str]:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_write
 from ..solution import InvariantMoments, MomentHistory, Solution, jsonable
 from ..status import Status
 
@@ -103,7 +104,7 @@ class MonteCarloResult(MomentHistory):
         """The JSON text of :meth:`to_dict`; written to ``path`` if given."""
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
         if path is not None:
-            Path(path).write_text(text)
+            atomic_write(path, text)  # a temporary name beside path, renamed into place
         return text
 
     def to_npz(self, path: str | Path) -> None:
@@ -120,7 +121,12 @@ class MonteCarloResult(MomentHistory):
             arrays["paths"] = self.paths
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message,
                 "samples": int(self.samples), "meta": jsonable(dict(self.meta))}
-        np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+        atomic_write(path, write)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> MonteCarloResult:
