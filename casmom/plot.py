@@ -13,7 +13,7 @@ the band is instead the same central probability of the log-normal with the same
 variance:  ``s^2 = ln(1 + v / m^2)``, ``mu = ln m - s^2 / 2``, band
 ``[exp(mu - b s), exp(mu + b s)]`` -- positive, and wider above the mean than below, as a
 skewed non-negative quantity is.  A Gaussian band of a quantity not known to be
-non-negative that crosses zero says so in its legend.
+non-negative that crosses zero below a non-negative mean says so in its legend.
 
 Labels read ``E[K] [J]``, ``Var K [(J)^2]``, ``w1 [rad/s]``, ``t [s]``: the units are the
 SDE's (``sde.units``, carried in ``Solution.meta["units"]``).
@@ -154,10 +154,10 @@ def _coverage(band: float) -> str:
     return f"{100 * math.erf(band / math.sqrt(2)):.3g}%"
 
 
-def _band_label(what: str, band: float, nonnegative: bool, lo: np.ndarray) -> str:
+def _band_label(what: str, band: float, nonnegative: bool, mean: np.ndarray, lo: np.ndarray) -> str:
     if nonnegative:
         return f"{what}: central {_coverage(band)} of the moment-matched log-normal (≥ 0)"
-    note = "; its lower edge is below 0" if np.any(lo < 0) else ""
+    note = "; it crosses 0 below the mean" if np.any((lo < 0) & (np.asarray(mean) >= 0)) else ""
     return f"{what} ± {band:g}σ{note}"
 
 
@@ -177,7 +177,7 @@ def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which
         arts += ax.plot(sol.t, inv.mean, "C0", label=f"E[{name}] (moment ODE)")
         lo, hi = moment_band(inv.mean, inv.var, band, nonnegative)
         arts.append(ax.fill_between(sol.t, lo, hi, color="C0", alpha=0.15,
-                                    label=_band_label(f"{name} (moment ODE)", band, nonnegative, lo)))
+                                    label=_band_label(f"{name} (moment ODE)", band, nonnegative, inv.mean, lo)))
     else:
         arts += ax.plot(sol.t, inv.var, "C0", label=f"Var {name} (moment ODE)")
     if mc is not None:
@@ -190,7 +190,7 @@ def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which
                                         label=f"MC ± {band:g} s.e."))
         if which == "mean":
             lo, hi = moment_band(m.mean, m.var, band, nonnegative)
-            arts += ax.plot(mc.t, hi, "C1:", label=_band_label(f"{name} (MC sample)", band, nonnegative, lo))
+            arts += ax.plot(mc.t, hi, "C1:", label=_band_label(f"{name} (MC sample)", band, nonnegative, m.mean, lo))
             arts += ax.plot(mc.t, lo, "C1:")
     unit = _units(sol).get(name, "")
     ax.set_ylabel(_with_unit(f"E[{name}]", unit) if which == "mean" else _with_unit(f"Var {name}", unit, 2))

@@ -145,3 +145,42 @@ def test_bad_inputs():
     renamed = Solution(sol.t, sol.mean, sol.cov, {}, ("y",))
     with pytest.raises(ValueError, match=r"state names differ: solution \['y'\] vs Monte Carlo \['x'\]"):
         validate(renamed, mc)
+
+
+def _series(z, exact=False):
+    """A 1-state pair whose mean[x] comparison has the given z (se 1, moment 0, mc = -z)."""
+    z = np.asarray(z, float)
+    t = np.arange(z.size, dtype=float)
+    one = np.ones(z.size)
+    sol = Solution(t, np.zeros((z.size, 1)), one[:, None, None], {}, ("x",),
+                   meta={"equations": {"mean[x]": {"exact": exact}}})
+    mc = MonteCarloResult(t, -z[:, None], one[:, None, None], one[:, None], 0.1 * one[:, None, None], {}, ("x",),
+                          samples=100, count=100 * one)
+    return sol, mc
+
+
+def test_a_trend_is_never_called_no_systematic_trend():
+    # |z| rises steadily (rank correlation 1 by construction) but the large z change sign, so the
+    # closure's signature (one sign) is missing: the note must say there is a trend, not "no trend".
+    # Worst |z| = 3.6 over 10 comparisons: chance 10 erfc(3.6 / sqrt 2) = 3e-3, not beyond sampling.
+    z = [0.0, 0.3, -0.6, 0.9, -1.2, 1.5, -1.8, 2.1, -3.5, 3.6]
+    sol, mc = _series(z)
+    c = validate(sol, mc, level=3.0)["mean[x]"]
+    np.testing.assert_allclose(c.z, z, atol=1e-12)
+    assert c.cause == "sampling" and "no systematic trend" not in c.note
+    assert "trends with time (rank correlation 1.00)" in c.note and "change sign" in c.note
+    # |z| falling with time (rank correlation -1) is a trend too
+    c = validate(*_series(z[::-1]), level=3.0)["mean[x]"]
+    assert "no systematic trend" not in c.note and "rank correlation -1.00" in c.note
+    # and a flat, sign-changing series is the case the phrase is for
+    flat = [0.0, 3.5, -0.2, 0.1, -3.4, 0.3, 0.2, -3.6, 0.1, 0.2]
+    c = validate(*_series(flat), level=3.0)["mean[x]"]
+    assert "no systematic trend" in c.note
+
+
+def test_format_prints_dt_to_six_digits():
+    # monte_carlo stores the step as interval / steps: 0.1 / 2 = 0.05 exactly, but 0.15 / 3 is not
+    sol, mc = _series([0.0, 0.1, 0.2])
+    mc = MonteCarloResult(mc.t, mc.mean, mc.cov, mc.mean_se, mc.cov_se, {}, ("x",), samples=100, count=mc.count,
+                          meta={"dt": 0.15 / 3})
+    assert 0.15 / 3 != 0.05 and " dt 0.05)" in validate(sol, mc).format()

@@ -328,7 +328,8 @@ def case_inputs(args):
     params = parse_sets(args.set, sde)
     mean0 = case.mean0 if args.mean0 is None else floats(args.mean0, "--mean0")
     if np.size(mean0) != sde.n:
-        raise CliError(f"--mean0: expected {sde.n} values (one per state {list(sde.state_names)}), got {np.size(mean0)}")
+        raise CliError(f"--mean0: expected {sde.n} values (one per state {list(sde.state_names)}), "
+                       f"got {np.size(mean0)}")
     cov0 = cov0_option(args.cov0, case.cov0, sde.n)
     t_final = case.t_final if args.t_final is None else args.t_final
     dt_out = case.dt_out if args.dt_out is None else args.dt_out

@@ -19,7 +19,8 @@ def add_export_parsers(sub) -> None:
     e.add_argument("--closure", default=None, type=closure_spec, help=closure_help())
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--prefix", default=None, help="C name prefix (default: from the model name)")
-    e.add_argument("--steps-per-output", type=count(1, 10**6), default=4, help="RK4 steps per output interval in the C propagator")
+    e.add_argument("--steps-per-output", type=count(1, 10**6), default=4,
+                   help="RK4 steps per output interval in the C propagator")
     e.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
     e.set_defaults(func=_cmd_export)
 

@@ -9,8 +9,8 @@ from ..plot import nonnegative_invariants, plot_invariant, plot_states, time_lab
 from ..propagate import propagate
 from ..validate import validate
 from .common import (
-    HelpFormatter,
     PLOT_SUFFIXES,
+    HelpFormatter,
     add_case_options,
     add_mc_options,
     build_system,

@@ -69,7 +69,8 @@ def _cmd_study(args) -> int:
                 "--closure applies to the rigid-body study only: the two-body study compares its fixed set "
                 "(gaussian, gaussian:sr3, linearized); use `casmom validate two-body --closure ...` for another"
             )
-        check_mc_work(args.samples if args.no_halving else args.samples * 3 // 2, t_final, _TWO_BODY_DT)  # + half the steps at 2 dt
+        # the halving run adds as many paths at 2 dt: half the steps again
+        check_mc_work(args.samples if args.no_halving else args.samples * 3 // 2, t_final, _TWO_BODY_DT)
         two_body_study(samples=args.samples, seed=args.seed, out=out, t_final=t_final, dt=_TWO_BODY_DT,
                        echo=True, halving=not args.no_halving)
     return 0
