@@ -313,7 +313,10 @@ def test_a_sigkill_during_a_write_leaves_an_old_or_a_complete_file(tmp_path):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
     p = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True, env=env)
     assert p.stdout.readline().strip() == "0"  # one complete write done
-    time.sleep(0.15)  # now somewhere inside a later write
+    deadline = time.monotonic() + 30
+    while not any(q.name.startswith(".big.npz.") for q in tmp_path.iterdir()):  # a later write has begun
+        assert time.monotonic() < deadline and p.poll() is None
+        time.sleep(0.001)
     p.send_signal(signal.SIGKILL)
     p.wait()
     z = np.load(out)
