@@ -158,7 +158,8 @@ _NUMBER_CASES = [
     (["mc", "rigid-body", "--samples", "1"], "expected a whole number >= 2"),
     (["mc", "rigid-body", "--seed", "-1"], "argument --seed: expected a whole number >= 0"),
     (["mc", "rigid-body", "--dt", "nan"], "argument --dt: expected a finite number"),
-    (["mc", "rigid-body", "--dt", "1e-9", "--samples", "1e6"], "path-steps, more than the 1e+12"),
+    (["mc", "rigid-body", "--dt", "1e-9", "--t-final", "1"], "is 1,000,000,000 steps per path, more than the 1e+07"),
+    (["mc", "rigid-body", "--dt", "1e-5", "--samples", "1e9"], "path-steps, more than the 1e+12"),
     (["mc", "rigid-body", "--t-final", "1e9"], "use a larger --dt-out or a smaller --t-final"),
     (["validate", "rigid-body", "--dt-out", "0"], "argument --dt-out: expected a number > 0"),
     (["validate", "rigid-body", "--samples", "1e12"], "expected a whole number <= 1e+09"),
@@ -173,8 +174,8 @@ _NUMBER_CASES = [
     (["sweep", "rigid-body", "--grid", "J[1]=10:14:1000000000000", "--out", "s.npz"], "values per axis"),
     (["sweep", "rigid-body", "--grid", "J[1]=10:14:3", "--closure", "cumulant:100", "--out", "s.npz"],
      "tracks 176,850 moments"),
-    (["sweep", "rigid-body", "--grid", "J=10:14:3", "--out", "s.npz"], "name a component, e.g. --grid J[1]=10:14:3"),
-    (["sweep", "rigid-body", "--zip", "Q=1,2,3", "--out", "s.npz"], "name a component, e.g. --zip Q[1]"),
+    (["sweep", "rigid-body", "--grid", "J=10:14:3", "--out", "s.npz"], "name a component, e.g. --grid J[1]=start:stop:num"),
+    (["sweep", "rigid-body", "--zip", "Q=1,2,3", "--out", "s.npz"], "name a component, e.g. --zip Q[1]=v1,v2,..."),
     (["sweep", "rigid-body", "--grid", "J[1]=10:14:3", "--backend", "dask", "--threads", "2", "--out", "s.npz"],
      "drop --threads"),
     (["study", "rigid-body", "--samples", "1e12"], "argument --samples: expected a whole number <= 1e+09"),
@@ -248,9 +249,11 @@ def test_output_paths_fail_before_the_computation(make_argv, msg, tmp_path, caps
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a file system that refuses new files (/proc)")
 def test_unwritable_place_fails_before_the_computation(capsys, no_work):
-    # /proc refuses new files even to root, for whom os.access says yes: the check creates a probe file
+    # /proc refuses new files and folders even to root, for whom os.access says yes: the checks probe
     assert main(["run", "rigid-body", "--out", "/proc/casmom.json"]) == 2
     assert "cannot create a file in '/proc'" in capsys.readouterr().err
+    assert main(["study", "rigid-body", "--out", "/proc/casmom-study"]) == 2
+    assert "--out /proc/casmom-study: the folder cannot be created in '/proc'" in capsys.readouterr().err
 
 
 class _Killed(BaseException):
@@ -460,3 +463,17 @@ def test_two_body_state_units_are_split_by_block():
     odd = casmom.Solution(np.zeros(2), np.zeros((2, 3)), np.zeros((2, 3, 3)), {}, ("a", "b", "c"),
                           meta={"units": {"state": "m, m/s"}})
     assert state_units(odd) == ["", "", ""]  # 2 units over 3 states: not guessed
+
+
+@pytest.mark.parametrize("suffix", [".json", ".npz"])
+def test_a_monte_carlo_write_killed_midway_leaves_the_old_file(suffix, tmp_path, monkeypatch):
+    # MonteCarloResult.to_json / to_npz go through the same atomic writer as Solution's
+    out = tmp_path / f"mc{suffix}"
+    argv = ["mc", "ornstein-uhlenbeck", "--samples", "50", "--t-final", "0.1", "--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    old = out.read_bytes()
+    target, name, torn = {".json": (type(out), "write_text", _torn_text), ".npz": (np, "savez", _torn_savez)}[suffix]
+    monkeypatch.setattr(target, name, torn)
+    with pytest.raises(_Killed):
+        main(argv[:-2] + ["--seed", "1", "--out", str(out)])
+    assert out.read_bytes() == old and [p.name for p in tmp_path.iterdir()] == [out.name]

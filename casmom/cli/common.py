@@ -27,12 +27,13 @@ from ..closures.sigma_points import _RULES as _RULE_CLASSES
 from ..files import atomic_path, check_writable
 from ..models import get_case
 from ..moments import make_system
+from ..montecarlo.schemes import SCHEMES, pick_scheme
 
 __all__ = ["ArgumentParser", "HelpFormatter", "CliError", "finite_float", "positive_float", "count", "closure_spec",
            "rule_names", "closure_help", "check_closure_size", "build_system", "floats", "parse_sets",
            "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "check_out_dir", "out_file",
            "closure_label", "print_summary", "case_inputs", "write_result", "save_figure", "progress_wanted",
-           "format_dt", "add_case_options", "add_mc_options", "MAX_SAMPLES", "MAX_PATH_STEPS",
+           "format_dt", "add_case_options", "add_mc_options", "MAX_SAMPLES", "MAX_PATH_STEPS", "MAX_STEPS",
            "MAX_TRACKED_MOMENTS", "OUT_SUFFIXES", "PLOT_SUFFIXES"]
 
 #: Largest ``--samples``: 10^9 paths give a relative standard error of 3e-5 and take hours;
@@ -41,6 +42,9 @@ MAX_SAMPLES = 10**9
 #: Largest Monte Carlo work (paths x internal steps) the command line starts: about three
 #: hours at 10^8 path-steps per second.
 MAX_PATH_STEPS = 10**12
+#: Most internal steps per path the command line starts (``--dt 1e-9`` over 1 s is 10^9: a
+#: typo, not a run; 10^7 is the scale issue 13 names for the automatic step's guard).
+MAX_STEPS = 10**7
 #: Largest moment state a closure may build from the command line: ``cumulant:K`` tracks
 #: ``C(n + K, n) - 1`` moments of n states; building 455 of them (rigid body, K = 12) takes
 #: ~25 s on one core, and the cost grows faster than the count.
@@ -238,11 +242,16 @@ def time_grid(t_final: float, dt_out: float, sde=None, *, who: str = "casmom") -
 
 
 def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
-    """Refuse ``samples x ceil(t_final / dt)`` path-steps above :data:`MAX_PATH_STEPS`
-    (when the step is known before the run)."""
+    """Refuse more than :data:`MAX_STEPS` steps ``ceil(t_final / dt)`` per path or more than
+    :data:`MAX_PATH_STEPS` path-steps (when the step is known before the run)."""
     if dt is None:
         return
     steps = math.ceil(t_final / dt * (1 - 1e-12))
+    if steps > MAX_STEPS:
+        raise CliError(
+            f"--dt {dt:g} over --t-final {t_final:g} is {steps:,} steps per path, more than the {MAX_STEPS:.0e} the "
+            f"command line runs; use a larger --dt (or leave it out for the model's step)"
+        )
     if samples * steps > MAX_PATH_STEPS:
         raise CliError(
             f"Monte Carlo of {samples:,} paths x {steps:,} steps (t_final {t_final:g} / dt {dt:g}) = "
@@ -252,20 +261,23 @@ def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
 
 
 def check_out_dir(path: str, option: str = "--out") -> Path:
-    """An output folder that exists and is writable, or that can be created (its nearest
-    existing ancestor is a writable folder)."""
+    """An output folder that exists and takes a new file, or that can be created (a probe
+    folder is made and removed in its nearest existing ancestor): permissions alone say yes
+    to root and on read-only mounts."""
     p = Path(path)
-    if p.exists():
-        if not p.is_dir():
-            raise CliError(f"{option} {path}: exists and is not a folder; give a folder name")
-        if not os.access(p, os.W_OK | os.X_OK):
-            raise CliError(f"{option} {path}: the folder is not writable")
-        return p
-    anc = p.absolute().parent
+    if p.exists() and not p.is_dir():
+        raise CliError(f"{option} {path}: exists and is not a folder; give a folder name")
+    anc = p.absolute()
     while not anc.exists():
         anc = anc.parent
-    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
-        raise CliError(f"{option} {path}: cannot be created, {str(anc)!r} is not a writable folder")
+    if not anc.is_dir():
+        raise CliError(f"{option} {path}: cannot be created, {str(anc)!r} is not a folder")
+    try:
+        probe = tempfile.mkdtemp(prefix=".casmom-probe-", dir=anc)
+    except OSError as exc:
+        what = "is not writable" if p.exists() else f"cannot be created in {str(anc)!r}"
+        raise CliError(f"{option} {path}: the folder {what} ({exc.strerror or exc})") from None
+    os.rmdir(probe)
     return p
 
 
@@ -337,6 +349,7 @@ def case_inputs(args):
     if getattr(args, "closure", "absent") != "absent":
         check_closure_size(sde, args.closure or case.closure)
     if getattr(args, "samples", None) is not None:
+        pick_scheme(sde, args.scheme)  # a scheme that does not fit the model fails here, not after the moment ODE
         check_mc_work(args.samples, t_final, args.dt if args.dt is not None else case.mc_dt)
     return case, sde, params, mean0, cov0, t
 
@@ -407,7 +420,8 @@ def add_mc_options(q) -> None:
     q.add_argument("--dt", type=positive_float, default=None,
                    help="time step, model's time unit (default: the model's validated step -- two-body "
                         "0.05/32 TU -- else the output spacing, refined if stiff)")
-    q.add_argument("--scheme", default="auto", help="em, heun, platen or auto (heun for additive noise)")
+    q.add_argument("--scheme", default="auto", choices=["auto", *sorted(SCHEMES)],
+                   help="the sampler's scheme (auto: heun for additive noise, else platen)")
     bar = q.add_mutually_exclusive_group()
     bar.add_argument("--progress", action="store_true", help="a progress bar (needs tqdm)")
     bar.add_argument("--quiet", action="store_true",

@@ -214,9 +214,10 @@ def _scalar_axis(name: str, sde, option: str) -> None:
         return  # the sweep names the unknown name with the valid ones
     if shape:
         example = f"{name}[1]" if len(shape) == 1 else f"{name}[0,1]"
+        values = "start:stop:num" if option == "--grid" else "v1,v2,..."
         raise CliError(
             f"{option} {name}=...: {name!r} has shape {shape}, so its values would make one point, not an axis; "
-            f"name a component, e.g. {option} {example}=10:14:3 (one axis per component)"
+            f"name a component, e.g. {option} {example}={values} (one axis per component)"
         )
 
 
