@@ -386,6 +386,12 @@ def test_mc_prints_dt_as_given(capsys):
     out = capsys.readouterr().out
     assert " dt 0.05 " in out and "0.0500000" not in out
     assert cli_common.format_dt(0.03, 0.025) == "0.025 (asked 0.03; a whole number of steps per output)"
+    assert cli_common.format_dt(0.05, [0.05, 0.049999999999999996]) == "0.05"
+    # dt 0.05 on a 0.15 grid: 0.15 / 3 = 0.049999999999999996 in floating point
+    assert main(["mc", "ornstein-uhlenbeck", "--samples", "50", "--t-final", "0.3", "--dt-out", "0.15", "--dt", "0.05",
+                 "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert " dt 0.05 " in out and "0.04999" not in out
 
 
 def test_no_tqdm_hint_unless_a_bar_was_asked_for(monkeypatch, capsys):

@@ -386,6 +386,11 @@ def progress_wanted(args) -> bool:
 def format_dt(asked: float | None, used) -> str:
     """The Monte Carlo step for a summary line: as asked when that is the step used (``0.05``,
     not the ``0.050000000000000044`` of interval / steps), else the step used, 6 digits."""
+    if isinstance(used, (list, tuple)) and used and all(isinstance(v, (int, float)) for v in used):
+        lo, hi = min(used), max(used)  # a step per output interval (non-uniform grid)
+        if asked is not None and all(math.isclose(asked, v, rel_tol=1e-9) for v in used):
+            return f"{asked:g}"
+        return f"{lo:.6g}" if math.isclose(lo, hi, rel_tol=1e-9) else f"{lo:.6g} .. {hi:.6g} (per output interval)"
     if not isinstance(used, (int, float)):
         return str(used)
     if asked is not None and math.isclose(asked, used, rel_tol=1e-9):
