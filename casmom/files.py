@@ -48,11 +48,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb+") as fh:  # the bytes reach the disk before the rename makes them visible
             os.fsync(fh.fileno())
+        # mkstemp creates 0600; a result file gets the mode a plain open() would give it
+        os.chmod(tmp_path, 0o666 & ~_UMASK)
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+def _read_umask() -> int:
+    mask = os.umask(0)  # the only portable way to read it: set and restore at once (at import,
+    os.umask(mask)  # before any thread of ours can create a file in between)
+    return mask
+
+
+#: The process's umask when casmom was imported: the mode a result file gets is 0666 & ~umask.
+_UMASK = _read_umask()
 
 
 def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[Path], None]) -> Path:

@@ -101,6 +101,19 @@ class MomentHistory:
             )
         return np.asarray(higher[label], dtype=float)
 
+    @classmethod
+    def from_json(cls, path_or_text: str | Path):
+        """A result from the JSON text of :meth:`to_json` (a string starting with ``{``) or from
+        the file it names; ``FileNotFoundError`` naming a file that does not exist."""
+        if isinstance(path_or_text, str) and path_or_text.lstrip().startswith("{"):
+            return cls.from_dict(json.loads(path_or_text))
+        p = Path(path_or_text)
+        if not p.is_file():
+            what = "is a directory, not a file" if p.is_dir() else "does not exist"
+            raise FileNotFoundError(f"{cls.__name__}.from_json: {str(p)!r} {what}; pass the path of a file "
+                                    f"written by {cls.__name__}.to_json, or its JSON text")
+        return cls.from_dict(json.loads(p.read_text()))
+
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
         """The JSON text of ``to_dict()`` (the layout of ``casmom run`` / ``casmom mc``);
         written atomically to ``path`` if given."""
@@ -152,7 +165,12 @@ class Solution(MomentHistory):
                 arrays[f"{name}_{k}"] = np.asarray(v)
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
         meta["meta"] = jsonable(dict(self.meta))
-        np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+        atomic_write(path, write)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Solution:
@@ -172,12 +190,6 @@ class Solution(MomentHistory):
             message=d.get("message", ""),
             meta=d.get("meta", {}),
         )
-
-    @classmethod
-    def from_json(cls, path_or_text: str | Path) -> Solution:
-        p = Path(path_or_text)
-        text = p.read_text() if p.suffix == ".json" and p.exists() else str(path_or_text)
-        return cls.from_dict(json.loads(text))
 
 
 def jsonable(obj):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_write
 from ..solution import InvariantMoments, MomentHistory, Solution, jsonable
 from ..status import Status
 
@@ -113,7 +114,12 @@ class MonteCarloResult(MomentHistory):
             arrays["paths"] = self.paths
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message,
                 "samples": int(self.samples), "meta": jsonable(dict(self.meta))}
-        np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+        atomic_write(path, write)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> MonteCarloResult:
@@ -132,12 +138,6 @@ class MonteCarloResult(MomentHistory):
             message=d.get("message", ""),
             meta=meta,
         )
-
-    @classmethod
-    def from_json(cls, path_or_text: str | Path) -> MonteCarloResult:
-        p = Path(path_or_text)
-        text = p.read_text() if p.suffix == ".json" and p.exists() else str(path_or_text)
-        return cls.from_dict(json.loads(text))
 
     def to_solution(self) -> Solution:
         """The sample moments as a :class:`casmom.Solution` (standard errors and the
