@@ -12,7 +12,7 @@ N(0, 1); the verdict at ``level`` is "agree" when every ``|z| <= level``.
 Where an output disagrees, the report names the likely cause:
 
 - ``"sampler"`` -- the moment equation is exact (``solution.meta["equations"][q]
-  ["exact"]``), so the closure is not to blame: the time step's weak bias, too few
+  ["value_exact"]``), so the closure is not to blame: the time step's weak bias, too few
   paths, or a sampler bug;
 - ``"closure"`` -- ``|z|`` grows systematically with time with one sign (the closure's
   error accumulates along the trajectory);
@@ -178,7 +178,7 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
         if u in mc.invariants:
             s = mc.invariants[u]
             series += [(f"{u}.mean", inv.mean, s.mean, s.mean_se), (f"{u}.var", inv.var, s.var, s.var_se)]
-    comps = tuple(_compare(nm, q, e, se, t, level, eqs.get(nm, {}).get("exact")) for nm, q, e, se in series)
+    comps = tuple(_compare(nm, q, e, se, t, level, eqs.get(nm, {}).get("value_exact")) for nm, q, e, se in series)
     worst = max(comps, key=lambda c: c.worst)
     n_tests = len(comps) * max(t.size - 1, 1)
     p_worst = float(min(1.0, n_tests * math.erfc(worst.worst / math.sqrt(2.0)))) if np.isfinite(worst.worst) else 0.0

@@ -165,7 +165,7 @@ def test_linear_sde_every_order_exact(ou_systems, K):
     higher central moments against Isserlis (a linear SDE from a Gaussian stays Gaussian)."""
     system = ou_systems[K]
     assert isinstance(system, CumulantSystem)
-    assert system.exact and all(e.exact for e in system.equations), system.exactness()
+    assert system.exact and all(e.value_exact for e in system.equations), system.exactness()
     rng = np.random.default_rng(10 + K)
     M = rng.normal(size=(2, 2))
     A = M - (np.max(np.linalg.eigvals(M).real) + 0.5) * np.eye(2)
@@ -272,7 +272,7 @@ def test_cubic_drift_rhs_matches_hand_derived_closed_equations():
     got = np.array(system.rhs(0.0, [mu, c2, c3, c4], [])).ravel()
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)
     eqs = {e.name: e for e in system.equations}
-    assert eqs["mean[x0]"].closure == "exact" and eqs["central[x0^4]"].closure == "approximate"
+    assert eqs["mean[x0]"].rhs_closure == "exact" and eqs["central[x0^4]"].rhs_closure == "approximate"
     assert not system.exact
 
 
@@ -290,7 +290,7 @@ def test_order_two_reproduces_gaussian_closure_on_rigid_body():
         np.testing.assert_allclose(c.invariants[name].var, g.invariants[name].var, rtol=1e-8)
 
     def labels(sol):  # closure status, degree and transitive exactness (the 'rule' names differ)
-        return {k: (v["closure"], v["degree"], v["exact"]) for k, v in sol.meta["equations"].items()}
+        return {k: (v["rhs_closure"], v["degree"], v["value_exact"]) for k, v in sol.meta["equations"].items()}
 
     assert labels(c) == labels(g)
     # CumulantClosure(2) also serves a plain MomentSystem (same packed state): same right-hand side.
@@ -309,7 +309,7 @@ def test_invariant_moments_tracked_and_closed_agree_and_mean_energy_is_exact():
     tolerance; E[K](t) = E[K](0) + t/2 tr(J^-1 Q) exactly (closed form; E[K](0) Gaussian)."""
     J, Q = np.array([10.0, 12.0, 14.0]), np.array([0.005, 0.002, 0.003])
     system = make_system(rigid_body(), CumulantClosure(4, higher_moments=True))
-    assert {e.name: e.exact for e in system.equations}["K.mean"]
+    assert {e.name: e.value_exact for e in system.equations}["K.mean"]
     t = np.linspace(0.0, 60.0, 7)
     sol = casmom.propagate(system, t, mean0=RB.mean0, cov0=RB.cov0, solver=casmom.Cvodes(rtol=1e-11, atol=1e-16))
     mu0, S0 = RB.mean0, RB.cov0

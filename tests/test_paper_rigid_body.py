@@ -307,10 +307,10 @@ def test_linearized_labels_differ(gauss, lin):
     eg = {e.name: e for e in gauss.equations}
     for i, j in TRI:
         nm = f"cov[w{i + 1},w{j + 1}]"
-        assert el[nm].closure == "approximate" and eg[nm].closure == "exact_if_gaussian"
+        assert el[nm].rhs_closure == "approximate" and eg[nm].rhs_closure == "exact_if_gaussian"
     for nm in ("mean[w1]", "K.mean", "K.var", "H2.mean", "H2.var"):
-        assert el[nm].closure == eg[nm].closure == "exact"
-    assert el["K.mean"].exact and not el["K.var"].exact
+        assert el[nm].rhs_closure == eg[nm].rhs_closure == "exact"
+    assert el["K.mean"].value_exact and not el["K.var"].value_exact
 
 
 # -- 5. errata (docs/errata.md), each: the paper's formula differs by the claimed amount ------
@@ -516,10 +516,10 @@ def test_loose_L3_exactness_flags(gauss):
     moments, but casmom feeds it the Gaussian-closed Sigma, so the propagated Var K is flagged
     not exact (the transitive flag of casmom/moments.py)."""
     eq = {e.name: e for e in gauss.equations}
-    assert eq["K.mean"].exact and eq["K.mean"].depends_on == ()
-    assert eq["K.var"].closure == "exact" and not eq["K.var"].exact
+    assert eq["K.mean"].value_exact and eq["K.mean"].depends_on == ()
+    assert eq["K.var"].rhs_closure == "exact" and not eq["K.var"].value_exact
     assert {"cov[w1,w1]", "mean[w1]"} <= set(eq["K.var"].depends_on)
-    assert not any(eq[f"cov[w{i + 1},w{j + 1}]"].exact for i, j in TRI)
+    assert not any(eq[f"cov[w{i + 1},w{j + 1}]"].value_exact for i, j in TRI)
 
 
 def test_loose_L1_gaussian_covariance_departs_from_monte_carlo(gauss):

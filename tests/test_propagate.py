@@ -36,11 +36,11 @@ def test_initial_invariant_moments_closed_form(rb):
 def test_rigid_body_exactness_report(rb):
     eq = {e.name: e for e in rb.equations}
     # d/dt E[K] = 1/2 tr(J^-1 Q): a constant integrand, no closure at all.
-    assert eq["K.mean"].closure == "exact" and eq["K.mean"].degree == 0 and eq["K.mean"].exact
-    assert eq["H2.mean"].exact
+    assert eq["K.mean"].rhs_closure == "exact" and eq["K.mean"].degree == 0 and eq["K.mean"].value_exact
+    assert eq["H2.mean"].value_exact
     # Var K's rate tr(Q E[w w^T]) is exact given the true second moments, but Sigma is not.
-    assert eq["K.var"].closure == "exact" and not eq["K.var"].exact
-    assert eq["cov[w1,w2]"].closure == "exact_if_gaussian" and eq["cov[w1,w2]"].degree == 3
+    assert eq["K.var"].rhs_closure == "exact" and not eq["K.var"].value_exact
+    assert eq["cov[w1,w2]"].rhs_closure == "exact_if_gaussian" and eq["cov[w1,w2]"].degree == 3
     assert not rb.exact
     assert all(r.invariant for r in rb.invariance.values())
 

@@ -107,13 +107,16 @@ def test_bound_constants_closed_form():
 
 def test_exactness_report(system):
     eq = {e.name: e for e in system.equations}
-    assert (eq["E.mean"].closure, eq["E.mean"].degree, eq["E.mean"].exact) == ("exact", 0, True)
-    assert (eq["h.mean"].closure, eq["h.mean"].degree, eq["h.mean"].rule) == ("exact", 2, "isserlis")
-    assert not eq["h.mean"].exact  # it needs E[r r^T], which the closure approximates
-    assert eq["h.var"].closure == "exact_if_gaussian" and eq["h.var"].degree == 6
-    assert eq["E.var"].closure == "exact" and eq["E.var"].degree == 2  # E[v^T Q v]
-    assert eq["mean[rx]"].closure == "exact"
-    assert eq["mean[vx]"].closure == "approximate" and eq["mean[vx]"].rule == DEFAULT_RULE.label(6)
+    assert (eq["E.mean"].rhs_closure, eq["E.mean"].degree) == ("exact", 0)
+    # Its right-hand side is exact (L E = tr(Q)/2), but E = |v|^2/2 - mu/|r| is not a polynomial:
+    # its initial E[E], Var E come from the cubature rule, so the propagated value is not exact.
+    assert not eq["E.mean"].value_exact and eq["E.mean"].initial.startswith("gaussian closure")
+    assert (eq["h.mean"].rhs_closure, eq["h.mean"].degree, eq["h.mean"].rule) == ("exact", 2, "isserlis")
+    assert not eq["h.mean"].value_exact  # it needs E[r r^T], which the closure approximates
+    assert eq["h.var"].rhs_closure == "exact_if_gaussian" and eq["h.var"].degree == 6
+    assert eq["E.var"].rhs_closure == "exact" and eq["E.var"].degree == 2  # E[v^T Q v]
+    assert eq["mean[rx]"].rhs_closure == "exact"
+    assert eq["mean[vx]"].rhs_closure == "approximate" and eq["mean[vx]"].rule == DEFAULT_RULE.label(6)
     assert system.exactness()["cov[rx,vy]"]["rule"] == "fifth (degree 5, 73 points)"
     assert system.closure.describe()["rule"] == {"rule": "fifth", "degree": 5}
 

@@ -29,7 +29,7 @@ def _pair(mc_mean, mc_se, *, exact=True, var_se=0.1):
     sol = Solution(
         t, one[:, None], one[:, None, None], {"U": InvariantMoments(2 * one, 3 * one, 7 * one)}, ("x",),
         meta={"model": "toy", "closure": {"name": "gaussian"},
-              "equations": {k: {"exact": exact} for k in ("mean[x]", "cov[x,x]", "U.mean", "U.var")}},
+              "equations": {k: {"value_exact": exact} for k in ("mean[x]", "cov[x,x]", "U.mean", "U.var")}},
     )
     inv = InvariantStats(2 * one, 3 * one, 7 * one, 0.1 * one, var_se * one, 0 * one, 27 * one)
     mc = MonteCarloResult(

@@ -104,7 +104,7 @@ def print_summary(sol, out=sys.stdout) -> None:
             if lo is not None and hi is not None:
                 label = f"E[{name}]" if moment == "mean" else f"E[{name}^2]"
                 print(f"{'':>10} bounds on {label}: [{lo[k]:.7g}, {hi[k]:.7g}]", file=out)
-    exact = [n for n, e in sol.meta.get("equations", {}).items() if e.get("exact")]
+    exact = [n for n, e in sol.meta.get("equations", {}).items() if e.get("value_exact")]
     print(f"exact (no closure error): {', '.join(exact) if exact else 'none'}", file=out)
 
 

@@ -316,7 +316,7 @@ def render_readme(system: MomentSystem, prefix: str, funs: dict[str, ca.Function
     for k, ((name, meaning, unit), eq) in enumerate(zip(_entries_of_m(system), system.equations, strict=True)):
         m_rows.append(
             f"| {k} | `{P}_M_{macros[k]}` | `{_md(name)}` | {_md(meaning)} | {_md(unit) or '-'} | "
-            f"{_md(eq.closure)} | {'yes' if eq.exact else 'no'} |"
+            f"{_md(eq.rhs_closure)} | {'yes' if eq.value_exact else 'no'} |"
         )
     p_rows = [
         f"| {k} | `{_md(label)}` | {_md(unit) or '-'} | {_md(desc) or '-'} | {_num(v)} |"

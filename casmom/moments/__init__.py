@@ -9,11 +9,11 @@ from __future__ import annotations
 from ..closures import Closure, resolve_closure
 from ..closures.cumulant import CumulantClosure
 from ..sde import SDE
+from .common import Equation as Equation
+from .common import triu_indices as triu_indices
 from .cumulant import CumulantSystem as CumulantSystem
 from .system import DerivedInputs as DerivedInputs
-from .system import Equation as Equation
 from .system import MomentSystem as MomentSystem
-from .system import triu_indices as triu_indices
 
 __all__ = ["MomentSystem", "CumulantSystem", "Equation", "DerivedInputs", "make_system", "triu_indices"]
 

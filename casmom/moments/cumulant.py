@@ -23,11 +23,10 @@ from ..algebra.hierarchy import (
     poly_add,
     poly_mul,
 )
+from ..closures.base import ClosedExpectation
 from ..closures.cumulant import FITS_NON_POLYNOMIAL, CumulantClosure, NeglectCloser, second_order_indices
-from ..generator import diffusion_part, drift_part, generator
-from ..invariants import check_invariance
-from ..sde import SDE
-from .system import Equation, MomentSystem, SolveCache
+from ..generator import generator
+from .system import MomentSystem
 
 __all__ = ["CumulantSystem"]
 
@@ -35,162 +34,89 @@ __all__ = ["CumulantSystem"]
 class CumulantSystem(MomentSystem):
     """The central-moment system of order K of a polynomial SDE (see the module docstring).
 
-    Same interface as :class:`~casmom.moments.MomentSystem` (``rhs``, ``initial``,
-    ``outputs``, ``unpack``, ``equations``, ``exactness()``, ``describe()``), a longer packed
-    state, and two more maps: :meth:`extra_outputs` (third and fourth central moments,
-    skewness and kurtosis of each invariant) and :meth:`higher_moments`.
+    Built by :class:`~casmom.moments.MomentSystem`'s one builder (same open equations for the
+    mean, covariance, invariants and quadratures), closed by cumulant neglect instead of the
+    closure's ``expectation``, with the central moments of orders 3..K packed after the
+    invariants.  Same interface (``rhs``, ``initial``, ``outputs``, ``unpack``,
+    ``equations``, ``exactness()``, ``describe()``), and two more maps:
+    :meth:`extra_outputs` (third and fourth central moments, skewness and kurtosis of each
+    invariant) and :meth:`higher_moments`.
     """
 
     def __init__(self, sde, closure: CumulantClosure, *, check_invariants: bool = True):
-        if not isinstance(sde, SDE):
-            raise TypeError(f"CumulantSystem needs a casmom.SDE, got {type(sde).__name__}")
+        super().__init__(sde, closure, check_invariants=check_invariants)
+        self._build_outputs(self._inv_syms(), self._closer, self._m_sym)
+
+    # -- the builder's hooks -------------------------------------------------------------
+    def _accept_closure(self, closure) -> CumulantClosure:
         if not isinstance(closure, CumulantClosure):
             raise TypeError(f"CumulantSystem needs a CumulantClosure, got {type(closure).__name__}")
-        self.sde = sde
-        self.closure = closure
-        K = closure.order
-        n = sde.n
-        x = sde.state
-        names = tuple(sde.state_names)
-        self.state_names = names
-        self.invariant_names = tuple(sde.invariants)
-        self.invariance = {}
-        self.cache = SolveCache()
+        sde, K = self.sde, closure.order
+        x, n = sde.state, sde.n
+        # Drift, diffusion and invariants must be polynomials in x, named before any closing.
+        f, D = sde.drift, sde.diffusion_matrix
+        _non_polynomial("the drift f", expand(f, x), [f[i] for i in range(n)], sde, K)
+        _non_polynomial("the diffusion D = g Q g^T", expand(D, x), [D[i, j] for j in range(n) for i in range(n)], sde, K)
+        for name, u in sde.invariants.items():
+            _non_polynomial(f"the invariant {name!r}", expand(u, x), [u], sde, K)
+        for item in sde.derived:
+            for qn, phi in item.quadratures().items():
+                _non_polynomial(f"the derived quadrature {qn!r}", expand(phi, x), [phi], sde, K)
+        return closure
 
-        # -- symbols of the packed state ------------------------------------------------
-        mu = ca.SX.sym("mu", n)
+    def _higher_symbols(self, mu: ca.SX, s: ca.SX) -> tuple[ca.SX, tuple[str, ...]]:
+        """The central moments ``c_alpha``, ``3 <= |alpha| <= K``, and the neglect closer over
+        all tracked ones (the covariance entries ``s`` are the order-2 moments)."""
+        K, n = self.closure.order, self.sde.n
         second = second_order_indices(n)
-        s = ca.SX.sym("S", len(second))
         high = [a for k in range(3, K + 1) for a in multi_indices(n, k)]
         c = ca.SX.sym("c", len(high))
         tracked: dict[MultiIndex, ca.SX] = {a: s[k] for k, (a, _) in enumerate(second)}
         tracked.update({a: c[k] for k, a in enumerate(high)})
-        closer = NeglectCloser(CumulantNeglect(n, K, tracked), K)
+        self._tracked = tracked
+        self._closer = NeglectCloser(CumulantNeglect(n, K, tracked), K)
         self._tracked_index = [a for a, _ in second] + high
-
-        # -- drift and diffusion must be polynomials in x ---------------------------------
-        f = sde.drift
-        D = sde.diffusion_matrix
-        f_polys = expand(f, x, mu)
-        _non_polynomial("the drift f", f_polys, [f[i] for i in range(n)], sde, K)
-        d_entries = [D[i, j] for j in range(n) for i in range(n)]
-        _non_polynomial("the diffusion D = g Q g^T", expand(D, x, mu), d_entries, sde, K)
-
-        # -- d/dt mu = E[f] ---------------------------------------------------------------
-        closed = [closer.close(p) for p in f_polys]
-        dmu = [v for v, _, _ in closed]
-
-        # -- d/dt c_alpha = E[L z^alpha] - sum_i alpha_i c_{alpha - e_i} d/dt mu_i ----------
-        z = x - mu
-        alphas = self._tracked_index
-        y = ca.vertcat(*[_monomial(z, a) for a in alphas])
-        ly_polys = expand(generator(y, sde), x, mu)
-        moment_eqs = []
-        for a, p in zip(alphas, ly_polys, strict=True):
-            value, status, deg = closer.close(p)
-            for i in range(n):
-                if a[i] == 0 or order(a) == 2:
-                    continue  # c_{alpha - e_i} has order 1: zero about the mean
-                below = tuple(ai - (k == i) for k, ai in enumerate(a))
-                value = value - a[i] * tracked[below] * dmu[i]
-            moment_eqs.append((value, status, deg))
-        n_second = len(second)
-
-        # -- invariants: E[U] and Var U as in MomentSystem, closed by cumulant neglect -----
-        inv_syms, inv_eqs, eq_inv_names = [], [], []
-        self._inv_polys: dict[str, Poly] = {}
-        for name, u in sde.invariants.items():
-            eu = ca.SX.sym(f"E_{name}")
-            vu = ca.SX.sym(f"Var_{name}")
-            inv_syms += [eu, vu]
-            u_poly = expand(u, x, mu)[0]
-            _non_polynomial(f"the invariant {name!r}", [u_poly], [u], sde, K)
-            self._inv_polys[name] = u_poly
-            transport = drift_part(u, sde)
-            if check_invariants:
-                rep = check_invariance(sde, name, u)
-                self.invariance[name] = rep
-                if rep.invariant:
-                    transport = ca.SX(0)  # U_x^T f == 0 identically: drop it before closing
-            lu = transport + diffusion_part(u, sde)
-            ux = ca.gradient(u, x)
-            var_integrand = 2 * (u - eu) * lu + ca.mtimes([ux.T, D, ux])
-            if not ca.depends_on(lu, x):
-                # L U free of x (rigid-body K): E[2 (U - E U) L U] = 0 for any distribution,
-                # so the closure must not see it (as in MomentSystem).
-                var_integrand = ca.mtimes([ux.T, D, ux])
-            polys = expand(ca.vertcat(lu, var_integrand), x, mu)
-            inv_eqs += [closer.close(p) for p in polys]
-            eq_inv_names += [f"{name}.mean", f"{name}.var"]
-
-        # -- derived outputs (SDE.derived): q_k = int E[phi_k] dt, last, as in MomentSystem ----
-        q_syms, q_eqs = [], []
-        self.quadrature_names = tuple(qn for item in sde.derived for qn in item.quadratures())
-        for item in sde.derived:
-            for qn, phi in item.quadratures().items():
-                q_syms.append(ca.SX.sym(f"q_{qn}"))
-                poly = expand(phi, x, mu)[0]
-                _non_polynomial(f"the derived quadrature {qn!r}", [poly], [phi], sde, K)
-                q_eqs.append(closer.close(poly))
-
-        # -- assemble: mu, cov, invariants, higher central moments, quadratures ---------------
-        all_eqs = closed + moment_eqs[:n_second] + inv_eqs + moment_eqs[n_second:] + q_eqs
-        eq_names = (
-            [f"mean[{nm}]" for nm in names]
-            + [f"cov[{names[i]},{names[j]}]" for _, (i, j) in second]
-            + eq_inv_names
-            + [f"central[{monomial_label(a, names)}]" for a in high]
-            + [f"quad[{qn}]" for qn in self.quadrature_names]
-        )
-        m = ca.vertcat(mu, s, *inv_syms, c, *q_syms)
-        rhs = ca.vertcat(*[v for v, _, _ in all_eqs])
-        p = sde.param_vector
-        self._m_sym = m
-        self._p_sym = p
-        self._rhs_expr = rhs
-        self.size = m.shape[0]
-        self.names = tuple(eq_names)
         self._high = tuple(high)
-        self._high_offset = n + n_second + len(inv_syms)
-        self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
-        self.equations = _equations(eq_names, all_eqs, rhs, m)
+        self._high_offset = n + len(second) + 2 * len(self.sde.invariants)
+        return c, tuple(f"central[{monomial_label(a, self.sde.state_names)}]" for a in high)
 
-        self.initial = self._initial_map(mu, second, high)
-        self._build_outputs(mu, s, inv_syms, closer, m)
+    def _close(self, phi: ca.SX, what: str) -> ClosedExpectation:
+        """``E[vec(phi)]``: each entry expanded in ``z = x - mu`` and closed moment by moment."""
+        polys = expand(phi, self.sde.state, self._sym.mu)
+        _non_polynomial(f"the integrand of {what}", polys, [phi[i] for i in range(phi.numel())], self.sde, self.closure.order)
+        return _closed([self._closer.close(p) for p in polys])
 
-    # -- construction helpers ---------------------------------------------------------
-    def _initial_map(self, mu_sym: ca.SX, second, high) -> ca.Function:
-        """``(mean0, cov0, p) -> m0`` for ``X0 ~ N(mean0, cov0)``: Gaussian central moments
-        (Isserlis, through the neglect of the cumulants above 2) and the exact Gaussian
-        ``E[U]``, ``Var U`` of each polynomial invariant."""
-        sde = self.sde
-        n = sde.n
-        zero = (0,) * n
-        mean0 = ca.SX.sym("mean0", n)
-        cov0 = ca.SX.sym("cov0", n, n)
-        cov0s = 0.5 * (cov0 + cov0.T)
-        gauss = CumulantNeglect(n, 2, {a: cov0s[i, j] for a, (i, j) in second})
-        init = [mean0, ca.vertcat(*[cov0s[i, j] for _, (i, j) in second])]
-        gcloser = NeglectCloser(gauss, 2)
-        for name in self.invariant_names:
-            u_poly = {b: ca.substitute(v, mu_sym, mean0) for b, v in self._inv_polys[name].items()}
-            v_poly = {b: v for b, v in u_poly.items() if b != zero}
-            vbar = gcloser.close(v_poly)[0]
-            e = u_poly.get(zero, ca.SX(0)) + vbar
-            var = gcloser.close(_central_powers(v_poly, vbar, 2, zero)[2])[0]
-            init += [e, var]
-        init += [gauss.moment(a) for a in high]
-        init += [0.0] * len(self.quadrature_names)
-        init = [ca.SX(v) if not isinstance(v, ca.SX) else v for v in init]
-        return ca.Function(
-            "initial", [mean0, cov0, sde.param_vector], [ca.vertcat(*init)], ["mean0", "cov0", "p"], ["m0"]
-        )
+    def _higher_block(self, dmu: ca.SX) -> ClosedExpectation:
+        """``d/dt c_alpha = E[L z^alpha] - sum_i alpha_i c_{alpha - e_i} d/dt mu_i`` for ``|alpha| >= 3``."""
+        sde, n = self.sde, self.sde.n
+        z = sde.state - self._sym.mu
+        y = ca.vertcat(*[_monomial(z, a) for a in self._high])
+        rows = []
+        for a, p in zip(self._high, expand(generator(y, sde), sde.state, self._sym.mu), strict=True):
+            value, status, deg = self._closer.close(p)
+            for i in range(n):
+                if a[i] == 0:
+                    continue
+                below = tuple(ai - (k == i) for k, ai in enumerate(a))
+                if order(below) >= 2:  # c_{alpha - e_i} of order 1 is zero about the mean
+                    value = value - a[i] * self._tracked[below] * dmu[i]
+            rows.append((value, status, deg))
+        return _closed(rows)
 
-    def _build_outputs(self, mu, s, inv_syms, closer: NeglectCloser, m) -> None:
+    def _higher_initial(self, cov0: ca.SX) -> list:
+        """Gaussian central moments of ``N(mean0, cov0)`` (Isserlis, via the neglect above order 2)."""
+        gauss = CumulantNeglect(self.sde.n, 2, {a: cov0[i, j] for a, (i, j) in second_order_indices(self.sde.n)})
+        return [ca.SX(gauss.moment(a)) for a in self._high]
+
+    def _inv_syms(self) -> list[ca.SX]:
+        n = self.n
+        base = n + n * (n + 1) // 2
+        return [self._m_sym[base + k] for k in range(2 * len(self.invariant_names))]
+
+    # -- outputs beyond MomentSystem's ---------------------------------------------------------
+    def _build_outputs(self, inv_syms, closer: NeglectCloser, m) -> None:
         n = self.n
         zero = (0,) * n
-        outs = [mu, _mat_from_triu(s, n)]
-        onames = ["mean", "cov"]
         extra, extra_names = [], []
         self._invariant_provenance: dict[str, dict[str, str]] = {}
         K = self.closure.order
@@ -198,11 +124,9 @@ class CumulantSystem(MomentSystem):
         def how(need: int) -> str:
             return "tracked moments" if need <= K else f"cumulant neglect above order {K}"
 
-        for k, name in enumerate(self.invariant_names):
-            eu, vu = inv_syms[2 * k], inv_syms[2 * k + 1]
-            outs += [eu, vu, vu + eu**2]
-            onames += [f"{name}_mean", f"{name}_var", f"{name}_second_moment"]
-            v_poly = {b: v for b, v in self._inv_polys[name].items() if b != zero}
+        for k, (name, u) in enumerate(self.sde.invariants.items()):
+            vu = inv_syms[2 * k + 1]
+            v_poly = {b: v for b, v in expand(u, self.sde.state, self._sym.mu)[0].items() if b != zero}
             deg = max((order(b) for b in v_poly), default=0)
             vbar = closer.close(v_poly)[0]
             powers = _central_powers(v_poly, vbar, 4, zero)
@@ -216,7 +140,6 @@ class CumulantSystem(MomentSystem):
                 "third_central": how(3 * deg),
                 "fourth_central": how(4 * deg),
             }
-        self.outputs = ca.Function("outputs", [m], outs, ["m"], onames)
         # The invariants' coefficients may hold parameters (the rigid body's K holds J), so the
         # higher invariant moments are a function of (m, p), unlike the outputs above.
         self._extra = (
@@ -319,33 +242,20 @@ class _InvariantView(Mapping):
         return f"<{self._name}: {', '.join(_INVARIANT_STATS)} (evaluated on first access)>"
 
 
-def _equations(eq_names, eqs, rhs: ca.SX, m: ca.SX) -> tuple[Equation, ...]:
-    """Per-equation closure status and the transitive exact flag (exact iff its own closure is
-    exact and so is every equation it depends on), through the Jacobian sparsity."""
-    size = m.shape[0]
-    own = [st for _, st, _ in eqs]
-    degs = [d for _, _, d in eqs]
-    dep = np.array(ca.DM(ca.jacobian(rhs, m).sparsity(), 1), dtype=bool).reshape(size, size)
-    exact = np.array([o == "exact" for o in own])
-    changed = True
-    while changed:
-        new = exact & np.array([exact[dep[i]].all() for i in range(size)])
-        changed = bool((new != exact).any())
-        exact = new
-    rules = ["tracked moments" if o == "exact" else "cumulant neglect" for o in own]
-    return tuple(
-        Equation(
-            eq_names[i], own[i], degs[i], bool(exact[i]), tuple(eq_names[j] for j in np.flatnonzero(dep[i])), rules[i]
-        )
-        for i in range(size)
-    )
-
 def _monomial(z: ca.SX, alpha: MultiIndex) -> ca.SX:
     out = ca.SX(1)
     for i, a in enumerate(alpha):
         for _ in range(a):
             out = out * z[i]
     return out
+
+def _closed(rows) -> ClosedExpectation:
+    """Closed rows ``(value, status, degree)`` as one block; rule per row: ``'tracked moments'``
+    where the needed moments are all tracked, ``'cumulant neglect'`` otherwise."""
+    vals, status, degs = zip(*rows, strict=True) if rows else ((), (), ())
+    rules = tuple("tracked moments" if s == "exact" else "cumulant neglect" for s in status)
+    return ClosedExpectation(ca.vertcat(*vals) if vals else ca.SX(0, 1), tuple(status), tuple(degs), "cumulant-neglect", rules)
+
 
 def _non_polynomial(what: str, polys, exprs, sde, K: int) -> None:
     bad = [i for i, p in enumerate(polys) if p is None]
@@ -355,13 +265,6 @@ def _non_polynomial(what: str, polys, exprs, sde, K: int) -> None:
             f"polynomial in the state; {what} of {sde.name!r} is not (entry {bad[0]}: {exprs[bad[0]]}). "
             f"Use one of the {FITS_NON_POLYNOMIAL}"
         )
-
-def _mat_from_triu(s: ca.SX, n: int) -> ca.SX:
-    S = ca.SX.zeros(n, n)
-    for k, (_, (i, j)) in enumerate(second_order_indices(n)):
-        S[i, j] = s[k]
-        S[j, i] = s[k]
-    return S
 
 def _central_powers(v: Poly, vbar: ca.SX, kmax: int, zero: MultiIndex) -> list[Poly]:
     """``(V - vbar)^k`` for ``k = 0..kmax`` as polynomials in ``z``."""

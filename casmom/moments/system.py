@@ -19,7 +19,14 @@ The last line is ``d/dt E[U^2] - 2 E[U] d/dt E[U]`` with ``L(U^2) = 2 U L U + U_
 U_x``; carrying ``Var U`` rather than ``E[U^2]`` avoids the cancellation of
 ``E[U^2] - E[U]^2`` when the spread is small against the mean.  For a verified
 invariant the term ``U_x^T f`` of ``L U`` is identically zero and is dropped before
-closing, so that the closure sees the true integrand.
+closing, so that the closure sees the true integrand (only when it vanishes for every
+parameter value: see :mod:`casmom.moments.common`).
+
+This class is the one builder of every moment system: the open equations (mean, covariance,
+invariants, derived quadratures) are written here once; a variant changes how ``E[.]`` is
+closed and may add tracked moments through the hooks :meth:`MomentSystem._close`,
+:meth:`MomentSystem._higher_block` and :meth:`MomentSystem._higher_initial`
+(:class:`~casmom.moments.CumulantSystem` does).
 """
 
 from __future__ import annotations
@@ -32,32 +39,22 @@ import numpy as np
 
 from ..algebra.polynomial import polynomial_degree
 from ..closures import Closure, MomentSymbols, resolve_closure
-from ..closures.base import Exactness
+from ..closures.base import ClosedExpectation
 from ..closures.gaussian import gaussian_series
-from ..generator import diffusion_part, drift_part
-from ..invariants import InvarianceReport, check_invariance
+from ..invariants import InvarianceReport
 from ..sde import SDE
+from .common import (
+    Equation,
+    equations_of,
+    invariant_integrands,
+    quadrature_integrands,
+    sym_from_triu,
+    triu_indices,
+    triu_of,
+    unpack_triu,
+)
 
 __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indices"]
-
-
-def triu_indices(n: int) -> list[tuple[int, int]]:
-    """Upper-triangle index pairs ``(i, j)``, ``i <= j``, column-major: the packing of Sigma."""
-    return [(i, j) for j in range(n) for i in range(j + 1)]
-
-
-@dataclass(frozen=True)
-class Equation:
-    """One scalar moment equation: its name, how its right-hand side was closed, the
-    integrand's polynomial degree, and whether the propagated value is exact
-    (its own closure exact and every moment it depends on, transitively, too)."""
-
-    name: str
-    closure: Exactness
-    degree: int | None
-    exact: bool
-    depends_on: tuple[str, ...]
-    rule: str = ""  # how the closure evaluated it: 'isserlis', a cubature rule's label, ...
 
 
 @dataclass
@@ -112,106 +109,76 @@ class MomentSystem:
 
     def __init__(self, sde: SDE, closure: Closure | str = "gaussian", *, check_invariants: bool = True):
         if not isinstance(sde, SDE):
-            raise TypeError(f"MomentSystem needs a casmom.SDE, got {type(sde).__name__}")
+            raise TypeError(f"{type(self).__name__} needs a casmom.SDE, got {type(sde).__name__}")
         self.sde = sde
-        self.closure = resolve_closure(closure)
+        self.closure = self._accept_closure(closure)
         n = sde.n
         x = sde.state
         tri = triu_indices(n)
         mu = ca.SX.sym("mu", n)
         s = ca.SX.sym("S", len(tri))
-        Sigma = ca.SX.zeros(n, n)
-        for k, (i, j) in enumerate(tri):
-            Sigma[i, j] = s[k]
-            Sigma[j, i] = s[k]
-        sym = MomentSymbols(x, mu, Sigma)
+        Sigma = sym_from_triu(s, n)
+        self._sym = MomentSymbols(x, mu, Sigma)
         names = list(sde.state_names)
         self.state_names = tuple(names)
         self.invariant_names = tuple(sde.invariants)
         self.invariance: dict[str, InvarianceReport] = {}
         self.cache = SolveCache()
+        high_sym, high_names = self._higher_symbols(mu, s)
 
-        eq_names = [f"mean[{nm}]" for nm in names] + [f"cov[{names[i]},{names[j]}]" for i, j in tri]
-        closed = []
+        # Open equations, closed by self._close: mean, covariance (upper triangle), invariants.
         f = sde.drift
-        D = sde.diffusion_matrix
         dx = x - mu
-        e_mean = self.closure.expectation(f, sym, what="d/dt mean")
-        cov_integrand = ca.mtimes(f, dx.T) + ca.mtimes(dx, f.T) + D
-        cov_upper = ca.vertcat(*[cov_integrand[i, j] for i, j in tri])
-        e_cov = self.closure.expectation(cov_upper, sym, what="d/dt cov")
-        closed += [e_mean, e_cov]
-
+        e_mean = self._close(f, "d/dt mean")
+        cov_integrand = ca.mtimes(f, dx.T) + ca.mtimes(dx, f.T) + sde.diffusion_matrix
+        closed = [e_mean, self._close(triu_of(cov_integrand), "d/dt cov")]
+        eq_names = [f"mean[{nm}]" for nm in names] + [f"cov[{names[i]},{names[j]}]" for i, j in tri]
         inv_syms = []
+        sym0 = self._initial_symbols()
+        init_inv, init_labels = [], []
         for name, u in sde.invariants.items():
-            eu = ca.SX.sym(f"E_{name}")
-            vu = ca.SX.sym(f"Var_{name}")
-            inv_syms += [eu, vu]
-            transport = drift_part(u, sde)
-            if check_invariants:
-                rep = check_invariance(sde, name, u)
-                self.invariance[name] = rep
-                if rep.invariant:
-                    transport = ca.SX(0)
-            lu = transport + diffusion_part(u, sde)
-            ux = ca.gradient(u, x)
-            e_lu = self.closure.expectation(lu, sym, what=f"d/dt E[{name}]")
-            var_integrand = 2 * (u - eu) * lu + ca.mtimes([ux.T, D, ux])
-            if not ca.depends_on(lu, x):
-                # L U free of x (rigid-body K, two-body energy): E[2 (U - E U) L U] = 0 for any
-                # distribution, so the closure must not see (and approximate) that term.
-                var_integrand = ca.mtimes([ux.T, D, ux])
-            e_var = self.closure.expectation(var_integrand, sym, what=f"d/dt Var {name}")
-            closed += [e_lu, e_var]
+            ii = invariant_integrands(sde, name, u, check=check_invariants)
+            if ii.invariance is not None:
+                self.invariance[name] = ii.invariance
+            inv_syms += [ii.mean, ii.var]
+            closed += [self._close(ii.lu, f"d/dt E[{name}]"), self._close(ii.var_integrand, f"d/dt Var {name}")]
             eq_names += [f"{name}.mean", f"{name}.var"]
+            e0, v0, how0 = self._initial_invariant(name, u, sym0)
+            init_inv += [e0, v0]
+            init_labels += [how0, how0]
 
-        # Derived outputs (casmom.bounds): q_k(t) = int_{t0}^t E_c[phi_k] ds, integrated alongside.
-        q_syms = []
-        self.quadrature_names = tuple(qn for item in sde.derived for qn in item.quadratures())
-        for item in sde.derived:
-            for qn, phi in item.quadratures().items():
-                q_syms.append(ca.SX.sym(f"q_{qn}"))
-                closed.append(self.closure.expectation(phi, sym, what=f"quadrature {qn!r}"))
-                eq_names.append(f"quad[{qn}]")
+        # Tracked moments beyond (mu, Sigma, invariants): none here (CumulantSystem: central moments).
+        if high_names:
+            closed.append(self._higher_block(e_mean.value))
+            eq_names += list(high_names)
 
-        m = ca.vertcat(mu, s, *inv_syms, *q_syms)
+        # Derived outputs (casmom.bounds): q_k(t) = int_{t0}^t E_c[phi_k] ds, integrated alongside, last.
+        quads = quadrature_integrands(sde)
+        self.quadrature_names = tuple(qn for qn, _, _ in quads)
+        q_syms = [q for _, q, _ in quads]
+        closed += [self._close(phi, f"quadrature {qn!r}") for qn, _, phi in quads]
+        eq_names += [f"quad[{qn}]" for qn in self.quadrature_names]
+
+        m = ca.vertcat(mu, s, *inv_syms, high_sym, *q_syms)
         rhs = ca.vertcat(*[c.value for c in closed])
         p = sde.param_vector
         self._m_sym = m
         self._p_sym = p
         self._rhs_expr = rhs
         self.size = m.shape[0]
+        self.names = tuple(eq_names)
         self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
 
         # Per-equation exactness and its transitive closure through the dependencies.
-        own: list[Exactness] = [e for c in closed for e in c.exactness]
+        own = [e for c in closed for e in c.exactness]
         rules = [r for c in closed for r in (c.rules or (c.rule,) * len(c.exactness))]
         degs = [d for c in closed for d in c.degree]
-        dep = np.array(ca.DM(ca.jacobian(rhs, m).sparsity(), 1), dtype=bool)
-        exact = np.array([o == "exact" for o in own])
-        changed = True
-        while changed:
-            new = exact & np.array([exact[dep[i]].all() for i in range(self.size)])
-            changed = bool((new != exact).any())
-            exact = new
-        self.equations = tuple(
-            Equation(
-                eq_names[i], own[i], degs[i], bool(exact[i]),
-                tuple(eq_names[j] for j in np.flatnonzero(dep[i])), rules[i],
-            )
-            for i in range(self.size)
-        )
-        self.names = tuple(eq_names)
+        initial = ["exact"] * (n + len(tri)) + init_labels + ["exact"] * (high_sym.numel() + len(q_syms))
+        self.equations = equations_of(eq_names, own, degs, rules, rhs, m, initial)
 
         # Initial moments of a Gaussian initial state.
-        mean0 = ca.SX.sym("mean0", n)
-        cov0 = ca.SX.sym("cov0", n, n)
-        cov0s = 0.5 * (cov0 + cov0.T)
-        sym0 = MomentSymbols(x, mean0, cov0s)
-        init = [mean0, ca.vertcat(*[cov0s[i, j] for i, j in tri])]
-        for name, u in sde.invariants.items():
-            init += list(self._initial_invariant(name, u, sym0))
-        init += [ca.SX.zeros(len(q_syms), 1)]
+        mean0, cov0, cov0s = sym0.mu, self._cov0, sym0.Sigma
+        init = [mean0, triu_of(cov0s), *init_inv, *self._higher_initial(cov0s), ca.SX.zeros(len(q_syms), 1)]
         self.initial = ca.Function(
             "initial", [mean0, cov0, p], [ca.vertcat(*init)], ["mean0", "cov0", "p"], ["m0"]
         )
@@ -225,6 +192,33 @@ class MomentSystem:
             onames += [f"{name}_mean", f"{name}_var", f"{name}_second_moment"]
         self.outputs = ca.Function("outputs", [m], outs, ["m"], onames)
 
+    # -- the builder's hooks (a variant overrides them; see CumulantSystem) -----------------
+    def _accept_closure(self, closure: Closure | str) -> Closure:
+        """The closure this system is built with (checked for the pairing)."""
+        return resolve_closure(closure)
+
+    def _close(self, phi: ca.SX, what: str) -> ClosedExpectation:
+        """``E_c[vec(phi)]`` in the tracked moments, with per-entry exactness, degree and rule."""
+        return self.closure.expectation(phi, self._sym, what=what)
+
+    def _higher_symbols(self, mu: ca.SX, s: ca.SX) -> tuple[ca.SX, tuple[str, ...]]:
+        """Symbols and equation names of tracked moments beyond ``(mu, Sigma)`` and the
+        invariants, packed after the invariants (none here)."""
+        return ca.SX(0, 1), ()
+
+    def _higher_block(self, dmu: ca.SX) -> ClosedExpectation:
+        """The closed right-hand sides of the moments of :meth:`_higher_symbols` (``dmu``:
+        the closed ``d/dt mu``)."""
+        raise NotImplementedError(f"{type(self).__name__} tracks no higher moments")
+
+    def _higher_initial(self, cov0: ca.SX) -> list:
+        """Initial values of the moments of :meth:`_higher_symbols` for ``X0 ~ N(mean0, cov0)``."""
+        return []
+
+    def _initial_symbols(self) -> MomentSymbols:
+        self._cov0 = ca.SX.sym("cov0", self.sde.n, self.sde.n)
+        return MomentSymbols(self.sde.state, ca.SX.sym("mean0", self.sde.n), 0.5 * (self._cov0 + self._cov0.T))
+
     # -- what a solver needs -------------------------------------------------------
     def dae(self) -> dict:
         """The moment ODE as a CasADi DAE dict ``{'t', 'x', 'p', 'ode'}`` (SX): ``dm/dt = rhs(t, m, p)``."""
@@ -237,14 +231,16 @@ class MomentSystem:
         ode = h * ca.substitute(self._rhs_expr, self.sde.time, t0 + h * tau)
         return {"t": tau, "x": self._m_sym, "p": ca.vertcat(self._p_sym, t0, h), "ode": ode}
 
-    def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX]:
-        """``E[U]`` and ``Var U`` under ``X0 ~ N(mean0, cov0)``: exact for polynomial ``U``
-        (series), else through this system's closure (with a warning)."""
+    def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX, str]:
+        """``E[U]``, ``Var U`` under ``X0 ~ N(mean0, cov0)`` and how they were computed:
+        ``'exact'`` for polynomial ``U`` (the Gaussian series), else through this system's
+        closure (with a warning), labelled by the closure's rule -- then neither value is exact."""
         deg = polynomial_degree(u, sym0.x)
         centre = ca.substitute(u, sym0.x, sym0.mu)
         if deg is not None:
             e = gaussian_series(u, sym0, deg // 2)
             e2 = gaussian_series((u - centre) ** 2, sym0, deg)
+            how = "exact"
         else:
             ce = self.closure.expectation(u, sym0, what=f"initial E[{name}]")
             warnings.warn(
@@ -254,8 +250,9 @@ class MomentSystem:
             )
             e = ce.value
             e2 = self.closure.expectation((u - centre) ** 2, sym0, what=f"initial Var {name}").value
+            how = f"{self.closure.name} closure ({ce.rule})"
         var = e2 - (e - centre) ** 2
-        return e, var
+        return e, var, how
 
     # -- conveniences ------------------------------------------------------
     def unpack(self, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
@@ -265,12 +262,9 @@ class MomentSystem:
         if M.ndim == 1:
             M = M[:, None]
         n = self.n
-        nt = M.shape[1]
         mean = M[:n].T.copy()
-        cov = np.empty((nt, n, n))
-        for k, (i, j) in enumerate(triu_indices(n)):
-            cov[:, i, j] = cov[:, j, i] = M[n + k]
         base = n + n * (n + 1) // 2
+        cov = unpack_triu(M[n:base], n)
         inv = {name: (M[base + 2 * k].copy(), M[base + 2 * k + 1].copy()) for k, name in enumerate(self.invariant_names)}
         return mean, cov, inv
 
@@ -323,13 +317,13 @@ class MomentSystem:
     @property
     def exact(self) -> bool:
         """True when every propagated moment is exact (e.g. a linear SDE)."""
-        return all(e.exact for e in self.equations)
+        return all(e.value_exact for e in self.equations)
 
     def exactness(self) -> dict[str, dict]:
-        """Per equation: closure status, integrand degree, exact (transitively)."""
-        return {
-            e.name: {"closure": e.closure, "degree": e.degree, "exact": e.exact, "rule": e.rule} for e in self.equations
-        }
+        """Per equation (see :class:`Equation`): ``rhs_closure`` -- how its own right-hand side
+        was closed; ``value_exact`` -- whether the propagated value is exact (own closure,
+        initial value and every dependency, transitively); ``degree``, ``rule``, ``initial``."""
+        return {e.name: e.report() for e in self.equations}
 
     def describe(self) -> dict:
         return {
@@ -339,7 +333,7 @@ class MomentSystem:
             "state_names": list(self.state_names),
             "invariants": list(self.invariant_names),
             "invariance": {
-                k: {"invariant": r.invariant, "max_relative_residual": r.max_relative_residual}
+                k: {"invariant": r.invariant, "max_relative_residual": r.max_relative_residual, "basis": r.basis}
                 for k, r in self.invariance.items()
             },
             "exact": self.exact,

@@ -102,7 +102,7 @@ def rigid_body_study(
 
 def _markdown(sol, mc, table, timings) -> str:
     eq = sol.meta.get("equations", {})
-    exact = [k for k, v in eq.items() if v.get("exact")]
+    exact = [k for k, v in eq.items() if v.get("value_exact")]
     return (
         "# Rigid-body study (Joshi & Subbarao's case)\n\n"
         f"Closure: `{sol.meta['closure']['name']}`; Monte Carlo: {mc.samples} paths, scheme "
