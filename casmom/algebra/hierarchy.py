@@ -43,6 +43,8 @@ from math import comb, prod
 
 import casadi as ca
 
+from .sxgraph import Instruction, evaluate, sx_function
+
 __all__ = [
     "MultiIndex",
     "multi_indices",
@@ -320,39 +322,31 @@ def expand(expr: ca.SX, x: ca.SX, centre: ca.SX | None = None) -> list[Poly | No
     (``x_i -> centre_i + z_i``); any operation on ``x``-free operands is applied to the
     coefficients, so ``sin(p) x^2`` is a polynomial and ``sin(x)``, ``1/x`` are not.
     """
-    expr = ca.densify(ca.vec(ca.SX(expr)))
+    expr = ca.SX(expr)
     n = x.shape[0]
     centre = ca.SX.zeros(n, 1) if centre is None else ca.SX(centre)
     others = [s for s in ca.symvar(expr) if not ca.depends_on(s, x)]
     osym = ca.vertcat(*others) if others else ca.SX(0, 1)
-    fun = ca.Function("expand", [x, osym], [expr])
+    fun = sx_function("expand", [x, osym], [expr])
     zero = (0,) * n
-    work: dict[int, Poly | None] = {}
-    result: list[Poly | None] = [{} for _ in range(expr.numel())]
-    for k in range(fun.n_instructions()):
-        op = fun.instruction_id(k)
-        ins = fun.instruction_input(k)
-        outs = fun.instruction_output(k)
-        if op == ca.OP_INPUT:
-            i_in, nz = ins
-            if i_in == 0:
-                p = {unit(n, nz): ca.SX(1)}
-                if not centre[nz].is_zero():
-                    p[zero] = centre[nz]
-                work[outs[0]] = p
-            else:
-                work[outs[0]] = {zero: others[nz]}
-            continue
-        if op == ca.OP_OUTPUT:
-            result[outs[1]] = work[ins[0]]
-            continue
-        if op == ca.OP_CONST:
-            c = float(fun.instruction_constant(k))
-            work[outs[0]] = {zero: ca.SX(c)} if c != 0 else {}
-            continue
-        args = [work[i] for i in ins]
-        work[outs[0]] = _apply(op, args, zero)
-    return result
+
+    def on_input(ins: Instruction) -> Poly:
+        i_in, nz = ins.where
+        if i_in != 0:
+            return {zero: others[nz]}
+        p = {unit(n, nz): ca.SX(1)}
+        if not centre[nz].is_zero():
+            p[zero] = centre[nz]
+        return p
+
+    out = evaluate(
+        fun,
+        on_input=on_input,
+        on_const=lambda ins: {zero: ca.SX(ins.value)} if ins.value != 0 else {},
+        on_op=lambda ins, args: _apply(ins.op, args, zero),
+        missing={},
+    )[0]
+    return [dict(p) if p is not None else None for p in out]
 
 
 def _is_const(p: Poly | None, zero: MultiIndex) -> bool:

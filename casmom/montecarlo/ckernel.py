@@ -29,8 +29,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..algebra.sxgraph import instructions, op_name, sx_function
 from ..codegen.compiler import CompileError, CompilerNotFoundError, find_compiler, shared_library
-from .lower import _OP_NAMES, UnsupportedOperation
+from .lower import UnsupportedOperation
 from .rng import PCG64_MULTIPLIER, ziggurat_tables
 
 __all__ = ["CKernel", "compiler", "CompilerUnavailable"]
@@ -454,33 +455,30 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
     prelude, evaluated once per step instead of once per path.  Values are named per
     instruction (SSA), so the compiler allocates registers freely.
     """
-    outs = [ca.densify(ca.vec(ca.SX(o))) for o in outputs]
-    fun = ca.Function(name, list(inputs), outs, {"cse": True})
+    fun = sx_function(name, inputs, outputs, cse=True)
     work: dict[int, tuple[str, bool]] = {}
     pre, reads, body, stores = [], [], [], []
-    for k in range(fun.n_instructions()):
-        op = fun.instruction_id(k)
-        ins = fun.instruction_input(k)
-        res = fun.instruction_output(k)
-        if op == ca.OP_INPUT:
-            varies = bool(per_path[ins[0]])
+    for ins in instructions(fun):
+        k = ins.k
+        if ins.kind == "input":
+            varies = bool(per_path[ins.where[0]])
             nm = f"v{k}" if varies else f"s{k}"
-            (reads if varies else pre).append(f"const double {nm} = {read[ins[0]](ins[1])};")
-            work[res[0]] = (nm, varies)
-        elif op == ca.OP_OUTPUT:
-            stores.append(write[res[0]](res[1], work[ins[0]][0]))
-        elif op == ca.OP_CONST:
-            work[res[0]] = (_c_double(fun.instruction_constant(k)), False)
-        elif op in _C_OPS:
-            args = [work[i] for i in ins]
+            (reads if varies else pre).append(f"const double {nm} = {read[ins.where[0]](ins.where[1])};")
+            work[ins.slot] = (nm, varies)
+        elif ins.kind == "output":
+            stores.append(write[ins.where[0]](ins.where[1], work[ins.args[0]][0]))
+        elif ins.kind == "const":
+            work[ins.slot] = (_c_double(ins.value), False)
+        elif ins.op in _C_OPS:
+            args = [work[i] for i in ins.args]
             varies = any(a[1] for a in args)
             nm = f"v{k}" if varies else f"s{k}"
-            expr = _C_OPS[op].format(a=args[0][0], b=args[1][0] if len(args) > 1 else "")
+            expr = _C_OPS[ins.op].format(a=args[0][0], b=args[1][0] if len(args) > 1 else "")
             (body if varies else pre).append(f"const double {nm} = {expr};")
-            work[res[0]] = (nm, varies)
+            work[ins.slot] = (nm, varies)
         else:
             raise UnsupportedOperation(
-                f"the C kernel has no translation of the CasADi operation {_OP_NAMES.get(op, op)} "
+                f"the C kernel has no translation of the CasADi operation {op_name(ins.op)} "
                 f"in {name!r}; use backend='numpy'"
             )
     return pre, reads + body + stores

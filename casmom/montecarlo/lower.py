@@ -5,8 +5,8 @@ for thousands of paths at once.  Calling a ``casadi.Function`` per step would co
 of microseconds per call plus ~130 ns per element to convert numpy arrays to ``DM`` and
 back, far more than the arithmetic itself.  Instead we read the function's instruction
 list once (``Function.n_instructions`` / ``instruction_id`` / ``instruction_input`` /
-``instruction_output`` / ``instruction_constant``, the same walk as
-:mod:`casmom.polynomial`), emit straight-line Python in which every SX operation becomes
+``instruction_output`` / ``instruction_constant``, through the one walker
+:mod:`casmom.algebra.sxgraph`), emit straight-line Python in which every SX operation becomes
 one numpy ufunc call on arrays whose trailing axes are the path axes, and ``exec`` it.
 
 Element ``k`` of input ``i`` is ``a{i}[k]``; each may be an array (one value per path)
@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
+from ..algebra.sxgraph import instructions, op_name, sx_function
 
 __all__ = ["LoweredFunction", "lower", "UnsupportedOperation"]
 
@@ -97,9 +99,6 @@ _OPS = {
     ca.OP_LOGSUMEXP: _binary("np.logaddexp({a}, {b})"),
 }
 
-_OP_NAMES = {getattr(ca, k): k for k in dir(ca) if k.startswith("OP_")}
-
-
 def _special(name: str):
     """scipy.special functions, imported only when an expression needs them."""
     from scipy import special
@@ -136,37 +135,33 @@ def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> Lower
     """
     if not name.isidentifier():
         raise ValueError(f"lower: name must be a Python identifier, got {name!r}")
-    outs = [ca.densify(ca.vec(ca.SX(o))) for o in outputs]
-    fun = ca.Function(name, list(inputs), outs, {"cse": True})
+    fun = sx_function(name, inputs, outputs, cse=True)
+    outs = range(fun.n_out())
     args = [f"out{i}" for i in range(len(outs))] + [f"a{i}" for i in range(len(inputs))]
     lines = [f"def {name}({', '.join(args)}):"]
     namespace: dict = {"np": np}
-    for k in range(fun.n_instructions()):
-        op = fun.instruction_id(k)
-        ins = fun.instruction_input(k)
-        res = fun.instruction_output(k)
-        if op == ca.OP_INPUT:
-            lines.append(f"    w{res[0]} = a{ins[0]}[{ins[1]}]")
-        elif op == ca.OP_OUTPUT:
-            lines.append(f"    out{res[0]}[{res[1]}] = w{ins[0]}")
-        elif op == ca.OP_CONST:
-            value = float(fun.instruction_constant(k))
-            if np.isfinite(value):
-                lines.append(f"    w{res[0]} = {value!r}")
+    for ins in instructions(fun):
+        if ins.kind == "input":
+            lines.append(f"    w{ins.slot} = a{ins.where[0]}[{ins.where[1]}]")
+        elif ins.kind == "output":
+            lines.append(f"    out{ins.where[0]}[{ins.where[1]}] = w{ins.args[0]}")
+        elif ins.kind == "const":
+            if np.isfinite(ins.value):
+                lines.append(f"    w{ins.slot} = {ins.value!r}")
             else:
-                cname = f"c{k}"
-                namespace[cname] = value
-                lines.append(f"    w{res[0]} = {cname}")
-        elif op in _OPS:
-            operands = [f"w{i}" for i in ins]
-            lines.append(f"    w{res[0]} = {_OPS[op](*operands)}")
-            if op == ca.OP_ERF:
+                cname = f"c{ins.k}"
+                namespace[cname] = ins.value
+                lines.append(f"    w{ins.slot} = {cname}")
+        elif ins.op in _OPS:
+            operands = [f"w{i}" for i in ins.args]
+            lines.append(f"    w{ins.slot} = {_OPS[ins.op](*operands)}")
+            if ins.op == ca.OP_ERF:
                 namespace["_erf"] = _special("erf")
-            elif op == ca.OP_ERFINV:
+            elif ins.op == ca.OP_ERFINV:
                 namespace["_erfinv"] = _special("erfinv")
         else:
             raise UnsupportedOperation(
-                f"lower({name!r}): the CasADi operation {_OP_NAMES.get(op, op)} has no numpy "
+                f"lower({name!r}): the CasADi operation {op_name(ins.op)} has no numpy "
                 f"lowering; rewrite the expression with elementary operations, or use "
                 f"backend='c' (CasADi code generation)"
             )
