@@ -1,7 +1,7 @@
 """Cumulant closure: build and solve time against the order K and the state dimension n,
 beside the Monte Carlo time needed for the same accuracy.
 
-    python benchmarks/bench_cumulant.py [--mc-samples 200000] [--quick]
+    python benchmarks/bench_cumulant.py [--mc-samples 200000] [--quick] [--cases rigid-body,lorenz96]
 
 Cases
     rigid body (n = 3, the paper's case, t = 0..100 s, 1001 output times), K = 2..6;
@@ -11,7 +11,9 @@ Cases
 Measured (best of ``--repeat``, seconds)
     build: ``make_system(sde, 'cumulant:K')`` (symbolic construction and casadi Functions);
     first solve: ``propagate`` including CVODES integrator creation (cached afterwards);
-    solve: ``propagate`` with the cached integrator -- what a user pays per run;
+    solve: ``propagate`` with the cached integrator and the solver of :func:`cumulant_solver`
+    (compiled right-hand side, tolerances from the closure's error: the rule is there), beside
+    ``Cvodes()``'s default solve; the integration error of each against a rtol = 1e-12 solve;
     baseline: the Gaussian closure's ``MomentSystem`` (casmom's other code path) solved in
     the same process; ratios are reported against it.
 Accuracy and Monte Carlo
@@ -19,11 +21,12 @@ Accuracy and Monte Carlo
     per path; the accuracy reference is that run, or for the rigid body the 10^6-path
     reference of the convergence study (docs/figures/closure_convergence.json) when present.
     For each K the
-    largest relative error of a state variance at the last time, and the number of paths a
-    Monte Carlo needs for its standard error to equal that error, ``N = (s/err)^2`` with
+    largest relative error of a state variance at the last time (of the closure: from the
+    rtol = 1e-12 solve), and the number of paths a Monte Carlo needs for its standard error to equal that error, ``N = (s/err)^2`` with
     ``s`` the reference's relative standard error per path; its time from the reference's
     measured cost per path.  An error below two reference standard errors is unresolved:
-    then ``err`` is replaced by that bound and the Monte Carlo time is a lower bound.
+    then ``err`` is replaced by that bound and the Monte Carlo time is a lower bound.  Both
+    counts are kept (``counts``): against the recorded reference and against this run's.
 
 Writes ``benchmarks/results/cumulant.json``.
 """
@@ -112,57 +115,110 @@ def recorded_reference(path: Path, t_final: float) -> dict | None:
     }
 
 
+TIGHT = casmom.Cvodes(rtol=1e-12, atol=1e-20)
+
+
+def cumulant_solver(closure_error: float, K: int, var_scale: float) -> casmom.Cvodes:
+    """The solver rule for a cumulant solve: integration error a small fraction of the closure's.
+
+    ``rtol = min(1e-5, 1e-3 closure_error)``: CVODES' global error on these moment ODEs was
+    measured at <= 10 rtol (``integration_error_var`` against a rtol = 1e-12 solve), so it stays
+    below 1 % of the closure's own error.  ``atol = rtol * var_scale^(K/2)``, with
+    ``var_scale`` the largest state variance the Gaussian closure reaches over the horizon
+    (a cheap pre-solve): the order-K central moments are then controlled to ``rtol`` of their
+    own size once they matter, and not resolved below it while they are negligible (an
+    ``atol`` scaled by the tiny initial variances costs 3x the steps for no accuracy in the
+    variances).  Adams with functional iteration, so no linear solver: these moment ODEs are not
+    stiff over the horizon (BDF with the dense LU of the compiled Jacobian measured 3x slower).
+    Right-hand side compiled (``compiled=True``): ~4x cheaper per evaluation than CasADi's
+    virtual machine at K = 6."""
+    rtol = float(min(1e-5, 1e-3 * closure_error))
+    return casmom.Cvodes(rtol=rtol, atol=rtol * var_scale ** (K / 2), method="adams", compiled=True)
+
+
+def _paths_needed(err: np.ndarray, var_ref: np.ndarray, se_ref: np.ndarray, samples: int) -> tuple[float, bool, float]:
+    """Paths a Monte Carlo needs for its variance standard error to equal the closure's worst
+    variance error: ``N = (s / err)^2`` with ``s`` the reference's relative standard error per
+    path; an error below two reference standard errors is unresolved (bound used instead)."""
+    rel_se_per_path = float(np.max(se_ref / var_ref) * np.sqrt(samples))
+    worst = float(np.max(np.abs(err)))
+    resolved = bool(np.any(np.abs(err) > 2 * se_ref / var_ref))
+    used = worst if resolved else float(np.max(2 * se_ref / var_ref))
+    return (rel_se_per_path / used) ** 2, resolved, worst
+
+
 def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
     factory, mean0, cov0, t, mc_dt = case_setup(name)
     kw = dict(mean0=mean0, cov0=cov0)
     timing = mc_reference(factory, mean0, cov0, t, mc_samples, mc_dt)
     recorded = recorded_reference(RECORDED, float(t[-1])) if name == "rigid-body" else None
-    # Accuracy against the recorded large reference when there is one; else against this run.
-    # The Monte Carlo cost per path is always the one measured here.
-    ref = recorded or {"source": "this benchmark's run", **{k: timing[k] for k in ("samples", "dt", "var", "var_se")}}
-    var_ref, se_ref = np.array(ref["var"]), np.array(ref["var_se"])
-    rel_se_per_path = np.max(se_ref / var_ref) * np.sqrt(ref["samples"])
+    # Two counts of the accuracy: against the recorded large reference when there is one, and
+    # against this run's own Monte Carlo.  The Monte Carlo cost per path is always measured here.
+    this_run = {"source": "this benchmark's run", **{k: timing[k] for k in ("samples", "dt", "var", "var_se")}}
+    refs = {"recorded": recorded, "this_run": this_run} if recorded else {"this_run": this_run}
+    ref = refs.get("recorded") or this_run
 
     g = make_system(factory(), "gaussian")
-    casmom.propagate(g, t, **kw)
+    gsol = casmom.propagate(g, t, **kw)
+    var_scale = float(np.max(np.diagonal(gsol.cov, axis1=1, axis2=2)))
     base = timeit_best(lambda: casmom.propagate(g, t, **kw), repeat=repeat)
     rows = []
     for K in orders:
         build = timeit_best(lambda K=K: make_system(factory(), f"cumulant:{K}"), repeat=max(1, repeat // 2))
         system = make_system(factory(), f"cumulant:{K}")
         t0 = time.perf_counter()
-        sol = casmom.propagate(system, t, **kw, raise_on_failure=False)
+        sol_default = casmom.propagate(system, t, **kw, raise_on_failure=False)
         first = time.perf_counter() - t0
-        solve = timeit_best(lambda s=system: casmom.propagate(s, t, **kw, raise_on_failure=False), repeat=repeat)
-        err = np.diagonal(sol.cov[-1]) / var_ref - 1
-        worst = float(np.max(np.abs(err)))
-        resolved = bool(np.any(np.abs(err) > 2 * se_ref / var_ref))
-        used = worst if resolved else float(np.max(2 * se_ref / var_ref))
-        n_eq = (rel_se_per_path / used) ** 2
-        mc_time = n_eq * timing["s_per_path"]
+        solve_default = timeit_best(lambda s=system: casmom.propagate(s, t, **kw, raise_on_failure=False), repeat=repeat)
+        tight = casmom.propagate(system, t, **kw, solver=TIGHT, raise_on_failure=False)
+        var_tight = np.diagonal(tight.cov[-1])
+        counts = {}
+        for key, r in refs.items():
+            var_ref, se_ref = np.array(r["var"]), np.array(r["var_se"])
+            n_eq, resolved, worst = _paths_needed(var_tight / var_ref - 1, var_ref, se_ref, r["samples"])
+            counts[key] = {"max_rel_err_var": worst, "error_resolved": resolved, "mc_paths_same_accuracy": n_eq,
+                           "mc_time_same_accuracy_s": n_eq * timing["s_per_path"]}
+        main = counts["recorded" if "recorded" in counts else "this_run"]
+        solver = cumulant_solver(main["max_rel_err_var"], K, var_scale)
+        sol = casmom.propagate(system, t, **kw, solver=solver, raise_on_failure=False)
+        int_err = float(np.max(np.abs(np.diagonal(sol.cov[-1]) / var_tight - 1)))
+        default_err = float(np.max(np.abs(np.diagonal(sol_default.cov[-1]) / var_tight - 1)))
+        solve = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, raise_on_failure=False),
+                            repeat=repeat)
+        for c in counts.values():
+            c["mc_over_solve"] = c["mc_time_same_accuracy_s"] / solve
+            c["mc_time_is_lower_bound"] = not c["error_resolved"]
         rows.append(
             {
                 "K": K,
                 "size": system.size,
                 "build_s": build,
                 "first_solve_s": first,
+                "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method, "compiled": solver.compiled},
                 "solve_s": solve,
+                "solve_default_cvodes_s": solve_default,
+                "speedup_over_default_cvodes": solve_default / solve,
+                "integration_error_var": int_err,
+                "integration_error_default_cvodes": default_err,
+                "integration_over_closure_error": int_err / max(main["max_rel_err_var"], 1e-300),
                 "solve_over_gaussian": solve / base,
                 "status": sol.status,
-                "max_rel_err_var": worst,
-                "rel_err_var": err.tolist(),
-                "error_resolved": resolved,
-                "mc_paths_same_accuracy": n_eq,
-                "mc_time_same_accuracy_s": mc_time,
-                "mc_time_is_lower_bound": not resolved,
-                "mc_over_solve": mc_time / solve,
+                "rel_err_var": (var_tight / np.array(ref["var"]) - 1).tolist(),
+                **{k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
+                                        "mc_time_same_accuracy_s", "mc_time_is_lower_bound", "mc_over_solve")},
+                "counts": counts,
             }
         )
+        other = counts.get("this_run") if "recorded" in counts else None
         print(
             f"{name:10s} K={K} size={system.size:3d} build {build:6.3f} s  first {first * 1e3:7.1f} ms  "
-            f"solve {solve * 1e3:7.2f} ms ({solve / base:5.2f} x gaussian)  max|err var| {worst:.2e}"
-            f"{'' if resolved else ' (unresolved)'}  MC same accuracy {'>=' if not resolved else ''}{mc_time:9.1f} s "
-            f"({mc_time / solve:9.3g} x)",
+            f"solve {solve * 1e3:7.2f} ms (default Cvodes {solve_default * 1e3:6.2f} ms; rtol {solver.rtol:.0e}, "
+            f"int. err {int_err:.1e} = {int_err / max(main['max_rel_err_var'], 1e-300):.1e} of closure err)  "
+            f"max|err var| {main['max_rel_err_var']:.2e}{'' if main['error_resolved'] else ' (unresolved)'}  "
+            f"MC same accuracy {'>=' if not main['error_resolved'] else ''}{main['mc_time_same_accuracy_s']:8.2f} s "
+            f"({main['mc_over_solve']:8.3g} x)"
+            + (f"; vs this run's MC: err {other['max_rel_err_var']:.2e}{'' if other['error_resolved'] else ' (unresolved)'}"
+               f" {other['mc_over_solve']:8.3g} x" if other else ""),
             flush=True,
         )
     return {
@@ -171,6 +227,7 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         "n_out": int(t.size),
         "gaussian_solve_s": base,
         "mc_reference": ref,
+        "mc_references": refs,
         "mc_timing": timing,
         "orders": rows,
     }
@@ -200,7 +257,9 @@ def main(argv=None) -> int:
     p.add_argument("--mc-samples", type=int, default=200_000)
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="K <= 3, 2000 Monte Carlo paths, 2 repeats (a smoke run)")
+    p.add_argument("--cases", default="rigid-body,lorenz96", help="comma-separated: rigid-body, lorenz96, scaling")
     args = p.parse_args(argv)
+    cases = set(args.cases.split(","))
     if args.quick:
         args.mc_samples, args.repeat = 2000, 2
     rb_orders = [2, 3] if args.quick else [2, 3, 4, 5, 6]
@@ -208,15 +267,20 @@ def main(argv=None) -> int:
     result = {
         "benchmark": "cumulant",
         "command": "python benchmarks/bench_cumulant.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "rigid_body": bench_case("rigid-body", rb_orders, args.repeat, args.mc_samples),
-        "lorenz96_6": bench_case("lorenz96", l96_orders, args.repeat, args.mc_samples),
-        "build_scaling_lorenz96": build_scaling(
-            [4, 6] if args.quick else [4, 6, 8], [2, 3] if args.quick else [2, 3, 4]
-        ),
         "machine": machine_info(),
     }
+    if "rigid-body" in cases:
+        result["rigid_body"] = bench_case("rigid-body", rb_orders, args.repeat, args.mc_samples)
+    if "lorenz96" in cases:
+        result["lorenz96_6"] = bench_case("lorenz96", l96_orders, args.repeat, args.mc_samples)
+    if "scaling" in cases or "lorenz96" in cases:
+        result["build_scaling_lorenz96"] = build_scaling(
+            [4, 6] if args.quick else [4, 6, 8], [2, 3] if args.quick else [2, 3, 4]
+        )
     if not args.quick:
-        path = write_result("cumulant", result)
+        # run.py reads benchmarks/results/cumulant.json with every case; a partial run goes beside it.
+        full = {"rigid-body", "lorenz96"} <= cases
+        path = write_result("cumulant" if full else "cumulant_" + "_".join(sorted(cases)).replace("-", "_"), result)
         print(f"wrote {path}")
     return 0
 

@@ -70,12 +70,16 @@ def triu_of(M: ca.SX) -> ca.SX:
 
 
 def unpack_triu(rows: np.ndarray, n: int) -> np.ndarray:
-    """Packed upper triangles ``rows (n(n+1)/2, nt)`` -> symmetric ``(nt, n, n)``."""
-    nt = rows.shape[1]
-    cov = np.empty((nt, n, n))
+    """Packed upper triangles ``rows (n(n+1)/2, nt)`` -> symmetric ``(nt, n, n)`` (one gather)."""
+    return np.ascontiguousarray(np.asarray(rows).T[:, _triu_gather(n)])
+
+
+def _triu_gather(n: int) -> np.ndarray:
+    """``(n, n)`` array: the packed index of entry ``(i, j)`` (either triangle)."""
+    idx = np.empty((n, n), dtype=np.intp)
     for k, (i, j) in enumerate(triu_indices(n)):
-        cov[:, i, j] = cov[:, j, i] = rows[k]
-    return cov
+        idx[i, j] = idx[j, i] = k
+    return idx
 
 
 # -- one scalar equation ---------------------------------------------------------------------

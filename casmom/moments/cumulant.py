@@ -166,7 +166,7 @@ class CumulantSystem(MomentSystem):
         out: dict[str, Mapping[str, np.ndarray]] = dict(super().extra_outputs(M, params))
         if self._extra is None:
             return out
-        M = np.array(M, dtype=float)
+        M = np.asarray(M, dtype=float)  # not copied: the Solution owns it and never writes to it
         if M.ndim == 1:
             M = M[:, None]
         pvec = self.sde.flat_params(self.sde.resolve_params(params))
