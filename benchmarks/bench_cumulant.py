@@ -46,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 import casmom  # noqa: E402
+from casmom.closures.cumulant import CumulantClosure  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.moments import make_system  # noqa: E402
 from casmom.montecarlo import monte_carlo  # noqa: E402
@@ -96,6 +97,19 @@ def mc_reference(factory, mean0, cov0, t, samples, dt, seed=11):
     }
 
 
+def mc_cost_per_path(factory, mean0, cov0, t, dt, samples: int, repeat: int = 3) -> float:
+    """Seconds per path of the Monte Carlo (same scheme, step and horizon as the reference run),
+    best of ``repeat`` runs of ``samples`` paths: timed like the solves (best of several), so a
+    load spike on the shared machine cannot inflate the Monte Carlo side of the ratio."""
+    t_mc = np.array([t[0], t[-1]])
+    best = np.inf
+    for k in range(repeat):
+        t0 = time.perf_counter()
+        monte_carlo(factory(), t_mc, mean0=mean0, cov0=cov0, samples=samples, seed=100 + k, dt=dt)
+        best = min(best, time.perf_counter() - t0)
+    return best / samples
+
+
 def recorded_reference(path: Path, t_final: float) -> dict | None:
     """The convergence study's reference (examples/closure_convergence.py, paper case Q x 1),
     if it was run with this final time: far more paths than this benchmark can afford."""
@@ -119,21 +133,9 @@ TIGHT = casmom.Cvodes(rtol=1e-12, atol=1e-20)
 
 
 def cumulant_solver(closure_error: float, K: int, var_scale: float) -> casmom.Cvodes:
-    """The solver rule for a cumulant solve: integration error a small fraction of the closure's.
-
-    ``rtol = min(1e-5, 1e-3 closure_error)``: CVODES' global error on these moment ODEs was
-    measured at <= 10 rtol (``integration_error_var`` against a rtol = 1e-12 solve), so it stays
-    below 1 % of the closure's own error.  ``atol = rtol * var_scale^(K/2)``, with
-    ``var_scale`` the largest state variance the Gaussian closure reaches over the horizon
-    (a cheap pre-solve): the order-K central moments are then controlled to ``rtol`` of their
-    own size once they matter, and not resolved below it while they are negligible (an
-    ``atol`` scaled by the tiny initial variances costs 3x the steps for no accuracy in the
-    variances).  Adams with functional iteration, so no linear solver: these moment ODEs are not
-    stiff over the horizon (BDF with the dense LU of the compiled Jacobian measured 3x slower).
-    Right-hand side compiled (``compiled=True``): ~4x cheaper per evaluation than CasADi's
-    virtual machine at K = 6."""
-    rtol = float(min(1e-5, 1e-3 * closure_error))
-    return casmom.Cvodes(rtol=rtol, atol=rtol * var_scale ** (K / 2), method="adams", compiled=True)
+    """The solver of the cumulant solve: :meth:`CumulantClosure.solver_settings` (the rule --
+    integration error below 1 % of the closure's own -- is stated there)."""
+    return casmom.Cvodes(**CumulantClosure(K).solver_settings(closure_error, var_scale))
 
 
 def _paths_needed(err: np.ndarray, var_ref: np.ndarray, se_ref: np.ndarray, samples: int) -> tuple[float, bool, float]:
@@ -186,7 +188,6 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         solve = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, raise_on_failure=False),
                             repeat=repeat)
         for c in counts.values():
-            c["mc_over_solve"] = c["mc_time_same_accuracy_s"] / solve
             c["mc_time_is_lower_bound"] = not c["error_resolved"]
         rows.append(
             {
@@ -204,16 +205,25 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
                 "solve_over_gaussian": solve / base,
                 "status": sol.status,
                 "rel_err_var": (var_tight / np.array(ref["var"]) - 1).tolist(),
-                **{k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
-                                        "mc_time_same_accuracy_s", "mc_time_is_lower_bound", "mc_over_solve")},
                 "counts": counts,
+                "_main": main,
             }
         )
-        other = counts.get("this_run") if "recorded" in counts else None
+    # The Monte Carlo cost per path: the best of the reference run and of a few timed runs now.
+    s_per_path = min(timing["s_per_path"], mc_cost_per_path(factory, mean0, cov0, t, mc_dt, max(2000, mc_samples // 8)))
+    timing["s_per_path_best"] = s_per_path
+    for row in rows:
+        main = row.pop("_main")
+        for c in row["counts"].values():
+            c["mc_time_same_accuracy_s"] = c["mc_paths_same_accuracy"] * s_per_path
+            c["mc_over_solve"] = c["mc_time_same_accuracy_s"] / row["solve_s"]
+        row.update({k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
+                                         "mc_time_same_accuracy_s", "mc_time_is_lower_bound", "mc_over_solve")})
+        other = row["counts"].get("this_run") if "recorded" in row["counts"] else None
         print(
-            f"{name:10s} K={K} size={system.size:3d} build {build:6.3f} s  first {first * 1e3:7.1f} ms  "
-            f"solve {solve * 1e3:7.2f} ms (default Cvodes {solve_default * 1e3:6.2f} ms; rtol {solver.rtol:.0e}, "
-            f"int. err {int_err:.1e} = {int_err / max(main['max_rel_err_var'], 1e-300):.1e} of closure err)  "
+            f"{name:10s} K={row['K']} size={row['size']:3d} build {row['build_s']:6.3f} s  first {row['first_solve_s'] * 1e3:7.1f} ms  "
+            f"solve {row['solve_s'] * 1e3:7.2f} ms (default Cvodes {row['solve_default_cvodes_s'] * 1e3:6.2f} ms; rtol {row['solver']['rtol']:.0e}, "
+            f"int. err {row['integration_error_var']:.1e} = {row['integration_error_var'] / max(main['max_rel_err_var'], 1e-300):.1e} of closure err)  "
             f"max|err var| {main['max_rel_err_var']:.2e}{'' if main['error_resolved'] else ' (unresolved)'}  "
             f"MC same accuracy {'>=' if not main['error_resolved'] else ''}{main['mc_time_same_accuracy_s']:8.2f} s "
             f"({main['mc_over_solve']:8.3g} x)"

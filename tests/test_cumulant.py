@@ -522,3 +522,26 @@ def _poisson_moment(lam, k):
         p *= lam / x
         total += x**k * p
     return total
+
+
+def test_solver_settings_keep_the_integration_error_a_small_fraction_of_the_closure_error():
+    """The rule of CumulantClosure.solver_settings (compiled right-hand side, rtol from the
+    closure's error): on the paper's rigid body to t = 50, the closure error of cumulant:3 is
+    estimated by its gap to cumulant:4 (both at rtol 1e-12: a second, more accurate closure);
+    the integration error of the fast solve, against the same system at rtol 1e-12, must stay
+    below 1 % of it (the rule's promise)."""
+    pytest.importorskip("casmom.codegen.compiler").find_compiler()
+    t = np.linspace(0.0, 50.0, 51)
+    kw = dict(mean0=RB.mean0, cov0=RB.cov0)
+    tight = casmom.Cvodes(rtol=1e-12, atol=1e-20)
+    s3 = make_system(rigid_body(), "cumulant:3")
+    v3 = np.diagonal(casmom.propagate(s3, t, **kw, solver=tight).cov[-1])
+    v4 = np.diagonal(casmom.propagate(make_system(rigid_body(), "cumulant:4"), t, **kw, solver=tight).cov[-1])
+    closure_error = float(np.max(np.abs(v3 / v4 - 1)))
+    g = casmom.propagate(make_system(rigid_body(), "gaussian"), t, **kw)
+    settings = s3.closure.solver_settings(closure_error, float(np.max(np.diagonal(g.cov, axis1=1, axis2=2))))
+    assert settings["compiled"] and settings["method"] == "adams" and settings["rtol"] <= 1e-5
+    fast = np.diagonal(casmom.propagate(s3, t, **kw, solver=casmom.Cvodes(**settings)).cov[-1])
+    assert np.max(np.abs(fast / v3 - 1)) <= 0.01 * closure_error
+    with pytest.raises(ValueError, match=r"closure_error=\.\.\.\) must be a finite number > 0, got 0"):
+        s3.closure.solver_settings(0, 1e-3)

@@ -91,6 +91,26 @@ class CumulantClosure(Closure):
     def describe(self) -> dict:
         return {"name": self.name, "order": self.order, "spec": f"cumulant:{self.order}", "moments": "central"}
 
+    def solver_settings(self, closure_error: float, var_scale: float) -> dict:
+        """``casmom.Cvodes(**settings)`` for which the integration error stays a small fraction
+        of this closure's own error ``closure_error`` (a relative variance error, e.g. against
+        Monte Carlo or the next order); ``var_scale`` is the largest state variance reached over
+        the horizon (the Gaussian closure's solve gives it cheaply).
+
+        ``rtol = min(1e-5, 1e-3 closure_error)``: CVODES' global error on these moment ODEs is
+        at most about 10 rtol (measured in ``benchmarks/bench_cumulant.py`` against a
+        rtol = 1e-12 solve), i.e. below 1 % of the closure's error; ``atol = rtol
+        var_scale^(K/2)``, the size the order-K central moments reach, so they are controlled to
+        ``rtol`` once they matter and not resolved while negligible (an ``atol`` scaled by a
+        small initial variance triples the steps for no accuracy in the variances); Adams with
+        functional iteration (no linear solver: the moment ODEs are not stiff; BDF with the
+        dense LU of the Jacobian measured 3x slower); the right-hand side compiled."""
+        for name, v in (("closure_error", closure_error), ("var_scale", var_scale)):
+            if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"CumulantClosure.solver_settings({name}=...) must be a finite number > 0, got {v!r}")
+        rtol = float(min(1e-5, 1e-3 * closure_error))
+        return {"rtol": rtol, "atol": rtol * float(var_scale) ** (self.order / 2), "method": "adams", "compiled": True}
+
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
         """``E[phi(X)]`` from ``(mu, Sigma)`` alone: only defined for ``K = 2`` (the Gaussian
