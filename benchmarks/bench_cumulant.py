@@ -22,7 +22,8 @@ Accuracy and Monte Carlo
     reference of the convergence study (docs/figures/closure_convergence.json) when present.
     For each K the
     largest relative error of a state variance at the last time (of the closure: from the
-    rtol = 1e-12 solve), and the number of paths a Monte Carlo needs for its standard error to equal that error, ``N = (s/err)^2`` with
+    rtol = 1e-12 solve), and the number of paths a Monte Carlo needs for its standard error to
+    equal that error, ``N = (s/err)^2`` with
     ``s`` the reference's relative standard error per path; its time from the reference's
     measured cost per path.  An error below two reference standard errors is unresolved:
     then ``err`` is replaced by that bound and the Monte Carlo time is a lower bound.  Both
@@ -171,7 +172,9 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         t0 = time.perf_counter()
         sol_default = casmom.propagate(system, t, **kw, raise_on_failure=False)
         first = time.perf_counter() - t0
-        solve_default = timeit_best(lambda s=system: casmom.propagate(s, t, **kw, raise_on_failure=False), repeat=repeat)
+        solve_default = timeit_best(
+            lambda s=system: casmom.propagate(s, t, **kw, raise_on_failure=False), repeat=repeat
+        )
         tight = casmom.propagate(system, t, **kw, solver=TIGHT, raise_on_failure=False)
         var_tight = np.diagonal(tight.cov[-1])
         counts = {}
@@ -195,7 +198,8 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
                 "size": system.size,
                 "build_s": build,
                 "first_solve_s": first,
-                "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method, "compiled": solver.compiled},
+                "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method,
+                           "compiled": solver.compiled},
                 "solve_s": solve,
                 "solve_default_cvodes_s": solve_default,
                 "speedup_over_default_cvodes": solve_default / solve,
@@ -220,15 +224,20 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         row.update({k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
                                          "mc_time_same_accuracy_s", "mc_time_is_lower_bound", "mc_over_solve")})
         other = row["counts"].get("this_run") if "recorded" in row["counts"] else None
+        unresolved = "" if main["error_resolved"] else " (unresolved)"
+        also = ""
+        if other:
+            also = (f"; vs this run's MC: err {other['max_rel_err_var']:.2e}"
+                    f"{'' if other['error_resolved'] else ' (unresolved)'} {other['mc_over_solve']:8.3g} x")
         print(
-            f"{name:10s} K={row['K']} size={row['size']:3d} build {row['build_s']:6.3f} s  first {row['first_solve_s'] * 1e3:7.1f} ms  "
-            f"solve {row['solve_s'] * 1e3:7.2f} ms (default Cvodes {row['solve_default_cvodes_s'] * 1e3:6.2f} ms; rtol {row['solver']['rtol']:.0e}, "
-            f"int. err {row['integration_error_var']:.1e} = {row['integration_error_var'] / max(main['max_rel_err_var'], 1e-300):.1e} of closure err)  "
-            f"max|err var| {main['max_rel_err_var']:.2e}{'' if main['error_resolved'] else ' (unresolved)'}  "
-            f"MC same accuracy {'>=' if not main['error_resolved'] else ''}{main['mc_time_same_accuracy_s']:8.2f} s "
-            f"({main['mc_over_solve']:8.3g} x)"
-            + (f"; vs this run's MC: err {other['max_rel_err_var']:.2e}{'' if other['error_resolved'] else ' (unresolved)'}"
-               f" {other['mc_over_solve']:8.3g} x" if other else ""),
+            f"{name:10s} K={row['K']} size={row['size']:3d} build {row['build_s']:6.3f} s  "
+            f"first {row['first_solve_s'] * 1e3:7.1f} ms  solve {row['solve_s'] * 1e3:7.2f} ms "
+            f"(default Cvodes {row['solve_default_cvodes_s'] * 1e3:6.2f} ms; rtol {row['solver']['rtol']:.0e}, "
+            f"int. err {row['integration_error_var']:.1e} = "
+            f"{row['integration_over_closure_error']:.1e} of closure err)  "
+            f"max|err var| {main['max_rel_err_var']:.2e}{unresolved}  "
+            f"MC same accuracy {'>=' if unresolved else ''}{main['mc_time_same_accuracy_s']:8.2f} s "
+            f"({main['mc_over_solve']:8.3g} x){also}",
             flush=True,
         )
     return {

@@ -25,7 +25,8 @@ _FLOAT_OPS = {
 def test_walker_over_floats_reproduces_casadi_evaluation():
     x = ca.SX.sym("x", 3)
     p = ca.SX.sym("p")
-    outs = [ca.vertcat(ca.sin(x[0]) * x[1] + x[2] ** 3, ca.exp(p * x[0]) / (1 + x[1] ** 2)), ca.sqrt(p) * x[2] - 2 * x[0]]
+    first = ca.vertcat(ca.sin(x[0]) * x[1] + x[2] ** 3, ca.exp(p * x[0]) / (1 + x[1] ** 2))
+    outs = [first, ca.sqrt(p) * x[2] - 2 * x[0]]
     fun = sx_function("f", [x, p], outs)
     xv, pv = np.array([0.3, -1.2, 0.7]), 2.5
     values = [list(xv), [pv]]

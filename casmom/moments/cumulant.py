@@ -56,7 +56,8 @@ class CumulantSystem(MomentSystem):
         # Drift, diffusion and invariants must be polynomials in x, named before any closing.
         f, D = sde.drift, sde.diffusion_matrix
         _non_polynomial("the drift f", expand(f, x), [f[i] for i in range(n)], sde, K)
-        _non_polynomial("the diffusion D = g Q g^T", expand(D, x), [D[i, j] for j in range(n) for i in range(n)], sde, K)
+        d_entries = [D[i, j] for j in range(n) for i in range(n)]
+        _non_polynomial("the diffusion D = g Q g^T", expand(D, x), d_entries, sde, K)
         for name, u in sde.invariants.items():
             _non_polynomial(f"the invariant {name!r}", expand(u, x), [u], sde, K)
         for item in sde.derived:
@@ -83,7 +84,8 @@ class CumulantSystem(MomentSystem):
     def _close(self, phi: ca.SX, what: str) -> ClosedExpectation:
         """``E[vec(phi)]``: each entry expanded in ``z = x - mu`` and closed moment by moment."""
         polys = expand(phi, self.sde.state, self._sym.mu)
-        _non_polynomial(f"the integrand of {what}", polys, [phi[i] for i in range(phi.numel())], self.sde, self.closure.order)
+        entries = [phi[i] for i in range(phi.numel())]
+        _non_polynomial(f"the integrand of {what}", polys, entries, self.sde, self.closure.order)
         return _closed([self._closer.close(p) for p in polys])
 
     def _higher_block(self, dmu: ca.SX) -> ClosedExpectation:
@@ -254,7 +256,8 @@ def _closed(rows) -> ClosedExpectation:
     where the needed moments are all tracked, ``'cumulant neglect'`` otherwise."""
     vals, status, degs = zip(*rows, strict=True) if rows else ((), (), ())
     rules = tuple("tracked moments" if s == "exact" else "cumulant neglect" for s in status)
-    return ClosedExpectation(ca.vertcat(*vals) if vals else ca.SX(0, 1), tuple(status), tuple(degs), "cumulant-neglect", rules)
+    value = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+    return ClosedExpectation(value, tuple(status), tuple(degs), "cumulant-neglect", rules)
 
 
 def _non_polynomial(what: str, polys, exprs, sde, K: int) -> None:

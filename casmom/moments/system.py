@@ -265,7 +265,9 @@ class MomentSystem:
         mean = M[:n].T.copy()
         base = n + n * (n + 1) // 2
         cov = unpack_triu(M[n:base], n)
-        inv = {name: (M[base + 2 * k].copy(), M[base + 2 * k + 1].copy()) for k, name in enumerate(self.invariant_names)}
+        inv = {
+            name: (M[base + 2 * k].copy(), M[base + 2 * k + 1].copy()) for k, name in enumerate(self.invariant_names)
+        }
         return mean, cov, inv
 
     def extra_outputs(self, M: np.ndarray, params=None) -> dict[str, dict[str, np.ndarray]]:
