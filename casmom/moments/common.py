@@ -27,6 +27,7 @@ exactly, its initial value is exact, and so is every equation it depends on (the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -74,11 +75,13 @@ def unpack_triu(rows: np.ndarray, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(rows).T[:, _triu_gather(n)])
 
 
+@cache
 def _triu_gather(n: int) -> np.ndarray:
     """``(n, n)`` array: the packed index of entry ``(i, j)`` (either triangle)."""
     idx = np.empty((n, n), dtype=np.intp)
     for k, (i, j) in enumerate(triu_indices(n)):
         idx[i, j] = idx[j, i] = k
+    idx.flags.writeable = False  # shared by every call (cached)
     return idx
 
 
