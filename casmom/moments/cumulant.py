@@ -1,8 +1,12 @@
 """The moment system of a cumulant-neglect closure: every central moment up to order K.
 
 The closure itself (how a moment above K is written in the tracked ones) is
-:mod:`casmom.closures.cumulant`; this module builds the packed state, the right-hand side,
-the initial and output maps from it.
+:mod:`casmom.closures.cumulant`.  The system is built by :class:`~casmom.moments.MomentSystem`'s
+one builder (the same open equations for the mean, covariance, invariants and quadratures, from
+:mod:`casmom.moments.common`); this module supplies its hooks -- each integrand expanded in
+``z = x - mu`` and closed by cumulant neglect, the central moments of orders 3..K and their
+equations ``d/dt c_alpha = E[L z^alpha] - sum_i alpha_i c_{alpha - e_i} d/dt mu_i``, their
+Gaussian initial values -- and the invariants' higher moments.
 """
 
 from __future__ import annotations

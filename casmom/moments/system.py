@@ -134,7 +134,9 @@ class MomentSystem:
         closed = [e_mean, self._close(triu_of(cov_integrand), "d/dt cov")]
         eq_names = [f"mean[{nm}]" for nm in names] + [f"cov[{names[i]},{names[j]}]" for i, j in tri]
         inv_syms = []
-        sym0 = self._initial_symbols()
+        # Initial state X0 ~ N(mean0, cov0): symbols of the initial map (cov0 symmetrized).
+        mean0, cov0 = ca.SX.sym("mean0", n), ca.SX.sym("cov0", n, n)
+        sym0 = MomentSymbols(x, mean0, 0.5 * (cov0 + cov0.T))
         init_inv, init_labels = [], []
         for name, u in sde.invariants.items():
             ii = invariant_integrands(sde, name, u, check=check_invariants)
@@ -177,7 +179,7 @@ class MomentSystem:
         self.equations = equations_of(eq_names, own, degs, rules, rhs, m, initial)
 
         # Initial moments of a Gaussian initial state.
-        mean0, cov0, cov0s = sym0.mu, self._cov0, sym0.Sigma
+        cov0s = sym0.Sigma
         init = [mean0, triu_of(cov0s), *init_inv, *self._higher_initial(cov0s), ca.SX.zeros(len(q_syms), 1)]
         self.initial = ca.Function(
             "initial", [mean0, cov0, p], [ca.vertcat(*init)], ["mean0", "cov0", "p"], ["m0"]
@@ -214,10 +216,6 @@ class MomentSystem:
     def _higher_initial(self, cov0: ca.SX) -> list:
         """Initial values of the moments of :meth:`_higher_symbols` for ``X0 ~ N(mean0, cov0)``."""
         return []
-
-    def _initial_symbols(self) -> MomentSymbols:
-        self._cov0 = ca.SX.sym("cov0", self.sde.n, self.sde.n)
-        return MomentSymbols(self.sde.state, ca.SX.sym("mean0", self.sde.n), 0.5 * (self._cov0 + self._cov0.T))
 
     # -- what a solver needs -------------------------------------------------------
     def dae(self) -> dict:
