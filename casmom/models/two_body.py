@@ -26,9 +26,10 @@ import casadi as ca
 import numpy as np
 
 from ..bounds import angular_momentum_bounds
+from ..coordinates import Coordinates
 from ..sde import SDE, Param
 
-__all__ = ["two_body", "DEFAULT_CASE"]
+__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES"]
 
 #: The validation study's case (issue 3), canonical units.
 DEFAULT_CASE = {
@@ -93,3 +94,81 @@ def two_body(mu: float = DEFAULT_CASE["mu"], Q=DEFAULT_CASE["Q"]) -> SDE:
         units={"state": "DU, DU/TU", "t": "TU", "h": "DU^4/TU^2", "E": "DU^2/TU^2"},
         derived=angular_momentum_bounds(r, v, "h"),
     )
+
+
+def equinoctial() -> Coordinates:
+    """Modified equinoctial elements ``y = (p, f, g, h, k, L)`` (Walker, Ireland & Owens,
+    Celest. Mech. 36, 1985) of the state ``(r, v)``, gravitational parameter ``mu``.
+
+    From ``r, v``: ``w = r x v``, ``p = |w|^2 / mu`` (semi-latus rectum), ``w_hat = w / |w|``,
+    ``h = -w_hat_y / (1 + w_hat_z) = tan(i/2) cos(Omega)``, ``k = w_hat_x / (1 + w_hat_z) =
+    tan(i/2) sin(Omega)``; the equinoctial frame ``f_hat = (1 - k^2 + h^2, 2hk, -2k) / s^2``,
+    ``g_hat = (2hk, 1 + k^2 - h^2, 2h) / s^2`` with ``s^2 = 1 + h^2 + k^2``; the eccentricity
+    vector ``e = v x w / mu - r / |r|`` gives ``f = e . f_hat = e cos(omega + Omega)``,
+    ``g = e . g_hat = e sin(omega + Omega)``, and ``L = atan2(r . g_hat, r . f_hat)`` is the
+    true longitude ``Omega + omega + nu`` (an angle: unwrapped, never reduced mod 2 pi, in the ODE).
+
+    Back (``a^2 = h^2 - k^2``, ``q = 1 + f cos L + g sin L``, ``|r| = p / q``)::
+
+        r = |r| / s^2 (cos L + a^2 cos L + 2hk sin L,  sin L - a^2 sin L + 2hk cos L,  2(h sin L - k cos L))
+        v = -sqrt(mu/p) / s^2 (sin L + a^2 sin L - 2hk cos L + g - 2fhk + a^2 g,
+                               -cos L + a^2 cos L + 2hk sin L - f + 2ghk + a^2 f,
+                               -2(h cos L + k sin L + fh + gk))
+
+    Why these elements: they are non-singular for circular (``e = 0``) and equatorial
+    (``i = 0``) orbits -- the classical elements lose ``omega`` and ``Omega`` there -- singular
+    only for retrograde equatorial orbits (``i = pi``); and five of the six are constants of
+    the noise-free motion (only ``L`` moves, ``dL/dt = sqrt(mu p) (q / p)^2``), so the noise
+    diffuses slow variables and the along-track phase spread that bends a Cartesian Gaussian
+    into a banana is one nearly linear coordinate ``L``.  The invariants take simple forms:
+    ``|r x v|^2 = mu p`` and ``E = -mu (1 - f^2 - g^2) / (2 p)``.
+    """
+    x = ca.SX.sym("x", 6)
+    mu = ca.SX.sym("mu")
+    r, v = x[:3], x[3:]
+    w = ca.cross(r, v)
+    wn = ca.norm_2(w)
+    what = w / wn
+    h = -what[1] / (1 + what[2])
+    k = what[0] / (1 + what[2])
+    s2 = 1 + h**2 + k**2
+    fhat = ca.vertcat(1 - k**2 + h**2, 2 * h * k, -2 * k) / s2
+    ghat = ca.vertcat(2 * h * k, 1 + k**2 - h**2, 2 * h) / s2
+    ecc = ca.cross(v, w) / mu - r / ca.norm_2(r)
+    forward = ca.vertcat(ca.dot(w, w) / mu, ca.dot(ecc, fhat), ca.dot(ecc, ghat), h, k,
+                         ca.atan2(ca.dot(r, ghat), ca.dot(r, fhat)))
+
+    y = ca.SX.sym("y", 6)
+    p, f, g, hh, kk, L = (y[i] for i in range(6))
+    a2 = hh**2 - kk**2
+    ss = 1 + hh**2 + kk**2
+    cl, sl = ca.cos(L), ca.sin(L)
+    rn = p / (1 + f * cl + g * sl)
+    rr = rn / ss * ca.vertcat(cl + a2 * cl + 2 * hh * kk * sl, sl - a2 * sl + 2 * hh * kk * cl,
+                              2 * (hh * sl - kk * cl))
+    vv = -ca.sqrt(mu / p) / ss * ca.vertcat(
+        sl + a2 * sl - 2 * hh * kk * cl + g - 2 * f * hh * kk + a2 * g,
+        -cl + a2 * cl + 2 * hh * kk * sl - f + 2 * g * hh * kk + a2 * f,
+        -2 * (hh * cl + kk * sl + f * hh + g * kk),
+    )
+    return Coordinates(
+        name="equinoctial",
+        x=x,
+        forward=forward,
+        y=y,
+        inverse=ca.vertcat(rr, vv),
+        names=("p", "f", "g", "h", "k", "L"),
+        params={"mu": mu},
+        angles=(5,),
+        invariants={"h": mu * p, "E": -mu * (1 - f**2 - g**2) / (2 * p)},
+        # Kepler motion: only the true longitude moves, dL/dt = sqrt(mu p) (q / p)^2
+        transport=ca.vertcat(0, 0, 0, 0, 0, ca.sqrt(mu * p) * ((1 + f * cl + g * sl) / p) ** 2),
+        description=(
+            "modified equinoctial elements (p, f, g, h, k, L): non-singular for circular and equatorial "
+            "orbits, five slow elements and the true longitude"
+        ),
+    )
+
+
+#: The model's better coordinates, by name (``casmom.coordinates.transform(two_body(), COORDINATES[name]())``).
+COORDINATES = {"equinoctial": equinoctial}
