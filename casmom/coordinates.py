@@ -483,7 +483,8 @@ def transform(sde: SDE, coords: Coordinates) -> Transformed:
         raise TypeError(f"transform needs casmom.coordinates.Coordinates, got {type(coords).__name__}")
     if coords.n != sde.n:
         raise ValueError(
-            f"coordinates {coords.name!r} are for {coords.n} states, the SDE {sde.name!r} has {sde.n}"
+            f"coordinates {coords.name!r} are for {coords.n} states, the SDE {sde.name!r} has {sde.n} states; "
+            f"pass coordinates of the same dimension as the state"
         )
     unknown = sorted(set(coords.invariants) - set(sde.invariants))
     if unknown:
