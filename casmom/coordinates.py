@@ -85,6 +85,8 @@ class Coordinates:
         rates of orbital elements, all zero but one), used in place of the generic expression,
         which is large; checked numerically against it at the initial mean.  The Ito
         correction ``1/2 tr(phi_xx D)`` and ``phi_x g`` are always derived.
+    closure : the closure :func:`propagate` uses in these coordinates when none is given
+        (a name, e.g. ``'gaussian:sr3'``): the coordinates' measured recommendation.
     description : what the coordinates are and why they are chosen.
     """
 
@@ -98,6 +100,7 @@ class Coordinates:
     angles: tuple[int, ...] = ()
     invariants: Mapping[str, ca.SX] = field(default_factory=dict)
     transport: ca.SX | None = None
+    closure: str = "gaussian"
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -150,6 +153,7 @@ class Coordinates:
                     f"not only on y and the declared params"
                 )
             invs[nm] = u
+        resolve_closure(self.closure)  # a typo is an error here, not at the first propagate
         if self.transport is not None:
             tp = ca.SX(self.transport)
             if tp.shape not in ((n, 1), (1, n)):
@@ -176,7 +180,7 @@ class Coordinates:
 
     def describe(self) -> dict:
         return {"name": self.name, "names": list(self.names), "angles": list(self.angles),
-                "description": self.description}
+                "recommended_closure": self.closure, "description": self.description}
 
 
 def _param_substitution(sde: SDE, coords: Coordinates) -> tuple[list[ca.SX], list[ca.SX]]:
@@ -275,8 +279,9 @@ class BackMap:
     def mixture(self, weights, means, covs, params: Mapping | None = None):
         """Moments of ``x`` for a Gaussian mixture ``sum_c w_c N(m_c, S_c)`` in ``y``.
 
-        ``weights (nc,)`` or ``(nt, nc)`` (summing to 1), ``means (nt, nc, n)``,
-        ``covs (nt, nc, n, n)``.  Each component maps back by the rule, then::
+        ``weights (nc,)`` or ``(nt, nc)`` (non-negative, summing to 1), ``means (nt, nc, n)``,
+        ``covs (nt, nc, n, n)``; or one time: ``means (nc, n)``, ``covs (nc, n, n)`` (then
+        the results have no time axis).  Each component maps back by the rule, then::
 
             E[x]   = sum_c w_c E_c[x]
             Cov x  = sum_c w_c (Cov_c x + (E_c[x] - E[x]) (E_c[x] - E[x])^T)
@@ -286,6 +291,9 @@ class BackMap:
         """
         means = np.asarray(means, float)
         covs = np.asarray(covs, float)
+        if means.ndim == 2 and covs.ndim == 3:
+            mean, cov, inv = self.mixture(np.asarray(weights, float).reshape(1, -1), means[None], covs[None], params)
+            return mean[0], cov[0], {u: (e[0], v[0]) for u, (e, v) in inv.items()}
         if means.ndim != 3 or covs.shape != means.shape + (means.shape[-1],):
             raise ValueError(
                 f"BackMap.mixture: expected means (nt, nc, n) and covs (nt, nc, n, n), got {means.shape} and "
@@ -543,7 +551,7 @@ def propagate(
     mean0,
     cov0,
     params: Mapping[str, object] | None = None,
-    closure: Closure | str = "gaussian",
+    closure: Closure | str | None = None,
     back_rule: Rule = DEFAULT_BACK_RULE,
     invariants: bool = False,
     solver: Cvodes | None = None,
@@ -553,9 +561,9 @@ def propagate(
 
     1. ``Y0 = phi(X0)``: its mean and covariance by ``back_rule`` (after the round-trip
        check ``phi^-1(phi(mean0)) = mean0``, a ValueError otherwise).
-    2. The moment ODE of ``y`` under ``closure`` (:meth:`Transformed.system`), integrated by
-       :func:`casmom.propagate` with ``solver`` (``Cvodes(compiled=True)`` pays off for
-       large element right-hand sides).
+    2. The moment ODE of ``y`` under ``closure`` (default: the coordinates' recommended
+       ``coords.closure``; :meth:`Transformed.system`), integrated by :func:`casmom.propagate`
+       with ``solver``.
     3. ``E[x]``, ``Cov x`` at every output time by ``back_rule`` from ``N(mean_y, cov_y)``
        (:class:`BackMap`).
 
@@ -576,7 +584,7 @@ def propagate(
             f"back_rule must be a cubature rule such as GaussHermite(5) or FifthDegree(), got {back_rule!r}"
         )
     my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
-    system = transformed.system(closure, invariants=invariants)
+    system = transformed.system(transformed.coords.closure if closure is None else closure, invariants=invariants)
     sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
                               raise_on_failure=raise_on_failure)
     bm = transformed.backmap(back_rule)

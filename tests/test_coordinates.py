@@ -123,6 +123,11 @@ def test_mixture_back_map_is_componentwise_with_total_covariance():
     mm, cm, _ = bm.mixture([1.0], m[:, 1:2], v[:, 1:2])
     np.testing.assert_allclose(mm, m1, rtol=1e-14)
     np.testing.assert_allclose(cm, c1, rtol=1e-14)
+    # one output time without a time axis: the same numbers
+    m0, c0, _ = bm.mixture(w, m[0], v[0])
+    assert m0.shape == (1,) and c0.shape == (1, 1)
+    np.testing.assert_allclose(m0, mean[0], rtol=1e-14)
+    np.testing.assert_allclose(c0, cov[0], rtol=1e-14)
     with pytest.raises(ValueError, match="weights"):
         bm.mixture([0.5, 0.2, 0.2], m, v)
 
@@ -222,6 +227,13 @@ def test_bad_coordinates_and_arguments():
         propagate(transform(sde, linear_coordinates()), [0, 1], mean0=[0, 0], cov0=0.1, back_rule="gh4")
     with pytest.raises(TypeError, match="Transformed"):
         propagate(sde, [0, 1], mean0=[0, 0], cov0=0.1)
+
+
+def test_equinoctial_declares_a_closure_and_a_bad_closure_name_is_rejected():
+    assert equinoctial().closure == "gaussian:sr3"
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    with pytest.raises(ValueError, match="unknown closure"):
+        Coordinates("log", x, ca.log(x), y, ca.exp(y), ("logx",), closure="gausian")
 
 
 def test_fifth_degree_back_rule_reports_its_negative_weight():

@@ -163,6 +163,10 @@ def equinoctial() -> Coordinates:
         invariants={"h": mu * p, "E": -mu * (1 - f**2 - g**2) / (2 * p)},
         # Kepler motion: only the true longitude moves, dL/dt = sqrt(mu p) (q / p)^2
         transport=ca.vertcat(0, 0, 0, 0, 0, ca.sqrt(mu * p) * ((1 + f * cl + g * sl) / p) ** 2),
+        # measured on the default case (docs/coordinates.md): in the elements the drift is nearly
+        # linear over the cloud, so the 12-point third-degree rule is within 1.4 % of the variance of
+        # the 73-point fifth-degree one at t = 10 (0.1 % at t = 5) and builds 4x faster
+        closure="gaussian:sr3",
         description=(
             "modified equinoctial elements (p, f, g, h, k, L): non-singular for circular and equatorial "
             "orbits, five slow elements and the true longitude"
