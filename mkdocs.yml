@@ -24,6 +24,7 @@ nav:
       - Monte Carlo validation: montecarlo.md
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
+      - Coordinates in which the distribution stays Gaussian: coordinates.md
   - API reference:
       - casmom: api/index.md
       - casmom.sde: api/sde.md
@@ -39,6 +40,7 @@ nav:
       - casmom.codegen: api/codegen.md
       - casmom.bounds: api/bounds.md
       - casmom.models: api/models.md
+      - casmom.coordinates: api/coordinates.md
       - casmom.plot: api/plot.md
   - Errata: errata.md
   - Benchmarks: benchmarks.md
