@@ -118,7 +118,7 @@ class Coordinates:
                 f"coordinates keeps the dimension"
             )
         fwd, inv = ca.SX(self.forward), ca.SX(self.inverse)
-        for label, e, arg in (("forward", fwd, "x"), ("inverse", inv, "y")):
+        for label, e in (("forward", fwd), ("inverse", inv)):
             if e.shape not in ((n, 1), (1, n)):
                 raise ValueError(f"Coordinates({self.name!r}): {label} must have shape ({n}, 1), got {e.shape}")
         fwd, inv = ca.vec(fwd), ca.vec(inv)

@@ -39,8 +39,8 @@ def linear_coordinates(name="linear", forward_matrix=M) -> Coordinates:
 def gbm():
     x = ca.SX.sym("x")
     a, s = ca.SX.sym("a"), ca.SX.sym("s")
-    return casmom.SDE(state=x, drift=a * x, diffusion=s * x, params=(casmom.Param("a", a, 0.3), casmom.Param("s", s, 0.4)),
-                      name="gbm")
+    params = (casmom.Param("a", a, 0.3), casmom.Param("s", s, 0.4))
+    return casmom.SDE(state=x, drift=a * x, diffusion=s * x, params=params, name="gbm")
 
 
 def log_coordinates() -> Coordinates:
