@@ -40,7 +40,7 @@ nav:
       - casmom.codegen: api/codegen.md
       - casmom.bounds: api/bounds.md
       - casmom.models: api/models.md
-      - casmom.coordinates: api/coordinates.md
+      - casmom.transform: api/coordinates.md
       - casmom.plot: api/plot.md
   - Errata: errata.md
   - Benchmarks: benchmarks.md

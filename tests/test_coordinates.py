@@ -1,4 +1,4 @@
-"""casmom.coordinates: the SDE of y = phi(x) by Ito's lemma, and the back-map of its moments.
+"""casmom.transform: the SDE of y = phi(x) by Ito's lemma, and the back-map of its moments.
 
 Provenance of every expected number:
 - linear change of coordinates of an Ornstein-Uhlenbeck process: the exact moments of the
@@ -19,9 +19,9 @@ from exact import linear_moments
 
 import casmom
 from casmom.closures.sigma_points import FifthDegree, GaussHermite
-from casmom.coordinates import BackMap, Coordinates, propagate, transform
 from casmom.models import ornstein_uhlenbeck, two_body
 from casmom.models.two_body import DEFAULT_CASE, equinoctial
+from casmom.transform import BackMap, Coordinates, propagate, transform
 
 A = np.array([[-1.0, 0.5], [-0.3, -0.8]])
 QOU = np.diag([0.2, 0.1])

@@ -26,8 +26,8 @@ import casadi as ca
 import numpy as np
 
 from ..bounds import angular_momentum_bounds
-from ..coordinates import Coordinates
 from ..sde import SDE, Param
+from ..transform.coordinates import Coordinates
 
 __all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES"]
 
@@ -174,5 +174,5 @@ def equinoctial() -> Coordinates:
     )
 
 
-#: The model's better coordinates, by name (``casmom.coordinates.transform(two_body(), COORDINATES[name]())``).
+#: The model's better coordinates, by name (``casmom.transform.transform(two_body(), COORDINATES[name]())``).
 COORDINATES = {"equinoctial": equinoctial}

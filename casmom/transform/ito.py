@@ -1,0 +1,232 @@
+"""The SDE of ``y = phi(x)`` by Ito's lemma, applied symbolically with :mod:`casmom.generator`::
+
+    dy = (L phi)(x) dt + phi_x(x) g(x) dB,   x = phi^-1(y),   same Q,
+    (L phi)_k = (phi_k)_x^T f + 1/2 tr((phi_k)_xx D).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+
+from ..closures import Closure, GaussianClosure, resolve_closure
+from ..closures.sigma_points import Rule
+from ..generator import diffusion_part, drift_part
+from ..moments import MomentSystem, make_system
+from ..sde import SDE
+from .backmap import DEFAULT_BACK_RULE, BackMap, factor
+from .coordinates import Coordinates, param_substitution
+
+__all__ = ["Transformed", "transform", "ROUND_TRIP_RTOL"]
+
+#: Relative tolerance of the round-trip check ``phi^-1(phi(x0)) = x0`` at the initial mean.
+ROUND_TRIP_RTOL = 1e-9
+
+
+class Transformed:
+    """An SDE carried into coordinates ``y = phi(x)`` by Ito's lemma (:func:`transform`).
+
+    Attributes
+    ----------
+    original : the SDE of ``x``
+    coords : the :class:`Coordinates`
+    sde : the SDE of ``y``: drift ``(L phi)(phi^-1(y))``, diffusion ``phi_x g`` at
+        ``phi^-1(y)``, the same ``Q``, invariants ``U(phi^-1(y))`` (or the coordinates'
+        simpler declared forms)
+    """
+
+    def __init__(self, original: SDE, coords: Coordinates, sde: SDE, transport_check: ca.Function | None = None):
+        self.original = original
+        self._transport_check = transport_check
+        self.coords = coords
+        self.sde = sde
+        old, new = param_substitution(original, coords)
+        fwd = ca.substitute([coords.forward], [coords.x, *old], [original.state, *new])[0]
+        inv = ca.substitute([coords.inverse], old, new)[0] if old else coords.inverse
+        self._forward = ca.Function("phi", [original.state, original.param_vector], [fwd])
+        self._inverse = ca.Function("phi_inv", [coords.y, original.param_vector], [inv])
+        checks = []
+        for nm, u in sde.invariants.items():
+            if nm in coords.invariants:
+                full = ca.substitute([original.invariants[nm]], [original.state], [inv])[0]
+                checks.append(ca.vertcat(u, full))
+        self._inv_check = ca.Function("inv_check", [coords.y, original.param_vector],
+                                      [ca.horzcat(*checks) if checks else ca.SX(2, 0)])
+        self._systems: dict = {}
+        self._backmaps: dict = {}
+
+    def phi(self, x, params: Mapping | None = None) -> np.ndarray:
+        """``y = phi(x)`` numerically, ``x (n,)``."""
+        p = self.original.flat_params(self.original.resolve_params(params))
+        return np.asarray(self._forward(np.asarray(x, float), p)).ravel()
+
+    def phi_inv(self, y, params: Mapping | None = None) -> np.ndarray:
+        """``x = phi^-1(y)`` numerically, ``y (n,)``."""
+        p = self.original.flat_params(self.original.resolve_params(params))
+        return np.asarray(self._inverse(np.asarray(y, float), p)).ravel()
+
+    def check(self, x0, params: Mapping | None = None, *, rtol: float = ROUND_TRIP_RTOL) -> np.ndarray:
+        """Raise ``ValueError`` unless ``phi^-1(phi(x0)) = x0`` to ``rtol`` (relative to
+        ``max(|x0|, 1)``) and the declared invariant forms equal ``U(phi^-1(y0))``; return ``y0``."""
+        x0 = np.asarray(x0, float)
+        y0 = self.phi(x0, params)
+        back = self.phi_inv(y0, params)
+        scale = max(float(np.max(np.abs(x0))), 1.0)
+        err = float(np.max(np.abs(back - x0))) if np.all(np.isfinite(back)) else np.inf
+        if not np.all(np.isfinite(y0)) or err > rtol * scale:
+            raise ValueError(
+                f"coordinates {self.coords.name!r}: phi and phi^-1 are not inverses at x0 = {x0.tolist()}: "
+                f"phi(x0) = {y0.tolist()}, phi^-1(phi(x0)) = {back.tolist()} (max error {err:.3g} > "
+                f"{rtol:g} * {scale:g}); check the two expressions, or start where the coordinates are defined "
+                f"(e.g. the equinoctial elements need a bound orbit, not a retrograde equatorial one)"
+            )
+        p = self.original.flat_params(self.original.resolve_params(params))
+        pairs = np.asarray(self._inv_check(y0, p)).reshape(2, -1)
+        names = [nm for nm in self.sde.invariants if nm in self.coords.invariants]
+        for j, nm in enumerate(names):
+            a, b = pairs[:, j]
+            if not abs(a - b) <= 1e-9 * max(abs(b), 1e-300) + 1e-14:
+                raise ValueError(
+                    f"coordinates {self.coords.name!r}: the declared form of invariant {nm!r} gives {a!r} at "
+                    f"y0 = {y0.tolist()}, but U(phi^-1(y0)) = {b!r}; fix the declared form"
+                )
+        if self._transport_check is not None:
+            ab = np.asarray(self._transport_check(y0, 0.0, p))
+            scale = max(float(np.max(np.abs(ab[:, 1]))), 1e-300)
+            err = float(np.max(np.abs(ab[:, 0] - ab[:, 1])))
+            if not err <= 1e-9 * scale:
+                raise ValueError(
+                    f"coordinates {self.coords.name!r}: the declared transport gives {ab[:, 0].tolist()} at y0 = "
+                    f"{y0.tolist()}, but (phi_x f)(phi^-1(y0)) = {ab[:, 1].tolist()}; fix coords.transport or drop it"
+                )
+        return y0
+
+    def initial(self, mean0, cov0, params: Mapping | None = None, rule: Rule = DEFAULT_BACK_RULE):
+        """Moments of ``Y0 = phi(X0)``, ``X0 ~ N(mean0, cov0)``, by ``rule`` (angles unwrapped
+        to within pi of ``phi(mean0)``): ``(mean_y (n,), cov_y (n, n))``."""
+        mean0, cov0 = self.original.initial_state(mean0, cov0)
+        y0 = self.check(mean0, params)
+        xi, w = rule.nodes(self.original.n)
+        X = mean0[None, :] + xi @ factor(cov0).T
+        p = self.original.flat_params(self.original.resolve_params(params))
+        Y = np.asarray(self._forward.map(X.shape[0])(X.T, p)).T
+        for i in self.coords.angles:
+            Y[:, i] = y0[i] + np.mod(Y[:, i] - y0[i] + np.pi, 2 * np.pi) - np.pi
+        if not np.all(np.isfinite(Y)):
+            raise ValueError(
+                f"coordinates {self.coords.name!r}: phi is not finite at some of the {rule.label(self.original.n)} "
+                f"points of N(mean0, cov0): the initial cloud reaches where the coordinates are undefined"
+            )
+        m = w @ Y
+        d = Y - m
+        return m, (w[:, None] * d).T @ d
+
+    def system(self, closure: Closure | str = "gaussian", *, invariants: bool = False) -> MomentSystem:
+        """The moment system of :attr:`sde` under ``closure``, built once per closure.
+
+        ``invariants=False`` (default) tracks the mean and covariance of ``y`` only: the
+        invariants' moments then come from the back-map (:class:`BackMap`), which for an
+        invariant affine in ``y`` (the two-body ``h = mu p``) is the same number, and the
+        ODE is much smaller.  ``invariants=True`` also propagates ``E[U]``, ``Var U``.
+
+        The invariance check is skipped: in ``y`` the drift carries the Ito correction
+        ``1/2 tr(phi_xx D)``, so ``U_y^T f_y`` is not zero even for an invariant ``U`` of the
+        noise-free ``x`` system, and ``d/dt E[U] = E[L_y U]`` keeps that term, which is exact
+        (``L_y (U o phi^-1) = (L_x U) o phi^-1``)."""
+        closure = resolve_closure(closure)
+        key = (closure, bool(invariants))
+        if key not in self._systems:
+            sde = self.sde if invariants else replace(self.sde, invariants={})
+            with warnings.catch_warnings():
+                # Initial E[U], Var U of a non-polynomial U come from the closure's rule under the
+                # Gaussian in y (stated in the metadata, not worth a warning per build).
+                warnings.filterwarnings("ignore", message=r"invariant .* is not a polynomial")
+                if type(closure) is GaussianClosure:
+                    self._systems[key] = MomentSystem(sde, closure, check_invariants=False)
+                else:
+                    self._systems[key] = make_system(sde, closure)
+        return self._systems[key]
+
+    def backmap(self, rule: Rule = DEFAULT_BACK_RULE) -> BackMap:
+        """The :class:`BackMap` of ``y`` moments to ``x`` moments by ``rule``, built once per rule."""
+        if rule not in self._backmaps:
+            self._backmaps[rule] = BackMap(self.original, self.coords, rule)
+        return self._backmaps[rule]
+
+    def __repr__(self) -> str:
+        return f"Transformed({self.original.name!r} in {self.coords.name!r})"
+
+
+def transform(sde: SDE, coords: Coordinates) -> Transformed:
+    """The SDE of ``y = phi(x)`` by Ito's lemma (module docstring), as a :class:`Transformed`.
+
+    ``drift_y = (L phi)(phi^-1(y))`` with ``L`` the generator of ``sde``
+    (:func:`casmom.generator`): the transport ``phi_x f`` (or the coordinates' declared
+    closed form ``coords.transport``) plus the Ito correction ``1/2 tr(phi_xx D)``;
+    ``g_y = phi_x g`` at ``phi^-1(y)``; ``Q``, time and parameters unchanged; each invariant
+    ``U`` becomes ``coords.invariants[U]`` when declared, else ``U(phi^-1(y))``.  Drift and
+    diffusion share one common-subexpression-eliminated graph (``casadi.cse``), since every
+    node is copied once per cubature point by the closure.  Derived outputs
+    (``sde.derived``, e.g. the angular-momentum bounds) are not carried over.
+    """
+    if not isinstance(sde, SDE):
+        raise TypeError(f"transform needs a casmom.SDE, got {type(sde).__name__}")
+    if not isinstance(coords, Coordinates):
+        raise TypeError(f"transform needs casmom.coordinates.Coordinates, got {type(coords).__name__}")
+    if coords.n != sde.n:
+        raise ValueError(
+            f"coordinates {coords.name!r} are for {coords.n} states, the SDE {sde.name!r} has {sde.n} states; "
+            f"pass coordinates of the same dimension as the state"
+        )
+    unknown = sorted(set(coords.invariants) - set(sde.invariants))
+    if unknown:
+        raise ValueError(
+            f"coordinates {coords.name!r} declare forms of invariants {unknown} that the SDE {sde.name!r} does not "
+            f"have (it has {sorted(sde.invariants)})"
+        )
+    if coords.transport is not None and ca.depends_on(sde.drift, sde.time):
+        raise ValueError(
+            f"coordinates {coords.name!r} declare a time-independent transport, but the drift of {sde.name!r} "
+            f"depends on time; drop coords.transport (the generic form is then used)"
+        )
+    old, new = param_substitution(sde, coords)
+
+    def sub(e):
+        return ca.substitute([e], old, new)[0] if old else e
+
+    phi = ca.substitute([coords.forward], [coords.x, *old], [sde.state, *new])[0]
+    inv = sub(coords.inverse)
+    transport_x = drift_part(phi, sde)
+    ito_x = diffusion_part(phi, sde)
+    g_x = ca.mtimes(ca.jacobian(phi, sde.state), sde.diffusion)
+    transport_y, ito_y, g_y = ca.substitute([transport_x, ito_x, g_x], [sde.state], [inv])
+    declared = None if coords.transport is None else sub(coords.transport)
+    drift_y = (transport_y if declared is None else declared) + ito_y
+    m = g_y.shape[1]
+    both = ca.cse(ca.vertcat(drift_y, ca.vec(g_y)))
+    drift_y, g_y = both[: sde.n], ca.reshape(both[sde.n :], sde.n, m)
+    invariants = {}
+    for nm, u in sde.invariants.items():
+        if nm in coords.invariants:
+            invariants[nm] = sub(coords.invariants[nm])
+        else:
+            invariants[nm] = ca.substitute([u], [sde.state], [inv])[0]
+    ysde = SDE(
+        state=coords.y,
+        drift=drift_y,
+        diffusion=g_y,
+        noise_cov=sde.noise_cov,
+        time=sde.time,
+        params=sde.params,
+        invariants=invariants,
+        state_names=coords.names,
+        name=f"{sde.name} in {coords.name}",
+        units=dict(sde.units),
+    )
+    generic = ca.Function("transport_check", [coords.y, sde.time, sde.param_vector],
+                          [transport_y if declared is None else ca.horzcat(declared, transport_y)])
+    return Transformed(sde, coords, ysde, generic if declared is not None else None)

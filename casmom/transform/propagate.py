@@ -1,0 +1,88 @@
+"""Propagate a Gaussian initial state in coordinates ``y = phi(x)`` and map the moments back to ``x``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from ..closures import Closure
+from ..closures.sigma_points import Rule
+from ..propagate import Cvodes
+from ..propagate import propagate as propagate_moments
+from ..solution import InvariantMoments, Solution
+from .backmap import DEFAULT_BACK_RULE
+from .ito import Transformed
+
+__all__ = ["propagate"]
+
+
+def propagate(
+    transformed: Transformed,
+    t,
+    *,
+    mean0,
+    cov0,
+    params: Mapping[str, object] | None = None,
+    closure: Closure | str | None = None,
+    back_rule: Rule = DEFAULT_BACK_RULE,
+    invariants: bool = False,
+    solver: Cvodes | None = None,
+    raise_on_failure: bool = True,
+) -> Solution:
+    """Propagate ``X(t[0]) ~ N(mean0, cov0)`` in the coordinates ``y`` and map the moments back.
+
+    1. ``Y0 = phi(X0)``: its mean and covariance by ``back_rule`` (after the round-trip
+       check ``phi^-1(phi(mean0)) = mean0``, a ValueError otherwise).
+    2. The moment ODE of ``y`` under ``closure`` (default: the coordinates' recommended
+       ``coords.closure``; :meth:`Transformed.system`), integrated by :func:`casmom.propagate`
+       with ``solver``.
+    3. ``E[x]``, ``Cov x`` at every output time by ``back_rule`` from ``N(mean_y, cov_y)``
+       (:class:`BackMap`).
+
+    Returns a :class:`casmom.Solution` in ``x`` (``state_names`` of the original SDE).
+    ``invariants[U]``: with ``invariants=False`` (default) the back-mapped ``E[U(X)]``,
+    ``Var U(X)`` (``second_moment = var + mean^2``); with ``invariants=True`` the moments the
+    ODE in ``y`` propagates (``d/dt E[U] = E[L_y U]``), the back-mapped values then in
+    ``invariants[U].extra['backmap_mean']`` / ``['backmap_var']``.  ``meta['coordinates']``
+    names the coordinates and the rules, and holds the moments of ``y`` (``mean``, ``cov``).
+    """
+    if not isinstance(transformed, Transformed):
+        raise TypeError(
+            f"casmom.transform.propagate needs a Transformed (from casmom.transform.transform(sde, coords)), "
+            f"got {type(transformed).__name__}"
+        )
+    if not isinstance(back_rule, Rule):
+        raise TypeError(
+            f"back_rule must be a cubature rule such as GaussHermite(5) or FifthDegree(), got {back_rule!r}"
+        )
+    my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
+    system = transformed.system(transformed.coords.closure if closure is None else closure, invariants=invariants)
+    sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
+                              raise_on_failure=raise_on_failure)
+    bm = transformed.backmap(back_rule)
+    mean_x, cov_x, inv_b = bm.moments(sol_y.mean, sol_y.cov, params)
+    inv_out = {}
+    if invariants:
+        for nm, im in sol_y.invariants.items():
+            extra = dict(im.extra)
+            extra["backmap_mean"], extra["backmap_var"] = inv_b[nm]
+            inv_out[nm] = InvariantMoments(im.mean, im.var, im.second_moment, extra)
+    else:
+        inv_out = {nm: InvariantMoments(e, v, v + e**2) for nm, (e, v) in inv_b.items()}
+    meta = dict(sol_y.meta)
+    meta["model"] = transformed.original.name
+    meta["mean0"] = np.asarray(mean0, float).tolist()
+    meta["coordinates"] = {
+        **transformed.coords.describe(),
+        "propagated_model": transformed.sde.name,
+        "closure_in_coordinates": system.closure.describe(),
+        "back_rule": bm.describe(),
+        "initial_rule": back_rule.label(transformed.original.n),
+        "invariants": ("propagated in y by the closure (d/dt E[U] = E[L_y U]); back-mapped values in extra"
+                       if invariants else "back-mapped from N(mean_y, cov_y) by the back rule"),
+        "mean": sol_y.mean,
+        "cov": sol_y.cov,
+    }
+    return Solution(sol_y.t, mean_x, cov_x, inv_out, transformed.original.state_names, sol_y.status,
+                    sol_y.message, meta)
