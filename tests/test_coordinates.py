@@ -236,6 +236,20 @@ def test_equinoctial_declares_a_closure_and_a_bad_closure_name_is_rejected():
         Coordinates("log", x, ca.log(x), y, ca.exp(y), ("logx",), closure="gausian")
 
 
+def test_integrator_failure_returns_the_partial_solution_in_x():
+    """dx = x^2 dt blows up at t = 1/x0 = 1: CVODES stops between t = 0.5 and 2, and the error
+    holds the moments up to t = 0.5 mapped back to x (x = y / 2 exactly)."""
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    sde = casmom.SDE(state=x, drift=x**2, diffusion=ca.SX(0.01), name="blow-up")
+    tr = transform(sde, Coordinates("double", x, 2 * x, y, y / 2, ("y",)))
+    with pytest.raises(casmom.IntegrationError) as err:
+        propagate(tr, [0.0, 0.5, 2.0], mean0=[1.0], cov0=1e-4)
+    sol = err.value.solution
+    assert sol.state_names == ("x0",) and sol.t.tolist() == [0.0, 0.5]
+    np.testing.assert_allclose(sol.mean[:, 0], sol.meta["coordinates"]["mean"][:, 0] / 2, rtol=1e-12)
+    assert "t = 0.5" in str(err.value)
+
+
 def test_fifth_degree_back_rule_reports_its_negative_weight():
     bm = BackMap(two_body(), equinoctial(), FifthDegree())
     assert bm.describe()["negative_weights"] is True

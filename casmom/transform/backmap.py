@@ -64,9 +64,10 @@ class BackMap:
         return {"rule": self.rule.label(self.sde.n), **self.rule.describe(),
                 "negative_weights": bool(np.any(self.w < 0))}
 
-    def points(self, mean, cov) -> np.ndarray:
-        """Cubature points ``m + L xi_i``: ``(nt, N, n)`` for ``mean (nt, n)``, ``cov (nt, n, n)``."""
-        L = np.stack([factor(S) for S in np.asarray(cov, float)])
+    def points(self, mean, cov, *, clip: bool = False) -> np.ndarray:
+        """Cubature points ``m + L xi_i``: ``(nt, N, n)`` for ``mean (nt, n)``, ``cov (nt, n, n)``
+        (``clip``: see :func:`factor`)."""
+        L = np.stack([factor(S, clip=clip) for S in np.asarray(cov, float)])
         return np.asarray(mean, float)[:, None, :] + np.einsum("ij,klj->kil", self.xi, L)
 
     def _evaluate(self, Y: np.ndarray, pvec: np.ndarray) -> np.ndarray:
@@ -77,9 +78,11 @@ class BackMap:
             self._f(out[:, s : s + blk.shape[1]], blk, pvec)
         return out.T
 
-    def moments(self, mean, cov, params: Mapping | None = None):
+    def moments(self, mean, cov, params: Mapping | None = None, *, clip: bool = False):
         """``(mean_x (nt, n), cov_x (nt, n, n), {U: (E[U] (nt,), Var U (nt,))})`` from the
-        moments of ``y``: ``mean (nt, n)`` (or ``(n,)``) and ``cov (nt, n, n)`` (or ``(n, n)``)."""
+        moments of ``y``: ``mean (nt, n)`` (or ``(n,)``) and ``cov (nt, n, n)`` (or ``(n, n)``).
+        A covariance of ``y`` that is not positive semi-definite is a ValueError, unless
+        ``clip=True`` (used for a solution already flagged as failed; see :func:`factor`)."""
         mean = np.asarray(mean, float)
         cov = np.asarray(cov, float)
         single = mean.ndim == 1
@@ -91,7 +94,7 @@ class BackMap:
             )
         pvec = self.sde.flat_params(self.sde.resolve_params(params))
         nt, N = mean.shape[0], self.xi.shape[0]
-        V = self._evaluate(self.points(mean, cov).reshape(nt * N, n), pvec).reshape(nt, N, -1)
+        V = self._evaluate(self.points(mean, cov, clip=clip).reshape(nt * N, n), pvec).reshape(nt, N, -1)
         ev = np.einsum("i,kij->kj", self.w, V)
         d = V - ev[:, None, :]
         cv = np.matmul(np.swapaxes(d * self.w[None, :, None], 1, 2), d)
@@ -145,18 +148,21 @@ class BackMap:
         return mean, cov, out
 
 
-def factor(S: np.ndarray) -> np.ndarray:
+def factor(S: np.ndarray, *, clip: bool = False) -> np.ndarray:
     """A factor ``L`` with ``S = L L^T``: Cholesky, or for a semidefinite ``S`` the symmetric
-    square root of its eigen-decomposition with eigenvalues clipped at 0 (a non-finite or
-    clearly indefinite ``S`` is a ValueError)."""
+    square root of its eigen-decomposition with eigenvalues clipped at 0.  A non-finite or
+    clearly indefinite ``S`` is a ValueError, unless ``clip`` (a solution already flagged as
+    failed): then its negative eigenvalues are clipped and a non-finite ``S`` gives NaNs."""
     if not np.all(np.isfinite(S)):
+        if clip:
+            return np.full(S.shape, np.nan)
         raise ValueError(f"back-map: the covariance of y has NaN or inf entries: {S}")
     S = 0.5 * (S + S.T)
     try:
         return np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         lam, V = np.linalg.eigh(S)
-        if lam[0] < -1e-8 * max(abs(lam[-1]), 1e-300):
+        if not clip and lam[0] < -1e-8 * max(abs(lam[-1]), 1e-300):
             raise ValueError(
                 f"back-map: the covariance of y is not positive semi-definite (smallest eigenvalue {lam[0]:.3g}, "
                 f"largest {lam[-1]:.3g}); the closure in these coordinates failed"

@@ -8,9 +8,10 @@ import numpy as np
 
 from ..closures import Closure
 from ..closures.sigma_points import Rule
-from ..propagate import Cvodes
+from ..propagate import Cvodes, IntegrationError
 from ..propagate import propagate as propagate_moments
 from ..solution import InvariantMoments, Solution
+from ..status import Status
 from .backmap import DEFAULT_BACK_RULE
 from .ito import Transformed
 
@@ -46,6 +47,9 @@ def propagate(
     ODE in ``y`` propagates (``d/dt E[U] = E[L_y U]``), the back-mapped values then in
     ``invariants[U].extra['backmap_mean']`` / ``['backmap_var']``.  ``meta['coordinates']``
     names the coordinates and the rules, and holds the moments of ``y`` (``mean``, ``cov``).
+    ``status`` and ``message`` are those of the solve in ``y``; a CVODES failure raises
+    :class:`casmom.IntegrationError` holding the partial solution mapped back to ``x`` (or,
+    with ``raise_on_failure=False``, returns it).
     """
     if not isinstance(transformed, Transformed):
         raise TypeError(
@@ -58,10 +62,20 @@ def propagate(
         )
     my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
     system = transformed.system(transformed.coords.closure if closure is None else closure, invariants=invariants)
-    sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
-                              raise_on_failure=raise_on_failure)
     bm = transformed.backmap(back_rule)
-    mean_x, cov_x, inv_b = bm.moments(sol_y.mean, sol_y.cov, params)
+    try:
+        sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
+                                  raise_on_failure=raise_on_failure)
+    except IntegrationError as exc:  # the partial solution, mapped back too
+        raise IntegrationError(str(exc), _in_x(transformed, system, bm, exc.solution, mean0, params,
+                                               invariants, back_rule)) from None
+    return _in_x(transformed, system, bm, sol_y, mean0, params, invariants, back_rule)
+
+
+def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, invariants: bool,
+          back_rule: Rule) -> Solution:
+    """The solution ``sol_y`` of the moments of ``y`` as a solution in ``x``, by the back-map ``bm``."""
+    mean_x, cov_x, inv_b = bm.moments(sol_y.mean, sol_y.cov, params, clip=sol_y.status != Status.SUCCESS)
     inv_out = {}
     if invariants:
         for nm, im in sol_y.invariants.items():
