@@ -29,7 +29,7 @@ from ..bounds import angular_momentum_bounds
 from ..sde import SDE, Param
 from ..transform.coordinates import Coordinates
 
-__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES"]
+__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES", "KEPLER_NEWTON_STEPS"]
 
 #: The validation study's case (issue 3), canonical units.
 DEFAULT_CASE = {
@@ -96,9 +96,16 @@ def two_body(mu: float = DEFAULT_CASE["mu"], Q=DEFAULT_CASE["Q"]) -> SDE:
     )
 
 
-def equinoctial() -> Coordinates:
+#: Newton steps of the equinoctial Kepler equation in the inverse of the mean-longitude
+#: elements, unrolled in the expression graph: from ``K0 = lambda`` the error falls
+#: quadratically, below 1e-15 within 6 steps for ``e <= 0.5`` (tested).
+KEPLER_NEWTON_STEPS = 8
+
+
+def equinoctial(longitude: str = "true") -> Coordinates:
     """Modified equinoctial elements ``y = (p, f, g, h, k, L)`` (Walker, Ireland & Owens,
-    Celest. Mech. 36, 1985) of the state ``(r, v)``, gravitational parameter ``mu``.
+    Celest. Mech. 36, 1985) of the state ``(r, v)``, gravitational parameter ``mu``;
+    ``longitude='mean'``: the same with the mean longitude ``lambda`` in place of ``L``.
 
     From ``r, v``: ``w = r x v``, ``p = |w|^2 / mu`` (semi-latus rectum), ``w_hat = w / |w|``,
     ``h = -w_hat_y / (1 + w_hat_z) = tan(i/2) cos(Omega)``, ``k = w_hat_x / (1 + w_hat_z) =
@@ -115,14 +122,32 @@ def equinoctial() -> Coordinates:
                                -cos L + a^2 cos L + 2hk sin L - f + 2ghk + a^2 f,
                                -2(h cos L + k sin L + fh + gk))
 
+    Mean longitude (Broucke & Cefola, Celest. Mech. 5, 1972): with ``b = 1/(1 + sqrt(1 - f^2 - g^2))``,
+    the semi-major axis ``A = p / (1 - f^2 - g^2)`` and ``(X, Y) = |r| (cos L, sin L)`` in the
+    equinoctial frame, the eccentric longitude ``K`` has
+    ``cos K = f + ((1 - f^2 b) X - f g b Y) / (A sqrt(1 - f^2 - g^2))``,
+    ``sin K = g + ((1 - g^2 b) Y - f g b X) / (A sqrt(1 - f^2 - g^2))``, and
+    ``lambda = K - f sin K + g cos K`` (Kepler's equation, non-singular at ``e = 0``).  Back:
+    ``K`` by :data:`KEPLER_NEWTON_STEPS` Newton steps from ``K = lambda``, then
+    ``X = A ((1 - g^2 b) cos K + f g b sin K - f)``, ``Y = A ((1 - f^2 b) sin K + f g b cos K - g)``
+    give ``cos L``, ``sin L``.  Noise-free, ``lambda`` moves at the constant mean motion
+    ``n = sqrt(mu (1 - f^2 - g^2)^3 / p^3)``.
+
     Why these elements: they are non-singular for circular (``e = 0``) and equatorial
     (``i = 0``) orbits -- the classical elements lose ``omega`` and ``Omega`` there -- singular
     only for retrograde equatorial orbits (``i = pi``); and five of the six are constants of
-    the noise-free motion (only ``L`` moves, ``dL/dt = sqrt(mu p) (q / p)^2``), so the noise
-    diffuses slow variables and the along-track phase spread that bends a Cartesian Gaussian
-    into a banana is one nearly linear coordinate ``L``.  The invariants take simple forms:
-    ``|r x v|^2 = mu p`` and ``E = -mu (1 - f^2 - g^2) / (2 p)``.
+    the noise-free motion (only the longitude moves), so the noise diffuses slow variables and
+    the along-track phase spread that bends a Cartesian Gaussian into a banana is one
+    coordinate.  ``L`` moves at ``dL/dt = sqrt(mu p) (q / p)^2``, fast at perigee, which
+    stretches the cloud unevenly along ``L`` (skewness -0.13 at t = 10 on the default case);
+    ``lambda`` moves at a rate constant along the orbit (skewness 0.02): see docs/coordinates.md.
+    The invariants take simple forms: ``|r x v|^2 = mu p`` and ``E = -mu (1 - f^2 - g^2) / (2 p)``.
     """
+    if longitude not in ("true", "mean"):
+        raise ValueError(
+            f"equinoctial(longitude=...) must be 'true' (the modified equinoctial elements, L) or 'mean' "
+            f"(the mean longitude lambda), got {longitude!r}"
+        )
     x = ca.SX.sym("x", 6)
     mu = ca.SX.sym("mu")
     r, v = x[:3], x[3:]
@@ -135,14 +160,39 @@ def equinoctial() -> Coordinates:
     fhat = ca.vertcat(1 - k**2 + h**2, 2 * h * k, -2 * k) / s2
     ghat = ca.vertcat(2 * h * k, 1 + k**2 - h**2, 2 * h) / s2
     ecc = ca.cross(v, w) / mu - r / ca.norm_2(r)
-    forward = ca.vertcat(ca.dot(w, w) / mu, ca.dot(ecc, fhat), ca.dot(ecc, ghat), h, k,
-                         ca.atan2(ca.dot(r, ghat), ca.dot(r, fhat)))
+    p_, f_, g_ = ca.dot(w, w) / mu, ca.dot(ecc, fhat), ca.dot(ecc, ghat)
+    X_, Y_ = ca.dot(r, fhat), ca.dot(r, ghat)
+    if longitude == "true":
+        lon = ca.atan2(Y_, X_)
+    else:
+        root = ca.sqrt(1 - f_**2 - g_**2)
+        b_ = 1 / (1 + root)
+        A_ = p_ / (1 - f_**2 - g_**2)
+        cK = f_ + ((1 - f_**2 * b_) * X_ - f_ * g_ * b_ * Y_) / (A_ * root)
+        sK = g_ + ((1 - g_**2 * b_) * Y_ - f_ * g_ * b_ * X_) / (A_ * root)
+        lon = ca.atan2(sK, cK) - f_ * sK + g_ * cK
+    forward = ca.vertcat(p_, f_, g_, h, k, lon)
 
     y = ca.SX.sym("y", 6)
-    p, f, g, hh, kk, L = (y[i] for i in range(6))
+    p, f, g, hh, kk, lam = (y[i] for i in range(6))
+    if longitude == "true":
+        cl, sl = ca.cos(lam), ca.sin(lam)
+        transport = ca.sqrt(mu * p) * ((1 + f * cl + g * sl) / p) ** 2
+    else:
+        K = lam
+        for _ in range(KEPLER_NEWTON_STEPS):
+            K = K - (K - f * ca.sin(K) + g * ca.cos(K) - lam) / (1 - f * ca.cos(K) - g * ca.sin(K))
+        root = ca.sqrt(1 - f**2 - g**2)
+        b_ = 1 / (1 + root)
+        A_ = p / (1 - f**2 - g**2)
+        cK, sK = ca.cos(K), ca.sin(K)
+        X = A_ * ((1 - g**2 * b_) * cK + f * g * b_ * sK - f)
+        Y = A_ * ((1 - f**2 * b_) * sK + f * g * b_ * cK - g)
+        rn_ = ca.sqrt(X**2 + Y**2)
+        cl, sl = X / rn_, Y / rn_
+        transport = ca.sqrt(mu * (1 - f**2 - g**2) ** 3 / p**3)
     a2 = hh**2 - kk**2
     ss = 1 + hh**2 + kk**2
-    cl, sl = ca.cos(L), ca.sin(L)
     rn = p / (1 + f * cl + g * sl)
     rr = rn / ss * ca.vertcat(cl + a2 * cl + 2 * hh * kk * sl, sl - a2 * sl + 2 * hh * kk * cl,
                               2 * (hh * sl - kk * cl))
@@ -151,28 +201,30 @@ def equinoctial() -> Coordinates:
         -cl + a2 * cl + 2 * hh * kk * sl - f + 2 * g * hh * kk + a2 * f,
         -2 * (hh * cl + kk * sl + f * hh + g * kk),
     )
+    mean = longitude == "mean"
     return Coordinates(
-        name="equinoctial",
+        name="equinoctial-mean" if mean else "equinoctial",
         x=x,
         forward=forward,
         y=y,
         inverse=ca.vertcat(rr, vv),
-        names=("p", "f", "g", "h", "k", "L"),
+        names=("p", "f", "g", "h", "k", "lambda" if mean else "L"),
         params={"mu": mu},
         angles=(5,),
         invariants={"h": mu * p, "E": -mu * (1 - f**2 - g**2) / (2 * p)},
-        # Kepler motion: only the true longitude moves, dL/dt = sqrt(mu p) (q / p)^2
-        transport=ca.vertcat(0, 0, 0, 0, 0, ca.sqrt(mu * p) * ((1 + f * cl + g * sl) / p) ** 2),
+        # Kepler motion: only the longitude moves
+        transport=ca.vertcat(0, 0, 0, 0, 0, transport),
         # measured on the default case (docs/coordinates.md): in the elements the drift is nearly
         # linear over the cloud, so the 12-point third-degree rule is within 1.4 % of the variance of
         # the 73-point fifth-degree one at t = 10 (0.1 % at t = 5) and builds 4x faster
         closure="gaussian:sr3",
         description=(
-            "modified equinoctial elements (p, f, g, h, k, L): non-singular for circular and equatorial "
-            "orbits, five slow elements and the true longitude"
+            f"{'equinoctial elements with the mean longitude' if mean else 'modified equinoctial elements'} "
+            f"(p, f, g, h, k, {'lambda' if mean else 'L'}): non-singular for circular and equatorial orbits, "
+            f"five slow elements and the {'mean' if mean else 'true'} longitude"
         ),
     )
 
 
 #: The model's better coordinates, by name (``casmom.transform.transform(two_body(), COORDINATES[name]())``).
-COORDINATES = {"equinoctial": equinoctial}
+COORDINATES = {"equinoctial": equinoctial, "equinoctial-mean": lambda: equinoctial("mean")}
