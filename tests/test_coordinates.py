@@ -141,9 +141,9 @@ STATES = [
 ]
 
 
-@pytest.fixture(scope="module")
-def mee():
-    return transform(two_body(Q=[1e-2, 2e-2, 3e-2]), equinoctial())
+@pytest.fixture(scope="module", params=["true", "mean"])
+def mee(request):
+    return transform(two_body(Q=[1e-2, 2e-2, 3e-2]), equinoctial(request.param))
 
 
 @pytest.mark.parametrize("x", STATES)
@@ -156,8 +156,37 @@ def test_equinoctial_round_trip(mee, x):
 
 
 def test_equinoctial_elements_of_a_circular_equatorial_orbit(mee):
-    # r = 1, v = 1 (mu = 1): p = 1, f = g = h = k = 0, L = 0
+    # r = 1, v = 1 (mu = 1): p = 1, f = g = h = k = 0, L = lambda = 0
     np.testing.assert_allclose(mee.phi(STATES[1]), [1, 0, 0, 0, 0, 0], atol=1e-15)
+
+
+def test_mean_longitude_inverse_converges_up_to_e_one_half():
+    """The unrolled Newton steps (KEPLER_NEWTON_STEPS) solve Kepler's equation to round-off for
+    e = 0.5 at every longitude: phi(phi^-1(y)) = y."""
+    tr = transform(two_body(), equinoctial("mean"))
+    for lam in np.linspace(-np.pi, 3 * np.pi, 17):
+        y = np.array([1.3, 0.3, 0.4, 0.05, -0.1, lam])
+        back = tr.phi(tr.phi_inv(y))
+        back[5] = lam + np.mod(back[5] - lam + np.pi, 2 * np.pi) - np.pi
+        np.testing.assert_allclose(back, y, rtol=0, atol=1e-12)
+
+
+def test_mean_longitude_solves_keplers_equation():
+    """lambda = M + omega + Omega: for the default orbit (perigee at t = 0, omega + Omega = 0,
+    e = 0.25, a = 4/3) the mean anomaly after time t is n t, n = a^(-3/2); the eccentric
+    anomaly E solves E - e sin E = M, the true anomaly nu = 2 atan(sqrt((1+e)/(1-e)) tan(E/2)),
+    and L = nu.  Check phi(x(L)) gives lambda = M for several L (independent of the Newton steps)."""
+    tr_true = transform(two_body(), equinoctial("true"))
+    tr_mean = transform(two_body(), equinoctial("mean"))
+    y0 = tr_true.phi(DEFAULT_CASE["mean0"])
+    e = 0.25
+    for nu in (0.3, 1.5, 2.9, -2.0):
+        E = 2 * np.arctan(np.sqrt((1 - e) / (1 + e)) * np.tan(nu / 2))
+        M = E - e * np.sin(E)
+        x = tr_true.phi_inv(np.r_[y0[:5], nu])
+        lam = tr_mean.phi(x)[5]
+        assert lam == pytest.approx(M, abs=1e-13)
+        np.testing.assert_allclose(tr_mean.phi_inv(np.r_[y0[:5], M]), x, atol=1e-13)
 
 
 @pytest.mark.parametrize("x", STATES)
@@ -194,7 +223,7 @@ def test_equinoctial_sde_matches_finite_difference_ito(mee, x):
 
 @pytest.mark.parametrize("x", STATES)
 def test_equinoctial_declared_forms_equal_the_generic_ones(mee, x):
-    """h = mu p, E = -mu (1 - f^2 - g^2) / (2 p), and the Kepler transport (0, ..., dL/dt)
+    """h = mu p, E = -mu (1 - f^2 - g^2) / (2 p), and the Kepler transport (0, ..., dL/dt or n)
     against (phi_x f)(phi^-1(y)) and U(phi^-1(y)) -- checked by Transformed.check at x."""
     y = mee.check(x)
     r, v = x[:3], x[3:]
@@ -231,6 +260,8 @@ def test_bad_coordinates_and_arguments():
 
 def test_equinoctial_declares_a_closure_and_a_bad_closure_name_is_rejected():
     assert equinoctial().closure == "gaussian:sr3"
+    with pytest.raises(ValueError, match="'true'.*'mean'"):
+        equinoctial("eccentric")
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
     with pytest.raises(ValueError, match="unknown closure"):
         Coordinates("log", x, ca.log(x), y, ca.exp(y), ("logx",), closure="gausian")
