@@ -29,7 +29,7 @@ from ..bounds import angular_momentum_bounds
 from ..sde import SDE, Param
 from ..transform.coordinates import Coordinates
 
-__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES", "KEPLER_NEWTON_STEPS"]
+__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES", "DEFAULT_COORDINATES", "KEPLER_NEWTON_STEPS"]
 
 #: The validation study's case (issue 3), canonical units.
 DEFAULT_CASE = {
@@ -228,3 +228,9 @@ def equinoctial(longitude: str = "true") -> Coordinates:
 
 #: The model's better coordinates, by name (``casmom.transform.transform(two_body(), COORDINATES[name]())``).
 COORDINATES = {"equinoctial": equinoctial, "equinoctial-mean": lambda: equinoctial("mean")}
+
+#: The coordinates the model recommends (a key of :data:`COORDINATES`): on the default case a
+#: single Gaussian in them maps back to every state variance within 1.4 % of a 10^5-path Monte
+#: Carlo at t = 5 and 10 (docs/coordinates.md), against 10.8 % with the true longitude and 63 %
+#: in Cartesian coordinates.
+DEFAULT_COORDINATES = "equinoctial-mean"
