@@ -39,7 +39,9 @@ def propagate(
        ``coords.closure``; :meth:`Transformed.system`), integrated by :func:`casmom.propagate`
        with ``solver``.
     3. ``E[x]``, ``Cov x`` at every output time by ``back_rule`` from ``N(mean_y, cov_y)``
-       (:class:`BackMap`).
+       (:class:`BackMap`).  The back-map takes ``Y`` Gaussian whatever the closure: a
+       Gaussian mixture in ``y`` maps back component by component, with
+       :meth:`BackMap.mixture` (``transformed.backmap(rule).mixture(weights, means, covs)``).
 
     Returns a :class:`casmom.Solution` in ``x`` (``state_names`` of the original SDE).
     ``invariants[U]``: with ``invariants=False`` (default) the back-mapped ``E[U(X)]``,
