@@ -28,6 +28,7 @@ nav:
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
       - Reaction networks (CME, CLE, SSA): reactions.md
+      - Coordinates in which the distribution stays Gaussian: coordinates.md
   - API reference:
       - casmom: api/index.md
       - casmom.sde: api/sde.md
@@ -44,6 +45,7 @@ nav:
       - casmom.codegen: api/codegen.md
       - casmom.bounds: api/bounds.md
       - casmom.models: api/models.md
+      - casmom.transform: api/coordinates.md
       - casmom.plot: api/plot.md
   - Errata: errata.md
   - casmom and the peers: peers.md
