@@ -12,6 +12,7 @@ Gaussian initial values -- and the invariants' higher moments.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -22,6 +23,7 @@ from ..algebra.hierarchy import (
     Poly,
     expand,
     monomial_label,
+    moments_from_cumulants,
     multi_indices,
     order,
     poly_add,
@@ -195,6 +197,83 @@ class CumulantSystem(MomentSystem):
             view = _InvariantView(series, name)
             out[name] = {**out[name], **view} if name in out else view
         return out
+
+    def initial_moments(self, mean0, cov0, *, central=None, cumulants=None, params=None) -> np.ndarray:
+        r"""The packed initial moments $m_0$ of a non-Gaussian initial state given by its mean,
+        covariance and central moments (or cumulants) of orders $3..K$.
+
+        Parameters
+        ----------
+        mean0, cov0
+            As for `casmom.propagate`.
+        central, cumulants
+            Mappings from a monomial -- a multi-index tuple, or a label such as `'X^2*Y'` or
+            `'central[X^2*Y]'` -- to its central moment $\mathbb{E}[(X-\mu)^lpha]$ or its
+            cumulant $\kappa_lpha$, for $3 \le |lpha| \le K$ (one of the two). A central
+            moment not given is the Gaussian one (Isserlis); a cumulant not given is zero.
+        params
+            Parameter values (for invariants that depend on them).
+
+        Returns
+        -------
+        numpy.ndarray
+            $m_0$, with each invariant's $\mathbb{E}[U]$, $\operatorname{Var} U$ closed by this
+            system's own neglect from the given moments; pass it as `propagate(..., m0=m0)`.
+        """
+        if central is not None and cumulants is not None:
+            raise ValueError("initial_moments: give central moments or cumulants, not both")
+        values = self.sde.resolve_params(params)
+        pvec = self.sde.flat_params(values)
+        mean0, cov0 = self.sde.initial_state(mean0, cov0)
+        m0 = np.array(self.initial(mean0, cov0, pvec)).ravel()
+        given = self._by_index(central if central is not None else cumulants or {})
+        if cumulants is not None:
+            kappa = {a: cov0[i, j] for a, (i, j) in second_order_indices(self.n)} | given
+            memo: dict = {}
+            given = {a: float(moments_from_cumulants(kappa, a, memo)) for a in self._high}
+        off = self._high_offset
+        for k, a in enumerate(self._high):
+            if a in given:
+                m0[off + k] = given[a]
+        if self.invariant_names:  # E[U], Var U from the moments just set, by this system's neglect
+            m0[off - 2 * len(self.invariant_names):off] = np.array(self._invariant_map(m0, pvec)).ravel()
+        if not np.all(np.isfinite(m0)):
+            raise ValueError(f"initial_moments: the moments given make m0 non-finite: {m0}")
+        return m0
+
+    def _by_index(self, moments) -> dict[MultiIndex, float]:
+        """``{multi-index: value}`` from keys that are multi-indices or monomial labels."""
+        labels = {monomial_label(a, self.sde.state_names): a for a in self._high}
+        out = {}
+        for key, v in dict(moments).items():
+            if isinstance(key, str):
+                lab = key.removeprefix("central[").removesuffix("]")
+                if lab not in labels:
+                    raise ValueError(
+                        f"initial_moments: {key!r} is not a tracked moment of order 3..{self.closure.order}; "
+                        f"tracked: {sorted(labels)[:8]}{' ...' if len(labels) > 8 else ''}"
+                    )
+                key = labels[lab]
+            key = tuple(int(a) for a in key)
+            if key not in self._high:
+                raise ValueError(f"initial_moments: {key} is not a tracked multi-index of order 3..{self.closure.order}")
+            v = float(v)
+            if not np.isfinite(v):
+                raise ValueError(f"initial_moments: the moment {key} is {v}")
+            out[key] = v
+        return out
+
+    @cached_property
+    def _invariant_map(self) -> ca.Function:
+        """``(m, p) -> [E[U], Var U]`` per invariant, closed by the neglect from the tracked moments."""
+        zero = (0,) * self.n
+        outs = []
+        for u in self.sde.invariants.values():
+            u_poly = expand(u, self.sde.state, self._sym.mu)[0]
+            v_poly = {b: v for b, v in u_poly.items() if b != zero}
+            vbar = self._closer.close(v_poly)[0]
+            outs += [u_poly.get(zero, ca.SX(0)) + vbar, self._closer.close(_central_powers(v_poly, vbar, 2, zero)[2])[0]]
+        return ca.Function("invariants0", [self._m_sym, self.sde.param_vector], [ca.vertcat(*outs)])
 
     def higher_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
         """The tracked central moments of orders 3..K, `{'central[w1^2*w3]': (nt,)}`, when the
