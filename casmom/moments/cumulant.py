@@ -1,4 +1,4 @@
-"""The moment system of a cumulant-neglect closure: every central moment up to order $K$.
+r"""The moment system of a cumulant-neglect closure: every central moment up to order $K$.
 
 The closure itself (how a moment above $K$ is written in the tracked ones) is
 `casmom.closures.cumulant`. The system is built by `MomentSystem`'s one builder (the same open
@@ -22,8 +22,8 @@ from ..algebra.hierarchy import (
     MultiIndex,
     Poly,
     expand,
-    monomial_label,
     moments_from_cumulants,
+    monomial_label,
     multi_indices,
     order,
     poly_add,
@@ -256,7 +256,9 @@ class CumulantSystem(MomentSystem):
                 key = labels[lab]
             key = tuple(int(a) for a in key)
             if key not in self._high:
-                raise ValueError(f"initial_moments: {key} is not a tracked multi-index of order 3..{self.closure.order}")
+                raise ValueError(
+                    f"initial_moments: {key} is not a tracked multi-index of order 3..{self.closure.order}"
+                )
             v = float(v)
             if not np.isfinite(v):
                 raise ValueError(f"initial_moments: the moment {key} is {v}")
@@ -272,7 +274,8 @@ class CumulantSystem(MomentSystem):
             u_poly = expand(u, self.sde.state, self._sym.mu)[0]
             v_poly = {b: v for b, v in u_poly.items() if b != zero}
             vbar = self._closer.close(v_poly)[0]
-            outs += [u_poly.get(zero, ca.SX(0)) + vbar, self._closer.close(_central_powers(v_poly, vbar, 2, zero)[2])[0]]
+            var = self._closer.close(_central_powers(v_poly, vbar, 2, zero)[2])[0]
+            outs += [u_poly.get(zero, ca.SX(0)) + vbar, var]
         return ca.Function("invariants0", [self._m_sym, self.sde.param_vector], [ca.vertcat(*outs)])
 
     def higher_moments(self, M: np.ndarray) -> dict[str, np.ndarray]:
