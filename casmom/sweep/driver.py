@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..checks import check_memory, check_time_grid
+from ..files import check_writable
 from ..moments.system import MomentSystem
 from ..propagate import Cvodes, system_and_solver
 from ..sde import SDE
@@ -58,16 +59,21 @@ _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments 
 
 # -- memory --------------------------------------------------------------------------------
 def estimate_bytes(
-    npoints: int, outputs: Sequence[OutputSel], *, k: int, size: int, n_out: int, nt: int, chunk: int
+    npoints: int, outputs: Sequence[OutputSel], *, k: int, size: int, n_out: int, nt: int, chunk: int,
+    threads: int = 1,
 ) -> dict:
     """Bytes the sweep holds: the results of every point (its outputs and ``k``
     derivatives of each, 8 bytes a number, plus status and a message slot), and the
-    working arrays of one chunk: packed moments (``size``) and the full output map
-    (``n_out`` numbers) at the ``nt`` grid times, each twice (CasADi's result and its
-    numpy copy), and the chunk's derivatives."""
+    working arrays of one chunk: its inputs, and the requested outputs and derivatives of
+    its points, each twice (CasADi's buffers and the chunk's arrays), and per CasADi
+    thread the one point in flight: its moments and output map over the ``nt`` grid times
+    (``size + n_out`` numbers a time) and CVODES' vectors (about 25 of ``size``).  The
+    moments over the grid never leave CasADi: the output map is evaluated and copied out
+    at the requested times only."""
     per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in outputs)
     results = npoints * (8 * per_point * (1 + k) + 1 + 16)
-    working = chunk * 8 * nt * (2 * size + 2 * n_out) + chunk * 8 * per_point * k * 2
+    in_flight = max(1, int(threads)) * 8 * (nt * (size + n_out) * (1 + k) + 25 * size)
+    working = chunk * 8 * (2 * per_point * (1 + k) + 2 * (size + 1)) + in_flight
     return {"results": int(results), "per_chunk": int(working)}
 
 
@@ -137,6 +143,7 @@ def sweep(
     mean0, cov0 = system.sde.initial_state(mean0, cov0)
     axes, dims, shape, coords, coord_dims, info = build_axes(sde, grid, zip)
     sels = select_outputs(system, outputs, t)
+    store = _check_store(store)
     npoints = int(np.prod(shape, dtype=object))
 
     wrt, seeds, mode = _sensitivity_setup(sde, sensitivities, sensitivity_mode, info, sels, system)
@@ -146,9 +153,11 @@ def sweep(
         raise ValueError(f"chunk_size must be a positive int (points per chunk), got {chunk_size!r}")
     backend_obj, owned = resolve_backend(backend, scheduler=scheduler)
     try:
-        chunk = _chunk_size(chunk_size, npoints, system.size, len(t), store, backend_obj.concurrency)
+        per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in sels) * (1 + len(wrt))
+        chunk = _chunk_size(chunk_size, npoints, per_point, store, backend_obj.concurrency)
         n_out = sum(system.outputs.numel_out(i) for i in range(system.outputs.n_out()))
-        est = estimate_bytes(npoints, sels, k=len(wrt), size=system.size, n_out=n_out, nt=len(t), chunk=chunk)
+        est = estimate_bytes(npoints, sels, k=len(wrt), size=system.size, n_out=n_out, nt=len(t), chunk=chunk,
+                             threads=backend_obj.threads_per_task)
         # Working arrays of the chunks in flight live in this process only for the local backend.
         in_flight = backend_obj.concurrency if isinstance(backend_obj, LocalBackend) else 1
         _check_memory(est, in_flight, npoints, memory_limit)
@@ -259,19 +268,19 @@ def _sensitivity_setup(sde, sensitivities, mode, info, sels, system):
     return tuple(wrt), S, choose_mode(mode, k=len(wrt), ny=ny)
 
 
-def _chunk_size(chunk_size, npoints, size, nt, store, concurrency) -> int:
+def _chunk_size(chunk_size, npoints, per_point, store, concurrency) -> int:
     """Points per chunk: as asked; else the size an existing checkpoint of ``store`` was
     made with (resuming must cut the grid the same way); else about four chunks per
     concurrent task (balance, and progress to report), at most 4096 points and at most
-    the points whose packed moments over the time grid fill ``_CHUNK_BYTES``."""
+    the points whose requested outputs fill ``_CHUNK_BYTES``."""
     if chunk_size is not None:
         return int(min(chunk_size, npoints))
     if store is not None:
         stored = stored_chunk_size(store)
         if stored is not None:
             return int(min(stored, npoints))
-    per = 8 * nt * 4 * size
-    chunk = min(4096, max(64, -(-npoints // (4 * concurrency))), max(1, _CHUNK_BYTES // max(per, 1)))
+    per = 8 * 4 * max(per_point, 1)
+    chunk = min(4096, max(64, -(-npoints // (4 * concurrency))), max(1, _CHUNK_BYTES // per))
     return int(max(1, min(chunk, npoints)))
 
 
@@ -338,24 +347,43 @@ def _fingerprint(system, plan: SweepPlan, dims, sels, wrt, chunk) -> dict[str, s
     }
 
 
+def _check_store(store) -> Path | None:
+    """The result file ``store`` checked before any work: its suffix, its directory, that
+    it can be written (and for ``.nc`` that a NetCDF writer is installed)."""
+    if store is None:
+        return None
+    path = Path(store)
+    if path.suffix not in (".nc", ".npz"):
+        raise ValueError(f"store={str(store)!r}: the result file must end in .nc or .npz")
+    if not path.parent.exists():
+        raise ValueError(f"store={str(store)!r}: directory {path.parent} does not exist; create it first")
+    check_writable(path, what="store= result file")
+    parts = parts_directory(path)
+    if parts.exists() and not (parts.is_dir() and os.access(parts, os.W_OK | os.X_OK)):
+        raise ValueError(
+            f"store={str(store)!r}: its checkpoint directory {parts} is not a writable directory; "
+            f"remove it or use another output file"
+        )
+    if path.suffix == ".nc":
+        _check_netcdf_writer(path)
+    return path
+
+
 def _run(plan, specs, backend, store, fingerprint, progress, npoints, wrt):
     status = np.full(npoints, -1, np.int8)
     messages: dict[int, str] = {}
     vals = {s.var: np.full((npoints,) + s.per_point, np.nan) for s in plan.outputs}
     k = len(wrt)
     sens = {s.var: np.full((npoints, k) + s.per_point, np.nan) for s in plan.outputs} if k else {}
-    chunk_store = None
-    done: set[int] = set()
-    if store is not None:
-        path = Path(store)
-        if path.suffix not in (".nc", ".npz"):
-            raise ValueError(f"store={str(store)!r}: the result file must end in .nc or .npz")
-        if not path.parent.exists():
-            raise ValueError(f"store={str(store)!r}: directory {path.parent} does not exist; create it first")
-        if path.suffix == ".nc":
-            _check_netcdf_writer(path)
-        chunk_store = ChunkStore(path, fingerprint, nchunks=len(specs), chunk_size=specs[0].stop - specs[0].start)
-        done = chunk_store.finished()
+
+    def shapes(spec: ChunkSpec) -> dict[str, tuple[int, ...]]:
+        n = spec.stop - spec.start
+        out = {"status": (n,)}
+        for sel in plan.outputs:
+            out[f"value:{sel.var}"] = (n,) + sel.per_point
+            if k:
+                out[f"sens:{sel.var}"] = (n, k) + sel.per_point
+        return out
 
     def absorb(spec: ChunkSpec, arrays: dict, msgs: dict[int, str]) -> None:
         sl = slice(spec.start, spec.stop)
@@ -367,32 +395,43 @@ def _run(plan, specs, backend, store, fingerprint, progress, npoints, wrt):
         for j, msg in msgs.items():
             messages[spec.start + j] = msg
 
-    for i in sorted(done):
-        arrays, msgs = chunk_store.load(i)
-        absorb(specs[i], arrays, msgs)
-    todo = [s for s in specs if s.index not in done]
-    builds = 0
-    bar = (
-        Progress(npoints, mode=progress, initial=sum(s.stop - s.start for s in specs if s.index in done))
-        if progress
-        else None
-    )
+    chunk_store = None
+    loaded: set[int] = set()
+    if store is not None:
+        chunk_store = ChunkStore(store, fingerprint, nchunks=len(specs), chunk_size=specs[0].stop - specs[0].start)
     try:
-        for j, res in backend.map(run_chunk, todo, plan):
-            spec = todo[j]
-            builds += bool(res.get("built"))
-            arrays = {"status": res["status"]}
-            arrays.update({f"value:{v}": a for v, a in res["values"].items()})
-            arrays.update({f"sens:{v}": a for v, a in res.get("sensitivities", {}).items()})
-            if chunk_store is not None:
-                chunk_store.save(spec.index, arrays, res["messages"])
-            absorb(spec, arrays, res["messages"])
+        if chunk_store is not None:
+            for i in sorted(chunk_store.finished()):
+                got = chunk_store.load(i, specs[i].start, specs[i].stop, shapes(specs[i]))
+                if got is not None:  # else: warned, and computed again below
+                    absorb(specs[i], *got)
+                    loaded.add(i)
+        todo = [s for s in specs if s.index not in loaded]
+        builds = 0
+        bar = (
+            Progress(npoints, mode=progress, initial=sum(s.stop - s.start for s in specs if s.index in loaded))
+            if progress
+            else None
+        )
+        try:
+            for j, res in backend.map(run_chunk, todo, plan):
+                spec = todo[j]
+                builds += bool(res.get("built"))
+                arrays = {"status": res["status"]}
+                arrays.update({f"value:{v}": a for v, a in res["values"].items()})
+                arrays.update({f"sens:{v}": a for v, a in res.get("sensitivities", {}).items()})
+                if chunk_store is not None:
+                    chunk_store.save(spec.index, spec.start, spec.stop, arrays, res["messages"])
+                absorb(spec, arrays, res["messages"])
+                if bar is not None:
+                    bar.update(spec.stop - spec.start)
+        finally:
             if bar is not None:
-                bar.update(spec.stop - spec.start)
+                bar.close()
     finally:
-        if bar is not None:
-            bar.close()
-    return status, messages, vals, sens, (len(todo), len(done), builds)
+        if chunk_store is not None:
+            chunk_store.close()
+    return status, messages, vals, sens, (len(todo), len(loaded), builds)
 
 
 # Re-exported for the command line and for users who build stores by hand.

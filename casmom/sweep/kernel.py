@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..checks import check_covariance, cvodes_failure_cause, not_psd, psd_tolerance
+from ..checks import check_covariance, cvodes_failure_cause, first_not_psd, not_psd, psd_tolerance
 from ..codegen.compiler import compiled_dae
 from ..status import SWEEP_CODES, Status
 from .sensitivity import directional_derivatives, integrator_options
@@ -226,15 +226,22 @@ class SweepPlan:
         p, mean0, cov0 = z[:n_p], z[n_p : n_p + n], ca.reshape(z[n_p + n :], n, n)
         m0 = initial(mean0, cov0, p)
         M = ca.horzcat(m0, F(x0=m0, p=p)["xf"])
-        outs = [M]
+        # Only the outputs asked for leave the point, at their times: the output map is
+        # never evaluated (nor copied out) at the other times of the grid.
+        ys = []
+        for sel in self.outputs:
+            cols = M[:, list(sel.times)]
+            ys.append(ca.vec(outputs.map(len(sel.times))(cols)[sel.index]))
+        y = ca.vertcat(*ys)
+        # ... but the checks still cover every time: a screen, inside the mapped call.
+        screen = _screen(outputs, self.size, self.solver)
+        ok = ca.mmin(screen.map(len(self.t))(M))
+        outs = [y, ok]
         if self.seeds is not None:
-            ys = []
-            for sel in self.outputs:
-                cols = M[:, list(sel.times)]
-                ys.append(ca.vec(outputs.map(len(sel.times))(cols)[sel.index]))
-            outs.append(directional_derivatives(ca.vertcat(*ys), z, self.seeds, self.sens_mode))
+            outs.append(directional_derivatives(y, z, self.seeds, self.sens_mode))
         point = ca.Function("sweep_point", [z], outs)
-        return {"point": point, "outputs": outputs, "noise": noise}
+        trajectory = ca.Function("sweep_trajectory", [z], [M])
+        return {"point": point, "trajectory": trajectory, "outputs": outputs, "noise": noise}
 
     def _mapped(self, N: int) -> ca.Function:
         with self._lock:
@@ -249,6 +256,11 @@ class SweepPlan:
         return fn
 
     # -- one chunk -----------------------------------------------------------------------
+    @property
+    def ny(self) -> int:
+        """Numbers of the requested outputs of one point (the rows of ``y``)."""
+        return sum(int(np.prod(sel.per_point, dtype=np.int64)) for sel in self.outputs)
+
     def run(self, spec: ChunkSpec) -> dict:
         """Status, messages and output arrays of the points ``spec.start <= i < spec.stop``."""
         built_here = self._built is None  # reported, so that "built once per worker" can be checked
@@ -260,37 +272,34 @@ class SweepPlan:
         for j in messages:
             status[j] = INVALID
         ok = np.flatnonzero(status == SUCCESS)
-        M = np.full((N, len(self.t), self.size), np.nan)
+        Y = np.full((N, self.ny), np.nan)
         k = 0 if self.seeds is None else self.seeds.shape[1]
-        ny = sum(int(np.prod(sel.per_point, dtype=np.int64)) for sel in self.outputs)
-        D = np.full((N, k, ny), np.nan) if k else None
+        D = np.full((N, k, self.ny), np.nan) if k else None
         if ok.size:
-            self._integrate(Z, ok, M, D, status, messages)
-        values = self._values(M, status, messages)
+            self._integrate(Z, ok, Y, D, status, messages)
         result = {
             "index": spec.index,
             "start": spec.start,
             "stop": spec.stop,
             "status": status,
             "messages": messages,
-            "values": values,
+            "values": self._split_values(Y),
             "built": built_here,
         }
         if D is not None:
             result["sensitivities"] = self._split_sens(D)
         return result
 
-    def _integrate(self, Z, ok, M, D, status, messages) -> None:
-        nt = len(self.t)
+    def _integrate(self, Z, ok, Y, D, status, messages) -> None:
+        """Requested outputs ``Y[ok]`` (and derivatives ``D[ok]``) of the points ``ok``: one
+        mapped call, written by CasADi straight into numpy memory; a point that fails the
+        mapped call's screen (a non-finite moment, or a covariance that is not clearly PSD at
+        some grid time) is then checked exactly on its whole trajectory."""
+        flags = np.zeros(len(Z[0]))
         try:
             with _casadi_output_captured() as captured:
-                res = self._mapped(len(ok))(Z[:, ok])
+                self._call_mapped(Z, ok, Y, D, flags)
             captured.replay()
-            res = res if isinstance(res, (list, tuple)) else [res]
-            M[ok] = np.array(res[0]).reshape(self.size, len(ok), nt).transpose(1, 2, 0)
-            if D is not None:
-                k = D.shape[1]
-                D[ok] = np.array(res[1]).reshape(-1, len(ok), k).transpose(1, 2, 0)
         except RuntimeError:
             # One failing point fails the whole mapped call: re-run this chunk point by point.
             point = self._functions()["point"]
@@ -303,59 +312,79 @@ class SweepPlan:
                     status[j] = FAILED
                     messages[int(j)] = _failure_message(str(exc), self.solver)
                     continue
-                r = r if isinstance(r, (list, tuple)) else [r]
-                M[j] = np.array(r[0]).T
+                Y[j] = np.array(r[0]).ravel()
+                flags[j] = float(r[1])
                 if D is not None:
-                    D[j] = np.array(r[1]).T
-        finite = np.isfinite(M[ok]).all(axis=(1, 2))
-        for j in ok[~finite]:
-            if status[j] == SUCCESS:
-                status[j] = FAILED
-                messages[int(j)] = (
-                    "the moments became non-finite (NaN or inf); likely cause: the closed moment "
-                    "ODE grows without bound at these parameters"
-                )
-                M[j] = np.nan
-                if D is not None:
-                    D[j] = np.nan
+                    D[j] = np.array(r[2]).T
+        for j in ok[(flags[ok] != 1.0) & (status[ok] == SUCCESS)]:
+            self._check_trajectory(Z, int(j), Y, D, status, messages)
 
-    def _values(self, M: np.ndarray, status: np.ndarray, messages: dict[int, str]) -> dict[str, np.ndarray]:
-        N, nt, size = M.shape
-        outputs = self._functions()["outputs"]
-        cols = M.reshape(N * nt, size).T
-        res = outputs.map(N * nt)(cols)
-        res = res if isinstance(res, (list, tuple)) else [res]
-        full = {}
-        for i in range(outputs.n_out()):
-            r, c = outputs.size_out(i)
-            a = np.array(res[i])
-            full[outputs.name_out(i)] = a.reshape(r, N, nt, c).transpose(1, 2, 0, 3)  # (N, nt, r, c)
-        cov = full.get("cov")
-        if cov is not None:
-            self._check_psd(cov, status, messages)
-        values = {}
-        for sel in self.outputs:
-            a = full[sel.source][:, list(sel.times)].reshape((N, len(sel.times)) + sel.shape)
-            values[sel.var] = a if sel.series else a[:, 0]
-        return values
+    def _call_mapped(self, Z, ok, Y, D, flags) -> None:
+        fn = self._mapped(len(ok))
+        buf, run = fn.buffer()
+        zin = np.ascontiguousarray(Z[:, ok].T)  # row-major (N, nz) is CasADi's column-major (nz, N)
+        y = np.empty((len(ok), self.ny))
+        f = np.empty(len(ok))
+        buf.set_arg(0, memoryview(zin))
+        buf.set_res(0, memoryview(y))
+        buf.set_res(1, memoryview(f))
+        d = None
+        if D is not None:
+            d = np.empty((len(ok), D.shape[1], self.ny))  # column-major (ny, k N)
+            buf.set_res(2, memoryview(d))
+        run()
+        if buf.ret():
+            raise RuntimeError(f"the mapped sweep call returned status {buf.ret()}")
+        Y[ok] = y
+        flags[ok] = f
+        if d is not None:
+            D[ok] = d
 
-    def _check_psd(self, cov: np.ndarray, status: np.ndarray, messages: dict[int, str]) -> None:
-        """As propagate: smallest eigenvalue below ``-(100 atol + 1e3 rtol |lambda|_max)``
-        at an output time -> ``covariance_not_psd`` (values kept)."""
-        good = np.flatnonzero(status == SUCCESS)
-        if good.size == 0:
+    def _check_trajectory(self, Z, j: int, Y, D, status, messages) -> None:
+        """The exact checks of point ``j`` over every grid time, as :func:`casmom.propagate`
+        makes them: finite moments, and the covariance PSD within :func:`psd_tolerance`."""
+        M = np.array(self._functions()["trajectory"](Z[:, j]))  # (size, nt)
+        if not np.isfinite(M).all():
+            status[j] = FAILED
+            messages[j] = (
+                "the moments became non-finite (NaN or inf); likely cause: the closed moment "
+                "ODE grows without bound at these parameters"
+            )
+            Y[j] = np.nan
+            if D is not None:
+                D[j] = np.nan
             return
-        lam = np.linalg.eigvalsh(cov[good])  # (G, nt, n)
-        tol = psd_tolerance(np.abs(lam).max(axis=-1), self.solver.atol, self.solver.rtol)
-        bad = lam[..., 0] < -tol
-        for g in np.flatnonzero(bad.any(axis=1)):
-            j, kt = int(good[g]), int(np.argmax(bad[g]))
+        outputs = self._functions()["outputs"]
+        if "cov" not in outputs.name_out():
+            return
+        i = outputs.index_out("cov")
+        n = outputs.size_out(i)[0]
+        cov = np.array(outputs.map(M.shape[1])(M)[i]).reshape(n, M.shape[1], n).transpose(1, 0, 2)
+        bad = first_not_psd(cov, self.solver.atol, self.solver.rtol)
+        if bad is not None:
+            kt, lam = bad
             status[j] = NOT_PSD
             messages[j] = (
                 f"covariance lost positive semi-definiteness at t = {self.t[kt]:g} (smallest eigenvalue "
-                f"{lam[g, kt, 0]:.3g}); the closure is likely inadequate here, or the tolerances too "
+                f"{lam:.3g}); the closure is likely inadequate here, or the tolerances too "
                 f"loose for the covariance's scale"
             )
+
+    def _split_values(self, Y: np.ndarray) -> dict[str, np.ndarray]:
+        """``Y (N, ny)`` -> one array per output, ``(N,) + per_point``; each block of ``Y`` is
+        the vec (column-major) of the ``r x (c nt)`` output matrix over its times."""
+        N = Y.shape[0]
+        out, pos = {}, 0
+        for sel in self.outputs:
+            nt = len(sel.times)
+            m = nt * int(np.prod(sel.shape, dtype=np.int64))
+            block = Y[:, pos : pos + m]
+            pos += m
+            r = sel.shape[0] if sel.shape else 1
+            c = sel.shape[1] if len(sel.shape) == 2 else 1
+            a = block.reshape(N, nt, c, r).transpose(0, 1, 3, 2).reshape((N, nt) + sel.shape)
+            out[sel.var] = np.ascontiguousarray(a if sel.series else a[:, 0])
+        return out
 
     def _split_sens(self, D: np.ndarray) -> dict[str, np.ndarray]:
         N, k, _ = D.shape
@@ -387,6 +416,38 @@ def _dae(rhs: ca.Function, solver) -> dict:
     # Common subexpressions merged once here: each CVODES step evaluates the right-hand
     # side, which is most of a point's cost (same operations, so the same numbers).
     return {"t": t, "x": m, "p": p, "ode": ca.cse(rhs(t, m, p))}
+
+
+def _screen(outputs: ca.Function, size: int, solver) -> ca.Function:
+    """``m -> 1.0`` when the packed moments ``m`` are finite and their covariance ``S``
+    passes the fast test of :func:`casmom.checks.first_not_psd` (``S + tol/2 I`` positive
+    definite, ``tol = psd_tolerance(|tr S|)``: its pivots ``d_j`` of ``L D L^T`` all
+    ``> 0``), else ``0.0``.  1.0 proves that check passes; 0.0 sends the point to the
+    exact check (eigenvalues over its trajectory)."""
+    fn = outputs if outputs.is_a("SXFunction") else outputs.expand()
+    m = ca.SX.sym("m", size)
+    finite = ca.mmin(ca.fabs(m) < ca.inf) if size else ca.SX(1)
+    if "cov" not in fn.name_out():
+        return ca.Function("screen", [m], [finite])
+    S = fn.call({"m": m})["cov"] if fn.name_in() == ["m"] else fn(m)[fn.index_out("cov")]
+    n = S.size1()
+    tr = sum(S[i, i] for i in range(n))
+    # psd_tolerance(scale) = a + b max(scale, 1e-300), taken from it (one formula)
+    b = float(psd_tolerance(np.float64(2.0), solver.atol, solver.rtol) - psd_tolerance(np.float64(1.0), solver.atol, solver.rtol))
+    a = float(psd_tolerance(np.float64(1.0), solver.atol, solver.rtol)) - b
+    tol = a + b * ca.fmax(ca.fabs(tr), 1e-300)
+    A = S + 0.5 * tol * ca.SX.eye(n)
+    L = [[ca.SX(0)] * n for _ in range(n)]
+    d = []
+    for jj in range(n):
+        dj = A[jj, jj] - sum((L[jj][k] ** 2 * d[k] for k in range(jj)), ca.SX(0))
+        d.append(dj)
+        for i in range(jj + 1, n):
+            L[i][jj] = (A[i, jj] - sum((L[i][k] * L[jj][k] * d[k] for k in range(jj)), ca.SX(0))) / dj
+    flag = finite
+    for dj in d:
+        flag = ca.logic_and(flag, dj > 0)
+    return ca.Function("screen", [m], [flag])
 
 
 def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
