@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_path, check_writable
 from ..solution import jsonable
 
 __all__ = ["SweepResult", "plot_heatmap", "plot_line"]
@@ -158,23 +159,22 @@ class SweepResult:
     def to_netcdf(self, path: str | Path) -> Path:
         """Write :meth:`to_xarray` as NetCDF (needs xarray and netCDF4 or h5netcdf)."""
         ds = self.to_xarray()
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
+        path = check_writable(path, what="sweep result", suffixes=(".nc",))
         try:
-            ds.to_netcdf(tmp)
+            with atomic_path(path) as tmp:
+                ds.to_netcdf(tmp)
         except (ImportError, ValueError) as exc:
             if "engine" in str(exc) or isinstance(exc, ImportError):
                 raise ImportError(
                     f"writing {path} needs a NetCDF engine: `pip install netCDF4` (or h5netcdf), or write .npz"
                 ) from exc
             raise
-        tmp.replace(path)
         return path
 
     def to_npz(self, path: str | Path) -> Path:
         """Arrays ``<var>``, ``<var>_sensitivity``, ``status``, ``message``, ``t`` and
         ``coord:<name>``; the rest (dims, variables, wrt, meta) as JSON in ``meta``."""
-        path = Path(path)
+        path = check_writable(path, what="sweep result", suffixes=(".npz",))
         arrays = {var: a for var, a in self.values.items()}
         arrays.update({f"{var}_sensitivity": a for var, a in self.sensitivities.items()})
         arrays.update({f"coord:{name}": np.asarray(v) for name, v in self.coords.items()})
@@ -188,9 +188,8 @@ class SweepResult:
             "wrt": list(self.wrt),
             "meta": jsonable(dict(self.meta)),
         }
-        tmp = path.with_name(f".{path.name}.tmp.npz")
-        np.savez(tmp, **arrays, meta=np.array(json.dumps(meta)))
-        tmp.replace(path)
+        with atomic_path(path) as tmp:  # its name ends in .npz: numpy adds no suffix
+            np.savez(tmp, **arrays, meta=np.array(json.dumps(meta)))
         return path
 
     @classmethod
