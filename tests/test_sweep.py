@@ -16,6 +16,8 @@ import pytest
 from exact import linear_moments
 
 from casmom import Cvodes, propagate
+from casmom.checks import first_not_psd
+from casmom.closures import LinearizedClosure
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.moments import make_system
 from casmom.sweep import Backend, LocalBackend, SweepResult, plot_heatmap, plot_line, sweep
@@ -516,3 +518,153 @@ def test_outside_file_paths_are_not_touched(tmp_path, rb):
     sweep(rb, grid={"J[1]": [11.0]}, outputs=["K.var"], store=out, **_rb_kw())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["only.npz", "only.npz.parts"]
     assert sorted(p.name for p in Path(parts_directory(out)).iterdir()) == ["chunk_000000.npz", "manifest.json"]
+
+
+# -- outputs at a few times of a long grid; the checks still cover every time ------------------
+def test_final_outputs_on_a_fine_grid_equal_propagate(rb):
+    # Provenance: single casmom.propagate calls on the same 101-point grid (the sweep integrates
+    # over the same grid, so the numbers are the same; only the outputs asked for are copied out).
+    t = np.linspace(0.0, 100.0, 101)
+    res = sweep(rb, grid={"J[1]": [11.0, 13.0]}, t=t, mean0=CASE.mean0, cov0=CASE.cov0,
+                outputs=["K.mean", "K.var", "cov@50", "mean@t"])
+    for i, j1 in enumerate([11.0, 13.0]):
+        sol = propagate(rb, t, mean0=CASE.mean0, cov0=CASE.cov0, params={"J": [10.0, j1, 14.0]})
+        np.testing.assert_allclose(res["K_mean"][i], sol.invariants["K"].mean[-1], rtol=1e-12)
+        np.testing.assert_allclose(res["K_var"][i], sol.invariants["K"].var[-1], rtol=1e-12)
+        np.testing.assert_allclose(res["cov"][i], sol.cov[50], rtol=1e-12, atol=1e-22)
+        np.testing.assert_allclose(res["mean"][i], sol.mean, rtol=1e-12, atol=1e-15)
+
+
+class _NegatedNoise(LinearizedClosure):
+    """A deliberately wrong closure (the covariance rate negated): its covariance loses PSD
+    between grid times that no requested output looks at."""
+
+    def expectation(self, phi, sym, *, what):
+        ce = super().expectation(phi, sym, what=what)
+        if what == "d/dt cov":
+            return type(ce)(-ce.value, ce.exactness, ce.degree, ce.rule)
+        return ce
+
+
+def test_covariance_losing_psd_between_requested_times_is_reported():
+    # Negated rate with A = -I, B = Q = I: S11' = 2 S11 - 1, so S11(t) = 0.5 + (S0 - 0.5) e^{2t}
+    # (closed form). It crosses 0 at t = ln(0.5 / (0.5 - S0)) / 2: 0.053 for S0 = 0.05 (first grid
+    # time past it 0.1), 0.458 for S0 = 0.3 (then 0.5); S0 = 0.6 never does. Only t = 2 is asked for.
+    system = make_system(ornstein_uhlenbeck(2), _NegatedNoise(name="negated"))
+    s0 = [0.05, 0.3, 0.6]
+    res = sweep(system, grid={"cov0[0,0]": s0}, t=np.linspace(0, 2, 21), mean0=[0.0, 0.0],
+                cov0=np.diag([0.6, 0.6]), outputs=["cov"])
+    assert res.status.tolist() == ["covariance_not_psd", "covariance_not_psd", "success"]
+    assert "at t = 0.1 " in res.message[0] and "at t = 0.5 " in res.message[1]
+    # values are kept, as propagate keeps them
+    np.testing.assert_allclose(res["cov"][:, 0, 0], 0.5 + (np.array(s0) - 0.5) * np.exp(4.0), rtol=1e-7)
+
+
+def test_psd_screen_never_passes_what_the_exact_check_rejects():
+    # Second implementation: casmom.checks.first_not_psd (eigenvalues). The screen run inside
+    # the mapped call must say 1 only where that check passes; near the threshold it may send
+    # a passing matrix to the exact check (0), never the other way round.
+    from casmom.sweep.kernel import _screen
+
+    system = make_system(ornstein_uhlenbeck(3), "gaussian")
+    solver = Cvodes(rtol=1e-6, atol=1e-8)
+    screen = _screen(system.outputs, system.size, solver)
+    rng = np.random.default_rng(3)
+    passed = rejected = 0
+    for _ in range(400):
+        V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        lam = rng.uniform(0.1, 2.0, 3)
+        lam[0] = rng.choice([1, -1]) * 10 ** rng.uniform(-6, -1)  # around the tolerance (~1e-3 here)
+        S = V @ np.diag(lam) @ V.T
+        m = np.array(system.initial(np.zeros(3), S, system.sde.flat_params(system.sde.resolve_params(None)))).ravel()
+        ok = float(screen(m)) == 1.0
+        exact_ok = first_not_psd(S[None], solver.atol, solver.rtol) is None
+        assert exact_ok or not ok, (lam, S)
+        passed += ok
+        rejected += not exact_ok
+    assert passed > 100 and rejected > 50  # both sides of the threshold were exercised
+    m[0] = np.nan
+    assert float(screen(m)) == 0.0
+
+
+# -- checkpoints that cannot lie ---------------------------------------------------------------
+def _store_kw(**over):
+    kw = dict(grid={"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.006]}, outputs=["K.var", "mean"],
+              chunk_size=2, **_rb_kw())
+    kw.update(over)
+    return kw
+
+
+def test_corrupted_and_swapped_chunks_are_recomputed_with_a_warning(rb, tmp_path):
+    # Provenance: the same sweep without a store.
+    ref = sweep(rb, **_store_kw())
+    out = tmp_path / "c.npz"
+    sweep(rb, store=out, **_store_kw())
+    parts = parts_directory(out)
+    c = [parts / f"chunk_{i:06d}.npz" for i in range(4)]
+    c[0].write_bytes(c[0].read_bytes()[: c[0].stat().st_size // 2])  # truncated
+    c[1].write_bytes(b"")  # empty
+    tmp = parts / "x"
+    c[2].rename(tmp)  # chunks 2 and 3 swapped: each file now claims the other's points
+    c[3].rename(c[2])
+    tmp.rename(c[3])
+    with pytest.warns(RuntimeWarning) as record:
+        res = sweep(rb, store=out, **_store_kw())
+    texts = [str(w.message) for w in record if "checkpoint chunk" in str(w.message)]
+    assert len(texts) == 4
+    for f in c:
+        assert sum(str(f) in t for t in texts) == 1
+    assert any("expected chunk 2 (points 4 to 6)" in t and "holds chunk 3" in t for t in texts)
+    assert any("unreadable" in t for t in texts)
+    assert res.meta["chunks_loaded"] == 0 and res.meta["chunks_computed"] == 4
+    for var in ("K_var", "mean"):
+        np.testing.assert_array_equal(res[var], ref[var])
+    # a chunk whose status codes are out of range (a forged file, the record otherwise right)
+    with np.load(c[1]) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["status"] = np.array([0, 9], np.int8)
+    np.savez(c[1], **arrays)
+    with pytest.warns(RuntimeWarning, match=r"chunk_000001.npz is not usable \(status codes \[0, 9\] out of range"):
+        again = sweep(rb, store=out, **_store_kw())
+    assert again.meta["chunks_loaded"] == 3 and again.meta["chunks_computed"] == 1
+    np.testing.assert_array_equal(again["K_var"], ref["K_var"])
+    assert (again.status == "success").all()
+
+
+def test_leftover_chunks_of_another_sweep_are_not_loaded(rb, tmp_path):
+    # The manifest is gone and the chunks on disk belong to a sweep over another grid (same
+    # number of chunks and points): none of them may enter the new result.
+    out = tmp_path / "l.npz"
+    sweep(rb, store=out, **_store_kw())
+    (parts_directory(out) / "manifest.json").unlink()
+    other = _store_kw(grid={"J[1]": np.linspace(9, 10, 4), "Q[0]": [0.004, 0.006]})
+    ref = sweep(rb, **other)  # provenance: the new sweep without a store
+    with pytest.warns(RuntimeWarning, match="belongs to another sweep"):
+        res = sweep(rb, store=out, **other)
+    assert res.meta["chunks_loaded"] == 0
+    np.testing.assert_array_equal(res["K_var"], ref["K_var"])
+
+
+def test_store_in_use_by_another_sweep_stops_this_one(rb, tmp_path):
+    from casmom.sweep.store import ChunkStore, StoreInUseError
+
+    out = tmp_path / "u.npz"
+    holder = ChunkStore(out, {"model": "x"}, nchunks=1, chunk_size=1)  # another sweep, still running
+    try:
+        with pytest.raises(StoreInUseError, match=r"store in use: another sweep is writing .*u.npz.parts"):
+            sweep(rb, store=out, **_store_kw())
+    finally:
+        holder.close()
+    # released: now the sweep runs (and names the stale manifest the holder left)
+    with pytest.raises(ValueError, match="belongs to a different sweep"):
+        sweep(rb, store=out, **_store_kw())
+
+
+def test_store_paths_checked_before_any_work(rb, tmp_path):
+    (tmp_path / "d.npz").mkdir()
+    with pytest.raises(ValueError, match=r"d.npz' is a directory"):
+        sweep(rb, store=tmp_path / "d.npz", **_store_kw())
+    (tmp_path / "f.npz.parts").write_text("not a directory")
+    with pytest.raises(ValueError, match=r"checkpoint directory .*f.npz.parts is not a writable directory"):
+        sweep(rb, store=tmp_path / "f.npz", **_store_kw())
+    assert not (tmp_path / "d.npz.parts").exists()
