@@ -13,6 +13,8 @@ Provenance of the expected numbers:
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import json
 import os
 import re
 import shlex
@@ -26,9 +28,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import casmom
+from casmom.codegen import c_identifier, export_c, export_model, exported_functions
 from casmom.codegen.compiler import CompilerNotFoundError, compile_c, find_compiler
 from casmom.codegen.export import C_RESERVED
-from casmom.codegen import c_identifier, export_c, export_model, exported_functions
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 
 STRICT = ["-std=c99", "-O2", "-Wall", "-Werror"]
@@ -349,30 +351,125 @@ def test_compiled_failure_path_reports_like_the_virtual_machine(tmp_path, monkey
     assert rel(got[1], got[0]) <= 1e-12 and rel(got[0], m0) > 1e-3  # it did move
 
 
-def test_compiled_library_is_cached_by_source_hash(tmp_path, monkeypatch):
+def test_compiled_library_is_cached_by_source_and_compiler_command(tmp_path, monkeypatch):
+    # The key covers the source, the full compiler command line ($CC with its words) and the
+    # compiler's version: a cache hit asks the compiler its version but never compiles; another
+    # $CC is another library; without the compiler a cached library cannot be trusted (its key
+    # is unknown), so it is not used.
     monkeypatch.setenv("CASMOM_CACHE_DIR", str(tmp_path))
+    log = tmp_path / "cc.log"
+    wrapper = tmp_path / "cc-wrapper"
+    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {shlex.quote(str(log))}\nexec {shlex.join(find_compiler())} "$@"\n')
+    wrapper.chmod(0o700)
+    monkeypatch.setenv("CC", str(wrapper))
+    compiles = lambda: [ln for ln in log.read_text().splitlines() if " -o " in f" {ln} "]  # noqa: E731
     libs = lambda: sorted((tmp_path / "compiled").glob("*.so"))  # noqa: E731
     kw = dict(mean0=CASE.mean0, cov0=CASE.cov0, solver=casmom.Cvodes(compiled=True))
     casmom.propagate(casmom.MomentSystem(rigid_body()), [0, 1], **kw)
-    assert len(libs()) == 1
-    # Same model, new system object: found in the cache, so no compiler is needed at all.
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    assert len(libs()) == 1 and len(compiles()) == 1
+    # Same model, new system object: found in the cache, not compiled again.
     sol = casmom.propagate(casmom.MomentSystem(rigid_body()), [0, 1], **kw)
-    assert sol.status == "success" and len(libs()) == 1
-    # Another model: a cache miss, which needs the (missing) compiler.
+    assert sol.status == "success" and len(libs()) == 1 and len(compiles()) == 1
+    # Another command line (a flag in $CC): another library.
+    monkeypatch.setenv("CC", f"{wrapper} -fno-fast-math")
+    casmom.propagate(casmom.MomentSystem(rigid_body()), [0, 1], **kw)
+    assert len(libs()) == 2 and len(compiles()) == 2
+    # No compiler: the cached library's key cannot be computed, so it is not used.
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
     with pytest.raises(CompilerNotFoundError, match="no-such-compiler"):
-        casmom.propagate(
-            casmom.MomentSystem(ornstein_uhlenbeck()),
-            [0, 1],
-            mean0=[1, 1],
-            cov0=0.1,
-            solver=casmom.Cvodes(compiled=True),
-        )
+        casmom.propagate(casmom.MomentSystem(rigid_body()), [0, 1], **kw)
     monkeypatch.delenv("CC")
     casmom.propagate(
         casmom.MomentSystem(ornstein_uhlenbeck()), [0, 1], mean0=[1, 1], cov0=0.1, solver=casmom.Cvodes(compiled=True)
     )
-    assert len(libs()) == 2
+    assert len(libs()) == 3  # OU with the default compiler: one more
+
+
+_ANSWER = "int casmom_test_answer(void) { return 42; }\n"
+
+
+def _answer(path):
+    lib = ctypes.CDLL(str(path))
+    lib.casmom_test_answer.restype = ctypes.c_int
+    return lib.casmom_test_answer()
+
+
+def _replace_bytes(path, data):
+    """New content under the same name, as a new inode (never in place: a library mapped by
+    this process must not change under it)."""
+    tmp = path.with_name(path.name + ".new")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def test_planted_library_is_rebuilt_never_loaded(tmp_path):
+    # A library planted under the cached name (here one whose constructor leaves a marker
+    # file when loaded) has no matching record: it must be rebuilt, and never run.
+    from casmom.codegen.compiler import load_library, shared_library
+
+    cache = tmp_path / "cache"
+    lib = shared_library(_ANSWER, stem="answer", cache_dir=cache)  # built, not loaded
+    marker = tmp_path / "planted-code-ran"
+    evil = tmp_path / "evil.c"
+    evil.write_text(
+        "#include <stdio.h>\n"
+        f'__attribute__((constructor)) static void planted(void) {{ FILE *h = fopen("{marker}", "w"); '
+        "if (h) fclose(h); }\nint casmom_test_answer(void) { return 666; }\n"
+    )
+    _replace_bytes(lib, compile_c([evil], tmp_path / "evil.so").read_bytes())
+    with pytest.warns(RuntimeWarning, match=r"does not match the hash recorded when it was built.*rebuilding"):
+        got = load_library(_ANSWER, _answer, stem="answer", cache_dir=cache)
+    assert got == 42 and not marker.exists()
+
+
+def test_truncated_library_is_rebuilt_never_loaded(tmp_path):
+    # A truncated .so used to be loaded and crash later runs with SIGBUS.
+    from casmom.codegen.compiler import load_library, shared_library
+
+    cache = tmp_path / "cache"
+    lib = shared_library(_ANSWER, stem="answer", cache_dir=cache)
+    _replace_bytes(lib, lib.read_bytes()[: lib.stat().st_size // 3])
+    with pytest.warns(RuntimeWarning, match="does not match the hash recorded"):
+        assert load_library(_ANSWER, _answer, stem="answer", cache_dir=cache) == 42
+    # A library whose record was rewritten to match damaged bytes fails to load: rebuilt, then loaded.
+    lib2 = shared_library(_ANSWER.replace("42", "43"), stem="answer", cache_dir=cache)
+    _replace_bytes(lib2, b"not an ELF file")
+    record = lib2.with_name(lib2.name + ".sha256")
+    rec = json.loads(record.read_text())
+    rec["sha256"] = hashlib.sha256(b"not an ELF file").hexdigest()
+    record.write_text(json.dumps(rec))
+    with pytest.warns(RuntimeWarning, match="loading the cached library .* failed"):
+        assert load_library(_ANSWER.replace("42", "43"), _answer, stem="answer", cache_dir=cache) == 43
+
+
+def test_cache_directory_is_private_and_checked(tmp_path, monkeypatch):
+    import stat
+    import tempfile
+
+    from casmom.codegen.compiler import UnsafeCacheError, cache_directory
+
+    made = cache_directory(tmp_path / "new" / "cache")
+    for d in (made, made.parent):
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    with pytest.raises(UnsafeCacheError, match=r"group- or world-writable \(mode 777\).*chmod 700"):
+        cache_directory(shared)
+    if os.getuid() == 0:  # a directory of another user (only root can make one here)
+        other = tmp_path / "other"
+        other.mkdir(mode=0o700)
+        os.chown(other, 65534, 65534)
+        with pytest.raises(UnsafeCacheError, match="owned by uid 65534, not by this user"):
+            cache_directory(other)
+    # The default location unusable (its parent is a file): a private directory of this
+    # process, not a predictable shared name under /tmp.
+    monkeypatch.delenv("CASMOM_CACHE_DIR", raising=False)
+    (tmp_path / "afile").write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "afile"))
+    fb = cache_directory()
+    assert fb.parent == Path(tempfile.gettempdir()) and fb.name.startswith("casmom-cache-") and len(fb.name) > 16
+    assert stat.S_IMODE(fb.stat().st_mode) == 0o700 and fb.stat().st_uid == os.getuid()
 
 
 # -- bad input ---------------------------------------------------------------------------

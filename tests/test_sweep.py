@@ -300,9 +300,9 @@ def test_dask_backend_equals_local(rb):
 
 def test_unreachable_scheduler_is_explained():
     pytest.importorskip("distributed")
-    from casmom.sweep import DaskBackend
-
     import socket
+
+    from casmom.sweep import DaskBackend
 
     with socket.socket() as sock:  # a loopback port that was free a moment ago: nothing listens there
         sock.bind(("127.0.0.1", 0))

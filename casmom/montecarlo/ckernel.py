@@ -21,8 +21,6 @@ a model; libraries are cached on disk by the hash of their source
 from __future__ import annotations
 
 import ctypes
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -525,14 +523,10 @@ def _source(se, sde) -> str:
 
 def _compile(source: str) -> Path:
     """The kernel as a cached shared library (one compile helper for the whole package:
-    :func:`casmom._compile.shared_library`); an unwritable cache falls back to the
-    temporary directory."""
+    :func:`casmom.codegen.compiler.shared_library`, which also chooses the private cache
+    directory and its fallback, and checks the library's recorded hash)."""
     try:
-        try:
-            return shared_library(source, stem="mc", flags=_FLAGS)
-        except OSError:
-            fallback = Path(tempfile.gettempdir()) / f"casmom-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
-            return shared_library(source, stem="mc", flags=_FLAGS, cache_dir=fallback)
+        return shared_library(source, stem="mc", flags=_FLAGS)
     except (CompilerNotFoundError, CompileError) as exc:
         raise CompilerUnavailable(f"the Monte Carlo kernel cannot be compiled: {exc}; or use backend='numpy'") from exc
 

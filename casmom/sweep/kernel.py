@@ -433,8 +433,9 @@ def _screen(outputs: ca.Function, size: int, solver) -> ca.Function:
     n = S.size1()
     tr = sum(S[i, i] for i in range(n))
     # psd_tolerance(scale) = a + b max(scale, 1e-300), taken from it (one formula)
-    b = float(psd_tolerance(np.float64(2.0), solver.atol, solver.rtol) - psd_tolerance(np.float64(1.0), solver.atol, solver.rtol))
-    a = float(psd_tolerance(np.float64(1.0), solver.atol, solver.rtol)) - b
+    one, two = (float(psd_tolerance(np.float64(s), solver.atol, solver.rtol)) for s in (1.0, 2.0))
+    b = two - one
+    a = one - b
     tol = a + b * ca.fmax(ca.fabs(tr), 1e-300)
     A = S + 0.5 * tol * ca.SX.eye(n)
     L = [[ca.SX(0)] * n for _ in range(n)]

@@ -247,9 +247,9 @@ class ChunkStore:
                     raise _BadChunk("it carries no chunk record: not written by this version of casmom")
                 record = json.loads(str(data[_META]))
                 raw = json.loads(str(data[_MESSAGES]))
-                want = set(shapes)
-                if files - {_META, _MESSAGES} != want:
-                    raise _BadChunk(f"it holds the arrays {sorted(files - {_META, _MESSAGES})}, expected {sorted(want)}")
+                held = files - {_META, _MESSAGES}
+                if held != set(shapes):
+                    raise _BadChunk(f"it holds the arrays {sorted(held)}, expected {sorted(shapes)}")
                 arrays = {name: data[name] for name in shapes}
         except _BadChunk:
             raise
