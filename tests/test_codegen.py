@@ -557,3 +557,47 @@ def test_units_of_higher_moment_entries():
     assert _monomial_unit("w1^2*w2", {"w1": "rad/s", "w2": "rad/s"}) == "(rad/s)^3"
     assert _monomial_unit("x*y^2", {"x": "m", "y": "kg m"}) == "m (kg m)^2"
     assert _monomial_unit("z", {"x": "m"}) is None  # not a state: unit unknown, README shows '?'
+
+
+# -- names cannot escape into C or the shell ---------------------------------------------------
+def test_hostile_names_cannot_escape_string_literals_or_comments(tmp_path):
+    # State names and units that would break out of a C string literal through a trigraph
+    # (``??/`` is a backslash under -trigraphs: it used to escape the closing quote and let a
+    # name run code from ./main), or out of a comment (``*/``, a trailing ``??/`` splicing the
+    # next line). Compiled with -std=c99 -trigraphs -Wall -Werror (trigraph warnings are
+    # errors): main must build and print every name exactly, and run nothing else.
+    import casadi as ca
+
+    from casmom.sde import SDE
+
+    marker = tmp_path / "PWNED"
+    names = ("x??/", f'y"); system("touch {marker}"); ("', "z*/ int evil; /*??/")
+    x = ca.SX.sym("x", 3)
+    sde = SDE(state=x, drift=-x, diffusion=ca.SX.eye(3), state_names=names, name="hostile",
+              units={"state": "m??/ */ ??= ??("})
+    res = export_c(casmom.MomentSystem(sde, "gaussian"), tmp_path / "exp", mean0=[1.0, 2.0, 3.0], cov0=0.1,
+                   t_final=1.0, dt_out=0.5)
+    for f in (res.main, res.layout_header):
+        text = f.read_text()
+        assert "??" not in text.replace("\\?\\?", "")  # no trigraph anywhere in what casmom wrote
+    exe = compile_c([res.main, res.source], tmp_path / "main",
+                    flags=["-std=c99", "-trigraphs", "-Wall", "-Wtrigraphs", "-Werror", f"-I{res.directory}"])
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout
+    assert not marker.exists()
+    printed = dict(line.split(" = ", 1) for line in out.strip().splitlines())
+    # Provenance: dx = -x dt + dB, so dm/dt = -m; 8 classical RK4 steps of h = 1/8 multiply m by
+    # R(h)^8, R(h) = 1 - h + h^2/2 - h^3/6 + h^4/24 (closed form of RK4 on a linear ODE)
+    h = 0.125
+    R = 1 - h + h**2 / 2 - h**3 / 6 + h**4 / 24
+    for k, nm in enumerate(names):
+        assert abs(float(printed[f"mean[{nm}]"]) - R**8 * (k + 1)) < 1e-14 * (k + 1)
+
+
+def test_build_hint_is_shell_quoted(tmp_path):
+    from casmom.codegen.export import build_hint
+
+    d = tmp_path / "out dir; touch PWNED"
+    hint = build_hint(d)
+    assert shlex.split(hint) == ["make", "-C", str(d), "&&", str(d / "main")]
+    res = export_model("ornstein-uhlenbeck", d)
+    assert res.build_command == hint

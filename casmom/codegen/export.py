@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import shlex
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..files import atomic_write
 from ..models import MODELS, get_case
 from ..moments import MomentSystem, make_system
 from .compiler import CompileError as CompileError
@@ -44,6 +46,7 @@ __all__ = [
     "export_model",
     "exported_functions",
     "c_identifier",
+    "build_hint",
     "CompileError",
     "CompilerNotFoundError",
 ]
@@ -111,6 +114,11 @@ class ExportResult:
     @property
     def files(self) -> tuple[Path, ...]:
         return (self.source, self.header, self.layout_header, self.main, self.makefile, self.readme)
+
+    @property
+    def build_command(self) -> str:
+        """The shell command that builds and runs the export (:func:`build_hint`)."""
+        return build_hint(self.directory)
 
 
 def _sym_call(f: ca.Function) -> tuple[list, list]:
@@ -302,8 +310,8 @@ def export_c(
         "README.md": render_readme(system, prefix, funs, case, int(steps_per_output)),
     }
     path.mkdir(parents=True, exist_ok=True)
-    for name, text in texts.items():
-        (path / name).write_text(text)
+    for name, text in texts.items():  # each file whole or not at all (a kill leaves the old one)
+        atomic_write(path / name, text)
     return ExportResult(
         directory=path,
         prefix=prefix,
@@ -316,6 +324,14 @@ def export_c(
         functions=tuple(funs[r].name() for r in FUNCTIONS),
         steps_per_output=int(steps_per_output),
     )
+
+
+def build_hint(directory: str | os.PathLike) -> str:
+    """The shell command that builds and runs an export in ``directory``, every path
+    shell-quoted (a directory named ``out; rm -rf ~`` stays one word):
+    ``make -C DIR && DIR/main``."""
+    d = Path(directory)
+    return f"make -C {shlex.quote(str(d))} && {shlex.quote(str(d / 'main'))}"
 
 
 def export_model(

@@ -18,20 +18,33 @@ __all__ = ["render_layout_h", "render_main_c", "render_makefile", "render_readme
 
 
 def _comment(text: str) -> str:
-    """Text safe inside a C block comment (no nested comment delimiters)."""
-    return str(text).replace("*/", "* /").replace("/*", "/ *")
+    """Text safe inside a C block comment on one line, whatever the compiler's options:
+    characters outside printable ASCII (newlines too) become ``?``; no comment delimiter
+    (``*/``, ``/*``) and no trigraph (``??/`` is a backslash under ``-trigraphs`` or
+    ``-std=c99``: before a line end it splices the next line in) survives -- every ``??``
+    is split to ``? ?``, and a backslash is followed by a space."""
+    s = "".join(ch if 32 <= ord(ch) < 127 else "?" for ch in str(text))
+    s = s.replace("\\", "\\ ").replace("*/", "* /").replace("/*", "/ *")
+    while "??" in s:
+        s = s.replace("??", "? ?")
+    return s
 
 
 def _c_string(text: str) -> str:
-    """A C string literal for ``text``."""
+    """A C string literal for ``text`` that means ``text`` under every C standard and
+    option: ``"`` and ``\\`` escaped, every ``?`` written ``\\?`` (so no trigraph such as
+    ``??/`` -- a backslash that would end the literal early -- can form), characters
+    outside printable ASCII as ``?``."""
     out = []
     for ch in str(text):
         if ch in '"\\':
             out.append("\\" + ch)
+        elif ch == "?":
+            out.append("\\?")
         elif 32 <= ord(ch) < 127:
             out.append(ch)
         else:
-            out.append("?")
+            out.append("\\?")
     return '"' + "".join(out) + '"'
 
 
