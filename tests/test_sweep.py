@@ -284,8 +284,13 @@ def test_dask_backend_equals_local(rb):
         **_rb_kw(),
     )
     local = sweep(rb, **kw)
+    # Workers in this process, talking TCP: the plan is still pickled, shipped and rebuilt on
+    # each worker (hence one build per worker), but no worker process is spawned. Spawning was
+    # what failed under load: a Nanny whose process start outlasts death_timeout closes itself
+    # while still 'starting', and distributed's Nanny.kill asserts on that status (the tornado
+    # AssertionError "Status.starting" seen once); the cluster never came up.
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0", death_timeout=30
+        n_workers=2, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=":0"
     ) as cluster:
         with distributed.Client(cluster, timeout=30) as client:
             remote = sweep(rb, backend=client, **kw)
