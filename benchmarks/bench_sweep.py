@@ -13,8 +13,11 @@ that the load other jobs put on a shared machine affects them alike):
   its defaults (rtol 1e-10, atol 1e-14); again with one thread, on a pool of one process
   per core (``LocalBackend(processes=True)``, started once before timing), and with the
   right-hand side compiled to C (``Cvodes(compiled=True)``) when a C compiler is present.
-* the baseline: a Python loop over ``scipy.integrate.solve_ivp`` (its default RK45, and
-  DOP853, the better scipy choice at tight tolerances) with the hand-written numpy
+* the same default sweep with ``t`` a 101-point grid (outputs still at the end): its
+  cost must not grow with the grid (the output map is evaluated at the requested times
+  only; the PSD/finiteness checks at every grid time run inside the mapped call).
+* the baseline: a Python loop over ``scipy.integrate.solve_ivp`` (RK45, DOP853 and
+  LSODA; the fastest is the reference) with the hand-written numpy
   right-hand side of ``bench_rigid_body.numpy_rhs``, at the same tolerances, on a subset
   of ``--subset`` points of the grid (per point: the loop's cost is linear in points).
   Its values are checked against the sweep's at those points.
@@ -129,6 +132,10 @@ def dask_timings(system, repeat: int) -> dict:
         )
 
 
+GRID_101 = np.linspace(0.0, T, 101)
+BASELINES = ("RK45", "DOP853", "LSODA")
+
+
 def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     # A run once stalled (not reproduced since): if that happens, say where, then stop.
     faulthandler.dump_traceback_later(1800, exit=True)
@@ -136,9 +143,12 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     system = casmom.MomentSystem(rigid_body(), "gaussian")
     solver = casmom.Cvodes()
     kw = _kw(system, solver)
+    gkw = {**kw, "t": GRID_101}  # the same sweep with t a 101-point grid, outputs still at the end
     npts = J_GRID.size * Q_GRID.size
     res = sweep(system, **kw)  # warm-up, and the values checked below
-    assert res.success.all(), res.failures()[:3]
+    resg = sweep(system, **gkw)
+    assert res.success.all() and resg.success.all(), res.failures()[:3]
+    grid_vs_final_max_rel = max(float(np.max(np.abs(resg[v] - res[v]) / np.abs(res[v]))) for v in ("K_mean", "K_var"))
     rng = np.random.default_rng(1)
     idx = rng.choice(npts, size=subset, replace=False)
     ij = np.array(np.unravel_index(idx, res.shape)).T
@@ -150,23 +160,27 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
         sweep(system, backend=pool, **{**kw, "grid": {"J[1]": [12.0], "Q[0]": [0.005]}})
         fns = {
             "sweep_all_threads": lambda: sweep(system, **kw),
+            "sweep_grid101_all_threads": lambda: sweep(system, **gkw),
             "sweep_1_thread": lambda: sweep(system, backend=LocalBackend(threads=1), **kw),
             "sweep_processes": lambda: sweep(system, backend=pool, **kw),
-            "scipy_rk45_subset": lambda: scipy_loop(system, points, "RK45", solver.rtol, solver.atol),
-            "scipy_dop853_subset": lambda: scipy_loop(system, points, "DOP853", solver.rtol, solver.atol),
         }
+        for method in BASELINES:
+            fns[f"scipy_{method.lower()}_subset"] = (
+                lambda m=method: scipy_loop(system, points, m, solver.rtol, solver.atol)
+            )
         if compiled:
             sweep(system, **ckw)  # compiles (or loads from the disk cache) once
             fns["sweep_compiled_all_threads"] = lambda: sweep(system, **ckw)
+            fns["sweep_compiled_grid101_all_threads"] = lambda: sweep(system, **{**ckw, "t": GRID_101})
             fns["sweep_compiled_processes"] = lambda: sweep(system, backend=pool, **ckw)
         seconds = interleaved_best(fns, repeat)
 
     per_point = {}
-    agreement = {}
-    for method in ("RK45", "DOP853"):
+    agreement = {"sweep_grid101_vs_final_time_max_rel": grid_vs_final_max_rel}
+    ours = np.column_stack([res["K_mean"][tuple(ij.T)], res["K_var"][tuple(ij.T)]])
+    for method in BASELINES:
         per_point[f"scipy_{method.lower()}"] = seconds.pop(f"scipy_{method.lower()}_subset") / subset
         vals = scipy_loop(system, points, method, solver.rtol, solver.atol)
-        ours = np.column_stack([res["K_mean"][tuple(ij.T)], res["K_var"][tuple(ij.T)]])
         agreement[f"sweep_vs_scipy_{method.lower()}_max_rel"] = float(np.max(np.abs(ours - vals) / np.abs(vals)))
     for k, v in seconds.items():
         per_point[k] = v / npts
@@ -175,15 +189,23 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
         seconds.update(dsec)
     load_after = os.getloadavg()
 
+    fastest = min(BASELINES, key=lambda m: per_point[f"scipy_{m.lower()}"]).lower()
     best_sweep = min(v for k, v in seconds.items() if k.startswith("sweep_"))
-    ratios = {f"per_point_speedup_vs_{b}": per_point[b] / (best_sweep / npts) for b in ("scipy_rk45", "scipy_dop853")}
+    ratios = {
+        f"per_point_speedup_vs_{b}": per_point[b] / (best_sweep / npts) for b in per_point if b.startswith("scipy")
+    }
+    g = per_point["sweep_grid101_all_threads"]
+    ratios["grid101_default_per_point_vs_scipy_dop853"] = per_point["scipy_dop853"] / g
+    ratios[f"grid101_default_per_point_vs_fastest_scipy_{fastest}"] = per_point[f"scipy_{fastest}"] / g
     ratios["per_point_speedup_default_threads_vs_scipy_rk45"] = per_point["scipy_rk45"] / per_point["sweep_all_threads"]
+    ratios["grid101_over_final_time_cost"] = seconds["sweep_grid101_all_threads"] / seconds["sweep_all_threads"]
     ratios["threads_speedup"] = seconds["sweep_1_thread"] / seconds["sweep_all_threads"]
     ratios["processes_vs_1_thread"] = seconds["sweep_1_thread"] / seconds["sweep_processes"]
     if with_dask:
         ratios["dask_2_vs_1_workers"] = seconds["dask_1_workers"] / seconds["dask_2_workers"]
     result = {
-        "case": "rigid body, paper case, J[1] x Q[0] = 100 x 100 points, t 0..100 s, outputs E[K](100), Var K(100)",
+        "case": "rigid body, paper case, J[1] x Q[0] = 100 x 100 points, t 0..100 s (t = 100.0, and a 101-point "
+        "grid), outputs E[K](100), Var K(100)",
         "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method},
         "points": npts,
         "repeat": repeat,
@@ -192,8 +214,9 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
         "seconds_per_point": per_point,
         "ratios": ratios,
         "aims": {
-            "sweep_under_2_s": best_sweep < 2.0,
-            "per_point_40x_vs_scipy_rk45": ratios["per_point_speedup_vs_scipy_rk45"] >= 40,
+            "grid101_default_under_2_s": seconds["sweep_grid101_all_threads"] < 2.0,
+            "grid101_cost_independent_of_grid (<= 1.15x)": ratios["grid101_over_final_time_cost"] <= 1.15,
+            "grid101_default_40x_vs_dop853": ratios["grid101_default_per_point_vs_scipy_dop853"] >= 40,
             "dask_2_workers_1.6x": (ratios.get("dask_2_vs_1_workers", 0) >= 1.6) if with_dask else None,
         },
         "agreement": {**agreement, "numpy_rhs_vs_system_rhs_max_rel": check_rhs(system)},
@@ -202,13 +225,15 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     }
     print(f"sweep of {npts} points (E[K](100), Var K(100)), CVODES rtol {solver.rtol:g}; best of {repeat}")
     for k, v in seconds.items():
-        print(f"  {k:<30}{v:9.3f} s")
+        print(f"  {k:<36}{v:9.3f} s")
     for k, v in per_point.items():
-        print(f"  per point {k:<26}{v * 1e6:9.1f} us")
+        print(f"  per point {k:<32}{v * 1e6:9.1f} us")
     for k, v in ratios.items():
-        print(f"  {k:<40}{v:8.2f}x")
+        print(f"  {k:<52}{v:8.2f}x")
     for k, v in result["agreement"].items():
-        print(f"  {k:<40}{v:10.2e}")
+        print(f"  {k:<52}{v:10.2e}")
+    for k, v in result["aims"].items():
+        print(f"  aim {k:<48}{v}")
     print(f"  load average before {load_before}, after {load_after}")
     faulthandler.cancel_dump_traceback_later()
     path = write_result("sweep", result)

@@ -565,31 +565,29 @@ def test_covariance_losing_psd_between_requested_times_is_reported():
     np.testing.assert_allclose(res["cov"][:, 0, 0], 0.5 + (np.array(s0) - 0.5) * np.exp(4.0), rtol=1e-7)
 
 
-def test_psd_screen_never_passes_what_the_exact_check_rejects():
-    # Second implementation: casmom.checks.first_not_psd (eigenvalues). The screen run inside
-    # the mapped call must say 1 only where that check passes; near the threshold it may send
-    # a passing matrix to the exact check (0), never the other way round.
-    from casmom.sweep.kernel import _screen
+def test_chunk_psd_check_equals_first_not_psd_per_trajectory():
+    # Second implementation: casmom.checks.first_not_psd (the check propagate makes), called
+    # on each trajectory alone. The chunk-wide check must flag exactly the same trajectories,
+    # at the same first time, with the same eigenvalue; an all-PSD chunk passes in one test.
+    from casmom.sweep.kernel import _psd_failures
 
-    system = make_system(ornstein_uhlenbeck(3), "gaussian")
-    solver = Cvodes(rtol=1e-6, atol=1e-8)
-    screen = _screen(system.outputs, system.size, solver)
     rng = np.random.default_rng(3)
-    passed = rejected = 0
-    for _ in range(400):
-        V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        lam = rng.uniform(0.1, 2.0, 3)
-        lam[0] = rng.choice([1, -1]) * 10 ** rng.uniform(-6, -1)  # around the tolerance (~1e-3 here)
-        S = V @ np.diag(lam) @ V.T
-        m = np.array(system.initial(np.zeros(3), S, system.sde.flat_params(system.sde.resolve_params(None)))).ravel()
-        ok = float(screen(m)) == 1.0
-        exact_ok = first_not_psd(S[None], solver.atol, solver.rtol) is None
-        assert exact_ok or not ok, (lam, S)
-        passed += ok
-        rejected += not exact_ok
-    assert passed > 100 and rejected > 50  # both sides of the threshold were exercised
-    m[0] = np.nan
-    assert float(screen(m)) == 0.0
+    atol, rtol = 1e-8, 1e-6
+    G, nt = 60, 7
+    C = np.empty((G, nt, 3, 3))
+    for g in range(G):
+        for k in range(nt):
+            V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            lam = rng.uniform(0.1, 2.0, 3)
+            if rng.random() < 0.05:  # now and then an eigenvalue around the tolerance (~1e-3 here)
+                lam[0] = rng.choice([1, -1]) * 10 ** rng.uniform(-6, -1)
+            C[g, k] = V @ np.diag(lam) @ V.T
+    expected = {g: first_not_psd(C[g], atol, rtol) for g in range(G)}
+    expected = {g: v for g, v in expected.items() if v is not None}
+    assert 3 <= len(expected) < G  # both kinds present
+    assert _psd_failures(C, atol, rtol) == expected
+    good = [g for g in range(G) if g not in expected]
+    assert _psd_failures(C[good], atol, rtol) == {}
 
 
 # -- checkpoints that cannot lie ---------------------------------------------------------------

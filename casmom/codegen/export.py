@@ -32,7 +32,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..files import atomic_write
+from ..files import atomic_write, check_writable
 from ..models import MODELS, get_case
 from ..moments import MomentSystem, make_system
 from .compiler import CompileError as CompileError
@@ -245,6 +245,12 @@ def _prepare_directory(directory, overwrite: bool) -> Path:
                 f"into it (files of the same names are replaced, other files are left alone), or choose "
                 f"a new or empty directory"
             )
+    if path.is_dir():
+        check_writable(path / "Makefile", what="export_c: file")  # before any code generation
+    else:
+        parent = next((a for a in path.absolute().parents if a.exists()), None)
+        if parent is None or not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+            raise ValueError(f"export_c: cannot create {str(path)!r}: {str(parent)!r} is not a writable directory")
     return path
 
 

@@ -60,20 +60,21 @@ _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments 
 # -- memory --------------------------------------------------------------------------------
 def estimate_bytes(
     npoints: int, outputs: Sequence[OutputSel], *, k: int, size: int, n_out: int, nt: int, chunk: int,
-    threads: int = 1,
+    threads: int = 1, n: int = 0,
 ) -> dict:
     """Bytes the sweep holds: the results of every point (its outputs and ``k``
     derivatives of each, 8 bytes a number, plus status and a message slot), and the
-    working arrays of one chunk: its inputs, and the requested outputs and derivatives of
-    its points, each twice (CasADi's buffers and the chunk's arrays), and per CasADi
+    working arrays of one chunk: its inputs, the requested outputs and derivatives of its
+    points, and their ``n x n`` covariances over the grid (for the PSD check at every
+    time), each twice (CasADi's buffers and the chunk's arrays), and per CasADi
     thread the one point in flight: its moments and output map over the ``nt`` grid times
     (``size + n_out`` numbers a time) and CVODES' vectors (about 25 of ``size``).  The
-    moments over the grid never leave CasADi: the output map is evaluated and copied out
-    at the requested times only."""
+    other moments over the grid never leave CasADi: the output map is evaluated and copied
+    out at the requested times only."""
     per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in outputs)
     results = npoints * (8 * per_point * (1 + k) + 1 + 16)
     in_flight = max(1, int(threads)) * 8 * (nt * (size + n_out) * (1 + k) + 25 * size)
-    working = chunk * 8 * (2 * per_point * (1 + k) + 2 * (size + 1)) + in_flight
+    working = chunk * 8 * (2 * per_point * (1 + k) + 2 * (size + 2) + 2 * n * n * nt) + in_flight
     return {"results": int(results), "per_chunk": int(working)}
 
 
@@ -154,10 +155,11 @@ def sweep(
     backend_obj, owned = resolve_backend(backend, scheduler=scheduler)
     try:
         per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in sels) * (1 + len(wrt))
+        per_point += system.n**2 * len(t)  # the covariance over the grid, for the PSD check
         chunk = _chunk_size(chunk_size, npoints, per_point, store, backend_obj.concurrency)
         n_out = sum(system.outputs.numel_out(i) for i in range(system.outputs.n_out()))
         est = estimate_bytes(npoints, sels, k=len(wrt), size=system.size, n_out=n_out, nt=len(t), chunk=chunk,
-                             threads=backend_obj.threads_per_task)
+                             threads=backend_obj.threads_per_task, n=system.n)
         # Working arrays of the chunks in flight live in this process only for the local backend.
         in_flight = backend_obj.concurrency if isinstance(backend_obj, LocalBackend) else 1
         _check_memory(est, in_flight, npoints, memory_limit)
@@ -272,7 +274,7 @@ def _chunk_size(chunk_size, npoints, per_point, store, concurrency) -> int:
     """Points per chunk: as asked; else the size an existing checkpoint of ``store`` was
     made with (resuming must cut the grid the same way); else about four chunks per
     concurrent task (balance, and progress to report), at most 4096 points and at most
-    the points whose requested outputs fill ``_CHUNK_BYTES``."""
+    the points whose requested outputs (and covariances over the grid) fill ``_CHUNK_BYTES``."""
     if chunk_size is not None:
         return int(min(chunk_size, npoints))
     if store is not None:

@@ -27,7 +27,14 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..checks import check_covariance, cvodes_failure_cause, first_not_psd, not_psd, psd_tolerance
+from ..checks import (
+    all_positive_definite,
+    check_covariance,
+    cvodes_failure_cause,
+    first_not_psd,
+    not_psd,
+    psd_tolerance,
+)
 from ..codegen.compiler import compiled_dae
 from ..status import SWEEP_CODES, Status
 from .sensitivity import directional_derivatives, integrator_options
@@ -233,15 +240,17 @@ class SweepPlan:
             cols = M[:, list(sel.times)]
             ys.append(ca.vec(outputs.map(len(sel.times))(cols)[sel.index]))
         y = ca.vertcat(*ys)
-        # ... but the checks still cover every time: a screen, inside the mapped call.
-        screen = _screen(outputs, self.size, self.solver)
-        ok = ca.mmin(screen.map(len(self.t))(M))
-        outs = [y, ok]
+        # ... but the checks still cover every time: the sum of all moments (non-finite iff
+        # some moment is NaN/inf, or they overflow), and the covariance over the grid, whose
+        # PSD check runs vectorized over the chunk (casmom.checks).
+        outs = [y, ca.sum1(ca.sum2(M))]
+        cov = _cov_trajectory(outputs, self.size, len(self.t))
+        if cov is not None:
+            outs.append(cov(M))
         if self.seeds is not None:
             outs.append(directional_derivatives(y, z, self.seeds, self.sens_mode))
         point = ca.Function("sweep_point", [z], outs)
-        trajectory = ca.Function("sweep_trajectory", [z], [M])
-        return {"point": point, "trajectory": trajectory, "outputs": outputs, "noise": noise}
+        return {"point": point, "outputs": outputs, "noise": noise, "has_cov": cov is not None}
 
     def _mapped(self, N: int) -> ca.Function:
         with self._lock:
@@ -292,13 +301,15 @@ class SweepPlan:
 
     def _integrate(self, Z, ok, Y, D, status, messages) -> None:
         """Requested outputs ``Y[ok]`` (and derivatives ``D[ok]``) of the points ``ok``: one
-        mapped call, written by CasADi straight into numpy memory; a point that fails the
-        mapped call's screen (a non-finite moment, or a covariance that is not clearly PSD at
-        some grid time) is then checked exactly on its whole trajectory."""
-        flags = np.zeros(len(Z[0]))
+        mapped call, written by CasADi straight into numpy memory; then the checks
+        :func:`casmom.propagate` makes at every time of the grid, vectorized over the chunk:
+        finite moments, and the covariance PSD (:func:`_psd_failures`)."""
+        N, nt, n = len(Z[0]), len(self.t), self.n
+        sums = np.full(N, np.nan)
+        C = np.full((N, nt, n, n), np.nan) if self._functions()["has_cov"] else None
         try:
             with _casadi_output_captured() as captured:
-                self._call_mapped(Z, ok, Y, D, flags)
+                self._call_mapped(Z, ok, Y, D, sums, C)
             captured.replay()
         except RuntimeError:
             # One failing point fails the whole mapped call: re-run this chunk point by point.
@@ -313,13 +324,33 @@ class SweepPlan:
                     messages[int(j)] = _failure_message(str(exc), self.solver)
                     continue
                 Y[j] = np.array(r[0]).ravel()
-                flags[j] = float(r[1])
+                sums[j] = float(r[1])
+                if C is not None:
+                    C[j] = np.array(r[2]).T.reshape(nt, n, n)
                 if D is not None:
-                    D[j] = np.array(r[2]).T
-        for j in ok[(flags[ok] != 1.0) & (status[ok] == SUCCESS)]:
-            self._check_trajectory(Z, int(j), Y, D, status, messages)
+                    D[j] = np.array(r[-1]).T
+        alive = ok[status[ok] == SUCCESS]
+        for j in alive[~np.isfinite(sums[alive])]:
+            status[j] = FAILED
+            messages[int(j)] = (
+                "the moments became non-finite (NaN or inf); likely cause: the closed moment "
+                "ODE grows without bound at these parameters"
+            )
+            Y[j] = np.nan
+            if D is not None:
+                D[j] = np.nan
+        alive = alive[np.isfinite(sums[alive])]
+        if C is not None and alive.size:
+            for g, (kt, lam) in _psd_failures(C[alive], self.solver.atol, self.solver.rtol).items():
+                j = int(alive[g])
+                status[j] = NOT_PSD
+                messages[j] = (
+                    f"covariance lost positive semi-definiteness at t = {self.t[kt]:g} (smallest eigenvalue "
+                    f"{lam:.3g}); the closure is likely inadequate here, or the tolerances too "
+                    f"loose for the covariance's scale"
+                )
 
-    def _call_mapped(self, Z, ok, Y, D, flags) -> None:
+    def _call_mapped(self, Z, ok, Y, D, sums, C) -> None:
         fn = self._mapped(len(ok))
         buf, run = fn.buffer()
         zin = np.ascontiguousarray(Z[:, ok].T)  # row-major (N, nz) is CasADi's column-major (nz, N)
@@ -328,47 +359,22 @@ class SweepPlan:
         buf.set_arg(0, memoryview(zin))
         buf.set_res(0, memoryview(y))
         buf.set_res(1, memoryview(f))
-        d = None
+        c = d = None
+        if C is not None:
+            c = np.empty((len(ok),) + C.shape[1:])  # column-major (n, n nt N): [point, time, column, row]
+            buf.set_res(2, memoryview(c))
         if D is not None:
             d = np.empty((len(ok), D.shape[1], self.ny))  # column-major (ny, k N)
-            buf.set_res(2, memoryview(d))
+            buf.set_res(fn.n_out() - 1, memoryview(d))
         run()
         if buf.ret():
             raise RuntimeError(f"the mapped sweep call returned status {buf.ret()}")
         Y[ok] = y
-        flags[ok] = f
+        sums[ok] = f
+        if c is not None:
+            C[ok] = c  # symmetric: [column, row] is [row, column]
         if d is not None:
             D[ok] = d
-
-    def _check_trajectory(self, Z, j: int, Y, D, status, messages) -> None:
-        """The exact checks of point ``j`` over every grid time, as :func:`casmom.propagate`
-        makes them: finite moments, and the covariance PSD within :func:`psd_tolerance`."""
-        M = np.array(self._functions()["trajectory"](Z[:, j]))  # (size, nt)
-        if not np.isfinite(M).all():
-            status[j] = FAILED
-            messages[j] = (
-                "the moments became non-finite (NaN or inf); likely cause: the closed moment "
-                "ODE grows without bound at these parameters"
-            )
-            Y[j] = np.nan
-            if D is not None:
-                D[j] = np.nan
-            return
-        outputs = self._functions()["outputs"]
-        if "cov" not in outputs.name_out():
-            return
-        i = outputs.index_out("cov")
-        n = outputs.size_out(i)[0]
-        cov = np.array(outputs.map(M.shape[1])(M)[i]).reshape(n, M.shape[1], n).transpose(1, 0, 2)
-        bad = first_not_psd(cov, self.solver.atol, self.solver.rtol)
-        if bad is not None:
-            kt, lam = bad
-            status[j] = NOT_PSD
-            messages[j] = (
-                f"covariance lost positive semi-definiteness at t = {self.t[kt]:g} (smallest eigenvalue "
-                f"{lam:.3g}); the closure is likely inadequate here, or the tolerances too "
-                f"loose for the covariance's scale"
-            )
 
     def _split_values(self, Y: np.ndarray) -> dict[str, np.ndarray]:
         """``Y (N, ny)`` -> one array per output, ``(N,) + per_point``; each block of ``Y`` is
@@ -418,37 +424,42 @@ def _dae(rhs: ca.Function, solver) -> dict:
     return {"t": t, "x": m, "p": p, "ode": ca.cse(rhs(t, m, p))}
 
 
-def _screen(outputs: ca.Function, size: int, solver) -> ca.Function:
-    """``m -> 1.0`` when the packed moments ``m`` are finite and their covariance ``S``
-    passes the fast test of :func:`casmom.checks.first_not_psd` (``S + tol/2 I`` positive
-    definite, ``tol = psd_tolerance(|tr S|)``: its pivots ``d_j`` of ``L D L^T`` all
-    ``> 0``), else ``0.0``.  1.0 proves that check passes; 0.0 sends the point to the
-    exact check (eigenvalues over its trajectory)."""
+def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | None:
+    """``M (size x nt) -> [S(t_1), ..., S(t_nt)] (n x n nt)``: the covariance output of
+    the output map at every grid time, and nothing else of it (None without a ``cov``
+    output).  Flat SX for grids up to 1000 times (no per-time call), a map beyond."""
+    if "cov" not in outputs.name_out():
+        return None
     fn = outputs if outputs.is_a("SXFunction") else outputs.expand()
+    i = fn.index_out("cov")
     m = ca.SX.sym("m", size)
-    finite = ca.mmin(ca.fabs(m) < ca.inf) if size else ca.SX(1)
-    if "cov" not in fn.name_out():
-        return ca.Function("screen", [m], [finite])
-    S = fn.call({"m": m})["cov"] if fn.name_in() == ["m"] else fn(m)[fn.index_out("cov")]
-    n = S.size1()
-    tr = sum(S[i, i] for i in range(n))
-    # psd_tolerance(scale) = a + b max(scale, 1e-300), taken from it (one formula)
-    one, two = (float(psd_tolerance(np.float64(s), solver.atol, solver.rtol)) for s in (1.0, 2.0))
-    b = two - one
-    a = one - b
-    tol = a + b * ca.fmax(ca.fabs(tr), 1e-300)
-    A = S + 0.5 * tol * ca.SX.eye(n)
-    L = [[ca.SX(0)] * n for _ in range(n)]
-    d = []
-    for jj in range(n):
-        dj = A[jj, jj] - sum((L[jj][k] ** 2 * d[k] for k in range(jj)), ca.SX(0))
-        d.append(dj)
-        for i in range(jj + 1, n):
-            L[i][jj] = (A[i, jj] - sum((L[i][k] * L[jj][k] * d[k] for k in range(jj)), ca.SX(0))) / dj
-    flag = finite
-    for dj in d:
-        flag = ca.logic_and(flag, dj > 0)
-    return ca.Function("screen", [m], [flag])
+    one = ca.Function("cov_of_m", [m], [fn(m)[i] if fn.n_out() > 1 else fn(m)])
+    if nt > 1000:
+        Mm = ca.MX.sym("M", size, nt)
+        return ca.Function("cov_trajectory", [Mm], [one.map(nt)(Mm)])
+    Ms = ca.SX.sym("M", size, nt)
+    return ca.Function("cov_trajectory", [Ms], [ca.horzcat(*[one(Ms[:, k]) for k in range(nt)])])
+
+
+def _psd_failures(C: np.ndarray, atol: float, rtol: float) -> dict[int, tuple[int, float]]:
+    """``{g: (first time index, smallest eigenvalue)}`` of the trajectories ``C[g]``
+    (``C (G, nt, n, n)``, finite) that :func:`casmom.checks.first_not_psd` rejects -- the
+    check :func:`casmom.propagate` makes.  Its fast test (``S + tol/2 I`` positive definite)
+    runs once over the whole stack; only when that fails is each trajectory checked on
+    its own."""
+    G, nt, n, _ = C.shape
+    if G == 0 or nt == 0 or n == 0:
+        return {}
+    flat = C.reshape(G * nt, n, n)
+    tol = psd_tolerance(np.abs(np.einsum("tii->t", flat)), atol, rtol)
+    if all_positive_definite(flat + (0.5 * tol)[:, None, None] * np.eye(n)):
+        return {}
+    out = {}
+    for g in range(G):
+        bad = first_not_psd(C[g], atol, rtol)
+        if bad is not None:
+            out[g] = bad
+    return out
 
 
 def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
