@@ -142,7 +142,7 @@ def vm_timings(system, m0, pvec) -> dict:
     # the data stay in cache as in the C loop, and the sum adds one vector add per evaluation.
     args = [ca.DM(0.0), ca.DM(m0), ca.DM(pvec)]
     vm = system.rhs.map(N_VM, [True, True, True], [True])
-    ext = compiled_rhs(system).map(N_VM, [True, True, True], [True])
+    ext = compiled_rhs(system.rhs, system.cache.compiled).map(N_VM, [True, True, True], [True])
     want = N_VM * np.array(system.rhs(*args)).ravel()
     for f in (vm, ext):  # warm-up, and a check that the map computes what it should
         np.testing.assert_allclose(np.array(f(*args)).ravel(), want, rtol=1e-9, atol=1e-300)
