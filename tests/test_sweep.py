@@ -663,6 +663,19 @@ def test_store_in_use_by_another_sweep_stops_this_one(rb, tmp_path):
         sweep(rb, store=out, **_store_kw())
 
 
+def test_temporaries_of_a_killed_writer_are_removed_not_loaded(rb, tmp_path):
+    # A kill between the temporary file and its rename leaves a hidden temporary: never a
+    # chunk (no final name), and removed by the next run, which holds the store's lock.
+    out = tmp_path / "k.npz"
+    sweep(rb, store=out, **_store_kw())
+    parts = parts_directory(out)
+    stale = [parts / ".chunk_000001.npz.abc123.tmp.npz", parts / ".manifest.json.xyz.tmp"]
+    for f in stale:
+        f.write_bytes(b"torn")
+    res = sweep(rb, store=out, **_store_kw())
+    assert res.meta["chunks_loaded"] == 4 and not any(f.exists() for f in stale)
+
+
 def test_store_paths_checked_before_any_work(rb, tmp_path):
     (tmp_path / "d.npz").mkdir()
     with pytest.raises(ValueError, match=r"d.npz' is a directory"):

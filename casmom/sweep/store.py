@@ -95,6 +95,7 @@ class ChunkStore:
         self._lock_file: Path | None = None
         self._lock()
         try:
+            self._remove_stale_temporaries()
             self._open_manifest(int(chunk_size))
         except BaseException:
             self.close()
@@ -146,6 +147,15 @@ class ChunkStore:
     def __del__(self):  # a store dropped without close() still releases its lock
         with contextlib.suppress(Exception):
             self.close()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files of a writer that was killed mid-write (``.chunk_*.tmp.npz``,
+        ``.manifest.json.*``): under the lock no other writer is running, so they are stale."""
+        for entry in os.scandir(self.directory):
+            name = entry.name
+            if (name.startswith(".chunk_") and name.endswith(".tmp.npz")) or name.startswith(".manifest.json."):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(entry.path)
 
     # -- the manifest ----------------------------------------------------------------------------
     def _open_manifest(self, chunk_size: int) -> None:
