@@ -33,7 +33,7 @@ def _cmd_export(args) -> int:
                        prefix=args.prefix, steps_per_output=args.steps_per_output)
     for f in res.files:
         print(f"wrote {f}")
-    print(f"build and run: make -C {res.directory} && {res.directory}/main")
+    print(f"build and run: {res.build_command}")
     return 0
 
 
