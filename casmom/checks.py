@@ -1,8 +1,8 @@
 """The one version of each input and result check: time grids, covariances (one matrix, a
 stack, a trajectory), positive integers, the memory budget, and the cause of a CVODES failure.
 
-Every entry point (propagate, sweep, monte_carlo, the CLI, the C export) calls these, so a
-check and its message are written once.
+Every entry point (`propagate`, `sweep`, `monte_carlo`, the CLI, the C export) calls these,
+so a check and its message are written once.
 """
 
 from __future__ import annotations
@@ -30,13 +30,32 @@ __all__ = [
 class MemoryBudgetError(MemoryError, ValueError):
     """A run that would not fit its memory budget, raised before any work.
 
-    A ``MemoryError`` (what it is) and a ``ValueError`` (it is bad input: too many points,
+    A `MemoryError` (what it is) and a `ValueError` (it is bad input: too many points,
     samples or output times for the machine)."""
 
 
 # -- time grids ------------------------------------------------------------------------------
 def check_time_grid(t) -> np.ndarray:
-    """``t`` as a float array, or ``ValueError``: 1-D, at least 2 finite, strictly increasing times."""
+    """A time grid checked: 1-D, at least 2 finite, strictly increasing times.
+
+    Parameters
+    ----------
+    t : array_like
+        The output times.
+
+    Returns
+    -------
+    numpy.ndarray
+        `t` as a float array.
+
+    Raises
+    ------
+    TypeError
+        If `t` is not numeric.
+    ValueError
+        If `t` is not 1-D, has fewer than 2 entries, a NaN or inf, or is not strictly
+        increasing (the message names the first offending pair).
+    """
     try:
         t = np.asarray(t, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -60,8 +79,29 @@ PSD_EPS_FACTOR = 1e3
 
 
 def check_covariance(S: np.ndarray, what: str, *, fix: str) -> None:
-    """Raise ``ValueError`` unless ``S`` is a finite, symmetric, positive semi-definite matrix
-    (tolerances :data:`SYMMETRY_RTOL`, :data:`PSD_EPS_FACTOR`); the message names ``what`` and ``fix``."""
+    r"""Raise a `ValueError` unless `S` is a finite, symmetric, positive semi-definite matrix.
+
+    Parameters
+    ----------
+    S : array_like (m, m)
+        The matrix.
+    what : str
+        What `S` is, for the message (e.g. `"initial covariance cov0"`).
+    fix : str
+        The fix the message proposes.
+
+    Raises
+    ------
+    ValueError
+        If `S` is not square, not finite, not symmetric or not positive semi-definite.
+
+    Notes
+    -----
+    $S$ is symmetric when $\max|S - S^\top| \le \mathtt{SYMMETRY\_RTOL}\,\max|S|$ and positive
+    semi-definite when $\lambda_{\min}(S) \ge -\mathtt{PSD\_EPS\_FACTOR}\;\varepsilon\,\max|S|\,m$
+    ($\varepsilon$ the machine epsilon: the rounding of an eigen-decomposition at that
+    scale), with `SYMMETRY_RTOL = 1e-10`, `PSD_EPS_FACTOR = 1e3`.
+    """
     S = np.asarray(S, dtype=float)
     if S.ndim != 2 or S.shape[0] != S.shape[1]:
         raise ValueError(f"{what} must be a square matrix, got shape {S.shape}")
@@ -79,8 +119,19 @@ def check_covariance(S: np.ndarray, what: str, *, fix: str) -> None:
 
 
 def not_psd(S: np.ndarray) -> list[int]:
-    """Indices of the matrices of the stack ``S (N, m, m)`` that :func:`check_covariance`
-    rejects (the same tests, vectorized over the stack)."""
+    """Indices of the matrices of a stack that [`check_covariance`][casmom.checks.check_covariance]
+    rejects (the same tests, vectorized over the stack).
+
+    Parameters
+    ----------
+    S : numpy.ndarray (N, m, m)
+        The stack of matrices.
+
+    Returns
+    -------
+    list of int
+        The indices of the rejected matrices, in increasing order (empty when all pass).
+    """
     S = np.asarray(S, dtype=float)
     if S.shape[0] == 0 or S.shape[1] == 0:
         return []
@@ -94,9 +145,24 @@ def not_psd(S: np.ndarray) -> list[int]:
 
 
 def all_positive_definite(a: np.ndarray) -> bool:
-    """True iff every matrix of the stack ``a (nt, n, n)`` is positive definite: a Cholesky
-    factorization vectorized over the stack (n^3/6 array operations of length nt), which for
-    the small n of moment systems beats nt separate LAPACK calls several times over."""
+    r"""Whether every matrix of a stack is positive definite.
+
+    Parameters
+    ----------
+    a : numpy.ndarray (nt, n, n)
+        The stack (symmetric matrices).
+
+    Returns
+    -------
+    bool
+        `True` iff every Cholesky factorization succeeds.
+
+    Notes
+    -----
+    A Cholesky factorization vectorized over the stack ($n^3/6$ array operations of length
+    $n_t$), which for the small $n$ of moment systems beats $n_t$ separate LAPACK calls
+    several times over; for $n > 6$ it calls `numpy.linalg.cholesky` on the stack.
+    """
     nt, n, _ = a.shape
     if n > 6:
         try:
@@ -116,14 +182,47 @@ def all_positive_definite(a: np.ndarray) -> bool:
 
 
 def psd_tolerance(scale: np.ndarray, atol: float, rtol: float) -> np.ndarray:
-    """How negative an eigenvalue of an integrated covariance may be before it counts as a
-    loss of PSD: ``100 atol + 1e3 rtol |lambda|_max`` (the integrator's own error at that scale)."""
+    r"""How negative an eigenvalue of an integrated covariance may be before it counts as a
+    loss of positive semi-definiteness:
+
+    $$
+    \tau = 100\,\mathrm{atol} + 10^3\,\mathrm{rtol}\,|\lambda|_{\max},
+    $$
+
+    the integrator's own error at that scale.
+
+    Parameters
+    ----------
+    scale : numpy.ndarray
+        $|\lambda|_{\max}$ (or a bound on it, such as the trace), per matrix.
+    atol, rtol : float
+        The integrator's tolerances.
+
+    Returns
+    -------
+    numpy.ndarray
+        $\tau$, the shape of `scale`.
+    """
     return 100 * atol + 1e3 * rtol * np.maximum(scale, 1e-300)
 
 
 def first_not_psd(cov: np.ndarray, atol: float, rtol: float) -> tuple[int, float] | None:
-    """First index of the trajectory ``cov (nt, n, n)`` whose smallest eigenvalue is below
-    ``-psd_tolerance``, with that eigenvalue; ``None`` when every one is PSD within it."""
+    r"""The first covariance of a trajectory that is not positive semi-definite within
+    [`psd_tolerance`][casmom.checks.psd_tolerance].
+
+    Parameters
+    ----------
+    cov : numpy.ndarray (nt, n, n)
+        The covariance trajectory.
+    atol, rtol : float
+        The integrator's tolerances.
+
+    Returns
+    -------
+    tuple of (int, float) or None
+        The first index $k$ with $\lambda_{\min}(P_k) < -\tau_k$ and that eigenvalue (NaN for a
+        non-finite matrix); `None` when every one passes.
+    """
     n = cov.shape[-1]
     if cov.shape[0] == 0 or n == 0:
         return None
@@ -146,8 +245,30 @@ def first_not_psd(cov: np.ndarray, atol: float, rtol: float) -> tuple[int, float
 
 # -- sizes -----------------------------------------------------------------------------------
 def positive_int(name: str, value, *, minimum: int = 1, fix: str = "") -> int:
-    """``value`` as an int ``>= minimum``, or ``TypeError``/``ValueError`` naming ``name``
-    (bools and floats are refused: ``samples=1e4`` is a float, not a count)."""
+    """A count checked: an `int` at least `minimum`.
+
+    Parameters
+    ----------
+    name : str
+        The argument's name, for the message.
+    value : int
+        The value passed. Bools and floats are refused: `samples=1e4` is a float, not a count.
+    minimum : int
+        The smallest value accepted.
+    fix : str
+        Appended to the message.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    TypeError
+        If `value` is not an integer (or is a bool).
+    ValueError
+        If `value < minimum`.
+    """
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__}){'; ' + fix if fix else ''}")
     if value < minimum:
@@ -157,7 +278,7 @@ def positive_int(name: str, value, *, minimum: int = 1, fix: str = "") -> int:
 
 # -- memory ----------------------------------------------------------------------------------
 def physical_memory() -> int | None:
-    """Bytes of physical memory, or None where the platform does not say."""
+    """Bytes of physical memory, or `None` where the platform does not say."""
     try:
         return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):
@@ -169,8 +290,28 @@ DEFAULT_MEMORY_FRACTION = 0.5
 
 
 def check_memory(parts: Mapping[str, int], memory_limit, *, who: str, fix: str) -> None:
-    """Raise :class:`MemoryBudgetError` when the bytes of ``parts`` (label -> bytes) exceed
-    ``memory_limit`` (default :data:`DEFAULT_MEMORY_FRACTION` of physical memory)."""
+    """Raise a [`MemoryBudgetError`][casmom.checks.MemoryBudgetError] when a run's planned
+    arrays exceed the memory limit.
+
+    Parameters
+    ----------
+    parts : mapping of str to int
+        Bytes per labelled part of the run (the message lists them).
+    memory_limit : int, float or None
+        Bytes; `None` means `DEFAULT_MEMORY_FRACTION` (one half) of physical memory (8 GiB
+        assumed where the platform does not say).
+    who : str
+        The run, for the message.
+    fix : str
+        The fix the message proposes.
+
+    Raises
+    ------
+    MemoryBudgetError
+        If the sum of `parts` exceeds the limit.
+    ValueError
+        If `memory_limit` is not a positive number.
+    """
     limit = memory_limit
     if limit is None:
         phys = physical_memory()
@@ -192,8 +333,26 @@ def _size(nbytes: float) -> str:
 # -- integrator failures ---------------------------------------------------------------------
 def cvodes_failure_cause(casadi_msg: str, *, rtol: float, atol: float, max_num_steps: int,
                          last: np.ndarray | None = None) -> str:
-    """The likely cause of a CVODES failure, from CasADi's message and (when known) the last
-    moments reached: the one diagnosis used by :func:`casmom.propagate` and :func:`casmom.sweep`."""
+    """The likely cause of a CVODES failure: the one diagnosis used by
+    [`propagate`][casmom.propagate.propagate] and [`sweep`][casmom.sweep.sweep].
+
+    Parameters
+    ----------
+    casadi_msg : str
+        CasADi's error message.
+    rtol, atol : float
+        The tolerances of the failed solve.
+    max_num_steps : int
+        Its step limit.
+    last : numpy.ndarray, optional
+        The last moments reached, when known: non-finite or above $10^{12}$ in magnitude
+        means the moments grow without bound.
+
+    Returns
+    -------
+    str
+        One sentence: the cause and the fix.
+    """
     if last is not None and (not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12):
         return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
     said = casadi_msg.lower().replace("_", " ")

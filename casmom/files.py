@@ -1,9 +1,11 @@
 """Files casmom writes: checked before the work, written atomically.
 
 Every result file (JSON, npz, NetCDF, PNG, exported C, checkpoints) goes through
-:func:`atomic_write`: the bytes go to a unique temporary name in the target's directory and
-are renamed into place, so a kill at any moment leaves the old file or the new one, never a
-torn one. :func:`check_writable` is called by the entry points before any computation.
+[`atomic_write`][casmom.files.atomic_write] (or [`atomic_path`][casmom.files.atomic_path]):
+the bytes go to a unique temporary name in the target's directory and are renamed into
+place, so a kill at any moment leaves the old file or the new one, never a torn one.
+[`check_writable`][casmom.files.check_writable] is called by the entry points before any
+computation.
 """
 
 from __future__ import annotations
@@ -18,8 +20,28 @@ __all__ = ["check_writable", "atomic_path", "atomic_write"]
 
 
 def check_writable(path: str | os.PathLike, *, what: str = "output file", suffixes: tuple[str, ...] = ()) -> Path:
-    """``path`` as a ``Path``, or ``ValueError`` naming the problem and the fix: a directory
-    given for a file, a missing or unwritable parent directory, a suffix not in ``suffixes``."""
+    """An output path checked before any work.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file to be written.
+    what : str
+        What the file is, for the message.
+    suffixes : tuple of str
+        Accepted suffixes in lower case (e.g. `(".json",)`); empty accepts any.
+
+    Returns
+    -------
+    pathlib.Path
+        `path` as a `Path`.
+
+    Raises
+    ------
+    ValueError
+        Naming the problem and the fix: a suffix not in `suffixes`, a directory given for a
+        file, a missing or unwritable parent directory, an existing file that is not writable.
+    """
     p = Path(path)
     if suffixes and p.suffix.lower() not in suffixes:
         raise ValueError(f"{what} {str(p)!r}: use a file name ending in {' or '.join(suffixes)}")
@@ -37,9 +59,30 @@ def check_writable(path: str | os.PathLike, *, what: str = "output file", suffix
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """A unique temporary path beside ``path``; renamed onto ``path`` when the block ends
-    without an exception, removed otherwise. For writers that want a file name (numpy,
-    matplotlib, netCDF)."""
+    """A context manager: a unique temporary path beside `path`, renamed onto `path` when the
+    block ends without an exception, removed otherwise. For writers that want a file name
+    (numpy, matplotlib, netCDF).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target file.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary path to write. Its bytes are synced to disk before the rename, and the
+        file gets the mode a plain `open()` would give it (`0o666` masked by the umask).
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, pathlib
+    >>> target = pathlib.Path(tempfile.mkdtemp()) / "a.npy"
+    >>> with atomic_path(target) as tmp:
+    ...     np.save(tmp, np.arange(3))
+    >>> np.load(target).tolist()
+    [0, 1, 2]
+    """
     target = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{target.suffix}", dir=target.parent or ".")
     os.close(fd)
@@ -68,7 +111,20 @@ _UMASK = _read_umask()
 
 
 def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[Path], None]) -> Path:
-    """Write ``data`` (text, bytes, or a function that writes a given path) to ``path`` atomically."""
+    """Write a file atomically (through [`atomic_path`][casmom.files.atomic_path]).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target file.
+    data : str, bytes or callable
+        Text (written as UTF-8), bytes, or a function that writes a given `pathlib.Path`.
+
+    Returns
+    -------
+    pathlib.Path
+        `path`.
+    """
     with atomic_path(path) as tmp:
         if callable(data):
             data(tmp)

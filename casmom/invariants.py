@@ -1,20 +1,21 @@
-"""Invariants of the noise-free system: is ``U_x^T f == 0`` for every state and parameter?
+r"""Invariants of the noise-free system: is $U_x^\top f = 0$ for every state and parameter?
 
-``U`` is an invariant of ``dx/dt = f`` when ``U_x^T f == 0`` identically -- in ``t``, ``x``
-*and the parameters*: a moment system drops the term from ``L U`` once, at build time, and
-is then solved at whatever parameter values a user passes (``propagate(..., params=...)``,
-every point of a sweep).  An identity that holds only at the default values (a damping
-``c = 0``) must not drop it.  The check, in order:
+$U$ is an invariant of $\dot x = f$ when $U_x^\top f = 0$ identically -- in $t$, $x$
+*and the parameters*: a moment system drops the term from $LU$ once, at build time, and
+is then solved at whatever parameter values a user passes (`propagate(..., params=...)`,
+every point of a sweep). An identity that holds only at the default values (a damping
+$c = 0$) must not drop it. The check, in order:
 
-1. **symbolic**: CasADi simplifies ``U_x^T f`` to a structural zero, or the polynomial
-   expansion in ``x`` (:func:`casmom.algebra.hierarchy.expand`, parameters as symbols) has no
-   non-zero coefficient -- a proof;
-2. **identity test**: ``U_x^T f`` at random ``(t, x, p)`` with every parameter moved around
-   *and off* its default (``p = d u + s v``, ``u ~ U(0.5, 1.5)``, ``v ~ U(-1/4, 1/4)``,
-   ``s = |d|`` or 1 where ``d = 0``; absolute values for declared non-negative parameters).
-   For an expression polynomial (or rational, analytic) in ``x`` and ``p``, a non-zero one
-   vanishes at such random points with probability zero (Schwartz-Zippel), so a pass is a
-   proof with probability one; for other models a strong check, not a proof.
+1. **symbolic**: CasADi simplifies $U_x^\top f$ to a structural zero, or the polynomial
+   expansion in $x$ ([`expand`][casmom.algebra.hierarchy.expand], parameters as symbols)
+   has no non-zero coefficient -- a proof;
+2. **identity test**: $U_x^\top f$ at random $(t, x, p)$ with every parameter moved around
+   *and off* its default $d$: $p = d\,u + s\,v$, $u \sim \mathcal{U}(0.5, 1.5)$,
+   $v \sim \mathcal{U}(-\frac14, \frac14)$, $s = |d|$ (1 where $d = 0$); absolute values for
+   declared non-negative parameters. For an expression polynomial (or rational, analytic)
+   in $x$ and $p$, a non-zero one vanishes at such random points with probability zero
+   (Schwartz-Zippel), so a pass is a proof with probability one; for other models a strong
+   check, not a proof.
 
 A failure keeps the term, which is always right (only the closure then sees one more
 integrand); a pass drops it, right for every parameter value.
@@ -37,15 +38,27 @@ __all__ = ["InvarianceReport", "NotInvariantWarning", "check_invariance"]
 
 
 class NotInvariantWarning(UserWarning):
-    """A declared invariant ``U`` has ``U_x^T f != 0``; its moments are still propagated."""
+    r"""A declared invariant $U$ has $U_x^\top f \ne 0$; its moments are still propagated."""
 
 
 @dataclass(frozen=True)
 class InvarianceReport:
-    """``invariant``: ``U_x^T f == 0`` for every state and parameter value (see the module
-    docstring); ``basis``: how that was decided (``'symbolic: ...'`` or ``'identity test
-    ...'``); ``max_relative_residual`` of the identity test over ``points`` used points
-    (0 and 0 for a symbolic proof)."""
+    r"""The outcome of [`check_invariance`][casmom.invariants.check_invariance].
+
+    Parameters
+    ----------
+    name : str
+        The invariant.
+    invariant : bool
+        $U_x^\top f = 0$ for every state and parameter value (see the module docstring).
+    max_relative_residual : float
+        The largest $|U_x^\top f| / (|U_x|\,|f|)$ of the identity test (0 for a symbolic
+        proof).
+    points : int
+        The points the identity test used (0 for a symbolic proof).
+    basis : str
+        How it was decided: `"symbolic: ..."` or `"identity test ..."`.
+    """
 
     name: str
     invariant: bool
@@ -55,9 +68,9 @@ class InvarianceReport:
 
 
 def _sample_params(sde: SDE, rng: np.random.Generator, values: Mapping[str, np.ndarray] | None) -> np.ndarray:
-    """Parameters around and off their nominal values (``values``, else defaults, else 1):
-    ``d u + s v`` with ``u ~ U(0.5, 1.5)``, ``v ~ U(-1/4, 1/4)``, ``s = |d|`` (1 where ``d =
-    0``), so an identity that holds only at one value (equal inertias, a zero damping) fails."""
+    """Parameters around and off their nominal values (`values`, else defaults, else 1):
+    `d u + s v` with `u ~ U(0.5, 1.5)`, `v ~ U(-1/4, 1/4)`, `s = |d|` (1 where `d =
+    0`), so an identity that holds only at one value (equal inertias, a zero damping) fails."""
     parts = []
     for p in sde.params:
         if values is not None and p.name in values:
@@ -76,7 +89,7 @@ def _sample_params(sde: SDE, rng: np.random.Generator, values: Mapping[str, np.n
 
 
 def _symbolic_zero(transport: ca.SX, x: ca.SX) -> str | None:
-    """How ``transport`` was shown to be zero for all ``(t, x, p)``, or None."""
+    """How `transport` was shown to be zero for all `(t, x, p)`, or None."""
     flat = ca.vec(ca.simplify(transport))
     if all(flat[i].is_zero() for i in range(flat.numel())):
         return "symbolic: U_x^T f simplifies to a structural zero"
@@ -97,13 +110,44 @@ def check_invariance(
     values: Mapping[str, np.ndarray] | None = None,
     warn: bool = True,
 ) -> InvarianceReport:
-    """Is ``U_x^T f == 0`` for every ``(t, x, p)``?  Symbolically where CasADi can show it,
-    else at ``points`` random ``(t, x, p)`` with the parameters moved around and off their
-    nominal values (see the module docstring); warn if not.
+    r"""Is $U_x^\top f = 0$ for every $(t, x, p)$? Symbolically where CasADi can show it,
+    else at random $(t, x, p)$ with the parameters moved around and off their nominal values
+    (see the module docstring); warn if not.
 
-    The residual is measured relative to ``|U_x| |f|`` at each point, so the test is
-    scale-free.  Points where the model is not finite (e.g. ``r = 0``) are skipped; fewer
-    than ``points // 4`` usable points is a failure.
+    Parameters
+    ----------
+    sde : SDE
+        The model; $f$ is its drift.
+    name : str
+        The invariant's name, for the report and the warning.
+    u : casadi.SX
+        The scalar $U(x, p)$.
+    points : int
+        Random points of the identity test.
+    seed : int
+        Seed of those points.
+    rtol : float
+        The largest relative residual $|U_x^\top f| / (|U_x|\,|f|)$ that passes (scale-free).
+    values : mapping, optional
+        Nominal parameter values to move around (default: the SDE's defaults, else 1).
+    warn : bool
+        Issue a [`NotInvariantWarning`][casmom.invariants.NotInvariantWarning] on failure.
+
+    Returns
+    -------
+    InvarianceReport
+
+    Notes
+    -----
+    Points where the model is not finite (e.g. $r = 0$) are skipped; fewer than
+    `points // 4` usable points is a failure.
+
+    Examples
+    --------
+    >>> from casmom.models import rigid_body
+    >>> sde = rigid_body()
+    >>> check_invariance(sde, "K", sde.invariants["K"]).invariant
+    True
     """
     transport = drift_part(u, sde)
     proof = _symbolic_zero(transport, sde.state)

@@ -1,22 +1,28 @@
-"""Matplotlib figures of moment histories.
+r"""Matplotlib figures of moment histories.
 
-Every function takes ``ax=`` (or ``axes=``), draws, and returns the artists; none
-calls ``show()``.  Monte Carlo results (anything with ``t``, ``mean``, ``cov`` and
-``invariants[name].mean / .var``, optionally ``mean_se`` / ``var_se``) are drawn
+Every function takes `ax=` (or `axes=`), draws, and returns the artists; none
+calls `show()`. Monte Carlo results (anything with `t`, `mean`, `cov` and
+`invariants[name].mean / .var`, optionally `mean_se` / `var_se`) are drawn
 beside the moment solution with their confidence bands.
 
-Bands.  A quantity of mean ``m`` and variance ``v`` gets the band ``m +- b sqrt(v)``
-(``b = band``), the central ``2 Phi(b) - 1`` of a Gaussian of those moments.  For a
-quantity known to be non-negative (``nonnegative=True``; :func:`nonnegative_invariants`
-proves it from the SDE) that band can reach below zero, where the quantity never goes, so
-the band is instead the same central probability of the log-normal with the same mean and
-variance:  ``s^2 = ln(1 + v / m^2)``, ``mu = ln m - s^2 / 2``, band
-``[exp(mu - b s), exp(mu + b s)]`` -- positive, and wider above the mean than below, as a
-skewed non-negative quantity is.  A Gaussian band of a quantity not known to be
-non-negative that crosses zero below a non-negative mean says so in its legend.
+**Bands.** A quantity of mean $m$ and variance $v$ gets the band $m \pm b\sqrt{v}$
+($b$ = `band`), the central $2\Phi(b) - 1$ of a Gaussian of those moments. For a
+quantity known to be non-negative (`nonnegative=True`;
+[`nonnegative_invariants`][casmom.plot.nonnegative_invariants] proves it from the SDE) that
+band can reach below zero, where the quantity never goes, so the band is instead the same
+central probability of the log-normal with the same mean and variance:
 
-Labels read ``E[K] [J]``, ``Var K [(J)^2]``, ``w1 [rad/s]``, ``t [s]``: the units are the
-SDE's (``sde.units``, carried in ``Solution.meta["units"]``).
+$$
+s^2 = \ln\Big(1 + \frac{v}{m^2}\Big), \qquad \mu = \ln m - \frac{s^2}{2}, \qquad
+\big[e^{\mu - b s},\ e^{\mu + b s}\big]
+$$
+
+-- positive, and wider above the mean than below, as a skewed non-negative quantity is. A
+Gaussian band of a quantity not known to be non-negative that crosses zero below a
+non-negative mean says so in its legend.
+
+Labels read `E[K] [J]`, `Var K [(J)^2]`, `w1 [rad/s]`, `t [s]`: the units are the
+SDE's (`sde.units`, carried in `Solution.meta["units"]`).
 """
 
 from __future__ import annotations
@@ -46,10 +52,21 @@ def _units(sol) -> Mapping[str, str]:
 
 
 def state_units(sol) -> list[str]:
-    """The unit of each state: ``units[state name]`` if given, else ``units["state"]`` split at
-    commas into equal blocks over the states (``"DU, DU/TU"`` over 6 states: 3 in DU, 3 in
-    DU/TU), else ``""``. A ``"state"`` entry whose parts do not divide the states evenly is
-    not guessed at: those states get no unit."""
+    """The unit of each state of a result, from `meta["units"]`.
+
+    Parameters
+    ----------
+    sol : Solution or MonteCarloResult
+        A result with `state_names`, `mean` and `meta`.
+
+    Returns
+    -------
+    list of str
+        Per state: `units[state name]` if given, else `units["state"]` split at commas into
+        equal blocks over the states (`"DU, DU/TU"` over 6 states: 3 in DU, 3 in DU/TU),
+        else `""`. A `"state"` entry whose parts do not divide the states evenly is not
+        guessed at: those states get no unit.
+    """
     units = _units(sol)
     names = list(sol.state_names) if sol.state_names else [f"x{i}" for i in range(sol.mean.shape[1])]
     parts = [p.strip() for p in str(units.get("state", "")).split(",") if p.strip()]
@@ -59,7 +76,7 @@ def state_units(sol) -> list[str]:
 
 
 def time_label(sol) -> str:
-    """``'t [s]'`` from ``units["t"]``, else ``'t'``."""
+    """The time axis label: `"t [s]"` from `units["t"]`, else `"t"`."""
     unit = _units(sol).get("t", "")
     return f"t [{unit}]" if unit else "t"
 
@@ -72,14 +89,28 @@ def _with_unit(label: str, unit: str, power: int = 1) -> str:
 
 # -- which invariants are non-negative -----------------------------------------------------------
 def nonnegative_invariants(sde, params: Mapping | None = None) -> frozenset[str]:
-    """The invariants of ``sde`` that are provably ``>= 0`` for every state, at the parameter
-    values ``params`` (default: the SDE's defaults).
+    r"""The invariants of an SDE that are provably $\ge 0$ for every state.
 
-    The proof walks the expression after substituting the parameter values: constants ``>= 0``,
-    ``sq``, ``sqrt``, ``exp``, ``fabs`` and sums of non-negative terms are non-negative, and so is
-    a product (or quotient) whose factors that occur an odd number of times are all
-    non-negative (``w*(J*w)`` with ``J >= 0``; ``a*a``). It never claims what it cannot show:
-    an invariant it cannot prove (``E = v^2/2 - mu/|r|``) is left out."""
+    Parameters
+    ----------
+    sde : SDE
+        The model.
+    params : mapping, optional
+        Parameter values (default: the SDE's defaults).
+
+    Returns
+    -------
+    frozenset of str
+        The names of the invariants proved non-negative.
+
+    Notes
+    -----
+    The proof walks the expression after substituting the parameter values: constants
+    $\ge 0$, `sq`, `sqrt`, `exp`, `fabs` and sums of non-negative terms are non-negative, and
+    so is a product (or quotient) whose factors that occur an odd number of times are all
+    non-negative ($w^\top J w$ with $J \ge 0$; $a \cdot a$). It never claims what it cannot
+    show: an invariant it cannot prove ($E = \frac12 |v|^2 - \mu/|r|$) is left out.
+    """
     values = sde.resolve_params(params or None)
     syms = [ca.vec(p.symbol) for p in sde.params]
     vals = [ca.DM(np.asarray(values[p.name], float).reshape(-1, order="F")) for p in sde.params]
@@ -124,7 +155,7 @@ def _nonneg(e, memo: dict) -> bool:
 
 
 def _factors(e) -> list:
-    """The factors of a chain of products and quotients (the sign of ``1/b`` is that of ``b``)."""
+    """The factors of a chain of products and quotients (the sign of `1/b` is that of `b`)."""
     if e.is_op(ca.OP_MUL) or e.is_op(ca.OP_DIV):
         return _factors(e.dep(0)) + _factors(e.dep(1))
     return [e]
@@ -132,10 +163,30 @@ def _factors(e) -> list:
 
 # -- bands -------------------------------------------------------------------------------------
 def moment_band(mean, var, band: float, nonnegative: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper edges of the central ``2 Phi(band) - 1`` probability band of a quantity of
-    moments ``mean``, ``var``: Gaussian ``mean +- band sqrt(var)``, or (``nonnegative``) the
-    moment-matched log-normal's ``exp(mu +- band s)`` with ``s^2 = ln(1 + var/mean^2)``,
-    ``mu = ln mean - s^2/2`` (a zero mean gives the band ``[0, 0]``)."""
+    r"""Lower and upper edges of the central $2\Phi(b) - 1$ probability band ($b$ = `band`)
+    of a quantity of moments $m$ = `mean`, $v$ = `var`.
+
+    Parameters
+    ----------
+    mean, var : array_like
+        The quantity's mean and variance.
+    band : float
+        $b$, in standard deviations.
+    nonnegative : bool
+        Use the moment-matched log-normal instead of the Gaussian.
+
+    Returns
+    -------
+    lo, hi : numpy.ndarray
+        Gaussian: $m \pm b\sqrt{v}$. Log-normal: $e^{\mu \pm b s}$ with
+        $s^2 = \ln(1 + v/m^2)$, $\mu = \ln m - s^2/2$ (a zero mean gives the band $[0, 0]$).
+
+    Examples
+    --------
+    >>> lo, hi = moment_band([1.0], [0.25], 2.0)
+    >>> float(lo[0]), float(hi[0])
+    (0.0, 2.0)
+    """
     mean = np.asarray(mean, float)
     sd = np.sqrt(np.maximum(np.asarray(var, float), 0.0))
     if not nonnegative:
@@ -164,10 +215,32 @@ def _band_label(what: str, band: float, nonnegative: bool, mean: np.ndarray, lo:
 # -- figures -----------------------------------------------------------------------------------
 def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which: str = "mean",
                    nonnegative: bool = False):
-    """``which='mean'``: E[U] with a ``band`` band (see the module docstring: Gaussian
-    ``+- band`` sigma, sigma = sqrt(Var U), or with ``nonnegative=True`` the moment-matched
-    log-normal's band of the same probability); ``which='var'``: Var U.  With ``mc``: the Monte
-    Carlo estimate, its +-``band`` standard-error band and the sample band.  Returns the artists."""
+    r"""Plot the mean (with its band) or the variance of one invariant $U$.
+
+    Parameters
+    ----------
+    sol : Solution
+        The moment solution.
+    name : str
+        The invariant.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (a new figure if `None`).
+    mc : MonteCarloResult, optional
+        Also draw the Monte Carlo estimate, its $\pm b$ standard-error band and the sample
+        band.
+    band : float
+        $b$: the band is $\mathbb{E}[U] \pm b\,\sigma$, $\sigma = \sqrt{\operatorname{Var} U}$
+        (see the module docstring and [`moment_band`][casmom.plot.moment_band]).
+    which : {"mean", "var"}
+        $\mathbb{E}[U]$ with its band, or $\operatorname{Var} U$.
+    nonnegative : bool
+        The moment-matched log-normal's band of the same probability.
+
+    Returns
+    -------
+    list
+        The matplotlib artists.
+    """
     if which not in ("mean", "var"):
         raise ValueError(f"plot_invariant: which must be 'mean' or 'var', got {which!r}")
     ax = _axes(ax)
@@ -199,9 +272,26 @@ def plot_invariant(sol, name: str, *, ax=None, mc=None, band: float = 3.0, which
 
 
 def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
-    """One panel per state: mean +- ``band`` sigma from the moment ODE, and the Monte Carlo
-    mean and +- ``band`` sample-sigma lines; y labels carry the state's unit
-    (:func:`state_units`).  Returns the list of artists."""
+    r"""One panel per state: mean $\pm b\sigma$ from the moment ODE, and the Monte Carlo mean
+    and $\pm b\sigma$ sample lines; y labels carry the state's unit
+    ([`state_units`][casmom.plot.state_units]).
+
+    Parameters
+    ----------
+    sol : Solution
+        The moment solution.
+    axes : sequence of matplotlib.axes.Axes, optional
+        One per state (a new figure if `None`).
+    mc : MonteCarloResult, optional
+        The Monte Carlo lines.
+    band : float
+        $b$, in standard deviations.
+
+    Returns
+    -------
+    list
+        The matplotlib artists.
+    """
     n = sol.mean.shape[1]
     axes = _axes(axes, n)
     axes = np.atleast_1d(axes)

@@ -1,9 +1,14 @@
-"""The stochastic differential equation a user writes, frozen and validated.
+r"""The stochastic differential equation a user writes, frozen and validated.
 
-An Ito SDE ``dx = f(t, x, p) dt + g(t, x, p) dB`` with ``E[dB dB^T] = Q(t, p) dt``.
-Everything symbolic is CasADi ``SX``; every numeric value a user passes is checked
+An Itô SDE
+
+$$
+dx = f(t, x, p)\,dt + g(t, x, p)\,dB, \qquad \mathbb{E}[dB\,dB^\top] = Q(t, p)\,dt .
+$$
+
+Everything symbolic is CasADi `SX`; every numeric value a user passes is checked
 here, before it reaches CasADi, so a wrong size or a missing parameter is a
-``ValueError`` that names it.
+`ValueError` that names it.
 """
 
 from __future__ import annotations
@@ -38,11 +43,29 @@ def _hashes(expr: ca.SX) -> set[int]:
 
 @dataclass(frozen=True)
 class Param:
-    """A named model parameter: its CasADi symbol and, optionally, a default value.
+    r"""A named model parameter: its CasADi symbol and, optionally, a default value.
 
-    ``positive=True`` declares a parameter that must be strictly positive
-    element-wise (an inertia, a gravitational parameter); ``nonnegative=True`` one
-    that must be >= 0 (a noise intensity).
+    Parameters
+    ----------
+    name : str
+        A Python identifier; the key of the parameter in `params=` mappings and results.
+    symbol : casadi.SX
+        The purely symbolic `SX` (or `MX`) the model's expressions use.
+    default : array_like, optional
+        Value used when a call does not give one; validated like any other value.
+    unit, description : str
+        Labels for results, plots and error messages.
+    positive : bool
+        The parameter must be $> 0$ element-wise (an inertia, a gravitational parameter).
+    nonnegative : bool
+        The parameter must be $\ge 0$ element-wise (a noise intensity).
+
+    Raises
+    ------
+    TypeError
+        If `symbol` is not purely symbolic.
+    ValueError
+        If `name` is not an identifier or `default` does not fit.
     """
 
     name: str
@@ -73,7 +96,14 @@ class Param:
         return int(self.symbol.numel())
 
     def validate(self, value) -> np.ndarray:
-        """Return ``value`` as a float array of this parameter's shape, or raise."""
+        """`value` as a float array of this parameter's shape.
+
+        Raises
+        ------
+        ValueError
+            If `value` is not numeric, has another shape, is not finite, or breaks
+            `positive` / `nonnegative`.
+        """
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -106,59 +136,82 @@ class Param:
         return arr
 
     def flat(self, value: np.ndarray) -> np.ndarray:
-        """Column-major flattening, matching ``ca.vec`` of the symbol."""
+        """Column-major flattening, matching `ca.vec` of the symbol."""
         return np.asarray(value, dtype=float).reshape(self.symbol.shape, order="F").ravel(order="F")
 
 
 @dataclass(frozen=True, eq=False)
 class SDE:
-    """An Ito SDE ``dx = f(t,x,p) dt + g(t,x,p) dB`` with ``E[dB dB^T] = Q(t,p) dt``.
+    r"""An Itô SDE $dx = f(t,x,p)\,dt + g(t,x,p)\,dB$ with $\mathbb{E}[dB\,dB^\top] = Q(t,p)\,dt$,
+    or a pure-jump process.
 
-    Written in casadi.SX, or entirely in casadi.MX (then expanded to SX once, here: the
-    closures work element-wise; an MX operation without an SX form is a TypeError).
+    Written in `casadi.SX`, or entirely in `casadi.MX` (then expanded to `SX` once, here: the
+    closures work element-wise; an `MX` operation without an `SX` form is a `TypeError`).
 
     Parameters
     ----------
-    state : SX (n, 1)
-        Purely symbolic state vector ``x``.
-    drift : SX (n, 1)
-        ``f(t, x, p)``; for a jump process (``jumps``) it may be None (then ``sum_r a_r s_r``).
-    diffusion : SX (n, m), optional
-        ``g(t, x, p)``. May be None when ``diffusion_matrix`` is given; the Monte Carlo then
-        samples with a Cholesky factor of ``D`` evaluated along each path
-        (:func:`casmom.algebra.linalg.cholesky_sx`; ``diffusion_source`` says which).
-    noise_cov : SX or array (m, m), optional
-        ``Q(t, p)``, symmetric positive semi-definite; may not depend on ``x``.
+    state : casadi.SX (n, 1)
+        Purely symbolic state vector $x$.
+    drift : casadi.SX (n, 1) or None
+        $f(t, x, p)$; for a jump process (`jumps`) it must be `None` (it is then
+        $\sum_r a_r s_r$).
+    diffusion : casadi.SX (n, m), optional
+        $g(t, x, p)$. May be `None` when `diffusion_matrix` is given; the Monte Carlo then
+        samples with a Cholesky factor of $D$ evaluated along each path
+        ([`cholesky_sx`][casmom.algebra.linalg.cholesky_sx]; `diffusion_source` says which).
+    noise_cov : casadi.SX or array (m, m), optional
+        $Q(t, p)$, symmetric positive semi-definite; may not depend on $x$.
         Defaults to the identity.
-    diffusion_matrix : SX (n, n), optional
-        ``D(t, x, p)``, the infinitesimal covariance of the increments, used by every closure.
-        Defaults to ``g Q g^T``. Give it when ``D`` has a simpler (polynomial) form than
-        ``g Q g^T`` -- the chemical Langevin equation's ``S diag(a(x)) S^T`` against
-        ``g = S diag(sqrt(a(x)))`` -- or when no square root is at hand. It must be symmetric
-        and positive semi-definite where the process lives (checked at the initial mean by
-        :func:`casmom.propagate`). With both ``g`` and ``D``, ``g Q g^T = D`` is checked at a
-        test point where ``D`` is positive definite.
-    jumps : sequence of (stoichiometry (n,), propensity SX scalar), optional
-        A pure-jump Markov process (a reaction network): each jump ``x -> x + s_r`` fires at
-        rate ``a_r(t, x, p)``. Its generator ``L phi = sum_r a_r (phi(x + s_r) - phi(x))``
-        (:func:`casmom.generator.generator`) replaces the Ito one, so the moment equations are
-        those of the chemical master equation; ``drift`` and ``diffusion_matrix`` are then
-        ``sum_r a_r s_r`` and ``sum_r a_r s_r s_r^T`` (the first two moment equations of the
-        master equation and of its Langevin approximation coincide; the higher ones do not).
-    time : SX scalar, optional
-        The time symbol, if ``f``, ``g`` or ``Q`` depend on time.
+    time : casadi.SX scalar, optional
+        The time symbol, if $f$, $g$ or $Q$ depend on time.
     params : sequence of Param
-        Every symbol other than ``x`` and ``t`` must belong to a declared parameter.
-    invariants : mapping name -> scalar SX
-        Scalar functions ``U(x, p)``, invariants of the noise-free system
-        (``U_x^T f == 0``); their first two moments are propagated.
-    state_names, name, units : labels used in results and plots.
+        Every symbol other than $x$ and $t$ must belong to a declared parameter.
+    invariants : mapping of str to scalar casadi.SX
+        Scalar functions $U(x, p)$, invariants of the noise-free system
+        ($U_x^\top f = 0$); their first two moments are propagated.
+    state_names : sequence of str, optional
+        One label per state for results and plots (default `x0`, `x1`, ...).
+    name : str
+        The model's name in results and messages.
+    units : mapping of str to str
+        Units of states, parameters and invariants, by name, for plots.
     derived : sequence of derived outputs, optional
-        Objects with ``quadratures() -> {name: scalar SX phi(x, p)}`` and
-        ``extras(inputs) -> {invariant: {series: array}}`` (e.g. the angular-momentum
-        bounds of :mod:`casmom.bounds`): each ``E[phi]`` is closed and integrated
-        alongside the moments, and ``extras`` turns them into further series of an
-        invariant (``Solution.invariants[U].extra``).
+        Objects with `quadratures() -> {name: scalar SX phi(x, p)}` and
+        `extras(inputs) -> {invariant: {series: array}}` (e.g. the angular-momentum
+        bounds of [`casmom.bounds`][casmom.bounds]): each $\mathbb{E}[\varphi]$ is closed and
+        integrated alongside the moments, and `extras` turns them into further series of an
+        invariant (`Solution.invariants[U].extra`).
+    diffusion_matrix : casadi.SX (n, n), optional
+        $D(t, x, p)$, the infinitesimal covariance of the increments, used by every closure.
+        Defaults to $g Q g^\top$. Give it when $D$ has a simpler (polynomial) form than
+        $g Q g^\top$ -- the chemical Langevin equation's $S \operatorname{diag}(a(x)) S^\top$
+        against $g = S \operatorname{diag}(\sqrt{a(x)})$ -- or when no square root is at hand.
+        It must be symmetric and positive semi-definite where the process lives (checked at the
+        initial mean by [`propagate`][casmom.propagate.propagate]). With both $g$ and $D$,
+        $g Q g^\top = D$ is checked at a test point where $D$ is positive definite.
+    jumps : sequence of (stoichiometry, propensity), optional
+        A pure-jump Markov process (a reaction network): each jump $x \to x + s_r$
+        (`s_r` of shape (n,), integers) fires at rate $a_r(t, x, p)$ (a scalar `SX`). Its
+        generator
+
+        $$
+        L\varphi = \sum_r a_r\,\big(\varphi(x + s_r) - \varphi(x)\big)
+        $$
+
+        ([`generator`][casmom.generator.generator]) replaces the Itô one, so the moment
+        equations are those of the chemical master equation; `drift` and `diffusion_matrix`
+        are then $\sum_r a_r s_r$ and $\sum_r a_r s_r s_r^\top$ (the first two moment
+        equations of the master equation and of its Langevin approximation coincide; the
+        higher ones do not).
+
+    Raises
+    ------
+    TypeError
+        A state, time or parameter that is not purely symbolic; an `MX` model with an
+        operation that has no `SX` form.
+    ValueError
+        Shapes that do not match the state, undeclared free symbols, duplicate names, a $Q$
+        that depends on $x$, a $D$ that is not symmetric or differs from $g Q g^\top$.
     """
 
     state: ca.SX
@@ -382,10 +435,10 @@ class SDE:
         raise KeyError(f"unknown parameter {name!r}; {self.name!r} declares {list(self.param_names)}")
 
     def _check_diffusion_matrix(self, g: ca.SX, Q: ca.SX, D: ca.SX, *, given_g: bool) -> None:
-        """A given ``D`` is symmetric (at test points) and, with a given ``g``, equals
-        ``g Q g^T`` at one test point at least where both are finite and ``D`` is positive
-        definite. Only "at least one": a ``g`` that clips a negative propensity to zero (the
-        chemical Langevin equation) differs from ``D`` where the propensity is negative,
+        """A given `D` is symmetric (at test points) and, with a given `g`, equals
+        `g Q g^T` at one test point at least where both are finite and `D` is positive
+        definite. Only "at least one": a `g` that clips a negative propensity to zero (the
+        chemical Langevin equation) differs from `D` where the propensity is negative,
         while a wrong formula (a factor 2, a missing column) differs everywhere."""
         params = self.params
         if any(p.default is None for p in params):
@@ -415,9 +468,22 @@ class SDE:
 
     # -- numeric values ------------------------------------------------------
     def resolve_params(self, values: Mapping[str, object] | None = None) -> dict[str, np.ndarray]:
-        """Validated parameter values: defaults overridden by ``values``.
+        """Validated parameter values: defaults overridden by `values`.
 
-        Raises ``ValueError`` naming any unknown, missing or misshapen parameter.
+        Parameters
+        ----------
+        values : mapping of str to array_like, optional
+            Values by parameter name.
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+            One validated array per declared parameter.
+
+        Raises
+        ------
+        ValueError
+            Naming any unknown, missing or misshapen parameter.
         """
         values = dict(values or {})
         declared = {p.name: p for p in self.params}
@@ -440,7 +506,7 @@ class SDE:
         return out
 
     def flat_params(self, values: Mapping[str, np.ndarray]) -> np.ndarray:
-        """Stack validated parameter values the way :attr:`param_vector` stacks symbols."""
+        """Stack validated parameter values the way `param_vector` stacks symbols."""
         if not self.params:
             return np.zeros(0)
         return np.concatenate([p.flat(values[p.name]) for p in self.params])
@@ -452,12 +518,31 @@ class SDE:
         return ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
 
     def noise_cov_at(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> np.ndarray:
-        """``Q(t, p)`` at validated parameter values."""
+        """$Q(t, p)$ at validated parameter values."""
         return self._noise_cov_function(t, self.flat_params(values)).full()
 
     def initial_state(self, mean0, cov0) -> tuple[np.ndarray, np.ndarray]:
-        """Validated ``X(t0) ~ N(mean0, cov0)``: ``mean0`` (n,); ``cov0`` a scalar (times I),
-        n variances (diagonal) or an (n, n) symmetric positive semi-definite matrix."""
+        r"""Validated initial state $X(t_0) \sim \mathcal{N}(m_0, P_0)$.
+
+        Parameters
+        ----------
+        mean0 : array_like (n,)
+            The initial mean $m_0$.
+        cov0 : float, array_like (n,) or (n, n)
+            The initial covariance $P_0$: a scalar (times $I$), $n$ variances (diagonal) or
+            an (n, n) symmetric positive semi-definite matrix.
+
+        Returns
+        -------
+        mean0 : numpy.ndarray (n,)
+        cov0 : numpy.ndarray (n, n)
+            Symmetrized.
+
+        Raises
+        ------
+        ValueError
+            Wrong shapes, non-finite entries, or a `cov0` that is not positive semi-definite.
+        """
         n = self.n
         mean0 = np.asarray(mean0, dtype=float)
         if mean0.shape != (n,):
@@ -478,13 +563,13 @@ class SDE:
         return mean0, 0.5 * (cov0 + cov0.T)
 
     def check_noise_cov(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> None:
-        """Raise if ``Q(t, p)`` is not symmetric positive semi-definite (or not finite)."""
+        """Raise a `ValueError` if $Q(t, p)$ is not symmetric positive semi-definite (or not finite)."""
         Q = self.noise_cov_at(values, t)
         check_covariance(Q, f"noise covariance Q(t={t:g}) of {self.name!r}", fix="check the noise parameters")
 
 
 def _jumps(jumps, n: int) -> tuple[tuple[np.ndarray, ca.SX], ...]:
-    """Validated ``(s_r, a_r)`` pairs: integer stoichiometry vectors of length ``n``, scalar propensities."""
+    """Validated `(s_r, a_r)` pairs: integer stoichiometry vectors of length `n`, scalar propensities."""
     out = []
     for k, item in enumerate(jumps or ()):
         try:

@@ -1,7 +1,6 @@
 """Result types: a propagated (or sampled) moment history, labelled, with conversions.
 
-Shapes put time first: ``mean (nt, n)``, ``cov (nt, n, n)``,
-``invariants[name].mean (nt,)``.
+Shapes put time first: `mean (nt, n)`, `cov (nt, n, n)`, `invariants[name].mean (nt,)`.
 """
 
 from __future__ import annotations
@@ -24,8 +23,19 @@ __all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"
 
 @dataclass(frozen=True)
 class InvariantMoments:
-    """Moments of one scalar invariant ``U`` over time: ``mean = E[U]``, ``var = Var U``,
-    ``second_moment = E[U^2]``; ``extra`` holds further named series (bounds, standard errors)."""
+    r"""Moments of one scalar invariant $U$ over time.
+
+    Parameters
+    ----------
+    mean : numpy.ndarray (nt,)
+        $\mathbb{E}[U]$.
+    var : numpy.ndarray (nt,)
+        $\operatorname{Var} U$.
+    second_moment : numpy.ndarray (nt,)
+        $\mathbb{E}[U^2]$.
+    extra : mapping of str to numpy.ndarray
+        Further named series (bounds, standard errors).
+    """
 
     mean: np.ndarray
     var: np.ndarray
@@ -43,7 +53,7 @@ class InvariantMoments:
 
 
 class MomentHistory:
-    """What every moment history (propagated or sampled) derives from ``status`` and ``cov``."""
+    """What every moment history (propagated or sampled) derives from `status`, `mean` and `cov`."""
 
     @property
     def success(self) -> bool:
@@ -51,18 +61,39 @@ class MomentHistory:
 
     @property
     def std(self) -> np.ndarray:
-        """Standard deviations of the states, ``(nt, n)``."""
+        """Standard deviations of the states, `(nt, n)`."""
         return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
 
     def raw_moment(self, alpha) -> np.ndarray:
-        """``E[X^alpha] (nt,)``, the raw moment of the multi-index ``alpha`` (``n`` non-negative
-        ints, or a mapping state name -> power), by the binomial expansion about the mean::
+        r"""The raw moment $\mathbb{E}[X^\alpha]$ of a multi-index $\alpha$, over time.
 
-            E[X^alpha] = sum_{beta <= alpha} prod_i C(alpha_i, beta_i) mu_i^(alpha_i - beta_i)  E[(X - mu)^beta]
+        Parameters
+        ----------
+        alpha : sequence of int or mapping of str to int
+            $n$ non-negative ints, or a mapping state name $\to$ power (absent names: 0).
 
-        Central moments of order 2 come from ``cov``; of order >= 3 from the tracked ones in
-        ``meta['higher_moments']`` (a cumulant closure built with ``higher_moments=True``);
-        a moment that is not there is a ``ValueError`` naming what to track."""
+        Returns
+        -------
+        numpy.ndarray (nt,)
+
+        Raises
+        ------
+        ValueError
+            For unknown state names, a wrong length or negative powers, or a central moment
+            this result does not carry (the message names the closure to propagate with).
+
+        Notes
+        -----
+        The binomial expansion about the mean $\mu$:
+
+        $$
+        \mathbb{E}[X^\alpha] = \sum_{\beta \le \alpha} \prod_i \binom{\alpha_i}{\beta_i}
+        \mu_i^{\alpha_i - \beta_i}\; \mathbb{E}[(X - \mu)^\beta] .
+        $$
+
+        Central moments of order 2 come from `cov`; of order $\ge 3$ from the tracked ones in
+        `meta["higher_moments"]` (a cumulant closure built with `higher_moments=True`).
+        """
         names = tuple(self.state_names)
         if isinstance(alpha, Mapping):
             unknown = sorted(set(alpha) - set(names))
@@ -103,8 +134,18 @@ class MomentHistory:
 
     @classmethod
     def from_json(cls, path_or_text: str | Path):
-        """A result from the JSON text of :meth:`to_json` (a string starting with ``{``) or from
-        the file it names; ``FileNotFoundError`` naming a file that does not exist."""
+        """A result from the JSON that `to_json` writes.
+
+        Parameters
+        ----------
+        path_or_text : str or pathlib.Path
+            The JSON text (a string starting with `{`) or the file that holds it.
+
+        Raises
+        ------
+        FileNotFoundError
+            Naming a file that does not exist (or is a directory).
+        """
         if isinstance(path_or_text, str) and path_or_text.lstrip().startswith("{"):
             return cls.from_dict(json.loads(path_or_text))
         p = Path(path_or_text)
@@ -115,8 +156,19 @@ class MomentHistory:
         return cls.from_dict(json.loads(p.read_text()))
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
-        """The JSON text of ``to_dict()`` (the layout of ``casmom run`` / ``casmom mc``);
-        written atomically to ``path`` if given."""
+        """The JSON text of `to_dict()` (the layout of `casmom run` / `casmom mc`).
+
+        Parameters
+        ----------
+        path : str or pathlib.Path, optional
+            If given, the text is also written there, atomically.
+        indent : int, optional
+            Passed to `json.dumps`.
+
+        Returns
+        -------
+        str
+        """
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
         if path is not None:
             atomic_write(path, text)
@@ -125,11 +177,27 @@ class MomentHistory:
 
 @dataclass(frozen=True)
 class Solution(MomentHistory):
-    """Moment history ``t (nt,)``, ``mean (nt,n)``, ``cov (nt,n,n)``, ``invariants``.
+    r"""A propagated moment history.
 
-    ``status`` is ``"success"`` or names what went wrong; ``message`` says more
-    (the time reached, the likely cause); ``meta`` records how it was obtained
-    (closure, exactness per equation, parameters, tolerances, versions).
+    Parameters
+    ----------
+    t : numpy.ndarray (nt,)
+        Output times.
+    mean : numpy.ndarray (nt, n)
+        $\mathbb{E}[X(t)]$.
+    cov : numpy.ndarray (nt, n, n)
+        $\operatorname{Cov} X(t)$.
+    invariants : mapping of str to InvariantMoments
+        Moments of each invariant $U$ of the model.
+    state_names : tuple of str
+        Labels of the states.
+    status : Status
+        `"success"` or what went wrong.
+    message : str
+        More on the status: the time reached, the likely cause.
+    meta : mapping
+        How it was obtained: closure, exactness per equation, parameters, tolerances,
+        versions.
     """
 
     t: np.ndarray
@@ -155,7 +223,9 @@ class Solution(MomentHistory):
         }
 
     def to_npz(self, path: str | Path) -> None:
-        """Arrays as ``t``, ``mean``, ``cov``, ``<U>_mean``, ``<U>_var``, ...; meta as JSON text."""
+        """Write an `.npz` file (atomically): arrays `t`, `mean`, `cov`, `<U>_mean`, `<U>_var`,
+        `<U>_second_moment`, `<U>_<extra>` per invariant $U$; labels, status and meta as JSON text
+        in `meta`."""
         arrays = {"t": self.t, "mean": self.mean, "cov": self.cov}
         for name, inv in self.invariants.items():
             arrays[f"{name}_mean"] = inv.mean
@@ -193,8 +263,15 @@ class Solution(MomentHistory):
 
 
 def jsonable(obj):
-    """``obj`` with numpy arrays and scalars turned into lists and Python numbers, recursively
-    (mappings get string keys): what ``json.dumps`` accepts."""
+    """`obj` with numpy arrays and scalars turned into lists and Python numbers, recursively
+    (mappings get string keys): what `json.dumps` accepts.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> jsonable({1: np.arange(2), "x": np.float64(0.5)})
+    {'1': [0, 1], 'x': 0.5}
+    """
     if isinstance(obj, Mapping):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

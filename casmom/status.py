@@ -1,8 +1,17 @@
-"""One status vocabulary for every result: :class:`~casmom.Solution`,
-:class:`~casmom.MonteCarloResult` and :class:`~casmom.SweepResult` (per point).
+"""One status vocabulary for every result: [`Solution`][casmom.solution.Solution],
+[`MonteCarloResult`][casmom.montecarlo.MonteCarloResult] and
+[`SweepResult`][casmom.sweep.SweepResult] (per point).
 
-A :class:`Status` is a ``str`` enum, so ``sol.status == "success"`` holds and JSON carries
-the plain name; :attr:`Status.hint` is the one place each status's fix is written.
+A [`Status`][casmom.status.Status] is a `str` enum, so `sol.status == "success"` holds and
+JSON carries the plain name; `Status.hint` is the one place each status's fix is written.
+
+Examples
+--------
+>>> from casmom.status import Status
+>>> Status("covariance_not_psd") is Status.COVARIANCE_NOT_PSD
+True
+>>> Status.SUCCESS == "success"
+True
 """
 
 from __future__ import annotations
@@ -13,7 +22,13 @@ __all__ = ["Status", "SWEEP_CODES"]
 
 
 class Status(StrEnum):
-    """How a propagation, a Monte Carlo run or a sweep point ended."""
+    """How a propagation, a Monte Carlo run or a sweep point ended.
+
+    Members: `SUCCESS`, `INTEGRATOR_FAILED` (CVODES stopped early), `COVARIANCE_NOT_PSD`
+    (the closed covariance lost positive semi-definiteness), `NOT_REALIZABLE` (the tracked
+    moments are those of no distribution), `INVALID_INPUT` (a sweep point rejected before
+    integration), `NONFINITE_PATHS` (Monte Carlo paths that became non-finite).
+    """
 
     SUCCESS = "success"
     INTEGRATOR_FAILED = "integrator_failed"
@@ -53,3 +68,5 @@ SWEEP_CODES: tuple[Status, ...] = (
     Status.INVALID_INPUT,
     Status.NOT_REALIZABLE,
 )
+"""The order of the integer status codes a sweep stores per point: code `k` is
+`SWEEP_CODES[k]`. Never reorder it: checkpoints hold codes."""

@@ -1,25 +1,28 @@
-"""Agreement of a moment solution with Monte Carlo: z-scores, verdict, likely cause.
+r"""Agreement of a moment solution with Monte Carlo: z-scores, verdict, likely cause.
 
-For every propagated output ``q`` (state means, the upper triangle of the covariance,
+For every propagated output $q$ (state means, the upper triangle of the covariance,
 each invariant's mean and variance) and every output time,
 
-    z(t) = (q_moment(t) - q_mc(t)) / se_mc(t)
+$$
+z(t) = \frac{q_{\text{moment}}(t) - q_{\text{MC}}(t)}{\operatorname{se}_{\text{MC}}(t)}
+$$
 
-with ``se_mc`` the Monte Carlo standard error (:mod:`casmom.montecarlo`).  If the
-moment solution were exact and the sampler unbiased, each ``z`` would be close to
-N(0, 1); the verdict at ``level`` is "agree" when every ``|z| <= level``.
+with $\operatorname{se}_{\text{MC}}$ the Monte Carlo standard error
+([`casmom.montecarlo`][casmom.montecarlo]). If the moment solution were exact and the sampler
+unbiased, each $z$ would be close to $\mathcal{N}(0, 1)$; the verdict at `level` is
+`"agree"` when every $|z| \le$ `level`.
 
 Where an output disagrees, the report names the likely cause:
 
-- ``"sampler"`` -- the moment equation is exact (``solution.meta["equations"][q]
-  ["value_exact"]``), so the closure is not to blame: the time step's weak bias, too few
-  paths, or a sampler bug;
-- ``"closure"`` -- ``|z|`` grows systematically with time with one sign (the closure's
+- `"sampler"` -- the moment equation is exact
+  (`solution.meta["equations"][q]["value_exact"]`), so the closure is not to blame: the
+  time step's weak bias, too few paths, or a sampler bug;
+- `"closure"` -- $|z|$ grows systematically with time with one sign (the closure's
   error accumulates along the trajectory);
-- ``"sampling"`` -- excursions without that signature: chance, given how many
-  comparisons are made (see ``p_worst``), or a closure error too small to show a trend.
-  The note says which: "no systematic trend" only when the rank correlation of ``|z|``
-  with time is at most :data:`TREND_RHO` in size; otherwise it names the trend and what
+- `"sampling"` -- excursions without that signature: chance, given how many
+  comparisons are made (see `p_worst`), or a closure error too small to show a trend.
+  The note says which: "no systematic trend" only when the rank correlation of $|z|$
+  with time is at most `TREND_RHO` (0.5) in size; otherwise it names the trend and what
   of the closure's signature is missing (one sign, growth).
 """
 
@@ -46,9 +49,31 @@ TREND_RHO = 0.5
 
 @dataclass(frozen=True)
 class Comparison:
-    """One output over time: the moment value, the Monte Carlo estimate and its
-    standard error, ``z``; ``worst`` = max ``|z|`` at ``worst_time``; ``exact`` from the
-    solution's equation report (None if it has none); ``cause`` when it fails."""
+    r"""One output over time, moment solution against Monte Carlo.
+
+    Parameters
+    ----------
+    name : str
+        The output, as in `solution.meta["equations"]`: `mean[x]`, `cov[x,y]`, `U.mean`,
+        `U.var`.
+    moment, mc, se : numpy.ndarray (nt,)
+        The moment value, the Monte Carlo estimate and its standard error.
+    z : numpy.ndarray (nt,)
+        $(\text{moment} - \text{mc}) / \text{se}$.
+    worst : float
+        $\max_t |z|$ ...
+    worst_time : float
+        ... reached at this time.
+    passed : bool
+        Every $|z| \le$ `level`.
+    exact : bool or None
+        Whether the moment equation is exact, from the solution's equation report (`None`
+        if it has none).
+    cause : {"sampler", "closure", "sampling"} or None
+        The likely cause when it fails.
+    note : str
+        Why that cause.
+    """
 
     name: str
     moment: np.ndarray
@@ -72,12 +97,27 @@ class Comparison:
 
 @dataclass(frozen=True)
 class ValidationReport:
-    """All comparisons of :func:`validate`; ``verdict`` is ``"agree"`` or ``"disagree"``.
+    r"""All comparisons of [`validate`][casmom.validate.validate].
 
-    ``n_tests`` counts the (output, time) pairs compared after ``t[0]``; ``p_worst`` is
-    the Bonferroni bound ``min(1, n_tests * P(|N(0,1)| >= worst))`` on the chance of a
-    ``|z|`` this large under perfect agreement (the z are correlated in time, so it is
-    conservative).
+    Parameters
+    ----------
+    t : numpy.ndarray (nt,)
+        The common time grid.
+    level : float
+        The $|z|$ an agreement may reach.
+    comparisons : tuple of Comparison
+        One per output.
+    verdict : {"agree", "disagree"}
+    worst, worst_name, worst_time
+        The largest $|z|$, of which output, when.
+    n_tests : int
+        The (output, time) pairs compared after `t[0]`.
+    p_worst : float
+        The Bonferroni bound $\min\big(1,\ n_{\text{tests}}\,P(|\mathcal{N}(0,1)| \ge
+        \text{worst})\big)$ on the chance of a $|z|$ this large under perfect agreement (the
+        $z$ are correlated in time, so it is conservative).
+    meta : mapping
+        Model, closure, samples, scheme, step, backend, seed.
     """
 
     t: np.ndarray
@@ -114,8 +154,21 @@ class ValidationReport:
         }
 
     def format(self, times: Sequence[float] | None = None, *, n_times: int = 4) -> str:
-        """A readable table: z at a few times (``times``, default ``n_times`` spread over
-        the grid), the worst ``|z|`` and when, exactness and the verdict per output."""
+        """A readable table: $z$ at a few times, the worst $|z|$ and when, exactness and the
+        verdict per output, then the overall verdict and the notes of the failures.
+
+        Parameters
+        ----------
+        times : sequence of float, optional
+            The times to show (each the nearest grid time); default `n_times` spread over
+            the grid.
+        n_times : int
+            How many times when `times` is not given.
+
+        Returns
+        -------
+        str
+        """
         idx = _chosen(self.t, times, n_times)
         headers = ["output", "exact"] + [f"z(t={self.t[k]:g})" for k in idx] + ["worst |z|", "at t", "verdict"]
         rows = []
@@ -149,12 +202,30 @@ def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> st
 
 
 def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) -> ValidationReport:
-    """Compare a moment ``solution`` (from :func:`casmom.propagate`) with a Monte Carlo
-    result ``mc`` on the same time grid: ``z = (moment - mc) / se`` per output and time.
+    r"""Compare a moment solution with a Monte Carlo result on the same time grid:
+    $z = (\text{moment} - \text{mc}) / \text{se}$ per output and time.
 
-    Outputs: ``mean[x]``, ``cov[x,y]`` (upper triangle), and ``U.mean``, ``U.var`` for
-    every invariant both carry -- the equation names of ``solution.meta["equations"]``.
-    Raises ``ValueError`` if the grids, the states or ``level`` do not fit.
+    Parameters
+    ----------
+    solution : Solution
+        From [`propagate`][casmom.propagate.propagate].
+    mc : MonteCarloResult
+        From [`monte_carlo`][casmom.montecarlo.monte_carlo], on the same grid and states.
+    level : float
+        The verdict is `"agree"` when every $|z| \le$ `level`.
+
+    Returns
+    -------
+    ValidationReport
+        Outputs `mean[x]`, `cov[x,y]` (upper triangle), and `U.mean`, `U.var` for every
+        invariant both carry: the equation names of `solution.meta["equations"]`.
+
+    Raises
+    ------
+    TypeError
+        If `solution` or `mc` is of another type.
+    ValueError
+        If the grids, the states or `level` do not fit.
     """
     if not isinstance(solution, Solution):
         raise TypeError(f"validate: solution must be a casmom.Solution (from casmom.propagate), got {type(solution).__name__}")
@@ -286,7 +357,7 @@ def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _number(v) -> str:
-    """A float as 6 significant digits (``0.05``, not the ``0.050000000000000044`` of
+    """A float as 6 significant digits (`0.05`, not the `0.050000000000000044` of
     interval / steps); anything else as it is."""
     return f"{v:.6g}" if isinstance(v, (float, np.floating)) else str(v)
 

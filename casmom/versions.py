@@ -11,5 +11,11 @@ __version__ = "0.1.0"
 
 
 def versions() -> dict[str, str]:
-    """``{'casmom': ..., 'casadi': ..., 'numpy': ...}``: what a result was computed with."""
+    """What a result was computed with.
+
+    Returns
+    -------
+    dict of str to str
+        `{"casmom": ..., "casadi": ..., "numpy": ...}`, the versions of the three packages.
+    """
     return {"casmom": __version__, "casadi": ca.__version__, "numpy": np.__version__}

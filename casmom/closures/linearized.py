@@ -32,9 +32,28 @@ __all__ = ["LinearizedClosure"]
 
 @dataclass(frozen=True)
 class LinearizedClosure(Closure):
-    r"""Taylor polynomial of order `order` (the peers' $q$) of each integrand about the mean,
-    integrated exactly under $N(\mu, \Sigma)$; `order=2` (name `'linearized'`):
-    $\varphi(\mu) + \frac12\,\Sigma : \varphi_{xx}(\mu)$."""
+    r"""Taylor polynomial of order $q$ of each integrand about the mean, integrated exactly
+    under $N(\mu, \Sigma)$; $q = 2$ (name `"linearized"`) gives
+    $\varphi(\mu) + \frac12\,\Sigma : \varphi_{xx}(\mu)$.
+
+    Parameters
+    ----------
+    name : str
+        The closure's name in results.
+    order : int
+        $q$, the Taylor order (the peers' $q$), 1 to 12.
+
+    Raises
+    ------
+    ValueError
+        If `order` is not an integer in 1..12.
+
+    Notes
+    -----
+    Exactness per integrand of polynomial degree $d$: `"exact"` for $d \le 2$ (any
+    distribution); for $q \ge 4$, `"exact_if_gaussian"` for $d \le 2\lfloor q/2 \rfloor + 1$;
+    otherwise `"approximate"`.
+    """
 
     name: str = "linearized"
     order: int = 2
@@ -45,7 +64,14 @@ class LinearizedClosure(Closure):
 
     @classmethod
     def from_name(cls, arg: str | None) -> LinearizedClosure:
-        """``'linearized'`` (q = 2) or ``'linearized:q'``."""
+        """The closure of the spec `"linearized"` ($q = 2$, `arg` empty) or `"linearized:q"`
+        (`arg` the text after the colon).
+
+        Raises
+        ------
+        ValueError
+            If `arg` is not an integer.
+        """
         if not arg:
             return cls()
         try:

@@ -1,31 +1,41 @@
-"""Closures for positive quantities (molecule numbers, concentrations): the moments of a
+r"""Closures for positive quantities (molecule numbers, concentrations): the moments of a
 log-normal or a multivariate gamma law with the tracked mean and covariance.
 
-Both close a polynomial integrand monomial by monomial, ``E[phi] = sum_alpha p_alpha
-E[X^alpha]`` (raw moments, :func:`casmom.algebra.hierarchy.expand` about 0), with
-``E[X^alpha]`` the law's moment in terms of ``mu`` and ``Sigma``:
+Both close a polynomial integrand monomial by monomial,
+$\mathbb{E}[\varphi] = \sum_\alpha p_\alpha\, \mathbb{E}[X^\alpha]$ (raw moments,
+[`expand`][casmom.algebra.hierarchy.expand] about 0), with $\mathbb{E}[X^\alpha]$ the law's
+moment in terms of $\mu$ and $\Sigma$.
 
-* log-normal (``X = exp(Y)``, ``Y ~ N(m, S)`` with ``S_ij = log(1 + Sigma_ij/(mu_i mu_j))``,
-  ``m_i = log mu_i - S_ii/2``)::
+**Log-normal**: $X = e^Y$, $Y \sim \mathcal{N}(m, S)$ with
+$S_{ij} = \ln(1 + \Sigma_{ij}/(\mu_i \mu_j))$, $m_i = \ln\mu_i - S_{ii}/2$;
 
-      E[X^alpha] = prod_i mu_i^alpha_i  prod_{i,j} (1 + Sigma_ij/(mu_i mu_j))^(alpha_i alpha_j / 2)
-                                        prod_i (1 + Sigma_ii/mu_i^2)^(-alpha_i / 2)
+$$
+\mathbb{E}[X^\alpha] = \prod_i \mu_i^{\alpha_i}
+\prod_{i,j} \Big(1 + \frac{\Sigma_{ij}}{\mu_i \mu_j}\Big)^{\alpha_i \alpha_j / 2}
+\prod_i \Big(1 + \frac{\Sigma_{ii}}{\mu_i^2}\Big)^{-\alpha_i / 2} .
+$$
 
-* gamma (Lakatos et al., J. Chem. Phys. 143, 094107 (2015), as in MomentClosure.jl's
-  ``gamma_closure.jl``): ``X_i = beta_i sum_k Y_ik``, ``Y_ik = Y_ki ~ Gamma(alpha_ik, 1)``
-  independent, with ``beta_i = Sigma_ii/mu_i``, ``alpha_ij = Sigma_ij mu_i mu_j/(Sigma_ii
-  Sigma_jj)`` (i != j), ``alpha_ii = mu_i^2/Sigma_ii - sum_{k != i} alpha_ik``::
+**Gamma** (Lakatos et al., J. Chem. Phys. 143, 094107 (2015), as in MomentClosure.jl's
+`gamma_closure.jl`): $X_i = \beta_i \sum_k Y_{ik}$, $Y_{ik} = Y_{ki} \sim
+\operatorname{Gamma}(a_{ik}, 1)$ independent, with $\beta_i = \Sigma_{ii}/\mu_i$,
+$a_{ij} = \Sigma_{ij}\mu_i\mu_j/(\Sigma_{ii}\Sigma_{jj})$ ($i \ne j$),
+$a_{ii} = \mu_i^2/\Sigma_{ii} - \sum_{k \ne i} a_{ik}$;
 
-      E[X^alpha] = prod_i beta_i^alpha_i  sum_{k_i1 + ... + k_in = alpha_i}  prod_i alpha_i!/prod_j k_ij!
-                   prod_a (alpha_aa)^(k_aa)  prod_{a<b} (alpha_ab)^(k_ab + k_ba)
+$$
+\mathbb{E}[X^\alpha] = \prod_i \beta_i^{\alpha_i}
+\sum_{k_{i1} + \dots + k_{in} = \alpha_i} \;\prod_i \frac{\alpha_i!}{\prod_j k_{ij}!}
+\;\prod_a (a_{aa})^{(k_{aa})} \prod_{a<b} (a_{ab})^{(k_{ab} + k_{ba})},
+$$
 
-  (``(a)^(m) = a (a+1) ... (a+m-1)``, the rising factorial: ``E[Y^m]`` of a unit-scale gamma).
+with $(a)^{(m)} = a(a+1)\cdots(a+m-1)$ the rising factorial: $\mathbb{E}[Y^m]$ of a
+unit-scale gamma.
 
-Both laws need ``mu > 0`` (and the log-normal ``1 + Sigma_ij/(mu_i mu_j) > 0``); where the
+Both laws need $\mu > 0$ (and the log-normal $1 + \Sigma_{ij}/(\mu_i\mu_j) > 0$); where the
 tracked moments leave that set, the closed right-hand side is NaN or meaningless, and
-:meth:`check_moments` says so. Both reproduce ``mu`` and ``Sigma`` exactly, so integrands of
-degree <= 2 are ``exact``; higher ones are ``approximate`` (exact only if the law is the true one).
-Non-polynomial integrands are refused: expand them first (``linearized:q``) or use ``gaussian``.
+`check_moments` says so. Both reproduce $\mu$ and $\Sigma$ exactly, so integrands of
+degree $\le 2$ are `exact`; higher ones are `approximate` (exact only if the law is the true
+one). Non-polynomial integrands are refused: expand them first (`linearized:q`) or use
+`gaussian`.
 """
 
 from __future__ import annotations
@@ -81,7 +91,8 @@ def _positive_message(name: str, mean: np.ndarray, cov: np.ndarray, t: np.ndarra
 
 @dataclass(frozen=True)
 class LogNormalClosure(Closure):
-    """``E[phi(X)]`` under the log-normal law with the tracked ``mu``, ``Sigma`` (module doc)."""
+    r"""$\mathbb{E}[\varphi(X)]$ under the log-normal law with the tracked $\mu$, $\Sigma$
+    (closure spec `"lognormal"`; formula in the module docstring)."""
 
     name: str = field(default="lognormal", init=False)
 
@@ -117,7 +128,8 @@ def _rising(a: ca.SX, m: int) -> ca.SX:
 
 @dataclass(frozen=True)
 class GammaClosure(Closure):
-    """``E[phi(X)]`` under the multivariate gamma law of Lakatos et al. (module doc)."""
+    r"""$\mathbb{E}[\varphi(X)]$ under the multivariate gamma law of Lakatos et al. with the
+    tracked $\mu$, $\Sigma$ (closure spec `"gamma"`; formula in the module docstring)."""
 
     name: str = field(default="gamma", init=False)
 

@@ -1,5 +1,5 @@
-"""Built-in models, each a function returning a :class:`casmom.SDE`, and the registry
-that the command line uses (model name -> factory and default case)."""
+r"""Built-in models, each a function returning a [`casmom.SDE`][casmom.sde.SDE], and the
+registry that the command line uses (`MODELS`: model name $\to$ factory and default case)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,27 @@ from .two_body import two_body as two_body
 
 @dataclass(frozen=True)
 class Case:
-    """A model with the default initial state and time settings of its study."""
+    """A model with the default initial state and time settings of its study.
+
+    Parameters
+    ----------
+    factory : callable
+        Returns the [`SDE`][casmom.sde.SDE] (with its default parameters).
+    mean0, cov0 : numpy.ndarray
+        The initial mean (n,) and covariance (n, n).
+    t_final, dt_out : float
+        The horizon and the output step.
+    description : str
+        One line for `casmom models`.
+    closure : str
+        The default closure spec.
+    extra : dict
+        Further settings of the study.
+    mc_dt : float or None
+        Monte Carlo step whose discretization bias is below the statistical error of the
+        study's sample size (`None`: `monte_carlo`'s default rule); `casmom mc` and
+        `casmom validate` use it.
+    """
 
     factory: Callable[[], SDE]
     mean0: np.ndarray

@@ -1,9 +1,15 @@
-"""Ornstein-Uhlenbeck process (linear SDE), the exact reference for every closure.
+r"""Ornstein-Uhlenbeck process (linear SDE), the exact reference for every closure.
 
-    dx = A x dt + B dB,   E[dB dB^T] = Q dt
+$$
+dx = A x\,dt + B\,dB, \qquad \mathbb{E}[dB\,dB^\top] = Q\,dt .
+$$
 
-Mean and covariance are Gaussian for all time and solve
-``dmu/dt = A mu``, ``dSigma/dt = A Sigma + Sigma A^T + B Q B^T`` exactly.
+The state is Gaussian for all time (given a Gaussian start), and its mean and covariance
+solve, exactly,
+
+$$
+\dot\mu = A\mu, \qquad \dot\Sigma = A\Sigma + \Sigma A^\top + B Q B^\top .
+$$
 """
 
 from __future__ import annotations
@@ -17,9 +23,32 @@ __all__ = ["ornstein_uhlenbeck"]
 
 
 def ornstein_uhlenbeck(n: int = 2, A=None, B=None, Q=None) -> SDE:
-    """Linear SDE of dimension ``n`` with parameters ``A`` (n,n), ``B`` (n,n), ``Q`` (n,n).
+    r"""The linear SDE $dx = A x\,dt + B\,dB$, $\mathbb{E}[dB\,dB^\top] = Q\,dt$: the
+    invariant-free exact reference.
 
-    Defaults: ``A = -I``, ``B = I``, ``Q = I``.  The invariant-free exact reference.
+    Parameters
+    ----------
+    n : int
+        The state dimension.
+    A, B, Q : array_like (n, n), optional
+        Defaults of the parameters `A`, `B`, `Q` (each overridable at propagation time):
+        $A = -I$, $B = I$, $Q = I$.
+
+    Returns
+    -------
+    SDE
+        States `x1` ... `xn`.
+
+    Raises
+    ------
+    ValueError
+        If `n` is not a positive integer.
+
+    Examples
+    --------
+    >>> sde = ornstein_uhlenbeck(3)
+    >>> sde.n, sde.param_names
+    (3, ('A', 'B', 'Q'))
     """
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"ornstein_uhlenbeck: n must be a positive integer, got {n!r}")

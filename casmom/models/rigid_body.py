@@ -1,10 +1,13 @@
-"""Rigid body under random torques (Euler's equations in principal axes).
+r"""Rigid body under random torques (Euler's equations in principal axes).
 
-    J dw/dt = -w x (J w) + tau,    tau dt = dB,  E[dB dB^T] = diag(Q) dt
+$$
+J\,\dot\omega = -\omega \times (J\omega) + \tau, \qquad \tau\,dt = dB, \qquad
+\mathbb{E}[dB\,dB^\top] = \operatorname{diag}(Q)\,dt,
+$$
 
-so ``f(w) = -J^{-1} (w x J w)``, ``g = J^{-1}``.  Invariants of the torque-free body:
-kinetic energy ``K = 1/2 w^T J w`` and squared angular momentum ``H2 = |J w|^2``.
-Defaults are the paper's case (SI units).
+so $f(\omega) = -J^{-1}(\omega \times J\omega)$, $g = J^{-1}$. Invariants of the torque-free
+body: the kinetic energy $K = \frac12 \omega^\top J \omega$ and the squared angular momentum
+$H_2 = |J\omega|^2$. Defaults are the paper's case (SI units, `PAPER_CASE`).
 """
 
 from __future__ import annotations
@@ -28,11 +31,26 @@ PAPER_CASE = {
 
 
 def rigid_body(J=PAPER_CASE["J"], Q=PAPER_CASE["Q"]) -> SDE:
-    """Rigid-body angular velocity ``w`` (rad/s) under white-noise torques.
+    r"""Rigid-body angular velocity $\omega$ (rad/s) under white-noise torques.
 
-    Parameters ``J`` (3 principal inertias, kg m^2, > 0) and ``Q`` (3 torque-noise
-    intensities, N^2 m^2 s, >= 0, diagonal noise covariance); the given values are
-    the defaults, overridable at propagation time.
+    Parameters
+    ----------
+    J : array_like (3,)
+        Principal inertias (kg m$^2$, $> 0$).
+    Q : array_like (3,)
+        Torque-noise intensities (N$^2$ m$^2$ s, $\ge 0$): the diagonal noise covariance.
+
+    Returns
+    -------
+    SDE
+        States `w1`, `w2`, `w3`; invariants `K` and `H2`. The values given are the
+        parameters' defaults, overridable at propagation time.
+
+    Examples
+    --------
+    >>> sde = rigid_body()
+    >>> sde.state_names, sorted(sde.invariants)
+    (('w1', 'w2', 'w3'), ['H2', 'K'])
     """
     w = ca.SX.sym("w", 3)
     Js = ca.SX.sym("J", 3)

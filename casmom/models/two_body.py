@@ -1,23 +1,31 @@
-"""Perturbed two-body problem: relative orbit under white-noise accelerations.
+r"""Perturbed two-body problem: relative orbit under white-noise accelerations.
 
-    dr = v dt,    dv = -mu r / |r|^3 dt + dB,    E[dB dB^T] = Q dt
+$$
+dr = v\,dt, \qquad dv = -\mu\,\frac{r}{|r|^3}\,dt + dB, \qquad \mathbb{E}[dB\,dB^\top] = Q\,dt .
+$$
 
-State ``x = (r, v)`` in R^6, ``f = (v, -mu r/|r|^3)``, ``g = [0; I3]`` (noise in the
-velocity only), so ``D = g Q g^T = [[0, 0], [0, Q]]``.  Invariants of the unperturbed
-orbit: the squared specific angular momentum ``h = |r x v|^2`` (a polynomial of
-degree 4) and the specific energy ``E = |v|^2/2 - mu/|r|`` (not a polynomial).
+State $x = (r, v) \in \mathbb{R}^6$, $f = (v, -\mu r/|r|^3)$, $g = [0;\ I_3]$ (noise in the
+velocity only), so $D = g Q g^\top = \begin{bmatrix} 0 & 0 \\ 0 & Q \end{bmatrix}$.
+Invariants of the unperturbed orbit: the squared specific angular momentum
+$h = |r \times v|^2$ (a polynomial of degree 4) and the specific energy
+$E = \frac12 |v|^2 - \mu/|r|$ (not a polynomial).
 
 Both generators are simple, whatever the closure:
 
-    L h = tr(Q)|r|^2 - r^T Q r     (degree 2: exact given the true second moments)
-    L E = tr(Q) / 2                (E_x^T f = 0 and E_vv = I: no closure at all)
+$$
+L h = \operatorname{tr}(Q)\,|r|^2 - r^\top Q r, \qquad L E = \tfrac12 \operatorname{tr} Q,
+$$
 
-The model is singular at ``r = 0`` (the drift divides by |r|^3); casmom reports
-initial moments or sigma points that reach it instead of passing NaNs on.  Default
-values: canonical units (mu = 1, distance unit DU and time unit TU such that the
-circular orbit of radius 1 has period 2 pi), ``Q = diag(1e-5, 2e-5, 4e-5)``.
-The objects returned also carry the paper's bounds on ``E[h]`` and ``E[h^2]``
-(:func:`casmom.bounds.angular_momentum_bounds`) as derived outputs.
+the first of degree 2 (exact given the true second moments), the second a constant
+($E_x^\top f = 0$ and $E_{vv} = I$: no closure at all).
+
+The model is singular at $r = 0$ (the drift divides by $|r|^3$); casmom reports
+initial moments or sigma points that reach it instead of passing NaNs on. Default
+values: canonical units ($\mu = 1$, distance unit DU and time unit TU such that the
+circular orbit of radius 1 has period $2\pi$), $Q = \operatorname{diag}(10^{-5}, 2\cdot
+10^{-5}, 4\cdot 10^{-5})$. The objects returned also carry the paper's bounds on
+$\mathbb{E}[h]$ and $\mathbb{E}[h^2]$
+([`angular_momentum_bounds`][casmom.bounds.angular_momentum_bounds]) as derived outputs.
 """
 
 from __future__ import annotations
@@ -42,19 +50,37 @@ DEFAULT_CASE = {
 
 
 def two_body(mu: float = DEFAULT_CASE["mu"], Q=DEFAULT_CASE["Q"]) -> SDE:
-    """Two-body SDE with state ``(rx, ry, rz, vx, vy, vz)``.
+    r"""Two-body SDE with state `(rx, ry, rz, vx, vy, vz)`.
 
     Parameters
     ----------
-    mu : gravitational parameter (> 0), default 1 (canonical units).
-    Q : acceleration-noise covariance: 3 values (a diagonal ``Q``, parameter of shape
-        (3,), >= 0) or a symmetric positive semi-definite 3x3 matrix (parameter of
-        shape (3, 3)); the shape of the value picks the parameter's shape.  Default
-        ``(1e-5, 2e-5, 4e-5)``.
+    mu : float
+        Gravitational parameter $\mu > 0$; default 1 (canonical units).
+    Q : array_like (3,) or (3, 3)
+        Acceleration-noise covariance: 3 values (a diagonal $Q$, parameter of shape (3,),
+        $\ge 0$) or a symmetric positive semi-definite 3x3 matrix (parameter of shape
+        (3, 3)); the shape of the value picks the parameter's shape. Default
+        `(1e-5, 2e-5, 4e-5)`.
+
+    Returns
+    -------
+    SDE
+        Invariants `h` and `E`; derived outputs the bounds on $\mathbb{E}[h]$, $\mathbb{E}[h^2]$.
+
+    Raises
+    ------
+    ValueError
+        If `Q` has another shape.
 
     Notes
     -----
     The values are the parameters' defaults, overridable at propagation time.
+
+    Examples
+    --------
+    >>> sde = two_body()
+    >>> sde.n, sorted(sde.invariants)
+    (6, ['E', 'h'])
     """
     Qv = np.asarray(Q, dtype=float)
     if Qv.shape == (3,):

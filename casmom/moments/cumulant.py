@@ -1,4 +1,4 @@
-"""The moment system of a cumulant-neglect closure: every central moment up to order $K$.
+r"""The moment system of a cumulant-neglect closure: every central moment up to order $K$.
 
 The closure itself (how a moment above $K$ is written in the tracked ones) is
 `casmom.closures.cumulant`. The system is built by `MomentSystem`'s one builder (the same open

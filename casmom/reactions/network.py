@@ -18,16 +18,36 @@ __all__ = ["Reaction", "ReactionNetwork"]
 
 @dataclass(frozen=True)
 class Reaction:
-    """One reaction ``sum_i nu_i X_i -> sum_i nu'_i X_i`` at rate ``rate``.
+    r"""One reaction $\sum_i \nu_i X_i \to \sum_i \nu'_i X_i$ at rate $k$.
 
-    ``reactants`` / ``products``: species name -> count (any non-negative integers, e.g.
-    ``{'A': 2}`` for ``2A``). ``rate``: a number, a parameter name of the network, or a
-    CasADi expression of the parameters. ``propensity``: replaces mass action, e.g. a Hill
-    function: a function ``(species, params) -> SX`` of two mappings (species name -> its
-    symbol, parameter name -> its symbol); by default mass action on molecule numbers with
-    system size ``Omega``::
+    Parameters
+    ----------
+    reactants, products : mapping of str to int
+        Species name $\to$ count $\nu_i$ (resp. $\nu'_i$), any non-negative integers (e.g.
+        `{"A": 2}` for $2A$).
+    rate : float, str or casadi.SX
+        $k$: a number, a parameter name of the network, or a CasADi expression of the
+        parameters.
+    propensity : callable, optional
+        Replaces mass action (e.g. a Hill function): a function `(species, params) -> SX` of
+        two mappings (species name $\to$ its symbol, parameter name $\to$ its symbol).
+    name : str
+        A label for messages.
 
-        a(x) = k Omega^(1 - order) prod_i x_i (x_i - 1) ... (x_i - nu_i + 1),  order = sum_i nu_i
+    Raises
+    ------
+    ValueError
+        If a count is not a non-negative integer.
+
+    Notes
+    -----
+    By default the propensity is mass action on molecule numbers with system size
+    $\Omega$:
+
+    $$
+    a(x) = k\,\Omega^{1 - o} \prod_i x_i (x_i - 1) \cdots (x_i - \nu_i + 1),
+    \qquad o = \sum_i \nu_i .
+    $$
     """
 
     reactants: Mapping[str, int]
@@ -45,11 +65,31 @@ class Reaction:
 
 @dataclass(frozen=True, eq=False)
 class ReactionNetwork:
-    """Species, reactions, parameters and the system size ``omega`` (a number, a
-    parameter name, or None for 1).
+    r"""Species, reactions, parameters and the system size.
 
-    ``x`` is the vector of molecule numbers (the species symbols, in ``species`` order);
-    ``stoichiometry`` is the ``(n, R)`` integer matrix ``S`` with ``S[:, r] = nu'_r - nu_r``.
+    Parameters
+    ----------
+    species : sequence of str
+        Unique species names; the state $x$ (`state`) holds their molecule numbers in this
+        order.
+    reactions : sequence of Reaction
+        At least one; every species they name must be declared.
+    params : sequence of Param
+        The parameters rates and propensities refer to.
+    omega : float, str or None
+        The system size $\Omega$: a number, a parameter name, or `None` for 1.
+    name : str
+        Used in the names of the processes (`"<name> (CME)"`, `"<name> (CLE)"`).
+
+    Raises
+    ------
+    ValueError
+        Duplicate or unknown species, no reactions.
+
+    Notes
+    -----
+    `stoichiometry` is the $(n, R)$ integer matrix $S$ with $S_{:,r} = \nu'_r - \nu_r$, and
+    `propensities()` the vector $a(x)$ of the $R$ reactions.
     """
 
     species: Sequence[str]
@@ -81,7 +121,7 @@ class ReactionNetwork:
 
     @property
     def stoichiometry(self) -> np.ndarray:
-        """``S (n, R)``: net change of each species in each reaction."""
+        """$S$, (n, R): the net change of each species in each reaction."""
         S = np.zeros((self.n, len(self.reactions)), dtype=int)
         for k, r in enumerate(self.reactions):
             for i, sp in enumerate(self.species):
@@ -97,7 +137,15 @@ class ReactionNetwork:
         return ca.SX(v)
 
     def propensities(self) -> ca.SX:
-        """``a (R, 1)``: each reaction's propensity (mass action unless the reaction gives one)."""
+        """$a(x)$, (R, 1): each reaction's propensity (mass action unless the reaction gives one).
+
+        Raises
+        ------
+        TypeError
+            If a reaction's `propensity` is not callable.
+        ValueError
+            If a rate names an undeclared parameter.
+        """
         x = self.state
         omega = ca.SX(1) if self.omega is None else self._value(self.omega)
         out = []
@@ -119,9 +167,22 @@ class ReactionNetwork:
 
     # -- the two processes -----------------------------------------------------------------
     def cme(self, *, invariants: Mapping[str, ca.SX] | None = None) -> SDE:
-        """The chemical master equation as a jump process: its moment equations (through
-        :func:`casmom.make_system`) are the master equation's, exact for polynomial
-        propensities up to the closure of the moments above the tracked order."""
+        """The chemical master equation as a jump process.
+
+        Its moment equations (through [`make_system`][casmom.moments.make_system]) are the
+        master equation's, exact for polynomial propensities up to the closure of the moments
+        above the tracked order.
+
+        Parameters
+        ----------
+        invariants : mapping of str to casadi.SX, optional
+            Passed to the [`SDE`][casmom.sde.SDE].
+
+        Returns
+        -------
+        SDE
+            With `jumps` $(S_{:,r}, a_r)$, states named after the species.
+        """
         a = self.propensities()
         S = self.stoichiometry
         jumps = tuple((S[:, r], a[r]) for r in range(S.shape[1]))
@@ -129,12 +190,26 @@ class ReactionNetwork:
                    name=f"{self.name} (CME)", invariants=dict(invariants or {}))
 
     def cle(self, *, invariants: Mapping[str, ca.SX] | None = None) -> SDE:
-        """The chemical Langevin equation ``dx = S a dt + S diag(sqrt(a)) dB``.
+        r"""The chemical Langevin equation
 
-        Its ``diffusion_matrix`` is the polynomial ``S diag(a) S^T`` (what every closure
-        uses); its ``g`` takes ``sqrt(max(a, 0))``, so the Monte Carlo can sample states where
-        the approximation drives a propensity below zero (where the CLE itself is undefined:
-        such paths are an artefact of the approximation, not of the network)."""
+        $$
+        dx = S a(x)\,dt + S \operatorname{diag}\big(\sqrt{a(x)}\big)\,dB .
+        $$
+
+        Its `diffusion_matrix` is the polynomial $S \operatorname{diag}(a) S^\top$ (what every
+        closure uses); its $g$ takes $\sqrt{\max(a, 0)}$, so the Monte Carlo can sample states
+        where the approximation drives a propensity below zero (where the CLE itself is
+        undefined: such paths are an artefact of the approximation, not of the network).
+
+        Parameters
+        ----------
+        invariants : mapping of str to casadi.SX, optional
+            Passed to the [`SDE`][casmom.sde.SDE].
+
+        Returns
+        -------
+        SDE
+        """
         a = self.propensities()
         S = ca.DM(self.stoichiometry)
         g = ca.mtimes(S, ca.diag(ca.sqrt(ca.fmax(a, 0))))
@@ -144,5 +219,6 @@ class ReactionNetwork:
 
     def ssa(self, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
             max_events: int = 10**8):
-        """Exact stochastic simulation (Gillespie's direct method), see :func:`casmom.reactions.ssa`."""
+        """Exact stochastic simulation (Gillespie's direct method): [`ssa`][casmom.reactions.ssa.ssa]
+        of this network, with the same arguments."""
         return ssa(self, t, x0=x0, samples=samples, seed=seed, params=params, max_events=max_events)

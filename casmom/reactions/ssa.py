@@ -1,13 +1,19 @@
-"""Gillespie's direct method, vectorized over paths.
+r"""Gillespie's direct method, vectorized over paths.
 
-Every path carries its state ``x`` (molecule numbers), its time and the index of the next
+Every path carries its state $x$ (molecule numbers), its time and the index of the next
 output time; one iteration fires one reaction in every path that has not passed the last
-output time: waiting time ``tau = -log(u1) / a0`` with ``a0 = sum_r a_r(x)``, reaction ``r``
-the first with ``sum_{j<=r} a_j > u2 a0``. Propensities are evaluated for all paths at once
-by the lowered numpy form of the network's CasADi expressions (:mod:`casmom.montecarlo.lower`).
+output time: with $u_1, u_2 \sim \mathcal{U}(0, 1)$, the waiting time is
 
-Random numbers come from one ``numpy.random.Generator`` per block of paths, seeded from
-``numpy.random.SeedSequence(seed)`` spawned per block, so a path's draws do not depend on
+$$
+\tau = -\frac{\ln u_1}{a_0}, \qquad a_0 = \sum_r a_r(x),
+$$
+
+and the reaction $r$ the first with $\sum_{j \le r} a_j > u_2\, a_0$. Propensities are
+evaluated for all paths at once by the lowered numpy form of the network's CasADi
+expressions (`casmom.montecarlo.lower`).
+
+Random numbers come from one `numpy.random.Generator` per block of `SSA_BLOCK` paths, seeded
+from `numpy.random.SeedSequence(seed)` spawned per block, so a path's draws do not depend on
 how many paths run with it.
 """
 
@@ -30,13 +36,39 @@ SSA_BLOCK = 1024
 
 def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
         max_events: int = 10**8) -> MonteCarloResult:
-    """Exact sample moments of ``network``'s master equation at the output times ``t``.
+    """Exact sample moments of a network's master equation at the output times.
 
-    ``x0``: initial molecule numbers (n,) (a deterministic start). Returns a
-    :class:`~casmom.MonteCarloResult` (means, covariances and their standard errors, the
-    paths at the output times in ``paths``), so :func:`casmom.validate` compares a closure of
-    the master equation with it. ``max_events`` bounds the reactions fired over all paths
-    (an explosive network fails with a message, not a hang).
+    Parameters
+    ----------
+    network : ReactionNetwork
+        The network.
+    t : array_like (nt,)
+        Output times, strictly increasing.
+    x0 : array_like (n,)
+        Initial molecule numbers (a deterministic start): non-negative integers.
+    samples : int
+        Paths, at least 2.
+    seed : int
+        Seed of the random streams (one per block of `SSA_BLOCK` paths).
+    params : mapping, optional
+        Parameter values (default: the network's defaults).
+    max_events : int
+        Bound on the reactions fired over all paths: an explosive network fails with a
+        message, not a hang.
+
+    Returns
+    -------
+    MonteCarloResult
+        Means, covariances and their standard errors, the paths at the output times in
+        `paths`; so [`validate`][casmom.validate.validate] compares a closure of the master
+        equation with it.
+
+    Raises
+    ------
+    ValueError
+        A bad time grid, sample count or `x0`.
+    RuntimeError
+        More than `max_events` reactions fired.
     """
     t = check_time_grid(t)
     samples = positive_int("samples", samples, minimum=2)
@@ -72,7 +104,7 @@ def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object]
 
 
 def _simulate_block(prop, S, pvec, x0, t, rng, out, budget) -> int:
-    """Fill ``out (nt, P, n)`` with the states of ``P`` paths at the output times; returns
+    """Fill `out (nt, P, n)` with the states of `P` paths at the output times; returns
     the number of reactions fired."""
     nt, P, n = out.shape
     R = S.shape[1]
