@@ -44,7 +44,11 @@ nav:
       - casmom.codegen: api/codegen.md
       - casmom.bounds: api/bounds.md
       - casmom.models: api/models.md
+      - casmom.reactions: api/reactions.md
       - casmom.plot: api/plot.md
+      - casmom.checks: api/checks.md
+      - casmom.status: api/status.md
+      - casmom.files, casmom.versions: api/files.md
   - Errata: errata.md
   - casmom and the peers: peers.md
   - Conventions: conventions.md
