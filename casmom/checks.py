@@ -297,7 +297,7 @@ def check_memory(parts: Mapping[str, int], memory_limit, *, who: str, fix: str) 
     ----------
     parts : mapping of str to int
         Bytes per labelled part of the run (the message lists them).
-    memory_limit : int, float or None
+    memory_limit : float or None
         Bytes; `None` means `DEFAULT_MEMORY_FRACTION` (one half) of physical memory (8 GiB
         assumed where the platform does not say).
     who : str

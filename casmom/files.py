@@ -117,7 +117,7 @@ def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[Path], N
     ----------
     path : str or os.PathLike
         The target file.
-    data : str, bytes or callable
+    data : str or bytes or callable
         Text (written as UTF-8), bytes, or a function that writes a given `pathlib.Path`.
 
     Returns

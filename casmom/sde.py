@@ -528,7 +528,7 @@ class SDE:
         ----------
         mean0 : array_like (n,)
             The initial mean $m_0$.
-        cov0 : float, array_like (n,) or (n, n)
+        cov0 : float or array_like (n,) or (n, n)
             The initial covariance $P_0$: a scalar (times $I$), $n$ variances (diagonal) or
             an (n, n) symmetric positive semi-definite matrix.
 

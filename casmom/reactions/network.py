@@ -25,7 +25,7 @@ class Reaction:
     reactants, products : mapping of str to int
         Species name $\to$ count $\nu_i$ (resp. $\nu'_i$), any non-negative integers (e.g.
         `{"A": 2}` for $2A$).
-    rate : float, str or casadi.SX
+    rate : float or str or casadi.SX
         $k$: a number, a parameter name of the network, or a CasADi expression of the
         parameters.
     propensity : callable, optional
@@ -76,7 +76,7 @@ class ReactionNetwork:
         At least one; every species they name must be declared.
     params : sequence of Param
         The parameters rates and propensities refer to.
-    omega : float, str or None
+    omega : float or str or None
         The system size $\Omega$: a number, a parameter name, or `None` for 1.
     name : str
         Used in the names of the processes (`"<name> (CME)"`, `"<name> (CLE)"`).
