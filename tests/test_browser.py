@@ -40,6 +40,19 @@ SITE_PAGES = [
     "api/moments/",
     "api/algebra/",
     "api/bounds/",
+    "sweeps/",
+    "montecarlo/",
+    "reactions/",
+    "peers/",
+    "conventions/",
+    "api/sde/",
+    "api/invariants/",
+    "api/solution/",
+    "api/validate/",
+    "api/models/",
+    "api/reactions/",
+    "api/plot/",
+    "api/checks/",
 ]
 
 #: visible text that is not typeset math: code, scripts, and KaTeX's own output (whose
@@ -137,7 +150,8 @@ def test_site_page_renders(driver, site, page):
     _check_page(state, page or "index")
     outside = [r for r in state["resources"] if not r.startswith((site, "data:"))]
     assert not outside, f"{page or 'index'}: fetched from outside the site: {outside}"
-    if page in ("theory/", "cumulant/", "two_body/", "errata/", "api/closures/", "api/moments/", "api/algebra/"):
+    if page in ("theory/", "cumulant/", "two_body/", "errata/", "montecarlo/", "reactions/", "api/closures/",
+                "api/moments/", "api/algebra/", "api/sde/", "api/invariants/", "api/models/", "api/reactions/"):
         assert state["typeset"] >= 10, f"{page}: only {state['typeset']} equations typeset"
     if page in ("getting_started/", "rigid_body/", "two_body/", "cumulant/"):
         assert state["images"], f"{page}: its figures are missing"
