@@ -17,7 +17,7 @@ s^2 = \ln\Big(1 + \frac{v}{m^2}\Big), \qquad \mu = \ln m - \frac{s^2}{2}, \qquad
 \big[e^{\mu - b s},\ e^{\mu + b s}\big]
 $$
 
--- positive, and wider above the mean than below, as a skewed non-negative quantity is. A
+This band is positive, and wider above the mean than below, as a skewed non-negative quantity is. A
 Gaussian band of a quantity not known to be non-negative that crosses zero below a
 non-negative mean says so in its legend.
 
