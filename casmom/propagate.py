@@ -1,7 +1,23 @@
-"""Propagate a moment system with CVODES (through CasADi) over a user time grid."""
+"""Propagate a moment system with CVODES (through CasADi) over a user time grid.
+
+One solve is one CasADi call (:class:`_Plan`, built once per system, time grid and solver):
+the start checks (``Q(t0)`` and ``cov0`` symmetric PSD, finite initial moments and rates),
+the integration, the unpacking into ``mean``/``cov``/invariants and the per-output checks
+(``Sigma(t)`` PSD; for a closure with a realizability test, that test) all run inside it,
+written straight into numpy memory.  Whatever fails there is redone by the slow path, which
+gives the exact diagnosis: the inputs are checked in numpy (same messages as before), and an
+integrator failure is localized interval by interval.
+
+Every solve also carries an estimate of the closure's own error (``error_estimate=True``):
+the same problem solved alongside with the closure's refinement
+(:meth:`~casmom.closures.Closure.refinement`), ``Solution.error = |refined - closure|``.
+"""
 
 from __future__ import annotations
 
+import io
+import re
+import sys
 import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -10,15 +26,31 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .checks import check_covariance, check_time_grid, cvodes_failure_cause, first_not_psd
+from .checks import (
+    PSD_EPS_FACTOR,
+    SYMMETRY_RTOL,
+    check_covariance,
+    check_time_grid,
+    cvodes_failure_cause,
+    first_not_psd,
+)
+from .closures import resolve_closure
 from .codegen.compiler import compiled_dae
 from .moments import MomentSystem, make_system
 from .sde import SDE
-from .solution import InvariantMoments, Solution
+from .solution import ErrorEstimate, InvariantError, InvariantMoments, Solution
 from .status import Status
 from .versions import versions
 
-__all__ = ["Cvodes", "propagate", "IntegrationError", "CovarianceNotPSDWarning", "initial_moments"]
+__all__ = [
+    "Cvodes",
+    "propagate",
+    "IntegrationError",
+    "CovarianceNotPSDWarning",
+    "NotRealizableWarning",
+    "ClosureErrorWarning",
+    "initial_moments",
+]
 
 
 class IntegrationError(RuntimeError):
@@ -31,6 +63,14 @@ class IntegrationError(RuntimeError):
 
 class CovarianceNotPSDWarning(UserWarning):
     """The propagated covariance lost positive semi-definiteness."""
+
+
+class NotRealizableWarning(UserWarning):
+    """The tracked moments of a closure stopped being those of any distribution."""
+
+
+class ClosureErrorWarning(UserWarning):
+    """The estimated error of the closure exceeds ``error_threshold`` (or cannot be estimated)."""
 
 
 @dataclass(frozen=True)
@@ -81,8 +121,6 @@ class Cvodes:
         return opts
 
 
-
-
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
     """The packed initial moment vector ``m0`` for ``X0 ~ N(mean0, cov0)``."""
     values = system.sde.resolve_params(params)
@@ -109,31 +147,541 @@ def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.n
     return system.initial(mean0, cov0, pvec).full().ravel()
 
 
-def _run_integrator(F: ca.Function, m0: np.ndarray, pvec: np.ndarray, nt: int) -> np.ndarray:
-    """``F(x0=m0, p=pvec)['xf']`` as an array ``(size, nt - 1)``, written by CasADi straight
-    into numpy memory: converting the DM result costs more than the solve itself
-    (about 0.45 ms against 0.3 ms for the paper's case)."""
-    buf, run = F.buffer()
-    x0 = np.ascontiguousarray(m0, dtype=float)
-    p = np.ascontiguousarray(pvec, dtype=float)
-    out = np.empty((nt - 1, x0.size))  # row-major (nt-1, size) is CasADi's column-major (size, nt-1)
-    buf.set_arg(F.index_in("x0"), memoryview(x0))
-    buf.set_arg(F.index_in("p"), memoryview(p))
-    buf.set_res(F.index_out("xf"), memoryview(out))
-    run()
-    if not buf.ret():
-        return out.T
-    raise RuntimeError(f"integrator returned status {buf.ret()}")
+# -- symbolic checks (SX), evaluated inside the one CasADi call of a solve --------------------
+def _positive_definite(S: ca.SX) -> ca.SX:
+    """1 where the symmetric ``S`` is positive definite (every Cholesky pivot > 0), else 0."""
+    n = S.shape[0]
+    L: dict[tuple[int, int], ca.SX] = {}
+    ok = ca.SX(1)
+    for j in range(n):
+        d = S[j, j] - sum((L[j, k] ** 2 for k in range(j)), ca.SX(0))
+        ok = ca.logic_and(ok, d > 0)
+        r = ca.sqrt(ca.fmax(d, 1e-300))
+        for i in range(j + 1, n):
+            L[i, j] = (S[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), ca.SX(0))) / r
+    return ok
 
 
-def _integrator(system: MomentSystem, t: np.ndarray, solver: Cvodes) -> ca.Function:
-    def build():
-        dae = compiled_dae(system.rhs, system.cache.compiled) if solver.compiled else system.dae()
-        return ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
+def _finite(v: ca.SX) -> ca.SX:
+    """1 where every entry of ``v`` is finite (``x - x == 0`` fails for NaN and inf)."""
+    v = ca.vec(v)
+    ok = ca.SX(1)
+    for i in range(v.numel()):
+        ok = ca.logic_and(ok, (v[i] - v[i]) == 0)
+    return ok
 
-    return system.cache.integrator((t.tobytes(), solver), build)
+
+def _covariance_ok(S: ca.SX) -> ca.SX:
+    """Sufficient for :func:`casmom.checks.check_covariance` to accept ``S`` (finite,
+    symmetric within ``SYMMETRY_RTOL``, ``S + tol I`` positive definite with its ``tol``)."""
+    n = S.shape[0]
+    scale = ca.fmax(ca.mmax(ca.fabs(S)), np.finfo(float).tiny)
+    asym = ca.mmax(ca.fabs(S - S.T))
+    tol = PSD_EPS_FACTOR * np.finfo(float).eps * scale * n
+    sym = 0.5 * (S + S.T) + tol * ca.SX.eye(n)
+    return ca.logic_and(ca.logic_and(_finite(S), asym <= SYMMETRY_RTOL * scale), _positive_definite(sym))
 
 
+def _realizability_shift(d, atol: float, rtol: float, N: int):
+    """The diagonal shift of the normalized moment matrix below which a negative eigenvalue
+    is the integrator's error, not the closure's: ``100 atol / d_i + 1e3 rtol N``."""
+    return 100 * atol / d + 1e3 * rtol * N
+
+
+def _realizable_sx(R: ca.SX, atol: float, rtol: float) -> ca.SX:
+    """1 where the moment matrix ``R`` is PSD within the integrator's error: its diagonal not
+    negative beyond it and ``D^-1/2 R D^-1/2 + shift`` positive definite."""
+    N = R.shape[0]
+    d = ca.diag(R)
+    dp = ca.fmax(d, 1e-300)
+    ok = _finite(R)
+    for i in range(N):
+        ok = ca.logic_and(ok, d[i] >= -(100 * atol + 1e3 * rtol * ca.fabs(d[i])))
+    s = 1 / ca.sqrt(dp)
+    S = R * ca.mtimes(s, s.T) + ca.diag(_realizability_shift(dp, atol, rtol, N))
+    return ca.logic_and(ok, _positive_definite(S))
+
+
+def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy twin of :func:`_realizable_sx` over a stack ``R (k, N, N)``: per matrix whether it
+    passes, and the smallest eigenvalue of ``D^-1/2 R D^-1/2`` (for the message)."""
+    N = R.shape[-1]
+    d = np.diagonal(R, axis1=1, axis2=2)
+    finite = np.isfinite(R).all(axis=(1, 2))
+    R = np.where(finite[:, None, None], R, 0.0)
+    dp = np.maximum(d, 1e-300)
+    s = 1 / np.sqrt(dp)
+    S = R * s[:, :, None] * s[:, None, :]
+    lam = np.linalg.eigvalsh(S)[:, 0]
+    shifted = np.linalg.eigvalsh(S + np.einsum("ki,ij->kij", _realizability_shift(dp, atol, rtol, N), np.eye(N)))[:, 0]
+    ok = finite & (d >= -(100 * atol + 1e3 * rtol * np.abs(d))).all(axis=1) & (shifted > 0)
+    return ok, np.where(finite, lam, np.nan)
+
+
+# -- one solve -------------------------------------------------------------------------------
+class _Plan:
+    """Everything a solve on one (system, time grid, solver) reuses: the integrator, the one
+    composite CasADi Function ``G(mean0, cov0, p) -> (flags (4), M, real)`` with its buffer
+    (written straight into numpy memory), the index maps that unpack ``M`` with one gather,
+    and the default parameter vector.
+
+    ``flags``: ``Q(t0)`` ok, ``cov0`` ok, ``m0`` finite, ``d/dt m(t0)`` finite (sufficient
+    conditions of the exact start checks); ``M (size, nt)``: the packed moments at every
+    output time (CasADi writes its transpose, so each moment's series is a contiguous row); ``real (nt,)``: the closure's realizability test per output (1 without one).
+    The covariance check of every output runs in numpy (:func:`_psd_fast`): a CasADi map
+    over the output times costs more per column than the whole check in numpy.
+    """
+
+    def __init__(self, system: MomentSystem, t: np.ndarray, solver: Cvodes):
+        sde = system.sde
+        n, size, nt = system.n, system.size, len(t)
+        self.nt, self.n, self.size = nt, n, size
+        self.t0 = float(t[0])
+        self.solver_meta = {"name": "cvodes", **asdict(solver)}
+        self.defaults = sde.resolve_params(None) if all(p.default is not None for p in sde.params) else None
+        self.default_pvec = sde.flat_params(self.defaults) if self.defaults is not None else None
+        self.realizability = system.closure.realizability(system)
+        tri = [(i, j) for j in range(n) for i in range(j + 1)]
+        idx = np.empty((n, n), dtype=np.intp)
+        for k, (i, j) in enumerate(tri):
+            idx[i, j] = idx[j, i] = n + k
+        self.cov_index = idx
+        self.diag_cols = np.array([n + tri.index((i, i)) for i in range(n)])
+        base = n + len(tri)
+        self.inv_cols = [(base + 2 * k, base + 2 * k + 1) for k in range(len(system.invariant_names))]
+        if solver.compiled:
+            dae = compiled_dae(system.rhs, system.cache.compiled)
+        else:
+            dae = system.dae()
+        self.integrator = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
+
+        start = _start_function(system)
+        mu0 = ca.MX.sym("mean0", n)
+        c0 = ca.MX.sym("cov0", n, n)
+        p = ca.MX.sym("p", sde.param_vector.shape[0])
+        _, m0, _, start_flags = start(self.t0, mu0, c0, p)
+        xf = self.integrator(x0=m0, p=p)["xf"]
+        M = ca.horzcat(m0, xf)
+        outs, names = [start_flags, M.T], ["flags", "M"]
+        if self.realizability is not None:
+            m = ca.SX.sym("m", size)
+            ok = _realizable_sx(self.realizability.matrix(m), solver.atol, solver.rtol)
+            outs.append(ca.Function("realizable", [m], [ok]).map(nt)(M))
+            names.append("real")
+        self.G = ca.Function("solve", [mu0, c0, p], outs, ["mean0", "cov0", "p"], names)
+        self.buf, self.run = self.G.buffer()
+
+    def __call__(self, mean0: np.ndarray, cov0: np.ndarray, pvec: np.ndarray):
+        """``(flags, M, real)`` as numpy arrays (``real`` None without a realizability test), or
+        ``None`` where CasADi fails (its printout collected, not shown: the slow path gives
+        the diagnosis)."""
+        flags = np.empty(4)
+        M = np.empty((self.size, self.nt))
+        real = np.empty(self.nt) if self.realizability is not None else None
+        buf = self.buf
+        mean0 = np.ascontiguousarray(mean0, dtype=float)
+        cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
+        pvec = np.ascontiguousarray(pvec, dtype=float)
+        buf.set_arg(0, memoryview(mean0))
+        buf.set_arg(1, memoryview(cov0))
+        buf.set_arg(2, memoryview(pvec))
+        buf.set_res(0, memoryview(flags))
+        buf.set_res(1, memoryview(M))
+        if real is not None:
+            buf.set_res(2, memoryview(real))
+        old, sys.stderr = sys.stderr, io.StringIO()
+        try:
+            self.run()
+        except RuntimeError:
+            return None
+        finally:
+            sys.stderr = old
+        if buf.ret():
+            return None
+        return flags, M, real
+
+    def unpack(self, M: np.ndarray):
+        """``mean (nt, n)`` (a view), ``cov (nt, n, n)`` (one gather, a transposed view) and per
+        invariant ``(E[U], Var U, E[U^2])`` (views but the last) from ``M (size, nt)``."""
+        mean = M[: self.n].T
+        cov = M[self.cov_index].transpose(2, 0, 1)
+        inv = []
+        for a, b in self.inv_cols:
+            e, v = M[a], M[b]
+            inv.append((e, v, v + e * e))
+        return mean, cov, inv
+
+
+def _psd_fast(M: np.ndarray, n: int, cov_index: np.ndarray) -> bool:
+    """True when every covariance of the trajectory ``M (size, nt)`` is positive definite: an
+    elementwise LDL^T factorization on the packed rows (about n^3/6 array operations of
+    length nt, no matrices built; every pivot ``d_j > 0``).  Sufficient for
+    :func:`casmom.checks.first_not_psd` to pass (it only adds a tolerance); False means
+    "check exactly" (a singular or indefinite covariance, a NaN, or n > 8)."""
+    if n > 8:
+        return False
+    a = [[M[cov_index[i, j]] for j in range(n)] for i in range(n)]
+    u: dict = {}  # u[i, j] = L[i, j] d[j]
+    low: dict = {}  # L[i, j]
+    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: caught below
+        d = []
+        for j in range(n):
+            dj = a[j][j]
+            for k in range(j):
+                dj = dj - low[j, k] * u[j, k]
+            d.append(dj)
+            for i in range(j + 1, n):
+                uij = a[i][j]
+                for k in range(j):
+                    uij = uij - low[i, k] * u[j, k]
+                u[i, j] = uij
+                low[i, j] = uij / dj
+        smallest = d[0]
+        for dj in d[1:]:
+            smallest = np.minimum(smallest, dj)
+        return bool((smallest > 0).all())  # NaN propagates through minimum: False
+
+
+def _plan(system: MomentSystem, t: np.ndarray, key: bytes, solver: Cvodes) -> _Plan:
+    return system.cache.integrator((key, solver), lambda: _Plan(system, t, solver))
+
+
+def _start_function(system: MomentSystem) -> ca.Function:
+    """``(t0, mean0, cov0, p) -> (Q(t0, p), m0, d/dt m(t0), flags (4))``, built once per system:
+    flags are the sufficient conditions of the start checks (Q ok, cov0 ok, m0 finite, rate
+    finite); the exact checks run in numpy only when one fails."""
+    cache = system.cache
+    if cache.start is None:
+        sde = system.sde
+        t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
+        p = ca.SX.sym("p", sde.param_vector.shape[0])
+        q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
+        m = system.initial(mu0, c0, p)
+        rate = system.rhs(t, m, p)
+        flags = ca.vertcat(_covariance_ok(q), _covariance_ok(c0), _finite(m), _finite(rate))
+        cache.start = ca.Function("start", [t, mu0, c0, p], [q, m, rate, flags])
+    return cache.start
+
+
+@dataclass
+class _Run:
+    """The outcome of one solve before it becomes a :class:`Solution`."""
+
+    t: np.ndarray
+    M: np.ndarray  # (size, nt)
+    mean: np.ndarray
+    cov: np.ndarray
+    inv: list  # per invariant (E[U], Var U, E[U^2]), each (nt,)
+    status: Status
+    message: str
+    values: dict
+    pvec: np.ndarray
+    warning: type | None = None
+    solver_meta: dict | None = None
+
+
+def _fast_state(n: int, mean0, cov0) -> tuple[np.ndarray, np.ndarray] | None:
+    """``mean0 (n,)``, ``cov0 (n, n)`` as float arrays when their shapes are right (the values are
+    checked inside the solve), else None (then :meth:`SDE.initial_state` raises the message)."""
+    try:
+        mean0 = np.asarray(mean0, dtype=float)
+        cov0 = np.asarray(cov0, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if cov0.ndim == 0:
+        cov0 = float(cov0) * np.eye(n)
+    elif cov0.shape == (n,):
+        cov0 = np.diag(cov0)
+    if mean0.shape != (n,) or cov0.shape != (n, n):
+        return None
+    return mean0, cov0
+
+
+def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run:
+    """One solve: the fast path (one CasADi call), and the slow path where it reports a problem."""
+    sde = system.sde
+    try:
+        ta = np.asarray(t, dtype=float)
+        plan = system.cache.integrators.get((ta.tobytes(), solver)) if ta.ndim == 1 else None
+    except (TypeError, ValueError):
+        plan = None
+    if plan is None:  # a cached grid was checked when its plan was built
+        t = check_time_grid(t)
+        plan = _plan(system, t, t.tobytes(), solver)
+    else:
+        t = ta
+    if params is None and plan.defaults is not None:
+        values, pvec = plan.defaults, plan.default_pvec
+    else:
+        values = sde.resolve_params(params)
+        pvec = sde.flat_params(values)
+    state = _fast_state(system.n, mean0, cov0)
+    out = None if state is None else plan(state[0], state[1], pvec)
+    if out is None or not out[0].all():
+        # A start check failed (or its shape): the exact checks raise their message here.
+        m0 = _start(system, float(t[0]), mean0, cov0, pvec)
+        if out is None:
+            return _failed(system, t, m0, values, pvec, solver, plan.solver_meta)
+    _, M, real = out
+    mean, cov, inv = plan.unpack(M)
+    status, message, warning = Status.SUCCESS, "", None
+    stop = len(t)
+    if real is not None and not real.all():
+        k = int(np.flatnonzero(real == 0)[0])
+        status, warning = Status.NOT_REALIZABLE, NotRealizableWarning
+        message = _not_realizable_message(system, plan, M[:, k], t, k, solver)
+        stop = k
+    if not _psd_fast(M[:, :stop], system.n, plan.cov_index):
+        bad = first_not_psd(cov[:stop], solver.atol, solver.rtol)
+        if bad is not None:
+            k, lam = bad
+            if plan.realizability is not None:  # the covariance is part of a closure's realizability test
+                status, warning, stop = Status.NOT_REALIZABLE, NotRealizableWarning, k
+                message = _not_realizable_message(system, plan, M[:, k], t, k, solver, covariance=lam)
+            else:
+                status, warning = Status.COVARIANCE_NOT_PSD, CovarianceNotPSDWarning
+                message = (
+                    f"covariance lost positive semi-definiteness at t = {t[k]:g} (smallest eigenvalue "
+                    f"{lam:.3g}); the {_spec(system)!r} closure is likely inadequate here, or the "
+                    f"tolerances too loose for the covariance's scale"
+                )
+    if stop < len(t):
+        stop = max(stop, 1)
+        inv = [(e[:stop], v[:stop], e2[:stop]) for e, v, e2 in inv]
+        return _Run(t[:stop], M[:, :stop], mean[:stop], cov[:stop], inv, status, message, values, pvec,
+                    warning, plan.solver_meta)
+    return _Run(t, M, mean, cov, inv, status, message, values, pvec, warning, plan.solver_meta)
+
+
+def _spec(system) -> str:
+    d = system.closure.describe()
+    return str(d.get("spec", d.get("name", system.closure.name)))
+
+
+def _not_realizable_message(system, plan, m, t, k, solver, *, covariance=None, between=None) -> str:
+    label = plan.realizability.label
+    if covariance is not None:
+        what = f"the covariance has a negative eigenvalue ({covariance:.3g})"
+    else:
+        R = np.array(plan.realizability.matrix(m), dtype=float)[None]
+        _, lam = _realizable_np(R, solver.atol, solver.rtol)
+        what = f"the {label} has a negative eigenvalue ({lam[0]:.3g} relative to its diagonal)"
+    when = f"at t = {t[k]:g}" if between is None else f"at t = {between:.6g}, between the output times {t[k]:g} and {t[k + 1]:g}"
+    last = f"returned up to t = {t[k - 1]:g}" if k > 0 and between is None else f"returned up to t = {t[k]:g}"
+    return (
+        f"the moments tracked by the {_spec(system)!r} closure stopped being realizable {when}: {what}, so no "
+        f"distribution has these moments and the closure itself has failed here -- not the integrator or its "
+        f"tolerances; the solution is {last}. {Status.NOT_REALIZABLE.hint}"
+    )
+
+
+def _failed(system, t, m0, values, pvec, solver, solver_meta) -> _Run:
+    """The slow path of an integrator failure: localize it, and name the cause."""
+    M, message, status = _localize_failure(system, t, m0, pvec, solver)
+    mean, cov, inv = system.unpack(M)
+    inv = [(e, v, v + e**2) for e, v in inv.values()]
+    return _Run(t[: M.shape[1]], M, mean, cov, inv, status, message, values, pvec, None, solver_meta)
+
+
+# -- the entry point -------------------------------------------------------------------------
+def propagate(
+    system: MomentSystem | SDE,
+    t,
+    *,
+    mean0,
+    cov0,
+    params: Mapping[str, object] | None = None,
+    closure: str | None = None,
+    solver: Cvodes | None = None,
+    raise_on_failure: bool = True,
+    error_estimate: bool = True,
+    error_threshold: float = 0.05,
+) -> Solution:
+    """Integrate the moment ODE of ``system`` from ``X(t[0]) ~ N(mean0, cov0)`` over ``t``.
+
+    Parameters
+    ----------
+    system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
+    t : increasing 1-D array of output times (``t[0]`` is the initial time)
+    mean0 : (n,) initial mean
+    cov0 : scalar, (n,) variances, or (n, n) covariance
+    params : parameter values by name (defaults fill the rest)
+    solver : :class:`Cvodes` options
+    raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
+        if CVODES fails; otherwise return it with ``status='integrator_failed'``.
+    error_estimate : also solve with the closure's refinement (``cumulant:K -> K+1``;
+        ``gaussian``/``linearized`` -> ``cumulant:4`` on a polynomial model, the other of the
+        two on a non-polynomial one, a heuristic) and return ``Solution.error``, the entrywise
+        ``|refined - closure|`` of mean, covariance and invariant moments (zero for moments
+        the system propagates exactly; no second solve when all are).  ``False`` skips it.
+    error_threshold : a :class:`ClosureErrorWarning` when the worst estimated relative error
+        of a variance (``error.cov[k, i, i] / cov[k, i, i]``, and ``Var U`` of each invariant)
+        exceeds it (default 5 %).
+
+    Notes
+    -----
+    A covariance that stops being positive semi-definite gives
+    ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
+    first time, and the solution as computed.  A closure with a realizability test
+    (cumulant closures: the covariance; from order 4 the moment matrix of the monomials of
+    degree <= 2) that fails at an output time gives ``status='not_realizable'``, a
+    :class:`NotRealizableWarning`, and the solution up to the last realizable output; an
+    integrator failure preceded by such a violation is reported the same way (raised as
+    :class:`IntegrationError` when ``raise_on_failure``).
+    """
+    system, solver = system_and_solver(system, closure, solver, "propagate")
+    if not isinstance(error_estimate, bool):
+        raise TypeError(f"error_estimate must be True or False, got {error_estimate!r}")
+    if isinstance(error_threshold, bool) or not isinstance(error_threshold, (int, float)) or not error_threshold > 0:
+        raise ValueError(f"error_threshold must be a positive number (a relative error, e.g. 0.05), got {error_threshold!r}")
+    run = _solve(system, t, mean0, cov0, params, solver)
+    meta = {
+        **_static_meta(system),
+        "params": {k: v.tolist() for k, v in run.values.items()},
+        "mean0": np.asarray(mean0, float).tolist(),
+        "solver": run.solver_meta,
+        "versions": versions(),
+    }
+    error = None
+    failed = run.status == Status.INTEGRATOR_FAILED or (run.status == Status.NOT_REALIZABLE and run.warning is None)
+    if error_estimate and failed:
+        meta["error_estimate"] = {"estimator": "none", "note": "not estimated: the solve itself failed"}
+    elif error_estimate:
+        error, info = _error_estimate(system, run, mean0, cov0, params, solver, error_threshold)
+        meta["error_estimate"] = info
+        if info.get("warning"):
+            warnings.warn(info["warning"], ClosureErrorWarning, stacklevel=2)
+    sol = _solution(system, run, meta, error)
+    if failed:
+        if raise_on_failure:
+            raise IntegrationError(run.message, sol)
+        warnings.warn(run.message, RuntimeWarning, stacklevel=2)
+    elif run.warning is not None:
+        warnings.warn(run.message, run.warning, stacklevel=2)
+    return sol
+
+
+# -- the error estimate ----------------------------------------------------------------------
+def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
+    """``(ErrorEstimate | None, meta)`` of the closure of ``system`` on the solve ``run``."""
+    t = run.t
+    nt, n = len(t), system.n
+    exact = {e.name: e.exact for e in system.equations}
+    info: dict = {"threshold": float(threshold)}
+    inv_names = system.invariant_names
+    if system.exact:
+        err = ErrorEstimate(
+            np.zeros((nt, n)), np.zeros((nt, n, n)),
+            {u: InvariantError(np.zeros(nt), np.zeros(nt)) for u in inv_names},
+            "exact", None, float(t[-1]), 0.0,
+        )
+        info.update(estimator="exact", refinement=None, worst_relative_variance=0.0,
+                    note="every propagated moment is exact: zero error, no refinement solved")
+        return err, info
+    refined = _refined_system(system)
+    if not isinstance(refined, MomentSystem):
+        info.update(estimator="none", refinement=None, note=refined)
+        return None, info
+    if nt < 2:
+        info.update(estimator="none", refinement=_spec(refined), note="fewer than two output times reached")
+        return None, info
+    r = _solve(refined, t, mean0, cov0, params, solver)
+    k = len(r.t)
+    mean_r, cov_r = r.mean, r.cov
+    inv_r = _invariant_arrays(refined, r)
+    inv_b = _invariant_arrays(system, run)
+
+    def pad(a, shape):
+        out = np.full(shape, np.nan)
+        out[:k] = a
+        return out
+
+    e_mean = pad(np.abs(mean_r - run.mean[:k]), (nt, n))
+    e_cov = pad(np.abs(cov_r - run.cov[:k]), (nt, n, n))
+    names = system.state_names
+    for i in range(n):
+        if exact.get(f"mean[{names[i]}]"):
+            e_mean[:, i] = 0.0
+        for j in range(i, n):
+            if exact.get(f"cov[{names[i]},{names[j]}]"):
+                e_cov[:, i, j] = e_cov[:, j, i] = 0.0
+    inv_err = {}
+    for u in inv_names:
+        em = pad(np.abs(inv_r[u][0] - inv_b[u][0][:k]), (nt,))
+        ev = pad(np.abs(inv_r[u][1] - inv_b[u][1][:k]), (nt,))
+        if exact.get(f"{u}.mean"):
+            em[:] = 0.0
+        if exact.get(f"{u}.var"):
+            ev[:] = 0.0
+        inv_err[u] = InvariantError(em, ev)
+    worst, where = _worst_relative_variance(t, run.cov, e_cov, {u: (inv_b[u][1], inv_err[u].var) for u in inv_names}, names)
+    estimator = system.closure.estimator(system.sde)
+    err = ErrorEstimate(e_mean, e_cov, inv_err, estimator, _spec(refined), float(r.t[-1]), worst)
+    info.update(estimator=estimator, refinement=_spec(refined), worst_relative_variance=worst,
+                refinement_status=str(r.status), estimated_until=float(r.t[-1]))
+    if estimator == "heuristic":
+        info["note"] = (
+            f"|{_spec(refined)} - {_spec(system)}|: a scale of the closure's error from a closure of similar "
+            f"order, not a refinement of it (heuristic; see docs/error_estimate.md)"
+        )
+    what = f"|{_spec(refined)} - {_spec(system)}|" + (", a heuristic" if estimator == "heuristic" else "")
+    if worst > threshold:
+        info["warning"] = (
+            f"the estimated error of the {_spec(system)!r} closure reaches {worst:.1%} in {where} "
+            f"(estimate {what}), above error_threshold = {threshold:g}: the closure is likely inadequate "
+            f"here; try a higher-order or a mixture closure, or check with casmom.monte_carlo"
+        )
+    if k < nt:
+        info["warning"] = (info.get("warning", "") + "; " if info.get("warning") else "") + (
+            f"the error of the {_spec(system)!r} closure could not be estimated after t = {r.t[-1]:g}: its "
+            f"refinement {_spec(refined)!r} stopped there ({r.status}), which itself marks a regime where "
+            f"closures disagree (error set to NaN after it)"
+        )
+    return err, info
+
+
+def _refined_system(system: MomentSystem) -> MomentSystem | str:
+    """The system of the closure's refinement, built once per system (``cache.refinement``);
+    a string says why there is none."""
+    cache = system.cache.refinement
+    if "system" not in cache:
+        ref = system.closure.refinement(system.sde)
+        if ref is None:
+            cache["system"] = f"no refinement of the {_spec(system)!r} closure is known (cumulant orders refine up to 8)"
+        else:
+            try:
+                with warnings.catch_warnings():
+                    # the model's own warnings (an invariant that is not one, a non-polynomial
+                    # invariant's initial moments) were given when the system itself was built
+                    warnings.simplefilter("ignore")
+                    cache["system"] = make_system(system.sde, resolve_closure(ref))
+            except ValueError as exc:
+                cache["system"] = f"the refinement {ref!r} of the {_spec(system)!r} closure does not fit this model: {exc}"
+    return cache["system"]
+
+
+def _invariant_arrays(system, run: _Run) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    return {u: run.inv[k][:2] for k, u in enumerate(system.invariant_names)}
+
+
+def _worst_relative_variance(t, cov, e_cov, inv, names) -> tuple[float, str]:
+    """``max`` over output times of ``error(Var) / Var`` for every state variance and every
+    invariant's ``Var U`` (entries with a zero or non-finite variance or error skipped), and
+    where it is reached."""
+    best, where = 0.0, "no variance"
+    series = {f"Var {nm}": (cov[:, i, i], e_cov[:, i, i]) for i, nm in enumerate(names)}
+    series.update({f"Var {u}": v for u, v in inv.items()})
+    for label, (v, e) in series.items():
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.where((np.abs(v) > 0) & np.isfinite(e), e / np.abs(v), np.nan)
+        if np.isfinite(rel).any():
+            k = int(np.nanargmax(rel))
+            if rel[k] > best:
+                best, where = float(rel[k]), f"{label} at t = {t[k]:g}"
+    return best, where
+
+
+# -- failures --------------------------------------------------------------------------------
 def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
     """One interval ``[t0, t0 + h]`` as an integrator over ``tau in [0, 1]``, parameters
     ``(p, t0, h)``: lets the failure path find the interval where CVODES stops
@@ -148,101 +696,125 @@ def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
     return steppers[solver]
 
 
-def _likely_cause(last: np.ndarray, solver: Cvodes, casadi_msg: str) -> str:
-    return cvodes_failure_cause(casadi_msg, rtol=solver.rtol, atol=solver.atol,
-                                max_num_steps=solver.max_num_steps, last=last)
-
-
-def propagate(
-    system: MomentSystem | SDE,
-    t,
-    *,
-    mean0,
-    cov0,
-    params: Mapping[str, object] | None = None,
-    closure: str | None = None,
-    solver: Cvodes | None = None,
-    raise_on_failure: bool = True,
-) -> Solution:
-    """Integrate the moment ODE of ``system`` from ``X(t[0]) ~ N(mean0, cov0)`` over ``t``.
-
-    Parameters
-    ----------
-    system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
-    t : increasing 1-D array of output times (``t[0]`` is the initial time)
-    mean0 : (n,) initial mean
-    cov0 : scalar, (n,) variances, or (n, n) covariance
-    params : parameter values by name (defaults fill the rest)
-    solver : :class:`Cvodes` options
-    raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
-        if CVODES fails; otherwise return it with ``status='integrator_failed'``.
-
-    Notes
-    -----
-    A covariance that stops being positive semi-definite gives
-    ``status='covariance_not_psd'``, a :class:`CovarianceNotPSDWarning` naming the
-    first time, and the solution as computed.
-    """
-    system, solver = system_and_solver(system, closure, solver, "propagate")
-    sde = system.sde
-    t = check_time_grid(t)
-    values = sde.resolve_params(params)
-    pvec = sde.flat_params(values)
-    m0 = _start(system, float(t[0]), mean0, cov0, pvec)
-    meta = {
-        **_static_meta(system),
-        "params": {k: v.tolist() for k, v in values.items()},
-        "mean0": np.asarray(mean0, float).tolist(),
-        "solver": {"name": "cvodes", **asdict(solver)},
-        "versions": versions(),
-    }
-    status, message = Status.SUCCESS, ""
+def _quiet(step, **kw):
+    """``step(**kw)['xf']`` as an array, with CasADi's printout on failure collected, not
+    shown: returns ``(m, None)`` or ``(None, (exception text, printout))``."""
+    old, sys.stderr = sys.stderr, io.StringIO()
     try:
-        M = np.column_stack([m0, _run_integrator(_integrator(system, t, solver), m0, pvec, len(t))])
+        return np.array(step(**kw)["xf"]).ravel(), None
     except RuntimeError as exc:
-        M, message = _localize_failure(system, t, m0, pvec, solver, str(exc))
-        status = Status.INTEGRATOR_FAILED
-    sol = _solution(system, t[: M.shape[1]], M, status, message, meta)
-    if status == Status.INTEGRATOR_FAILED:
-        if raise_on_failure:
-            raise IntegrationError(message, sol)
-        warnings.warn(message, RuntimeWarning, stacklevel=2)
-        return sol
-    bad = first_not_psd(sol.cov, solver.atol, solver.rtol)
-    if bad is not None:
-        k, lam = bad
-        message = (
-            f"covariance lost positive semi-definiteness at t = {t[k]:g} (smallest eigenvalue "
-            f"{lam:.3g}); the {system.closure.name!r} closure is likely inadequate here, or the "
-            f"tolerances too loose for the covariance's scale"
-        )
-        warnings.warn(message, CovarianceNotPSDWarning, stacklevel=2)
-        sol = _solution(system, t, M, Status.COVARIANCE_NOT_PSD, message, meta)
-    return sol
+        return None, (str(exc), sys.stderr.getvalue())
+    finally:
+        sys.stderr = old
 
 
-def _localize_failure(system, t, m0, pvec, solver, casadi_msg):
+def _localize_failure(system, t, m0, pvec, solver):
+    """``(M (size, k), message, status)``: step interval by interval to the one where CVODES
+    stops, and name the cause: a realizability violation of the closure (before or inside
+    that interval), the closure's own explanation, a finite escape, or CVODES' message."""
     step = _stepper(system, solver)
+    real = system.closure.realizability(system)
     cols = [m0]
-    m = m0
     for k in range(len(t) - 1):
-        try:
-            m = np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))["xf"]).ravel()
-        except RuntimeError as exc:
-            casadi_msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else casadi_msg
-            cause = _closure_cause(system, t, k, cols[-1], pvec, step) or _likely_cause(m, solver, casadi_msg)
+        m, fail = _quiet(step, x0=cols[-1], p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))
+        if fail is None and np.all(np.isfinite(m)):
+            cols.append(m)
+            continue
+        M = np.column_stack(cols)
+        casadi_msg = ""
+        if fail is not None:
+            lines = fail[0].strip().splitlines()
+            casadi_msg = lines[-1] if lines else ""
+        reached, m_reached = _last_reached(step, cols[-1], pvec, t[k], t[k + 1])
+        if real is not None:
+            found = _first_unrealizable(system, real, M, t, cols[-1], pvec, step, k, reached, solver)
+            if found is not None:
+                return found[0], found[1] + f" CVODES then stopped between t = {t[k]:g} and t = {t[k + 1]:g}.", Status.NOT_REALIZABLE
+        cause = _closure_cause(system, t, k, cols[-1], pvec, step)
+        if cause is None:
+            cause = _escape_cause(system, t[k], cols[-1], reached, m_reached, casadi_msg, solver)
+        if cause is None:
+            cause = cvodes_failure_cause(casadi_msg, rtol=solver.rtol, atol=solver.atol,
+                                         max_num_steps=solver.max_num_steps, last=m if m is not None else None)
+        said = _printout_summary(system, fail[1] if fail is not None else "")
+        if fail is None:
+            msg = f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: {cause}"
+        else:
             msg = (
                 f"CVODES failed between t = {t[k]:g} and t = {t[k + 1]:g} (last output time reached: "
-                f"t = {t[k]:g}); likely cause: {cause}. CasADi said: {casadi_msg}"
+                f"t = {t[k]:g}); likely cause: {cause}. CasADi said: {casadi_msg}{said}"
             )
-            return np.column_stack(cols), msg
-        if not np.all(np.isfinite(m)):
-            cause = _closure_cause(system, t, k, cols[-1], pvec, step) or _likely_cause(m, solver, "")
-            msg = f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: {cause}"
-            return np.column_stack(cols), msg
-        cols.append(m)
-    # The whole-grid call failed but stepping did not: report both facts.
-    return np.column_stack(cols), f"CVODES failed on the whole grid but not interval by interval: {casadi_msg}"
+        return M, msg, Status.INTEGRATOR_FAILED
+    return np.column_stack(cols), "CVODES failed on the whole grid but not interval by interval", Status.INTEGRATOR_FAILED
+
+
+def _last_reached(step, m, pvec, t0, t1):
+    """The last time in ``[t0, t1]`` CVODES reaches from ``(t0, m)`` with finite moments
+    (bisection, 30 halvings), and the moments there."""
+    lo, mlo, hi = t0, m, t1
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        mm, fail = _quiet(step, x0=m, p=np.concatenate([pvec, [t0, mid - t0]]))
+        if fail is None and np.all(np.isfinite(mm)):
+            lo, mlo = mid, mm
+        else:
+            hi = mid
+    return lo, mlo
+
+
+def _first_unrealizable(system, real, M, t, m_last, pvec, step, k, reached, solver):
+    """``(M up to the last realizable output, message)`` when the closure's realizability test
+    fails at an output time before the failure, or at one of 32 times between ``t[k]`` and the
+    last time reached; else None."""
+    plan = _PlanView(real)
+    R = np.array(real.matrix.map(M.shape[1])(M), dtype=float).reshape(-1, M.shape[1], order="F")
+    N = int(round(np.sqrt(R.shape[0])))
+    ok, _ = _realizable_np(np.moveaxis(R.reshape(N, N, -1, order="F"), -1, 0), solver.atol, solver.rtol)
+    if not ok.all():
+        j = int(np.flatnonzero(~ok)[0])
+        return M[:, : max(j, 1)], _not_realizable_message(system, plan, M[:, j], t, j, solver)
+    for s in np.linspace(t[k], reached, 33)[1:]:
+        mm, fail = _quiet(step, x0=m_last, p=np.concatenate([pvec, [t[k], s - t[k]]]))
+        if mm is None:
+            break
+        ok, _ = _realizable_np(np.array(real.matrix(mm), dtype=float)[None], solver.atol, solver.rtol)
+        if not ok[0]:
+            return M, _not_realizable_message(system, plan, mm, t, k, solver, between=float(s))
+    return None
+
+
+@dataclass(frozen=True)
+class _PlanView:
+    realizability: object
+
+
+def _escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver) -> str | None:
+    """A finite escape of the closed moment ODE: the moments grow by more than 1e3 (or without
+    bound) between the last output time and the last time CVODES reached."""
+    a = float(np.max(np.abs(m0))) if np.all(np.isfinite(m0)) else np.inf
+    b = float(np.max(np.abs(m_reached))) if np.all(np.isfinite(m_reached)) else np.inf
+    if not (b > 1e3 * max(a, 1e-300) or b > 1e12):
+        return None
+    said = casadi_msg.lower().replace("_", " ")
+    steps = (
+        f" (CVODES reached max_num_steps={solver.max_num_steps} chasing it)"
+        if ("max num steps" in said or "too much work" in said) else ""
+    )
+    return (
+        f"a finite escape of the closed moment ODE: the largest moment grew from {a:.3g} at t = {t0:g} to "
+        f"{b:.3g} at t = {reached:.6g}{steps}; the {_spec(system)!r} closure (or the model itself) drives the "
+        f"moments to infinity here -- not a tolerance problem; a different closure (or a shorter horizon) is needed"
+    )
+
+
+def _printout_summary(system, text: str) -> str:
+    """CasADi's collected printout in one clause: which right-hand side entry became NaN/inf."""
+    found = re.search(r"(NaN|Inf) detected for output ode, at \(row (\d+)", text or "")
+    if not found:
+        return ""
+    row = int(found.group(2))
+    name = system.names[row] if row < len(system.names) else f"entry {row}"
+    return f" (the right-hand side of {name!r} became {found.group(1)})"
 
 
 def _closure_cause(system, t, k, m, pvec, step):
@@ -250,28 +822,19 @@ def _closure_cause(system, t, k, m, pvec, step):
     moments ``m`` (the Gaussian closure's sigma points: a covariance that is not positive
     definite, or a model singularity at a point), or None."""
     def advance(t1):
-        try:
-            return np.array(step(x0=m, p=np.concatenate([pvec, [t[k], t1 - t[k]]]))["xf"]).ravel()
-        except RuntimeError:
-            return None
+        mm, _ = _quiet(step, x0=m, p=np.concatenate([pvec, [t[k], t1 - t[k]]]))
+        return mm
 
     return system.closure.explain_failure(system, float(t[k]), float(t[k + 1]), m, pvec, advance)
 
 
+# -- the start -------------------------------------------------------------------------------
 def _start(system: MomentSystem, t0: float, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
-    """Validated initial moments ``m0``: ``Q(t0, p)`` symmetric PSD, ``m0`` and ``d/dt m(t0)``
-    finite -- all three from one CasADi call (``start``, built once per system), since each
-    call from Python costs tens of microseconds."""
+    """Validated initial moments ``m0`` (the exact checks, with their messages): ``mean0``,
+    ``cov0`` (:meth:`SDE.initial_state`), ``Q(t0, p)`` symmetric PSD, ``m0`` and
+    ``d/dt m(t0)`` finite."""
     mean0, cov0 = system.sde.initial_state(mean0, cov0)
-    cache = system.cache
-    if cache.start is None:
-        sde = system.sde
-        t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
-        p = ca.SX.sym("p", sde.param_vector.shape[0])
-        q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
-        m = system.initial(mu0, c0, p)
-        cache.start = ca.Function("start", [t, mu0, c0, p], [q, m, system.rhs(t, m, p)])
-    q, m0, rate = (v.full() for v in cache.start(t0, mean0, cov0, pvec))
+    q, m0, rate, _ = (v.full() for v in _start_function(system)(t0, mean0, cov0, pvec))
     check_covariance(q, f"noise covariance Q(t={t0:g}) of {system.sde.name!r}", fix="check the noise parameters")
     m0 = m0.ravel()
     _check_finite_start(system, t0, m0, rate.ravel(), mean0)
@@ -311,13 +874,16 @@ def _static_meta(system: MomentSystem) -> dict:
     return cache.static_meta
 
 
-def _solution(system: MomentSystem, t, M, status, message, meta) -> Solution:
-    mean, cov, inv = system.unpack(M)
+def _solution(system: MomentSystem, run: _Run, meta, error) -> Solution:
+    """The :class:`Solution` of a run: views into the run's arrays, no copies."""
+    M = run.M
     # Hooks of MomentSystem (empty by default; the cumulant system fills them): further series
     # per invariant (bounds, skewness, kurtosis) and the tracked higher moments.
     extra = system.extra_outputs(M, meta.get("params"))
-    invariants = {name: InvariantMoments(e, v, v + e**2, extra.get(name, {})) for name, (e, v) in inv.items()}
+    invariants = {
+        name: InvariantMoments(*run.inv[k], extra.get(name, {})) for k, name in enumerate(system.invariant_names)
+    }
     higher = system.higher_moments(M)
     if higher:
         meta = {**meta, "higher_moments": higher}
-    return Solution(t, mean, cov, invariants, system.state_names, status, message, meta)
+    return Solution(run.t, run.mean, run.cov, invariants, system.state_names, run.status, run.message, meta, error)

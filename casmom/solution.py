@@ -15,7 +15,7 @@ import numpy as np
 
 from .status import Status
 
-__all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
+__all__ = ["ErrorEstimate", "InvariantError", "InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
 
 
 
@@ -39,6 +39,60 @@ class InvariantMoments:
         return out
 
 
+@dataclass(frozen=True)
+class InvariantError:
+    """Estimated error of one invariant's ``E[U]`` (``mean``) and ``Var U`` (``var``), ``(nt,)``."""
+
+    mean: np.ndarray
+    var: np.ndarray
+
+
+@dataclass(frozen=True)
+class ErrorEstimate:
+    """An estimate of a closure's error: ``mean (nt, n)``, ``cov (nt, n, n)``, per invariant
+    ``mean``, ``var`` (:class:`InvariantError`), each the entrywise ``|refined - closure|``
+    against the solution of the closure's refinement on the same grid (zero for a moment the
+    system propagates exactly; NaN after ``valid_until`` when the refinement stopped early).
+
+    ``estimator``: ``'exact'`` (no closure error), ``'refinement'`` (a strictly higher-order
+    closure: the difference is the leading error term) or ``'heuristic'`` (a closure of similar
+    order: a scale, not a bound); ``refinement`` names the closure solved alongside;
+    ``worst_relative_variance`` is ``max_k error(Var)/Var`` over the state variances and every
+    ``Var U``."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    invariants: Mapping[str, InvariantError]
+    estimator: str
+    refinement: str | None
+    valid_until: float
+    worst_relative_variance: float
+
+    def to_dict(self) -> dict:
+        return {
+            "mean": self.mean.tolist(),
+            "cov": self.cov.tolist(),
+            "invariants": {k: {"mean": v.mean.tolist(), "var": v.var.tolist()} for k, v in self.invariants.items()},
+            "estimator": self.estimator,
+            "refinement": self.refinement,
+            "valid_until": self.valid_until,
+            "worst_relative_variance": self.worst_relative_variance,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> ErrorEstimate:
+        return cls(
+            np.asarray(d["mean"], float),
+            np.asarray(d["cov"], float),
+            {k: InvariantError(np.asarray(v["mean"], float), np.asarray(v["var"], float))
+             for k, v in d.get("invariants", {}).items()},
+            str(d.get("estimator", "refinement")),
+            d.get("refinement"),
+            float(d.get("valid_until", np.nan)),
+            float(d.get("worst_relative_variance", np.nan)),
+        )
+
+
 class MomentHistory:
     """What every moment history (propagated or sampled) derives from ``status`` and ``cov``."""
 
@@ -58,7 +112,9 @@ class Solution(MomentHistory):
 
     ``status`` is ``"success"`` or names what went wrong; ``message`` says more
     (the time reached, the likely cause); ``meta`` records how it was obtained
-    (closure, exactness per equation, parameters, tolerances, versions).
+    (closure, exactness per equation, parameters, tolerances, versions; under
+    ``"error_estimate"`` which estimator gave ``error``); ``error`` is the
+    :class:`ErrorEstimate` of the closure (None when not computed).
     """
 
     t: np.ndarray
@@ -69,6 +125,7 @@ class Solution(MomentHistory):
     status: Status = Status.SUCCESS
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
+    error: ErrorEstimate | None = None
 
     # -- conversions -------------------------------------------------------
     def to_dict(self) -> dict:
@@ -81,6 +138,7 @@ class Solution(MomentHistory):
             "status": self.status,
             "message": self.message,
             "meta": jsonable(dict(self.meta)),
+            **({"error": self.error.to_dict()} if self.error is not None else {}),
         }
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
@@ -91,7 +149,8 @@ class Solution(MomentHistory):
         return text
 
     def to_npz(self, path: str | Path) -> None:
-        """Arrays as ``t``, ``mean``, ``cov``, ``<U>_mean``, ``<U>_var``, ...; meta as JSON text."""
+        """Arrays as ``t``, ``mean``, ``cov``, ``<U>_mean``, ``<U>_var``, ..., the error estimate as
+        ``error_mean``, ``error_cov``, ``error_<U>_mean``, ``error_<U>_var``; meta as JSON text."""
         arrays = {"t": self.t, "mean": self.mean, "cov": self.cov}
         for name, inv in self.invariants.items():
             arrays[f"{name}_mean"] = inv.mean
@@ -99,6 +158,12 @@ class Solution(MomentHistory):
             arrays[f"{name}_second_moment"] = inv.second_moment
             for k, v in inv.extra.items():
                 arrays[f"{name}_{k}"] = np.asarray(v)
+        if self.error is not None:
+            arrays["error_mean"] = self.error.mean
+            arrays["error_cov"] = self.error.cov
+            for name, e in self.error.invariants.items():
+                arrays[f"error_{name}_mean"] = e.mean
+                arrays[f"error_{name}_var"] = e.var
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
         meta["meta"] = jsonable(dict(self.meta))
         np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
@@ -120,6 +185,7 @@ class Solution(MomentHistory):
             status=Status(d.get("status", "success")),
             message=d.get("message", ""),
             meta=d.get("meta", {}),
+            error=ErrorEstimate.from_dict(d["error"]) if d.get("error") is not None else None,
         )
 
     @classmethod

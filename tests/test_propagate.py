@@ -75,7 +75,9 @@ def test_finite_escape_reports_time_reached():
     solver = casmom.Cvodes(max_num_steps=5000)
     with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 .*likely cause") as ei:
         casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver)
-    assert "max_num_steps=5000 was reached" in str(ei.value) and "finite escape" in str(ei.value)
+    # blamed on the escape of the closed moment ODE, not on the tolerances (issue 13 item 8)
+    assert "finite escape" in str(ei.value) and "max_num_steps=5000" in str(ei.value)
+    assert "tolerances" not in str(ei.value).replace("not a tolerance problem", "")
     part = ei.value.solution
     assert part.status == "integrator_failed"
     assert part.t[-1] == pytest.approx(0.9) and len(part.t) == 10
@@ -146,8 +148,10 @@ def test_var_k_follows_its_rate_from_the_state_moments(rb):
     O(dt^2), here < 1e-5 relative)."""
     t = np.linspace(0, 100, 2001)
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the paper's case raises no warning at all
-        sol = casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+        warnings.simplefilter("error")  # the paper's case raises no warning at all ...
+        # ... but the error estimate's: the Gaussian closure's Var w2 is 16.6 % off at t = 100
+        # (docs/cumulant.md, against 4e5 Monte Carlo paths), which it rightly flags
+        sol = casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate=False)
     assert sol.success
     second = sol.cov + np.einsum("ti,tj->tij", sol.mean, sol.mean)
     rate = np.einsum("ii,tii->t", np.diag(PAPER_CASE["Q"]), second)

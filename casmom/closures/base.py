@@ -8,7 +8,9 @@ from typing import Literal
 
 import casadi as ca
 
-__all__ = ["Closure", "ClosedExpectation", "Exactness", "MomentSymbols"]
+from ..algebra.polynomial import polynomial_degrees
+
+__all__ = ["Closure", "ClosedExpectation", "Exactness", "MomentSymbols", "Realizability", "is_polynomial_model"]
 
 Exactness = Literal["exact", "exact_if_gaussian", "approximate"]
 """How an expectation was closed.
@@ -24,6 +26,27 @@ _ORDER = {"exact": 0, "exact_if_gaussian": 1, "approximate": 2}
 def worst(a: Exactness, b: Exactness) -> Exactness:
     """The weaker of two exactness levels."""
     return a if _ORDER[a] >= _ORDER[b] else b
+
+
+def is_polynomial_model(sde) -> bool:
+    """True when the drift ``f``, the diffusion ``D = g Q g^T``, every invariant and every
+    derived quadrature integrand of ``sde`` are polynomials in the state: what a cumulant
+    closure needs (its moment hierarchy is then a finite set of polynomial equations)."""
+    x = sde.state
+    exprs = [sde.drift, ca.vec(sde.diffusion_matrix), *sde.invariants.values()]
+    exprs += [phi for item in sde.derived for phi in item.quadratures().values()]
+    return all(d is not None for e in exprs for d in polynomial_degrees(ca.vec(ca.SX(e)), x))
+
+
+@dataclass(frozen=True)
+class Realizability:
+    """A test that tracked moments are those of some distribution: ``matrix(m)`` (a CasADi
+    Function of the packed moments ``m``) is symmetric and positive semi-definite for every
+    realizable ``m``; ``label`` names it in messages (e.g. ``'moment matrix of the monomials
+    of degree <= 2'``)."""
+
+    label: str
+    matrix: ca.Function
 
 
 @dataclass(frozen=True)
@@ -68,4 +91,31 @@ class Closure(ABC):
         ``m0`` (``advance(t)`` integrates from ``t0`` to ``t``, or returns None where it
         fails), when the closure can tell (the Gaussian closure's sigma points leaving the
         model's domain); ``None`` leaves the diagnosis to the integrator's message."""
+        return None
+
+    def refinement(self, sde) -> Closure | str | None:
+        """A closure expected to be closer to the truth than this one on ``sde`` (an object,
+        or a registered name such as ``'linearized'``, resolved by ``resolve_closure``: a
+        name keeps closure modules free of import cycles), solved alongside by
+        :func:`casmom.propagate` for its error estimate ``|refined - this|``
+        (``Solution.error``); ``None`` (the default): no refinement known, no estimate.
+        Overrides: ``cumulant:K -> cumulant:K+1`` (up to order 8); ``gaussian`` and
+        ``linearized`` on a polynomial model -> ``cumulant:4``; on a non-polynomial one
+        ``gaussian <-> linearized`` (a heuristic, see :meth:`estimator`)."""
+        return None
+
+    def estimator(self, sde) -> str:
+        """How the error estimate against :meth:`refinement` should be read on ``sde``:
+        ``'refinement'`` (a strictly better closure: ``|refined - this|`` estimates the error
+        to first order) or ``'heuristic'`` (a different closure of similar order: the
+        difference is a scale of the closure's error, not a bound).  Recorded in
+        ``Solution.error.estimator``."""
+        return "refinement"
+
+    def realizability(self, system) -> Realizability | None:
+        """A realizability test of the moments that ``system`` tracks under this closure,
+        checked by :func:`casmom.propagate` at every output time; its first failure gives
+        ``status='not_realizable'``.  ``None`` (the default): the closure tracks only
+        ``(mu, Sigma)`` and :func:`casmom.propagate`'s covariance check is the whole test
+        (its failure: ``'covariance_not_psd'``)."""
         return None

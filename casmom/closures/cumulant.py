@@ -39,9 +39,13 @@ from ..algebra.hierarchy import (
     expand,
     order,
 )
-from .base import ClosedExpectation, Closure, Exactness, MomentSymbols
+from .base import ClosedExpectation, Closure, Exactness, MomentSymbols, Realizability
 
-__all__ = ["FITS_NON_POLYNOMIAL", "CumulantClosure", "NeglectCloser", "cumulant_from_spec", "second_order_indices"]
+#: The highest order :meth:`CumulantClosure.refinement` refines to (the state grows like
+#: C(n + K, K): order 9 of a 3-state model tracks 220 moments).
+MAX_REFINEMENT_ORDER = 8
+
+__all__ = ["MAX_REFINEMENT_ORDER", "FITS_NON_POLYNOMIAL", "CumulantClosure", "NeglectCloser", "cumulant_from_spec", "second_order_indices"]
 
 FITS_NON_POLYNOMIAL = (
     "closures that do not need a polynomial moment hierarchy: 'linearized' (second-order Taylor "
@@ -90,6 +94,20 @@ class CumulantClosure(Closure):
 
     def describe(self) -> dict:
         return {"name": self.name, "order": self.order, "spec": f"cumulant:{self.order}", "moments": "central"}
+
+    def refinement(self, sde) -> CumulantClosure | None:
+        """``cumulant:K+1`` (the error estimate of ``cumulant:K`` is ``|c_{K+1} - c_K|``), up to
+        order :data:`MAX_REFINEMENT_ORDER`; ``None`` above it."""
+        return CumulantClosure(self.order + 1) if self.order < MAX_REFINEMENT_ORDER else None
+
+    def realizability(self, system) -> Realizability:
+        """Order >= 4: the moment matrix ``E[b b^T]`` of the monomials ``b = (1, z_i, z_i z_j)``
+        of degree <= 2 in ``z = x - mu`` (every entry a tracked central moment of order <= 4),
+        PSD for every distribution; order 3: the covariance (no fourth moments to test)."""
+        if self.order >= 4:
+            return Realizability("moment matrix of the monomials of degree <= 2", system.moment_matrix_function())
+        m = ca.SX.sym("m", system.size)
+        return Realizability("covariance", ca.Function("covariance", [m], [system.outputs(m)[1]]))
 
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:

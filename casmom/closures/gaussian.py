@@ -22,7 +22,8 @@ import casadi as ca
 import numpy as np
 
 from ..algebra.polynomial import polynomial_degrees
-from .base import ClosedExpectation, Closure, MomentSymbols
+from .base import ClosedExpectation, Closure, MomentSymbols, is_polynomial_model
+from .cumulant import CumulantClosure
 from .sigma_points import FifthDegree, Rule, parse_rule, relative_pivots, rule_expectation, sigma_points
 
 __all__ = ["GaussianClosure", "gaussian_series", "DEFAULT_RULE", "ISSERLIS"]
@@ -149,6 +150,19 @@ class GaussianClosure(Closure):
             "polynomial_integrands": "isserlis (exact Gaussian expectation)" if self.polynomials == "exact" else "rule",
             "rule": None if self.rule is None else self.rule.describe(),
         }
+
+    # -- error estimate, called by casmom.propagate ------------------------------------
+    def refinement(self, sde) -> Closure | str:
+        """A polynomial model: ``cumulant:4`` (the Gaussian closure is ``cumulant:2``; the
+        fourth-order neglect keeps the third and fourth cumulants the Gaussian one drops).
+        Otherwise ``'linearized'``: the difference between the full Gaussian expectation and
+        its second-order Taylor truncation is the size of the terms of order > 2 in the
+        integrands, a scale of what a Gaussian closure of a strongly nonlinear model gets
+        wrong -- a heuristic (:meth:`estimator`), until a mixture refines it."""
+        return CumulantClosure(4) if is_polynomial_model(sde) else "linearized"
+
+    def estimator(self, sde) -> str:
+        return "refinement" if is_polynomial_model(sde) else "heuristic"
 
     # -- failure diagnosis, called by casmom.propagate when CVODES stops -------------
     def explain_failure(self, system, t0: float, t1: float, m0: np.ndarray, p: np.ndarray, advance) -> str | None:

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import casadi as ca
 
 from ..algebra.polynomial import polynomial_degrees
-from .base import ClosedExpectation, Closure, MomentSymbols
-from .gaussian import gaussian_series
+from .base import ClosedExpectation, Closure, MomentSymbols, is_polynomial_model
+from .cumulant import CumulantClosure
+from .gaussian import GaussianClosure, gaussian_series
 
 __all__ = ["LinearizedClosure"]
 
@@ -34,3 +35,8 @@ class LinearizedClosure(Closure):
         value = gaussian_series(phi, sym, 1)
         exactness = tuple("exact" if d is not None and d <= 2 else "approximate" for d in degs)
         return ClosedExpectation(value, exactness, tuple(degs), "taylor2")
+
+    def refinement(self, sde) -> Closure:
+        """``cumulant:4`` on a polynomial model; otherwise the Gaussian closure (the full
+        Gaussian expectation of which this closure is the second-order truncation)."""
+        return CumulantClosure(4) if is_polynomial_model(sde) else GaussianClosure()

@@ -278,6 +278,33 @@ class CumulantSystem(MomentSystem):
     def __repr__(self) -> str:
         return f"CumulantSystem({self.sde.name!r}, order={self.closure.order}, size={self.size}, exact={self.exact})"
 
+    def moment_matrix_function(self) -> ca.Function:
+        """``m -> E[b b^T]`` (N x N, ``N = 1 + n + n(n+1)/2``) for the monomials
+        ``b = (1, z_1..z_n, z_i z_j (i <= j))`` of degree <= 2 in ``z = x - mu``: entry
+        ``E[z^(alpha + beta)]`` read from the packed moments (order 1 is zero about the mean;
+        orders 2..4 are tracked for K >= 4).  PSD for every distribution, so a negative
+        eigenvalue proves the tracked moments unrealizable (added for propagate's guard)."""
+        if self.closure.order < 4:
+            raise ValueError(f"the moment matrix of degree-2 monomials needs moments up to order 4; this system has K = {self.closure.order}")
+        n = self.n
+        m = self._m_sym
+        where = {a: m[n + k] for k, (a, _) in enumerate(second_order_indices(n))}
+        where.update({a: m[self._high_offset + k] for k, a in enumerate(self._high)})
+        zero = (0,) * n
+        basis = [zero] + [tuple(int(k == i) for k in range(n)) for i in range(n)] + [a for a, _ in second_order_indices(n)]
+
+        def entry(a, b):
+            s_ = tuple(x + y for x, y in zip(a, b, strict=True))
+            k = order(s_)
+            return ca.SX(1) if k == 0 else (ca.SX(0) if k == 1 else where[s_])
+
+        N = len(basis)
+        mat = ca.SX.zeros(N, N)
+        for i in range(N):
+            for j in range(i, N):
+                mat[i, j] = mat[j, i] = entry(basis[i], basis[j])
+        return ca.Function("moment_matrix", [m], [mat], ["m"], ["moment_matrix"])
+
 
 _INVARIANT_STATS = ("third_central", "fourth_central", "skewness", "kurtosis")
 
