@@ -471,7 +471,7 @@ def _not_realizable_message(system, plan, m, t, k, solver, *, covariance=None, b
     return (
         f"the moments tracked by the {_spec(system)!r} closure stopped being realizable {when}: {what}, so no "
         f"distribution has these moments and the closure itself has failed here -- not the integrator or its "
-        f"tolerances; the solution is {last}. {Status.NOT_REALIZABLE.hint}"
+        f"tolerances; the solution is {last} ({Status.NOT_REALIZABLE.hint})"
     )
 
 
@@ -515,8 +515,8 @@ def propagate(
         ``|refined - closure|`` of mean, covariance and invariant moments (zero for moments
         the system propagates exactly; no second solve when all are).  ``False`` skips it.
     error_threshold : a :class:`ClosureErrorWarning` when the worst estimated relative error
-        of a variance (``error.cov[k, i, i] / cov[k, i, i]``, and ``Var U`` of each invariant)
-        exceeds it (default 5 %).
+        of a variance (``error.cov[k, i, i] / max(cov[k, i, i], refined)``, and ``Var U`` of
+        each invariant: ``Solution.error.worst_relative_variance``) exceeds it (default 5 %).
 
     Notes
     -----
@@ -614,7 +614,9 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
         if exact.get(f"{u}.var"):
             ev[:] = 0.0
         inv_err[u] = InvariantError(em, ev)
-    worst, where = _worst_relative_variance(t, run.cov, e_cov, {u: (inv_b[u][1], inv_err[u].var) for u in inv_names}, names)
+    series = {f"Var {nm}": (run.cov[:, i, i], pad(cov_r[:, i, i], (nt,)), e_cov[:, i, i]) for i, nm in enumerate(names)}
+    series.update({f"Var {u}": (inv_b[u][1], pad(inv_r[u][1], (nt,)), inv_err[u].var) for u in inv_names})
+    worst, where = _worst_relative_variance(t, series)
     estimator = system.closure.estimator(system.sde)
     err = ErrorEstimate(e_mean, e_cov, inv_err, estimator, _spec(refined), float(r.t[-1]), worst)
     info.update(estimator=estimator, refinement=_spec(refined), worst_relative_variance=worst,
@@ -664,16 +666,17 @@ def _invariant_arrays(system, run: _Run) -> dict[str, tuple[np.ndarray, np.ndarr
     return {u: run.inv[k][:2] for k, u in enumerate(system.invariant_names)}
 
 
-def _worst_relative_variance(t, cov, e_cov, inv, names) -> tuple[float, str]:
-    """``max`` over output times of ``error(Var) / Var`` for every state variance and every
-    invariant's ``Var U`` (entries with a zero or non-finite variance or error skipped), and
-    where it is reached."""
+def _worst_relative_variance(t, series) -> tuple[float, str]:
+    """``max`` over output times of ``error(Var) / max(|Var|, |Var_refined|)`` over ``series``
+    (label -> (closure's Var, refinement's Var, error), ``(nt,)`` each; entries with a zero or
+    non-finite variance or error skipped), and where it is reached.  The larger of the two
+    variances is the denominator: the truth is unknown, and a closure whose variance collapses
+    (far too small) must not turn a 100 % error into a 2000 % estimate."""
     best, where = 0.0, "no variance"
-    series = {f"Var {nm}": (cov[:, i, i], e_cov[:, i, i]) for i, nm in enumerate(names)}
-    series.update({f"Var {u}": v for u, v in inv.items()})
-    for label, (v, e) in series.items():
+    for label, (v, vr, e) in series.items():
+        den = np.fmax(np.abs(v), np.abs(vr))
         with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.where((np.abs(v) > 0) & np.isfinite(e), e / np.abs(v), np.nan)
+            rel = np.where((den > 0) & np.isfinite(e), e / den, np.nan)
         if np.isfinite(rel).any():
             k = int(np.nanargmax(rel))
             if rel[k] > best:
@@ -719,6 +722,11 @@ def _localize_failure(system, t, m0, pvec, solver):
         m, fail = _quiet(step, x0=cols[-1], p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))
         if fail is None and np.all(np.isfinite(m)):
             cols.append(m)
+            if real is not None and not _realizable_np(np.array(real.matrix(m), dtype=float)[None], solver.atol,
+                                                       solver.rtol)[0][0]:
+                # the first unrealizable output: the closure has failed here, whatever CVODES does later
+                msg = _not_realizable_message(system, _PlanView(real), m, t, k + 1, solver)
+                return np.column_stack(cols[:-1]), msg + "; CVODES fails later on this grid", Status.NOT_REALIZABLE
             continue
         M = np.column_stack(cols)
         casadi_msg = ""
@@ -729,7 +737,7 @@ def _localize_failure(system, t, m0, pvec, solver):
         if real is not None:
             found = _first_unrealizable(system, real, M, t, cols[-1], pvec, step, k, reached, solver)
             if found is not None:
-                return found[0], found[1] + f" CVODES then stopped between t = {t[k]:g} and t = {t[k + 1]:g}.", Status.NOT_REALIZABLE
+                return found[0], found[1] + f"; CVODES then stopped between t = {t[k]:g} and t = {t[k + 1]:g}.", Status.NOT_REALIZABLE
         cause = _closure_cause(system, t, k, cols[-1], pvec, step)
         if cause is None:
             cause = _escape_cause(system, t[k], cols[-1], reached, m_reached, casadi_msg, solver)
@@ -750,9 +758,9 @@ def _localize_failure(system, t, m0, pvec, solver):
 
 def _last_reached(step, m, pvec, t0, t1):
     """The last time in ``[t0, t1]`` CVODES reaches from ``(t0, m)`` with finite moments
-    (bisection, 30 halvings), and the moments there."""
+    (bisection, 20 halvings), and the moments there."""
     lo, mlo, hi = t0, m, t1
-    for _ in range(30):
+    for _ in range(20):
         mid = 0.5 * (lo + hi)
         mm, fail = _quiet(step, x0=m, p=np.concatenate([pvec, [t0, mid - t0]]))
         if fail is None and np.all(np.isfinite(mm)):

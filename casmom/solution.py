@@ -57,8 +57,8 @@ class ErrorEstimate:
     ``estimator``: ``'exact'`` (no closure error), ``'refinement'`` (a strictly higher-order
     closure: the difference is the leading error term) or ``'heuristic'`` (a closure of similar
     order: a scale, not a bound); ``refinement`` names the closure solved alongside;
-    ``worst_relative_variance`` is ``max_k error(Var)/Var`` over the state variances and every
-    ``Var U``."""
+    ``worst_relative_variance`` is ``max_k error(Var) / max(|Var|, |Var_refined|)`` over the
+    state variances and every ``Var U``."""
 
     mean: np.ndarray
     cov: np.ndarray

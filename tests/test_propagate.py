@@ -160,3 +160,81 @@ def test_var_k_follows_its_rate_from_the_state_moments(rb):
     np.testing.assert_allclose(var_k - var_k[0], integral, rtol=1e-5, atol=1e-12)
     # and the reported second moment is E[K^2] = Var K + E[K]^2 (plumbing of the output)
     np.testing.assert_allclose(sol.invariants["K"].second_moment, var_k + sol.invariants["K"].mean ** 2, rtol=1e-14)
+
+
+# -- realizability guard of cumulant closures, failures blamed on their cause ----------------
+def _duffing():
+    """x'' = -x - x^3 - 0.1 x' + 0.3 xi from x0 = (2, 0), cov0 = 0.05 I (benchmarks/calibrate_error.py)."""
+    x = ca.SX.sym("x", 2)
+    return casmom.SDE(x, ca.vertcat(x[1], -x[0] - x[0] ** 3 - 0.1 * x[1]), ca.vertcat(0, 0.3), state_names=("x", "v"))
+
+
+def _hand_moment_matrix(m, names):
+    """E[b b^T] for b = (1, zx, zv, zx^2, zx zv, zv^2), written out by hand from the packed
+    central moments (a second implementation of CumulantSystem.moment_matrix_function)."""
+    c = dict(zip(names, m, strict=True))
+
+    def e(i, j):  # E[zx^i zv^j]
+        if i + j == 0:
+            return 1.0
+        if i + j == 1:
+            return 0.0
+        if i + j == 2:
+            return {(2, 0): c["cov[x,x]"], (1, 1): c["cov[x,v]"], (0, 2): c["cov[v,v]"]}[i, j]
+        label = "*".join(p for p in ((f"x^{i}" if i > 1 else "x" if i else ""), (f"v^{j}" if j > 1 else "v" if j else "")) if p)
+        return c[f"central[{label}]"]
+
+    basis = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    return np.array([[e(a[0] + b[0], a[1] + b[1]) for b in basis] for a in basis])
+
+
+def test_cumulant_closure_not_realizable(capfd):
+    """cumulant:4 on the large-amplitude Duffing oscillator: the tracked moments stop being those
+    of any distribution (the moment matrix of the degree-2 monomials gets a negative eigenvalue),
+    and CVODES fails much later (t = 7.7, with a message that used to blame the tolerances).
+    Independent check: the same moment ODE integrated with scipy's DOP853 and the moment matrix
+    assembled by hand has a negative eigenvalue at the reported time and none at the last
+    returned one."""
+    from scipy.integrate import solve_ivp
+
+    system = casmom.make_system(_duffing(), "cumulant:4")
+    t = np.round(np.linspace(0, 10, 101), 10)
+    with pytest.warns(RuntimeWarning, match=r"'cumulant:4' closure stopped being realizable at t = 1.3.*not the integrator"):
+        sol = casmom.propagate(system, t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), raise_on_failure=False)
+    assert sol.status == "not_realizable" and sol.t[-1] == pytest.approx(1.2)
+    assert "tolerances (rtol" not in sol.message
+    with pytest.raises(casmom.IntegrationError, match="not_realizable|stopped being realizable") as ei:
+        casmom.propagate(system, t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2))
+    assert ei.value.solution.status == "not_realizable"
+    m0 = casmom.initial_moments(system, [2.0, 0.0], 0.05 * np.eye(2))
+    p = system.sde.flat_params(system.sde.resolve_params(None))
+    ref = solve_ivp(lambda s, m: np.array(system.rhs(s, m, p)).ravel(), (0, 1.3), m0, method="DOP853",
+                    t_eval=[1.2, 1.3], rtol=1e-11, atol=1e-13)
+    lam = [np.linalg.eigvalsh(_hand_moment_matrix(ref.y[:, k], system.names))[0] for k in range(2)]
+    assert lam[0] > 0 > lam[1]
+    np.testing.assert_allclose(np.array(system.moment_matrix_function()(ref.y[:, 1])), _hand_moment_matrix(ref.y[:, 1], system.names),
+                               rtol=1e-14)
+    # CasADi's own printout ("rhs failed: ... Inf detected", the function dump) stays off stderr
+    assert "rhs failed" not in capfd.readouterr().err
+
+
+def test_realizable_cumulant_solve_passes_the_guard():
+    """dx = -x^3 dt + dB from N(0, 9): the cumulant:4 moments stay realizable, and settle at the
+    closed hierarchy's fixed point (closed form): with odd moments 0, c2' = 1 - 2 c4,
+    c4' = 6 c2 - 4 c6 and the neglect of the sixth cumulant c6 = 15 c2 c4 - 30 c2^3, so c4 = 1/2
+    and 120 c2^3 = 24 c2: c2 = 1/sqrt(5)."""
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -x**3, ca.SX(1.0))
+    sol = casmom.propagate(sde, np.linspace(0, 10, 101), mean0=[0.0], cov0=9.0, closure="cumulant:4")
+    assert sol.success
+    assert sol.cov[-1, 0, 0] == pytest.approx(1 / np.sqrt(5), rel=1e-6)
+
+
+def test_cumulant_covariance_loss_is_not_realizable():
+    """cumulant:3 on the same Duffing case: the covariance itself loses PSD (its only
+    realizability test) -- reported as not_realizable naming the closure."""
+    with pytest.warns(RuntimeWarning, match=r"'cumulant:3' closure stopped being realizable.*covariance has a negative"):
+        sol = casmom.propagate(_duffing(), np.linspace(0, 10, 101), mean0=[2.0, 0.0], cov0=0.05 * np.eye(2),
+                               closure="cumulant:3", raise_on_failure=False, error_estimate=False)
+    assert sol.status == "not_realizable"
+    assert np.linalg.eigvalsh(sol.cov).min() >= -1e-12  # what is returned is up to the last good output

@@ -1,0 +1,160 @@
+"""propagate's error estimate: |refined - closure| from the closure's refinement, solved alongside."""
+
+import json
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import casmom
+from casmom.closures import CumulantClosure, GaussianClosure, LinearizedClosure
+from casmom.models import ornstein_uhlenbeck, rigid_body
+from casmom.models.rigid_body import PAPER_CASE
+from casmom.propagate import ClosureErrorWarning
+
+
+def duffing(eps=1.0, c=0.1, s=0.3):
+    """x'' = -x - eps x^3 - c x' + s xi (the calibration's case, benchmarks/calibrate_error.py)."""
+    x = ca.SX.sym("x", 2)
+    return casmom.SDE(x, ca.vertcat(x[1], -x[0] - eps * x[0] ** 3 - c * x[1]), ca.vertcat(0, s),
+                      state_names=("x", "v"), name="duffing")
+
+
+def pendulum():
+    x = ca.SX.sym("x", 2)
+    return casmom.SDE(x, ca.vertcat(x[1], -ca.sin(x[0]) - 0.1 * x[1]), ca.vertcat(0, 0.3), state_names=("th", "om"))
+
+
+@pytest.fixture(scope="module")
+def rb():
+    return casmom.MomentSystem(rigid_body())
+
+
+def test_refinement_hooks():
+    """The refinements the estimate uses (Closure.refinement): cumulant K -> K+1 up to 8; the
+    Gaussian and linearized closures -> cumulant:4 on a polynomial model, each other otherwise."""
+    poly, nonpoly = rigid_body(), pendulum()
+    assert CumulantClosure(3).refinement(poly) == CumulantClosure(4)
+    assert CumulantClosure(8).refinement(poly) is None
+    assert GaussianClosure().refinement(poly) == CumulantClosure(4)
+    assert LinearizedClosure().refinement(poly) == CumulantClosure(4)
+    assert GaussianClosure().refinement(nonpoly) == "linearized"
+    assert isinstance(LinearizedClosure().refinement(nonpoly), GaussianClosure)
+    assert GaussianClosure().estimator(nonpoly) == "heuristic" and GaussianClosure().estimator(poly) == "refinement"
+
+
+def test_exact_system_has_zero_error_without_a_refinement_solve():
+    """A linear SDE with constant noise: every closure is exact (Lyapunov equation), so the
+    error is zero by construction and no refinement system is built."""
+    system = casmom.MomentSystem(ornstein_uhlenbeck())
+    assert system.exact
+    t = np.linspace(0, 2, 21)
+    sol = casmom.propagate(system, t, mean0=[1.0, -1.0], cov0=0.1)
+    assert sol.error.estimator == "exact" and sol.error.refinement is None
+    assert not np.any(sol.error.mean) and not np.any(sol.error.cov) and sol.error.worst_relative_variance == 0.0
+    assert system.cache.refinement == {}  # never built
+    assert sol.meta["error_estimate"]["estimator"] == "exact"
+
+
+def test_estimate_is_the_difference_to_the_refinement_solved_separately():
+    """Second implementation: error = |cumulant:4 - cumulant:3| entrywise, from two separate
+    propagate calls without the estimate (same tolerances), except the equations the system
+    propagates exactly, whose error is 0 (E[K] = E[K0] + t tr(J^-1 Q)/2 for every closure)."""
+    t = np.linspace(0, 20, 41)
+    s3 = casmom.make_system(rigid_body(), "cumulant:3")
+    kw = dict(mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    sol = casmom.propagate(s3, t, **kw)
+    a = casmom.propagate(s3, t, error_estimate=False, **kw)
+    b = casmom.propagate(rigid_body(), t, closure="cumulant:4", error_estimate=False, **kw)
+    assert sol.error.refinement == "cumulant:4" and sol.error.estimator == "refinement"
+    np.testing.assert_allclose(sol.error.mean, np.abs(b.mean - a.mean), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(sol.error.cov, np.abs(b.cov - a.cov), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(sol.error.invariants["H2"].var, np.abs(b.invariants["H2"].var - a.invariants["H2"].var),
+                               rtol=1e-9, atol=1e-15)
+    assert s3.equations[s3.names.index("K.mean")].exact
+    assert not np.any(sol.error.invariants["K"].mean)
+    assert sol.error is not None and sol.error.cov.shape == sol.cov.shape and sol.error.mean.shape == sol.mean.shape
+
+
+def test_paper_case_gaussian_error_is_flagged_near_its_monte_carlo_size(rb):
+    """The paper's case under the Gaussian closure: Var w2 is 16.6 % off at t = 100 s against a
+    4e5-path Monte Carlo (0.14 % s.e.; docs/cumulant.md).  The estimate |cumulant:4 - gaussian|
+    must flag it (> 5 %: a ClosureErrorWarning naming the variance) and be within a factor 2."""
+    t = np.linspace(0, 100, 101)
+    with pytest.warns(ClosureErrorWarning, match=r"'gaussian' closure reaches .* in Var w2"):
+        sol = casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    assert sol.success
+    assert 0.166 / 2 < sol.error.worst_relative_variance < 2 * 0.166
+    # a threshold above it silences the warning (and a bad threshold is refused)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=0.5)
+    with pytest.raises(ValueError, match="error_threshold must be a positive number"):
+        casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=-1)
+    with pytest.raises(TypeError, match="error_estimate must be True or False"):
+        casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate="yes")
+
+
+def test_error_estimate_false_skips_it(rb):
+    sol = casmom.propagate(rb, np.linspace(0, 1, 11), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"],
+                           error_estimate=False)
+    assert sol.error is None and "error_estimate" not in sol.meta
+    assert "error" not in sol.to_dict()
+
+
+def test_duffing_gaussian_flagged_and_small_monte_carlo_confirms():
+    """Hardening Duffing at large amplitude (x0 = 2): the estimate must flag the Gaussian
+    closure, and an independent Monte Carlo (4000 paths, variance s.e. sqrt(2/4000) = 2.2 %)
+    confirms a true error well above 5 % (z > 5 at the worst time)."""
+    sde = duffing()
+    t = np.linspace(0, 10, 51)
+    with pytest.warns(ClosureErrorWarning):
+        sol = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2))
+    mc = casmom.monte_carlo(sde, t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), samples=4000, seed=7, dt=0.0125)
+    vmc = np.diagonal(mc.cov, axis1=1, axis2=2)[1:]
+    v = np.diagonal(sol.cov, axis1=1, axis2=2)[1:]
+    z = (v - vmc) / (vmc * np.sqrt(2 / 4000))
+    assert np.max(np.abs(z)) > 5 and np.max(np.abs(v - vmc) / vmc) > 0.05
+
+
+def test_refinement_that_stops_leaves_nan_and_says_so():
+    """On the same Duffing case the refinement cumulant:4 itself stops being realizable at
+    t = 1.3 (see test_propagate.py::test_cumulant_closure_not_realizable): the error after the
+    last time it reached is NaN, valid_until says where, and the warning says why."""
+    t = np.linspace(0, 3, 31)
+    with pytest.warns(ClosureErrorWarning, match=r"could not be estimated after t = 1.2: its refinement 'cumulant:4'"):
+        sol = casmom.propagate(duffing(), t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2))
+    assert sol.error.valid_until == pytest.approx(1.2)
+    k = int(np.searchsorted(t, 1.2 + 1e-9))
+    assert np.isfinite(sol.error.cov[:k]).all() and np.isnan(sol.error.cov[k:]).all()
+
+
+def test_non_polynomial_model_gets_a_heuristic_estimate():
+    sol = casmom.propagate(pendulum(), np.linspace(0, 2, 21), mean0=[0.5, 0.0], cov0=0.01 * np.eye(2))
+    info = sol.meta["error_estimate"]
+    assert info["estimator"] == "heuristic" and info["refinement"] == "linearized" and "heuristic" in info["note"]
+    assert np.all(np.isfinite(sol.error.cov)) and np.any(sol.error.cov > 0)
+
+
+def test_no_refinement_above_order_8_is_reported():
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -x - x**3, ca.SX(0.5))
+    sol = casmom.propagate(sde, np.linspace(0, 1, 11), mean0=[0.5], cov0=0.1, closure="cumulant:8")
+    assert sol.error is None
+    assert sol.meta["error_estimate"]["estimator"] == "none" and "refine up to 8" in sol.meta["error_estimate"]["note"]
+
+
+def test_error_round_trips_through_json_and_npz(tmp_path, rb):
+    sol = casmom.propagate(rb, np.linspace(0, 5, 6), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"])
+    d = json.loads(sol.to_json(tmp_path / "s.json"))
+    assert set(d["error"]) >= {"mean", "cov", "invariants"} and set(d["error"]["invariants"]["K"]) == {"mean", "var"}
+    back = casmom.Solution.from_json(tmp_path / "s.json")
+    np.testing.assert_array_equal(back.error.cov, sol.error.cov)
+    np.testing.assert_array_equal(back.error.invariants["H2"].var, sol.error.invariants["H2"].var)
+    assert back.error.estimator == sol.error.estimator and back.error.refinement == "cumulant:4"
+    assert back.error.worst_relative_variance == sol.error.worst_relative_variance
+    sol.to_npz(tmp_path / "s.npz")
+    z = np.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(z["error_cov"], sol.error.cov)
+    np.testing.assert_array_equal(z["error_K_var"], sol.error.invariants["K"].var)
