@@ -17,6 +17,7 @@ nav:
   - Getting started: getting_started.md
   - Theory: theory.md
   - How to choose a closure: choosing_a_closure.md
+  - The error estimate on every solve: error_estimate.md
   - Tutorials:
       - The rigid body (the paper's first study): rigid_body.md
       - Two-body angular momentum and its bounds: two_body.md

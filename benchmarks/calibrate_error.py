@@ -135,7 +135,8 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
               "all_flagged": all(r["ok_flag"] for r in rows), "all_within_10x": all(r["ok_ratio"] for r in rows)}
     if md:
         lines = [
-            f"| case | closure | estimator (refinement) | estimated | true (MC, {samples} paths) | flagged | criteria |",
+            f"| case | closure | estimator (refinement) | estimated | true (MC, {samples} paths) | flagged "
+            f"| criteria |",
             "|---|---|---|---|---|---|---|",
         ]
         for r in rows:

@@ -50,6 +50,7 @@ __all__ = [
     "NotRealizableWarning",
     "ClosureErrorWarning",
     "initial_moments",
+    "refined_system",
 ]
 
 
@@ -227,7 +228,8 @@ class _Plan:
 
     ``flags``: ``Q(t0)`` ok, ``cov0`` ok, ``m0`` finite, ``d/dt m(t0)`` finite (sufficient
     conditions of the exact start checks); ``M (size, nt)``: the packed moments at every
-    output time (CasADi writes its transpose, so each moment's series is a contiguous row); ``real (nt,)``: the closure's realizability test per output (1 without one).
+    output time (CasADi writes its transpose, so each moment's series is a contiguous row);
+    ``real (nt,)``: the closure's realizability test per output (1 without one).
     The covariance check of every output runs in numpy (:func:`_psd_fast`): a CasADi map
     over the output times costs more per column than the whole check in numpy.
     """
@@ -253,15 +255,15 @@ class _Plan:
             dae = compiled_dae(system.rhs, system.cache.compiled)
         else:
             dae = system.dae()
-        self.integrator = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t[1:]], solver.options())
+        # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation
+        self.integrator = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t], solver.options())
 
         start = _start_function(system)
         mu0 = ca.MX.sym("mean0", n)
         c0 = ca.MX.sym("cov0", n, n)
         p = ca.MX.sym("p", sde.param_vector.shape[0])
         _, m0, _, start_flags = start(self.t0, mu0, c0, p)
-        xf = self.integrator(x0=m0, p=p)["xf"]
-        M = ca.horzcat(m0, xf)
+        M = self.integrator(x0=m0, p=p)["xf"]
         outs, names = [start_flags, M.T], ["flags", "M"]
         if self.realizability is not None:
             m = ca.SX.sym("m", size)
@@ -420,6 +422,9 @@ def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run
     if out is None or not out[0].all():
         # A start check failed (or its shape): the exact checks raise their message here.
         m0 = _start(system, float(t[0]), mean0, cov0, pvec)
+        if state is None:  # shapes the fast conversion does not take but the exact check does
+            state = system.sde.initial_state(mean0, cov0)
+            out = plan(state[0], state[1], pvec)
         if out is None:
             return _failed(system, t, m0, values, pvec, solver, plan.solver_meta)
     _, M, real = out
@@ -429,7 +434,7 @@ def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run
     if real is not None and not real.all():
         k = int(np.flatnonzero(real == 0)[0])
         status, warning = Status.NOT_REALIZABLE, NotRealizableWarning
-        message = _not_realizable_message(system, plan, M[:, k], t, k, solver)
+        message = _not_realizable_message(system, plan.realizability, M[:, k], t, k, solver)
         stop = k
     if not _psd_fast(M[:, :stop], system.n, plan.cov_index):
         bad = first_not_psd(cov[:stop], solver.atol, solver.rtol)
@@ -437,7 +442,7 @@ def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run
             k, lam = bad
             if plan.realizability is not None:  # the covariance is part of a closure's realizability test
                 status, warning, stop = Status.NOT_REALIZABLE, NotRealizableWarning, k
-                message = _not_realizable_message(system, plan, M[:, k], t, k, solver, covariance=lam)
+                message = _not_realizable_message(system, plan.realizability, M[:, k], t, k, solver, covariance=lam)
             else:
                 status, warning = Status.COVARIANCE_NOT_PSD, CovarianceNotPSDWarning
                 message = (
@@ -458,15 +463,18 @@ def _spec(system) -> str:
     return str(d.get("spec", d.get("name", system.closure.name)))
 
 
-def _not_realizable_message(system, plan, m, t, k, solver, *, covariance=None, between=None) -> str:
-    label = plan.realizability.label
+def _not_realizable_message(system, real, m, t, k, solver, *, covariance=None, between=None) -> str:
+    """Why the moments of ``system`` are not realizable at ``t[k]`` (or at ``between``, inside
+    ``[t[k], t[k+1]]``) by the closure's test ``real``, naming the closure as the cause."""
+    label = real.label
     if covariance is not None:
         what = f"the covariance has a negative eigenvalue ({covariance:.3g})"
     else:
-        R = np.array(plan.realizability.matrix(m), dtype=float)[None]
+        R = np.array(real.matrix(m), dtype=float)[None]
         _, lam = _realizable_np(R, solver.atol, solver.rtol)
         what = f"the {label} has a negative eigenvalue ({lam[0]:.3g} relative to its diagonal)"
-    when = f"at t = {t[k]:g}" if between is None else f"at t = {between:.6g}, between the output times {t[k]:g} and {t[k + 1]:g}"
+    when = (f"at t = {t[k]:g}" if between is None
+            else f"at t = {between:.6g}, between the output times {t[k]:g} and {t[k + 1]:g}")
     last = f"returned up to t = {t[k - 1]:g}" if k > 0 and between is None else f"returned up to t = {t[k]:g}"
     return (
         f"the moments tracked by the {_spec(system)!r} closure stopped being realizable {when}: {what}, so no "
@@ -533,7 +541,9 @@ def propagate(
     if not isinstance(error_estimate, bool):
         raise TypeError(f"error_estimate must be True or False, got {error_estimate!r}")
     if isinstance(error_threshold, bool) or not isinstance(error_threshold, (int, float)) or not error_threshold > 0:
-        raise ValueError(f"error_threshold must be a positive number (a relative error, e.g. 0.05), got {error_threshold!r}")
+        raise ValueError(
+            f"error_threshold must be a positive number (a relative error, e.g. 0.05), got {error_threshold!r}"
+        )
     run = _solve(system, t, mean0, cov0, params, solver)
     meta = {
         **_static_meta(system),
@@ -578,14 +588,18 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
         info.update(estimator="exact", refinement=None, worst_relative_variance=0.0,
                     note="every propagated moment is exact: zero error, no refinement solved")
         return err, info
-    refined = _refined_system(system)
+    refined = refined_system(system)
     if not isinstance(refined, MomentSystem):
         info.update(estimator="none", refinement=None, note=refined)
         return None, info
     if nt < 2:
         info.update(estimator="none", refinement=_spec(refined), note="fewer than two output times reached")
         return None, info
-    r = _solve(refined, t, mean0, cov0, params, solver)
+    try:
+        r = _solve(refined, t, mean0, cov0, params, solver)
+    except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start
+        info.update(estimator="none", refinement=_spec(refined), note=f"the refinement could not start: {exc}")
+        return None, info
     k = len(r.t)
     mean_r, cov_r = r.mean, r.cov
     inv_r = _invariant_arrays(refined, r)
@@ -642,14 +656,18 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
     return err, info
 
 
-def _refined_system(system: MomentSystem) -> MomentSystem | str:
-    """The system of the closure's refinement, built once per system (``cache.refinement``);
-    a string says why there is none."""
+def refined_system(system: MomentSystem) -> MomentSystem | str:
+    """The system of the closure's refinement (:meth:`Closure.refinement`), built once per
+    system and kept in ``system.cache.refinement``; a string says why there is none.  What a
+    caller other than :func:`propagate` (e.g. a sweep) solves beside ``system`` for the
+    error estimate ``|refined - closure|``."""
     cache = system.cache.refinement
     if "system" not in cache:
         ref = system.closure.refinement(system.sde)
         if ref is None:
-            cache["system"] = f"no refinement of the {_spec(system)!r} closure is known (cumulant orders refine up to 8)"
+            cache["system"] = (
+                f"no refinement of the {_spec(system)!r} closure is known (cumulant orders refine up to 8)"
+            )
         else:
             try:
                 with warnings.catch_warnings():
@@ -658,7 +676,9 @@ def _refined_system(system: MomentSystem) -> MomentSystem | str:
                     warnings.simplefilter("ignore")
                     cache["system"] = make_system(system.sde, resolve_closure(ref))
             except ValueError as exc:
-                cache["system"] = f"the refinement {ref!r} of the {_spec(system)!r} closure does not fit this model: {exc}"
+                cache["system"] = (
+                    f"the refinement {ref!r} of the {_spec(system)!r} closure does not fit this model: {exc}"
+                )
     return cache["system"]
 
 
@@ -725,7 +745,7 @@ def _localize_failure(system, t, m0, pvec, solver):
             if real is not None and not _realizable_np(np.array(real.matrix(m), dtype=float)[None], solver.atol,
                                                        solver.rtol)[0][0]:
                 # the first unrealizable output: the closure has failed here, whatever CVODES does later
-                msg = _not_realizable_message(system, _PlanView(real), m, t, k + 1, solver)
+                msg = _not_realizable_message(system, real, m, t, k + 1, solver)
                 return np.column_stack(cols[:-1]), msg + "; CVODES fails later on this grid", Status.NOT_REALIZABLE
             continue
         M = np.column_stack(cols)
@@ -737,7 +757,8 @@ def _localize_failure(system, t, m0, pvec, solver):
         if real is not None:
             found = _first_unrealizable(system, real, M, t, cols[-1], pvec, step, k, reached, solver)
             if found is not None:
-                return found[0], found[1] + f"; CVODES then stopped between t = {t[k]:g} and t = {t[k + 1]:g}.", Status.NOT_REALIZABLE
+                then = f"; CVODES then stopped between t = {t[k]:g} and t = {t[k + 1]:g}."
+                return found[0], found[1] + then, Status.NOT_REALIZABLE
         cause = _closure_cause(system, t, k, cols[-1], pvec, step)
         if cause is None:
             cause = _escape_cause(system, t[k], cols[-1], reached, m_reached, casadi_msg, solver)
@@ -753,7 +774,8 @@ def _localize_failure(system, t, m0, pvec, solver):
                 f"t = {t[k]:g}); likely cause: {cause}. CasADi said: {casadi_msg}{said}"
             )
         return M, msg, Status.INTEGRATOR_FAILED
-    return np.column_stack(cols), "CVODES failed on the whole grid but not interval by interval", Status.INTEGRATOR_FAILED
+    msg = "CVODES failed on the whole grid but not interval by interval"
+    return np.column_stack(cols), msg, Status.INTEGRATOR_FAILED
 
 
 def _last_reached(step, m, pvec, t0, t1):
@@ -774,26 +796,20 @@ def _first_unrealizable(system, real, M, t, m_last, pvec, step, k, reached, solv
     """``(M up to the last realizable output, message)`` when the closure's realizability test
     fails at an output time before the failure, or at one of 32 times between ``t[k]`` and the
     last time reached; else None."""
-    plan = _PlanView(real)
     R = np.array(real.matrix.map(M.shape[1])(M), dtype=float).reshape(-1, M.shape[1], order="F")
     N = int(round(np.sqrt(R.shape[0])))
     ok, _ = _realizable_np(np.moveaxis(R.reshape(N, N, -1, order="F"), -1, 0), solver.atol, solver.rtol)
     if not ok.all():
         j = int(np.flatnonzero(~ok)[0])
-        return M[:, : max(j, 1)], _not_realizable_message(system, plan, M[:, j], t, j, solver)
+        return M[:, : max(j, 1)], _not_realizable_message(system, real, M[:, j], t, j, solver)
     for s in np.linspace(t[k], reached, 33)[1:]:
         mm, fail = _quiet(step, x0=m_last, p=np.concatenate([pvec, [t[k], s - t[k]]]))
         if mm is None:
             break
         ok, _ = _realizable_np(np.array(real.matrix(mm), dtype=float)[None], solver.atol, solver.rtol)
         if not ok[0]:
-            return M, _not_realizable_message(system, plan, mm, t, k, solver, between=float(s))
+            return M, _not_realizable_message(system, real, mm, t, k, solver, between=float(s))
     return None
-
-
-@dataclass(frozen=True)
-class _PlanView:
-    realizability: object
 
 
 def _escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver) -> str | None:

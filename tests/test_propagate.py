@@ -181,7 +181,8 @@ def _hand_moment_matrix(m, names):
             return 0.0
         if i + j == 2:
             return {(2, 0): c["cov[x,x]"], (1, 1): c["cov[x,v]"], (0, 2): c["cov[v,v]"]}[i, j]
-        label = "*".join(p for p in ((f"x^{i}" if i > 1 else "x" if i else ""), (f"v^{j}" if j > 1 else "v" if j else "")) if p)
+        parts = (f"x^{i}" if i > 1 else "x" if i else "", f"v^{j}" if j > 1 else "v" if j else "")
+        label = "*".join(p for p in parts if p)
         return c[f"central[{label}]"]
 
     basis = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
@@ -199,7 +200,8 @@ def test_cumulant_closure_not_realizable(capfd):
 
     system = casmom.make_system(_duffing(), "cumulant:4")
     t = np.round(np.linspace(0, 10, 101), 10)
-    with pytest.warns(RuntimeWarning, match=r"'cumulant:4' closure stopped being realizable at t = 1.3.*not the integrator"):
+    match = r"'cumulant:4' closure stopped being realizable at t = 1.3.*not the integrator"
+    with pytest.warns(RuntimeWarning, match=match):
         sol = casmom.propagate(system, t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), raise_on_failure=False)
     assert sol.status == "not_realizable" and sol.t[-1] == pytest.approx(1.2)
     assert "tolerances (rtol" not in sol.message
@@ -212,8 +214,8 @@ def test_cumulant_closure_not_realizable(capfd):
                     t_eval=[1.2, 1.3], rtol=1e-11, atol=1e-13)
     lam = [np.linalg.eigvalsh(_hand_moment_matrix(ref.y[:, k], system.names))[0] for k in range(2)]
     assert lam[0] > 0 > lam[1]
-    np.testing.assert_allclose(np.array(system.moment_matrix_function()(ref.y[:, 1])), _hand_moment_matrix(ref.y[:, 1], system.names),
-                               rtol=1e-14)
+    np.testing.assert_allclose(np.array(system.moment_matrix_function()(ref.y[:, 1])),
+                               _hand_moment_matrix(ref.y[:, 1], system.names), rtol=1e-14)
     # CasADi's own printout ("rhs failed: ... Inf detected", the function dump) stays off stderr
     assert "rhs failed" not in capfd.readouterr().err
 
@@ -233,7 +235,8 @@ def test_realizable_cumulant_solve_passes_the_guard():
 def test_cumulant_covariance_loss_is_not_realizable():
     """cumulant:3 on the same Duffing case: the covariance itself loses PSD (its only
     realizability test) -- reported as not_realizable naming the closure."""
-    with pytest.warns(RuntimeWarning, match=r"'cumulant:3' closure stopped being realizable.*covariance has a negative"):
+    match = r"'cumulant:3' closure stopped being realizable.*covariance has a negative"
+    with pytest.warns(RuntimeWarning, match=match):
         sol = casmom.propagate(_duffing(), np.linspace(0, 10, 101), mean0=[2.0, 0.0], cov0=0.05 * np.eye(2),
                                closure="cumulant:3", raise_on_failure=False, error_estimate=False)
     assert sol.status == "not_realizable"

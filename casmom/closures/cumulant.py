@@ -45,7 +45,14 @@ from .base import ClosedExpectation, Closure, Exactness, MomentSymbols, Realizab
 #: C(n + K, K): order 9 of a 3-state model tracks 220 moments).
 MAX_REFINEMENT_ORDER = 8
 
-__all__ = ["MAX_REFINEMENT_ORDER", "FITS_NON_POLYNOMIAL", "CumulantClosure", "NeglectCloser", "cumulant_from_spec", "second_order_indices"]
+__all__ = [
+    "MAX_REFINEMENT_ORDER",
+    "FITS_NON_POLYNOMIAL",
+    "CumulantClosure",
+    "NeglectCloser",
+    "cumulant_from_spec",
+    "second_order_indices",
+]
 
 FITS_NON_POLYNOMIAL = (
     "closures that do not need a polynomial moment hierarchy: 'linearized' (second-order Taylor "

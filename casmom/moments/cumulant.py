@@ -285,13 +285,17 @@ class CumulantSystem(MomentSystem):
         orders 2..4 are tracked for K >= 4).  PSD for every distribution, so a negative
         eigenvalue proves the tracked moments unrealizable (added for propagate's guard)."""
         if self.closure.order < 4:
-            raise ValueError(f"the moment matrix of degree-2 monomials needs moments up to order 4; this system has K = {self.closure.order}")
+            raise ValueError(
+                f"the moment matrix of degree-2 monomials needs moments up to order 4; this system has "
+                f"K = {self.closure.order}"
+            )
         n = self.n
         m = self._m_sym
         where = {a: m[n + k] for k, (a, _) in enumerate(second_order_indices(n))}
         where.update({a: m[self._high_offset + k] for k, a in enumerate(self._high)})
         zero = (0,) * n
-        basis = [zero] + [tuple(int(k == i) for k in range(n)) for i in range(n)] + [a for a, _ in second_order_indices(n)]
+        firsts = [tuple(int(k == i) for k in range(n)) for i in range(n)]
+        basis = [zero, *firsts, *(a for a, _ in second_order_indices(n))]
 
         def entry(a, b):
             s_ = tuple(x + y for x, y in zip(a, b, strict=True))

@@ -74,7 +74,7 @@ class SolveCache:
     compiled: dict = field(default_factory=dict)
     start: object = None
     static_meta: dict | None = None
-    refinement: dict = field(default_factory=dict)  # casmom.propagate's error estimate: {'system': refined system or why none}
+    refinement: dict = field(default_factory=dict)  # propagate's error estimate: {'system': refined system | why none}
 
     def integrator(self, key, build):
         """``integrators[key]``, built by ``build()`` on first use."""
