@@ -20,7 +20,7 @@ import re
 import sys
 import warnings
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 import casadi as ca
@@ -596,7 +596,9 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
         info.update(estimator="none", refinement=_spec(refined), note="fewer than two output times reached")
         return None, info
     try:
-        r = _solve(refined, t, mean0, cov0, params, solver)
+        # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
+        # right-hand side costs seconds, many times the solve it would speed up
+        r = _solve(refined, t, mean0, cov0, params, replace(solver, compiled=False))
     except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start
         info.update(estimator="none", refinement=_spec(refined), note=f"the refinement could not start: {exc}")
         return None, info
