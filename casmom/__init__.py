@@ -9,11 +9,13 @@ from __future__ import annotations
 from .closures import Closure as Closure
 from .closures import GaussianClosure as GaussianClosure
 from .closures import LinearizedClosure as LinearizedClosure
+from .closures import Mixture as Mixture
 from .codegen.export import export_c as export_c
 from .generator import generator as generator
 from .invariants import NotInvariantWarning as NotInvariantWarning
 from .invariants import check_invariance as check_invariance
 from .moments import make_system as make_system
+from .mixture import GaussianMixture as GaussianMixture
 from .moments.system import MomentSystem as MomentSystem
 from .montecarlo.sampler import MonteCarloResult as MonteCarloResult
 from .montecarlo.sampler import monte_carlo as monte_carlo

@@ -12,6 +12,7 @@ import numpy as np
 
 from .checks import check_covariance, check_time_grid, cvodes_failure_cause, first_not_psd
 from .codegen.compiler import compiled_dae
+from .mixture import propagate_mixture, wants_mixture
 from .moments import MomentSystem, make_system
 from .sde import SDE
 from .solution import InvariantMoments, Solution
@@ -170,9 +171,13 @@ def propagate(
     ----------
     system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
     t : increasing 1-D array of output times (``t[0]`` is the initial time)
-    mean0 : (n,) initial mean
+    mean0 : (n,) initial mean, or a :class:`casmom.mixture.GaussianMixture` (with
+        ``cov0=None`` and ``closure='mixture'``)
     cov0 : scalar, (n,) variances, or (n, n) covariance
     params : parameter values by name (defaults fill the rest)
+    closure : for an SDE: a closure name or object; ``'mixture'`` or :class:`casmom.Mixture`
+        propagates an adaptive Gaussian mixture (:mod:`casmom.mixture`; the solution then
+        carries ``components``)
     solver : :class:`Cvodes` options
     raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
         if CVODES fails; otherwise return it with ``status='integrator_failed'``.
@@ -184,6 +189,15 @@ def propagate(
     first time, and the solution as computed.
     """
     system, solver = system_and_solver(system, closure, solver, "propagate")
+    if wants_mixture(system, mean0):  # closure='mixture' / casmom.Mixture(...): casmom.mixture
+        sol = propagate_mixture(system, t, mean0=mean0, cov0=cov0, params=params, solver=solver)
+        if sol.status == Status.INTEGRATOR_FAILED:
+            if raise_on_failure:
+                raise IntegrationError(sol.message, sol)
+            warnings.warn(sol.message, RuntimeWarning, stacklevel=2)
+        elif sol.status == Status.COVARIANCE_NOT_PSD:
+            warnings.warn(sol.message, CovarianceNotPSDWarning, stacklevel=2)
+        return sol
     sde = system.sde
     t = check_time_grid(t)
     values = sde.resolve_params(params)

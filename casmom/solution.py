@@ -15,8 +15,7 @@ import numpy as np
 
 from .status import Status
 
-__all__ = ["InvariantMoments", "MomentHistory", "Solution", "Status", "jsonable"]
-
+__all__ = ["InvariantMoments", "MixtureComponents", "MomentHistory", "Solution", "Status", "jsonable"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +36,55 @@ class InvariantMoments:
         out = {"mean": self.mean.tolist(), "var": self.var.tolist(), "second_moment": self.second_moment.tolist()}
         out.update({k: np.asarray(v).tolist() for k, v in self.extra.items()})
         return out
+
+
+@dataclass(frozen=True)
+class MixtureComponents:
+    """The components of a Gaussian-mixture solution (``closure='mixture'``), ``k`` in all.
+
+    ``weight (k,)`` (constant in time), ``mean (k, nt, n)``, ``cov (k, nt, n, n)`` (NaN at
+    the output times before a component exists and after it was split or merged),
+    ``born (k,)`` the time each appeared, ``parent (k,)`` the component it was split from
+    (-1: an initial one; -2: a merge), ``split_times`` the times at which splits happened.
+    """
+
+    weight: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    born: np.ndarray
+    parent: np.ndarray
+    split_times: np.ndarray
+
+    @property
+    def alive(self) -> np.ndarray:
+        """``(k, nt)`` True where component exists at an output time."""
+        return np.isfinite(self.mean[:, :, 0])
+
+    @property
+    def count(self) -> np.ndarray:
+        """Number of components at each output time ``(nt,)``."""
+        return self.alive.sum(axis=0)
+
+    def to_dict(self) -> dict:
+        return {
+            "weight": self.weight.tolist(), "mean": self.mean.tolist(), "cov": self.cov.tolist(),
+            "born": self.born.tolist(), "parent": self.parent.tolist(), "split_times": self.split_times.tolist(),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays under the npz names ``component_<field>``."""
+        return {f"component_{k}": np.asarray(v) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> MixtureComponents:
+        return cls(
+            weight=np.asarray(d["weight"], float),
+            mean=np.asarray(d["mean"], float),
+            cov=np.asarray(d["cov"], float),
+            born=np.asarray(d["born"], float),
+            parent=np.asarray(d["parent"], int),
+            split_times=np.asarray(d["split_times"], float),
+        )
 
 
 class MomentHistory:
@@ -69,10 +117,12 @@ class Solution(MomentHistory):
     status: Status = Status.SUCCESS
     message: str = ""
     meta: Mapping[str, object] = field(default_factory=dict)
+    #: the components of a Gaussian-mixture solution (``closure='mixture'``), else None
+    components: MixtureComponents | None = None
 
     # -- conversions -------------------------------------------------------
     def to_dict(self) -> dict:
-        return {
+        out = {
             "t": self.t.tolist(),
             "state_names": list(self.state_names),
             "mean": self.mean.tolist(),
@@ -82,6 +132,9 @@ class Solution(MomentHistory):
             "message": self.message,
             "meta": jsonable(dict(self.meta)),
         }
+        if self.components is not None:
+            out["components"] = self.components.to_dict()
+        return out
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
         """The JSON layout of ``casmom run``; written to ``path`` if given."""
@@ -101,6 +154,8 @@ class Solution(MomentHistory):
                 arrays[f"{name}_{k}"] = np.asarray(v)
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
         meta["meta"] = jsonable(dict(self.meta))
+        if self.components is not None:
+            arrays.update(self.components.arrays())
         np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
 
     @classmethod
@@ -120,6 +175,7 @@ class Solution(MomentHistory):
             status=Status(d.get("status", "success")),
             message=d.get("message", ""),
             meta=d.get("meta", {}),
+            components=MixtureComponents.from_dict(d["components"]) if d.get("components") else None,
         )
 
     @classmethod

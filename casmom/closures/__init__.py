@@ -10,6 +10,8 @@ from .cumulant import CumulantClosure as CumulantClosure
 from .cumulant import cumulant_from_spec
 from .gaussian import GaussianClosure as GaussianClosure
 from .linearized import LinearizedClosure as LinearizedClosure
+from .mixture import Mixture as Mixture
+from .mixture import mixture_from_spec
 
 #: name -> factory taking the text after ``:`` (or None), e.g. ``'cumulant:4'`` -> ``'4'``.
 #: Closure modules register themselves here.
@@ -25,6 +27,7 @@ def register_closure(name: str, factory) -> None:
 
 
 register_closure("cumulant", cumulant_from_spec)
+register_closure("mixture", mixture_from_spec)  # 'mixture', 'mixture:max_components=200,threshold=0.02'
 
 
 def closure_names() -> list[str]:
@@ -32,7 +35,7 @@ def closure_names() -> list[str]:
 
 
 def resolve_closure(closure: Closure | str) -> Closure:
-    """A closure object from an object or a name (``'gaussian'``, ``'linearized'``)."""
+    """A closure object from an object or a name (``'gaussian'``, ``'linearized'``, ``'mixture'``)."""
     if isinstance(closure, Closure):
         return closure
     if isinstance(closure, str):

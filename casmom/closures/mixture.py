@@ -1,0 +1,154 @@
+"""Gaussian-mixture closure: the options of an adaptive Gaussian-mixture propagation.
+
+The density is carried as ``p(x, t) ~ sum_i w_i N(x; mu_i(t), Sigma_i(t))``.  Each
+component is propagated with the Gaussian-closure moment ODE (this object's
+:meth:`expectation` *is* that closure, so ``make_system(sde, Mixture())`` builds the one
+component system all components share); :func:`casmom.propagate` sees the
+:class:`Mixture` and propagates the components together, testing each one between
+output times and splitting the ones the dynamics bend (:mod:`casmom.mixture`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import casadi as ca
+
+from .base import ClosedExpectation, Closure, MomentSymbols
+from .gaussian import GaussianClosure
+
+__all__ = ["Mixture", "mixture_from_spec"]
+
+_TESTS = ("curvature", "entropy", "none")
+_DIRECTIONS = ("curvature", "eigen")
+
+
+@dataclass(frozen=True)
+class Mixture(Closure):
+    """Options of the adaptive Gaussian-mixture propagation (``closure='mixture'``).
+
+    Parameters
+    ----------
+    rule : the cubature rule of each component's Gaussian closure (a name of
+        :func:`~casmom.closures.sigma_points.parse_rule`: ``'fifth'`` (default),
+        ``'sr3'``, ``'ut'``, ``'gh3'``, ... or ``'isserlis'`` for polynomial models only).
+        Smaller components make a low-degree rule more accurate: ``'sr3'`` is 6x cheaper
+        than ``'fifth'`` for n = 6.
+    max_components : cap on the number of components (>= 1; 1 is the Gaussian closure).
+    threshold : a component is split when its nonlinearity measure ``nu`` exceeds this
+        (:mod:`casmom.mixture.nonlinearity`; ``nu`` is the curvature displacement of the
+        component's mean over the test horizon in units of its linearly propagated
+        standard deviation for ``test='curvature'``, or the entropy-rate mismatch times
+        the horizon for ``test='entropy'``).  Lower: more components, more accurate.
+    split : pieces per split, 3 or 5 (:mod:`casmom.mixture.splits`).  5 shrinks the
+        split direction's variance more (0.196 against 0.451 of the parent's) per split.
+    test : ``'curvature'`` (flow curvature along the covariance's principal directions,
+        Kulik & LeGrand 2024-style, default), ``'entropy'`` (DeMars, Bishop & Jah 2013:
+        closure vs linearized entropy rate; blind to divergence-free and
+        constant-divergence drifts, see docs/mixture.md) or ``'none'`` (no adaptive
+        splitting: propagate the initial mixture as given).
+    direction : ``'curvature'`` (the principal direction of the covariance along which
+        the flow bends most, default) or ``'eigen'`` (the largest eigenvector, DeMars 2013).
+    horizon : look-ahead time of the curvature test (default: the test interval).
+    check_every : output intervals between tests (default 1); the moments of all
+        components are integrated in one CVODES call per test interval.
+    merge : merge two components when the symmetric Mahalanobis distance of their means
+        and the relative difference of their covariances are both below this (a
+        moment-preserving merge; default ``None``: never merge).
+    initial_splits : split the initial Gaussian ``N(mean0, cov0)`` at ``t0`` while the
+        test fails, up to this many passes (default 4).
+
+    Weights are constant during propagation (the mixture's weights change only at splits
+    and merges, both of which preserve the mean and covariance exactly).
+    """
+
+    name: str = "mixture"
+    rule: str = "fifth"
+    max_components: int = 64
+    threshold: float = 0.05
+    split: int = 3
+    test: Literal["curvature", "entropy", "none"] = "curvature"
+    direction: Literal["curvature", "eigen"] = "curvature"
+    horizon: float | None = None
+    check_every: int = 1
+    merge: float | None = None
+    initial_splits: int = 4
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rule, str):
+            raise TypeError(f"Mixture(rule=...) must be a rule name such as 'fifth' or 'sr3', got {self.rule!r}")
+        try:
+            GaussianClosure.from_name(self.rule)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"Mixture(rule={self.rule!r}): {exc}") from None
+        for name, lo in (("max_components", 1), ("check_every", 1), ("initial_splits", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"Mixture({name}=...) must be an int >= {lo}, got {v!r}")
+        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float)) or not self.threshold > 0:
+            raise ValueError(
+                f"Mixture(threshold=...) must be a number > 0 (a smaller one splits more), got {self.threshold!r}"
+            )
+        if self.split not in (3, 5) or isinstance(self.split, bool):
+            raise ValueError(f"Mixture(split=...) must be 3 or 5 (pieces per split), got {self.split!r}")
+        if self.test not in _TESTS:
+            raise ValueError(f"Mixture(test=...) must be one of {_TESTS}, got {self.test!r}")
+        if self.direction not in _DIRECTIONS:
+            raise ValueError(f"Mixture(direction=...) must be one of {_DIRECTIONS}, got {self.direction!r}")
+        if self.horizon is not None and not (isinstance(self.horizon, (int, float)) and self.horizon > 0):
+            raise ValueError(f"Mixture(horizon=...) must be a time > 0 or None (the test interval), got {self.horizon!r}")
+        if self.merge is not None and not (isinstance(self.merge, (int, float)) and self.merge > 0):
+            raise ValueError(f"Mixture(merge=...) must be a number > 0 or None (never merge), got {self.merge!r}")
+
+    @property
+    def component(self) -> GaussianClosure:
+        """The Gaussian closure each component is propagated with."""
+        return GaussianClosure.from_name(self.rule)
+
+    def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
+        """The component closure's ``E[phi]`` under ``N(mu_i, Sigma_i)``: what each component's
+        moment ODE needs (the mixture's expectation is ``sum_i w_i E_i[phi]``)."""
+        return self.component.expectation(phi, sym, what=what)
+
+    def explain_failure(self, system, t0, t1, m0, p, advance):
+        return self.component.explain_failure(system, t0, t1, m0, p, advance)
+
+    def describe(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["component"] = self.component.describe()
+        return out
+
+
+def mixture_from_spec(arg: str | None) -> Mixture:
+    """``'mixture'`` -> ``Mixture()``; ``'mixture:key=value,key=value'`` -> those options,
+    e.g. ``'mixture:max_components=200,threshold=0.02,rule=sr3'``."""
+    if not arg:
+        return Mixture()
+    known = {f.name: f for f in fields(Mixture) if f.name != "name"}
+    kw = {}
+    for item in arg.split(","):
+        key, eq, value = (s.strip() for s in item.partition("="))
+        if not eq or key not in known:
+            raise ValueError(
+                f"closure 'mixture:{arg}': expected 'key=value' pairs separated by commas with keys "
+                f"{sorted(known)}, got {item!r}"
+            )
+        kw[key] = _parse_value(key, value)
+    return Mixture(**kw)
+
+
+def _parse_value(key: str, value: str):
+    if value.lower() == "none":
+        return None
+    if key in ("max_components", "split", "check_every", "initial_splits"):
+        try:
+            return int(value)
+        except ValueError:
+            raise ValueError(f"closure option {key}={value!r} must be an integer") from None
+    if key in ("threshold", "horizon", "merge"):
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"closure option {key}={value!r} must be a number") from None
+    return value

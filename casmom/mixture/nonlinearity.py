@@ -1,0 +1,143 @@
+"""Per-component nonlinearity tests: when does one Gaussian stop describing a component?
+
+Curvature test (``test='curvature'``; in the spirit of Kulik & LeGrand 2024, whose
+nonlinearity index measures the flow's departure from its linearization along
+directions of the covariance).  For a component ``N(m, P)`` with ``P = sum_k s_k s_k^T``,
+``s_k = sqrt(lam_k) u_k`` (eigenpairs of P), propagate the ``2n + 1`` points ``m`` and
+``m +- s_k`` through the noise-free flow ``phi`` over the horizon ``H`` and form
+
+    l_k = (phi(m + s_k) - phi(m - s_k)) / 2          (the linear push of s_k)
+    d_k = (phi(m + s_k) + phi(m - s_k) - 2 phi(m)) / 2   (= 1/2 phi''[s_k, s_k] + O(s^4))
+
+``nu_k = |Lend^+ d_k|`` with ``Lend = [l_1 ... l_n]``: the shift of the mean that the
+curvature along ``s_k`` causes over ``H``, in units of the component's linearly propagated
+standard deviations.  A Gaussian fit is good while every ``nu_k`` is small; the test
+fails when ``max_k nu_k > threshold``, and the split direction is the ``s_k`` of the
+largest ``nu_k`` (``direction='curvature'``) or of the largest eigenvalue
+(``direction='eigen'``).  Splitting along ``s_k`` with a split of spread ``s`` scales
+``nu_k`` of the pieces by about ``s^2`` (0.45 for 3 pieces, 0.20 for 5).
+
+Entropy test (``test='entropy'``, DeMars, Bishop & Jah, J. Guid. Control Dyn. 36(4),
+2013).  The entropy of ``N(m, P)`` is ``1/2 log det(2 pi e P)``; its rate under the
+closed covariance ODE is ``1/2 tr(P^-1 dP/dt)``, under the linearized one
+``tr(A(m)) + 1/2 tr(P^-1 D(m))`` with ``A = df/dx``.  By Stein's lemma the closed rate is
+``tr(E[A]) + 1/2 tr(P^-1 E[D])``, so the mismatch is
+
+    nu = H |tr(E[A] - A(m)) + 1/2 tr(P^-1 (E[D] - D(m)))|.
+
+It vanishes whenever ``tr A`` is constant and ``D`` is additive -- divergence-free
+(Hamiltonian: the two-body problem, the rigid body) and linearly damped oscillators
+(Duffing, the pendulum) -- however bent the flow: the instantaneous entropy test is
+blind there, and the curvature test is the default.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["principal_directions", "curvature_index", "entropy_index", "FlowProbe", "EntropyProbe"]
+
+
+def principal_directions(cov: np.ndarray) -> np.ndarray:
+    """``S (N, n, n)`` with columns ``s_k = sqrt(lam_k) u_k`` (largest ``lam`` first) of each
+    ``cov (N, n, n)``: ``cov = S S^T`` and ``s_k^T cov^+ s_k = 1`` for ``lam_k > 0``."""
+    lam, U = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    lam = np.clip(lam[:, ::-1], 0.0, None)
+    return U[:, :, ::-1] * np.sqrt(lam)[:, None, :]
+
+
+def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
+    """``nu (N, n)`` from the flow images ``phi0 (N, n)`` of the means and ``plus``/``minus``
+    ``(N, n, n)`` (column ``k``: image of ``m +- s_k``), as in the module docstring."""
+    lin = 0.5 * (plus - minus)
+    d = 0.5 * (plus + minus) - phi0[:, :, None]
+    out = np.empty(phi0.shape)
+    for i in range(phi0.shape[0]):
+        sol = np.linalg.lstsq(lin[i], d[i], rcond=1e-10)[0]
+        out[i] = np.linalg.norm(sol, axis=0)
+    return out
+
+
+def entropy_index(rate_closed: np.ndarray, rate_linear: np.ndarray, horizon: float) -> np.ndarray:
+    """``nu (N,) = H |closed - linearized entropy rate|`` (module docstring)."""
+    return horizon * np.abs(rate_closed - rate_linear)
+
+
+class FlowProbe:
+    """The noise-free flow ``x' = f(t, x, p)`` of many points at once over ``[t0, t0 + H]``:
+    one CVODES call for all points (the drift mapped over them), cached per point count in
+    ``system.cache`` (so it is built once per system and count)."""
+
+    def __init__(self, system, options: dict):
+        self.system = system
+        self.options = options
+        sde = system.sde
+        self.f = ca.Function("drift", [sde.time, sde.state, sde.param_vector], [sde.drift])
+
+    def _integrator(self, npts: int) -> ca.Function:
+        def build():
+            n = self.system.n
+            tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
+            X = ca.MX.sym("X", n, npts)
+            p = ca.MX.sym("p", self.system.sde.param_vector.shape[0])
+            ode = h * self.f.map(npts)(t0 + h * tau, X, ca.repmat(p, 1, npts))
+            dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
+            return ca.integrator("mixture_flow", "cvodes", dae, 0.0, 1.0, self.options)
+
+        return self.system.cache.integrator(("mixture_flow", npts, tuple(sorted(self.options.items()))), build)
+
+    def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
+        """``phi_{t0 -> t0 + h}(points)`` for ``points (npts, n)``."""
+        npts, n = points.shape
+        F = self._integrator(npts)
+        x = F(x0=points.reshape(-1), p=np.concatenate([pvec, [t0, h]]))["xf"]
+        return np.asarray(x, float).reshape(npts, n)
+
+    def curvature(self, mean: np.ndarray, cov: np.ndarray, t0: float, h: float, pvec: np.ndarray):
+        """``(nu (N, n), S (N, n, n))``: the curvature index of each component along each
+        principal direction ``S[:, :, k]`` over ``[t0, t0 + h]``."""
+        N, n = mean.shape
+        S = principal_directions(cov)
+        pts = np.concatenate(
+            [mean[:, None, :], mean[:, None, :] + np.swapaxes(S, 1, 2), mean[:, None, :] - np.swapaxes(S, 1, 2)],
+            axis=1,
+        )  # (N, 2n+1, n)
+        img = self.images(pts.reshape(-1, n), t0, h, pvec).reshape(N, 2 * n + 1, n)
+        phi0 = img[:, 0]
+        plus = np.swapaxes(img[:, 1 : n + 1], 1, 2)
+        minus = np.swapaxes(img[:, n + 1 :], 1, 2)
+        return curvature_index(phi0, plus, minus), S
+
+
+class EntropyProbe:
+    """Closed and linearized entropy rates of components from their packed moments
+    (one CasADi call for all components)."""
+
+    def __init__(self, system):
+        sde = system.sde
+        n = system.n
+        m = ca.SX.sym("m", system.size)
+        t, p = sde.time, sde.param_vector
+        dm = system.rhs(t, m, p)
+        mu = m[:n]
+        P = ca.SX.zeros(n, n)
+        dP = ca.SX.zeros(n, n)
+        k = n
+        for j in range(n):
+            for i in range(j + 1):
+                P[i, j] = P[j, i] = m[k]
+                dP[i, j] = dP[j, i] = dm[k]
+                k += 1
+        Pinv = ca.inv(P)
+        closed = 0.5 * ca.trace(ca.mtimes(Pinv, dP))
+        A = ca.substitute(ca.jacobian(sde.drift, sde.state), sde.state, mu)
+        D = ca.substitute(sde.diffusion_matrix, sde.state, mu)
+        linear = ca.trace(A) + 0.5 * ca.trace(ca.mtimes(Pinv, D))
+        self.rates = ca.Function("entropy_rates", [t, m, p], [closed, linear])
+
+    def index(self, t: float, M: np.ndarray, pvec: np.ndarray, horizon: float) -> np.ndarray:
+        """``nu (N,)`` for packed moments ``M (size, N)``."""
+        N = M.shape[1]
+        c, lin = self.rates.map(N)(t, M, np.repeat(pvec[:, None], N, axis=1))
+        return entropy_index(np.asarray(c, float).ravel(), np.asarray(lin, float).ravel(), horizon)

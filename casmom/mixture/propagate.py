@@ -1,0 +1,356 @@
+"""Adaptive Gaussian-mixture propagation: all components in one CVODES call per test interval.
+
+The density is approximated by ``sum_i w_i N(mu_i(t), P_i(t))``.  Each component follows
+the Gaussian-closure moment ODE of the one shared :class:`~casmom.moments.MomentSystem`
+(mean, covariance, per invariant ``E_i[U]`` and ``Var_i U``); the ``N`` components are
+stacked into one state ``(size, N)`` whose right-hand side is the system's ``rhs`` mapped
+over the columns (``rhs.map(N)``), integrated by CVODES from one test time to the next
+with outputs at the output times between.  At every test time each component's
+nonlinearity index (:mod:`casmom.mixture.nonlinearity`) is computed for all components
+at once; the components above the threshold are split, worst first, while the count
+stays within ``max_components`` (:mod:`casmom.mixture.splits`: the mean and covariance of
+a split component are preserved exactly, and so are its tracked ``E[U]``, ``Var U``).
+
+Weights are constant between splits: the component ODEs transport each Gaussian with
+its own closed dynamics and the weights are not re-fitted to the Fokker-Planck equation
+(the usual choice of DeMars 2013 and of Kulik & LeGrand 2024).  For a linear SDE each
+component's moments are exact, so the mixture's are exact for any splits.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import asdict
+
+import casadi as ca
+import numpy as np
+
+from ..checks import check_time_grid, first_not_psd
+from ..closures.mixture import Mixture
+from ..moments.system import triu_indices
+from ..solution import InvariantMoments, MixtureComponents, Solution
+from ..status import Status
+from ..versions import versions
+from .nonlinearity import EntropyProbe, FlowProbe, principal_directions
+from .splits import split_gaussian
+from .state import GaussianMixture, total_mean_cov, total_mean_var
+
+__all__ = ["propagate_mixture", "wants_mixture"]
+
+
+def wants_mixture(system, mean0) -> bool:
+    """True when :func:`casmom.propagate` must propagate a mixture: the system's closure is a
+    :class:`Mixture` or the initial state is a :class:`GaussianMixture`."""
+    return isinstance(system.closure, Mixture) or isinstance(mean0, GaussianMixture)
+
+
+def propagate_mixture(system, t, *, mean0, cov0, params=None, solver) -> Solution:
+    """Propagate a Gaussian mixture (see the module docstring); called by :func:`casmom.propagate`.
+
+    ``mean0, cov0``: the Gaussian initial state (split at ``t[0]`` while the test fails), or
+    ``mean0=GaussianMixture(weights, means, covs)`` with ``cov0=None``.  Returns a
+    :class:`~casmom.Solution` with the mixture's moments and ``components``; a CVODES
+    failure returns the solution up to the last output time reached with
+    ``status='integrator_failed'`` (the caller raises or warns).
+    """
+    opts = system.closure
+    if not isinstance(opts, Mixture):
+        raise ValueError(
+            f"a GaussianMixture initial state needs the mixture closure; the system was built with "
+            f"{system.closure.name!r}: pass closure='mixture' (or casmom.Mixture(...)) with the SDE"
+        )
+    started = _time.perf_counter()
+    sde = system.sde
+    t = check_time_grid(t)
+    values = sde.resolve_params(params)
+    pvec = sde.flat_params(values)
+    sde.check_noise_cov(values, float(t[0]))
+    if isinstance(mean0, GaussianMixture):
+        if cov0 is not None:
+            raise ValueError("propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its covariances)")
+        init = mean0
+        if init.n != system.n:
+            raise ValueError(f"GaussianMixture has n = {init.n} states; {sde.name!r} has {system.n}")
+    else:
+        init = GaussianMixture.gaussian(*sde.initial_state(mean0, cov0))
+    run = _Run(system, opts, solver, pvec, t)
+    run.start(init)
+    status, message = run.go()
+    sol = run.solution(status, message, values, init, _time.perf_counter() - started)
+    return sol
+
+
+class _Run:
+    """The state of one mixture propagation: active components and their history."""
+
+    def __init__(self, system, opts: Mixture, solver, pvec, t):
+        self.system, self.opts, self.solver, self.pvec, self.t = system, opts, solver, pvec, t
+        self.n = system.n
+        self.base = self.n + self.n * (self.n + 1) // 2
+        self.n_inv = len(system.invariant_names)
+        self.cvodes = solver.options()
+        self.flow = FlowProbe(system, self.cvodes) if (opts.test == "curvature" or opts.direction == "curvature") else None
+        self.entropy = EntropyProbe(system) if opts.test == "entropy" else None
+        self.weight: list[float] = []
+        self.born: list[float] = []
+        self.parent: list[int] = []
+        self.split_times: list[float] = []
+        self.history: list[tuple[np.ndarray, np.ndarray]] = []
+        self.max_index = 0.0
+
+    # -- components ----------------------------------------------------------------
+    def _new(self, w, born, parent) -> int:
+        self.weight.append(float(w))
+        self.born.append(float(born))
+        self.parent.append(int(parent))
+        return len(self.weight) - 1
+
+    def _initial_moments(self, means, covs) -> np.ndarray:
+        k = means.shape[0]
+        f = self.system.initial.map(k)
+        return np.asarray(f(means.T, np.hstack(list(covs)), np.repeat(self.pvec[:, None], k, axis=1)), float)
+
+    def start(self, init: GaussianMixture) -> None:
+        t0 = float(self.t[0])
+        self.M = self._initial_moments(init.means, init.covs)
+        if not np.all(np.isfinite(self.M)):
+            raise ValueError(
+                f"the initial moments of {self.system.sde.name!r} are NaN or inf for the initial state: the model "
+                f"is singular at a component's mean or at its sigma points; start away from it"
+            )
+        self.ids = np.array([self._new(w, t0, -1) for w in init.weights])
+        if self.opts.test != "none":
+            h = self._horizon(0, min(self.opts.check_every, len(self.t) - 1))
+            for _ in range(self.opts.initial_splits):
+                if not self._test_and_split(t0, h):
+                    break
+        self.history.append((self.ids.copy(), self.M.copy()))
+
+    # -- the loop --------------------------------------------------------------------
+    def go(self):
+        t, k, nt = self.t, 0, len(self.t)
+        while k < nt - 1:
+            K = self._segment(k)
+            if k > 0 and self.opts.test != "none":
+                self._test_and_split(float(t[k]), self._horizon(k, K))
+            h = (t[k + K] - t[k]) / K
+            try:
+                X = self._integrate(float(t[k]), h, K)
+            except RuntimeError as exc:
+                last = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+                return Status.INTEGRATOR_FAILED, (
+                    f"CVODES failed between t = {t[k]:g} and t = {t[k + K]:g} propagating {len(self.ids)} mixture "
+                    f"components (last output time reached: t = {t[k]:g}); likely cause: a component's sigma "
+                    f"points reached a singularity of the model or its covariance lost definiteness (try a "
+                    f"smaller threshold or a larger max_components). CasADi said: {last}"
+                )
+            for j in range(K):
+                Mj = X[:, j].reshape(self.M.shape, order="F")
+                self.history.append((self.ids.copy(), Mj))
+            self.M = self.history[-1][1].copy()
+            if not np.all(np.isfinite(self.M)):
+                self.history.pop()
+                return Status.INTEGRATOR_FAILED, f"the component moments became non-finite before t = {t[k + K]:g}"
+            if self.opts.merge is not None:
+                self._merge(float(t[k + K]))
+            k += K
+        return Status.SUCCESS, ""
+
+    def _segment(self, k: int) -> int:
+        """Output intervals integrated in one call from ``t[k]``: ``check_every``, fewer at the
+        end of the grid or where the spacing is not uniform."""
+        t = self.t
+        K = min(self.opts.check_every, len(t) - 1 - k)
+        dt = np.diff(t[k : k + K + 1])
+        if K > 1 and np.ptp(dt) > 1e-9 * abs(dt).max():
+            K = 1
+        return K
+
+    def _horizon(self, k: int, K: int) -> float:
+        return float(self.opts.horizon) if self.opts.horizon is not None else float(self.t[k + K] - self.t[k])
+
+    def _integrate(self, t0: float, h: float, K: int) -> np.ndarray:
+        N = len(self.ids)
+        F = self._stacked(N, K)
+        out = F(x0=self.M.ravel(order="F"), p=np.concatenate([self.pvec, [t0, h]]))["xf"]
+        return np.asarray(out, float).reshape(-1, K)
+
+    def _stacked(self, N: int, K: int) -> ca.Function:
+        """CVODES over ``tau in [0, K]`` (``t = t0 + h tau``) for ``N`` stacked components,
+        outputs at ``tau = 1..K``; cached in ``system.cache`` per ``(N, K, solver)``."""
+        system = self.system
+
+        def build():
+            tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
+            X = ca.MX.sym("X", system.size, N)
+            p = ca.MX.sym("p", self.pvec.size)
+            ode = h * system.rhs.map(N)(t0 + h * tau, X, ca.repmat(p, 1, N))
+            dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
+            return ca.integrator("mixture", "cvodes", dae, 0.0, [float(j) for j in range(1, K + 1)], self.cvodes)
+
+        return system.cache.integrator(("mixture", N, K, self.solver), build)
+
+    # -- test and split --------------------------------------------------------------
+    def _measure(self, t0: float, horizon: float):
+        """Per active component: the nonlinearity index ``nu (N,)`` and split direction ``(N, n)``."""
+        mean, cov, _ = self.system.unpack(self.M)
+        S = nu_dir = None
+        if self.flow is not None:
+            nu_dir, S = self.flow.curvature(mean, cov, t0, horizon, self.pvec)
+        if self.opts.test == "entropy":
+            nu = self.entropy.index(t0, self.M, self.pvec, horizon)
+        else:
+            nu = nu_dir.max(axis=1)
+        if S is None:
+            S = principal_directions(cov)
+        pick = np.argmax(nu_dir, axis=1) if self.opts.direction == "curvature" else np.zeros(len(nu), int)
+        return nu, S[np.arange(len(nu)), :, pick]
+
+    def _test_and_split(self, t0: float, horizon: float) -> bool:
+        """Split the components whose index exceeds the threshold, worst first, within the cap;
+        True if any was split."""
+        room = self.opts.max_components - len(self.ids)
+        pieces = self.opts.split
+        if room < pieces - 1:
+            return False
+        nu, dirs = self._measure(t0, horizon)
+        if nu.size:
+            self.max_index = max(self.max_index, float(np.max(nu)))
+        order = [int(i) for i in np.argsort(-nu) if nu[i] > self.opts.threshold]
+        chosen = order[: room // (pieces - 1)]
+        if not chosen:
+            return False
+        keep = np.setdiff1d(np.arange(len(self.ids)), chosen)
+        new_ids, new_cols = [self.ids[keep]], [self.M[:, keep]]
+        mean, cov, _ = self.system.unpack(self.M)
+        for i in chosen:
+            a, means, covs = split_gaussian(mean[i], cov[i], dirs[i], pieces)
+            cols = self._children(self.M[:, i], a, means, covs)
+            w = self.weight[self.ids[i]]
+            new_ids.append(np.array([self._new(w * aj, t0, self.ids[i]) for aj in a]))
+            new_cols.append(cols)
+        self.ids = np.concatenate(new_ids)
+        self.M = np.hstack(new_cols)
+        self.split_times.append(t0)
+        return True
+
+    def _children(self, parent: np.ndarray, a, means, covs) -> np.ndarray:
+        """Packed moments of the pieces of a split: the Gaussian initial maps at the pieces'
+        means and covariances, then each invariant's ``E[U]`` shifted and ``Var U`` offset
+        by the parent's departure from those Gaussian values, so that the pieces' mixture
+        keeps the parent's tracked ``E[U]`` and ``Var U`` exactly; integrals (quadratures)
+        are inherited."""
+        C = self._initial_moments(means, covs)
+        for u in range(self.n_inv):
+            ie, iv = self.base + 2 * u, self.base + 2 * u + 1
+            e_p, v_p = parent[ie], parent[iv]
+            e = C[ie] + (e_p - a @ C[ie])
+            dv = v_p - a @ (C[iv] + (e - e_p) ** 2)
+            C[ie], C[iv] = e, np.maximum(C[iv] + dv, 0.0)
+        q = self.base + 2 * self.n_inv
+        C[q:] = parent[q:, None]
+        return C
+
+    def _merge(self, t0: float) -> None:
+        """Merge near-duplicate pairs (module docstring of :class:`Mixture`), moment-preserving."""
+        tol = float(self.opts.merge)
+        mean, cov, _ = self.system.unpack(self.M)
+        N = len(self.ids)
+        used = np.zeros(N, bool)
+        new_ids, cols = [], []
+        for i in range(N):
+            if used[i]:
+                continue
+            for j in range(i + 1, N):
+                if used[j]:
+                    continue
+                d = mean[i] - mean[j]
+                S = cov[i] + cov[j]
+                dist = float(np.sqrt(max(d @ np.linalg.lstsq(S, d, rcond=1e-12)[0], 0.0)))
+                rel = np.linalg.norm(cov[i] - cov[j]) / max(np.linalg.norm(S), 1e-300)
+                if dist < tol and rel < tol:
+                    used[i] = used[j] = True
+                    wi, wj = self.weight[self.ids[i]], self.weight[self.ids[j]]
+                    cols.append(self._combine(np.array([wi, wj]) / (wi + wj), self.M[:, [i, j]]))
+                    new_ids.append(self._new(wi + wj, t0, -2))
+                    break
+        if not new_ids:
+            return
+        keep = np.flatnonzero(~used)
+        self.ids = np.concatenate([self.ids[keep], np.array(new_ids)])
+        self.M = np.hstack([self.M[:, keep], np.column_stack(cols)])
+
+    def _combine(self, a: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Packed moments of one Gaussian with the mean, covariance, ``E[U]``, ``Var U`` and
+        integrals of the mixture ``sum_j a_j`` (columns of ``M``)."""
+        mean, cov, inv = self.system.unpack(M)
+        m, P = total_mean_cov(a, mean[None], cov[None])
+        out = (M @ a).copy()
+        out[: self.n] = m[0]
+        for k, (i, j) in enumerate(triu_indices(self.n)):
+            out[self.n + k] = P[0, i, j]
+        for u, (e, v) in enumerate(inv.values()):
+            em, vm = total_mean_var(a, e[None], v[None])
+            out[self.base + 2 * u], out[self.base + 2 * u + 1] = em[0], vm[0]
+        return out
+
+    # -- the result --------------------------------------------------------------------
+    def solution(self, status, message, values, init, seconds) -> Solution:
+        system, n = self.system, self.n
+        nt = len(self.history)
+        t = self.t[:nt]
+        K = len(self.weight)
+        w_all = np.asarray(self.weight)
+        cmean = np.full((K, nt, n), np.nan)
+        ccov = np.full((K, nt, n, n), np.nan)
+        mean = np.empty((nt, n))
+        cov = np.empty((nt, n, n))
+        names = system.invariant_names
+        e_inv = {u: np.empty(nt) for u in names}
+        v_inv = {u: np.empty(nt) for u in names}
+        counts = np.empty(nt, int)
+        for k, (ids, M) in enumerate(self.history):
+            mu, P, inv = system.unpack(M)
+            cmean[ids, k] = mu
+            ccov[ids, k] = P
+            w = w_all[ids]
+            m1, P1 = total_mean_cov(w, mu[None], P[None])
+            mean[k], cov[k] = m1[0], P1[0]
+            for u in names:
+                e, v = total_mean_var(w, inv[u][0][None], inv[u][1][None])
+                e_inv[u][k], v_inv[u][k] = e[0], v[0]
+            counts[k] = len(ids)
+        invariants = {u: InvariantMoments(e_inv[u], v_inv[u], v_inv[u] + e_inv[u] ** 2) for u in names}
+        comps = MixtureComponents(
+            weight=w_all, mean=cmean, cov=ccov, born=np.asarray(self.born), parent=np.asarray(self.parent, int),
+            split_times=np.asarray(sorted(set(self.split_times)), float),
+        )
+        meta = {
+            "model": system.sde.name,
+            "closure": system.closure.describe(),
+            "exact": system.exact,
+            "equations": system.exactness(),
+            "units": dict(system.sde.units),
+            "params": {k: v.tolist() for k, v in values.items()},
+            "mean0": init.moments()[0].tolist(),
+            "solver": {"name": "cvodes", **asdict(self.solver)},
+            "versions": versions(),
+            "mixture": {
+                "components": int(counts[-1]),
+                "max_components_reached": int(counts.max()),
+                "splits": len(self.split_times),
+                "largest_index": self.max_index,
+                "weights_constant": True,
+                "derived_outputs": "not computed for a mixture" if system.sde.derived else "none",
+                "seconds": seconds,
+            },
+        }
+        if status == Status.SUCCESS:
+            bad = first_not_psd(cov, self.solver.atol, self.solver.rtol)
+            if bad is not None:
+                status = Status.COVARIANCE_NOT_PSD
+                message = (
+                    f"the mixture covariance lost positive semi-definiteness at t = {t[bad[0]]:g} (smallest "
+                    f"eigenvalue {bad[1]:.3g}): a component's closure failed; try a smaller threshold"
+                )
+        return Solution(t, mean, cov, invariants, system.state_names, status, message, meta, components=comps)
