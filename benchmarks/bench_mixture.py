@@ -1,0 +1,140 @@
+"""Gaussian mixture (closure='mixture') against the Gaussian closure and a Monte Carlo reference.
+
+Cases (parameters below, so each can be rerun):
+
+* ``duffing``   dx1 = x2, dx2 = -x1 - eps x1^3 - c x2 + dB,  eps = 1, c = 0.1, Q = 0.05,
+                X0 ~ N((2, 0), 0.1 I), t = 0..20
+* ``pendulum``  dx1 = x2, dx2 = -sin x1 - c x2 + dB,  c = 0.1, Q = 0.05, X0 ~ N((2, 0), 0.1 I), t = 0..20
+* ``vanderpol`` dx1 = x2, dx2 = mu (1 - x1^2) x2 - x1 + dB,  mu = 0.5, Q = 0.05, X0 ~ N((1, 0), 0.1 I), t = 0..20
+* ``rigid-body-q10``  casmom.models.rigid_body with Q = 10x the paper's, the paper's X0, t = 0..100
+* ``two-body``  casmom.models.two_body defaults, the default case, t = 0..10
+
+For each: the Gaussian closure, the mixture (options in CASES), and a Monte Carlo of
+``--samples`` paths (default 10^5) at the step ``dt`` and at ``dt/2`` (the step-halving
+check: the change between the two is printed in Monte Carlo standard errors).  Reported at
+the listed output times: the largest relative error of a state variance and of an
+invariant variance, the largest mean error in standard deviations, the number of
+components, and solve times (mixture, Monte Carlo in the same run).
+
+    python benchmarks/bench_mixture.py duffing pendulum vanderpol [--samples 100000]
+    python benchmarks/bench_mixture.py rigid-body-q10 two-body
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+
+import casadi as ca
+import numpy as np
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+from _common import machine_info, write_result  # noqa: E402
+
+import casmom  # noqa: E402
+from casmom.models import get_case, rigid_body, two_body  # noqa: E402
+from casmom.models.rigid_body import PAPER_CASE  # noqa: E402
+
+
+def oscillator(kind: str) -> casmom.SDE:
+    x = ca.SX.sym("x", 2)
+    q = ca.SX.sym("q")
+    c = ca.SX.sym("c")
+    params = [casmom.Param("q", q, 0.05), casmom.Param("c", c, 0.1)]
+    if kind == "duffing":
+        eps = ca.SX.sym("eps")
+        acc = -x[0] - eps * x[0] ** 3 - c * x[1]
+        params.append(casmom.Param("eps", eps, 1.0))
+    elif kind == "pendulum":
+        acc = -ca.sin(x[0]) - c * x[1]
+    else:
+        mu = ca.SX.sym("mu")
+        acc = mu * (1 - x[0] ** 2) * x[1] - x[0] + 0 * c
+        params.append(casmom.Param("mu", mu, 0.5))
+    return casmom.SDE(state=x, drift=ca.vertcat(x[1], acc), diffusion=ca.vertcat(0, 1), noise_cov=q,
+                      params=tuple(params), state_names=("x1", "x2"), name=kind)
+
+
+def cases():
+    osc = dict(t=np.linspace(0, 20, 201), report=[5, 10, 15, 20], dt=0.01,
+               mixture=casmom.Mixture(max_components=64, threshold=0.05))
+    out = {k: dict(sde=lambda k=k: oscillator(k), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc)
+           for k in ("duffing", "pendulum")}
+    out["vanderpol"] = dict(sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **osc)
+    out["rigid-body-q10"] = dict(
+        sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"],
+        t=np.linspace(0, 100, 1001), report=[25, 50, 100], dt=0.05,
+        mixture=casmom.Mixture(max_components=32, threshold=0.02, check_every=10),
+    )
+    tb = get_case("two-body")
+    out["two-body"] = dict(
+        sde=two_body, mean0=tb.mean0, cov0=tb.cov0, t=np.arange(0, 201) * 0.05, report=[5, 10], dt=tb.mc_dt,
+        mixture=casmom.Mixture(max_components=60, threshold=0.02, check_every=4, rule="sr3"),
+    )
+    return out
+
+
+def errors(sol, mc, k):
+    var_err = np.max(np.abs(np.diag(sol.cov[k]) / np.diag(mc.cov[k]) - 1))
+    mean_sd = np.max(np.abs(sol.mean[k] - mc.mean[k]) / np.sqrt(np.diag(mc.cov[k])))
+    inv = {u: float(sol.invariants[u].var[k] / mc.invariants[u].var[k] - 1) for u in sol.invariants}
+    return float(var_err), float(mean_sd), inv
+
+
+def run_case(name, spec, samples, seed):
+    sde = spec["sde"]()
+    t = spec["t"]
+    mix_opts = spec["mixture"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gsys = casmom.make_system(sde, "gaussian")
+        msys = casmom.make_system(sde, mix_opts)
+        g = casmom.propagate(gsys, t, mean0=spec["mean0"], cov0=spec["cov0"])
+        t0 = time.perf_counter()
+        m = casmom.propagate(msys, t, mean0=spec["mean0"], cov0=spec["cov0"])
+        t_mix = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mc = casmom.monte_carlo(sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed, dt=spec["dt"])
+        t_mc = time.perf_counter() - t0
+        mc2 = casmom.monte_carlo(sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed + 1,
+                                 dt=spec["dt"] / 2)
+    rows = []
+    for tr in spec["report"]:
+        k = int(np.argmin(np.abs(t - tr)))
+        gv, gm, gi = errors(g, mc, k)
+        mv, mm, mi = errors(m, mc, k)
+        se = np.max(np.diag(mc.cov_se[k]) / np.diag(mc.cov[k]))
+        halving = np.max(np.abs(np.diag(mc2.cov[k]) - np.diag(mc.cov[k])) / np.hypot(np.diag(mc.cov_se[k]), np.diag(mc2.cov_se[k])))
+        rows.append(dict(t=float(t[k]), gauss_var=gv, gauss_mean_sd=gm, mix_var=mv, mix_mean_sd=mm, gauss_inv=gi,
+                         mix_inv=mi, mc_var_rel_se=float(se), halving_z=float(halving),
+                         components=int(m.components.count[k])))
+    return dict(case=name, samples=samples, mixture=mix_opts.describe(), mixture_seconds=t_mix, mc_seconds=t_mc,
+                splits=m.meta["mixture"]["splits"], rows=rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="*", default=["duffing", "pendulum", "vanderpol"])
+    ap.add_argument("--samples", type=int, default=100_000)
+    ap.add_argument("--seed", type=int, default=2026)
+    a = ap.parse_args(argv)
+    specs = cases()
+    results = []
+    for name in a.cases:
+        r = run_case(name, specs[name], a.samples, a.seed)
+        results.append(r)
+        print(f"\n{name}: mixture {r['mixture_seconds']:.2f} s ({r['splits']} split times), Monte Carlo "
+              f"{a.samples} paths {r['mc_seconds']:.2f} s (ratio {r['mc_seconds'] / r['mixture_seconds']:.1f}x)")
+        print("   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  invariants var% (gauss -> mix)")
+        for row in r["rows"]:
+            inv = ", ".join(f"{u}: {100 * row['gauss_inv'][u]:+.1f} -> {100 * row['mix_inv'][u]:+.1f}" for u in row["mix_inv"])
+            print(f"{row['t']:6.1f} {row['components']:5d} {100 * row['gauss_var']:10.1f} {100 * row['mix_var']:9.2f} "
+                  f"{row['gauss_mean_sd']:13.3f} {row['mix_mean_sd']:12.3f} {100 * row['mc_var_rel_se']:10.2f} "
+                  f"{row['halving_z']:12.2f}  {inv}")
+    write_result("mixture_" + "_".join(a.cases), {"results": results, "machine": machine_info()})
+
+
+if __name__ == "__main__":
+    main()
