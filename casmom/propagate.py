@@ -36,6 +36,7 @@ from .checks import (
 )
 from .closures import resolve_closure
 from .codegen.compiler import compiled_dae
+from .mixture import propagate_mixture, wants_mixture
 from .moments import MomentSystem, make_system
 from .sde import SDE
 from .solution import ErrorEstimate, InvariantError, InvariantMoments, Solution
@@ -511,9 +512,13 @@ def propagate(
     ----------
     system : MomentSystem, or an SDE (then built with ``closure``, default ``'gaussian'``)
     t : increasing 1-D array of output times (``t[0]`` is the initial time)
-    mean0 : (n,) initial mean
+    mean0 : (n,) initial mean, or a :class:`casmom.mixture.GaussianMixture` (with
+        ``cov0=None`` and ``closure='mixture'``)
     cov0 : scalar, (n,) variances, or (n, n) covariance
     params : parameter values by name (defaults fill the rest)
+    closure : for an SDE: a closure name or object; ``'mixture'`` or :class:`casmom.Mixture`
+        propagates an adaptive Gaussian mixture (:mod:`casmom.mixture`; the solution then
+        carries ``components``; no error estimate yet)
     solver : :class:`Cvodes` options
     raise_on_failure : raise :class:`IntegrationError` (holding the partial solution)
         if CVODES fails; otherwise return it with ``status='integrator_failed'``.
@@ -538,6 +543,15 @@ def propagate(
     :class:`IntegrationError` when ``raise_on_failure``).
     """
     system, solver = system_and_solver(system, closure, solver, "propagate")
+    if wants_mixture(system, mean0):  # closure='mixture' / casmom.Mixture(...): casmom.mixture
+        sol = propagate_mixture(system, t, mean0=mean0, cov0=cov0, params=params, solver=solver)
+        if sol.status == Status.INTEGRATOR_FAILED:
+            if raise_on_failure:
+                raise IntegrationError(sol.message, sol)
+            warnings.warn(sol.message, RuntimeWarning, stacklevel=2)
+        elif sol.status == Status.COVARIANCE_NOT_PSD:
+            warnings.warn(sol.message, CovarianceNotPSDWarning, stacklevel=2)
+        return sol
     if not isinstance(error_estimate, bool):
         raise TypeError(f"error_estimate must be True or False, got {error_estimate!r}")
     if isinstance(error_threshold, bool) or not isinstance(error_threshold, (int, float)) or not error_threshold > 0:
@@ -912,4 +926,5 @@ def _solution(system: MomentSystem, run: _Run, meta, error) -> Solution:
     higher = system.higher_moments(M)
     if higher:
         meta = {**meta, "higher_moments": higher}
-    return Solution(run.t, run.mean, run.cov, invariants, system.state_names, run.status, run.message, meta, error)
+    return Solution(run.t, run.mean, run.cov, invariants, system.state_names, run.status, run.message, meta,
+                    error=error)
