@@ -67,13 +67,15 @@ def cases(fast: bool):
         ("van der Pol mu=1 s=0.3, x0=(2,0), cov0=0.05 I, t = 0..20", van_der_pol(), np.array([2.0, 0.0]),
          0.05 * np.eye(2), np.linspace(0, 20, 201), 0.0125, ["gaussian", "cumulant:3"]),
         ("pendulum c=0.1 s=0.3, th0=(2.5,0), cov0=0.05 I, t = 0..10", pendulum(), np.array([2.5, 0.0]),
-         0.05 * np.eye(2), np.linspace(0, 10, 101), 0.025, ["gaussian", "linearized"]),
+         0.05 * np.eye(2), np.linspace(0, 10, 101), 0.025,
+         ["gaussian", "linearized", ("gaussian", "mixture:max_components=16")]),
         ("duffing small amplitude, x0=(0.3,0), cov0=0.01 I, t = 0..10", duffing(), np.array([0.3, 0.0]),
          0.01 * np.eye(2), np.linspace(0, 10, 101), 0.0125, ["gaussian"]),
     ]
     if not fast:
         out.insert(2, ("two-body (defaults, t = 0..10)", tb.factory(), tb.mean0, tb.cov0,
-                       np.round(np.arange(0, 10 + 1e-9, 0.1), 10), tb.mc_dt, ["gaussian"]))
+                       np.round(np.arange(0, 10 + 1e-9, 0.1), 10), tb.mc_dt,
+                       ["gaussian", ("gaussian", "mixture:max_components=16")]))
     return out
 
 
@@ -105,10 +107,13 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
         mc = casmom.monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=samples, seed=2026, dt=dt)
         t_mc = time.perf_counter() - t0
         for closure in closures:
+            # an entry (closure, refinement) estimates against that refinement (error_estimate=refinement)
+            closure, estimate = closure if isinstance(closure, tuple) else (closure, True)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 t0 = time.perf_counter()
-                sol = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, closure=closure, raise_on_failure=False)
+                sol = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, closure=closure, raise_on_failure=False,
+                                       error_estimate=estimate)
                 t_solve = time.perf_counter() - t0
             flagged_by = [w.category.__name__ for w in caught
                           if issubclass(w.category, (ClosureErrorWarning, NotRealizableWarning))
@@ -120,7 +125,8 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
             ok_flag = flagged or true <= 0.05
             ok_ratio = not (true > 0.01 and est > 10 * true)
             rows.append({
-                "case": label, "closure": closure, "status": str(sol.status), "t_reached": float(sol.t[-1]),
+                "case": label, "closure": closure if estimate is True else f"{closure}, error_estimate='{estimate}'",
+                "status": str(sol.status), "t_reached": float(sol.t[-1]),
                 "estimator": info.get("estimator"), "refinement": info.get("refinement"),
                 "estimated": est, "estimated_until": info.get("estimated_until"),
                 "true": true, "true_where": where, "mc_rel_se": se, "resolved": true > 4 * se,
@@ -128,7 +134,7 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
                 "solve_seconds": t_solve, "mc_seconds": t_mc,
             })
             r = rows[-1]
-            print(f"{label[:38]:38s} {closure:11s} est {est:8.2%} true {true:8.2%}{'' if r['resolved'] else '~'} "
+            print(f"{label[:38]:38s} {r['closure']:11s} est {est:8.2%} true {true:8.2%}{'' if r['resolved'] else '~'} "
                   f"flag {'yes' if flagged else 'no ':3s} {'OK' if ok_flag and ok_ratio else 'MISS'} "
                   f"({r['estimator']}, {sol.status}, t={sol.t[-1]:g})", flush=True)
     result = {"samples": samples, "mc_rel_se_of_variance": se, "rows": rows,
@@ -136,8 +142,8 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
     if md:
         lines = [
             f"| case | closure | estimator (refinement) | estimated | true (MC, {samples} paths) | flagged "
-            f"| criteria |",
-            "|---|---|---|---|---|---|---|",
+            f"| criteria | solve + estimate |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
             until = "" if r["estimated_until"] is None or r["estimated_until"] >= r["t_reached"] else \
@@ -146,7 +152,8 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
             lines.append(
                 f"| {r['case']} | `{r['closure']}`{status} | {r['estimator']} ({r['refinement'] or '-'}) | "
                 f"{r['estimated']:.2%}{until} | {r['true']:.2%}{'' if r['resolved'] else ' ~'} ({r['true_where']}) | "
-                f"{'yes' if r['flagged'] else 'no'} | {'ok' if r['ok_flag'] and r['ok_ratio'] else 'MISS'} |"
+                f"{'yes' if r['flagged'] else 'no'} | {'ok' if r['ok_flag'] and r['ok_ratio'] else 'MISS'} | "
+                f"{r['solve_seconds']:.2g} s |"
             )
         from pathlib import Path
 

@@ -526,7 +526,10 @@ def propagate(
         ``gaussian``/``linearized`` -> ``cumulant:4`` on a polynomial model, the other of the
         two on a non-polynomial one, a heuristic) and return ``Solution.error``, the entrywise
         ``|refined - closure|`` of mean, covariance and invariant moments (zero for moments
-        the system propagates exactly; no second solve when all are).  ``False`` skips it.
+        the system propagates exactly; no second solve when all are).  ``False`` skips it;
+        a closure or a name (``'mixture'``, ``'cumulant:6'``) is the refinement to use instead
+        (the mixture is the better refinement of a non-polynomial Gaussian closure, at many
+        times the cost: docs/error_estimate.md).
     error_threshold : a :class:`ClosureErrorWarning` when the worst estimated relative error
         of a variance (``error.cov[k, i, i] / max(cov[k, i, i], refined)``, and ``Var U`` of
         each invariant: ``Solution.error.worst_relative_variance``) exceeds it (default 5 %).
@@ -552,8 +555,16 @@ def propagate(
         elif sol.status == Status.COVARIANCE_NOT_PSD:
             warnings.warn(sol.message, CovarianceNotPSDWarning, stacklevel=2)
         return sol
+    refinement = None
     if not isinstance(error_estimate, bool):
-        raise TypeError(f"error_estimate must be True or False, got {error_estimate!r}")
+        try:
+            refinement = resolve_closure(error_estimate)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"error_estimate must be True, False, or the closure to estimate the error against (e.g. "
+                f"'cumulant:6', 'mixture', casmom.Mixture(...)), got {error_estimate!r}: {exc}"
+            ) from None
+        error_estimate = True
     if isinstance(error_threshold, bool) or not isinstance(error_threshold, (int, float)) or not error_threshold > 0:
         raise ValueError(
             f"error_threshold must be a positive number (a relative error, e.g. 0.05), got {error_threshold!r}"
@@ -571,7 +582,7 @@ def propagate(
     if error_estimate and failed:
         meta["error_estimate"] = {"estimator": "none", "note": "not estimated: the solve itself failed"}
     elif error_estimate:
-        error, info = _error_estimate(system, run, mean0, cov0, params, solver, error_threshold)
+        error, info = _error_estimate(system, run, mean0, cov0, params, solver, error_threshold, refinement)
         meta["error_estimate"] = info
         if info.get("warning"):
             warnings.warn(info["warning"], ClosureErrorWarning, stacklevel=2)
@@ -586,8 +597,9 @@ def propagate(
 
 
 # -- the error estimate ----------------------------------------------------------------------
-def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
-    """``(ErrorEstimate | None, meta)`` of the closure of ``system`` on the solve ``run``."""
+def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold, refinement=None):
+    """``(ErrorEstimate | None, meta)`` of the closure of ``system`` on the solve ``run``, against
+    the closure's own refinement or, when given, ``refinement``."""
     t = run.t
     nt, n = len(t), system.n
     exact = {e.name: e.exact for e in system.equations}
@@ -602,7 +614,7 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
         info.update(estimator="exact", refinement=None, worst_relative_variance=0.0,
                     note="every propagated moment is exact: zero error, no refinement solved")
         return err, info
-    refined = refined_system(system)
+    refined = refined_system(system, refinement)
     if not isinstance(refined, MomentSystem):
         info.update(estimator="none", refinement=None, note=refined)
         return None, info
@@ -612,7 +624,7 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
     try:
         # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
         # right-hand side costs seconds, many times the solve it would speed up
-        r = _solve(refined, t, mean0, cov0, params, replace(solver, compiled=False))
+        r = _refined_run(refined, t, mean0, cov0, params, replace(solver, compiled=False))
     except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start
         info.update(estimator="none", refinement=_spec(refined), note=f"the refinement could not start: {exc}")
         return None, info
@@ -647,7 +659,7 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
     series = {f"Var {nm}": (run.cov[:, i, i], pad(cov_r[:, i, i], (nt,)), e_cov[:, i, i]) for i, nm in enumerate(names)}
     series.update({f"Var {u}": (inv_b[u][1], pad(inv_r[u][1], (nt,)), inv_err[u].var) for u in inv_names})
     worst, where = _worst_relative_variance(t, series)
-    estimator = system.closure.estimator(system.sde)
+    estimator = system.closure.estimator(system.sde) if refinement is None else "refinement"
     err = ErrorEstimate(e_mean, e_cov, inv_err, estimator, _spec(refined), float(r.t[-1]), worst)
     info.update(estimator=estimator, refinement=_spec(refined), worst_relative_variance=worst,
                 refinement_status=str(r.status), estimated_until=float(r.t[-1]))
@@ -672,16 +684,18 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold):
     return err, info
 
 
-def refined_system(system: MomentSystem) -> MomentSystem | str:
-    """The system of the closure's refinement (:meth:`Closure.refinement`), built once per
-    system and kept in ``system.cache.refinement``; a string says why there is none.  What a
-    caller other than :func:`propagate` (e.g. a sweep) solves beside ``system`` for the
-    error estimate ``|refined - closure|``."""
+def refined_system(system: MomentSystem, refinement=None) -> MomentSystem | str:
+    """The system of the closure's refinement (:meth:`Closure.refinement`, or ``refinement``, a
+    closure or a name, when given), built once per system and refinement and kept in
+    ``system.cache.refinement``; a string says why there is none.  What a caller other than
+    :func:`propagate` (e.g. a sweep) solves beside ``system`` for the error estimate
+    ``|refined - closure|``."""
     cache = system.cache.refinement
-    if "system" not in cache:
-        ref = system.closure.refinement(system.sde)
+    key = "system" if refinement is None else ("system", refinement)
+    if key not in cache:
+        ref = system.closure.refinement(system.sde) if refinement is None else refinement
         if ref is None:
-            cache["system"] = (
+            cache[key] = (
                 f"no refinement of the {_spec(system)!r} closure is known (cumulant orders refine up to 8)"
             )
         else:
@@ -690,12 +704,22 @@ def refined_system(system: MomentSystem) -> MomentSystem | str:
                     # the model's own warnings (an invariant that is not one, a non-polynomial
                     # invariant's initial moments) were given when the system itself was built
                     warnings.simplefilter("ignore")
-                    cache["system"] = make_system(system.sde, resolve_closure(ref))
+                    cache[key] = make_system(system.sde, resolve_closure(ref))
             except ValueError as exc:
-                cache["system"] = (
+                cache[key] = (
                     f"the refinement {ref!r} of the {_spec(system)!r} closure does not fit this model: {exc}"
                 )
-    return cache["system"]
+    return cache[key]
+
+
+def _refined_run(refined, t, mean0, cov0, params, solver) -> _Run:
+    """The refinement's solve on ``t`` as a :class:`_Run` (a Gaussian mixture through
+    :mod:`casmom.mixture`, every other closure through :func:`_solve`)."""
+    if not wants_mixture(refined, mean0):
+        return _solve(refined, t, mean0, cov0, params, solver)
+    sol = propagate_mixture(refined, t, mean0=mean0, cov0=cov0, params=params, solver=solver)
+    inv = [(u.mean, u.var, u.second_moment) for u in sol.invariants.values()]
+    return _Run(sol.t, np.empty((0, len(sol.t))), sol.mean, sol.cov, inv, sol.status, sol.message, {}, np.empty(0))
 
 
 def _invariant_arrays(system, run: _Run) -> dict[str, tuple[np.ndarray, np.ndarray]]:

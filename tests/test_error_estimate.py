@@ -92,7 +92,7 @@ def test_paper_case_gaussian_error_is_flagged_near_its_monte_carlo_size(rb):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=0.5)
     with pytest.raises(ValueError, match="error_threshold must be a positive number"):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=-1)
-    with pytest.raises(TypeError, match="error_estimate must be True or False"):
+    with pytest.raises(TypeError, match="error_estimate must be True, False, or the closure"):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate="yes")
 
 
@@ -158,3 +158,22 @@ def test_error_round_trips_through_json_and_npz(tmp_path, rb):
     z = np.load(tmp_path / "s.npz")
     np.testing.assert_array_equal(z["error_cov"], sol.error.cov)
     np.testing.assert_array_equal(z["error_K_var"], sol.error.invariants["K"].var)
+
+
+def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():
+    """error_estimate='mixture:...' solves the adaptive Gaussian mixture beside the Gaussian
+    closure.  Large-amplitude pendulum (th0 = 2.5): the Gaussian closure's variance error against
+    an independent Monte Carlo (3000 paths; relative s.e. of a variance sqrt(2/3000) = 2.6 %) is
+    large, and the mixture-based estimate must be within a factor 1.5 of it (the calibration at
+    2e5 paths: true 77 %, docs/error_estimate.md)."""
+    sde = pendulum()
+    t = np.linspace(0, 10, 51)
+    kw = dict(mean0=[2.5, 0.0], cov0=0.05 * np.eye(2))
+    with pytest.warns(ClosureErrorWarning, match="estimate .mixture - gaussian"):
+        sol = casmom.propagate(sde, t, error_estimate="mixture:max_components=16", **kw)
+    assert sol.error.estimator == "refinement" and sol.error.refinement == "mixture"
+    mc = casmom.monte_carlo(sde, t, samples=3000, seed=11, dt=0.025, **kw)
+    vmc = np.diagonal(mc.cov, axis1=1, axis2=2)[1:]
+    true = np.max(np.abs(np.diagonal(sol.cov, axis1=1, axis2=2)[1:] - vmc) / vmc)
+    assert true > 0.3
+    assert true / 1.5 < sol.error.worst_relative_variance < 1.5 * true
