@@ -144,6 +144,12 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     def fair_solve():
         return casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=fair, error_estimate=False)
 
+    compiled = casmom.Cvodes(rtol=1e-8, atol=1e-10, compiled=True)
+    sol_compiled = casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=compiled, error_estimate=False)
+
+    def compiled_solve():
+        return casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=compiled, error_estimate=False)
+
     def fair_solve_err():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -158,6 +164,7 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     timings = {
         "casmom_fair": timeit_best(fair_solve, repeat, number=20),
         "casmom_fair_error_estimate": timeit_best(fair_solve_err, repeat, number=3),
+        "casmom_fair_compiled": timeit_best(compiled_solve, repeat, number=20),
         "casmom_default": timeit_best(
             lambda: casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=default, error_estimate=False), repeat,
             number=5,
@@ -176,6 +183,7 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     accuracy = {
         "casmom_fair_vs_scipy_rk45": max_rel_diff(A_fair, rk.y.T),
         "casmom_fair_vs_reference": max_rel_diff(A_fair, ref),
+        "casmom_compiled_vs_reference": max_rel_diff(packed(sol_compiled), ref),
         "casmom_default_vs_reference": max_rel_diff(A_default, ref),
         "scipy_rk45_vs_reference": max_rel_diff(rk.y.T, ref),
         "scipy_dop853_vs_reference": max_rel_diff(dop.y.T, ref),
@@ -220,6 +228,7 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     labels = {
         "casmom_fair": "casmom.propagate 1e-8/1e-10, no estimate",
         "casmom_fair_error_estimate": "casmom.propagate 1e-8/1e-10, error estimate",
+        "casmom_fair_compiled": "casmom.propagate 1e-8/1e-10, compiled rhs",
         "casmom_default": "casmom.propagate default 1e-10/1e-14",
         "cvodes_call_fair": "bare CVODES dict call 1e-8/1e-10",
         "cvodes_buffer_fair": "bare CVODES buffer call 1e-8/1e-10",

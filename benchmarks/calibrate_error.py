@@ -142,7 +142,7 @@ def main(samples: int, fast: bool, md: str | None) -> dict:
     if md:
         lines = [
             f"| case | closure | estimator (refinement) | estimated | true (MC, {samples} paths) | flagged "
-            f"| criteria | solve + estimate |",
+            f"| criteria | build + solve + estimate |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:

@@ -659,7 +659,7 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold, r
     series = {f"Var {nm}": (run.cov[:, i, i], pad(cov_r[:, i, i], (nt,)), e_cov[:, i, i]) for i, nm in enumerate(names)}
     series.update({f"Var {u}": (inv_b[u][1], pad(inv_r[u][1], (nt,)), inv_err[u].var) for u in inv_names})
     worst, where = _worst_relative_variance(t, series)
-    estimator = system.closure.estimator(system.sde) if refinement is None else "refinement"
+    estimator = _estimator(system, refinement)
     err = ErrorEstimate(e_mean, e_cov, inv_err, estimator, _spec(refined), float(r.t[-1]), worst)
     info.update(estimator=estimator, refinement=_spec(refined), worst_relative_variance=worst,
                 refinement_status=str(r.status), estimated_until=float(r.t[-1]))
@@ -710,6 +710,17 @@ def refined_system(system: MomentSystem, refinement=None) -> MomentSystem | str:
                     f"the refinement {ref!r} of the {_spec(system)!r} closure does not fit this model: {exc}"
                 )
     return cache[key]
+
+
+def _estimator(system, refinement) -> str:
+    """``Closure.estimator`` of ``system``'s closure (its polynomial test is symbolic: once per
+    system), or ``'refinement'`` for a refinement the caller named."""
+    if refinement is not None:
+        return "refinement"
+    cache = system.cache.refinement
+    if "estimator" not in cache:
+        cache["estimator"] = system.closure.estimator(system.sde)
+    return cache["estimator"]
 
 
 def _refined_run(refined, t, mean0, cov0, params, solver) -> _Run:
