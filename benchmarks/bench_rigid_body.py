@@ -160,21 +160,26 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     def scipy_solve(method="RK45", rtol=1e-8, atol=1e-10):
         return solve_ivp(rhs, (t[0], t[-1]), m0, method=method, t_eval=t, rtol=rtol, atol=atol)
 
-    # many calls per repeat for the sub-millisecond ones, so that the best is not one lucky call
-    timings = {
-        "casmom_fair": timeit_best(fair_solve, repeat, number=20),
-        "casmom_fair_error_estimate": timeit_best(fair_solve_err, repeat, number=3),
-        "casmom_fair_compiled": timeit_best(compiled_solve, repeat, number=20),
-        "casmom_default": timeit_best(
-            lambda: casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=default, error_estimate=False), repeat,
-            number=5,
+    # Interleaved: every repeat times each entry once, in turn, so that a burst of load on the
+    # shared machine hits all entries alike (the ratios are what this benchmark reports); many
+    # calls per repeat for the sub-millisecond ones, so that the best is not one lucky call.
+    entries = {
+        "casmom_fair": (fair_solve, 20),
+        "casmom_fair_error_estimate": (fair_solve_err, 3),
+        "casmom_fair_compiled": (compiled_solve, 20),
+        "casmom_default": (
+            lambda: casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=default, error_estimate=False), 5
         ),
-        "cvodes_call_fair": timeit_best(lambda: integ(x0=m0, p=pvec), repeat, number=20),
-        "cvodes_buffer_fair": timeit_best(bare_buffer, repeat, number=20),
-        "scipy_rk45": timeit_best(scipy_solve, repeat),
-        "scipy_dop853": timeit_best(lambda: scipy_solve("DOP853"), repeat),
-        "scipy_lsoda": timeit_best(lambda: scipy_solve("LSODA"), repeat),
+        "cvodes_call_fair": (lambda: integ(x0=m0, p=pvec), 20),
+        "cvodes_buffer_fair": (bare_buffer, 20),
+        "scipy_rk45": (scipy_solve, 2),
+        "scipy_dop853": (lambda: scipy_solve("DOP853"), 2),
+        "scipy_lsoda": (lambda: scipy_solve("LSODA"), 2),
     }
+    timings = {k: float("inf") for k in entries}
+    for _ in range(repeat):
+        for k, (fn, number) in entries.items():
+            timings[k] = min(timings[k], timeit_best(fn, 1, number=number))
     rk = scipy_solve()
     dop = scipy_solve("DOP853")
     # A tight reference, independent of both timed runs: DOP853 at rtol 1e-13.
