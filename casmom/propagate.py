@@ -18,6 +18,7 @@ from __future__ import annotations
 import io
 import re
 import sys
+import threading
 import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
@@ -147,6 +148,11 @@ def system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, 
 def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.ndarray:
     mean0, cov0 = system.sde.initial_state(mean0, cov0)
     return system.initial(mean0, cov0, pvec).full().ravel()
+
+
+#: Serializes the solver calls that redirect ``sys.stderr`` (CasADi prints its failure dumps
+#: through it) and reuse a plan's buffer: synchronization only, no state that changes a result.
+_CASADI_CALL = threading.RLock()
 
 
 # -- symbolic checks (SX), evaluated inside the one CasADi call of a solve --------------------
@@ -281,26 +287,27 @@ class _Plan:
         flags = np.empty(4)
         M = np.empty((self.size, self.nt))
         real = np.empty(self.nt) if self.realizability is not None else None
-        buf = self.buf
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
         pvec = np.ascontiguousarray(pvec, dtype=float)
-        buf.set_arg(0, memoryview(mean0))
-        buf.set_arg(1, memoryview(cov0))
-        buf.set_arg(2, memoryview(pvec))
-        buf.set_res(0, memoryview(flags))
-        buf.set_res(1, memoryview(M))
-        if real is not None:
-            buf.set_res(2, memoryview(real))
-        old, sys.stderr = sys.stderr, io.StringIO()
-        try:
-            self.run()
-        except RuntimeError:
-            return None
-        finally:
-            sys.stderr = old
-        if buf.ret():
-            return None
+        with _CASADI_CALL:  # the buffer and sys.stderr are shared: one call at a time
+            buf = self.buf
+            buf.set_arg(0, memoryview(mean0))
+            buf.set_arg(1, memoryview(cov0))
+            buf.set_arg(2, memoryview(pvec))
+            buf.set_res(0, memoryview(flags))
+            buf.set_res(1, memoryview(M))
+            if real is not None:
+                buf.set_res(2, memoryview(real))
+            old, sys.stderr = sys.stderr, io.StringIO()
+            try:
+                self.run()
+            except RuntimeError:
+                return None
+            finally:
+                sys.stderr = old
+            if buf.ret():
+                return None
         return flags, M, real
 
     def unpack(self, M: np.ndarray):
@@ -773,13 +780,14 @@ def _stepper(system: MomentSystem, solver: Cvodes) -> ca.Function:
 def _quiet(step, **kw):
     """``step(**kw)['xf']`` as an array, with CasADi's printout on failure collected, not
     shown: returns ``(m, None)`` or ``(None, (exception text, printout))``."""
-    old, sys.stderr = sys.stderr, io.StringIO()
-    try:
-        return np.array(step(**kw)["xf"]).ravel(), None
-    except RuntimeError as exc:
-        return None, (str(exc), sys.stderr.getvalue())
-    finally:
-        sys.stderr = old
+    with _CASADI_CALL:
+        old, sys.stderr = sys.stderr, io.StringIO()
+        try:
+            return np.array(step(**kw)["xf"]).ravel(), None
+        except RuntimeError as exc:
+            return None, (str(exc), sys.stderr.getvalue())
+        finally:
+            sys.stderr = old
 
 
 def _localize_failure(system, t, m0, pvec, solver):

@@ -241,3 +241,21 @@ def test_cumulant_covariance_loss_is_not_realizable():
                                closure="cumulant:3", raise_on_failure=False, error_estimate=False)
     assert sol.status == "not_realizable"
     assert np.linalg.eigvalsh(sol.cov).min() >= -1e-12  # what is returned is up to the last good output
+
+
+def test_concurrent_solves_on_one_system_agree(rb):
+    """propagate from several threads at once on one system (one shared plan and buffer): every
+    result equals the sequential one, and sys.stderr is restored."""
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    t = np.linspace(0, 10, 101)
+    params = [{"J": [10.0, 12.0 + k, 14.0]} for k in range(8)]
+    kw = dict(mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate=False)
+    seq = [casmom.propagate(rb, t, params=p, **kw).cov for p in params]
+    err = sys.stderr
+    with ThreadPoolExecutor(4) as pool:
+        par = list(pool.map(lambda p: casmom.propagate(rb, t, params=p, **kw).cov, params))
+    assert sys.stderr is err
+    for a, b in zip(seq, par, strict=True):
+        np.testing.assert_array_equal(a, b)
