@@ -1,16 +1,21 @@
 """Propagate a moment system with CVODES (through CasADi) over a user time grid.
 
 One solve is one CasADi call (:class:`_Plan`, built once per system, time grid and solver):
-the start checks (``Q(t0)`` and ``cov0`` symmetric PSD, finite initial moments and rates),
-the integration, the unpacking into ``mean``/``cov``/invariants and the per-output checks
-(``Sigma(t)`` PSD; for a closure with a realizability test, that test) all run inside it,
-written straight into numpy memory.  Whatever fails there is redone by the slow path, which
-gives the exact diagnosis: the inputs are checked in numpy (same messages as before), and an
-integrator failure is localized interval by interval.
+the start checks (``Q(t0)`` and ``cov0`` symmetric PSD, finite initial moments and rates, as
+sufficient conditions evaluated symbolically), the integration and, for a closure with a
+realizability test (cumulant closures), that test at every output time, all written straight
+into numpy memory.  The covariance check of every output (``Sigma(t)`` PSD) runs on the packed
+moments in vectorized numpy, and the :class:`~casmom.Solution` holds views into the one
+output array.  Whatever fails there is redone by the slow path, which gives the exact
+diagnosis: the inputs are checked in numpy (the same messages as always), and an integrator
+failure is localized interval by interval and blamed on its cause (a realizability violation
+of the closure, the closure's own explanation, a finite escape, or CVODES' message, with
+CasADi's printout collected rather than shown).
 
 Every solve also carries an estimate of the closure's own error (``error_estimate=True``):
 the same problem solved alongside with the closure's refinement
-(:meth:`~casmom.closures.Closure.refinement`), ``Solution.error = |refined - closure|``.
+(:meth:`~casmom.closures.Closure.refinement`), ``Solution.error = |refined - closure|``
+(docs/error_estimate.md).
 """
 
 from __future__ import annotations
