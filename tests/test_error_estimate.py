@@ -177,3 +177,13 @@ def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():
     true = np.max(np.abs(np.diagonal(sol.cov, axis1=1, axis2=2)[1:] - vmc) / vmc)
     assert true > 0.3
     assert true / 1.5 < sol.error.worst_relative_variance < 1.5 * true
+
+
+def test_refinement_system_is_built_once_per_system(rb):
+    """The refined system (cumulant:4 for the rigid body's Gaussian closure) is built on the first
+    estimate and reused by every later solve on that system, whatever the grid or parameters."""
+    kw = dict(mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=10.0)
+    casmom.propagate(rb, np.linspace(0, 1, 11), **kw)
+    first = rb.cache.refinement["system"]
+    casmom.propagate(rb, np.linspace(0, 2, 5), params={"J": [1.0, 2.0, 3.0]}, **kw)
+    assert rb.cache.refinement["system"] is first and first.closure == CumulantClosure(4)
