@@ -160,7 +160,7 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
     def scipy_solve(method="RK45", rtol=1e-8, atol=1e-10):
         return solve_ivp(rhs, (t[0], t[-1]), m0, method=method, t_eval=t, rtol=rtol, atol=atol)
 
-    # Interleaved: every repeat times each entry once, in turn, so that a burst of load on the
+    # Interleaved: every repeat times each entry once, in a shuffled turn, so that a burst of load on the
     # shared machine hits all entries alike (the ratios are what this benchmark reports); many
     # calls per repeat for the sub-millisecond ones, so that the best is not one lucky call.
     entries = {
@@ -177,8 +177,10 @@ def main(repeat: int = 5, profile: bool = False) -> dict:
         "scipy_lsoda": (lambda: scipy_solve("LSODA"), 2),
     }
     timings = {k: float("inf") for k in entries}
+    order = np.random.default_rng(0)  # a new order each round: no entry always follows scipy's cache sweep
     for _ in range(repeat):
-        for k, (fn, number) in entries.items():
+        for k in order.permutation(list(entries)):
+            fn, number = entries[k]
             timings[k] = min(timings[k], timeit_best(fn, 1, number=number))
     rk = scipy_solve()
     dop = scipy_solve("DOP853")
