@@ -215,6 +215,65 @@ def _realizable_sx(R: ca.SX, atol: float, rtol: float) -> ca.SX:
     return ca.logic_and(ok, _positive_definite(S))
 
 
+def _selection_index(fun: ca.Function, size: int) -> np.ndarray | None:
+    """``index[i, j] = k`` when entry ``(i, j)`` of ``fun(m)`` is the packed moment ``m[k]``,
+    ``-1`` for the constant 0 and ``-2`` for the constant 1; ``None`` when some entry is
+    anything else (then the realizability test runs as a CasADi map)."""
+    m = ca.SX.sym("m", size)
+    R = fun(m)
+    N = R.shape[0]
+    index = np.empty((N, N), dtype=np.intp)
+    for i in range(N):
+        for j in range(N):
+            e = R[i, j]
+            if e.is_constant():
+                v = float(ca.DM(e))
+                if v not in (0.0, 1.0):
+                    return None
+                index[i, j] = -1 if v == 0.0 else -2
+                continue
+            if not e.is_symbolic():
+                return None
+            hits = [k for k in range(size) if ca.is_equal(e, m[k])]
+            if len(hits) != 1:
+                return None
+            index[i, j] = hits[0]
+    return index
+
+
+def _realizable_rows(M: np.ndarray, index: np.ndarray, atol: float, rtol: float) -> np.ndarray:
+    """Per output time of ``M (size, nt)``, the test of :func:`_realizable_np` on the moment
+    matrix whose entries ``index`` selects (:func:`_selection_index`), without building the
+    matrices: an elementwise LDL^T of ``R + diag(100 atol + 1e3 rtol N max(d, tiny))``, which is
+    ``D^1/2 (S + shift) D^1/2`` of the normalized test (the same criterion, no division by the
+    diagonal)."""
+    N = index.shape[0]
+    nt = M.shape[1]
+
+    def entry(i, j):
+        k = index[i, j]
+        return M[k] if k >= 0 else (0.0 if k == -1 else 1.0)
+
+    a = [[entry(i, j) for j in range(N)] for i in range(N)]
+    ok = np.ones(nt, dtype=bool)
+    low: dict = {}
+    u: dict = {}
+    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: caught by "> 0"
+        for j in range(N):
+            dj = a[j][j]
+            dj = dj + (100 * atol + 1e3 * rtol * N * np.maximum(dj, 1e-300))
+            for k in range(j):
+                dj = dj - low[j, k] * u[j, k]
+            ok &= dj > 0
+            for i in range(j + 1, N):
+                uij = a[i][j]
+                for k in range(j):
+                    uij = uij - low[i, k] * u[j, k]
+                u[i, j] = uij
+                low[i, j] = uij / dj
+    return ok & np.isfinite(M).all(axis=0)
+
+
 def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray, np.ndarray]:
     """Numpy twin of :func:`_realizable_sx` over a stack ``R (k, N, N)``: per matrix whether it
     passes, and the smallest eigenvalue of ``D^-1/2 R D^-1/2`` (for the message)."""
@@ -277,7 +336,13 @@ class _Plan:
         _, m0, _, start_flags = start(self.t0, mu0, c0, p)
         M = self.integrator(x0=m0, p=p)["xf"]
         outs, names = [start_flags, M.T], ["flags", "M"]
+        # the realizability test: in numpy on the rows of M when the moment matrix only selects
+        # tracked moments (cumulant closures; a CasADi map over 1001 outputs costs 3x the solve)
+        self.real_index = None
+        self.tolerances = (solver.atol, solver.rtol)
         if self.realizability is not None:
+            self.real_index = _selection_index(self.realizability.matrix, size)
+        if self.realizability is not None and self.real_index is None:
             m = ca.SX.sym("m", size)
             ok = _realizable_sx(self.realizability.matrix(m), solver.atol, solver.rtol)
             outs.append(ca.Function("realizable", [m], [ok]).map(nt)(M))
@@ -291,7 +356,7 @@ class _Plan:
         the diagnosis)."""
         flags = np.empty(4)
         M = np.empty((self.size, self.nt))
-        real = np.empty(self.nt) if self.realizability is not None else None
+        real = np.empty(self.nt) if self.realizability is not None and self.real_index is None else None
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
         pvec = np.ascontiguousarray(pvec, dtype=float)
@@ -313,6 +378,8 @@ class _Plan:
                 sys.stderr = old
             if buf.ret():
                 return None
+        if self.real_index is not None:
+            real = _realizable_rows(M, self.real_index, *self.tolerances)
         return flags, M, real
 
     def unpack(self, M: np.ndarray):

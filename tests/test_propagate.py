@@ -259,3 +259,29 @@ def test_concurrent_solves_on_one_system_agree(rb):
     assert sys.stderr is err
     for a, b in zip(seq, par, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_realizability_test_on_packed_rows_equals_the_eigenvalue_test():
+    """Second implementation: the fast test (an elementwise LDL^T of the moment matrix selected
+    from the packed rows) against the eigenvalues of the normalized matrices built by
+    CumulantSystem.moment_matrix_function, on cumulant:4 moments of the rigid body perturbed at
+    random (about half of them unrealizable), away from the boundary (|lambda_min| > 1e-6)."""
+    import importlib
+
+    pm = importlib.import_module("casmom.propagate")
+    system = casmom.make_system(rigid_body(), "cumulant:4")
+    t = np.linspace(0, 50, 51)
+    sol = casmom.propagate(system, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate=False)
+    assert sol.success
+    m = casmom.initial_moments(system, PAPER_CASE["mean0"], PAPER_CASE["cov0"])
+    rng = np.random.default_rng(5)
+    M = m[:, None] * (1 + 0.4 * rng.standard_normal((m.size, 400)))
+    fun = system.moment_matrix_function()
+    index = pm._selection_index(fun, system.size)
+    assert index is not None
+    R = np.moveaxis(np.array(fun.map(M.shape[1])(M)).reshape(10, 10, -1, order="F"), -1, 0)
+    ok_eig, lam = pm._realizable_np(R, 1e-14, 1e-10)
+    ok_rows = pm._realizable_rows(M, index, 1e-14, 1e-10)
+    clear = np.abs(lam) > 1e-6
+    assert 0.2 < ok_eig[clear].mean() < 0.8
+    np.testing.assert_array_equal(ok_rows[clear], ok_eig[clear])
