@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_invariant", "plot_states"]
+__all__ = ["plot_invariant", "plot_mixture_density", "plot_states"]
 
 
 def _axes(ax, n=1):
@@ -79,4 +79,54 @@ def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
         if i == 0:
             ax.legend(fontsize=8, ncol=2)
     axes[-1].set_xlabel("t")
+    return arts
+
+
+def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, grid: int = 120, levels: int = 8,
+                         max_points: int = 4000):
+    """The marginal density of states ``(i, j)`` of a mixture solution at the output time nearest
+    ``t``: ``p(x_i, x_j) = sum_k w_k N((x_i, x_j); (mu_k)_{ij}, (P_k)_{ij,ij})`` (the marginal of a
+    Gaussian mixture is the mixture of the marginals), as filled contours, with the component
+    means as dots and, with ``mc`` (a Monte Carlo result with ``keep_paths=True``), up to
+    ``max_points`` sampled states as a scatter beneath.  Returns the list of artists."""
+    comps = sol.components
+    if comps is None:
+        raise ValueError("plot_mixture_density needs a mixture solution (closure='mixture'); sol.components is None")
+    n = sol.mean.shape[1]
+    for name, v in (("i", i), ("j", j)):
+        if not (isinstance(v, (int, np.integer)) and 0 <= v < n):
+            raise ValueError(f"plot_mixture_density: {name} must be a state index in [0, {n}), got {v!r}")
+    ax = _axes(ax)
+    k = int(np.argmin(np.abs(sol.t - t)))
+    alive = comps.alive[:, k]
+    w = comps.weight[alive]
+    mu = comps.mean[alive, k][:, [i, j]]
+    P = comps.cov[alive, k][:, [i, j]][:, :, [i, j]]
+    sd = np.sqrt(np.diag(sol.cov[k])[[i, j]])
+    lo = np.minimum(mu.min(axis=0), sol.mean[k, [i, j]]) - 3.5 * sd
+    hi = np.maximum(mu.max(axis=0), sol.mean[k, [i, j]]) + 3.5 * sd
+    xs, ys = np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.stack([X.ravel(), Y.ravel()], axis=1)
+    dens = np.zeros(pts.shape[0])
+    for wk, mk, Pk in zip(w, mu, P, strict=True):
+        Pk = Pk + 1e-300 * np.eye(2)
+        d = pts - mk
+        sol_ = np.linalg.solve(Pk, d.T).T
+        dens += wk * np.exp(-0.5 * np.einsum("ij,ij->i", d, sol_)) / (2 * np.pi * np.sqrt(max(np.linalg.det(Pk), 1e-300)))
+    arts = []
+    names = sol.state_names or tuple(f"x{q}" for q in range(n))
+    if mc is not None:
+        paths = mc.paths
+        if paths is None:
+            raise ValueError("plot_mixture_density: mc must be a Monte Carlo result run with keep_paths=True")
+        km = int(np.argmin(np.abs(mc.t - sol.t[k])))
+        s = paths[km][:max_points]
+        arts.append(ax.scatter(s[:, i], s[:, j], s=2, c="0.45", alpha=0.35, label=f"Monte Carlo ({len(s)} paths)"))
+    arts.append(ax.contour(X, Y, dens.reshape(X.shape), levels=levels, cmap="viridis"))
+    arts.append(ax.scatter(mu[:, 0], mu[:, 1], s=6, c="C3", label=f"{len(w)} component means"))
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    ax.set_title(f"mixture density at t = {sol.t[k]:g}", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
     return arts

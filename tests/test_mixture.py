@@ -209,3 +209,22 @@ def test_bad_spec_and_bad_initial_mixture():
             casmom.propagate(ornstein_uhlenbeck(2), [0, 1], mean0=init, cov0=None)
         with pytest.raises(ValueError, match="cov0=None"):
             casmom.propagate(ornstein_uhlenbeck(2), [0, 1], mean0=init, cov0=np.eye(2), closure="mixture")
+
+
+def test_plot_mixture_density(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from casmom.plot import plot_mixture_density
+
+    sde = duffing()
+    t = np.linspace(0, 2, 5)
+    sol = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure="mixture:max_components=7")
+    mc = casmom.monte_carlo(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), samples=500, seed=1, keep_paths=True)
+    fig, ax = plt.subplots()
+    arts = plot_mixture_density(sol, 0, 1, 2.0, ax=ax, mc=mc)
+    assert len(arts) == 3
+    fig.savefig(tmp_path / "d.png")
+    plt.close(fig)
+    g = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2))
+    with pytest.raises(ValueError, match="mixture solution"):
+        plot_mixture_density(g, 0, 1, 2.0)
