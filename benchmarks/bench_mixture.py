@@ -38,6 +38,11 @@ from casmom.models import get_case, rigid_body, two_body  # noqa: E402
 from casmom.models.rigid_body import PAPER_CASE  # noqa: E402
 
 
+#: the mixture's solver: compiled right-hand side (built once, cached on disk; the build is not
+#: timed), tolerances far below the closure's error
+SOLVER = casmom.Cvodes(rtol=1e-7, atol=1e-13, compiled=True)
+
+
 def oscillator(kind: str) -> casmom.SDE:
     x = ca.SX.sym("x", 2)
     q = ca.SX.sym("q")
@@ -60,18 +65,19 @@ def oscillator(kind: str) -> casmom.SDE:
 def cases():
     osc = dict(t=np.linspace(0, 20, 201), report=[5, 10, 15, 20], dt=0.01,
                mixture=casmom.Mixture(max_components=64, threshold=0.05))
-    out = {k: dict(sde=lambda k=k: oscillator(k), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc)
-           for k in ("duffing", "pendulum")}
-    out["vanderpol"] = dict(sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **osc)
+    wide = dict(osc, mixture=casmom.Mixture(max_components=200, threshold=0.02, split=5))
+    out = {"duffing": dict(sde=lambda: oscillator("duffing"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc)}
+    out["pendulum"] = dict(sde=lambda: oscillator("pendulum"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **wide)
+    out["vanderpol"] = dict(sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **wide)
     out["rigid-body-q10"] = dict(
         sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"],
         t=np.linspace(0, 100, 1001), report=[25, 50, 100], dt=0.05,
-        mixture=casmom.Mixture(max_components=32, threshold=0.02, check_every=10),
+        mixture=casmom.Mixture(max_components=100, threshold=0.01, check_every=10),
     )
     tb = get_case("two-body")
     out["two-body"] = dict(
         sde=two_body, mean0=tb.mean0, cov0=tb.cov0, t=np.arange(0, 201) * 0.05, report=[5, 10], dt=tb.mc_dt,
-        mixture=casmom.Mixture(max_components=60, threshold=0.02, check_every=4, rule="sr3"),
+        mixture=casmom.Mixture(max_components=1000, threshold=0.01, split=5, check_every=4, rule="sr3"),
     )
     return out
 
@@ -92,8 +98,10 @@ def run_case(name, spec, samples, seed):
         gsys = casmom.make_system(sde, "gaussian")
         msys = casmom.make_system(sde, mix_opts)
         g = casmom.propagate(gsys, t, mean0=spec["mean0"], cov0=spec["cov0"])
+        solver = spec.get("solver", SOLVER)
+        casmom.propagate(msys, t[:2], mean0=spec["mean0"], cov0=spec["cov0"], solver=solver)  # compile (cached on disk)
         t0 = time.perf_counter()
-        m = casmom.propagate(msys, t, mean0=spec["mean0"], cov0=spec["cov0"])
+        m = casmom.propagate(msys, t, mean0=spec["mean0"], cov0=spec["cov0"], solver=solver)
         t_mix = time.perf_counter() - t0
         t0 = time.perf_counter()
         mc = casmom.monte_carlo(sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed, dt=spec["dt"])
@@ -110,7 +118,7 @@ def run_case(name, spec, samples, seed):
         rows.append(dict(t=float(t[k]), gauss_var=gv, gauss_mean_sd=gm, mix_var=mv, mix_mean_sd=mm, gauss_inv=gi,
                          mix_inv=mi, mc_var_rel_se=float(se), halving_z=float(halving),
                          components=int(m.components.count[k])))
-    return dict(case=name, samples=samples, mixture=mix_opts.describe(), mixture_seconds=t_mix, mc_seconds=t_mc,
+    return dict(case=name, samples=samples, mixture=mix_opts.describe(), solver=str(solver), mixture_seconds=t_mix, mc_seconds=t_mc,
                 splits=m.meta["mixture"]["splits"], rows=rows)
 
 

@@ -99,6 +99,12 @@ def system_and_solver(system, closure, solver, who: str) -> tuple[MomentSystem, 
         raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
     if not isinstance(system, MomentSystem):
         raise TypeError(f"{who} needs a MomentSystem or an SDE, got {type(system).__name__}")
+    if who != "propagate" and wants_mixture(system, None):
+        raise ValueError(
+            f"{who} does not propagate Gaussian mixtures (closure {system.closure.name!r}): it would silently "
+            f"give the Gaussian closure of one component; use casmom.propagate(..., closure='mixture') per point, "
+            f"or closure='gaussian'"
+        )
     solver = Cvodes() if solver is None else solver
     if not isinstance(solver, Cvodes):
         raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")

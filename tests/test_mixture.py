@@ -228,3 +228,8 @@ def test_plot_mixture_density(tmp_path):
     g = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2))
     with pytest.raises(ValueError, match="mixture solution"):
         plot_mixture_density(g, 0, 1, 2.0)
+
+
+def test_sweep_refuses_a_mixture_instead_of_answering_gaussian():
+    with pytest.raises(ValueError, match="does not propagate Gaussian mixtures"):
+        casmom.sweep(ornstein_uhlenbeck(2), t=[0, 1], mean0=[1, 1], cov0=0.1, closure="mixture")

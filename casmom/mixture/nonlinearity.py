@@ -52,11 +52,7 @@ def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np
     ``(N, n, n)`` (column ``k``: image of ``m +- s_k``), as in the module docstring."""
     lin = 0.5 * (plus - minus)
     d = 0.5 * (plus + minus) - phi0[:, :, None]
-    out = np.empty(phi0.shape)
-    for i in range(phi0.shape[0]):
-        sol = np.linalg.lstsq(lin[i], d[i], rcond=1e-10)[0]
-        out[i] = np.linalg.norm(sol, axis=0)
-    return out
+    return np.linalg.norm(np.linalg.pinv(lin, rcond=1e-10) @ d, axis=1)
 
 
 def entropy_index(rate_closed: np.ndarray, rate_linear: np.ndarray, horizon: float) -> np.ndarray:

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..checks import check_time_grid, first_not_psd
 from ..closures.mixture import Mixture
+from ..codegen.compiler import compiled_rhs
 from ..moments.system import triu_indices
 from ..solution import InvariantMoments, MixtureComponents, Solution
 from ..status import Status
@@ -184,7 +185,8 @@ class _Run:
             tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
             X = ca.MX.sym("X", system.size, N)
             p = ca.MX.sym("p", self.pvec.size)
-            ode = h * system.rhs.map(N)(t0 + h * tau, X, ca.repmat(p, 1, N))
+            rhs = compiled_rhs(system.rhs, system.cache.compiled) if self.solver.compiled else system.rhs
+            ode = h * rhs.map(N)(t0 + h * tau, X, ca.repmat(p, 1, N))
             dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
             return ca.integrator("mixture", "cvodes", dae, 0.0, [float(j) for j in range(1, K + 1)], self.cvodes)
 
@@ -216,7 +218,9 @@ class _Run:
         nu, dirs = self._measure(t0, horizon)
         if nu.size:
             self.max_index = max(self.max_index, float(np.max(nu)))
-        order = [int(i) for i in np.argsort(-nu) if nu[i] > self.opts.threshold]
+        # worst first by weight x index: a component's share of the mixture's error
+        w = np.asarray(self.weight)[self.ids]
+        order = [int(i) for i in np.argsort(-(w * nu)) if nu[i] > self.opts.threshold]
         chosen = order[: room // (pieces - 1)]
         if not chosen:
             return False
@@ -252,30 +256,35 @@ class _Run:
         return C
 
     def _merge(self, t0: float) -> None:
-        """Merge near-duplicate pairs (module docstring of :class:`Mixture`), moment-preserving."""
+        """Merge near-duplicate pairs, moment-preserving: components ``i, j`` whose means are
+        closer than ``merge`` in the metric ``(P_i + P_j)^-1`` and whose covariances differ by
+        less than ``merge`` relative to ``|P_i + P_j|`` (Frobenius), closest pairs first, each
+        component in at most one merge per test time."""
         tol = float(self.opts.merge)
-        mean, cov, _ = self.system.unpack(self.M)
         N = len(self.ids)
+        if N < 2:
+            return
+        mean, cov, _ = self.system.unpack(self.M)
+        iu, ju = np.triu_indices(N, 1)
+        S = cov[iu] + cov[ju]
+        d = mean[iu] - mean[ju]
+        scale = np.einsum("kii->k", S)[:, None, None]
+        Sn = S / scale + 1e-12 * np.eye(self.n)
+        dist = np.sqrt(np.maximum(np.einsum("ki,ki->k", d, np.linalg.solve(Sn, d[..., None])[..., 0]) / scale[:, 0, 0], 0))
+        rel = np.linalg.norm((cov[iu] - cov[ju]).reshape(len(iu), -1), axis=1) / np.linalg.norm(S.reshape(len(iu), -1), axis=1)
+        close = np.flatnonzero((dist < tol) & (rel < tol))
+        if close.size == 0:
+            return
         used = np.zeros(N, bool)
         new_ids, cols = [], []
-        for i in range(N):
-            if used[i]:
+        for c in close[np.argsort(dist[close])]:
+            i, j = iu[c], ju[c]
+            if used[i] or used[j]:
                 continue
-            for j in range(i + 1, N):
-                if used[j]:
-                    continue
-                d = mean[i] - mean[j]
-                S = cov[i] + cov[j]
-                dist = float(np.sqrt(max(d @ np.linalg.lstsq(S, d, rcond=1e-12)[0], 0.0)))
-                rel = np.linalg.norm(cov[i] - cov[j]) / max(np.linalg.norm(S), 1e-300)
-                if dist < tol and rel < tol:
-                    used[i] = used[j] = True
-                    wi, wj = self.weight[self.ids[i]], self.weight[self.ids[j]]
-                    cols.append(self._combine(np.array([wi, wj]) / (wi + wj), self.M[:, [i, j]]))
-                    new_ids.append(self._new(wi + wj, t0, -2))
-                    break
-        if not new_ids:
-            return
+            used[i] = used[j] = True
+            wi, wj = self.weight[self.ids[i]], self.weight[self.ids[j]]
+            cols.append(self._combine(np.array([wi, wj]) / (wi + wj), self.M[:, [i, j]]))
+            new_ids.append(self._new(wi + wj, t0, -2))
         keep = np.flatnonzero(~used)
         self.ids = np.concatenate([self.ids[keep], np.array(new_ids)])
         self.M = np.hstack([self.M[:, keep], np.column_stack(cols)])
