@@ -24,12 +24,14 @@ nav:
       - Monte Carlo validation: montecarlo.md
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
+      - Gaussian mixtures: mixture.md
   - API reference:
       - casmom: api/index.md
       - casmom.sde: api/sde.md
       - casmom.generator: api/generator.md
       - casmom.closures: api/closures.md
       - casmom.moments: api/moments.md
+      - casmom.mixture: api/mixture.md
       - casmom.invariants: api/invariants.md
       - casmom.propagate: api/propagate.md
       - casmom.solution: api/solution.md

@@ -59,8 +59,10 @@ class Mixture(Closure):
     initial_splits : split the initial Gaussian ``N(mean0, cov0)`` at ``t0`` while the
         test fails, up to this many passes (default 4).
 
-    Weights are constant during propagation (the mixture's weights change only at splits
-    and merges, both of which preserve the mean and covariance exactly).
+    Notes
+    -----
+    Weights are constant during propagation: they change only at splits and merges, both
+    of which preserve the mean and covariance exactly.
     """
 
     name: str = "mixture"

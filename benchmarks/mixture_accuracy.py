@@ -16,8 +16,8 @@ the listed output times: the largest relative error of a state variance and of a
 invariant variance, the largest mean error in standard deviations, the number of
 components, and solve times (mixture, Monte Carlo in the same run).
 
-    python benchmarks/bench_mixture.py duffing pendulum vanderpol [--samples 100000]
-    python benchmarks/bench_mixture.py rigid-body-q10 two-body
+    python benchmarks/mixture_accuracy.py duffing pendulum vanderpol [--samples 100000]
+    python benchmarks/mixture_accuracy.py rigid-body-q10 two-body
 """
 
 from __future__ import annotations
