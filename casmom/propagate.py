@@ -228,6 +228,7 @@ def _selection_index(fun: ca.Function, size: int) -> np.ndarray | None:
     m = ca.SX.sym("m", size)
     R = fun(m)
     N = R.shape[0]
+    where = {m[k].element_hash(): k for k in range(size)}
     index = np.empty((N, N), dtype=np.intp)
     for i in range(N):
         for j in range(N):
@@ -238,12 +239,10 @@ def _selection_index(fun: ca.Function, size: int) -> np.ndarray | None:
                     return None
                 index[i, j] = -1 if v == 0.0 else -2
                 continue
-            if not e.is_symbolic():
+            k = where.get(e.element_hash()) if e.is_symbolic() else None
+            if k is None:
                 return None
-            hits = [k for k in range(size) if ca.is_equal(e, m[k])]
-            if len(hits) != 1:
-                return None
-            index[i, j] = hits[0]
+            index[i, j] = k
     return index
 
 
