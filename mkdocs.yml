@@ -20,6 +20,7 @@ nav:
   - Getting started: getting_started.md
   - Theory: theory.md
   - How to choose a closure: choosing_a_closure.md
+  - The error estimate on every solve: error_estimate.md
   - Tutorials:
       - The rigid body (the paper's first study): rigid_body.md
       - Two-body angular momentum and its bounds: two_body.md
@@ -29,6 +30,7 @@ nav:
       - Cumulant closures of higher order: cumulant.md
       - Reaction networks (CME, CLE, SSA): reactions.md
       - Coordinates in which the distribution stays Gaussian: coordinates.md
+      - Gaussian mixtures: mixture.md
   - API reference:
       - casmom: api/index.md
       - casmom.sde: api/sde.md
@@ -36,6 +38,7 @@ nav:
       - casmom.closures: api/closures.md
       - casmom.moments: api/moments.md
       - casmom.algebra: api/algebra.md
+      - casmom.mixture: api/mixture.md
       - casmom.invariants: api/invariants.md
       - casmom.propagate: api/propagate.md
       - casmom.solution: api/solution.md

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 import casadi as ca
 
 from ..algebra.polynomial import polynomial_degrees
-from .base import ClosedExpectation, Closure, MomentSymbols
-from .gaussian import gaussian_series
+from .base import ClosedExpectation, Closure, MomentSymbols, is_polynomial_model
+from .cumulant import CumulantClosure
+from .gaussian import GaussianClosure, gaussian_series
 
 __all__ = ["LinearizedClosure"]
 
@@ -98,3 +99,8 @@ class LinearizedClosure(Closure):
 
     def describe(self) -> dict:
         return {**super().describe(), "order": self.order}
+
+    def refinement(self, sde) -> Closure:
+        """`cumulant:4` on a polynomial model; otherwise the Gaussian closure (the full Gaussian
+        expectation of which this closure is a truncation)."""
+        return CumulantClosure(4) if is_polynomial_model(sde) else GaussianClosure()
