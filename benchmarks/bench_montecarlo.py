@@ -10,8 +10,9 @@ Case
 Timed in the same process, round robin (each candidate once per repeat, best of ``--repeat``)
     baseline numpy EM      : a hand-written vectorized Euler-Maruyama (below), paths only
     baseline numpy EM+stats: the same plus ``mean`` and ``np.cov`` at every output time
+    baseline numpy Heun+stats: a hand-written vectorized stochastic Heun, the same statistics
     numpy normals alone    : ``Generator.standard_normal((3, N))`` per step, nothing else
-    C normals alone        : the kernel's ziggurat for the same number of variates
+    C normals alone        : the kernel's ziggurat (xoshiro256++ lanes) for the same number of variates
     casmom sampler (em/heun/platen, C): the compiled kernel advancing the paths, no statistics
     casmom monte_carlo(...): the public call end to end (initial draw, steps, per-output
         mean/cov/invariant moments with standard errors, merge, result), C and numpy backends
@@ -39,12 +40,35 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 from casmom.montecarlo.engines import CEngine, block_sequence  # noqa: E402
-from casmom.montecarlo.rng import pcg64_words  # noqa: E402
+from casmom.montecarlo.rng import xoshiro_words  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.montecarlo import BLOCK_SIZE, monte_carlo  # noqa: E402
 
 J = np.array([10.0, 12.0, 14.0])
 Q = np.array([0.005, 0.002, 0.003])
+
+
+def numpy_heun(N: int, steps: int, h: float, seed: int, stats: bool):
+    """Plain vectorized stochastic Heun (additive noise, weak order 2) of the same SDE:
+    xbar = w + h f(w) + s dW,  w' = w + h (f(w) + f(xbar)) / 2 + s dW."""
+    case = MODELS["rigid-body"]
+    rng = np.random.default_rng(seed)
+    w = case.mean0[:, None] + np.sqrt(np.diag(case.cov0))[:, None] * rng.standard_normal((3, N))
+    c = np.array([(J[1] - J[2]) / J[0], (J[2] - J[0]) / J[1], (J[0] - J[1]) / J[2]])
+    s = (np.sqrt(Q * h) / J)[:, None]
+
+    def f(w):
+        return np.stack([c[0] * w[1] * w[2], c[1] * w[2] * w[0], c[2] * w[0] * w[1]])
+
+    means, covs = [], []
+    for _ in range(steps):
+        dW = s * rng.standard_normal((3, N))
+        fw = f(w)
+        w = w + 0.5 * h * (fw + f(w + h * fw + dW)) + dW
+        if stats:
+            means.append(w.mean(axis=1))
+            covs.append(np.cov(w))
+    return w, means, covs
 
 
 def numpy_em(N: int, steps: int, h: float, seed: int, stats: bool):
@@ -81,19 +105,20 @@ def main() -> None:
     cands: dict[str, object] = {}
     cands["baseline numpy EM"] = lambda: numpy_em(N, steps, h, 0, False)
     cands["baseline numpy EM + mean/cov"] = lambda: numpy_em(N, steps, h, 0, True)
+    cands["baseline numpy Heun + mean/cov"] = lambda: numpy_heun(N, steps, h, 0, True)
     rng, nbuf = np.random.default_rng(1), np.empty((3, N))
     cands["numpy normals alone (3 per path-step)"] = lambda: [rng.standard_normal(out=nbuf) for _ in range(steps)]
     engines = {s: CEngine(sde, s, values) for s in ("em", "heun", "platen")}
     kern = engines["em"].kernel
-    zstate = pcg64_words(np.random.SeedSequence(1))
+    zstate = xoshiro_words(np.random.SeedSequence(1))
     # one step's worth per call (as the kernel draws them), not one 240 MB array whose page
     # faults would dominate
     zbuf = np.empty(3 * N)
-    cands["C ziggurat normals alone (3 per path-step)"] = lambda: [kern.normals(zstate, 3 * N, zbuf) for _ in range(steps)]
+    cands["C normals alone (3 per path-step)"] = lambda: [kern.normals(zstate, 3 * N, zbuf) for _ in range(steps)]
     nb = -(-N // BLOCK_SIZE)
     for name, eng in engines.items():
         def run(eng=eng):
-            states = np.concatenate([pcg64_words(block_sequence(np.random.SeedSequence(0), b)) for b in range(nb)])
+            states = np.concatenate([xoshiro_words(block_sequence(np.random.SeedSequence(0), b)) for b in range(nb)])
             X = np.empty((3, nb, BLOCK_SIZE))
             eng.kernel.init(X, states, case.mean0, np.sqrt(case.cov0))
             eng.kernel.advance(X, states, steps, 0.0, h)

@@ -23,7 +23,7 @@ from casmom.montecarlo.lower import UnsupportedOperation, lower
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.montecarlo.ckernel import compiler
 from casmom.montecarlo.engines import CEngine, NumpyEngine, block_sequence
-from casmom.montecarlo.rng import reference_normals, pcg64_words
+from casmom.montecarlo.rng import Xoshiro256pp, reference_bits, reference_normals, xoshiro_words
 from casmom.montecarlo import MonteCarloResult, monte_carlo
 
 needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler: the C backend is not built")
@@ -425,17 +425,61 @@ def test_c_step_equals_numpy_step(problem):
         np.testing.assert_allclose(ce.kernel.step_eval(X, xi, 0.3, 0.07), out, rtol=1e-13, atol=1e-16)
 
 
+def test_xoshiro_twin_reproduces_the_published_vector():
+    # xoshiro256++ from the state (1, 2, 3, 4): the first outputs of the reference C
+    # implementation (prng.di.unimi.it/xoshiro256plusplus.c), as published in the tests of
+    # rust-random's rand_xoshiro.
+    g = Xoshiro256pp([1, 2, 3, 4])
+    assert [g.next() for _ in range(6)] == [41943041, 58720359, 3588806011781223, 3591011842654386,
+                                            9228616714210784205, 9973669472204895162]
+
+
 @needs_cc
-def test_c_bits_are_numpy_pcg64_and_normals_are_the_reference_ziggurat():
+def test_c_bits_and_normals_equal_the_pure_python_twins():
     ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
     seq = np.random.SeedSequence(77, spawn_key=(3,))
-    # Second implementation of the bits: numpy's own PCG64 from the same SeedSequence.
-    np.testing.assert_array_equal(ce.kernel.raw(pcg64_words(seq), 1000), np.random.PCG64(seq).random_raw(1000))
-    # Second implementation of the normals: the pure-Python ziggurat on numpy's raw stream
-    # (30,000 draws exercise the wedge test ~450 times and the tail ~8 times).
-    bits = np.random.PCG64(seq)
-    ref = reference_normals(lambda: int(bits.random_raw()), 30_000)
-    np.testing.assert_array_equal(ce.kernel.normals(pcg64_words(seq), 30_000), ref)
+    words = xoshiro_words(seq)
+    # the state is the SeedSequence child's own words (8 lanes, word-major, then the fallback)
+    raw = seq.generate_state(36, np.uint64)
+    assert np.array_equal(words[:32].reshape(4, 8), raw[:32].reshape(8, 4).T) and np.array_equal(words[32:], raw[32:])
+    # Second implementation of the bits: the pure-Python xoshiro256++ lanes (checked above
+    # against the published vector); 1003 is not a multiple of 8 (a batch's surplus is dropped).
+    np.testing.assert_array_equal(ce.kernel.raw(words.copy(), 1003), reference_bits(words, 1003))
+    # Second implementation of the normals: the pure-Python ziggurat on the same bits
+    # (30,003 draws exercise the wedge test ~450 times and the tail ~8 times), for the
+    # dispatched (AVX2 where available) and the portable code paths alike.
+    ref = reference_normals(words, 30_003)
+    np.testing.assert_array_equal(ce.kernel.normals(words.copy(), 30_003), ref)
+    np.testing.assert_array_equal(ce.kernel.normals(words.copy(), 30_003, generic=True), ref)
+    # a state advanced in place continues the stream: two requests of 8 k = one of 16 k
+    st = words.copy()
+    two = np.concatenate([ce.kernel.normals(st, 4000), ce.kernel.normals(st, 4000)])
+    np.testing.assert_array_equal(two, ce.kernel.normals(words.copy(), 8000))
+
+
+@needs_cc
+@pytest.mark.parametrize("scheme", ["em", "heun", "platen"])
+def test_c_kernel_gives_the_same_bits_with_and_without_avx2(scheme):
+    # Two builds of the same kernel code: the AVX2 clone (dispatched where the CPU has it)
+    # and the baseline x86-64 one; no FMA and no reassociation, so every number is equal.
+    from casmom.montecarlo import stats as st
+
+    case, sde = MODELS["rigid-body"], rigid_body()
+    ce = CEngine(sde, scheme, sde.resolve_params(None))
+    pairs = st.PairSet.build(3, 2)
+    t, steps = np.linspace(0.0, 5.0, 11), np.full(10, 3)
+    out = []
+    for portable in (False, True):
+        nb, L = 2, 1000
+        states = np.concatenate([xoshiro_words(block_sequence(np.random.SeedSequence(5), b)) for b in range(nb)])
+        X = np.empty((3, nb, L))
+        ce.kernel.init(X, states, case.mean0, np.sqrt(case.cov0))
+        alive = np.ones((nb, L), bool)
+        count, mean, M = np.empty((11, nb)), np.empty((11, nb, 5)), np.empty((11, 4, nb, pairs.I.size))
+        ce.kernel.run_grid(X, states, alive, pairs, t, steps, count, mean, M, portable=portable)
+        out.append((X, states, count, mean, M))
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
 
 
 @needs_cc
@@ -444,7 +488,7 @@ def test_c_normals_are_standard_normal():
 
     ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
     N = 1_000_000
-    z = ce.kernel.normals(pcg64_words(np.random.SeedSequence(2024)), N)
+    z = ce.kernel.normals(xoshiro_words(np.random.SeedSequence(2024)), N)
     assert stats.kstest(z, "norm").pvalue > 1e-4
     # Moments of N(0,1): mean 0 (se 1/sqrt N), var 1 (se sqrt(2/N)), skew 0 (se sqrt(6/N)),
     # excess kurtosis 0 (se sqrt(24/N)); and the tail beyond the ziggurat's r = 3.6541528853610088,

@@ -6,8 +6,8 @@ normal variates alone cost more than the arithmetic.  Here the scheme's step, wr
 once as an SX expression (:mod:`casmom._mc_schemes`), is translated instruction by
 instruction into C (:func:`emit_c`): path-independent instructions (parameters, time,
 step size) run once per step, the rest as straight-line code in a loop over paths and
-steps that also draws its own normals (:mod:`casmom._mc_rng`: numpy-seeded PCG64 bits,
-ziggurat normals) and reduces each block of paths to its moments.  One ctypes call
+steps that also draws its own normals (:mod:`casmom.montecarlo.rng`: SeedSequence-seeded
+xoshiro256++ bits in 8 vector lanes, ziggurat normals with a 4-wide fast path) and reduces each block of paths to its moments.  One ctypes call
 (``mc_interval``) advances a chunk of blocks over one output interval and, block by block
 while the block is in cache, checks finiteness, evaluates the invariants and reduces the
 block (count, mean, co-moment sums); numpy only merges the blocks.  ctypes releases the
@@ -31,7 +31,7 @@ import numpy as np
 
 from ..codegen.compiler import CompileError, CompilerNotFoundError, find_compiler, shared_library
 from .lower import _OP_NAMES, UnsupportedOperation
-from .rng import PCG64_MULTIPLIER, ziggurat_tables
+from .rng import STATE_WORDS, ziggurat_tables
 
 __all__ = ["CKernel", "compiler", "CompilerUnavailable"]
 
@@ -56,65 +56,117 @@ _DRIVER = r"""
 #include <string.h>
 #include <math.h>
 #define EXPORT __attribute__((visibility("default")))
-typedef unsigned __int128 u128;
 
 static const uint64_t ZK[256] = {%(k)s};
 static const double ZW[256] = {%(w)s};
 static const double ZF[256] = {%(f)s};
 #define ZR %(r)s
 
-typedef struct { u128 s, inc; } pcg_t;
-
-static inline void pcg_load(pcg_t *g, const uint64_t *w) {
-  g->s = ((u128)w[0] << 64) | w[1];
-  g->inc = ((u128)w[2] << 64) | w[3];
+/* xoshiro256++ (Blackman & Vigna) in 8 lanes, two 4-wide vectors; one scalar fallback lane
+   for the ziggurat's rare slow path.  A block's state: SW words, word-major lanes
+   (w * 8 + j), then the fallback's 4 words (casmom.montecarlo.rng). */
+#define SW 36
+typedef uint64_t v4u __attribute__((vector_size(32)));
+typedef int64_t v4i __attribute__((vector_size(32)));
+typedef double v4f __attribute__((vector_size(32)));
+static inline uint64_t rotl64(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
+static inline uint64_t xo_next(uint64_t *s) {
+  const uint64_t r = rotl64(s[0] + s[3], 23) + s[0], t = s[1] << 17;
+  s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl64(s[3], 45);
+  return r;
 }
-static inline void pcg_store(const pcg_t *g, uint64_t *w) {
-  w[0] = (uint64_t)(g->s >> 64); w[1] = (uint64_t)g->s;
-}
-static inline uint64_t pcg_next(pcg_t *g) {
-  const u128 mult = ((u128)%(mhi)sULL << 64) | %(mlo)sULL;
-  g->s = g->s * mult + g->inc;
-  uint64_t x = (uint64_t)(g->s >> 64) ^ (uint64_t)g->s;
-  unsigned rot = (unsigned)(g->s >> 122);
-  return (x >> rot) | (x << ((64u - rot) & 63u));
-}
-static inline double pcg_uniform(pcg_t *g) {
-  return (double)(pcg_next(g) >> 11) * (1.0 / 9007199254740992.0);
-}
-/* 256-strip ziggurat (Marsaglia & Tsang 2000); tables from casmom._mc_rng. */
-static inline double zig_normal(pcg_t *g) {
+static inline double xo_uniform(uint64_t *s) { return (double)(xo_next(s) >> 11) * (1.0 / 9007199254740992.0); }
+/* 256-strip ziggurat (Marsaglia & Tsang 2000) whose first draw is u, further draws from the
+   fallback lane f; tables from casmom.montecarlo.rng. */
+static __attribute__((noinline)) double zig_slow(uint64_t u, uint64_t *f) {
   for (;;) {
-    uint64_t u = pcg_next(g);
     int i = (int)(u & 0xff);
     int neg = (int)((u >> 8) & 1u);
     uint64_t rabs = (u >> 9) & 0x000fffffffffffffULL;
     double x = (double)(int64_t)rabs * ZW[i];
-    const double sgn = (double)(1 - 2 * neg);  /* branch-free: the sign bit is a coin flip */
+    const double sgn = (double)(1 - 2 * neg);
     if (rabs < ZK[i]) return sgn * x;
     if (i == 0) {
       double a, b;
       do {
-        a = -log1p(-pcg_uniform(g)) / ZR;
-        b = -log1p(-pcg_uniform(g));
+        a = -log1p(-xo_uniform(f)) / ZR;
+        b = -log1p(-xo_uniform(f));
       } while (!(b + b > a * a));
       return sgn * (ZR + a);
     }
-    if (ZF[i] + pcg_uniform(g) * (ZF[i - 1] - ZF[i]) < exp(-0.5 * x * x)) return sgn * x;
+    if (ZF[i] + xo_uniform(f) * (ZF[i - 1] - ZF[i]) < exp(-0.5 * x * x)) return sgn * x;
+    u = xo_next(f);
   }
 }
+#define ROTL4(x, k) (((x) << (k)) | ((x) >> (64 - (k))))
+#define XO_STEP(u, a0, a1, a2, a3) do { (u) = ROTL4((a0) + (a3), 23) + (a0); const v4u t_ = (a1) << 17; \
+    (a2) ^= (a0); (a3) ^= (a1); (a1) ^= (a2); (a0) ^= (a3); (a2) ^= t_; (a3) = ROTL4((a3), 45); } while (0)
+/* n normals of one request into out: batch c = one number of each lane, number 8c + j from
+   lane j, its surplus past n discarded.  The fast test (98.5%%) runs 4-wide; a rejected
+   number goes to zig_slow in order.  Integer work and one exactly rounded product per
+   number: the same bits with or without AVX2 (GATHER, VATTR pick the flavour). */
+#define FILL_BODY \
+  v4u a0, a1, a2, a3, b0, b1, b2, b3; \
+  memcpy(&a0, st + 0, 32); memcpy(&b0, st + 4, 32); memcpy(&a1, st + 8, 32); memcpy(&b1, st + 12, 32); \
+  memcpy(&a2, st + 16, 32); memcpy(&b2, st + 20, 32); memcpy(&a3, st + 24, 32); memcpy(&b3, st + 28, 32); \
+  uint64_t *fb = st + 32; \
+  const v4u m8 = {0xff, 0xff, 0xff, 0xff}, one = {1, 1, 1, 1}; \
+  const v4u m52 = {0x000fffffffffffffULL, 0x000fffffffffffffULL, 0x000fffffffffffffULL, 0x000fffffffffffffULL}; \
+  const v4u ex = {0x4330000000000000ULL, 0x4330000000000000ULL, 0x4330000000000000ULL, 0x4330000000000000ULL}; \
+  const v4f two52 = {0x1p52, 0x1p52, 0x1p52, 0x1p52}; \
+  for (int64_t q = 0; q < n; q += 8) { \
+    v4u u[2]; double x[8]; v4i rej = {0, 0, 0, 0}; \
+    XO_STEP(u[0], a0, a1, a2, a3); \
+    XO_STEP(u[1], b0, b1, b2, b3); \
+    for (int hh = 0; hh < 2; ++hh) { \
+      const v4u idx = u[hh] & m8, rabs = (u[hh] >> 9) & m52; \
+      v4f wv; v4i kv; GATHER(wv, kv, idx); \
+      v4u bits = rabs | ex; v4f d; memcpy(&d, &bits, 32); d -= two52;  /* rabs exactly */ \
+      v4f v = d * wv; v4u vb; memcpy(&vb, &v, 32); vb ^= ((u[hh] >> 8) & one) << 63; \
+      memcpy(x + 4 * hh, &vb, 32); \
+      rej |= (v4i)rabs >= kv; \
+    } \
+    const int64_t m = n - q < 8 ? n - q : 8; \
+    if (rej[0] | rej[1] | rej[2] | rej[3]) \
+      for (int j = 0; j < m; ++j) { \
+        const uint64_t uu = u[j >> 2][j & 3]; \
+        if (((uu >> 9) & 0x000fffffffffffffULL) >= ZK[uu & 0xff]) x[j] = zig_slow(uu, fb); \
+      } \
+    if (m == 8) memcpy(out + q, x, 64); else for (int j = 0; j < m; ++j) out[q + j] = x[j]; \
+  } \
+  memcpy(st + 0, &a0, 32); memcpy(st + 4, &b0, 32); memcpy(st + 8, &a1, 32); memcpy(st + 12, &b1, 32); \
+  memcpy(st + 16, &a2, 32); memcpy(st + 20, &b2, 32); memcpy(st + 24, &a3, 32); memcpy(st + 28, &b3, 32);
 
-EXPORT void mc_raw(uint64_t *state, int64_t count, uint64_t *out) {
-  pcg_t g; pcg_load(&g, state);
-  for (int64_t c = 0; c < count; ++c) out[c] = pcg_next(&g);
-  pcg_store(&g, state);
+typedef void (*fill_fn)(uint64_t *, int64_t, double *);
+#define GATHER(wv, kv, idx) do { for (int j_ = 0; j_ < 4; ++j_) { (wv)[j_] = ZW[(idx)[j_]]; (kv)[j_] = (int64_t)ZK[(idx)[j_]]; } } while (0)
+static void fill_normals_generic(uint64_t *st, int64_t n, double *out) { FILL_BODY }
+#undef GATHER
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX2__)
+#include <immintrin.h>
+#define MC_AVX2_CLONE 1
+#define GATHER(wv, kv, idx) do { (wv) = (v4f)_mm256_i64gather_pd(ZW, (__m256i)(idx), 8); \
+    (kv) = (v4i)_mm256_i64gather_epi64((const long long *)ZK, (__m256i)(idx), 8); } while (0)
+__attribute__((target("avx2"))) static void fill_normals_avx2(uint64_t *st, int64_t n, double *out) { FILL_BODY }
+#undef GATHER
+#endif
+static fill_fn pick_fill(void) {
+#ifdef MC_AVX2_CLONE
+  if (__builtin_cpu_supports("avx2")) return fill_normals_avx2;
+#endif
+  return fill_normals_generic;
 }
 
-EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) {
-  pcg_t g; pcg_load(&g, state);
-  for (int64_t c = 0; c < count; ++c) out[c] = zig_normal(&g);
-  pcg_store(&g, state);
+/* Raw bits of one request: number 8c + j from lane j (for tests). */
+EXPORT void mc_raw(uint64_t *st, int64_t count, uint64_t *out) {
+  uint64_t s[8][4];
+  for (int j = 0; j < 8; ++j) for (int w = 0; w < 4; ++w) s[j][w] = st[w * 8 + j];
+  for (int64_t q = 0; q < count; q += 8)
+    for (int j = 0; j < 8; ++j) { uint64_t r = xo_next(s[j]); if (q + j < count) out[q + j] = r; }
+  for (int j = 0; j < 8; ++j) for (int w = 0; w < 4; ++w) st[w * 8 + j] = s[j][w];
 }
+
+EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) { pick_fill()(state, count, out); }
+EXPORT void mc_normals_generic(uint64_t *state, int64_t count, double *out) { fill_normals_generic(state, count, out); }
 
 #define NX %(nx)d
 #define NXI %(nxi)d
@@ -124,10 +176,9 @@ EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const dou
   const int64_t P = nb * L;
   double *z = (double *)malloc(sizeof(double) * NX * L);
   if (!z) return 1;
+  const fill_fn fill = pick_fill();
   for (int64_t b = 0; b < nb; ++b) {
-    pcg_t g; pcg_load(&g, states + 4 * b);
-    for (int64_t q = 0; q < NX * L; ++q) z[q] = zig_normal(&g);
-    pcg_store(&g, states + 4 * b);
+    fill(states + SW * b, NX * L, z);
     for (int64_t l = 0; l < L; ++l)
       for (int i = 0; i < NX; ++i) {
         double v = mean0[i];
@@ -145,12 +196,12 @@ EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const dou
 /* always_inline: as a call, the platen step ran 25%% slower. */
 static inline __attribute__((always_inline)) void
 advance_block(int64_t b, int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X, uint64_t *states,
-              const double *p, const double *Lf, double *z) {
+              const double *p, const double *Lf, double *z, fill_fn fill) {
   const int64_t P = nb * L;
   (void)P; (void)p; (void)Lf;
-  pcg_t g; pcg_load(&g, states + 4 * b);
+  uint64_t *g = states + SW * b;
   for (int64_t k = 0; k < nsteps; ++k) {
-    for (int64_t q = 0; q < NXI * L; ++q) z[q] = zig_normal(&g);
+    if (NXI > 0) fill(g, NXI * L, z);
     const double t = t0 + (double)k * h;
     (void)t;
       %(step_pre)s
@@ -159,7 +210,7 @@ advance_block(int64_t b, int64_t nb, int64_t L, int64_t nsteps, double t0, doubl
         %(step_body)s
     }
   }
-  pcg_store(&g, states + 4 * b);
+  (void)g;
 }
 
 /* Advance every path of nb blocks by nsteps steps of size h from t0. */
@@ -167,7 +218,8 @@ EXPORT int mc_advance(int64_t nb, int64_t L, int64_t nsteps, double t0, double h
                       uint64_t *states, const double *p, const double *Lf) {
   double *z = (double *)malloc(sizeof(double) * (NXI > 0 ? NXI : 1) * L);
   if (!z) return 1;
-  for (int64_t b = 0; b < nb; ++b) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
+  const fill_fn fill = pick_fill();
+  for (int64_t b = 0; b < nb; ++b) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z, fill);
   free(z);
   return 0;
 }
@@ -186,7 +238,7 @@ EXPORT void mc_step_eval(int64_t P, double t, double h, double *X, const double 
 
 #define NU %(nu)d
 /* U[k * LU + l] = invariant k of path o = o0 + l of X (NX, P), for l < n. */
-static inline void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU, const double *X,
+static inline __attribute__((always_inline)) void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU, const double *X,
                                   const double *p, double *U) {
   (void)X; (void)p; (void)U; (void)P; (void)LU; (void)o0;
         %(inv_pre)s
@@ -312,43 +364,101 @@ EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, con
    (nb, L) cleared; their number added to *ndead), evaluate the invariants and reduce the
    block (states then invariants) to count (nb), mean (nb, NX + NU), M (4, nb, npairs). */
 #define EXPBITS 0x7ff0000000000000ULL
+/* Block b at one output time: retire paths that became non-finite (ok cleared; returns their
+   number), evaluate the invariants into U and reduce the block (states then invariants). */
+static inline __attribute__((always_inline)) int64_t block_record(int64_t b, int64_t nb, int64_t L, double *X, const double *p, uint8_t *alive,
+                                   int64_t npairs, const int64_t *I, const int64_t *J, double *count,
+                                   double *mean, double *M, double *U, double *scratch, const double **rows,
+                                   stats_fn stats) {
+  const int64_t P = nb * L, d = NX + NU;
+  uint8_t *ok = alive + b * L;
+  int64_t dead = 0;
+  /* any inf/nan in the block: all exponent bits set, i.e. (w & EXPBITS) + 2^52 carries into
+     the sign bit (and, add, or: vectorizes on SSE2) */
+  uint64_t nonfinite = 0;
+  for (int i = 0; i < NX; ++i) {
+    const double *xr = X + i * P + b * L;
+    for (int64_t l = 0; l < L; ++l) {
+      uint64_t w; memcpy(&w, xr + l, sizeof w);
+      nonfinite |= (w & EXPBITS) + 0x0010000000000000ULL;
+    }
+  }
+  if (nonfinite >> 63)
+    for (int64_t l = 0; l < L; ++l) {
+      int fin = 1;
+      for (int i = 0; i < NX; ++i) fin &= isfinite(X[i * P + b * L + l]) ? 1 : 0;
+      if (ok[l] && !fin) { ok[l] = 0; ++dead; }
+    }
+  if (NU > 0) invariants_run(P, b * L, L, L, X, p, U);
+  for (int64_t v = 0; v < NX; ++v) rows[v] = X + v * P + b * L;
+  for (int64_t v = 0; v < NU; ++v) rows[NX + v] = U + v * L;
+  stats(L, d, rows, ok, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs, scratch);
+  return dead;
+}
+
+#define WORK_ALLOC \
+  const int64_t d = NX + NU; \
+  const stats_fn stats = pick_stats(); \
+  const fill_fn fill = pick_fill(); \
+  const size_t nz = (size_t)(NXI > 0 ? NXI : 1) * L, nuv = (size_t)(NU > 0 ? NU : 1) * L; \
+  double *z = (double *)malloc(sizeof(double) * (nz + nuv + (d + 1) * L) + sizeof(double *) * d); \
+  if (!z) return 1; \
+  double *U = z + nz, *scratch = U + nuv; \
+  const double **rows = (const double **)(scratch + (d + 1) * L);
+
+/* One output interval of nb blocks, block by block while its paths are in cache: advance
+   nsteps steps (none for the initial time), then block_record into count (nb), mean
+   (nb, NX + NU), M (4, nb, npairs); the number of newly non-finite paths is added to *ndead. */
 EXPORT int mc_interval(int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X,
                        uint64_t *states, const double *p, const double *Lf, uint8_t *alive,
                        int64_t npairs, const int64_t *I, const int64_t *J,
                        double *count, double *mean, double *M, int64_t *ndead) {
-  const int64_t P = nb * L, d = NX + NU;
-  const stats_fn stats = pick_stats();
-  const size_t nz = (size_t)(NXI > 0 ? NXI : 1) * L, nuv = (size_t)(NU > 0 ? NU : 1) * L;
-  double *z = (double *)malloc(sizeof(double) * (nz + nuv + (d + 1) * L) + sizeof(double *) * d);
-  if (!z) return 1;
-  double *U = z + nz, *scratch = U + nuv;
-  const double **rows = (const double **)(scratch + (d + 1) * L);
+  WORK_ALLOC
   int64_t dead = 0;
   for (int64_t b = 0; b < nb; ++b) {
-    if (nsteps > 0) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
-    uint8_t *ok = alive + b * L;
-    uint64_t nonfinite = 0;  /* any inf/nan in the block: all exponent bits set (vectorizes) */
-    for (int i = 0; i < NX; ++i) {
-      const double *xr = X + i * P + b * L;
-      for (int64_t l = 0; l < L; ++l) {
-        uint64_t w; memcpy(&w, xr + l, sizeof w);
-        nonfinite |= (uint64_t)((w & EXPBITS) == EXPBITS);
-      }
-    }
-    if (nonfinite)
-      for (int64_t l = 0; l < L; ++l) {
-        int fin = 1;
-        for (int i = 0; i < NX; ++i) fin &= isfinite(X[i * P + b * L + l]) ? 1 : 0;
-        if (ok[l] && !fin) { ok[l] = 0; ++dead; }
-      }
-    if (NU > 0) invariants_run(P, b * L, L, L, X, p, U);
-    for (int64_t v = 0; v < NX; ++v) rows[v] = X + v * P + b * L;
-    for (int64_t v = 0; v < NU; ++v) rows[NX + v] = U + v * L;
-    stats(L, d, rows, ok, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs, scratch);
+    if (nsteps > 0) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z, fill);
+    dead += block_record(b, nb, L, X, p, alive, npairs, I, J, count, mean, M, U, scratch, rows, stats);
   }
   *ndead += dead;
   free(z);
   return 0;
+}
+
+/* The whole grid tg (nt) in one call: block by block (a block's paths stay in cache for the
+   whole run; blocks are independent, so the numbers equal nt - 1 calls of mc_interval),
+   interval k - 1 -> k in steps[k - 1] steps of h = (tg[k] - tg[k - 1]) / steps[k - 1] from
+   tg[k - 1].  count (nt, nb), mean (nt, nb, d), M (nt, 4, nb, npairs); dead[k] += the paths
+   newly found non-finite at output k. */
+#define MC_RUN_ARGS int64_t nb, int64_t L, int64_t nt, const int64_t *steps, const double *tg, double *X, \
+                  uint64_t *states, const double *p, const double *Lf, uint8_t *alive, \
+                  int64_t npairs, const int64_t *I, const int64_t *J, double *count, double *mean, double *M, int64_t *dead
+#define MC_RUN_BODY \
+  WORK_ALLOC \
+  for (int64_t b = 0; b < nb; ++b) \
+    for (int64_t k = 0; k < nt; ++k) { \
+      if (k > 0 && steps[k - 1] > 0) \
+        advance_block(b, nb, L, steps[k - 1], tg[k - 1], (tg[k] - tg[k - 1]) / (double)steps[k - 1], X, states, p, \
+                      Lf, z, fill); \
+      dead[k] += block_record(b, nb, L, X, p, alive, npairs, I, J, count + k * nb, mean + k * nb * d, \
+                              M + k * 4 * nb * npairs, U, scratch, rows, stats); \
+    } \
+  free(z); \
+  return 0;
+static int mc_run_generic(MC_RUN_ARGS) { MC_RUN_BODY }
+/* The same code compiled for AVX2 (4-wide steps and invariants): each path's arithmetic is
+   the same IEEE operations in the same order (no FMA, -ffp-contract=off), so the same bits. */
+#ifdef MC_AVX2_CLONE
+__attribute__((target("avx2"))) static int mc_run_avx2(MC_RUN_ARGS) { MC_RUN_BODY }
+#endif
+EXPORT int mc_run(MC_RUN_ARGS) {
+#ifdef MC_AVX2_CLONE
+  if (__builtin_cpu_supports("avx2"))
+    return mc_run_avx2(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
+#endif
+  return mc_run_generic(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
+}
+EXPORT int mc_run_portable(MC_RUN_ARGS) {
+  return mc_run_generic(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
 }
 """
 
@@ -360,20 +470,28 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
   const int64_t L4 = L - L % LANES;
   double *dev = scratch;
   int64_t *msk = (int64_t *)(scratch + d * L);
-  double cnt = 0.0;
-  for (int64_t l = 0; l < L; ++l) { msk[l] = ok[l] ? -1 : 0; cnt += ok[l] ? 1.0 : 0.0; }
+  int64_t ic = 0;  /* integer count: no serial floating-point chain */
+  for (int64_t l = 0; l < L; ++l) { msk[l] = -(int64_t)(ok[l] != 0); ic += ok[l] != 0; }
+  const double cnt = (double)ic;
+  const int all = ic == L;  /* every path valid (the usual case): no masks, the same sums */
   double safe = cnt > 0.0 ? cnt : 1.0;
   *count = cnt;
   for (int64_t v = 0; v < d; ++v) {
     const double *row = rows[v];
     Q4 acc = QZERO;
-    for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QKEEP(QLD(row + l), msk + l); QADD(acc, x); }
+    if (all)
+      for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QLD(row + l); QADD(acc, x); }
+    else
+      for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QKEEP(QLD(row + l), msk + l); QADD(acc, x); }
     double s = QTOT(acc);
     for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
     const double mu = s / safe;
     mean[v] = mu;
     double *dv = dev + v * L;
-    for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
+    if (all)
+      for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QSUB1(QLD(row + l), mu));
+    else
+      for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
     for (int64_t l = L4; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
   }
   for (int64_t k = 0; k < npairs; ++k) {
@@ -514,8 +632,6 @@ def _source(se, sde) -> str:
         "w": ", ".join(_c_double(v) for v in T.w),
         "f": ", ".join(_c_double(v) for v in T.f),
         "r": _c_double(T.r),
-        "mhi": hex(PCG64_MULTIPLIER >> 64),
-        "mlo": hex(PCG64_MULTIPLIER & ((1 << 64) - 1)),
         "nx": n, "nxi": draws, "nu": nu,
         "stats_fn": _STATS_FN,
         "step_pre": ind.join(step_pre), "step_body": ("\n          ").join(step_body),
@@ -563,8 +679,9 @@ class CKernel:
         lib = ctypes.CDLL(str(path))
         lib.mc_raw.argtypes = [_UP, _I64, _UP]
         lib.mc_raw.restype = None
-        lib.mc_normals.argtypes = [_UP, _I64, _DP]
-        lib.mc_normals.restype = None
+        for fn in (lib.mc_normals, lib.mc_normals_generic):
+            fn.argtypes = [_UP, _I64, _DP]
+            fn.restype = None
         lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
         lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
         lib.mc_step_eval.restype = None
@@ -574,7 +691,10 @@ class CKernel:
         lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
         lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
                                     _VP, _VP, _VP, _VP]
-        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval):
+        for fn in (lib.mc_run, lib.mc_run_portable):
+            fn.argtypes = [_I64, _I64, _I64, _VP, _VP, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _VP]
+        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval, lib.mc_run,
+                   lib.mc_run_portable):
             fn.restype = ctypes.c_int
         p = np.ascontiguousarray(sde.flat_params(values), dtype=float)
         if p.size == 0:
@@ -587,15 +707,20 @@ class CKernel:
             raise MemoryError(f"the C Monte Carlo kernel could not allocate its work buffer in {what}")
 
     def raw(self, state: np.ndarray, count: int) -> np.ndarray:
-        """``count`` raw PCG64 outputs from ``state`` (4 uint64, advanced in place)."""
+        """``count`` raw xoshiro256++ outputs of one request to the block generator ``state``
+        (:data:`casmom.montecarlo.rng.STATE_WORDS` uint64, advanced in place)."""
+        _state_words(state)
         out = np.empty(count, dtype=np.uint64)
         self.lib.mc_raw(state, count, out)
         return out
 
-    def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None) -> np.ndarray:
-        """``count`` ziggurat normals from ``state`` (advanced in place), into ``out`` if given."""
+    def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None, *,
+                generic: bool = False) -> np.ndarray:
+        """``count`` ziggurat normals of one request to ``state`` (advanced in place), into
+        ``out`` if given; ``generic`` forces the portable (non-AVX2) code path."""
+        _state_words(state)
         out = np.empty(count) if out is None else out[:count]
-        self.lib.mc_normals(state, count, out)
+        (self.lib.mc_normals_generic if generic else self.lib.mc_normals)(state, count, out)
         return out
 
     def step_eval(self, X: np.ndarray, xi: np.ndarray, t: float, h: float) -> np.ndarray:
@@ -636,6 +761,29 @@ class CKernel:
                                        count.ctypes.data, mean.ctypes.data, M.ctypes.data)
         self._ok(code, "mc_block_stats")
 
+    def run_grid(self, X, states, alive, pairs, t, steps, count, mean, M, *, portable: bool = False) -> np.ndarray:
+        """The whole output grid ``t (nt,)`` (``steps (nt-1,)`` per interval) in one kernel call,
+        block by block: the numbers of ``nt - 1`` :meth:`recorder` calls.  Fills ``count (nt, nb)``,
+        ``mean (nt, nb, d)``, ``M (nt, 4, nb, npairs)``; returns the paths newly found
+        non-finite at each output time ``(nt,)``.  ``portable`` forces the baseline x86-64
+        code (no AVX2 clone; the same numbers, for tests)."""
+        _, nb, L = X.shape
+        t = np.ascontiguousarray(t, dtype=float)
+        steps = np.ascontiguousarray(steps, dtype=np.int64)
+        nt = t.size
+        _contiguous(X, states, alive, count, mean, M, pairs.I, pairs.J)
+        d = self.n + self.nu
+        shapes = (alive.shape, alive.dtype, count.shape, mean.shape, M.shape, steps.shape)
+        if shapes != ((nb, L), np.bool_, (nt, nb), (nt, nb, d), (nt, 4, nb, pairs.I.size), (nt - 1,)):
+            raise ValueError("internal error: run_grid arrays do not match the paths")
+        dead = np.zeros(nt, dtype=np.int64)
+        code = (self.lib.mc_run_portable if portable else self.lib.mc_run)(nb, L, nt, steps.ctypes.data, t.ctypes.data, X.ctypes.data, states.ctypes.data,
+                               self.p.ctypes.data, self.L.ctypes.data, alive.ctypes.data, pairs.I.size,
+                               pairs.I.ctypes.data, pairs.J.ctypes.data, count.ctypes.data, mean.ctypes.data,
+                               M.ctypes.data, dead.ctypes.data)
+        self._ok(code, "mc_run")
+        return dead
+
     def recorder(self, X, states, alive, pairs, count, mean, M):
         """A function ``run(k, nsteps, t0, h) -> retired`` that advances ``X (n, nb, L)`` by
         ``nsteps`` steps (0: none), clears ``alive (nb, L)`` for paths that became non-finite
@@ -672,6 +820,11 @@ class CKernel:
 
         run.owners = (X, states, alive, count, mean, M, pairs, dead)  # keep the addresses valid
         return run
+
+def _state_words(state: np.ndarray) -> None:
+    if state.dtype != np.uint64 or state.shape != (STATE_WORDS,) or not state.flags.c_contiguous:
+        raise ValueError(f"internal error: a block generator state is {STATE_WORDS} contiguous uint64 words")
+
 
 def _contiguous(*arrays) -> None:
     # Raw addresses are only safe on C-contiguous buffers; a view here is a bug, not user error.

@@ -1,11 +1,11 @@
 """The two ways the sampler advances paths: compiled C (default) or lowered numpy.
 
 Both share the reproducibility design of :mod:`casmom.montecarlo` (fixed blocks, one
-numpy-seeded PCG64 stream per block, per block first the ``n x L`` initial draws, then
-per step ``n_draws x L`` draws in row-major order) and the statistics of
-:mod:`casmom._mc_stats`, but not their normal generator: numpy's ``standard_normal``
-(numpy engine) and the kernel's own ziggurat (C engine) turn the same bits into
-different normals.  So a seed fixes the numbers for a given backend, scheme, step and
+random stream per block seeded from its ``SeedSequence.spawn`` child, per block first the
+``n x L`` initial draws, then per step ``n_draws x L`` draws in row-major order) and the
+statistics of :mod:`casmom.montecarlo.stats`, but not their generator: numpy's PCG64 and
+``standard_normal`` (numpy engine), the kernel's own xoshiro256++ lanes and ziggurat
+(C engine, :mod:`casmom.montecarlo.rng`).  So a seed fixes the numbers for a given backend, scheme, step and
 block size, and the two backends agree statistically, not bitwise.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 from . import stats as st
 from .ckernel import CKernel, CompilerUnavailable, compiler
 from .lower import UnsupportedOperation, lower
-from .rng import pcg64_words
+from .rng import xoshiro_words
 from .schemes import n_draws, step_expression
 
 __all__ = ["NumpyEngine", "CEngine", "make_engine", "factor"]
@@ -58,6 +58,7 @@ class NumpyEngine:
     (factored at every step)."""
 
     name = "numpy"
+    fused = False  # steps, checks and statistics are separate calls
     rng = "PCG64 per block (SeedSequence(seed).spawn), numpy standard_normal"
 
     def __init__(self, sde, scheme: str, values, buffer_bytes: int):
@@ -133,7 +134,9 @@ class CEngine:
     """The SX step compiled to C with its own normals (:mod:`casmom._mc_ckernel`)."""
 
     name = "c"
-    rng = "PCG64 per block (SeedSequence(seed).spawn), 256-strip ziggurat in the C kernel"
+    fused = True  # steps, checks, invariants and block moments in one kernel call
+    rng = ("xoshiro256++ x 8 lanes per block (SeedSequence(seed).spawn), 256-strip ziggurat "
+           "in the C kernel")
 
     def __init__(self, sde, scheme: str, values):
         se = step_expression(sde, scheme)
@@ -145,7 +148,7 @@ class CEngine:
         self.work = 0
 
     def start(self, blocks: range, L: int, root, mean0: np.ndarray, C0: np.ndarray, max_steps: int) -> Sim:
-        states = np.concatenate([pcg64_words(block_sequence(root, b)) for b in blocks])
+        states = np.concatenate([xoshiro_words(block_sequence(root, b)) for b in blocks])
         X = np.empty((self.n, len(blocks), L))
         self.kernel.init(X, states, mean0, C0)
         return Sim(X, states)
@@ -158,6 +161,12 @@ class CEngine:
 
     def block_moments_into(self, V, valid, pairs, count, mean, M) -> None:
         self.kernel.block_moments_into(V, valid, pairs, count, mean, M)
+
+    def run_grid(self, sim: Sim, alive, pairs, t, steps, count, mean, M) -> np.ndarray:
+        """Every output time in one kernel call (:meth:`casmom.montecarlo.ckernel.CKernel.run_grid`):
+        the numbers of :meth:`recorder` at each time in turn; returns the newly non-finite
+        paths per output time."""
+        return self.kernel.run_grid(sim.X, sim.rng, alive, pairs, t, steps, count, mean, M)
 
     def recorder(self, sim: Sim, alive, pairs, count, mean, M):
         """``run(k, t0, h, nsteps) -> retired``: advance ``nsteps`` (0: none) and reduce every

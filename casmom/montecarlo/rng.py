@@ -1,10 +1,18 @@
-"""The random numbers of the compiled Monte Carlo kernel: PCG64 bits, ziggurat normals.
+"""The random numbers of the compiled Monte Carlo kernel: xoshiro256++ bits, ziggurat normals.
 
-Bits.  Each block of paths has its own PCG64 stream, seeded exactly as numpy seeds it
-(``numpy.random.PCG64(SeedSequence(seed).spawn(...)[b])``); the kernel advances the
-128-bit LCG ``s <- s * 0x2360ED051FC65DA44385DF649FCCF645 + inc`` and outputs
-``rotr64(hi(s) ^ lo(s), s >> 122)``, so its raw stream equals numpy's ``random_raw``
-(checked in the tests).
+Bits.  Each block of paths has its own generator, seeded from its SeedSequence child
+(``SeedSequence(seed).spawn(...)[b]``, as before): ``seq.generate_state(36, uint64)``
+fills :data:`LANES` = 8 independent xoshiro256++ lanes of 4 words each and one
+fallback lane (:func:`xoshiro_words`).  xoshiro256++ (Blackman & Vigna 2021, ACM TOMS 47(4)) advances
+``s = (s0, s1, s2, s3)`` by::
+
+    out = rotl(s0 + s3, 23) + s0;   t = s1 << 17
+    s2 ^= s0; s3 ^= s1; s1 ^= s2; s0 ^= s3; s2 ^= t; s3 = rotl(s3, 45)
+
+A request for ``n`` numbers is served in batches of 8: batch ``c`` takes one output of
+every lane, number ``8 c + j`` from lane ``j`` (a batch's surplus past ``n`` is
+discarded).  The 8 lanes advance as two 4-wide vectors, so the bits come at SIMD speed
+(the 128-bit multiply of PCG64, used before, does not vectorize).
 
 Normals.  The 256-strip ziggurat of Marsaglia & Tsang (2000, J. Stat. Softw. 5(8)) on
 64-bit draws: strip ``i`` has right edge ``x_i`` (``x_255 = r = 3.6541528853610088``,
@@ -12,9 +20,12 @@ Normals.  The 256-strip ziggurat of Marsaglia & Tsang (2000, J. Stat. Softw. 5(8
 ``v = r f(r) + int_r^inf f``), the base strip is ``[0, v/f(r))`` with the tail beyond
 ``r`` sampled by Marsaglia's exponential method.  One draw ``u``: strip ``u & 0xff``,
 sign bit ``(u >> 8) & 1``, ``rabs = u >> 9`` (52 bits), ``x = rabs * w[i]``; accepted
-at once when ``rabs < k[i]`` (99% of draws), else by the wedge or tail test.  The tables
-are computed here (not copied from anywhere) and written into the C source;
-:func:`reference_normals` is a pure-Python twin used by the tests.
+at once when ``rabs < k[i]`` (98.5% of draws: this test runs 4-wide in the kernel),
+else, in order of the number, by the wedge or tail test, whose further uniforms and
+any redraw come from the fallback lane.  Every draw is independent uniform bits, so
+each normal is exactly the ziggurat's.  The tables are computed here (not copied from
+anywhere) and written into the C source; :func:`reference_bits` and
+:func:`reference_normals` are pure-Python twins used by the tests.
 """
 
 from __future__ import annotations
@@ -25,11 +36,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ZigguratTables", "ziggurat_tables", "reference_normals", "pcg64_words", "PCG64_MULTIPLIER"]
+__all__ = [
+    "ZigguratTables", "ziggurat_tables", "Xoshiro256pp", "xoshiro_words", "reference_bits",
+    "reference_normals", "LANES", "STATE_WORDS",
+]
 
-PCG64_MULTIPLIER = 0x2360ED051FC65DA44385DF649FCCF645
+#: Vector lanes per block generator; words of state per block (8 lanes + 1 fallback, 4 each).
+LANES = 8
+STATE_WORDS = 4 * LANES + 4
 _R = 3.6541528853610088
 _MASK52 = (1 << 52) - 1
+_M64 = (1 << 64) - 1
 
 
 @dataclass(frozen=True)
@@ -61,41 +78,90 @@ def ziggurat_tables() -> ZigguratTables:
     return ZigguratTables(tuple(k), tuple(w), tuple(f), r, v)
 
 
-def reference_normals(next64: Callable[[], int], count: int, tables: ZigguratTables | None = None) -> np.ndarray:
-    """``count`` standard normals from the raw 64-bit draws ``next64()``, by the same
-    algorithm as the C kernel, in plain Python (for tests)."""
-    T = ziggurat_tables() if tables is None else tables
-    out = np.empty(count)
+class Xoshiro256pp:
+    """One xoshiro256++ generator in plain Python (the published algorithm; for tests)."""
+
+    def __init__(self, s):
+        self.s = [int(v) & _M64 for v in s]
+
+    @staticmethod
+    def _rotl(x: int, k: int) -> int:
+        return ((x << k) | (x >> (64 - k))) & _M64
+
+    def next(self) -> int:
+        s0, s1, s2, s3 = self.s
+        out = (self._rotl((s0 + s3) & _M64, 23) + s0) & _M64
+        t = (s1 << 17) & _M64
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = self._rotl(s3, 45)
+        self.s = [s0, s1, s2, s3]
+        return out
+
+
+def xoshiro_words(seq: np.random.SeedSequence) -> np.ndarray:
+    """The block generator's state for ``seq``: :data:`STATE_WORDS` uint64, word-major
+    (``words[w * LANES + j]`` is word ``w`` of lane ``j``), then the fallback lane's 4 words.
+    A lane whose 4 words are all zero (the one state xoshiro cannot leave; probability
+    2^-256) gets word 0 = 1."""
+    raw = seq.generate_state(STATE_WORDS, np.uint64)
+    lanes = raw[: 4 * LANES].reshape(LANES, 4)  # lane-major from the SeedSequence
+    fb = raw[4 * LANES :].copy()
+    lanes = lanes.copy()
+    lanes[~lanes.any(axis=1), 0] = 1
+    if not fb.any():
+        fb[0] = 1
+    return np.concatenate([lanes.T.ravel(), fb]).astype(np.uint64)
+
+
+def _lanes(words) -> tuple[list[Xoshiro256pp], Xoshiro256pp]:
+    w = [int(v) for v in words]
+    lanes = [Xoshiro256pp([w[k * LANES + j] for k in range(4)]) for j in range(LANES)]
+    return lanes, Xoshiro256pp(w[4 * LANES :])
+
+
+def reference_bits(words, count: int) -> np.ndarray:
+    """The first ``count`` bits of one request to the block generator ``words``
+    (number ``8 c + j`` from lane ``j``), in plain Python."""
+    lanes, _ = _lanes(words)
+    out = [lanes[q % LANES].next() for q in range(-(-count // LANES) * LANES)]
+    return np.array(out[:count], dtype=np.uint64)
+
+
+def _ziggurat(u: int, next64: Callable[[], int], T: ZigguratTables) -> float:
+    """The ziggurat's normal whose first draw is ``u``; further draws from ``next64``."""
 
     def uniform() -> float:
         return (next64() >> 11) * (1.0 / 9007199254740992.0)
 
-    for c in range(count):
-        while True:
-            u = next64()
-            i = u & 0xFF
-            neg = (u >> 8) & 1
-            rabs = (u >> 9) & _MASK52
-            x = rabs * T.w[i]
-            if rabs < T.k[i]:
-                break
-            if i == 0:
-                while True:
-                    a = -math.log1p(-uniform()) / T.r
-                    b = -math.log1p(-uniform())
-                    if b + b > a * a:
-                        break
-                x = T.r + a
-                break
-            if T.f[i] + uniform() * (T.f[i - 1] - T.f[i]) < math.exp(-0.5 * x * x):
-                break
-        out[c] = -x if neg else x
-    return out
+    while True:
+        i = u & 0xFF
+        neg = (u >> 8) & 1
+        rabs = (u >> 9) & _MASK52
+        x = rabs * T.w[i]
+        if rabs < T.k[i]:
+            break
+        if i == 0:
+            while True:
+                a = -math.log1p(-uniform()) / T.r
+                b = -math.log1p(-uniform())
+                if b + b > a * a:
+                    break
+            x = T.r + a
+            break
+        if T.f[i] + uniform() * (T.f[i - 1] - T.f[i]) < math.exp(-0.5 * x * x):
+            break
+        u = next64()
+    return -x if neg else x
 
 
-def pcg64_words(seq: np.random.SeedSequence) -> np.ndarray:
-    """numpy's PCG64 state for ``seq`` as 4 uint64: state hi, lo, increment hi, lo."""
-    st = np.random.PCG64(seq).state["state"]
-    s, inc = int(st["state"]), int(st["inc"])
-    m = (1 << 64) - 1
-    return np.array([s >> 64, s & m, inc >> 64, inc & m], dtype=np.uint64)
+def reference_normals(words, count: int, tables: ZigguratTables | None = None) -> np.ndarray:
+    """``count`` standard normals of one request to the block generator ``words``, by the
+    same algorithm as the C kernel, in plain Python (for tests)."""
+    T = ziggurat_tables() if tables is None else tables
+    lanes, fb = _lanes(words)
+    first = [lanes[q % LANES].next() for q in range(-(-count // LANES) * LANES)][:count]
+    return np.array([_ziggurat(u, fb.next, T) for u in first])

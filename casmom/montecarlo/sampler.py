@@ -8,8 +8,8 @@ invariant moments and their standard errors (:class:`MonteCarloResult`).
 
 Reproducibility.  Paths are cut into fixed blocks of ``min(1024, samples)`` paths;
 block ``b`` draws all its variates (initial state, then per step ``n_draws x block``
-standard normals) from its own stream ``numpy.random.SeedSequence(seed).spawn(...)[b]``
-(PCG64).  ``chunk_size`` only says how many blocks are advanced together, and the
+standard normals) from its own stream seeded by ``numpy.random.SeedSequence(seed).spawn(...)[b]``
+(numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, :mod:`casmom.montecarlo.rng`).  ``chunk_size`` only says how many blocks are advanced together, and the
 per-block statistics are merged in block order (:mod:`casmom._mc_stats`), so the same
 seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``.
 
@@ -226,12 +226,18 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
     lens = np.array([plan.block_len(b) for b in blocks])
     alive = np.arange(L)[None, :] < lens[:, None]  # padding of the last block never counts
     d = pairs.diag.size  # states, then invariants
-    fused = hasattr(engine, "recorder")  # C: steps, checks, invariants and block moments in one call
+    fused = engine.fused  # C: steps, checks, invariants and block moments in one call
     V = None if fused else np.empty((d, nbc, L))
     count = np.empty((nt, nbc))
     mean = np.empty((nt, nbc, d))
     M = np.empty((nt, len(st.ORDERS), nbc, pairs.I.size))  # M[k] contiguous for the C kernel
     ndead, kdead = 0, None
+    if fused and paths is None:  # the whole grid in one kernel call, no Python per output time
+        newly = engine.run_grid(sim, alive, pairs, plan.t, plan.steps, count, mean, M)
+        if bar is not None:
+            bar.update(nt - 1)
+        hit = np.flatnonzero(newly)
+        return count, mean, M.transpose(1, 0, 2, 3), int(newly.sum()), (int(hit[0]) if hit.size else None)
     if fused:
         interval = engine.recorder(sim, alive, pairs, count, mean, M)
 
