@@ -10,6 +10,7 @@ numpy computation on the kept paths.
 from __future__ import annotations
 
 import json
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -279,13 +280,98 @@ def test_pairwise_merge_is_exact_and_stable_far_from_zero():
 
 def test_default_step_subdivides_fast_dynamics():
     # The documented default: dt <= 0.05 / rho, rho the spectral radius of df/dx at mean0;
-    # here rho = 100 (A = -100 I), so each output interval of 1 takes ceil(1 / 5e-4) = 2000 steps.
+    # here rho = 100 (A = -100 I), so each output interval of 1 takes ceil(1 / 5e-4) = 2000 steps,
+    # and the user is told that the stiffness rule set the step.
     sde = ornstein_uhlenbeck(1, A=[[-100.0]])
-    mc = monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
+    with pytest.warns(UserWarning, match=r"dt = 0.0005 \(2000 steps per output interval\) was set by the stiffness "
+                                         r"rule dt <= 0.05 / rho \(rho = 100"):
+        mc = monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
     assert mc.meta["steps_per_output"] == 2000 and mc.meta["dt"] == pytest.approx(5e-4)
-    # slow dynamics: the output spacing itself (rho = 0.1 -> 0.5 > 0.25)
-    slow = monte_carlo(ornstein_uhlenbeck(1, A=[[-0.1]]), [0.0, 0.25, 0.5], mean0=[1.0], cov0=0.0, samples=16, seed=0)
-    assert slow.meta["steps_per_output"] == 1
+    assert mc.meta["dt_rule"].startswith("the stiffness rule")
+    # slow dynamics: the output spacing itself (rho = 0.1 -> 0.5 > 0.25), no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        slow = monte_carlo(ornstein_uhlenbeck(1, A=[[-0.1]]), [0.0, 0.25, 0.5], mean0=[1.0], cov0=0.0, samples=16,
+                           seed=0)
+    assert slow.meta["steps_per_output"] == 1 and slow.meta["dt_rule"] == "the output spacing"
+
+
+def test_dt_in_metadata_is_as_given():
+    sde, t = ornstein_uhlenbeck(1), np.linspace(0.0, 1.0, 21)  # spacing 0.05 +- 1 ulp
+    given = monte_carlo(sde, t, mean0=[1.0], cov0=0.0, samples=4, seed=0, dt=0.05)
+    assert repr(given.meta["dt"]) == "0.05" and given.meta["dt_rule"] == "given"
+    auto = monte_carlo(sde, t, mean0=[1.0], cov0=0.0, samples=4, seed=0)  # the spacing, 15 digits
+    assert repr(auto.meta["dt"]) == "0.05" and auto.meta["steps_per_output"] == 1
+
+
+def _oscillator_exact(A, D, m0, S0, t):
+    """Exact mean e^{At} m0 and covariance e^{At} S0 e^{A^T t} + int_0^t e^{As} D e^{A^T s} ds of a
+    linear SDE (Van Loan's block exponential)."""
+    n = A.shape[0]
+    Mb = np.zeros((2 * n, 2 * n))
+    Mb[:n, :n], Mb[:n, n:], Mb[n:, n:] = -A, D, A.T
+    E = expm(Mb * t)
+    eA = expm(A * t)
+    return eA @ m0, eA @ S0 @ eA.T + E[n:, n:].T @ E[:n, n:]
+
+
+def test_default_step_resolves_an_undamped_oscillation():
+    # dx = v dt, dv = -x dt + 0.01 dW over 20 periods: eigenvalues +-i, omega = 1, T = 40 pi.
+    # The oscillation rule gives dt <= (1e-3 / (omega T))^(1/2) / omega = 2.8e-3 for Heun (weak
+    # order 2); the exact moments from the block exponential.  The old default (the stiffness
+    # rule alone: dt = pi/64 = 0.049 here) drifts in phase by T dt^2 / 6 = 0.05 rad, which at
+    # this noise level is dozens of standard errors: checked too, so this test can fail.
+    A, Q = np.array([[0.0, 1.0], [-1.0, 0.0]]), np.diag([0.0, 1e-4])
+    sde = ornstein_uhlenbeck(2, A, np.eye(2), Q)
+    m0, S0 = np.array([1.0, 0.0]), 1e-4 * np.eye(2)
+    t = np.linspace(0.0, 40 * np.pi, 41)
+    kw = dict(mean0=m0, cov0=S0, samples=1024, seed=5)
+    mc = monte_carlo(sde, t, **kw)
+    assert mc.meta["scheme"] == "heun" and mc.meta["dt_rule"].startswith("the oscillation rule")
+    assert mc.meta["dt"] == pytest.approx(40 * np.pi / 40 / mc.meta["steps_per_output"]) and mc.meta["dt"] < 2.9e-3
+
+    def zmax(res):
+        zs = []
+        for k in range(1, t.size):
+            mu, P = _oscillator_exact(A, Q, m0, S0, t[k])
+            zs += list(np.abs((res.mean[k] - mu) / res.mean_se[k])) + list(np.abs((res.cov[k] - P) / res.cov_se[k]).ravel())
+        return max(zs)
+
+    assert zmax(mc) < 4.5
+    assert zmax(monte_carlo(sde, t, dt=np.pi / 64, **kw)) > 10
+
+
+def test_statistics_with_no_surviving_path_are_nan():
+    # dx = x^2 dt from x0 = 1 escapes at t = 1 (x = 1 / (1 - t)): at t = 2 no path is left.
+    x = ca.SX.sym("x")
+    sde = SDE(state=x, drift=x**2, diffusion=ca.SX(1e-3), name="escape")
+    with pytest.warns(RuntimeWarning, match="200 of 200 paths became non-finite"):
+        mc = monte_carlo(sde, [0.0, 0.5, 2.0], mean0=[1.0], cov0=1e-4, samples=200, seed=0, dt=0.01)
+    assert mc.count[-1] == 0 and mc.count[1] == 200
+    assert np.isnan(mc.mean[-1]).all() and np.isnan(mc.cov[-1]).all() and np.isnan(mc.std[-1]).all()
+    assert np.isnan(mc.mean_se[-1]).all() and np.isnan(mc.cov_se[-1]).all()
+    assert np.isfinite(mc.mean[1]).all() and abs(mc.mean[1, 0] - 2.0) < 0.05  # 1 / (1 - 0.5)
+
+
+def test_work_guard_fails_fast_with_the_numbers():
+    from casmom.checks import MemoryBudgetError
+
+    sde = ornstein_uhlenbeck(1)
+    # 10^10 paths x 10 steps: refused before any work (it would run for hours)
+    with pytest.raises(MemoryBudgetError, match=r"1e\+10 paths x 10 steps = 1e\+11 path-steps .* more than "
+                                               r"max_path_steps = 1e\+11.*use fewer samples"):
+        monte_carlo(sde, np.linspace(0.0, 1.0, 11), mean0=[1.0], cov0=0.0, samples=10**10 + 1, seed=0, dt=0.1)
+    # the same run is allowed with a larger budget up to the memory check (a tiny memory_limit
+    # stops it there, still before any work)
+    with pytest.raises(MemoryBudgetError, match="memory_limit"):
+        monte_carlo(sde, np.linspace(0.0, 1.0, 11), mean0=[1.0], cov0=0.0, samples=10**10, seed=0, dt=0.1,
+                    max_path_steps=10**12, memory_limit=1000)
+    # an automatic step implying 10^7 steps: A = -5e5 gives dt = 0.05 / 5e5 = 1e-7 over [0, 1]
+    with pytest.raises(MemoryBudgetError, match=r"automatic step dt = 1e-07, set by the stiffness rule .* implies "
+                                               r"1e\+07 steps .* pass dt="):
+        monte_carlo(ornstein_uhlenbeck(1, A=[[-5e5]]), [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
+    with pytest.raises(ValueError, match=r"max_path_steps must be >= 1, got 0"):
+        monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0, dt=0.5, max_path_steps=0)
 
 
 def test_standard_errors_are_calibrated():

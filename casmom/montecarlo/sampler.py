@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..checks import check_memory, check_time_grid
+from ..checks import MemoryBudgetError, check_memory, check_time_grid
 from ..sde import SDE
 from ..status import Status
 from ..versions import versions
@@ -65,6 +65,7 @@ def monte_carlo(
     progress: bool = False,
     workers: int = 1,
     memory_limit: int | None = None,
+    max_path_steps: int | None = None,
     backend: str = "auto",
 ) -> MonteCarloResult:
     """Sample moments of ``sde`` on the output grid ``t`` from ``samples`` seeded paths.
@@ -78,8 +79,18 @@ def monte_carlo(
     seed : int >= 0 or ``numpy.random.SeedSequence``; the only source of randomness
     params : parameter values by name (``sde.resolve_params``)
     dt : internal step; each output interval ``t[k+1] - t[k]`` must be an integer
-        multiple of it.  Default: the output spacing, subdivided where needed so that
-        ``dt <= 0.05 / rho`` with ``rho`` the spectral radius of ``df/dx`` at ``mean0``.
+        multiple of it.  Default: the output spacing, subdivided where needed so that,
+        with ``lambda`` the eigenvalues of ``df/dx`` at ``(t[0], mean0)``, ``rho = max |lambda|``,
+        ``omega = max |Im lambda|``, ``T = t[-1] - t[0]`` and ``p`` the scheme's weak order,
+
+        - ``dt <= 0.05 / rho`` (stiffness: explicit schemes need ``rho dt`` small; a
+          ``UserWarning`` says when this rule set the step), and
+        - ``dt <= (1e-3 / (omega T))^(1/p) / omega`` (oscillation: the scheme's phase and
+          amplitude error over the horizon, of order ``omega T (omega dt)^p``, stays near
+          ``1e-3``; an undamped oscillator over 20 periods needs ~45,000 Heun steps).
+
+        An automatic step implying more than 10^6 steps raises ``MemoryBudgetError``
+        naming the rule: pass ``dt`` to choose the step yourself.
     scheme : ``'auto'`` (``'heun'`` for additive noise, else ``'platen'``, both weak
         order 2), ``'em'``, ``'heun'`` or ``'platen'``
     chunk_size : paths advanced together (rounded up to whole blocks of 1024);
@@ -88,7 +99,11 @@ def monte_carlo(
     progress : show a tqdm progress bar (``pip install tqdm``)
     workers : threads advancing chunks concurrently; never changes the numbers
     memory_limit : bytes the run may use (default: half the physical memory); a run
-        that would not fit raises ``MemoryError`` before any work
+        that would not fit raises ``casmom.checks.MemoryBudgetError`` (a ``MemoryError``
+        and a ``ValueError``) before any work
+    max_path_steps : the work budget, ``samples x`` total steps (default ``10^11``, about
+        half an hour of one core at ~15 ns per path-step); a larger run raises
+        ``MemoryBudgetError`` before any work, with the numbers
     backend : ``'auto'`` (compiled C when a compiler is found and ``Q`` does not depend
         on time, else numpy), ``'c'`` or ``'numpy'``.  The backends draw different
         normals from the same seeded bits: a seed fixes the numbers per backend.
@@ -97,7 +112,8 @@ def monte_carlo(
     -------
     MonteCarloResult.  A path that becomes non-finite is counted, excluded from the
     statistics from the first output time at which it is non-finite, and reported in
-    ``status='nonfinite_paths'`` / ``message``.
+    ``status='nonfinite_paths'`` / ``message``.  At a time with no surviving path every
+    statistic is NaN (with one path, the variances and standard errors are NaN).
     """
     if not isinstance(sde, SDE):
         raise TypeError(f"monte_carlo needs a casmom.SDE, got {type(sde).__name__}")
@@ -111,7 +127,7 @@ def monte_carlo(
     workers = _positive_int("workers", workers, fix="pass workers=1 (default) or the number of threads")
     if not isinstance(keep_paths, bool):
         raise TypeError(f"keep_paths must be True or False, got {keep_paths!r}")
-    steps = _steps(sde, t, dt, values, mean0)
+    steps, rule = _steps(sde, t, dt, values, mean0, scheme)
     block = min(BLOCK_SIZE, samples)
     nblocks = -(-samples // block)
     if chunk_size is None:
@@ -120,6 +136,7 @@ def monte_carlo(
         chunk_size = _positive_int("chunk_size", chunk_size, fix="pass e.g. chunk_size=8192 or None")
         chunk_blocks = -(-chunk_size // block)
     chunk_blocks = min(chunk_blocks, nblocks)
+    _check_work(samples, steps, rule, max_path_steps)
     engine = make_engine(sde, scheme, values, backend, _NOISE_BUFFER)
     plan = _Plan(t, steps, block, nblocks, samples, chunk_blocks, engine.draws, mean0, factor(cov0))
     _check_memory(plan, sde, engine, keep_paths, workers, memory_limit)
@@ -146,7 +163,8 @@ def monte_carlo(
     finally:
         if bar is not None:
             bar.close()
-    return _result(sde, plan, engine, acc, pairs, values, root, seed, cov0, paths, dead_count, dead_first)
+    return _result(sde, plan, engine, acc, pairs, values, root, seed, cov0, paths, dead_count, dead_first,
+                   dt, rule)
 
 
 # -- inputs ------------------------------------------------------------------
@@ -169,15 +187,50 @@ def _seed_sequence(seed) -> np.random.SeedSequence:
     return np.random.SeedSequence(int(seed))
 
 
-def _steps(sde: SDE, t: np.ndarray, dt, values, mean0) -> np.ndarray:
-    """Steps per output interval (int array, ``(nt-1,)``)."""
+#: Automatic steps beyond this many in total are refused (pass ``dt`` to choose them).
+MAX_AUTO_STEPS = 10**6
+#: Default work budget: samples x total steps.
+MAX_PATH_STEPS = 10**11
+#: Stiffness rule dt <= STIFF / rho; oscillation rule's error target over the horizon.
+_STIFF, _PHASE = 0.05, 1e-3
+
+
+def _steps(sde: SDE, t: np.ndarray, dt, values, mean0, scheme: str) -> tuple[np.ndarray, str]:
+    """Steps per output interval (int array, ``(nt-1,)``) and the rule that set them."""
     gaps = np.diff(t)
     if dt is None:
         jac = ca.Function("J", [sde.time, sde.state, sde.param_vector], [ca.jacobian(sde.drift, sde.state)])
         J = np.array(jac(t[0], mean0, sde.flat_params(values)), dtype=float)
-        rho = float(np.max(np.abs(np.linalg.eigvals(J)))) if np.all(np.isfinite(J)) else 0.0
-        target = gaps.min() if rho == 0.0 else min(gaps.min(), 0.05 / rho)
-        return np.maximum(1, np.ceil(gaps / target * (1 - 1e-12))).astype(np.int64)
+        lam = np.linalg.eigvals(J) if np.all(np.isfinite(J)) else np.zeros(1)
+        rho, omega = float(np.max(np.abs(lam))), float(np.max(np.abs(lam.imag)))
+        horizon, p = float(t[-1] - t[0]), SCHEMES[scheme].weak_order
+        cands = {"the output spacing": float(gaps.min())}
+        if rho > 0.0:
+            cands[f"the stiffness rule dt <= {_STIFF:g} / rho (rho = {rho:.4g}, the spectral radius of df/dx "
+                  f"at mean0)"] = _STIFF / rho
+        if omega > 0.0:
+            cands[f"the oscillation rule dt <= ({_PHASE:g} / (omega T))^(1/{p}) / omega (omega = {omega:.4g}, the "
+                  f"largest |Im| of the eigenvalues of df/dx at mean0, T = {horizon:.4g}, weak order {p} of "
+                  f"scheme {scheme!r})"] = (_PHASE / (omega * horizon)) ** (1.0 / p) / omega
+        rule = min(cands, key=cands.get)
+        target = cands[rule]
+        steps = np.maximum(1, np.ceil(gaps / target * (1 - 1e-12))).astype(np.int64)
+        total = int(steps.sum())
+        if total > MAX_AUTO_STEPS:
+            raise MemoryBudgetError(
+                f"monte_carlo: the automatic step dt = {target:.3g}, set by {rule}, implies {total:.3g} steps over "
+                f"[{t[0]:g}, {t[-1]:g}] (more than {MAX_AUTO_STEPS:.0e}); pass dt= to choose the step yourself"
+                + (", or use a weak order 2 scheme (scheme='heun' for additive noise, else 'platen')" if p < 2 else "")
+                + ", or a shorter time span"
+            )
+        if rule.startswith("the stiffness rule") and target < gaps.min():
+            warnings.warn(
+                f"monte_carlo: the automatic step dt = {target:.3g} ({int(steps.max())} steps per output interval) "
+                f"was set by {rule}, finer than the output spacing {gaps.min():.3g} so that the explicit scheme "
+                f"resolves the drift's fastest rate; pass dt= to choose the step yourself",
+                UserWarning, stacklevel=3,
+            )
+        return steps, rule
     if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"dt must be a positive finite number (the internal step), got {dt!r}")
     ratio = gaps / float(dt)
@@ -190,7 +243,26 @@ def _steps(sde: SDE, t: np.ndarray, dt, values, mean0) -> np.ndarray:
             f"(ratio {ratio[k]:.6g}); each interval must be a whole number of steps: use "
             f"dt = {gaps[k]:.6g} / k for an integer k (e.g. {gaps[k] / max(1, np.ceil(ratio[k])):.6g}), or dt=None"
         )
-    return steps.astype(np.int64)
+    return steps.astype(np.int64), "given"
+
+
+def _check_work(samples: int, steps: np.ndarray, rule: str, max_path_steps) -> None:
+    """The work budget: ``samples x sum(steps)`` path-steps, before any work."""
+    if max_path_steps is None:
+        limit = MAX_PATH_STEPS
+    else:
+        limit = _positive_int("max_path_steps", max_path_steps,
+                              fix=f"pass e.g. max_path_steps={MAX_PATH_STEPS} (the default) or None")
+    total = int(steps.sum())
+    work = samples * total
+    if work > limit:
+        how = "given dt" if rule == "given" else f"automatic step set by {rule}"
+        raise MemoryBudgetError(
+            f"monte_carlo would take {samples:.3g} paths x {total:.3g} steps = {work:.3g} path-steps (steps from the "
+            f"{how}), more than max_path_steps = {limit:.3g} (at ~15 ns per path-step: about "
+            f"{work * 15e-9 / 3600:.3g} h of one core); use fewer samples, a larger dt or a shorter time span, "
+            f"or raise max_path_steps"
+        )
 
 
 # -- running -----------------------------------------------------------------
@@ -283,6 +355,7 @@ def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int,
     parts = {
         f"{min(workers, -(-plan.nblocks // plan.chunk_blocks))} chunk(s) of {P} paths": per_chunk * min(workers, -(-plan.nblocks // plan.chunk_blocks)),
         f"statistics at {nt} output times": 8 * nt * (2 + 2 * d + 4 * npairs + 2 * n * n),
+        f"bookkeeping of {-(-plan.nblocks // plan.chunk_blocks)} chunk(s)": 200 * -(-plan.nblocks // plan.chunk_blocks),
     }
     if keep_paths:
         parts[f"kept paths ({nt} x {plan.samples} x {n})"] = 8 * nt * plan.samples * n
@@ -301,9 +374,14 @@ def _progress_bar(progress: bool, total: int):
     return tqdm(total=total, desc="monte_carlo", unit="interval")
 
 
-def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0, paths, dead_count, dead_first):
+def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0, paths, dead_count, dead_first,
+            dt_given, dt_rule):
     n, t = sde.n, plan.t
     N = acc.count
+    empty = N == 0  # no surviving path: every statistic is NaN, not the 0 of an empty sum
+    if empty.any():
+        acc = st.Moments(acc.count, np.where(empty[:, None], np.nan, acc.mean),
+                         np.where(empty[None, :, None], np.nan, acc.M))
     with np.errstate(all="ignore"):
         m11, _, _, m22 = acc.M
         var = m11 / (N - 1)[:, None]  # (nt, npairs): unbiased co-variances
@@ -344,12 +422,19 @@ def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0,
         warnings.warn(message, RuntimeWarning, stacklevel=3)
     info = SCHEMES[engine.scheme]
     h = np.diff(t) / plan.steps
+    if dt_given is not None:  # as the user wrote it (0.05, not 0.050000000000000044)
+        dt_meta = float(dt_given)
+    elif np.allclose(h, h[0], rtol=1e-12, atol=0):
+        dt_meta = float(f"{h[0]:.15g}")
+    else:
+        dt_meta = [float(f"{v:.15g}") for v in h]
     meta = {
         "method": "monte_carlo",
         "model": sde.name,
         "scheme": engine.scheme,
         "weak_order": info.weak_order,
-        "dt": float(h[0]) if np.allclose(h, h[0], rtol=1e-12, atol=0) else h.tolist(),
+        "dt": dt_meta,
+        "dt_rule": "given" if dt_given is not None else dt_rule,
         "steps_per_output": int(plan.steps[0]) if np.all(plan.steps == plan.steps[0]) else plan.steps.tolist(),
         "seed": seed if isinstance(seed, (int, np.integer)) else {"entropy": root.entropy, "spawn_key": list(root.spawn_key)},
         "samples": plan.samples,
