@@ -150,6 +150,8 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
         sweep(system, backend=pool, **{**kw, "grid": {"J[1]": [12.0], "Q[0]": [0.005]}})
         fns = {
             "sweep_all_threads": lambda: sweep(system, **kw),
+            # the same outputs (at the final time) with t a 101-point grid: should cost the same
+            "sweep_all_threads_grid101": lambda: sweep(system, **{**kw, "t": np.linspace(0.0, T, 101)}),
             "sweep_1_thread": lambda: sweep(system, backend=LocalBackend(threads=1), **kw),
             "sweep_processes": lambda: sweep(system, backend=pool, **kw),
             "scipy_rk45_subset": lambda: scipy_loop(system, points, "RK45", solver.rtol, solver.atol),
@@ -179,6 +181,7 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     ratios = {f"per_point_speedup_vs_{b}": per_point[b] / (best_sweep / npts) for b in ("scipy_rk45", "scipy_dop853")}
     ratios["per_point_speedup_default_threads_vs_scipy_rk45"] = per_point["scipy_rk45"] / per_point["sweep_all_threads"]
     ratios["threads_speedup"] = seconds["sweep_1_thread"] / seconds["sweep_all_threads"]
+    ratios["grid101_over_final_time"] = seconds["sweep_all_threads_grid101"] / seconds["sweep_all_threads"]
     ratios["processes_vs_1_thread"] = seconds["sweep_1_thread"] / seconds["sweep_processes"]
     if with_dask:
         ratios["dask_2_vs_1_workers"] = seconds["dask_1_workers"] / seconds["dask_2_workers"]

@@ -43,12 +43,16 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
 SUMMARY = RESULTS / "summary.json"
 DOCS_PAGE = ROOT / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- benchmarks:begin -->", "<!-- benchmarks:end -->"
+SCALING_BEGIN, SCALING_END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
+SCALING_FIGURE = ROOT / "docs" / "figures" / "scaling.png"
 
 #: benchmark name -> (script, arguments of a full run, arguments of a --quick run)
 BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
@@ -62,6 +66,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     ),
     "sweep": ("bench_sweep.py", [], ["--repeat", "1", "--subset", "5", "--no-dask"]),
     "two_body": ("bench_two_body.py", [], ["--quick", "--repeat", "1"]),
+    "scaling": ("bench_scaling.py", [], ["--quick", "--budget", "150", "--repeat", "1"]),
 }
 
 
@@ -80,20 +85,41 @@ def _row(compared: str, baseline: str, casmom_s: float, baseline_s: float, unit:
     }
 
 
+def _fastest(seconds: dict, prefix: str) -> tuple[str, float]:
+    """The fastest baseline among the keys starting with ``prefix`` (e.g. every scipy method)."""
+    keys = [k for k in seconds if k.startswith(prefix) and not k.endswith("_subset")]
+    best = min(keys, key=seconds.get)
+    return best, seconds[best]
+
+
 def rows_rigid_body(d: dict) -> list[dict]:
     s = d["seconds"]
-    base = "scipy solve_ivp RK45, numpy rhs, same tolerances"
-    acc = d["max_relative_difference"]["casmom_fair_vs_scipy_rk45"]
-    return [
+    fast, base_s = _fastest(s, "scipy_")
+    base = f"fastest scipy solve_ivp ({fast[len('scipy_'):].upper()} of {', '.join(k[6:].upper() for k in s if k.startswith('scipy_'))}), numpy rhs, same tolerances"
+    acc = d["max_relative_difference"].get("casmom_fair_vs_scipy_rk45")
+    out = [
         _row(
-            "casmom.propagate, rigid body, 1001 outputs, rtol 1e-8",
+            "casmom.propagate, rigid body, 1001 outputs, rtol 1e-8 / atol 1e-10, prebuilt system"
+            + (", error_estimate=False" if "casmom_fair_error_estimate" in s else ""),
             base,
             s["casmom_fair"],
-            s["scipy_rk45"],
-            note=f"max rel. diff. {acc:.1e}",
-        ),
-        _row("bare CVODES call (CasADi integrator), same case", base, s["cvodes_call_fair"], s["scipy_rk45"]),
+            base_s,
+            note=(f"max rel. diff. {acc:.1e}; " if acc is not None else "") + "aim >= 10x",
+        )
     ]
+    if "casmom_fair_error_estimate" in s:
+        out.append(_row("the same with the error estimate on", base, s["casmom_fair_error_estimate"], base_s))
+    over = s["casmom_fair"] / s["cvodes_call_fair"] - 1
+    out.append(
+        _row(
+            "casmom.propagate (same case) against the bare CVODES call it makes",
+            "bare CVODES call (CasADi integrator)",
+            s["casmom_fair"],
+            s["cvodes_call_fair"],
+            note=f"overhead {over:+.0%} (aim <= 30%; ratio >= 0.77)",
+        )
+    )
+    return out
 
 
 def rows_codegen(d: dict) -> list[dict]:
@@ -151,21 +177,47 @@ def rows_cumulant(d: dict) -> list[dict]:
 def rows_montecarlo(d: dict) -> list[dict]:
     s = d["seconds"]
     c = d["case"]
-    size = f"{c['paths']} paths x {c['steps']} steps"
-    return [
+    size = f"{c['paths']} paths x {c['steps']} steps, mean/cov at every step"
+    out = [
         _row(
-            f"casmom.monte_carlo, C, heun, end to end ({size})",
+            f"casmom.monte_carlo, C, em, end to end ({size})",
             "vectorized numpy Euler-Maruyama + mean/cov",
-            s["casmom monte_carlo C, heun"],
+            s["casmom monte_carlo C, em"],
             s["baseline numpy EM + mean/cov"],
-        ),
+            note="aim >= 4x",
+        )
+    ]
+    if "baseline numpy Heun + mean/cov" in s:
+        out.append(
+            _row(
+                f"casmom.monte_carlo, C, heun, end to end ({size})",
+                "vectorized numpy stochastic Heun + mean/cov",
+                s["casmom monte_carlo C, heun"],
+                s["baseline numpy Heun + mean/cov"],
+                note="aim >= 3x",
+            )
+        )
+    normals = next((k for k in s if k.startswith("C ") and "normals alone" in k), None)
+    if normals:
+        ps = c["paths"] * c["steps"]
+        out.append(
+            _row(
+                "the kernel's normals alone (3 per path-step)",
+                "numpy Generator.standard_normal, same count",
+                s[normals],
+                s["numpy normals alone (3 per path-step)"],
+                note=f"{s[normals] / ps * 1e9:.1f} ns per path-step",
+            )
+        )
+    out.append(
         _row(
-            f"casmom C sampler, em, no statistics ({size})",
+            f"casmom C sampler, em, no statistics ({c['paths']} paths x {c['steps']} steps)",
             "vectorized numpy Euler-Maruyama, paths only",
             s["casmom C sampler, em (no statistics)"],
             s["baseline numpy EM"],
-        ),
-    ]
+        )
+    )
+    return out
 
 
 def rows_sweep(d: dict) -> list[dict]:
@@ -173,23 +225,37 @@ def rows_sweep(d: dict) -> list[dict]:
     sweeps = {k: v for k, v in pp.items() if k.startswith("sweep_")}
     best = min(sweeps, key=sweeps.get)
     n = d["points"]
-    base = f"Python loop over scipy solve_ivp RK45 ({d['baseline_subset_points']} points)"
+    fast, base_pp = _fastest(pp, "scipy_")
+    base = (f"Python loop over the fastest scipy solve_ivp ({fast[len('scipy_'):].upper()}), "
+            f"{d['baseline_subset_points']} points")
     out = [
         _row(
-            f"casmom.sweep, {n} points, default backend, per point",
+            f"casmom.sweep, {n} points, K.mean/K.var at t = 100, default backend, per point",
             base,
             pp["sweep_all_threads"],
-            pp["scipy_rk45"],
+            base_pp,
             unit="s/point",
+            note=f"whole sweep {pp['sweep_all_threads'] * n:.3g} s (aim <= 2 s); aim >= 40x",
         ),
         _row(
             f"casmom.sweep, {n} points, best variant ({best[len('sweep_') :]}), per point",
             base,
             sweeps[best],
-            pp["scipy_rk45"],
+            base_pp,
             unit="s/point",
         ),
     ]
+    if "sweep_all_threads_grid101" in pp:
+        out.append(
+            _row(
+                "the same default sweep with t a 101-point grid (outputs still at the end)",
+                "the same sweep with t = 100.0",
+                pp["sweep_all_threads_grid101"],
+                pp["sweep_all_threads"],
+                unit="s/point",
+                note="aim: ratio 1 (cost independent of the grid)",
+            )
+        )
     sec = d["seconds"]
     if "dask_2_workers" in sec:
         out.append(
@@ -210,6 +276,120 @@ def rows_two_body(d: dict) -> list[dict]:
     ]
 
 
+def rows_scaling(d: dict) -> list[dict]:
+    """Two economies of scale as ratios (the full scaling table is its own, :func:`scaling_markdown`):
+    cost per point of the largest sweep against the smallest, and per output time of the
+    longest grid against the shortest."""
+    sw, o = d["sweep"]["rows"], d["outputs"]["rows"]
+    return [
+        _row(
+            f"casmom.sweep, rigid body, {sw[-1]['points']} points, per point",
+            f"the same sweep with {sw[0]['points']} points, per point",
+            sw[-1]["seconds_per_point"],
+            sw[0]["seconds_per_point"],
+            unit="s/point",
+            note=f"time ~ points^{_exp(d['sweep']['exponents']['time_vs_points'])}; scaling table below",
+        ),
+        _row(
+            f"casmom.propagate, rigid body, {o[-1]['outputs']} output times, per output",
+            f"the same with {o[0]['outputs']} output times, per output",
+            o[-1]["solve_s"] / o[-1]["outputs"],
+            o[0]["solve_s"] / o[0]["outputs"],
+            unit="s/output",
+            note=f"solve ~ outputs^{_exp(d['outputs']['exponents']['solve_vs_outputs'])}",
+        ),
+    ]
+
+
+def _exp(v) -> str:
+    return "–" if v is None else f"{v:.2f}"
+
+
+def scaling_cells(d: dict) -> tuple[list[str], list[list[str]]]:
+    head = ["closure", "model", "n measured", "equations (largest)", "build (largest)", "solve (largest)",
+            "eq ~ n^", "build ~ eq^", "build ~ instructions^", "solve ~ eq^", "stopped at"]
+    rows = []
+    for srs in d["size"]:
+        r = srs["rows"]
+        e = srs.get("exponents", {})
+        if not r:
+            rows.append([srs["closure"], srs["model"], "–", "–", "–", "–", "–", "–", "–", "–", srs["stopped"] or ""])
+            continue
+        big = r[-1]
+        rows.append([
+            srs["closure"], srs["model"], ", ".join(str(x["n"]) for x in r), str(big["equations"]),
+            fmt_value(big["build_s"], "s"), fmt_value(big["solve_s"], "s"), _exp(e.get("equations_vs_n")),
+            _exp(e.get("build_vs_equations")), _exp(e.get("build_vs_rhs_instructions")),
+            _exp(e.get("solve_vs_equations")), srs["stopped"] or "",
+        ])
+    return head, rows
+
+
+def scaling_markdown(d: dict, source: str) -> str:
+    head, rows = scaling_cells(d)
+    out = [
+        f"From `{source}` (measured {d.get('machine', {}).get('time', '?')}; "
+        f"{d['settings']['solve_grid']}; exponents fitted over every measured size).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    out += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    o, sw = d["outputs"], d["sweep"]
+    out += [
+        "",
+        "| against | sizes | times | fitted exponent |",
+        "|---|---|---|---|",
+        "| output times, rigid body gaussian propagate (prebuilt) | "
+        + ", ".join(str(r["outputs"]) for r in o["rows"]) + " | "
+        + ", ".join(fmt_value(r["solve_s"], "s") for r in o["rows"]) + " | "
+        + f"{_exp(o['exponents']['solve_vs_outputs'])} (upper half {_exp(o['exponents'].get('solve_vs_outputs_upper_half'))}) |",
+        "| sweep points, rigid body gaussian, K.mean/K.var at t = 100 | "
+        + ", ".join(str(r["points"]) for r in sw["rows"]) + " | "
+        + ", ".join(fmt_value(r["seconds"], "s") for r in sw["rows"]) + " | "
+        + f"{_exp(sw['exponents']['time_vs_points'])}"
+        + (f" (stopped: {sw['stopped']})" if sw.get("stopped") else "") + " |",
+        "",
+        f"`mixture`: {d['settings'].get('mixture', '')}.",
+    ]
+    return "\n".join(out)
+
+
+def scaling_plot(d: dict, path: Path) -> Path:
+    """One log-log figure: build and solve time against the number of moment equations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    colors = {"gaussian": "C0", "cumulant:3": "C1", "cumulant:4": "C2"}
+    marks = {"ornstein-uhlenbeck": "o", "lorenz96": "s"}
+    for srs in d["size"]:
+        r = srs["rows"]
+        if not r:
+            continue
+        eq = [x["equations"] for x in r]
+        c, m = colors.get(srs["closure"], "k"), marks.get(srs["model"], "^")
+        e = srs.get("exponents", {})
+        ax.loglog(eq, [x["build_s"] for x in r], "-", color=c, marker=m,
+                  label=f"build, {srs['closure']}, {srs['model']} (~eq^{_exp(e.get('build_vs_equations'))})")
+        ax.loglog(eq, [x["solve_s"] for x in r], ":", color=c, marker=m, mfc="none")
+    x = np.array([5.0, 5000.0])
+    ax.loglog(x, 2e-3 * x / x[0], color="0.6", lw=0.8)
+    ax.text(x[1], 2e-3 * x[1] / x[0], " slope 1", color="0.4", va="center", fontsize=8)
+    ax.set_xlabel("moment equations")
+    ax.set_ylabel("time [s]  (solid: build, dotted: solve, t = 0..10, 101 outputs)")
+    ax.set_title("casmom: cost against problem size")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6.5, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 ROWS = {
     "rigid_body": rows_rigid_body,
     "codegen": rows_codegen,
@@ -217,6 +397,7 @@ ROWS = {
     "montecarlo": rows_montecarlo,
     "sweep": rows_sweep,
     "two_body": rows_two_body,
+    "scaling": rows_scaling,
 }
 
 
@@ -399,13 +580,13 @@ def markdown(summary: dict) -> str:
     return "\n".join(out)
 
 
-def write_docs(page: Path, text: str) -> None:
+def write_docs(page: Path, text: str, begin: str = BEGIN, end: str = END) -> None:
     src = page.read_text()
-    if BEGIN not in src or END not in src or src.index(BEGIN) > src.index(END):
-        raise SystemExit(f"{page}: needs the markers {BEGIN} and {END} (in that order) around the table")
-    head, rest = src.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    page.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+    if begin not in src or end not in src or src.index(begin) > src.index(end):
+        raise SystemExit(f"{page}: needs the markers {begin} and {end} (in that order) around the table")
+    head, rest = src.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    page.write_text(f"{head}{begin}\n{text}\n{end}{tail}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -446,17 +627,19 @@ def main(argv: list[str] | None = None) -> int:
     names = a.only or list(BENCHMARKS)
     missing = sorted(set(BENCHMARKS) - {p.stem[len("bench_") :] for p in HERE.glob("bench_*.py")})
     unknown = sorted({p.stem[len("bench_") :] for p in HERE.glob("bench_*.py")} - set(BENCHMARKS))
-    if unknown or missing:
-        raise SystemExit(
-            f"run.py is out of date with benchmarks/: not listed {unknown}, listed but absent {missing}; "
-            "add each bench_*.py to BENCHMARKS and ROWS"
-        )
+    if missing:
+        raise SystemExit(f"run.py is out of date with benchmarks/: listed but absent {missing}")
+    if unknown:  # a new benchmark without headline rows yet: said in the table, not fatal
+        print(f"note: {unknown} not listed in run.py (no headline rows): add them to BENCHMARKS and ROWS", flush=True)
     runs = {}
     t0 = time.perf_counter()
     if not a.no_run:
         for name in names:
             runs[name] = run_one(name, BENCHMARKS[name][2 if a.quick else 1], results_dir, a.timeout)
     rows = collect(names, results_dir, runs)
+    for name in unknown:
+        rows.append({"benchmark": name, "source": f"benchmarks/bench_{name}.py", "command": None,
+                     "status": "unlisted", "error": "run.py has no headline rows for it yet"})
     command = "python benchmarks/run.py" + (" --quick" if a.quick else "") + (" --no-run" if a.no_run else "")
     if a.only:
         command += " --only " + " ".join(a.only)
@@ -483,9 +666,23 @@ def main(argv: list[str] | None = None) -> int:
     a.summary.parent.mkdir(parents=True, exist_ok=True)
     a.summary.write_text(json.dumps(summary, indent=2, default=float) + "\n")
     print(f"\nwrote {_rel(a.summary)}")
+    scaling_json = results_dir / "scaling.json"
+    scaling = json.loads(scaling_json.read_text()) if "scaling" in names and scaling_json.exists() else None
+    if scaling is not None:
+        head, cells = scaling_cells(scaling)
+        print("\nscaling (exponents: least-squares slopes of log time against log size)")
+        for c in [head, *cells]:
+            print("  " + " | ".join(c))
+        print(f"  solve ~ outputs^{_exp(scaling['outputs']['exponents']['solve_vs_outputs'])}, "
+              f"sweep ~ points^{_exp(scaling['sweep']['exponents']['time_vs_points'])}")
+        summary["scaling"] = {"source": _rel(scaling_json), "table": [head, *cells]}
+        a.summary.write_text(json.dumps(summary, indent=2, default=float) + "\n")
     if not a.no_docs:
         write_docs(a.docs, markdown(summary))
         print(f"wrote the table into {_rel(a.docs)}")
+        if scaling is not None:
+            write_docs(a.docs, scaling_markdown(scaling, _rel(scaling_json)), SCALING_BEGIN, SCALING_END)
+            print(f"wrote the scaling table into {_rel(a.docs)} and the plot {_rel(scaling_plot(scaling, SCALING_FIGURE))}")
     return 0 if all(r["status"] == "ok" for r in rows) else 1
 
 
