@@ -127,7 +127,7 @@ static __attribute__((noinline)) double zig_slow(uint64_t u, uint64_t *f) {
       rej |= (v4i)rabs >= kv; \
     } \
     const int64_t m = n - q < 8 ? n - q : 8; \
-    if (rej[0] | rej[1] | rej[2] | rej[3]) \
+    if (REJ_ANY(rej)) \
       for (int j = 0; j < m; ++j) { \
         const uint64_t uu = u[j >> 2][j & 3]; \
         if (((uu >> 9) & 0x000fffffffffffffULL) >= ZK[uu & 0xff]) x[j] = zig_slow(uu, fb); \
@@ -139,15 +139,19 @@ static __attribute__((noinline)) double zig_slow(uint64_t u, uint64_t *f) {
 
 typedef void (*fill_fn)(uint64_t *, int64_t, double *);
 #define GATHER(wv, kv, idx) do { for (int j_ = 0; j_ < 4; ++j_) { (wv)[j_] = ZW[(idx)[j_]]; (kv)[j_] = (int64_t)ZK[(idx)[j_]]; } } while (0)
+#define REJ_ANY(r) ((r)[0] | (r)[1] | (r)[2] | (r)[3])
 static void fill_normals_generic(uint64_t *st, int64_t n, double *out) { FILL_BODY }
 #undef GATHER
+#undef REJ_ANY
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX2__)
 #include <immintrin.h>
 #define MC_AVX2_CLONE 1
 #define GATHER(wv, kv, idx) do { (wv) = (v4f)_mm256_i64gather_pd(ZW, (__m256i)(idx), 8); \
     (kv) = (v4i)_mm256_i64gather_epi64((const long long *)ZK, (__m256i)(idx), 8); } while (0)
+#define REJ_ANY(r) (!_mm256_testz_si256((__m256i)(r), (__m256i)(r)))
 __attribute__((target("avx2"))) static void fill_normals_avx2(uint64_t *st, int64_t n, double *out) { FILL_BODY }
 #undef GATHER
+#undef REJ_ANY
 #endif
 static fill_fn pick_fill(void) {
 #ifdef MC_AVX2_CLONE
