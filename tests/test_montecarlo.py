@@ -533,10 +533,16 @@ def test_c_bits_and_normals_equal_the_pure_python_twins():
     np.testing.assert_array_equal(ce.kernel.raw(words.copy(), 1003), reference_bits(words, 1003))
     # Second implementation of the normals: the pure-Python ziggurat on the same bits
     # (30,003 draws exercise the wedge test ~450 times and the tail ~8 times), for the
-    # dispatched (AVX2 where available) and the portable code paths alike.
+    # dispatched code path and every one this CPU has (portable, AVX2, AVX-512).
     ref = reference_normals(words, 30_003)
     np.testing.assert_array_equal(ce.kernel.normals(words.copy(), 30_003), ref)
-    np.testing.assert_array_equal(ce.kernel.normals(words.copy(), 30_003, generic=True), ref)
+    tried = 0
+    for flavour in ce.kernel.FLAVOURS:
+        got = ce.kernel.normals(words.copy(), 30_003, flavour=flavour)
+        if got is not None:
+            np.testing.assert_array_equal(got, ref, err_msg=flavour)
+            tried += 1
+    assert tried >= 1
     # a state advanced in place continues the stream: two requests of 8 k = one of 16 k
     st = words.copy()
     two = np.concatenate([ce.kernel.normals(st, 4000), ce.kernel.normals(st, 4000)])

@@ -143,8 +143,10 @@ typedef void (*fill_fn)(uint64_t *, int64_t, double *);
 static void fill_normals_generic(uint64_t *st, int64_t n, double *out) { FILL_BODY }
 #undef GATHER
 #undef REJ_ANY
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX2__)
+#if defined(__GNUC__) && defined(__x86_64__)
 #include <immintrin.h>
+#endif
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX2__)
 #define MC_AVX2_CLONE 1
 #define GATHER(wv, kv, idx) do { (wv) = (v4f)_mm256_i64gather_pd(ZW, (__m256i)(idx), 8); \
     (kv) = (v4i)_mm256_i64gather_epi64((const long long *)ZK, (__m256i)(idx), 8); } while (0)
@@ -153,10 +155,52 @@ __attribute__((target("avx2"))) static void fill_normals_avx2(uint64_t *st, int6
 #undef GATHER
 #undef REJ_ANY
 #endif
-static fill_fn pick_fill(void) {
-#ifdef MC_AVX2_CLONE
-  if (__builtin_cpu_supports("avx2")) return fill_normals_avx2;
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX512F__)
+#define MC_AVX512_CLONE 1
+/* The same algorithm with the 8 lanes in one 512-bit vector and the rejections as a mask. */
+__attribute__((target("avx512f,avx512dq"))) static void fill_normals_avx512(uint64_t *st, int64_t n, double *out) {
+  __m512i a0, a1, a2, a3;
+  memcpy(&a0, st + 0, 64); memcpy(&a1, st + 8, 64); memcpy(&a2, st + 16, 64); memcpy(&a3, st + 24, 64);
+  uint64_t *fb = st + 32;
+  const __m512i m8 = _mm512_set1_epi64(0xff), m52 = _mm512_set1_epi64(0x000fffffffffffffLL);
+  const __m512i ex = _mm512_set1_epi64(0x4330000000000000LL), one = _mm512_set1_epi64(1);
+  const __m512d two52 = _mm512_set1_pd(0x1p52);
+  for (int64_t q = 0; q < n; q += 8) {
+    const __m512i u = _mm512_add_epi64(_mm512_rol_epi64(_mm512_add_epi64(a0, a3), 23), a0);
+    const __m512i t = _mm512_slli_epi64(a1, 17);
+    a2 = _mm512_xor_si512(a2, a0); a3 = _mm512_xor_si512(a3, a1); a1 = _mm512_xor_si512(a1, a2);
+    a0 = _mm512_xor_si512(a0, a3); a2 = _mm512_xor_si512(a2, t); a3 = _mm512_rol_epi64(a3, 45);
+    const __m512i idx = _mm512_and_si512(u, m8), rabs = _mm512_and_si512(_mm512_srli_epi64(u, 9), m52);
+    const __m512d wv = _mm512_i64gather_pd(idx, ZW, 8);
+    const __m512i kv = _mm512_i64gather_epi64(idx, (const long long *)ZK, 8);
+    const __m512d d = _mm512_sub_pd(_mm512_castsi512_pd(_mm512_or_si512(rabs, ex)), two52);
+    const __m512i vb = _mm512_xor_si512(_mm512_castpd_si512(_mm512_mul_pd(d, wv)),
+                                        _mm512_slli_epi64(_mm512_and_si512(_mm512_srli_epi64(u, 8), one), 63));
+    const __mmask8 rej = _mm512_cmpge_epi64_mask(rabs, kv);
+    const int64_t m = n - q < 8 ? n - q : 8;
+    if (m == 8) _mm512_storeu_si512(out + q, vb);
+    else { double x[8]; memcpy(x, &vb, 64); for (int j = 0; j < m; ++j) out[q + j] = x[j]; }
+    if (rej) {
+      uint64_t uu[8]; memcpy(uu, &u, 64);
+      for (int j = 0; j < m; ++j) if ((rej >> j) & 1) out[q + j] = zig_slow(uu[j], fb);
+    }
+  }
+  memcpy(st + 0, &a0, 64); memcpy(st + 8, &a1, 64); memcpy(st + 16, &a2, 64); memcpy(st + 24, &a3, 64);
+}
 #endif
+/* flavour 0: portable, 1: AVX2, 2: AVX-512; NULL when this CPU (or build) has not got it. */
+static fill_fn fill_flavour(int flavour) {
+  if (flavour == 0) return fill_normals_generic;
+#ifdef MC_AVX2_CLONE
+  if (flavour == 1 && __builtin_cpu_supports("avx2")) return fill_normals_avx2;
+#endif
+#ifdef MC_AVX512_CLONE
+  if (flavour == 2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq")) return fill_normals_avx512;
+#endif
+  return NULL;
+}
+static fill_fn pick_fill(void) {
+  for (int f = 2; f > 0; --f) { fill_fn fn = fill_flavour(f); if (fn) return fn; }
   return fill_normals_generic;
 }
 
@@ -170,7 +214,12 @@ EXPORT void mc_raw(uint64_t *st, int64_t count, uint64_t *out) {
 }
 
 EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) { pick_fill()(state, count, out); }
-EXPORT void mc_normals_generic(uint64_t *state, int64_t count, double *out) { fill_normals_generic(state, count, out); }
+EXPORT int mc_normals_flavour(uint64_t *state, int64_t count, double *out, int64_t flavour) {
+  fill_fn fn = fill_flavour((int)flavour);
+  if (!fn) return 1;
+  fn(state, count, out);
+  return 0;
+}
 
 #define NX %(nx)d
 #define NXI %(nxi)d
@@ -683,9 +732,10 @@ class CKernel:
         lib = ctypes.CDLL(str(path))
         lib.mc_raw.argtypes = [_UP, _I64, _UP]
         lib.mc_raw.restype = None
-        for fn in (lib.mc_normals, lib.mc_normals_generic):
-            fn.argtypes = [_UP, _I64, _DP]
-            fn.restype = None
+        lib.mc_normals.argtypes = [_UP, _I64, _DP]
+        lib.mc_normals.restype = None
+        lib.mc_normals_flavour.argtypes = [_UP, _I64, _DP, _I64]
+        lib.mc_normals_flavour.restype = ctypes.c_int
         lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
         lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
         lib.mc_step_eval.restype = None
@@ -718,14 +768,20 @@ class CKernel:
         self.lib.mc_raw(state, count, out)
         return out
 
+    #: Code paths of the normal generator: portable x86-64 / any CPU, AVX2, AVX-512.
+    FLAVOURS = ("portable", "avx2", "avx512")
+
     def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None, *,
-                generic: bool = False) -> np.ndarray:
+                flavour: str | None = None) -> np.ndarray | None:
         """``count`` ziggurat normals of one request to ``state`` (advanced in place), into
-        ``out`` if given; ``generic`` forces the portable (non-AVX2) code path."""
+        ``out`` if given.  ``flavour`` forces one code path of :data:`FLAVOURS` (for tests;
+        None when this CPU has not got it); default: the fastest this CPU has."""
         _state_words(state)
         out = np.empty(count) if out is None else out[:count]
-        (self.lib.mc_normals_generic if generic else self.lib.mc_normals)(state, count, out)
-        return out
+        if flavour is None:
+            self.lib.mc_normals(state, count, out)
+            return out
+        return None if self.lib.mc_normals_flavour(state, count, out, self.FLAVOURS.index(flavour)) else out
 
     def step_eval(self, X: np.ndarray, xi: np.ndarray, t: float, h: float) -> np.ndarray:
         """One step from ``X (n, P)`` with the draws ``xi (n_draws, P)`` (for tests)."""
