@@ -95,7 +95,8 @@ def _fastest(seconds: dict, prefix: str) -> tuple[str, float]:
 def rows_rigid_body(d: dict) -> list[dict]:
     s = d["seconds"]
     fast, base_s = _fastest(s, "scipy_")
-    base = f"fastest scipy solve_ivp ({fast[len('scipy_'):].upper()} of {', '.join(k[6:].upper() for k in s if k.startswith('scipy_'))}), numpy rhs, same tolerances"
+    methods = ", ".join(k[len("scipy_"):].upper() for k in s if k.startswith("scipy_"))
+    base = f"scipy solve_ivp {fast[len('scipy_'):].upper()} (fastest of {methods}), numpy rhs, same tolerances"
     acc = d["max_relative_difference"].get("casmom_fair_vs_scipy_rk45")
     out = [
         _row(
