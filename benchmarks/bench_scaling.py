@@ -111,7 +111,7 @@ def series_child(closure: str, name: str, sizes: list[int], case_timeout: float,
         t0 = time.perf_counter()
         casmom.propagate(system, t, mean0=mean0, cov0=cov0)
         first = time.perf_counter() - t0
-        solve = timeit_best(lambda: casmom.propagate(system, t, mean0=mean0, cov0=cov0), repeat)
+        solve = timeit_best(lambda s=system, m=mean0, c=cov0: casmom.propagate(s, t, mean0=m, cov0=c), repeat)
         row = {
             "n": n, "equations": int(system.size), "rhs_instructions": int(system.rhs.n_instructions()),
             "build_s": build, "first_solve_s": first, "solve_s": solve, "total_s": build + first,
@@ -177,7 +177,8 @@ def run_series(closure: str, name: str, sizes, case_timeout: float, memory_gib: 
         err_file.seek(0)
         err = err_file.read().strip().splitlines()
         tail = err[-1] if err else f"exit status {proc.returncode}"
-        stop = f"n = {nxt[0] if nxt else '?'}: failed ({'out of memory: ' if 'MemoryError' in tail else ''}{tail[:200]})"
+        oom = "out of memory: " if "MemoryError" in tail else ""
+        stop = f"n = {nxt[0] if nxt else '?'}: failed ({oom}{tail[:200]})"
     err_file.close()
     out = {"closure": closure, "model": name, "rows": rows, "stopped": stop}
     if rows:
@@ -284,7 +285,8 @@ def main() -> None:
         ns = [r["n"] for r in s["rows"]]
         print(f"{s['closure']:11s} {s['model']:18s} {(str(min(ns)) + '..' + str(max(ns))) if ns else '-':>9s} "
               f"{f(e.get('equations_vs_n')):>6s} {f(e.get('build_vs_equations')):>10s} "
-              f"{f(e.get('build_vs_rhs_instructions')):>13s} {f(e.get('solve_vs_equations')):>10s}  {s['stopped'] or ''}")
+              f"{f(e.get('build_vs_rhs_instructions')):>13s} {f(e.get('solve_vs_equations')):>10s}  "
+              f"{s['stopped'] or ''}")
     print(f"solve time ~ outputs^{outputs['exponents']['solve_vs_outputs']:.2f}; "
           f"sweep time ~ points^{sweeps['exponents']['time_vs_points']:.2f}")
     path = write_result("scaling", {

@@ -344,7 +344,8 @@ def scaling_markdown(d: dict, source: str) -> str:
         "| output times, rigid body gaussian propagate (prebuilt) | "
         + ", ".join(str(r["outputs"]) for r in o["rows"]) + " | "
         + ", ".join(fmt_value(r["solve_s"], "s") for r in o["rows"]) + " | "
-        + f"{_exp(o['exponents']['solve_vs_outputs'])} (upper half {_exp(o['exponents'].get('solve_vs_outputs_upper_half'))}) |",
+        + f"{_exp(o['exponents']['solve_vs_outputs'])} "
+        + f"(upper half {_exp(o['exponents'].get('solve_vs_outputs_upper_half'))}) |",
         "| sweep points, rigid body gaussian, K.mean/K.var at t = 100 | "
         + ", ".join(str(r["points"]) for r in sw["rows"]) + " | "
         + ", ".join(fmt_value(r["seconds"], "s") for r in sw["rows"]) + " | "
@@ -683,7 +684,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote the table into {_rel(a.docs)}")
         if scaling is not None:
             write_docs(a.docs, scaling_markdown(scaling, _rel(scaling_json)), SCALING_BEGIN, SCALING_END)
-            print(f"wrote the scaling table into {_rel(a.docs)} and the plot {_rel(scaling_plot(scaling, SCALING_FIGURE))}")
+            fig = scaling_plot(scaling, SCALING_FIGURE)
+            print(f"wrote the scaling table into {_rel(a.docs)} and the plot {_rel(fig)}")
     return 0 if all(r["status"] == "ok" for r in rows) else 1
 
 

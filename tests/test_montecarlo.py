@@ -334,7 +334,8 @@ def test_default_step_resolves_an_undamped_oscillation():
         zs = []
         for k in range(1, t.size):
             mu, P = _oscillator_exact(A, Q, m0, S0, t[k])
-            zs += list(np.abs((res.mean[k] - mu) / res.mean_se[k])) + list(np.abs((res.cov[k] - P) / res.cov_se[k]).ravel())
+            zs += list(np.abs((res.mean[k] - mu) / res.mean_se[k]))
+            zs += list(np.abs((res.cov[k] - P) / res.cov_se[k]).ravel())
         return max(zs)
 
     assert zmax(mc) < 4.5
@@ -570,7 +571,7 @@ def test_c_kernel_gives_the_same_bits_with_and_without_avx2(scheme):
         count, mean, M = np.empty((11, nb)), np.empty((11, nb, 5)), np.empty((11, 4, nb, pairs.I.size))
         ce.kernel.run_grid(X, states, alive, pairs, t, steps, count, mean, M, portable=portable)
         out.append((X, states, count, mean, M))
-    for a, b in zip(*out):
+    for a, b in zip(*out, strict=True):
         np.testing.assert_array_equal(a, b)
 
 

@@ -7,7 +7,8 @@ once as an SX expression (:mod:`casmom._mc_schemes`), is translated instruction 
 instruction into C (:func:`emit_c`): path-independent instructions (parameters, time,
 step size) run once per step, the rest as straight-line code in a loop over paths and
 steps that also draws its own normals (:mod:`casmom.montecarlo.rng`: SeedSequence-seeded
-xoshiro256++ bits in 8 vector lanes, ziggurat normals with a 4-wide fast path) and reduces each block of paths to its moments.  One ctypes call
+xoshiro256++ bits in 8 vector lanes, ziggurat normals with a vector fast path) and reduces
+each block of paths to its moments.  One ctypes call
 (``mc_interval``) advances a chunk of blocks over one output interval and, block by block
 while the block is in cache, checks finiteness, evaluates the invariants and reduces the
 block (count, mean, co-moment sums); numpy only merges the blocks.  ctypes releases the
@@ -138,7 +139,8 @@ static __attribute__((noinline)) double zig_slow(uint64_t u, uint64_t *f) {
   memcpy(st + 16, &a2, 32); memcpy(st + 20, &b2, 32); memcpy(st + 24, &a3, 32); memcpy(st + 28, &b3, 32);
 
 typedef void (*fill_fn)(uint64_t *, int64_t, double *);
-#define GATHER(wv, kv, idx) do { for (int j_ = 0; j_ < 4; ++j_) { (wv)[j_] = ZW[(idx)[j_]]; (kv)[j_] = (int64_t)ZK[(idx)[j_]]; } } while (0)
+#define GATHER(wv, kv, idx) \
+  do { for (int j_ = 0; j_ < 4; ++j_) { (wv)[j_] = ZW[(idx)[j_]]; (kv)[j_] = (int64_t)ZK[(idx)[j_]]; } } while (0)
 #define REJ_ANY(r) ((r)[0] | (r)[1] | (r)[2] | (r)[3])
 static void fill_normals_generic(uint64_t *st, int64_t n, double *out) { FILL_BODY }
 #undef GATHER
@@ -195,7 +197,8 @@ static fill_fn fill_flavour(int flavour) {
   if (flavour == 1 && __builtin_cpu_supports("avx2")) return fill_normals_avx2;
 #endif
 #ifdef MC_AVX512_CLONE
-  if (flavour == 2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq")) return fill_normals_avx512;
+  if (flavour == 2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq"))
+    return fill_normals_avx512;
 #endif
   return NULL;
 }
@@ -291,7 +294,8 @@ EXPORT void mc_step_eval(int64_t P, double t, double h, double *X, const double 
 
 #define NU %(nu)d
 /* U[k * LU + l] = invariant k of path o = o0 + l of X (NX, P), for l < n. */
-static inline __attribute__((always_inline)) void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU, const double *X,
+static inline __attribute__((always_inline)) void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU,
+                                                                 const double *X,
                                   const double *p, double *U) {
   (void)X; (void)p; (void)U; (void)P; (void)LU; (void)o0;
         %(inv_pre)s
@@ -419,7 +423,8 @@ EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, con
 #define EXPBITS 0x7ff0000000000000ULL
 /* Block b at one output time: retire paths that became non-finite (ok cleared; returns their
    number), evaluate the invariants into U and reduce the block (states then invariants). */
-static inline __attribute__((always_inline)) int64_t block_record(int64_t b, int64_t nb, int64_t L, double *X, const double *p, uint8_t *alive,
+static inline __attribute__((always_inline)) int64_t block_record(int64_t b, int64_t nb, int64_t L, double *X,
+                                   const double *p, uint8_t *alive,
                                    int64_t npairs, const int64_t *I, const int64_t *J, double *count,
                                    double *mean, double *M, double *U, double *scratch, const double **rows,
                                    stats_fn stats) {
@@ -484,7 +489,8 @@ EXPORT int mc_interval(int64_t nb, int64_t L, int64_t nsteps, double t0, double 
    newly found non-finite at output k. */
 #define MC_RUN_ARGS int64_t nb, int64_t L, int64_t nt, const int64_t *steps, const double *tg, double *X, \
                   uint64_t *states, const double *p, const double *Lf, uint8_t *alive, \
-                  int64_t npairs, const int64_t *I, const int64_t *J, double *count, double *mean, double *M, int64_t *dead
+                  int64_t npairs, const int64_t *I, const int64_t *J, double *count, double *mean, double *M, \
+                  int64_t *dead
 #define MC_RUN_BODY \
   WORK_ALLOC \
   for (int64_t b = 0; b < nb; ++b) \
@@ -837,10 +843,11 @@ class CKernel:
         if shapes != ((nb, L), np.bool_, (nt, nb), (nt, nb, d), (nt, 4, nb, pairs.I.size), (nt - 1,)):
             raise ValueError("internal error: run_grid arrays do not match the paths")
         dead = np.zeros(nt, dtype=np.int64)
-        code = (self.lib.mc_run_portable if portable else self.lib.mc_run)(nb, L, nt, steps.ctypes.data, t.ctypes.data, X.ctypes.data, states.ctypes.data,
-                               self.p.ctypes.data, self.L.ctypes.data, alive.ctypes.data, pairs.I.size,
-                               pairs.I.ctypes.data, pairs.J.ctypes.data, count.ctypes.data, mean.ctypes.data,
-                               M.ctypes.data, dead.ctypes.data)
+        fn = self.lib.mc_run_portable if portable else self.lib.mc_run
+        code = fn(nb, L, nt, steps.ctypes.data, t.ctypes.data, X.ctypes.data, states.ctypes.data,
+                  self.p.ctypes.data, self.L.ctypes.data, alive.ctypes.data, pairs.I.size,
+                  pairs.I.ctypes.data, pairs.J.ctypes.data, count.ctypes.data, mean.ctypes.data,
+                  M.ctypes.data, dead.ctypes.data)
         self._ok(code, "mc_run")
         return dead
 

@@ -9,7 +9,8 @@ invariant moments and their standard errors (:class:`MonteCarloResult`).
 Reproducibility.  Paths are cut into fixed blocks of ``min(1024, samples)`` paths;
 block ``b`` draws all its variates (initial state, then per step ``n_draws x block``
 standard normals) from its own stream seeded by ``numpy.random.SeedSequence(seed).spawn(...)[b]``
-(numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, :mod:`casmom.montecarlo.rng`).  ``chunk_size`` only says how many blocks are advanced together, and the
+(numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, :mod:`casmom.montecarlo.rng`).
+``chunk_size`` only says how many blocks are advanced together, and the
 per-block statistics are merged in block order (:mod:`casmom._mc_stats`), so the same
 seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``.
 
