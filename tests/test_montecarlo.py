@@ -221,6 +221,19 @@ def test_same_seed_same_numbers_for_any_chunking_and_workers(backend):
     assert not np.array_equal(other.mean, ref.mean)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_kept_paths_do_not_change_the_numbers(backend):
+    # keep_paths=True runs the kernel one output time at a time (mc_interval), False the whole
+    # grid in one call (mc_run, AVX2 clone where available): the same numbers, bit for bit.
+    case = MODELS["rigid-body"]
+    t = np.linspace(0.0, 2.0, 5)
+    kw = dict(mean0=case.mean0, cov0=case.cov0, samples=1500, seed=9, dt=0.1, backend=backend)
+    a = monte_carlo(rigid_body(), t, **kw)
+    b = monte_carlo(rigid_body(), t, keep_paths=True, **kw)
+    for x, y in ((a.mean, b.mean), (a.cov, b.cov), (a.cov_se, b.cov_se), (a.invariants["K"].fourth, b.invariants["K"].fourth)):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_block_streams_are_seedsequence_spawn_children():
     root = np.random.SeedSequence(42)
     children = np.random.SeedSequence(42).spawn(5)
