@@ -589,6 +589,37 @@ def test_c_kernel_gives_the_same_bits_with_and_without_avx2(scheme):
 
 
 @needs_cc
+def test_c_block_statistics_same_bits_on_every_code_path_and_match_numpy():
+    # The kernel's block reduction in its SSE2 and AVX builds (8 interleaved lanes, fixed
+    # order): bit for bit the same; and against an independent numpy two-pass on the same
+    # values (a block length that is not a multiple of 8, some invalid paths, values far from 0).
+    from casmom.montecarlo import stats as st
+
+    ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
+    rng = np.random.default_rng(4)
+    d, nb, L = 5, 3, 1003
+    V = 1e3 + rng.standard_normal((d, nb, L)) * np.arange(1.0, d + 1.0)[:, None, None]
+    V[1] += 0.5 * V[0]
+    valid = rng.random((nb, L)) > 0.1
+    valid[2] = True
+    pairs = st.PairSet.build(3, 2)
+    got = {}
+    for flavour in ("sse2", "avx"):
+        c, m, M = np.empty(nb), np.empty((nb, d)), np.empty((4, nb, pairs.I.size))
+        if ce.kernel.block_moments_into(V, valid, pairs, c, m, M, flavour=flavour):
+            got[flavour] = (c, m, M)
+    assert "sse2" in got
+    if "avx" in got:
+        for a, b in zip(got["sse2"], got["avx"], strict=True):
+            np.testing.assert_array_equal(a, b)
+    c, m, M = got["sse2"]
+    c_np, m_np, M_np = st.block_moments(V, valid, pairs)
+    np.testing.assert_array_equal(c, c_np)
+    np.testing.assert_allclose(m, m_np, rtol=1e-14)
+    np.testing.assert_allclose(M, M_np, rtol=1e-9)
+
+
+@needs_cc
 def test_c_normals_are_standard_normal():
     from scipy import stats
 

@@ -313,12 +313,13 @@ EXPORT int mc_invariants(int64_t P, const double *X, const double *p, double *U)
 }
 
 /* One block: count, mean (d) and co-moment sums (M[r * mstride + k], r the order) of the
-   rows[v] (L values each) over paths with ok[l]: two passes.  Sums run in 4 interleaved
-   lanes (path l into lane l %% 4, the lanes added as (0+1)+(2+3), then the tail
-   sequentially): a fixed order, the same as a scalar loop over the 4 lanes.
+   rows[v] (L values each) over paths with ok[l]: two passes.  Sums run in 8 interleaved
+   lanes (path l into lane l %% 8, the lanes added as ((0+1)+(2+3)) + ((4+5)+(6+7)), then
+   the tail sequentially): a fixed order, the same as a scalar loop over the 8 lanes, and
+   two independent addition chains per sum (one chain was latency-bound).
    Invalid paths contribute +0.0 (a bit mask, so a non-finite value never leaks in).
    For a diagonal pair z12 = z11 * y is z21 = z11 * x: summed once.  scratch: (d + 1) * L. */
-#define LANES 4
+#define SPAN 8  /* path l into lane l %% 8: lanes 0-3 and 4-7 in two 4-wide accumulators */
 /* The lanes as two native 2-lane halves (SSE2, every x86-64; 4-wide generic vectors
    without AVX spill their accumulators to the stack) or, where the CPU has AVX, one
    4-lane vector (a clone compiled for AVX, picked at run time).  Each lane is an ordinary
@@ -398,12 +399,22 @@ static stats_fn pick_stats(void) {
   return block_stats_sse2;
 }
 
-/* Per block of V (d, nb, L) over valid paths: count (nb), mean (nb, d), M (4, nb, npairs). */
-EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
-                          int64_t npairs, const int64_t *I, const int64_t *J,
-                          double *count, double *mean, double *M) {
+/* Per block of V (d, nb, L) over valid paths: count (nb), mean (nb, d), M (4, nb, npairs).
+   flavour -1: the one picked for this CPU; 0: SSE2; 1: AVX (returns 2 if this CPU lacks it). */
+EXPORT int mc_block_stats_flavour(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
+                                  int64_t npairs, const int64_t *I, const int64_t *J,
+                                  double *count, double *mean, double *M, int64_t flavour) {
   const int64_t P = nb * L;
-  const stats_fn stats = pick_stats();
+  stats_fn stats = pick_stats();
+  if (flavour == 0) stats = block_stats_sse2;
+  if (flavour == 1) {
+#ifdef MC_AVX_CLONE
+    if (!__builtin_cpu_supports("avx")) return 2;
+    stats = block_stats_avx;
+#else
+    return 2;
+#endif
+  }
   double *scratch = (double *)malloc(sizeof(double) * (d + 1) * L + sizeof(double *) * d);
   if (!scratch) return 1;
   const double **rows = (const double **)(scratch + (d + 1) * L);
@@ -414,6 +425,12 @@ EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, con
   }
   free(scratch);
   return 0;
+}
+
+EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
+                          int64_t npairs, const int64_t *I, const int64_t *J,
+                          double *count, double *mean, double *M) {
+  return mc_block_stats_flavour(nb, L, d, V, valid, npairs, I, J, count, mean, M, -1);
 }
 
 /* One output interval of nb blocks, block by block while its paths are in cache: advance
@@ -526,7 +543,7 @@ _STATS_FN = r"""
 static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const uint8_t *ok,
                         int64_t npairs, const int64_t *I, const int64_t *J, double *count,
                         double *mean, double *M, int64_t mstride, double *scratch) {
-  const int64_t L4 = L - L % LANES;
+  const int64_t L8 = L - L % SPAN;
   double *dev = scratch;
   int64_t *msk = (int64_t *)(scratch + d * L);
   int64_t ic = 0;  /* integer count: no serial floating-point chain */
@@ -535,49 +552,62 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
   const int all = ic == L;  /* every path valid (the usual case): no masks, the same sums */
   double safe = cnt > 0.0 ? cnt : 1.0;
   *count = cnt;
+  /* Two accumulators (lanes 0-3 and 4-7): two independent addition chains per sum. */
   for (int64_t v = 0; v < d; ++v) {
     const double *row = rows[v];
-    Q4 acc = QZERO;
+    Q4 acc = QZERO, acd = QZERO;
     if (all)
-      for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QLD(row + l); QADD(acc, x); }
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QLD(row + l), y = QLD(row + l + 4);
+        QADD(acc, x); QADD(acd, y);
+      }
     else
-      for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QKEEP(QLD(row + l), msk + l); QADD(acc, x); }
-    double s = QTOT(acc);
-    for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QKEEP(QLD(row + l), msk + l), y = QKEEP(QLD(row + l + 4), msk + l + 4);
+        QADD(acc, x); QADD(acd, y);
+      }
+    double s = QTOT(acc) + QTOT(acd);
+    for (int64_t l = L8; l < L; ++l) s += ok[l] ? row[l] : 0.0;
     const double mu = s / safe;
     mean[v] = mu;
     double *dv = dev + v * L;
     if (all)
-      for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QSUB1(QLD(row + l), mu));
+      for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QSUB1(QLD(row + l), mu));
     else
-      for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
-    for (int64_t l = L4; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
+      for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
+    for (int64_t l = L8; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
   }
   for (int64_t k = 0; k < npairs; ++k) {
     const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
     double s11, s21, s12, s22;
     const Q4 zero = QZERO;
     if (I[k] == J[k]) {
-      Q4 a11 = zero, a21 = zero, a22 = zero;
-      for (int64_t l = 0; l < L4; l += LANES) {
+      Q4 a11 = zero, a21 = zero, a22 = zero, b11 = zero, b21 = zero, b22 = zero;
+      for (int64_t l = 0; l < L8; l += SPAN) {
         const Q4 x = QLD(di + l), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
+        const Q4 u = QLD(di + l + 4), w11 = QMUL(u, u), w21 = QMUL(w11, u), w22 = QMUL(w21, u);
         QADD(a11, z11); QADD(a21, z21); QADD(a22, z22);
+        QADD(b11, w11); QADD(b21, w21); QADD(b22, w22);
       }
-      s11 = QTOT(a11); s21 = QTOT(a21); s22 = QTOT(a22);
-      for (int64_t l = L4; l < L; ++l) {
+      s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21); s22 = QTOT(a22) + QTOT(b22);
+      for (int64_t l = L8; l < L; ++l) {
         const double x = di[l], z11 = x * x, z21 = z11 * x;
         s11 += z11; s21 += z21; s22 += z21 * x;
       }
       s12 = s21;
     } else {
-      Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero;
-      for (int64_t l = 0; l < L4; l += LANES) {
+      Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero, b11 = zero, b21 = zero, b12 = zero, b22 = zero;
+      for (int64_t l = 0; l < L8; l += SPAN) {
         const Q4 x = QLD(di + l), y = QLD(dj + l), z11 = QMUL(x, y), z21 = QMUL(z11, x);
         const Q4 z12 = QMUL(z11, y), z22 = QMUL(z21, y);
+        const Q4 u = QLD(di + l + 4), w = QLD(dj + l + 4), w11 = QMUL(u, w), w21 = QMUL(w11, u);
+        const Q4 w12 = QMUL(w11, w), w22 = QMUL(w21, w);
         QADD(a11, z11); QADD(a21, z21); QADD(a12, z12); QADD(a22, z22);
+        QADD(b11, w11); QADD(b21, w21); QADD(b12, w12); QADD(b22, w22);
       }
-      s11 = QTOT(a11); s21 = QTOT(a21); s12 = QTOT(a12); s22 = QTOT(a22);
-      for (int64_t l = L4; l < L; ++l) {
+      s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21);
+      s12 = QTOT(a12) + QTOT(b12); s22 = QTOT(a22) + QTOT(b22);
+      for (int64_t l = L8; l < L; ++l) {
         const double x = di[l], y = dj[l], z11 = x * y, z21 = z11 * x;
         s11 += z11; s21 += z21; s12 += z11 * y; s22 += z21 * y;
       }
@@ -588,7 +618,6 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
     M[3 * mstride + k] = s22;
   }
 }
-
 """
 
 
@@ -749,6 +778,8 @@ class CKernel:
         lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
         lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
         lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
+        lib.mc_block_stats_flavour.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _I64]
+        lib.mc_block_stats_flavour.restype = ctypes.c_int
         lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
                                     _VP, _VP, _VP, _VP]
         for fn in (lib.mc_run, lib.mc_run_portable):
@@ -815,17 +846,22 @@ class CKernel:
             U = V.ctypes.data + 8 * self.n * P  # rows n.. of V
             self.lib.mc_invariants(P, X.ctypes.data, self.p.ctypes.data, U)
 
-    def block_moments_into(self, V, valid, pairs, count, mean, M) -> None:
+    def block_moments_into(self, V, valid, pairs, count, mean, M, *, flavour: str | None = None) -> bool:
         """Per-block moments of ``V (d, nb, L)`` over ``valid (nb, L)`` into ``count (nb,)``,
-        ``mean (nb, d)``, ``M (4, nb, npairs)`` (all C-contiguous)."""
+        ``mean (nb, d)``, ``M (4, nb, npairs)`` (all C-contiguous).  ``flavour`` ``'sse2'`` or
+        ``'avx'`` forces one code path (for tests; returns False when this CPU lacks it)."""
         d, nb, L = V.shape
         _contiguous(V, valid, count, mean, M, pairs.I, pairs.J)
         if pairs.I.dtype != np.int64 or valid.dtype != np.bool_:
             raise TypeError("block_moments_into: pair indices must be int64 and valid a bool array")
-        code = self.lib.mc_block_stats(nb, L, d, V.ctypes.data, valid.ctypes.data, pairs.I.size,
-                                       pairs.I.ctypes.data, pairs.J.ctypes.data,
-                                       count.ctypes.data, mean.ctypes.data, M.ctypes.data)
+        which = {None: -1, "sse2": 0, "avx": 1}[flavour]
+        code = self.lib.mc_block_stats_flavour(nb, L, d, V.ctypes.data, valid.ctypes.data, pairs.I.size,
+                                               pairs.I.ctypes.data, pairs.J.ctypes.data,
+                                               count.ctypes.data, mean.ctypes.data, M.ctypes.data, which)
+        if code == 2:
+            return False
         self._ok(code, "mc_block_stats")
+        return True
 
     def run_grid(self, X, states, alive, pairs, t, steps, count, mean, M, *, portable: bool = False) -> np.ndarray:
         """The whole output grid ``t (nt,)`` (``steps (nt-1,)`` per interval) in one kernel call,
