@@ -547,9 +547,11 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
   double *dev = scratch;
   int64_t *msk = (int64_t *)(scratch + d * L);
   int64_t ic = 0;  /* integer count: no serial floating-point chain */
-  for (int64_t l = 0; l < L; ++l) { msk[l] = -(int64_t)(ok[l] != 0); ic += ok[l] != 0; }
+  for (int64_t l = 0; l < L; ++l) ic += ok[l] != 0;
   const double cnt = (double)ic;
   const int all = ic == L;  /* every path valid (the usual case): no masks, the same sums */
+  if (!all)
+    for (int64_t l = 0; l < L; ++l) msk[l] = -(int64_t)(ok[l] != 0);
   double safe = cnt > 0.0 ? cnt : 1.0;
   *count = cnt;
   /* Two accumulators (lanes 0-3 and 4-7): two independent addition chains per sum. */
@@ -570,37 +572,40 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
     for (int64_t l = L8; l < L; ++l) s += ok[l] ? row[l] : 0.0;
     const double mu = s / safe;
     mean[v] = mu;
+    if (all) continue;  /* the pair loops subtract the mean as they load: no deviation pass */
     double *dv = dev + v * L;
-    if (all)
-      for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QSUB1(QLD(row + l), mu));
-    else
-      for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
+    for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
     for (int64_t l = L8; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
   }
+  /* Deviations x - mean: computed on load from the rows when every path is valid, else read
+     from dev (masked, mean already subtracted; subtracting 0.0 is exact).  The same values
+     either way as the deviation pass stored. */
   for (int64_t k = 0; k < npairs; ++k) {
-    const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
+    const double *di = all ? rows[I[k]] : dev + I[k] * L, *dj = all ? rows[J[k]] : dev + J[k] * L;
+    const double mi = all ? mean[I[k]] : 0.0, mj = all ? mean[J[k]] : 0.0;
     double s11, s21, s12, s22;
     const Q4 zero = QZERO;
     if (I[k] == J[k]) {
       Q4 a11 = zero, a21 = zero, a22 = zero, b11 = zero, b21 = zero, b22 = zero;
       for (int64_t l = 0; l < L8; l += SPAN) {
-        const Q4 x = QLD(di + l), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
-        const Q4 u = QLD(di + l + 4), w11 = QMUL(u, u), w21 = QMUL(w11, u), w22 = QMUL(w21, u);
+        const Q4 x = QSUB1(QLD(di + l), mi), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
+        const Q4 u = QSUB1(QLD(di + l + 4), mi), w11 = QMUL(u, u), w21 = QMUL(w11, u), w22 = QMUL(w21, u);
         QADD(a11, z11); QADD(a21, z21); QADD(a22, z22);
         QADD(b11, w11); QADD(b21, w21); QADD(b22, w22);
       }
       s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21); s22 = QTOT(a22) + QTOT(b22);
       for (int64_t l = L8; l < L; ++l) {
-        const double x = di[l], z11 = x * x, z21 = z11 * x;
+        const double x = di[l] - mi, z11 = x * x, z21 = z11 * x;
         s11 += z11; s21 += z21; s22 += z21 * x;
       }
       s12 = s21;
     } else {
       Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero, b11 = zero, b21 = zero, b12 = zero, b22 = zero;
       for (int64_t l = 0; l < L8; l += SPAN) {
-        const Q4 x = QLD(di + l), y = QLD(dj + l), z11 = QMUL(x, y), z21 = QMUL(z11, x);
+        const Q4 x = QSUB1(QLD(di + l), mi), y = QSUB1(QLD(dj + l), mj), z11 = QMUL(x, y), z21 = QMUL(z11, x);
         const Q4 z12 = QMUL(z11, y), z22 = QMUL(z21, y);
-        const Q4 u = QLD(di + l + 4), w = QLD(dj + l + 4), w11 = QMUL(u, w), w21 = QMUL(w11, u);
+        const Q4 u = QSUB1(QLD(di + l + 4), mi), w = QSUB1(QLD(dj + l + 4), mj), w11 = QMUL(u, w);
+        const Q4 w21 = QMUL(w11, u);
         const Q4 w12 = QMUL(w11, w), w22 = QMUL(w21, w);
         QADD(a11, z11); QADD(a21, z21); QADD(a12, z12); QADD(a22, z22);
         QADD(b11, w11); QADD(b21, w21); QADD(b12, w12); QADD(b22, w22);
@@ -608,7 +613,7 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
       s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21);
       s12 = QTOT(a12) + QTOT(b12); s22 = QTOT(a22) + QTOT(b22);
       for (int64_t l = L8; l < L; ++l) {
-        const double x = di[l], y = dj[l], z11 = x * y, z21 = z11 * x;
+        const double x = di[l] - mi, y = dj[l] - mj, z11 = x * y, z21 = z11 * x;
         s11 += z11; s21 += z21; s12 += z11 * y; s22 += z21 * y;
       }
     }
