@@ -7,7 +7,8 @@ Case
     mean0 = 0.02 (1,1,1), cov0 = 2e-5 I), ``--paths`` paths x ``--steps`` steps of
     dt = 0.1 s, an output time every step (t = 0..100 s, 1001 outputs).
 
-Timed in the same process, round robin (each candidate once per repeat, best of ``--repeat``)
+Timed in the same process, round robin (each candidate once per repeat, best of ``--repeat``),
+with one BLAS thread (``--blas-threads default`` to leave it to numpy; see below)
     baseline numpy EM      : a hand-written vectorized Euler-Maruyama (below), paths only
     baseline numpy EM+stats: the same plus ``mean`` and ``np.cov`` at every output time
     baseline numpy Heun+stats: a hand-written vectorized stochastic Heun, the same statistics
@@ -29,20 +30,31 @@ Writes ``benchmarks/results/montecarlo.json``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import tracemalloc
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread unless told otherwise (set before numpy is imported): after each np.cov of
+# the baseline, OpenBLAS's idle worker threads keep spinning for a while and would compete
+# with the candidate that runs next in the round robin; a 3 x 10^4 covariance is
+# memory-bound and gains nothing from them on this 2-core machine.
+_BLAS = "default" if "--blas-threads=default" in sys.argv or any(
+    a == "--blas-threads" and b == "default" for a, b in zip(sys.argv, sys.argv[1:], strict=False)) else "1"
+if _BLAS == "1":
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_info, timeit_best, write_result  # noqa: E402
+from _common import machine_info, write_result  # noqa: E402
 
-from casmom.montecarlo.engines import CEngine, block_sequence  # noqa: E402
-from casmom.montecarlo.rng import xoshiro_words  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.montecarlo import BLOCK_SIZE, monte_carlo  # noqa: E402
+from casmom.montecarlo.engines import CEngine, block_sequence  # noqa: E402
+from casmom.montecarlo.rng import xoshiro_words  # noqa: E402
 
 J = np.array([10.0, 12.0, 14.0])
 Q = np.array([0.005, 0.002, 0.003])
@@ -95,6 +107,8 @@ def main() -> None:
     ap.add_argument("--paths", type=int, default=10_000)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--big", type=int, default=1_000_000)
+    ap.add_argument("--blas-threads", choices=("1", "default"), default="1",
+                    help="BLAS threads of the numpy baselines (default 1: see the note at the top of the file)")
     args = ap.parse_args()
     N, steps, h, R = args.paths, args.steps, 0.1, args.repeat
     case = MODELS["rigid-body"]
@@ -130,10 +144,17 @@ def main() -> None:
     cands["casmom monte_carlo numpy backend, heun"] = lambda: monte_carlo(sde, t, scheme="heun", backend="numpy", **kw)
     # Round robin: every candidate once per repeat, best of the repeats each -- on a shared
     # machine the load drifts, and timing the candidates back to back would bias the ratios.
+    # Wall time (the convention) and this process's CPU time (every candidate is one thread:
+    # BLAS limited to one, workers=1), best of the repeats each: under a load average of
+    # several the process gets a fraction of a core, and CPU time is the steadier figure.
     rows = {k: float("inf") for k in cands}
+    cpu = {k: float("inf") for k in cands}
     for _ in range(R):
         for k, fn in cands.items():
-            rows[k] = min(rows[k], timeit_best(fn, 1))
+            w0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            rows[k] = min(rows[k], time.perf_counter() - w0)
+            cpu[k] = min(cpu[k], time.process_time() - c0)
 
     # Agreement: both estimate E[K](t_end) = E[K](0) + t/2 sum(Q/J) (exact); EM's bias is O(dt).
     mc = monte_carlo(sde, t, **kw)
@@ -162,21 +183,27 @@ def main() -> None:
     base = rows["baseline numpy EM"]
     base_stats = rows["baseline numpy EM + mean/cov"]
     print(f"rigid body, {N} paths x {steps} steps (dt = {h}), best of {R}")
-    print(f"{'':52s} {'seconds':>9s} {'ns/path-step':>13s} {'EM / this':>10s} {'EM+stats / this':>16s}")
+    print(f"{'':52s} {'seconds':>9s} {'ns/path-step':>13s} {'EM / this':>10s} {'EM+stats / this':>16s} "
+          f"{'CPU s':>7s} {'CPU: EM+stats / this':>21s}")
+    cpu_stats = cpu["baseline numpy EM + mean/cov"]
     for name, sec in rows.items():
-        print(f"{name:52s} {sec:9.3f} {sec / ps * 1e9:13.1f} {base / sec:10.2f} {base_stats / sec:16.2f}")
+        print(f"{name:52s} {sec:9.3f} {sec / ps * 1e9:13.1f} {base / sec:10.2f} {base_stats / sec:16.2f} "
+              f"{cpu[name]:7.3f} {cpu_stats / cpu[name]:21.2f}")
     print(f"peak traced memory, {args.big} paths: monte_carlo {peak_mc / 2**20:.1f} MiB, "
           f"baseline EM {peak_np / 2**20:.1f} MiB")
     print("agreement:", {k: round(v, 6) for k, v in agreement.items()})
     path = write_result("montecarlo", {
         "case": {"model": "rigid-body", "paths": N, "steps": steps, "dt": h, "outputs": int(t.size)},
         "seconds": rows,
+        "cpu_seconds": cpu,
+        "ratio_cpu_baseline_em_stats_over": {k: cpu_stats / v for k, v in cpu.items()},
         "ns_per_path_step": {k: v / ps * 1e9 for k, v in rows.items()},
         "ratio_baseline_em_over": {k: base / v for k, v in rows.items()},
         "ratio_baseline_em_stats_over": {k: base_stats / v for k, v in rows.items()},
         "peak_memory_bytes": {"paths": args.big, "monte_carlo": peak_mc, "baseline_em_with_stats": peak_np},
         "agreement": agreement,
         "repeat": R,
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
         "machine": {**machine_info(), "load_average": list(_loadavg())},
         "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     })

@@ -43,8 +43,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -178,6 +176,11 @@ def rows_cumulant(d: dict) -> list[dict]:
 def rows_montecarlo(d: dict) -> list[dict]:
     s = d["seconds"]
     c = d["case"]
+    cpu = d.get("cpu_seconds", {})
+
+    def cpu_note(mine: str, base: str) -> str:
+        return f"; CPU-time ratio {cpu[base] / cpu[mine]:.2f}x" if mine in cpu and base in cpu else ""
+
     size = f"{c['paths']} paths x {c['steps']} steps, mean/cov at every step"
     out = [
         _row(
@@ -185,7 +188,7 @@ def rows_montecarlo(d: dict) -> list[dict]:
             "vectorized numpy Euler-Maruyama + mean/cov",
             s["casmom monte_carlo C, em"],
             s["baseline numpy EM + mean/cov"],
-            note="aim >= 4x",
+            note="aim >= 4x" + cpu_note("casmom monte_carlo C, em", "baseline numpy EM + mean/cov"),
         )
     ]
     if "baseline numpy Heun + mean/cov" in s:
@@ -195,7 +198,7 @@ def rows_montecarlo(d: dict) -> list[dict]:
                 "vectorized numpy stochastic Heun + mean/cov",
                 s["casmom monte_carlo C, heun"],
                 s["baseline numpy Heun + mean/cov"],
-                note="aim >= 3x",
+                note="aim >= 3x" + cpu_note("casmom monte_carlo C, heun", "baseline numpy Heun + mean/cov"),
             )
         )
     normals = next((k for k in s if k.startswith("C ") and "normals alone" in k), None)
@@ -360,6 +363,7 @@ def scaling_markdown(d: dict, source: str) -> str:
 def scaling_plot(d: dict, path: Path) -> Path:
     """One log-log figure: build and solve time against the number of moment equations."""
     import matplotlib
+    import numpy as np  # here, not at the top: a benchmark child must set its BLAS threads first
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
