@@ -150,7 +150,6 @@ def rows_cumulant(d: dict) -> list[dict]:
     for key, label in (("rigid_body", "rigid body"), ("lorenz96_6", "Lorenz-96, n = 6")):
         case = d[key]
         top = case["orders"][-1]
-        bound = ">= " if top["mc_time_is_lower_bound"] else ""
         out.append(
             _row(
                 f"cumulant:{top['K']} solve, {label} ({top['size']} moments)",
@@ -160,16 +159,23 @@ def rows_cumulant(d: dict) -> list[dict]:
                 note=f"max variance error {top['max_rel_err_var']:.2%}",
             )
         )
-        out.append(
-            _row(
-                f"cumulant:{top['K']} solve, {label}",
-                f"Monte Carlo of the same accuracy ({bound}{top['mc_paths_same_accuracy']:.3g} paths)",
-                top["solve_s"],
-                top["mc_time_same_accuracy_s"],
-                note="Monte Carlo time estimated: paths x measured cost per path"
-                + ("; a lower bound (error unresolved)" if bound else ""),
+        # one row per accuracy count when the benchmark keeps several (against a recorded large
+        # reference and against its own run: issue 14 asks for both), else the headline one
+        counts = top.get("counts") or {"": top}
+        for which, c in counts.items():
+            bound = ">= " if c.get("mc_time_is_lower_bound", not c.get("error_resolved", True)) else ""
+            against = {"recorded": ", error against the recorded large reference",
+                       "this_run": ", error against this run's Monte Carlo"}.get(which, "")
+            out.append(
+                _row(
+                    f"cumulant:{top['K']} solve, {label}",
+                    f"Monte Carlo of the same accuracy ({bound}{c['mc_paths_same_accuracy']:.3g} paths{against})",
+                    top["solve_s"],
+                    c["mc_time_same_accuracy_s"],
+                    note=f"variance error {c['max_rel_err_var']:.2%}; Monte Carlo time estimated: paths x measured "
+                    "cost per path" + ("; a lower bound (error unresolved)" if bound else "") + "; aim >= 1000x",
+                )
             )
-        )
     return out
 
 
