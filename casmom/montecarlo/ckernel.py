@@ -662,7 +662,8 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
     the statement storing value ``v`` as element ``k`` of output ``i``; inputs with
     ``per_path[i]`` vary per path.  Every instruction whose operands do not vary per
     path (parameters, time, step size: e.g. ``1/J`` or ``sqrt(h)``) goes to the
-    prelude, evaluated once per step instead of once per path.  Values are named per
+    prelude, evaluated once per step instead of once per path, and a per-path value divided
+    by a path-independent one becomes a multiply by its reciprocal (taken in the prelude).  Values are named per
     instruction (SSA), so the compiler allocates registers freely.
     """
     outs = [ca.densify(ca.vec(ca.SX(o))) for o in outputs]
@@ -682,6 +683,13 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
             stores.append(write[res[0]](res[1], work[ins[0]][0]))
         elif op == ca.OP_CONST:
             work[res[0]] = (_c_double(fun.instruction_constant(k)), False)
+        elif op == ca.OP_DIV and work[ins[0]][1] and not work[ins[1]][1]:
+            # a per-path value over a path-independent one (x / J): the reciprocal once per
+            # step in the prelude, a multiply per path (a division per path cost more than the
+            # rest of the EM step; x * (1/J) differs from x / J by at most an ulp)
+            pre.append(f"const double r{k} = 1.0 / {work[ins[1]][0]};")
+            body.append(f"const double v{k} = ({work[ins[0]][0]} * r{k});")
+            work[res[0]] = (f"v{k}", True)
         elif op in _C_OPS:
             args = [work[i] for i in ins]
             varies = any(a[1] for a in args)
@@ -701,6 +709,12 @@ def _source(se, sde) -> str:
     """The whole C source: RNG, the generated step and invariant loops, statistics."""
     n, draws, nu = sde.n, se.xi.numel(), len(sde.invariants)
     x_next = ca.substitute(se.x_next, ca.vec(se.L1), ca.vec(se.L0))
+    m = se.L0.shape[0]
+    if m > 1 and sde.noise_cov.sparsity().is_diag():
+        # A structurally diagonal Q has the diagonal factor sqrt(diag Q) (engines.factor),
+        # so only L's diagonal enters: m products per path instead of a dense m x m product.
+        off = [se.L0[i, j] for j in range(m) for i in range(m) if i != j]
+        x_next = ca.substitute(x_next, ca.vertcat(*off), ca.SX.zeros(len(off)))
     p_sym = sde.param_vector
     Lrow = ca.vec(se.L0.T)  # row-major, as numpy passes it
     step_pre, step_body = emit_c(
