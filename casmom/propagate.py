@@ -723,7 +723,7 @@ def _error_estimate(system, run: _Run, mean0, cov0, params, solver, threshold, r
     the closure's own refinement or, when given, ``refinement``."""
     t = run.t
     nt, n = len(t), system.n
-    exact = {e.name: e.exact for e in system.equations}
+    exact = {e.name: e.value_exact for e in system.equations}
     info: dict = {"threshold": float(threshold)}
     inv_names = system.invariant_names
     if system.exact:

@@ -10,6 +10,7 @@ numpy computation on the kept paths.
 from __future__ import annotations
 
 import json
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -23,7 +24,7 @@ from casmom.montecarlo.lower import UnsupportedOperation, lower
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.montecarlo.ckernel import compiler
 from casmom.montecarlo.engines import CEngine, NumpyEngine, block_sequence
-from casmom.montecarlo.rng import reference_normals, pcg64_words
+from casmom.montecarlo.rng import Xoshiro256pp, reference_bits, reference_normals, xoshiro_words
 from casmom.montecarlo import MonteCarloResult, monte_carlo
 
 needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler: the C backend is not built")
@@ -220,6 +221,19 @@ def test_same_seed_same_numbers_for_any_chunking_and_workers(backend):
     assert not np.array_equal(other.mean, ref.mean)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_kept_paths_do_not_change_the_numbers(backend):
+    # keep_paths=True runs the kernel one output time at a time (mc_interval), False the whole
+    # grid in one call (mc_run, AVX2 clone where available): the same numbers, bit for bit.
+    case = MODELS["rigid-body"]
+    t = np.linspace(0.0, 2.0, 5)
+    kw = dict(mean0=case.mean0, cov0=case.cov0, samples=1500, seed=9, dt=0.1, backend=backend)
+    a = monte_carlo(rigid_body(), t, **kw)
+    b = monte_carlo(rigid_body(), t, keep_paths=True, **kw)
+    for x, y in ((a.mean, b.mean), (a.cov, b.cov), (a.cov_se, b.cov_se), (a.invariants["K"].fourth, b.invariants["K"].fourth)):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_block_streams_are_seedsequence_spawn_children():
     root = np.random.SeedSequence(42)
     children = np.random.SeedSequence(42).spawn(5)
@@ -279,13 +293,99 @@ def test_pairwise_merge_is_exact_and_stable_far_from_zero():
 
 def test_default_step_subdivides_fast_dynamics():
     # The documented default: dt <= 0.05 / rho, rho the spectral radius of df/dx at mean0;
-    # here rho = 100 (A = -100 I), so each output interval of 1 takes ceil(1 / 5e-4) = 2000 steps.
+    # here rho = 100 (A = -100 I), so each output interval of 1 takes ceil(1 / 5e-4) = 2000 steps,
+    # and the user is told that the stiffness rule set the step.
     sde = ornstein_uhlenbeck(1, A=[[-100.0]])
-    mc = monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
+    with pytest.warns(UserWarning, match=r"dt = 0.0005 \(2000 steps per output interval\) was set by the stiffness "
+                                         r"rule dt <= 0.05 / rho \(rho = 100"):
+        mc = monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
     assert mc.meta["steps_per_output"] == 2000 and mc.meta["dt"] == pytest.approx(5e-4)
-    # slow dynamics: the output spacing itself (rho = 0.1 -> 0.5 > 0.25)
-    slow = monte_carlo(ornstein_uhlenbeck(1, A=[[-0.1]]), [0.0, 0.25, 0.5], mean0=[1.0], cov0=0.0, samples=16, seed=0)
-    assert slow.meta["steps_per_output"] == 1
+    assert mc.meta["dt_rule"].startswith("the stiffness rule")
+    # slow dynamics: the output spacing itself (rho = 0.1 -> 0.5 > 0.25), no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        slow = monte_carlo(ornstein_uhlenbeck(1, A=[[-0.1]]), [0.0, 0.25, 0.5], mean0=[1.0], cov0=0.0, samples=16,
+                           seed=0)
+    assert slow.meta["steps_per_output"] == 1 and slow.meta["dt_rule"] == "the output spacing"
+
+
+def test_dt_in_metadata_is_as_given():
+    sde, t = ornstein_uhlenbeck(1), np.linspace(0.0, 1.0, 21)  # spacing 0.05 +- 1 ulp
+    given = monte_carlo(sde, t, mean0=[1.0], cov0=0.0, samples=4, seed=0, dt=0.05)
+    assert repr(given.meta["dt"]) == "0.05" and given.meta["dt_rule"] == "given"
+    auto = monte_carlo(sde, t, mean0=[1.0], cov0=0.0, samples=4, seed=0)  # the spacing, 15 digits
+    assert repr(auto.meta["dt"]) == "0.05" and auto.meta["steps_per_output"] == 1
+
+
+def _oscillator_exact(A, D, m0, S0, t):
+    """Exact mean e^{At} m0 and covariance e^{At} S0 e^{A^T t} + int_0^t e^{As} D e^{A^T s} ds of a
+    linear SDE (Van Loan's block exponential)."""
+    n = A.shape[0]
+    Mb = np.zeros((2 * n, 2 * n))
+    Mb[:n, :n], Mb[:n, n:], Mb[n:, n:] = -A, D, A.T
+    E = expm(Mb * t)
+    eA = expm(A * t)
+    return eA @ m0, eA @ S0 @ eA.T + E[n:, n:].T @ E[:n, n:]
+
+
+def test_default_step_resolves_an_undamped_oscillation():
+    # dx = v dt, dv = -x dt + 0.01 dW over 20 periods: eigenvalues +-i, omega = 1, T = 40 pi.
+    # The oscillation rule gives dt <= (1e-3 / (omega T))^(1/2) / omega = 2.8e-3 for Heun (weak
+    # order 2); the exact moments from the block exponential.  The old default (the stiffness
+    # rule alone: dt = pi/64 = 0.049 here) drifts in phase by T dt^2 / 6 = 0.05 rad, which at
+    # this noise level is dozens of standard errors: checked too, so this test can fail.
+    A, Q = np.array([[0.0, 1.0], [-1.0, 0.0]]), np.diag([0.0, 1e-4])
+    sde = ornstein_uhlenbeck(2, A, np.eye(2), Q)
+    m0, S0 = np.array([1.0, 0.0]), 1e-4 * np.eye(2)
+    t = np.linspace(0.0, 40 * np.pi, 41)
+    kw = dict(mean0=m0, cov0=S0, samples=1024, seed=5)
+    mc = monte_carlo(sde, t, **kw)
+    assert mc.meta["scheme"] == "heun" and mc.meta["dt_rule"].startswith("the oscillation rule")
+    assert mc.meta["dt"] == pytest.approx(40 * np.pi / 40 / mc.meta["steps_per_output"]) and mc.meta["dt"] < 2.9e-3
+
+    def zmax(res):
+        zs = []
+        for k in range(1, t.size):
+            mu, P = _oscillator_exact(A, Q, m0, S0, t[k])
+            zs += list(np.abs((res.mean[k] - mu) / res.mean_se[k]))
+            zs += list(np.abs((res.cov[k] - P) / res.cov_se[k]).ravel())
+        return max(zs)
+
+    assert zmax(mc) < 4.5
+    assert zmax(monte_carlo(sde, t, dt=np.pi / 64, **kw)) > 10
+
+
+def test_statistics_with_no_surviving_path_are_nan():
+    # dx = x^2 dt from x0 = 1 escapes at t = 1 (x = 1 / (1 - t)): at t = 2 no path is left.
+    x = ca.SX.sym("x")
+    sde = SDE(state=x, drift=x**2, diffusion=ca.SX(1e-3), name="escape")
+    with pytest.warns(RuntimeWarning, match="200 of 200 paths became non-finite"):
+        mc = monte_carlo(sde, [0.0, 0.5, 2.0], mean0=[1.0], cov0=1e-4, samples=200, seed=0, dt=0.01)
+    assert mc.count[-1] == 0 and mc.count[1] == 200
+    assert np.isnan(mc.mean[-1]).all() and np.isnan(mc.cov[-1]).all() and np.isnan(mc.std[-1]).all()
+    assert np.isnan(mc.mean_se[-1]).all() and np.isnan(mc.cov_se[-1]).all()
+    assert np.isfinite(mc.mean[1]).all() and abs(mc.mean[1, 0] - 2.0) < 0.05  # 1 / (1 - 0.5)
+
+
+def test_work_guard_fails_fast_with_the_numbers():
+    from casmom.checks import MemoryBudgetError
+
+    sde = ornstein_uhlenbeck(1)
+    # 10^10 paths x 10 steps: refused before any work (it would run for hours)
+    with pytest.raises(MemoryBudgetError, match=r"1e\+10 paths x 10 steps = 1e\+11 path-steps .* more than "
+                                               r"max_path_steps = 1e\+11.*use fewer samples"):
+        monte_carlo(sde, np.linspace(0.0, 1.0, 11), mean0=[1.0], cov0=0.0, samples=10**10 + 1, seed=0, dt=0.1)
+    # the same run is allowed with a larger budget up to the memory check (a tiny memory_limit
+    # stops it there, still before any work)
+    with pytest.raises(MemoryBudgetError, match="memory_limit"):
+        monte_carlo(sde, np.linspace(0.0, 1.0, 11), mean0=[1.0], cov0=0.0, samples=10**10, seed=0, dt=0.1,
+                    max_path_steps=10**12, memory_limit=1000)
+    # an automatic step implying 10^7 steps: A = -5e5 gives dt = 0.05 / 5e5 = 1e-7 over [0, 1]
+    with pytest.raises(MemoryBudgetError, match=r"automatic step dt = 1e-07, set by the stiffness rule .* implies "
+                                               r"1e\+07 steps .* pass dt="):
+        monte_carlo(ornstein_uhlenbeck(1, A=[[-5e5]]), [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0)
+    with pytest.raises(ValueError, match=r"max_path_steps must be >= 1, got 0"):
+        monte_carlo(sde, [0.0, 1.0], mean0=[1.0], cov0=0.0, samples=16, seed=0, dt=0.5, max_path_steps=0)
 
 
 def test_standard_errors_are_calibrated():
@@ -425,17 +525,98 @@ def test_c_step_equals_numpy_step(problem):
         np.testing.assert_allclose(ce.kernel.step_eval(X, xi, 0.3, 0.07), out, rtol=1e-13, atol=1e-16)
 
 
+def test_xoshiro_twin_reproduces_the_published_vector():
+    # xoshiro256++ from the state (1, 2, 3, 4): the first outputs of the reference C
+    # implementation (prng.di.unimi.it/xoshiro256plusplus.c), as published in the tests of
+    # rust-random's rand_xoshiro.
+    g = Xoshiro256pp([1, 2, 3, 4])
+    assert [g.next() for _ in range(6)] == [41943041, 58720359, 3588806011781223, 3591011842654386,
+                                            9228616714210784205, 9973669472204895162]
+
+
 @needs_cc
-def test_c_bits_are_numpy_pcg64_and_normals_are_the_reference_ziggurat():
+def test_c_bits_and_normals_equal_the_pure_python_twins():
     ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
     seq = np.random.SeedSequence(77, spawn_key=(3,))
-    # Second implementation of the bits: numpy's own PCG64 from the same SeedSequence.
-    np.testing.assert_array_equal(ce.kernel.raw(pcg64_words(seq), 1000), np.random.PCG64(seq).random_raw(1000))
-    # Second implementation of the normals: the pure-Python ziggurat on numpy's raw stream
-    # (30,000 draws exercise the wedge test ~450 times and the tail ~8 times).
-    bits = np.random.PCG64(seq)
-    ref = reference_normals(lambda: int(bits.random_raw()), 30_000)
-    np.testing.assert_array_equal(ce.kernel.normals(pcg64_words(seq), 30_000), ref)
+    words = xoshiro_words(seq)
+    # the state is the SeedSequence child's own words (8 lanes, word-major, then the fallback)
+    raw = seq.generate_state(36, np.uint64)
+    assert np.array_equal(words[:32].reshape(4, 8), raw[:32].reshape(8, 4).T) and np.array_equal(words[32:], raw[32:])
+    # Second implementation of the bits: the pure-Python xoshiro256++ lanes (checked above
+    # against the published vector); 1003 is not a multiple of 8 (a batch's surplus is dropped).
+    np.testing.assert_array_equal(ce.kernel.raw(words.copy(), 1003), reference_bits(words, 1003))
+    # Second implementation of the normals: the pure-Python ziggurat on the same bits
+    # (30,003 draws exercise the wedge test ~450 times and the tail ~8 times), for the
+    # dispatched code path and every one this CPU has (portable, AVX2, AVX-512).
+    ref = reference_normals(words, 30_003)
+    np.testing.assert_array_equal(ce.kernel.normals(words.copy(), 30_003), ref)
+    tried = 0
+    for flavour in ce.kernel.FLAVOURS:
+        got = ce.kernel.normals(words.copy(), 30_003, flavour=flavour)
+        if got is not None:
+            np.testing.assert_array_equal(got, ref, err_msg=flavour)
+            tried += 1
+    assert tried >= 1
+    # a state advanced in place continues the stream: two requests of 8 k = one of 16 k
+    st = words.copy()
+    two = np.concatenate([ce.kernel.normals(st, 4000), ce.kernel.normals(st, 4000)])
+    np.testing.assert_array_equal(two, ce.kernel.normals(words.copy(), 8000))
+
+
+@needs_cc
+@pytest.mark.parametrize("scheme", ["em", "heun", "platen"])
+def test_c_kernel_gives_the_same_bits_with_and_without_avx2(scheme):
+    # Two builds of the same kernel code: the AVX2 clone (dispatched where the CPU has it)
+    # and the baseline x86-64 one; no FMA and no reassociation, so every number is equal.
+    from casmom.montecarlo import stats as st
+
+    case, sde = MODELS["rigid-body"], rigid_body()
+    ce = CEngine(sde, scheme, sde.resolve_params(None))
+    pairs = st.PairSet.build(3, 2)
+    t, steps = np.linspace(0.0, 5.0, 11), np.full(10, 3)
+    out = []
+    for portable in (False, True):
+        nb, L = 2, 1000
+        states = np.concatenate([xoshiro_words(block_sequence(np.random.SeedSequence(5), b)) for b in range(nb)])
+        X = np.empty((3, nb, L))
+        ce.kernel.init(X, states, case.mean0, np.sqrt(case.cov0))
+        alive = np.ones((nb, L), bool)
+        count, mean, M = np.empty((11, nb)), np.empty((11, nb, 5)), np.empty((11, 4, nb, pairs.I.size))
+        ce.kernel.run_grid(X, states, alive, pairs, t, steps, count, mean, M, portable=portable)
+        out.append((X, states, count, mean, M))
+    for a, b in zip(*out, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@needs_cc
+def test_c_block_statistics_same_bits_on_every_code_path_and_match_numpy():
+    # The kernel's block reduction in its SSE2 and AVX builds (8 interleaved lanes, fixed
+    # order): bit for bit the same; and against an independent numpy two-pass on the same
+    # values (a block length that is not a multiple of 8, some invalid paths, values far from 0).
+    from casmom.montecarlo import stats as st
+
+    ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
+    rng = np.random.default_rng(4)
+    d, nb, L = 5, 3, 1003
+    V = 1e3 + rng.standard_normal((d, nb, L)) * np.arange(1.0, d + 1.0)[:, None, None]
+    V[1] += 0.5 * V[0]
+    valid = rng.random((nb, L)) > 0.1
+    valid[2] = True
+    pairs = st.PairSet.build(3, 2)
+    got = {}
+    for flavour in ("sse2", "avx"):
+        c, m, M = np.empty(nb), np.empty((nb, d)), np.empty((4, nb, pairs.I.size))
+        if ce.kernel.block_moments_into(V, valid, pairs, c, m, M, flavour=flavour):
+            got[flavour] = (c, m, M)
+    assert "sse2" in got
+    if "avx" in got:
+        for a, b in zip(got["sse2"], got["avx"], strict=True):
+            np.testing.assert_array_equal(a, b)
+    c, m, M = got["sse2"]
+    c_np, m_np, M_np = st.block_moments(V, valid, pairs)
+    np.testing.assert_array_equal(c, c_np)
+    np.testing.assert_allclose(m, m_np, rtol=1e-14)
+    np.testing.assert_allclose(M, M_np, rtol=1e-9)
 
 
 @needs_cc
@@ -444,7 +625,7 @@ def test_c_normals_are_standard_normal():
 
     ce = CEngine(rigid_body(), "em", rigid_body().resolve_params(None))
     N = 1_000_000
-    z = ce.kernel.normals(pcg64_words(np.random.SeedSequence(2024)), N)
+    z = ce.kernel.normals(xoshiro_words(np.random.SeedSequence(2024)), N)
     assert stats.kstest(z, "norm").pvalue > 1e-4
     # Moments of N(0,1): mean 0 (se 1/sqrt N), var 1 (se sqrt(2/N)), skew 0 (se sqrt(6/N)),
     # excess kurtosis 0 (se sqrt(24/N)); and the tail beyond the ziggurat's r = 3.6541528853610088,

@@ -208,8 +208,8 @@ class CumulantSystem(MomentSystem):
             As for `casmom.propagate`.
         central, cumulants
             Mappings from a monomial -- a multi-index tuple, or a label such as `'X^2*Y'` or
-            `'central[X^2*Y]'` -- to its central moment $\mathbb{E}[(X-\mu)^lpha]$ or its
-            cumulant $\kappa_lpha$, for $3 \le |lpha| \le K$ (one of the two). A central
+            `'central[X^2*Y]'` -- to its central moment $\mathbb{E}[(X-\mu)^\alpha]$ or its
+            cumulant $\kappa_\alpha$, for $3 \le |\alpha| \le K$ (one of the two). A central
             moment not given is the Gaussian one (Isserlis); a cumulant not given is zero.
         params
             Parameter values (for invariants that depend on them).

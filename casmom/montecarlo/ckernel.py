@@ -6,8 +6,9 @@ normal variates alone cost more than the arithmetic.  Here the scheme's step, wr
 once as an SX expression (:mod:`casmom._mc_schemes`), is translated instruction by
 instruction into C (:func:`emit_c`): path-independent instructions (parameters, time,
 step size) run once per step, the rest as straight-line code in a loop over paths and
-steps that also draws its own normals (:mod:`casmom._mc_rng`: numpy-seeded PCG64 bits,
-ziggurat normals) and reduces each block of paths to its moments.  One ctypes call
+steps that also draws its own normals (:mod:`casmom.montecarlo.rng`: SeedSequence-seeded
+xoshiro256++ bits in 8 vector lanes, ziggurat normals with a vector fast path) and reduces
+each block of paths to its moments.  One ctypes call
 (``mc_interval``) advances a chunk of blocks over one output interval and, block by block
 while the block is in cache, checks finiteness, evaluates the invariants and reduces the
 block (count, mean, co-moment sums); numpy only merges the blocks.  ctypes releases the
@@ -30,7 +31,7 @@ import numpy as np
 from ..algebra.sxgraph import instructions, op_name, sx_function
 from ..codegen.compiler import CompileError, CompilerNotFoundError, find_compiler, shared_library
 from .lower import UnsupportedOperation
-from .rng import PCG64_MULTIPLIER, ziggurat_tables
+from .rng import STATE_WORDS, ziggurat_tables
 
 __all__ = ["CKernel", "compiler", "CompilerUnavailable"]
 
@@ -55,64 +56,171 @@ _DRIVER = r"""
 #include <string.h>
 #include <math.h>
 #define EXPORT __attribute__((visibility("default")))
-typedef unsigned __int128 u128;
 
 static const uint64_t ZK[256] = {%(k)s};
 static const double ZW[256] = {%(w)s};
 static const double ZF[256] = {%(f)s};
 #define ZR %(r)s
 
-typedef struct { u128 s, inc; } pcg_t;
-
-static inline void pcg_load(pcg_t *g, const uint64_t *w) {
-  g->s = ((u128)w[0] << 64) | w[1];
-  g->inc = ((u128)w[2] << 64) | w[3];
+/* xoshiro256++ (Blackman & Vigna) in 8 lanes, two 4-wide vectors; one scalar fallback lane
+   for the ziggurat's rare slow path.  A block's state: SW words, word-major lanes
+   (w * 8 + j), then the fallback's 4 words (casmom.montecarlo.rng). */
+#define SW 36
+typedef uint64_t v4u __attribute__((vector_size(32)));
+typedef int64_t v4i __attribute__((vector_size(32)));
+typedef double v4f __attribute__((vector_size(32)));
+static inline uint64_t rotl64(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
+static inline uint64_t xo_next(uint64_t *s) {
+  const uint64_t r = rotl64(s[0] + s[3], 23) + s[0], t = s[1] << 17;
+  s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl64(s[3], 45);
+  return r;
 }
-static inline void pcg_store(const pcg_t *g, uint64_t *w) {
-  w[0] = (uint64_t)(g->s >> 64); w[1] = (uint64_t)g->s;
-}
-static inline uint64_t pcg_next(pcg_t *g) {
-  const u128 mult = ((u128)%(mhi)sULL << 64) | %(mlo)sULL;
-  g->s = g->s * mult + g->inc;
-  uint64_t x = (uint64_t)(g->s >> 64) ^ (uint64_t)g->s;
-  unsigned rot = (unsigned)(g->s >> 122);
-  return (x >> rot) | (x << ((64u - rot) & 63u));
-}
-static inline double pcg_uniform(pcg_t *g) {
-  return (double)(pcg_next(g) >> 11) * (1.0 / 9007199254740992.0);
-}
-/* 256-strip ziggurat (Marsaglia & Tsang 2000); tables from casmom._mc_rng. */
-static inline double zig_normal(pcg_t *g) {
+static inline double xo_uniform(uint64_t *s) { return (double)(xo_next(s) >> 11) * (1.0 / 9007199254740992.0); }
+/* 256-strip ziggurat (Marsaglia & Tsang 2000) whose first draw is u, further draws from the
+   fallback lane f; tables from casmom.montecarlo.rng. */
+static __attribute__((noinline)) double zig_slow(uint64_t u, uint64_t *f) {
   for (;;) {
-    uint64_t u = pcg_next(g);
     int i = (int)(u & 0xff);
     int neg = (int)((u >> 8) & 1u);
     uint64_t rabs = (u >> 9) & 0x000fffffffffffffULL;
     double x = (double)(int64_t)rabs * ZW[i];
-    const double sgn = (double)(1 - 2 * neg);  /* branch-free: the sign bit is a coin flip */
+    const double sgn = (double)(1 - 2 * neg);
     if (rabs < ZK[i]) return sgn * x;
     if (i == 0) {
       double a, b;
       do {
-        a = -log1p(-pcg_uniform(g)) / ZR;
-        b = -log1p(-pcg_uniform(g));
+        a = -log1p(-xo_uniform(f)) / ZR;
+        b = -log1p(-xo_uniform(f));
       } while (!(b + b > a * a));
       return sgn * (ZR + a);
     }
-    if (ZF[i] + pcg_uniform(g) * (ZF[i - 1] - ZF[i]) < exp(-0.5 * x * x)) return sgn * x;
+    if (ZF[i] + xo_uniform(f) * (ZF[i - 1] - ZF[i]) < exp(-0.5 * x * x)) return sgn * x;
+    u = xo_next(f);
   }
 }
+#define ROTL4(x, k) (((x) << (k)) | ((x) >> (64 - (k))))
+#define XO_STEP(u, a0, a1, a2, a3) do { (u) = ROTL4((a0) + (a3), 23) + (a0); const v4u t_ = (a1) << 17; \
+    (a2) ^= (a0); (a3) ^= (a1); (a1) ^= (a2); (a0) ^= (a3); (a2) ^= t_; (a3) = ROTL4((a3), 45); } while (0)
+/* n normals of one request into out: batch c = one number of each lane, number 8c + j from
+   lane j, its surplus past n discarded.  The fast test (98.5%%) runs 4-wide; a rejected
+   number goes to zig_slow in order.  Integer work and one exactly rounded product per
+   number: the same bits with or without AVX2 (GATHER, VATTR pick the flavour). */
+#define FILL_BODY \
+  v4u a0, a1, a2, a3, b0, b1, b2, b3; \
+  memcpy(&a0, st + 0, 32); memcpy(&b0, st + 4, 32); memcpy(&a1, st + 8, 32); memcpy(&b1, st + 12, 32); \
+  memcpy(&a2, st + 16, 32); memcpy(&b2, st + 20, 32); memcpy(&a3, st + 24, 32); memcpy(&b3, st + 28, 32); \
+  uint64_t *fb = st + 32; \
+  const v4u m8 = {0xff, 0xff, 0xff, 0xff}, one = {1, 1, 1, 1}; \
+  const v4u m52 = {0x000fffffffffffffULL, 0x000fffffffffffffULL, 0x000fffffffffffffULL, 0x000fffffffffffffULL}; \
+  const v4u ex = {0x4330000000000000ULL, 0x4330000000000000ULL, 0x4330000000000000ULL, 0x4330000000000000ULL}; \
+  const v4f two52 = {0x1p52, 0x1p52, 0x1p52, 0x1p52}; \
+  for (int64_t q = 0; q < n; q += 8) { \
+    v4u u[2]; double x[8]; v4i rej = {0, 0, 0, 0}; \
+    XO_STEP(u[0], a0, a1, a2, a3); \
+    XO_STEP(u[1], b0, b1, b2, b3); \
+    for (int hh = 0; hh < 2; ++hh) { \
+      const v4u idx = u[hh] & m8, rabs = (u[hh] >> 9) & m52; \
+      v4f wv; v4i kv; GATHER(wv, kv, idx); \
+      v4u bits = rabs | ex; v4f d; memcpy(&d, &bits, 32); d -= two52;  /* rabs exactly */ \
+      v4f v = d * wv; v4u vb; memcpy(&vb, &v, 32); vb ^= ((u[hh] >> 8) & one) << 63; \
+      memcpy(x + 4 * hh, &vb, 32); \
+      rej |= (v4i)rabs >= kv; \
+    } \
+    const int64_t m = n - q < 8 ? n - q : 8; \
+    if (REJ_ANY(rej)) \
+      for (int j = 0; j < m; ++j) { \
+        const uint64_t uu = u[j >> 2][j & 3]; \
+        if (((uu >> 9) & 0x000fffffffffffffULL) >= ZK[uu & 0xff]) x[j] = zig_slow(uu, fb); \
+      } \
+    if (m == 8) memcpy(out + q, x, 64); else for (int j = 0; j < m; ++j) out[q + j] = x[j]; \
+  } \
+  memcpy(st + 0, &a0, 32); memcpy(st + 4, &b0, 32); memcpy(st + 8, &a1, 32); memcpy(st + 12, &b1, 32); \
+  memcpy(st + 16, &a2, 32); memcpy(st + 20, &b2, 32); memcpy(st + 24, &a3, 32); memcpy(st + 28, &b3, 32);
 
-EXPORT void mc_raw(uint64_t *state, int64_t count, uint64_t *out) {
-  pcg_t g; pcg_load(&g, state);
-  for (int64_t c = 0; c < count; ++c) out[c] = pcg_next(&g);
-  pcg_store(&g, state);
+typedef void (*fill_fn)(uint64_t *, int64_t, double *);
+#define GATHER(wv, kv, idx) \
+  do { for (int j_ = 0; j_ < 4; ++j_) { (wv)[j_] = ZW[(idx)[j_]]; (kv)[j_] = (int64_t)ZK[(idx)[j_]]; } } while (0)
+#define REJ_ANY(r) ((r)[0] | (r)[1] | (r)[2] | (r)[3])
+static void fill_normals_generic(uint64_t *st, int64_t n, double *out) { FILL_BODY }
+#undef GATHER
+#undef REJ_ANY
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#endif
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX2__)
+#define MC_AVX2_CLONE 1
+#define GATHER(wv, kv, idx) do { (wv) = (v4f)_mm256_i64gather_pd(ZW, (__m256i)(idx), 8); \
+    (kv) = (v4i)_mm256_i64gather_epi64((const long long *)ZK, (__m256i)(idx), 8); } while (0)
+#define REJ_ANY(r) (!_mm256_testz_si256((__m256i)(r), (__m256i)(r)))
+__attribute__((target("avx2"))) static void fill_normals_avx2(uint64_t *st, int64_t n, double *out) { FILL_BODY }
+#undef GATHER
+#undef REJ_ANY
+#endif
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__AVX512F__)
+#define MC_AVX512_CLONE 1
+/* The same algorithm with the 8 lanes in one 512-bit vector and the rejections as a mask. */
+__attribute__((target("avx512f,avx512dq"))) static void fill_normals_avx512(uint64_t *st, int64_t n, double *out) {
+  __m512i a0, a1, a2, a3;
+  memcpy(&a0, st + 0, 64); memcpy(&a1, st + 8, 64); memcpy(&a2, st + 16, 64); memcpy(&a3, st + 24, 64);
+  uint64_t *fb = st + 32;
+  const __m512i m8 = _mm512_set1_epi64(0xff), m52 = _mm512_set1_epi64(0x000fffffffffffffLL);
+  const __m512i ex = _mm512_set1_epi64(0x4330000000000000LL), one = _mm512_set1_epi64(1);
+  const __m512d two52 = _mm512_set1_pd(0x1p52);
+  for (int64_t q = 0; q < n; q += 8) {
+    const __m512i u = _mm512_add_epi64(_mm512_rol_epi64(_mm512_add_epi64(a0, a3), 23), a0);
+    const __m512i t = _mm512_slli_epi64(a1, 17);
+    a2 = _mm512_xor_si512(a2, a0); a3 = _mm512_xor_si512(a3, a1); a1 = _mm512_xor_si512(a1, a2);
+    a0 = _mm512_xor_si512(a0, a3); a2 = _mm512_xor_si512(a2, t); a3 = _mm512_rol_epi64(a3, 45);
+    const __m512i idx = _mm512_and_si512(u, m8), rabs = _mm512_and_si512(_mm512_srli_epi64(u, 9), m52);
+    const __m512d wv = _mm512_i64gather_pd(idx, ZW, 8);
+    const __m512i kv = _mm512_i64gather_epi64(idx, (const long long *)ZK, 8);
+    const __m512d d = _mm512_sub_pd(_mm512_castsi512_pd(_mm512_or_si512(rabs, ex)), two52);
+    const __m512i vb = _mm512_xor_si512(_mm512_castpd_si512(_mm512_mul_pd(d, wv)),
+                                        _mm512_slli_epi64(_mm512_and_si512(_mm512_srli_epi64(u, 8), one), 63));
+    const __mmask8 rej = _mm512_cmpge_epi64_mask(rabs, kv);
+    const int64_t m = n - q < 8 ? n - q : 8;
+    if (m == 8) _mm512_storeu_si512(out + q, vb);
+    else { double x[8]; memcpy(x, &vb, 64); for (int j = 0; j < m; ++j) out[q + j] = x[j]; }
+    if (rej) {
+      uint64_t uu[8]; memcpy(uu, &u, 64);
+      for (int j = 0; j < m; ++j) if ((rej >> j) & 1) out[q + j] = zig_slow(uu[j], fb);
+    }
+  }
+  memcpy(st + 0, &a0, 64); memcpy(st + 8, &a1, 64); memcpy(st + 16, &a2, 64); memcpy(st + 24, &a3, 64);
+}
+#endif
+/* flavour 0: portable, 1: AVX2, 2: AVX-512; NULL when this CPU (or build) has not got it. */
+static fill_fn fill_flavour(int flavour) {
+  if (flavour == 0) return fill_normals_generic;
+#ifdef MC_AVX2_CLONE
+  if (flavour == 1 && __builtin_cpu_supports("avx2")) return fill_normals_avx2;
+#endif
+#ifdef MC_AVX512_CLONE
+  if (flavour == 2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq"))
+    return fill_normals_avx512;
+#endif
+  return NULL;
+}
+static fill_fn pick_fill(void) {
+  for (int f = 2; f > 0; --f) { fill_fn fn = fill_flavour(f); if (fn) return fn; }
+  return fill_normals_generic;
 }
 
-EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) {
-  pcg_t g; pcg_load(&g, state);
-  for (int64_t c = 0; c < count; ++c) out[c] = zig_normal(&g);
-  pcg_store(&g, state);
+/* Raw bits of one request: number 8c + j from lane j (for tests). */
+EXPORT void mc_raw(uint64_t *st, int64_t count, uint64_t *out) {
+  uint64_t s[8][4];
+  for (int j = 0; j < 8; ++j) for (int w = 0; w < 4; ++w) s[j][w] = st[w * 8 + j];
+  for (int64_t q = 0; q < count; q += 8)
+    for (int j = 0; j < 8; ++j) { uint64_t r = xo_next(s[j]); if (q + j < count) out[q + j] = r; }
+  for (int j = 0; j < 8; ++j) for (int w = 0; w < 4; ++w) st[w * 8 + j] = s[j][w];
+}
+
+EXPORT void mc_normals(uint64_t *state, int64_t count, double *out) { pick_fill()(state, count, out); }
+EXPORT int mc_normals_flavour(uint64_t *state, int64_t count, double *out, int64_t flavour) {
+  fill_fn fn = fill_flavour((int)flavour);
+  if (!fn) return 1;
+  fn(state, count, out);
+  return 0;
 }
 
 #define NX %(nx)d
@@ -123,10 +231,9 @@ EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const dou
   const int64_t P = nb * L;
   double *z = (double *)malloc(sizeof(double) * NX * L);
   if (!z) return 1;
+  const fill_fn fill = pick_fill();
   for (int64_t b = 0; b < nb; ++b) {
-    pcg_t g; pcg_load(&g, states + 4 * b);
-    for (int64_t q = 0; q < NX * L; ++q) z[q] = zig_normal(&g);
-    pcg_store(&g, states + 4 * b);
+    fill(states + SW * b, NX * L, z);
     for (int64_t l = 0; l < L; ++l)
       for (int i = 0; i < NX; ++i) {
         double v = mean0[i];
@@ -144,12 +251,12 @@ EXPORT int mc_init(int64_t nb, int64_t L, double *X, uint64_t *states, const dou
 /* always_inline: as a call, the platen step ran 25%% slower. */
 static inline __attribute__((always_inline)) void
 advance_block(int64_t b, int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X, uint64_t *states,
-              const double *p, const double *Lf, double *z) {
+              const double *p, const double *Lf, double *z, fill_fn fill) {
   const int64_t P = nb * L;
   (void)P; (void)p; (void)Lf;
-  pcg_t g; pcg_load(&g, states + 4 * b);
+  uint64_t *g = states + SW * b;
   for (int64_t k = 0; k < nsteps; ++k) {
-    for (int64_t q = 0; q < NXI * L; ++q) z[q] = zig_normal(&g);
+    if (NXI > 0) fill(g, NXI * L, z);
     const double t = t0 + (double)k * h;
     (void)t;
       %(step_pre)s
@@ -158,7 +265,7 @@ advance_block(int64_t b, int64_t nb, int64_t L, int64_t nsteps, double t0, doubl
         %(step_body)s
     }
   }
-  pcg_store(&g, states + 4 * b);
+  (void)g;
 }
 
 /* Advance every path of nb blocks by nsteps steps of size h from t0. */
@@ -166,7 +273,8 @@ EXPORT int mc_advance(int64_t nb, int64_t L, int64_t nsteps, double t0, double h
                       uint64_t *states, const double *p, const double *Lf) {
   double *z = (double *)malloc(sizeof(double) * (NXI > 0 ? NXI : 1) * L);
   if (!z) return 1;
-  for (int64_t b = 0; b < nb; ++b) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
+  const fill_fn fill = pick_fill();
+  for (int64_t b = 0; b < nb; ++b) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z, fill);
   free(z);
   return 0;
 }
@@ -185,7 +293,8 @@ EXPORT void mc_step_eval(int64_t P, double t, double h, double *X, const double 
 
 #define NU %(nu)d
 /* U[k * LU + l] = invariant k of path o = o0 + l of X (NX, P), for l < n. */
-static inline void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU, const double *X,
+static inline __attribute__((always_inline)) void invariants_run(int64_t P, int64_t o0, int64_t n, int64_t LU,
+                                                                 const double *X,
                                   const double *p, double *U) {
   (void)X; (void)p; (void)U; (void)P; (void)LU; (void)o0;
         %(inv_pre)s
@@ -203,12 +312,13 @@ EXPORT int mc_invariants(int64_t P, const double *X, const double *p, double *U)
 }
 
 /* One block: count, mean (d) and co-moment sums (M[r * mstride + k], r the order) of the
-   rows[v] (L values each) over paths with ok[l]: two passes.  Sums run in 4 interleaved
-   lanes (path l into lane l %% 4, the lanes added as (0+1)+(2+3), then the tail
-   sequentially): a fixed order, the same as a scalar loop over the 4 lanes.
+   rows[v] (L values each) over paths with ok[l]: two passes.  Sums run in 8 interleaved
+   lanes (path l into lane l %% 8, the lanes added as ((0+1)+(2+3)) + ((4+5)+(6+7)), then
+   the tail sequentially): a fixed order, the same as a scalar loop over the 8 lanes, and
+   two independent addition chains per sum (one chain was latency-bound).
    Invalid paths contribute +0.0 (a bit mask, so a non-finite value never leaks in).
    For a diagonal pair z12 = z11 * y is z21 = z11 * x: summed once.  scratch: (d + 1) * L. */
-#define LANES 4
+#define SPAN 8  /* path l into lane l %% 8: lanes 0-3 and 4-7 in two 4-wide accumulators */
 /* The lanes as two native 2-lane halves (SSE2, every x86-64; 4-wide generic vectors
    without AVX spill their accumulators to the stack) or, where the CPU has AVX, one
    4-lane vector (a clone compiled for AVX, picked at run time).  Each lane is an ordinary
@@ -288,12 +398,22 @@ static stats_fn pick_stats(void) {
   return block_stats_sse2;
 }
 
-/* Per block of V (d, nb, L) over valid paths: count (nb), mean (nb, d), M (4, nb, npairs). */
-EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
-                          int64_t npairs, const int64_t *I, const int64_t *J,
-                          double *count, double *mean, double *M) {
+/* Per block of V (d, nb, L) over valid paths: count (nb), mean (nb, d), M (4, nb, npairs).
+   flavour -1: the one picked for this CPU; 0: SSE2; 1: AVX (returns 2 if this CPU lacks it). */
+EXPORT int mc_block_stats_flavour(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
+                                  int64_t npairs, const int64_t *I, const int64_t *J,
+                                  double *count, double *mean, double *M, int64_t flavour) {
   const int64_t P = nb * L;
-  const stats_fn stats = pick_stats();
+  stats_fn stats = pick_stats();
+  if (flavour == 0) stats = block_stats_sse2;
+  if (flavour == 1) {
+#ifdef MC_AVX_CLONE
+    if (!__builtin_cpu_supports("avx")) return 2;
+    stats = block_stats_avx;
+#else
+    return 2;
+#endif
+  }
   double *scratch = (double *)malloc(sizeof(double) * (d + 1) * L + sizeof(double *) * d);
   if (!scratch) return 1;
   const double **rows = (const double **)(scratch + (d + 1) * L);
@@ -306,48 +426,114 @@ EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, con
   return 0;
 }
 
+EXPORT int mc_block_stats(int64_t nb, int64_t L, int64_t d, const double *V, const uint8_t *valid,
+                          int64_t npairs, const int64_t *I, const int64_t *J,
+                          double *count, double *mean, double *M) {
+  return mc_block_stats_flavour(nb, L, d, V, valid, npairs, I, J, count, mean, M, -1);
+}
+
 /* One output interval of nb blocks, block by block while its paths are in cache: advance
    nsteps steps (none for the initial time), retire paths that became non-finite (alive
    (nb, L) cleared; their number added to *ndead), evaluate the invariants and reduce the
    block (states then invariants) to count (nb), mean (nb, NX + NU), M (4, nb, npairs). */
 #define EXPBITS 0x7ff0000000000000ULL
+/* Block b at one output time: retire paths that became non-finite (ok cleared; returns their
+   number), evaluate the invariants into U and reduce the block (states then invariants). */
+static inline __attribute__((always_inline)) int64_t block_record(int64_t b, int64_t nb, int64_t L, double *X,
+                                   const double *p, uint8_t *alive,
+                                   int64_t npairs, const int64_t *I, const int64_t *J, double *count,
+                                   double *mean, double *M, double *U, double *scratch, const double **rows,
+                                   stats_fn stats) {
+  const int64_t P = nb * L, d = NX + NU;
+  uint8_t *ok = alive + b * L;
+  int64_t dead = 0;
+  /* any inf/nan in the block: all exponent bits set, i.e. (w & EXPBITS) + 2^52 carries into
+     the sign bit (and, add, or: vectorizes on SSE2) */
+  uint64_t nonfinite = 0;
+  for (int i = 0; i < NX; ++i) {
+    const double *xr = X + i * P + b * L;
+    for (int64_t l = 0; l < L; ++l) {
+      uint64_t w; memcpy(&w, xr + l, sizeof w);
+      nonfinite |= (w & EXPBITS) + 0x0010000000000000ULL;
+    }
+  }
+  if (nonfinite >> 63)
+    for (int64_t l = 0; l < L; ++l) {
+      int fin = 1;
+      for (int i = 0; i < NX; ++i) fin &= isfinite(X[i * P + b * L + l]) ? 1 : 0;
+      if (ok[l] && !fin) { ok[l] = 0; ++dead; }
+    }
+  if (NU > 0) invariants_run(P, b * L, L, L, X, p, U);
+  for (int64_t v = 0; v < NX; ++v) rows[v] = X + v * P + b * L;
+  for (int64_t v = 0; v < NU; ++v) rows[NX + v] = U + v * L;
+  stats(L, d, rows, ok, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs, scratch);
+  return dead;
+}
+
+#define WORK_ALLOC \
+  const int64_t d = NX + NU; \
+  const stats_fn stats = pick_stats(); \
+  const fill_fn fill = pick_fill(); \
+  const size_t nz = (size_t)(NXI > 0 ? NXI : 1) * L, nuv = (size_t)(NU > 0 ? NU : 1) * L; \
+  double *z = (double *)malloc(sizeof(double) * (nz + nuv + (d + 1) * L) + sizeof(double *) * d); \
+  if (!z) return 1; \
+  double *U = z + nz, *scratch = U + nuv; \
+  const double **rows = (const double **)(scratch + (d + 1) * L);
+
+/* One output interval of nb blocks, block by block while its paths are in cache: advance
+   nsteps steps (none for the initial time), then block_record into count (nb), mean
+   (nb, NX + NU), M (4, nb, npairs); the number of newly non-finite paths is added to *ndead. */
 EXPORT int mc_interval(int64_t nb, int64_t L, int64_t nsteps, double t0, double h, double *X,
                        uint64_t *states, const double *p, const double *Lf, uint8_t *alive,
                        int64_t npairs, const int64_t *I, const int64_t *J,
                        double *count, double *mean, double *M, int64_t *ndead) {
-  const int64_t P = nb * L, d = NX + NU;
-  const stats_fn stats = pick_stats();
-  const size_t nz = (size_t)(NXI > 0 ? NXI : 1) * L, nuv = (size_t)(NU > 0 ? NU : 1) * L;
-  double *z = (double *)malloc(sizeof(double) * (nz + nuv + (d + 1) * L) + sizeof(double *) * d);
-  if (!z) return 1;
-  double *U = z + nz, *scratch = U + nuv;
-  const double **rows = (const double **)(scratch + (d + 1) * L);
+  WORK_ALLOC
   int64_t dead = 0;
   for (int64_t b = 0; b < nb; ++b) {
-    if (nsteps > 0) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z);
-    uint8_t *ok = alive + b * L;
-    uint64_t nonfinite = 0;  /* any inf/nan in the block: all exponent bits set (vectorizes) */
-    for (int i = 0; i < NX; ++i) {
-      const double *xr = X + i * P + b * L;
-      for (int64_t l = 0; l < L; ++l) {
-        uint64_t w; memcpy(&w, xr + l, sizeof w);
-        nonfinite |= (uint64_t)((w & EXPBITS) == EXPBITS);
-      }
-    }
-    if (nonfinite)
-      for (int64_t l = 0; l < L; ++l) {
-        int fin = 1;
-        for (int i = 0; i < NX; ++i) fin &= isfinite(X[i * P + b * L + l]) ? 1 : 0;
-        if (ok[l] && !fin) { ok[l] = 0; ++dead; }
-      }
-    if (NU > 0) invariants_run(P, b * L, L, L, X, p, U);
-    for (int64_t v = 0; v < NX; ++v) rows[v] = X + v * P + b * L;
-    for (int64_t v = 0; v < NU; ++v) rows[NX + v] = U + v * L;
-    stats(L, d, rows, ok, npairs, I, J, count + b, mean + b * d, M + b * npairs, nb * npairs, scratch);
+    if (nsteps > 0) advance_block(b, nb, L, nsteps, t0, h, X, states, p, Lf, z, fill);
+    dead += block_record(b, nb, L, X, p, alive, npairs, I, J, count, mean, M, U, scratch, rows, stats);
   }
   *ndead += dead;
   free(z);
   return 0;
+}
+
+/* The whole grid tg (nt) in one call: block by block (a block's paths stay in cache for the
+   whole run; blocks are independent, so the numbers equal nt - 1 calls of mc_interval),
+   interval k - 1 -> k in steps[k - 1] steps of h = (tg[k] - tg[k - 1]) / steps[k - 1] from
+   tg[k - 1].  count (nt, nb), mean (nt, nb, d), M (nt, 4, nb, npairs); dead[k] += the paths
+   newly found non-finite at output k. */
+#define MC_RUN_ARGS int64_t nb, int64_t L, int64_t nt, const int64_t *steps, const double *tg, double *X, \
+                  uint64_t *states, const double *p, const double *Lf, uint8_t *alive, \
+                  int64_t npairs, const int64_t *I, const int64_t *J, double *count, double *mean, double *M, \
+                  int64_t *dead
+#define MC_RUN_BODY \
+  WORK_ALLOC \
+  for (int64_t b = 0; b < nb; ++b) \
+    for (int64_t k = 0; k < nt; ++k) { \
+      if (k > 0 && steps[k - 1] > 0) \
+        advance_block(b, nb, L, steps[k - 1], tg[k - 1], (tg[k] - tg[k - 1]) / (double)steps[k - 1], X, states, p, \
+                      Lf, z, fill); \
+      dead[k] += block_record(b, nb, L, X, p, alive, npairs, I, J, count + k * nb, mean + k * nb * d, \
+                              M + k * 4 * nb * npairs, U, scratch, rows, stats); \
+    } \
+  free(z); \
+  return 0;
+static int mc_run_generic(MC_RUN_ARGS) { MC_RUN_BODY }
+/* The same code compiled for AVX2 (4-wide steps and invariants): each path's arithmetic is
+   the same IEEE operations in the same order (no FMA, -ffp-contract=off), so the same bits. */
+#ifdef MC_AVX2_CLONE
+__attribute__((target("avx2"))) static int mc_run_avx2(MC_RUN_ARGS) { MC_RUN_BODY }
+#endif
+EXPORT int mc_run(MC_RUN_ARGS) {
+#ifdef MC_AVX2_CLONE
+  if (__builtin_cpu_supports("avx2"))
+    return mc_run_avx2(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
+#endif
+  return mc_run_generic(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
+}
+EXPORT int mc_run_portable(MC_RUN_ARGS) {
+  return mc_run_generic(nb, L, nt, steps, tg, X, states, p, Lf, alive, npairs, I, J, count, mean, M, dead);
 }
 """
 
@@ -356,51 +542,77 @@ _STATS_FN = r"""
 static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const uint8_t *ok,
                         int64_t npairs, const int64_t *I, const int64_t *J, double *count,
                         double *mean, double *M, int64_t mstride, double *scratch) {
-  const int64_t L4 = L - L % LANES;
+  const int64_t L8 = L - L % SPAN;
   double *dev = scratch;
   int64_t *msk = (int64_t *)(scratch + d * L);
-  double cnt = 0.0;
-  for (int64_t l = 0; l < L; ++l) { msk[l] = ok[l] ? -1 : 0; cnt += ok[l] ? 1.0 : 0.0; }
+  int64_t ic = 0;  /* integer count: no serial floating-point chain */
+  for (int64_t l = 0; l < L; ++l) ic += ok[l] != 0;
+  const double cnt = (double)ic;
+  const int all = ic == L;  /* every path valid (the usual case): no masks, the same sums */
+  if (!all)
+    for (int64_t l = 0; l < L; ++l) msk[l] = -(int64_t)(ok[l] != 0);
   double safe = cnt > 0.0 ? cnt : 1.0;
   *count = cnt;
+  /* Two accumulators (lanes 0-3 and 4-7): two independent addition chains per sum. */
   for (int64_t v = 0; v < d; ++v) {
     const double *row = rows[v];
-    Q4 acc = QZERO;
-    for (int64_t l = 0; l < L4; l += LANES) { Q4 x = QKEEP(QLD(row + l), msk + l); QADD(acc, x); }
-    double s = QTOT(acc);
-    for (int64_t l = L4; l < L; ++l) s += ok[l] ? row[l] : 0.0;
+    Q4 acc = QZERO, acd = QZERO;
+    if (all)
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QLD(row + l), y = QLD(row + l + 4);
+        QADD(acc, x); QADD(acd, y);
+      }
+    else
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QKEEP(QLD(row + l), msk + l), y = QKEEP(QLD(row + l + 4), msk + l + 4);
+        QADD(acc, x); QADD(acd, y);
+      }
+    double s = QTOT(acc) + QTOT(acd);
+    for (int64_t l = L8; l < L; ++l) s += ok[l] ? row[l] : 0.0;
     const double mu = s / safe;
     mean[v] = mu;
+    if (all) continue;  /* the pair loops subtract the mean as they load: no deviation pass */
     double *dv = dev + v * L;
-    for (int64_t l = 0; l < L4; l += LANES) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
-    for (int64_t l = L4; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
+    for (int64_t l = 0; l < L8; l += 4) QST(dv + l, QKEEP(QSUB1(QLD(row + l), mu), msk + l));
+    for (int64_t l = L8; l < L; ++l) dv[l] = ok[l] ? row[l] - mu : 0.0;
   }
+  /* Deviations x - mean: computed on load from the rows when every path is valid, else read
+     from dev (masked, mean already subtracted; subtracting 0.0 is exact).  The same values
+     either way as the deviation pass stored. */
   for (int64_t k = 0; k < npairs; ++k) {
-    const double *di = dev + I[k] * L, *dj = dev + J[k] * L;
+    const double *di = all ? rows[I[k]] : dev + I[k] * L, *dj = all ? rows[J[k]] : dev + J[k] * L;
+    const double mi = all ? mean[I[k]] : 0.0, mj = all ? mean[J[k]] : 0.0;
     double s11, s21, s12, s22;
     const Q4 zero = QZERO;
     if (I[k] == J[k]) {
-      Q4 a11 = zero, a21 = zero, a22 = zero;
-      for (int64_t l = 0; l < L4; l += LANES) {
-        const Q4 x = QLD(di + l), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
+      Q4 a11 = zero, a21 = zero, a22 = zero, b11 = zero, b21 = zero, b22 = zero;
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QSUB1(QLD(di + l), mi), z11 = QMUL(x, x), z21 = QMUL(z11, x), z22 = QMUL(z21, x);
+        const Q4 u = QSUB1(QLD(di + l + 4), mi), w11 = QMUL(u, u), w21 = QMUL(w11, u), w22 = QMUL(w21, u);
         QADD(a11, z11); QADD(a21, z21); QADD(a22, z22);
+        QADD(b11, w11); QADD(b21, w21); QADD(b22, w22);
       }
-      s11 = QTOT(a11); s21 = QTOT(a21); s22 = QTOT(a22);
-      for (int64_t l = L4; l < L; ++l) {
-        const double x = di[l], z11 = x * x, z21 = z11 * x;
+      s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21); s22 = QTOT(a22) + QTOT(b22);
+      for (int64_t l = L8; l < L; ++l) {
+        const double x = di[l] - mi, z11 = x * x, z21 = z11 * x;
         s11 += z11; s21 += z21; s22 += z21 * x;
       }
       s12 = s21;
     } else {
-      Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero;
-      for (int64_t l = 0; l < L4; l += LANES) {
-        const Q4 x = QLD(di + l), y = QLD(dj + l), z11 = QMUL(x, y), z21 = QMUL(z11, x);
+      Q4 a11 = zero, a21 = zero, a12 = zero, a22 = zero, b11 = zero, b21 = zero, b12 = zero, b22 = zero;
+      for (int64_t l = 0; l < L8; l += SPAN) {
+        const Q4 x = QSUB1(QLD(di + l), mi), y = QSUB1(QLD(dj + l), mj), z11 = QMUL(x, y), z21 = QMUL(z11, x);
         const Q4 z12 = QMUL(z11, y), z22 = QMUL(z21, y);
+        const Q4 u = QSUB1(QLD(di + l + 4), mi), w = QSUB1(QLD(dj + l + 4), mj), w11 = QMUL(u, w);
+        const Q4 w21 = QMUL(w11, u);
+        const Q4 w12 = QMUL(w11, w), w22 = QMUL(w21, w);
         QADD(a11, z11); QADD(a21, z21); QADD(a12, z12); QADD(a22, z22);
+        QADD(b11, w11); QADD(b21, w21); QADD(b12, w12); QADD(b22, w22);
       }
-      s11 = QTOT(a11); s21 = QTOT(a21); s12 = QTOT(a12); s22 = QTOT(a22);
-      for (int64_t l = L4; l < L; ++l) {
-        const double x = di[l], y = dj[l], z11 = x * y, z21 = z11 * x;
+      s11 = QTOT(a11) + QTOT(b11); s21 = QTOT(a21) + QTOT(b21);
+      s12 = QTOT(a12) + QTOT(b12); s22 = QTOT(a22) + QTOT(b22);
+      for (int64_t l = L8; l < L; ++l) {
+        const double x = di[l] - mi, y = dj[l] - mj, z11 = x * y, z21 = z11 * x;
         s11 += z11; s21 += z21; s12 += z11 * y; s22 += z21 * y;
       }
     }
@@ -410,7 +622,6 @@ static QATTR void QNAME(int64_t L, int64_t d, const double *const *rows, const u
     M[3 * mstride + k] = s22;
   }
 }
-
 """
 
 
@@ -450,7 +661,8 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
     the statement storing value ``v`` as element ``k`` of output ``i``; inputs with
     ``per_path[i]`` vary per path.  Every instruction whose operands do not vary per
     path (parameters, time, step size: e.g. ``1/J`` or ``sqrt(h)``) goes to the
-    prelude, evaluated once per step instead of once per path.  Values are named per
+    prelude, evaluated once per step instead of once per path, and a per-path value divided
+    by a path-independent one becomes a multiply by its reciprocal (taken in the prelude).  Values are named per
     instruction (SSA), so the compiler allocates registers freely.
     """
     fun = sx_function(name, inputs, outputs, cse=True)
@@ -467,6 +679,13 @@ def emit_c(name: str, inputs, outputs, read, write, per_path) -> tuple[list[str]
             stores.append(write[ins.where[0]](ins.where[1], work[ins.args[0]][0]))
         elif ins.kind == "const":
             work[ins.slot] = (_c_double(ins.value), False)
+        elif ins.op == ca.OP_DIV and work[ins.args[0]][1] and not work[ins.args[1]][1]:
+            # a per-path value over a path-independent one (x / J): the reciprocal once per
+            # step in the prelude, a multiply per path (a division per path cost more than the
+            # rest of the EM step; x * (1/J) differs from x / J by at most an ulp)
+            pre.append(f"const double r{k} = 1.0 / {work[ins.args[1]][0]};")
+            body.append(f"const double v{k} = ({work[ins.args[0]][0]} * r{k});")
+            work[ins.slot] = (f"v{k}", True)
         elif ins.op in _C_OPS:
             args = [work[i] for i in ins.args]
             varies = any(a[1] for a in args)
@@ -486,6 +705,12 @@ def _source(se, sde) -> str:
     """The whole C source: RNG, the generated step and invariant loops, statistics."""
     n, draws, nu = sde.n, se.xi.numel(), len(sde.invariants)
     x_next = ca.substitute(se.x_next, ca.vec(se.L1), ca.vec(se.L0))
+    m = se.L0.shape[0]
+    if m > 1 and sde.noise_cov.sparsity().is_diag():
+        # A structurally diagonal Q has the diagonal factor sqrt(diag Q) (engines.factor),
+        # so only L's diagonal enters: m products per path instead of a dense m x m product.
+        off = [se.L0[i, j] for j in range(m) for i in range(m) if i != j]
+        x_next = ca.substitute(x_next, ca.vertcat(*off), ca.SX.zeros(len(off)))
     p_sym = sde.param_vector
     Lrow = ca.vec(se.L0.T)  # row-major, as numpy passes it
     step_pre, step_body = emit_c(
@@ -510,8 +735,6 @@ def _source(se, sde) -> str:
         "w": ", ".join(_c_double(v) for v in T.w),
         "f": ", ".join(_c_double(v) for v in T.f),
         "r": _c_double(T.r),
-        "mhi": hex(PCG64_MULTIPLIER >> 64),
-        "mlo": hex(PCG64_MULTIPLIER & ((1 << 64) - 1)),
         "nx": n, "nxi": draws, "nu": nu,
         "stats_fn": _STATS_FN,
         "step_pre": ind.join(step_pre), "step_body": ("\n          ").join(step_body),
@@ -557,6 +780,8 @@ class CKernel:
         lib.mc_raw.restype = None
         lib.mc_normals.argtypes = [_UP, _I64, _DP]
         lib.mc_normals.restype = None
+        lib.mc_normals_flavour.argtypes = [_UP, _I64, _DP, _I64]
+        lib.mc_normals_flavour.restype = ctypes.c_int
         lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
         lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
         lib.mc_step_eval.restype = None
@@ -564,9 +789,14 @@ class CKernel:
         lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
         lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
         lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
+        lib.mc_block_stats_flavour.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _I64]
+        lib.mc_block_stats_flavour.restype = ctypes.c_int
         lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
                                     _VP, _VP, _VP, _VP]
-        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval):
+        for fn in (lib.mc_run, lib.mc_run_portable):
+            fn.argtypes = [_I64, _I64, _I64, _VP, _VP, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _VP]
+        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval, lib.mc_run,
+                   lib.mc_run_portable):
             fn.restype = ctypes.c_int
         p = np.ascontiguousarray(sde.flat_params(values), dtype=float)
         if p.size == 0:
@@ -579,16 +809,27 @@ class CKernel:
             raise MemoryError(f"the C Monte Carlo kernel could not allocate its work buffer in {what}")
 
     def raw(self, state: np.ndarray, count: int) -> np.ndarray:
-        """``count`` raw PCG64 outputs from ``state`` (4 uint64, advanced in place)."""
+        """``count`` raw xoshiro256++ outputs of one request to the block generator ``state``
+        (:data:`casmom.montecarlo.rng.STATE_WORDS` uint64, advanced in place)."""
+        _state_words(state)
         out = np.empty(count, dtype=np.uint64)
         self.lib.mc_raw(state, count, out)
         return out
 
-    def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None) -> np.ndarray:
-        """``count`` ziggurat normals from ``state`` (advanced in place), into ``out`` if given."""
+    #: Code paths of the normal generator: portable x86-64 / any CPU, AVX2, AVX-512.
+    FLAVOURS = ("portable", "avx2", "avx512")
+
+    def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None, *,
+                flavour: str | None = None) -> np.ndarray | None:
+        """``count`` ziggurat normals of one request to ``state`` (advanced in place), into
+        ``out`` if given.  ``flavour`` forces one code path of :data:`FLAVOURS` (for tests;
+        None when this CPU has not got it); default: the fastest this CPU has."""
+        _state_words(state)
         out = np.empty(count) if out is None else out[:count]
-        self.lib.mc_normals(state, count, out)
-        return out
+        if flavour is None:
+            self.lib.mc_normals(state, count, out)
+            return out
+        return None if self.lib.mc_normals_flavour(state, count, out, self.FLAVOURS.index(flavour)) else out
 
     def step_eval(self, X: np.ndarray, xi: np.ndarray, t: float, h: float) -> np.ndarray:
         """One step from ``X (n, P)`` with the draws ``xi (n_draws, P)`` (for tests)."""
@@ -616,17 +857,46 @@ class CKernel:
             U = V.ctypes.data + 8 * self.n * P  # rows n.. of V
             self.lib.mc_invariants(P, X.ctypes.data, self.p.ctypes.data, U)
 
-    def block_moments_into(self, V, valid, pairs, count, mean, M) -> None:
+    def block_moments_into(self, V, valid, pairs, count, mean, M, *, flavour: str | None = None) -> bool:
         """Per-block moments of ``V (d, nb, L)`` over ``valid (nb, L)`` into ``count (nb,)``,
-        ``mean (nb, d)``, ``M (4, nb, npairs)`` (all C-contiguous)."""
+        ``mean (nb, d)``, ``M (4, nb, npairs)`` (all C-contiguous).  ``flavour`` ``'sse2'`` or
+        ``'avx'`` forces one code path (for tests; returns False when this CPU lacks it)."""
         d, nb, L = V.shape
         _contiguous(V, valid, count, mean, M, pairs.I, pairs.J)
         if pairs.I.dtype != np.int64 or valid.dtype != np.bool_:
             raise TypeError("block_moments_into: pair indices must be int64 and valid a bool array")
-        code = self.lib.mc_block_stats(nb, L, d, V.ctypes.data, valid.ctypes.data, pairs.I.size,
-                                       pairs.I.ctypes.data, pairs.J.ctypes.data,
-                                       count.ctypes.data, mean.ctypes.data, M.ctypes.data)
+        which = {None: -1, "sse2": 0, "avx": 1}[flavour]
+        code = self.lib.mc_block_stats_flavour(nb, L, d, V.ctypes.data, valid.ctypes.data, pairs.I.size,
+                                               pairs.I.ctypes.data, pairs.J.ctypes.data,
+                                               count.ctypes.data, mean.ctypes.data, M.ctypes.data, which)
+        if code == 2:
+            return False
         self._ok(code, "mc_block_stats")
+        return True
+
+    def run_grid(self, X, states, alive, pairs, t, steps, count, mean, M, *, portable: bool = False) -> np.ndarray:
+        """The whole output grid ``t (nt,)`` (``steps (nt-1,)`` per interval) in one kernel call,
+        block by block: the numbers of ``nt - 1`` :meth:`recorder` calls.  Fills ``count (nt, nb)``,
+        ``mean (nt, nb, d)``, ``M (nt, 4, nb, npairs)``; returns the paths newly found
+        non-finite at each output time ``(nt,)``.  ``portable`` forces the baseline x86-64
+        code (no AVX2 clone; the same numbers, for tests)."""
+        _, nb, L = X.shape
+        t = np.ascontiguousarray(t, dtype=float)
+        steps = np.ascontiguousarray(steps, dtype=np.int64)
+        nt = t.size
+        _contiguous(X, states, alive, count, mean, M, pairs.I, pairs.J)
+        d = self.n + self.nu
+        shapes = (alive.shape, alive.dtype, count.shape, mean.shape, M.shape, steps.shape)
+        if shapes != ((nb, L), np.bool_, (nt, nb), (nt, nb, d), (nt, 4, nb, pairs.I.size), (nt - 1,)):
+            raise ValueError("internal error: run_grid arrays do not match the paths")
+        dead = np.zeros(nt, dtype=np.int64)
+        fn = self.lib.mc_run_portable if portable else self.lib.mc_run
+        code = fn(nb, L, nt, steps.ctypes.data, t.ctypes.data, X.ctypes.data, states.ctypes.data,
+                  self.p.ctypes.data, self.L.ctypes.data, alive.ctypes.data, pairs.I.size,
+                  pairs.I.ctypes.data, pairs.J.ctypes.data, count.ctypes.data, mean.ctypes.data,
+                  M.ctypes.data, dead.ctypes.data)
+        self._ok(code, "mc_run")
+        return dead
 
     def recorder(self, X, states, alive, pairs, count, mean, M):
         """A function ``run(k, nsteps, t0, h) -> retired`` that advances ``X (n, nb, L)`` by
@@ -664,6 +934,11 @@ class CKernel:
 
         run.owners = (X, states, alive, count, mean, M, pairs, dead)  # keep the addresses valid
         return run
+
+def _state_words(state: np.ndarray) -> None:
+    if state.dtype != np.uint64 or state.shape != (STATE_WORDS,) or not state.flags.c_contiguous:
+        raise ValueError(f"internal error: a block generator state is {STATE_WORDS} contiguous uint64 words")
+
 
 def _contiguous(*arrays) -> None:
     # Raw addresses are only safe on C-contiguous buffers; a view here is a bug, not user error.

@@ -214,7 +214,7 @@ class Report:
         eqs = meta.get("equations", {})
         if eqs:
             rows = [
-                (f"`{k}`", v.get("closure"), v.get("degree"), v.get("rule"), v.get("exact")) for k, v in eqs.items()
+                (f"`{k}`", v.get("rhs_closure"), v.get("degree"), v.get("rule"), v.get("value_exact")) for k, v in eqs.items()
             ]
             self.table(
                 ["equation", "closed as", "integrand degree", "rule", "propagated value exact"],
