@@ -72,7 +72,7 @@ def test_estimate_is_the_difference_to_the_refinement_solved_separately():
     np.testing.assert_allclose(sol.error.cov, np.abs(b.cov - a.cov), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(sol.error.invariants["H2"].var, np.abs(b.invariants["H2"].var - a.invariants["H2"].var),
                                rtol=1e-9, atol=1e-15)
-    assert s3.equations[s3.names.index("K.mean")].exact
+    assert s3.equations[s3.names.index("K.mean")].value_exact
     assert not np.any(sol.error.invariants["K"].mean)
     assert sol.error is not None and sol.error.cov.shape == sol.cov.shape and sol.error.mean.shape == sol.mean.shape
 

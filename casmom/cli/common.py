@@ -11,6 +11,7 @@ that are not whole numbers are one-line errors with exit status 2, before any wo
 from __future__ import annotations
 
 import argparse
+import textwrap
 import importlib.util
 import math
 import os
@@ -67,6 +68,10 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default in (None, False, [], argparse.SUPPRESS) or "default:" in (action.help or ""):
             return action.help
         return super()._get_help_string(action)
+
+    def _split_lines(self, text, width):
+        # never break inside a hyphenated name ('spherical-radial'): a reader copies it from the help
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
 
 
 class CliError(ValueError):
