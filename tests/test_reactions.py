@@ -424,3 +424,27 @@ def test_raw_moments_from_central_ones():
     gauss = casmom.propagate(net.cme(), t, mean0=[0.0], cov0=0.0)
     with pytest.raises(ValueError, match="CumulantClosure"):
         gauss.raw_moment((3,))
+
+
+def test_cumulant_system_from_a_non_gaussian_initial_state():
+    """Birth-death from X(0) ~ Poisson(5): the law stays Poisson with mean
+    lambda(t) = 10 + (5 - 10) e^-t (k = 10, g = 1), so mean, variance and third central moment
+    all equal lambda(t); a Gaussian start (third moment 0) does not have that third moment."""
+    net = _birth_death()
+    t = np.linspace(0.0, 3.0, 7)
+    lam = 10.0 + (5.0 - 10.0) * np.exp(-t)
+    base = casmom.make_system(net.cme(), casmom.closures.CumulantClosure(4, higher_moments=True))
+    solver = casmom.Cvodes(rtol=1e-10, atol=1e-12)
+    for system in (base.with_initial_moments(cumulants={"X^3": 5.0, "X^4": 5.0}),
+                   base.with_initial_moments(central={(3,): 5.0, "central[X^4]": 5.0 + 3 * 25.0})):
+        sol = casmom.propagate(system, t, mean0=[5.0], cov0=5.0, solver=solver, error_estimate=False)
+        np.testing.assert_allclose(sol.mean[:, 0], lam, rtol=1e-7)
+        np.testing.assert_allclose(sol.cov[:, 0, 0], lam, rtol=1e-7)
+        np.testing.assert_allclose(sol.meta["higher_moments"]["central[X^3]"], lam, rtol=1e-7)
+        assert "initial_higher_moments" in system.describe()
+    gauss = casmom.propagate(base, t, mean0=[5.0], cov0=5.0, solver=solver, error_estimate=False)
+    assert gauss.meta["higher_moments"]["central[X^3]"][0] == 0.0
+    with pytest.raises(ValueError, match="not a tracked moment"):
+        base.with_initial_moments(central={"X^7": 1.0})
+    with pytest.raises(ValueError, match="one of the two"):
+        base.with_initial_moments()

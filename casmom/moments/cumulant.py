@@ -11,6 +11,7 @@ Gaussian initial values -- and the invariants' higher moments.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from functools import cached_property
 
@@ -32,7 +33,7 @@ from ..algebra.hierarchy import (
 from ..closures.base import ClosedExpectation
 from ..closures.cumulant import FITS_NON_POLYNOMIAL, CumulantClosure, NeglectCloser, second_order_indices
 from ..generator import generator
-from .system import MomentSystem
+from .system import MomentSystem, SolveCache
 
 __all__ = ["CumulantSystem"]
 
@@ -48,6 +49,9 @@ class CumulantSystem(MomentSystem):
     :meth:`extra_outputs` (third and fourth central moments, skewness and kurtosis of each
     invariant) and :meth:`higher_moments`.
     """
+
+    #: The non-Gaussian initial moments given to :meth:`with_initial_moments` (None: Gaussian start).
+    initial_state_note: dict | None = None
 
     def __init__(self, sde, closure: CumulantClosure, *, check_invariants: bool = True):
         super().__init__(sde, closure, check_invariants=check_invariants)
@@ -198,48 +202,60 @@ class CumulantSystem(MomentSystem):
             out[name] = {**out[name], **view} if name in out else view
         return out
 
-    def initial_moments(self, mean0, cov0, *, central=None, cumulants=None, params=None) -> np.ndarray:
-        r"""The packed initial moments $m_0$ of a non-Gaussian initial state given by its mean,
-        covariance and central moments (or cumulants) of orders $3..K$.
+    def with_initial_moments(self, *, central=None, cumulants=None) -> CumulantSystem:
+        r"""This system, started from a non-Gaussian initial state: the mean and covariance
+        still come from `mean0`, `cov0` (of `casmom.propagate`), the central moments of orders
+        $3..K$ from `central` or `cumulants`.
 
         Parameters
         ----------
-        mean0, cov0
-            As for `casmom.propagate`.
         central, cumulants
             Mappings from a monomial -- a multi-index tuple, or a label such as `'X^2*Y'` or
             `'central[X^2*Y]'` -- to its central moment $\mathbb{E}[(X-\mu)^\alpha]$ or its
-            cumulant $\kappa_\alpha$, for $3 \le |\alpha| \le K$ (one of the two). A central
-            moment not given is the Gaussian one (Isserlis); a cumulant not given is zero.
-        params
-            Parameter values (for invariants that depend on them).
+            cumulant $\kappa_\alpha$, $3 \le |\alpha| \le K$ (one of the two). A central moment
+            not given is the Gaussian one (Isserlis); a cumulant not given is zero (so the
+            central moments are $\mathbb{E}[(X-\mu)^\alpha] = \sum_\pi \prod_{B\in\pi} \kappa_B$
+            with $\kappa_2 = \Sigma_0$).
 
         Returns
         -------
-        numpy.ndarray
-            $m_0$, with each invariant's $\mathbb{E}[U]$, $\operatorname{Var} U$ closed by this
-            system's own neglect from the given moments; pass it as `propagate(..., m0=m0)`.
+        CumulantSystem
+            A system sharing this one's equations, whose `initial` map returns the given
+            moments; each invariant's initial $\mathbb{E}[U]$, $\operatorname{Var} U$ is closed
+            by this system's own neglect from them. Use it as any system:
+            `casmom.propagate(system.with_initial_moments(cumulants={'X^3': 5.0}), t, mean0=..., cov0=...)`.
         """
-        if central is not None and cumulants is not None:
-            raise ValueError("initial_moments: give central moments or cumulants, not both")
-        values = self.sde.resolve_params(params)
-        pvec = self.sde.flat_params(values)
-        mean0, cov0 = self.sde.initial_state(mean0, cov0)
-        m0 = np.array(self.initial(mean0, cov0, pvec)).ravel()
-        given = self._by_index(central if central is not None else cumulants or {})
+        if (central is None) == (cumulants is None):
+            raise ValueError("with_initial_moments: give central moments or cumulants (one of the two)")
+        given = self._by_index(central if central is not None else cumulants)
+        mean0, cov0 = ca.SX.sym("mean0", self.n), ca.SX.sym("cov0", self.n, self.n)
+        p = self.sde.param_vector
+        cov0s = 0.5 * (cov0 + cov0.T)
+        m = self.initial(mean0, cov0, p)
         if cumulants is not None:
-            kappa = {a: cov0[i, j] for a, (i, j) in second_order_indices(self.n)} | given
+            kappa = {a: cov0s[i, j] for a, (i, j) in second_order_indices(self.n)} | given
             memo: dict = {}
-            given = {a: float(moments_from_cumulants(kappa, a, memo)) for a in self._high}
+            given = {a: moments_from_cumulants(kappa, a, memo) for a in self._high}
         off = self._high_offset
+        entries = [m[k] for k in range(self.size)]
         for k, a in enumerate(self._high):
             if a in given:
-                m0[off + k] = given[a]
+                entries[off + k] = ca.SX(given[a])
+        m = ca.vertcat(*entries)
         if self.invariant_names:  # E[U], Var U from the moments just set, by this system's neglect
-            m0[off - 2 * len(self.invariant_names):off] = np.array(self._invariant_map(m0, pvec)).ravel()
-        if not np.all(np.isfinite(m0)):
-            raise ValueError(f"initial_moments: the moments given make m0 non-finite: {m0}")
-        return m0
+            inv = self._invariant_map(m, p)
+            entries = [m[k] for k in range(self.size)]
+            base = off - 2 * len(self.invariant_names)
+            for k in range(2 * len(self.invariant_names)):
+                entries[base + k] = inv[k]
+            m = ca.vertcat(*entries)
+        new = copy.copy(self)
+        new.initial = ca.Function("initial", [mean0, cov0, p], [m], ["mean0", "cov0", "p"], ["m0"])
+        new.cache = SolveCache()  # integrators and the start function are built from `initial`
+        new.initial_state_note = {"central" if central is not None else "cumulants":
+                                  {monomial_label(a, self.sde.state_names): float(v) for a, v in
+                                   self._by_index(central if central is not None else cumulants).items()}}
+        return new
 
     def _by_index(self, moments) -> dict[MultiIndex, float]:
         """``{multi-index: value}`` from keys that are multi-indices or monomial labels."""
@@ -298,6 +314,8 @@ class CumulantSystem(MomentSystem):
         out["order"] = self.closure.order
         out["tracked"] = "central moments of orders 2..K about the tracked mean"
         out["invariant_outputs"] = self._invariant_provenance
+        if self.initial_state_note is not None:
+            out["initial_higher_moments"] = self.initial_state_note
         return out
 
     def __repr__(self) -> str:
