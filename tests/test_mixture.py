@@ -78,6 +78,19 @@ def test_linear_sde_mixture_is_exact_for_any_splits():
     assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
 
 
+def test_merging_preserves_moments_on_linear_sde():
+    """Merges are moment-preserving (law of total covariance), so on OU the mixture stays
+    exact while components are split and merged again (merge=5: almost any pair merges)."""
+    sde = ornstein_uhlenbeck(2, A=A_OU)
+    t = np.linspace(0, 3, 16)
+    m0, S0 = np.array([1.0, 0.5]), np.array([[0.5, 0.1], [0.1, 0.3]])
+    sol = casmom.propagate(sde, t, mean0=m0, cov0=S0,
+                           closure=casmom.Mixture(threshold=1e-300, max_components=9, merge=5.0))
+    assert (sol.components.parent == -2).any()  # merges did happen
+    mean, cov = linear_moments(A_OU, np.eye(2), np.eye(2), m0, S0, t)
+    assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
+
+
 def test_user_mixture_initial_state_on_linear_sde():
     """A non-Gaussian initial state (two components): exact moments from the mixture's mean and
     covariance (law of total covariance), tests/exact.py; components keep their weights."""
