@@ -37,7 +37,6 @@ import casmom  # noqa: E402
 from casmom.models import get_case, rigid_body, two_body  # noqa: E402
 from casmom.models.rigid_body import PAPER_CASE  # noqa: E402
 
-
 #: the mixture's solver: compiled right-hand side (built once, cached on disk; the build is not
 #: timed), tolerances far below the closure's error
 SOLVER = casmom.Cvodes(rtol=1e-7, atol=1e-13, compiled=True)
@@ -58,25 +57,53 @@ def oscillator(kind: str) -> casmom.SDE:
         mu = ca.SX.sym("mu")
         acc = mu * (1 - x[0] ** 2) * x[1] - x[0] + 0 * c
         params.append(casmom.Param("mu", mu, 0.5))
-    return casmom.SDE(state=x, drift=ca.vertcat(x[1], acc), diffusion=ca.vertcat(0, 1), noise_cov=q,
-                      params=tuple(params), state_names=("x1", "x2"), name=kind)
+    return casmom.SDE(
+        state=x,
+        drift=ca.vertcat(x[1], acc),
+        diffusion=ca.vertcat(0, 1),
+        noise_cov=q,
+        params=tuple(params),
+        state_names=("x1", "x2"),
+        name=kind,
+    )
 
 
 def cases():
-    osc = dict(t=np.linspace(0, 20, 201), report=[5, 10, 15, 20], dt=0.01,
-               mixture=casmom.Mixture(max_components=64, threshold=0.05))
-    wide = dict(osc, mixture=casmom.Mixture(max_components=200, threshold=0.02, split=5))
+    osc = dict(
+        t=np.linspace(0, 20, 201),
+        report=[5, 10, 15, 20],
+        dt=0.01,
+        mixture=casmom.Mixture(max_components=64, threshold=0.05, horizon=2.0),
+    )
+    # diffusion-dominated: a large budget, recycled by merging near-duplicates
+    wide = dict(osc, mixture=casmom.Mixture(max_components=1000, threshold=0.01, split=5, merge=0.3))
     out = {"duffing": dict(sde=lambda: oscillator("duffing"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc)}
-    out["pendulum"] = dict(sde=lambda: oscillator("pendulum"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **wide)
-    out["vanderpol"] = dict(sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **wide)
+    out["pendulum"] = dict(
+        sde=lambda: oscillator("pendulum"),
+        mean0=np.array([2.0, 0.0]),
+        cov0=0.1 * np.eye(2),
+        **dict(wide, mixture=casmom.Mixture(max_components=1000, threshold=0.005, split=5, merge=0.3)),
+    )
+    out["vanderpol"] = dict(
+        sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **wide
+    )
     out["rigid-body-q10"] = dict(
-        sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]), mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"],
-        t=np.linspace(0, 100, 1001), report=[25, 50, 100], dt=0.05,
+        sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]),
+        mean0=PAPER_CASE["mean0"],
+        cov0=PAPER_CASE["cov0"],
+        t=np.linspace(0, 100, 1001),
+        report=[25, 50, 100],
+        dt=0.05,
         mixture=casmom.Mixture(max_components=100, threshold=0.01, check_every=10),
     )
     tb = get_case("two-body")
     out["two-body"] = dict(
-        sde=two_body, mean0=tb.mean0, cov0=tb.cov0, t=np.arange(0, 201) * 0.05, report=[5, 10], dt=tb.mc_dt,
+        sde=two_body,
+        mean0=tb.mean0,
+        cov0=tb.cov0,
+        t=np.arange(0, 201) * 0.05,
+        report=[5, 10],
+        dt=tb.mc_dt,
         mixture=casmom.Mixture(max_components=1000, threshold=0.01, split=5, check_every=4, rule="sr3"),
     )
     return out
@@ -104,22 +131,46 @@ def run_case(name, spec, samples, seed):
         m = casmom.propagate(msys, t, mean0=spec["mean0"], cov0=spec["cov0"], solver=solver)
         t_mix = time.perf_counter() - t0
         t0 = time.perf_counter()
-        mc = casmom.monte_carlo(sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed, dt=spec["dt"])
+        mc = casmom.monte_carlo(
+            sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed, dt=spec["dt"]
+        )
         t_mc = time.perf_counter() - t0
-        mc2 = casmom.monte_carlo(sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed + 1,
-                                 dt=spec["dt"] / 2)
+        mc2 = casmom.monte_carlo(
+            sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed + 1, dt=spec["dt"] / 2
+        )
     rows = []
     for tr in spec["report"]:
         k = int(np.argmin(np.abs(t - tr)))
         gv, gm, gi = errors(g, mc, k)
         mv, mm, mi = errors(m, mc, k)
         se = np.max(np.diag(mc.cov_se[k]) / np.diag(mc.cov[k]))
-        halving = np.max(np.abs(np.diag(mc2.cov[k]) - np.diag(mc.cov[k])) / np.hypot(np.diag(mc.cov_se[k]), np.diag(mc2.cov_se[k])))
-        rows.append(dict(t=float(t[k]), gauss_var=gv, gauss_mean_sd=gm, mix_var=mv, mix_mean_sd=mm, gauss_inv=gi,
-                         mix_inv=mi, mc_var_rel_se=float(se), halving_z=float(halving),
-                         components=int(m.components.count[k])))
-    return dict(case=name, samples=samples, mixture=mix_opts.describe(), solver=str(solver), mixture_seconds=t_mix, mc_seconds=t_mc,
-                splits=m.meta["mixture"]["splits"], rows=rows)
+        halving = np.max(
+            np.abs(np.diag(mc2.cov[k]) - np.diag(mc.cov[k])) / np.hypot(np.diag(mc.cov_se[k]), np.diag(mc2.cov_se[k]))
+        )
+        rows.append(
+            dict(
+                t=float(t[k]),
+                gauss_var=gv,
+                gauss_mean_sd=gm,
+                mix_var=mv,
+                mix_mean_sd=mm,
+                gauss_inv=gi,
+                mix_inv=mi,
+                mc_var_rel_se=float(se),
+                halving_z=float(halving),
+                components=int(m.components.count[k]),
+            )
+        )
+    return dict(
+        case=name,
+        samples=samples,
+        mixture=mix_opts.describe(),
+        solver=str(solver),
+        mixture_seconds=t_mix,
+        mc_seconds=t_mc,
+        splits=m.meta["mixture"]["splits"],
+        rows=rows,
+    )
 
 
 def main(argv=None):
@@ -133,14 +184,22 @@ def main(argv=None):
     for name in a.cases:
         r = run_case(name, specs[name], a.samples, a.seed)
         results.append(r)
-        print(f"\n{name}: mixture {r['mixture_seconds']:.2f} s ({r['splits']} split times), Monte Carlo "
-              f"{a.samples} paths {r['mc_seconds']:.2f} s (ratio {r['mc_seconds'] / r['mixture_seconds']:.1f}x)")
-        print("   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  invariants var% (gauss -> mix)")
+        print(
+            f"\n{name}: mixture {r['mixture_seconds']:.2f} s ({r['splits']} split times), Monte Carlo "
+            f"{a.samples} paths {r['mc_seconds']:.2f} s (ratio {r['mc_seconds'] / r['mixture_seconds']:.1f}x)"
+        )
+        print(
+            "   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  invariants var% (gauss -> mix)"
+        )
         for row in r["rows"]:
-            inv = ", ".join(f"{u}: {100 * row['gauss_inv'][u]:+.1f} -> {100 * row['mix_inv'][u]:+.1f}" for u in row["mix_inv"])
-            print(f"{row['t']:6.1f} {row['components']:5d} {100 * row['gauss_var']:10.1f} {100 * row['mix_var']:9.2f} "
-                  f"{row['gauss_mean_sd']:13.3f} {row['mix_mean_sd']:12.3f} {100 * row['mc_var_rel_se']:10.2f} "
-                  f"{row['halving_z']:12.2f}  {inv}")
+            inv = ", ".join(
+                f"{u}: {100 * row['gauss_inv'][u]:+.1f} -> {100 * row['mix_inv'][u]:+.1f}" for u in row["mix_inv"]
+            )
+            print(
+                f"{row['t']:6.1f} {row['components']:5d} {100 * row['gauss_var']:10.1f} {100 * row['mix_var']:9.2f} "
+                f"{row['gauss_mean_sd']:13.3f} {row['mix_mean_sd']:12.3f} {100 * row['mc_var_rel_se']:10.2f} "
+                f"{row['halving_z']:12.2f}  {inv}"
+            )
     write_result("mixture_" + "_".join(a.cases), {"results": results, "machine": machine_info()})
 
 

@@ -113,7 +113,8 @@ def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, gri
         Pk = Pk + 1e-300 * np.eye(2)
         d = pts - mk
         sol_ = np.linalg.solve(Pk, d.T).T
-        dens += wk * np.exp(-0.5 * np.einsum("ij,ij->i", d, sol_)) / (2 * np.pi * np.sqrt(max(np.linalg.det(Pk), 1e-300)))
+        norm = 2 * np.pi * np.sqrt(max(np.linalg.det(Pk), 1e-300))
+        dens += wk * np.exp(-0.5 * np.einsum("ij,ij->i", d, sol_)) / norm
     arts = []
     names = sol.state_names or tuple(f"x{q}" for q in range(n))
     if mc is not None:

@@ -22,14 +22,24 @@ A_OU = np.array([[0.0, 1.0], [-1.0, -0.3]])
 
 def duffing(eps=1.0, c=0.1, q=0.05):
     x = ca.SX.sym("x", 2)
-    return casmom.SDE(state=x, drift=ca.vertcat(x[1], -x[0] - eps * x[0] ** 3 - c * x[1]),
-                      diffusion=ca.vertcat(0, 1), noise_cov=ca.DM(q), name="duffing")
+    return casmom.SDE(
+        state=x,
+        drift=ca.vertcat(x[1], -x[0] - eps * x[0] ** 3 - c * x[1]),
+        diffusion=ca.vertcat(0, 1),
+        noise_cov=ca.DM(q),
+        name="duffing",
+    )
 
 
 def vanderpol(mu=0.5, q=0.05):
     x = ca.SX.sym("x", 2)
-    return casmom.SDE(state=x, drift=ca.vertcat(x[1], mu * (1 - x[0] ** 2) * x[1] - x[0]),
-                      diffusion=ca.vertcat(0, 1), noise_cov=ca.DM(q), name="vanderpol")
+    return casmom.SDE(
+        state=x,
+        drift=ca.vertcat(x[1], mu * (1 - x[0] ** 2) * x[1] - x[0]),
+        diffusion=ca.vertcat(0, 1),
+        noise_cov=ca.DM(q),
+        name="vanderpol",
+    )
 
 
 # -- the split library -------------------------------------------------------------------------
@@ -84,8 +94,9 @@ def test_merging_preserves_moments_on_linear_sde():
     sde = ornstein_uhlenbeck(2, A=A_OU)
     t = np.linspace(0, 3, 16)
     m0, S0 = np.array([1.0, 0.5]), np.array([[0.5, 0.1], [0.1, 0.3]])
-    sol = casmom.propagate(sde, t, mean0=m0, cov0=S0,
-                           closure=casmom.Mixture(threshold=1e-300, max_components=9, merge=5.0))
+    sol = casmom.propagate(
+        sde, t, mean0=m0, cov0=S0, closure=casmom.Mixture(threshold=1e-300, max_components=9, merge=5.0)
+    )
     assert (sol.components.parent == -2).any()  # merges did happen
     mean, cov = linear_moments(A_OU, np.eye(2), np.eye(2), m0, S0, t)
     assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
@@ -115,8 +126,13 @@ def test_initial_split_preserves_moments_and_invariants():
     t = np.linspace(0, 0.2, 3)
     cov0 = np.diag([4e-4, 1e-4, 2e-4])
     g = casmom.propagate(sde, t, mean0=PAPER_CASE["mean0"], cov0=cov0)
-    m = casmom.propagate(sde, t, mean0=PAPER_CASE["mean0"], cov0=cov0,
-                         closure=casmom.Mixture(threshold=1e-300, max_components=9, initial_splits=2))
+    m = casmom.propagate(
+        sde,
+        t,
+        mean0=PAPER_CASE["mean0"],
+        cov0=cov0,
+        closure=casmom.Mixture(threshold=1e-300, max_components=9, initial_splits=2),
+    )
     assert m.components.count[0] == 9
     assert np.allclose(m.mean[0], g.mean[0], rtol=1e-12) and np.allclose(m.cov[0], g.cov[0], rtol=1e-10, atol=1e-18)
     for u in ("K", "H2"):
@@ -159,8 +175,9 @@ def test_entropy_test_blind_to_constant_divergence_but_not_van_der_pol():
 def test_json_and_npz_round_trip(tmp_path):
     sde = duffing()
     t = np.linspace(0, 2, 6)
-    sol = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2),
-                           closure="mixture:max_components=7,threshold=0.01")
+    sol = casmom.propagate(
+        sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure="mixture:max_components=7,threshold=0.01"
+    )
     c = sol.components
     assert c.mean.shape[:2] == (c.weight.size, t.size) and c.weight.size > 1
     assert np.isnan(c.mean[:, -1, 0]).any()  # split parents are gone at the end

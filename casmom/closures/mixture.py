@@ -99,7 +99,9 @@ class Mixture(Closure):
         if self.direction not in _DIRECTIONS:
             raise ValueError(f"Mixture(direction=...) must be one of {_DIRECTIONS}, got {self.direction!r}")
         if self.horizon is not None and not (isinstance(self.horizon, (int, float)) and self.horizon > 0):
-            raise ValueError(f"Mixture(horizon=...) must be a time > 0 or None (the test interval), got {self.horizon!r}")
+            raise ValueError(
+                f"Mixture(horizon=...) must be a time > 0 or None (the test interval), got {self.horizon!r}"
+            )
         if self.merge is not None and not (isinstance(self.merge, (int, float)) and self.merge > 0):
             raise ValueError(f"Mixture(merge=...) must be a number > 0 or None (never merge), got {self.merge!r}")
 

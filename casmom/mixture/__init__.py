@@ -16,4 +16,6 @@ from .splits import UnivariateSplit as UnivariateSplit
 from .splits import split_gaussian as split_gaussian
 from .state import GaussianMixture as GaussianMixture
 
-__all__ = ["Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian", "propagate_mixture", "wants_mixture"]
+__all__ = [
+    "Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian", "propagate_mixture", "wants_mixture",
+]

@@ -68,7 +68,9 @@ def propagate_mixture(system, t, *, mean0, cov0, params=None, solver) -> Solutio
     sde.check_noise_cov(values, float(t[0]))
     if isinstance(mean0, GaussianMixture):
         if cov0 is not None:
-            raise ValueError("propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its covariances)")
+            raise ValueError(
+                "propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its covariances)"
+            )
         init = mean0
         if init.n != system.n:
             raise ValueError(f"GaussianMixture has n = {init.n} states; {sde.name!r} has {system.n}")
@@ -90,7 +92,8 @@ class _Run:
         self.base = self.n + self.n * (self.n + 1) // 2
         self.n_inv = len(system.invariant_names)
         self.cvodes = solver.options()
-        self.flow = FlowProbe(system, self.cvodes) if (opts.test == "curvature" or opts.direction == "curvature") else None
+        needs_flow = opts.test == "curvature" or opts.direction == "curvature"
+        self.flow = FlowProbe(system, self.cvodes) if needs_flow else None
         self.entropy = EntropyProbe(system) if opts.test == "entropy" else None
         self.weight: list[float] = []
         self.born: list[float] = []
@@ -270,8 +273,10 @@ class _Run:
         d = mean[iu] - mean[ju]
         scale = np.einsum("kii->k", S)[:, None, None]
         Sn = S / scale + 1e-12 * np.eye(self.n)
-        dist = np.sqrt(np.maximum(np.einsum("ki,ki->k", d, np.linalg.solve(Sn, d[..., None])[..., 0]) / scale[:, 0, 0], 0))
-        rel = np.linalg.norm((cov[iu] - cov[ju]).reshape(len(iu), -1), axis=1) / np.linalg.norm(S.reshape(len(iu), -1), axis=1)
+        quad = np.einsum("ki,ki->k", d, np.linalg.solve(Sn, d[..., None])[..., 0]) / scale[:, 0, 0]
+        dist = np.sqrt(np.maximum(quad, 0.0))
+        diff = np.linalg.norm((cov[iu] - cov[ju]).reshape(len(iu), -1), axis=1)
+        rel = diff / np.linalg.norm(S.reshape(len(iu), -1), axis=1)
         close = np.flatnonzero((dist < tol) & (rel < tol))
         if close.size == 0:
             return
