@@ -189,7 +189,8 @@ def main(argv=None):
             f"{a.samples} paths {r['mc_seconds']:.2f} s (ratio {r['mc_seconds'] / r['mixture_seconds']:.1f}x)"
         )
         print(
-            "   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  invariants var% (gauss -> mix)"
+            "   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  "
+            "invariants var% (gauss -> mix)"
         )
         for row in r["rows"]:
             inv = ", ".join(
