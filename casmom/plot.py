@@ -88,7 +88,8 @@ def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, gri
     ``t``: ``p(x_i, x_j) = sum_k w_k N((x_i, x_j); (mu_k)_{ij}, (P_k)_{ij,ij})`` (the marginal of a
     Gaussian mixture is the mixture of the marginals), as filled contours, with the component
     means as dots and, with ``mc`` (a Monte Carlo result with ``keep_paths=True``), up to
-    ``max_points`` sampled states as a scatter beneath.  Returns the list of artists."""
+    ``max_points`` sampled states as a scatter beneath; ``levels`` contours equally spaced
+    between 0 and the density's maximum (both excluded).  Returns the list of artists."""
     comps = sol.components
     if comps is None:
         raise ValueError("plot_mixture_density needs a mixture solution (closure='mixture'); sol.components is None")
@@ -102,19 +103,20 @@ def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, gri
     w = comps.weight[alive]
     mu = comps.mean[alive, k][:, [i, j]]
     P = comps.cov[alive, k][:, [i, j]][:, :, [i, j]]
-    sd = np.sqrt(np.diag(sol.cov[k])[[i, j]])
-    lo = np.minimum(mu.min(axis=0), sol.mean[k, [i, j]]) - 3.5 * sd
-    hi = np.maximum(mu.max(axis=0), sol.mean[k, [i, j]]) + 3.5 * sd
+    sdk = np.sqrt(np.maximum(np.diagonal(P, axis1=1, axis2=2), 0.0))
+    lo = (mu - 3.0 * sdk).min(axis=0)
+    hi = (mu + 3.0 * sdk).max(axis=0)
     xs, ys = np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid)
     X, Y = np.meshgrid(xs, ys)
     pts = np.stack([X.ravel(), Y.ravel()], axis=1)
     dens = np.zeros(pts.shape[0])
+    scale = np.maximum(hi - lo, 1e-300)
     for wk, mk, Pk in zip(w, mu, P, strict=True):
-        Pk = Pk + 1e-300 * np.eye(2)
-        d = pts - mk
-        sol_ = np.linalg.solve(Pk, d.T).T
-        norm = 2 * np.pi * np.sqrt(max(np.linalg.det(Pk), 1e-300))
-        dens += wk * np.exp(-0.5 * np.einsum("ij,ij->i", d, sol_)) / norm
+        # Cholesky of the marginal covariance in the plot's scaled coordinates: the quadratic
+        # form is a sum of squares (never negative by rounding), the determinant its diagonal
+        Lk = np.linalg.cholesky(Pk / np.outer(scale, scale) + 1e-12 * np.eye(2))
+        z = np.linalg.solve(Lk, ((pts - mk) / scale).T)
+        dens += wk * np.exp(-0.5 * np.sum(z**2, axis=0)) / (2 * np.pi * np.prod(np.diag(Lk)) * np.prod(scale))
     arts = []
     names = sol.state_names or tuple(f"x{q}" for q in range(n))
     if mc is not None:
@@ -124,7 +126,10 @@ def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, gri
         km = int(np.argmin(np.abs(mc.t - sol.t[k])))
         s = paths[km][:max_points]
         arts.append(ax.scatter(s[:, i], s[:, j], s=2, c="0.45", alpha=0.35, label=f"Monte Carlo ({len(s)} paths)"))
-    arts.append(ax.contour(X, Y, dens.reshape(X.shape), levels=levels, cmap="viridis"))
+    # levels strictly above 0: a level at 0 would trace where the density underflows
+    top = float(dens.max())
+    arts.append(ax.contour(X, Y, dens.reshape(X.shape), levels=top * np.linspace(0, 1, levels + 1)[1:-1]
+                           if top > 0 else levels, cmap="viridis"))
     arts.append(ax.scatter(mu[:, 0], mu[:, 1], s=6, c="C3", label=f"{len(w)} component means"))
     ax.set_xlabel(names[i])
     ax.set_ylabel(names[j])
