@@ -412,7 +412,8 @@ def test_p53_means_match_momentclosure():
 
 
 def test_raw_moments_from_central_ones():
-    # birth-death from 0: Poisson(lambda); raw moments E[X^2] = lambda + lambda^2, E[X^3] = lambda^3 + 3 lambda^2 + lambda
+    # birth-death from 0: Poisson(lambda); raw moments E[X^2] = lambda + lambda^2,
+    # E[X^3] = lambda^3 + 3 lambda^2 + lambda
     net = _birth_death()
     t = np.linspace(0.0, 2.0, 5)
     lam = 10.0 * (1 - np.exp(-t))
