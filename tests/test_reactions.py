@@ -52,6 +52,13 @@ def test_cir_diffusion_matrix_keeps_the_closed_hierarchy_exact():
     assert not casmom.make_system(SDE(x, kap * (th - x), sig * ca.sqrt(x), params=prm), "gaussian").exact
     # the Monte Carlo samples a D-only model through a Cholesky factor of D, and says so
     assert sde.diffusion_source == "cholesky(D)"
+    t = np.linspace(0.0, 2.0, 5)
+    mc = casmom.monte_carlo(sde, t, mean0=[1.3], cov0=0.01, samples=4000, seed=2)
+    assert mc.meta["diffusion"] == "cholesky(D)"
+    # CIR's first two moments are exact under the Gaussian closure (closed hierarchy): the sample agrees
+    sol = casmom.propagate(sde, t, mean0=[1.3], cov0=0.01, error_estimate=False)
+    z = (mc.cov[1:, 0, 0] - sol.cov[1:, 0, 0]) / mc.cov_se[1:, 0, 0]
+    assert np.all(np.abs(z) < 4.5), z  # 4 comparisons of an exact moment: P(max |z| > 4.5) < 3e-5
 
 
 def _schloegl():

@@ -433,6 +433,8 @@ def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0,
         "method": "monte_carlo",
         "model": sde.name,
         "scheme": engine.scheme,
+        # the noise factor the paths use: "g" (given) or "cholesky(D)" (a factor of a given D, per path)
+        "diffusion": sde.diffusion_source,
         "weak_order": info.weak_order,
         "dt": dt_meta,
         "dt_rule": "given" if dt_given is not None else dt_rule,
