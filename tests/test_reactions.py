@@ -456,3 +456,19 @@ def test_cumulant_system_from_a_non_gaussian_initial_state():
         base.with_initial_moments(central={"X^7": 1.0})
     with pytest.raises(ValueError, match="one of the two"):
         base.with_initial_moments()
+
+
+@pytest.mark.parametrize("closure", ["linearized", "linearized:4", "gaussian", "cumulant:3", "cumulant:4",
+                                     "lognormal", "gamma"])
+def test_every_closure_is_exact_on_a_linear_network(closure):
+    """Birth-death from X(0) ~ Poisson(5) (mean = variance = 5): the master equation's mean and
+    variance solve linear ODEs whose right-hand sides need no moment above order 2, so every
+    closure must give the exact lambda(t) = 10 + (5 - 10) e^-t for both (the error column of the
+    exactly known network in docs/reactions.md)."""
+    net = _birth_death()
+    t = np.linspace(0.0, 3.0, 7)
+    lam = 10.0 + (5.0 - 10.0) * np.exp(-t)
+    sol = casmom.propagate(net.cme(), t, mean0=[5.0], cov0=5.0, closure=closure,
+                           solver=casmom.Cvodes(rtol=1e-10, atol=1e-12), error_estimate=False)
+    np.testing.assert_allclose(sol.mean[:, 0], lam, rtol=1e-7)
+    np.testing.assert_allclose(sol.cov[:, 0, 0], lam, rtol=1e-7)
