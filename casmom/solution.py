@@ -368,12 +368,7 @@ class Solution(MomentHistory):
         meta["meta"] = jsonable(dict(self.meta))
         if self.components is not None:
             arrays.update(self.components.arrays())
-
-        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
-
-        atomic_write(path, write)
+        write_npz(path, arrays, meta)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Solution:
@@ -395,6 +390,17 @@ class Solution(MomentHistory):
             error=ErrorEstimate.from_dict(d["error"]) if d.get("error") is not None else None,
             components=MixtureComponents.from_dict(d["components"]) if d.get("components") else None,
         )
+
+
+def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping) -> None:
+    """``arrays`` and the JSON text of ``meta`` (as the array ``meta``) into the ``.npz`` file
+    ``path``, atomically: the one writer of every result's ``to_npz``."""
+
+    def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+    atomic_write(path, write)
 
 
 def jsonable(obj):

@@ -8,15 +8,13 @@ standard errors ``mean_se (nt, n)``, ``cov_se (nt, n, n)``,
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_write
-from ..solution import InvariantMoments, MomentHistory, Solution, jsonable
+from ..solution import InvariantMoments, MomentHistory, Solution, jsonable, write_npz
 from ..status import Status
 
 __all__ = ["InvariantStats", "MonteCarloResult"]
@@ -114,12 +112,7 @@ class MonteCarloResult(MomentHistory):
             arrays["paths"] = self.paths
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message,
                 "samples": int(self.samples), "meta": jsonable(dict(self.meta))}
-
-        def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
-
-        atomic_write(path, write)
+        write_npz(path, arrays, meta)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> MonteCarloResult:
