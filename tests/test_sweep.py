@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -289,18 +290,43 @@ def test_dask_backend_equals_local(rb):
     # what failed under load: a Nanny whose process start outlasts death_timeout closes itself
     # while still 'starting', and distributed's Nanny.kill asserts on that status (the tornado
     # AssertionError "Status.starting" seen once); the cluster never came up.
+    # The scheduler= path opens its own Client: it does so in another process, as a user would
+    # (two sync Clients sharing one process and the in-process cluster's event loop raised
+    # tornado's "_StreamBuffer.advance" AssertionError once under load: a test artefact, not
+    # a casmom failure).
+    script = f"""
+import sys, numpy as np
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from casmom import make_system
+from casmom.models import rigid_body
+from casmom.sweep import sweep
+from casmom.models import get_case
+case = get_case("rigid-body")
+res = sweep(make_system(rigid_body(), "gaussian"), backend="dask", scheduler=sys.argv[1],
+            grid={{"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.005, 0.006]}}, zip={{"mean0[0]": [0.01, 0.02]}}, outputs=["K.mean", "K.var", "mean"],
+            chunk_size=3, sensitivities=["Q[0]"], t=100.0, mean0=case.mean0, cov0=case.cov0)
+np.savez(sys.argv[2], K_mean=res["K_mean"], K_var=res["K_var"], mean=res["mean"], sK=res.sensitivities["K_var"],
+         workers=res.meta["backend"]["workers"], chunks=res.meta["chunks"], builds=res.meta["function_builds"])
+"""
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=":0"
     ) as cluster:
         with distributed.Client(cluster, timeout=30) as client:
             remote = sweep(rb, backend=client, **kw)
-            by_address = sweep(rb, backend="dask", scheduler=cluster.scheduler_address, **kw)
-    for res in (remote, by_address):
-        assert res.meta["backend"]["name"] == "dask" and res.meta["backend"]["workers"] == 2
-        assert res.meta["chunks"] == 8 and 1 <= res.meta["function_builds"] <= 2  # once per worker
-        for var in ("K_mean", "K_var", "mean"):
-            np.testing.assert_array_equal(res[var], local[var])
-        np.testing.assert_array_equal(res.sensitivities["K_var"], local.sensitivities["K_var"])
+        out = Path(tempfile.mkdtemp()) / "by_address.npz"
+        proc = subprocess.run([sys.executable, "-c", script, cluster.scheduler_address, str(out)],
+                              capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert remote.meta["backend"]["name"] == "dask" and remote.meta["backend"]["workers"] == 2
+    assert remote.meta["chunks"] == 8 and 1 <= remote.meta["function_builds"] <= 2  # once per worker
+    for var in ("K_mean", "K_var", "mean"):
+        np.testing.assert_array_equal(remote[var], local[var])
+    np.testing.assert_array_equal(remote.sensitivities["K_var"], local.sensitivities["K_var"])
+    by_address = np.load(out)
+    assert int(by_address["workers"]) == 2 and int(by_address["chunks"]) == 8 and 1 <= int(by_address["builds"]) <= 2
+    for var in ("K_mean", "K_var", "mean"):
+        np.testing.assert_array_equal(by_address[var], local[var])
+    np.testing.assert_array_equal(by_address["sK"], local.sensitivities["K_var"])
 
 
 def test_unreachable_scheduler_is_explained():
