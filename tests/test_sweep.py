@@ -303,7 +303,8 @@ from casmom.sweep import sweep
 from casmom.models import get_case
 case = get_case("rigid-body")
 res = sweep(make_system(rigid_body(), "gaussian"), backend="dask", scheduler=sys.argv[1],
-            grid={{"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.005, 0.006]}}, zip={{"mean0[0]": [0.01, 0.02]}}, outputs=["K.mean", "K.var", "mean"],
+            grid={{"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.005, 0.006]}},
+            zip={{"mean0[0]": [0.01, 0.02]}}, outputs=["K.mean", "K.var", "mean"],
             chunk_size=3, sensitivities=["Q[0]"], t=100.0, mean0=case.mean0, cov0=case.cov0)
 np.savez(sys.argv[2], K_mean=res["K_mean"], K_var=res["K_var"], mean=res["mean"], sK=res.sensitivities["K_var"],
          workers=res.meta["backend"]["workers"], chunks=res.meta["chunks"], builds=res.meta["function_builds"])
