@@ -472,3 +472,20 @@ def test_every_closure_is_exact_on_a_linear_network(closure):
                            solver=casmom.Cvodes(rtol=1e-10, atol=1e-12), error_estimate=False)
     np.testing.assert_allclose(sol.mean[:, 0], lam, rtol=1e-7)
     np.testing.assert_allclose(sol.cov[:, 0, 0], lam, rtol=1e-7)
+
+
+def test_cle_counts_clipped_propensities():
+    """Birth-death with k = 0 from X(0) = -1 (a start outside the network's states): the death
+    propensity g x is negative for all t (x(t) = -e^-t, no noise: D = g x is clipped to 0), so
+    the clipped-time counter is exactly t on every path; from X(0) = 50 no propensity is ever
+    negative over t <= 2 (the noise is ~sqrt(50) per unit time), so the counter stays 0."""
+    net = _birth_death(k=0.0, g=1.0)
+    sde = net.cle(count_clipped=True)
+    assert sde.state_names == ("X", "clipped")
+    t = np.linspace(0.0, 2.0, 5)
+    mc = casmom.monte_carlo(sde, t, mean0=[-1.0, 0.0], cov0=0.0, samples=200, seed=0, dt=0.01)
+    np.testing.assert_allclose(mc.mean[:, 1], t, atol=1e-9)
+    np.testing.assert_allclose(mc.mean[:, 0], -np.exp(-t), rtol=1e-3)  # the scheme (auto: heun) at dt = 0.01
+    safe = casmom.monte_carlo(_birth_death().cle(count_clipped=True), t, mean0=[50.0, 0.0], cov0=[1.0, 0.0],
+                              samples=500, seed=1, dt=0.05)
+    assert np.all(safe.mean[:, 1] == 0.0)

@@ -189,7 +189,7 @@ class ReactionNetwork:
         return SDE(self.state, None, params=self.params, jumps=jumps, state_names=self.species,
                    name=f"{self.name} (CME)", invariants=dict(invariants or {}))
 
-    def cle(self, *, invariants: Mapping[str, ca.SX] | None = None) -> SDE:
+    def cle(self, *, invariants: Mapping[str, ca.SX] | None = None, count_clipped: bool = False) -> SDE:
         r"""The chemical Langevin equation
 
         $$
@@ -205,6 +205,13 @@ class ReactionNetwork:
         ----------
         invariants : mapping of str to casadi.SX, optional
             Passed to the [`SDE`][casmom.sde.SDE].
+        count_clipped : bool
+            For the Monte Carlo: one more state, `clipped`, with
+            $\dot c = \#\{r : a_r(x) < 0\}$ and no noise, so that `E[clipped](t)` of
+            `casmom.monte_carlo` is the expected time (per path, summed over reactions) during
+            which a propensity was negative and clipped to zero up to $t$: how far the paths
+            left the region where the Langevin equation is defined. Not for the closures
+            (the counter is not polynomial).
 
         Returns
         -------
@@ -214,8 +221,16 @@ class ReactionNetwork:
         S = ca.DM(self.stoichiometry)
         g = ca.mtimes(S, ca.diag(ca.sqrt(ca.fmax(a, 0))))
         D = ca.mtimes([S, ca.diag(a), S.T])
-        return SDE(self.state, ca.mtimes(S, a), g, params=self.params, diffusion_matrix=D,
-                   state_names=self.species, name=f"{self.name} (CLE)", invariants=dict(invariants or {}))
+        f = ca.mtimes(S, a)
+        x, names = self.state, self.species
+        if count_clipped:
+            c = ca.SX.sym("clipped")
+            x, names = ca.vertcat(x, c), (*names, "clipped")
+            f = ca.vertcat(f, sum((ca.if_else(a[r] < 0, 1, 0) for r in range(a.numel())), ca.SX(0)))
+            g = ca.vertcat(g, ca.SX.zeros(1, g.shape[1]))
+            D = ca.diagcat(D, ca.SX(0))
+        return SDE(x, f, g, params=self.params, diffusion_matrix=D, state_names=names,
+                   name=f"{self.name} (CLE)", invariants=dict(invariants or {}))
 
     def ssa(self, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
             max_events: int = 10**8):
