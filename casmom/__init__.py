@@ -19,9 +19,11 @@ from .moments import make_system as make_system
 from .moments.system import MomentSystem as MomentSystem
 from .montecarlo.sampler import MonteCarloResult as MonteCarloResult
 from .montecarlo.sampler import monte_carlo as monte_carlo
+from .propagate import ClosureErrorWarning as ClosureErrorWarning
 from .propagate import CovarianceNotPSDWarning as CovarianceNotPSDWarning
 from .propagate import Cvodes as Cvodes
 from .propagate import IntegrationError as IntegrationError
+from .propagate import NotRealizableWarning as NotRealizableWarning
 from .propagate import initial_moments as initial_moments
 from .propagate import propagate as propagate
 from .sde import SDE as SDE

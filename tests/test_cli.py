@@ -485,3 +485,31 @@ def test_a_monte_carlo_write_killed_midway_leaves_the_old_file(suffix, tmp_path,
     with pytest.raises(_Killed):
         main(argv[:-2] + ["--seed", "1", "--out", str(out)])
     assert out.read_bytes() == old and [p.name for p in tmp_path.iterdir()] == [out.name]
+
+
+# -- issue 12: the estimated closure error on every run ---------------------------------------
+def test_run_prints_the_estimated_error_and_warns_above_threshold(capsys):
+    # rigid body, t <= 100, gaussian: |cumulant:4 - gaussian| reaches 14.2 % in Var w2 (the
+    # estimate propagate computes; docs/error_estimate.md), above the 5 % default threshold.
+    assert main(["run", "rigid-body"]) == 0
+    cap = capsys.readouterr()
+    line = [s for s in cap.out.splitlines() if s.startswith("estimated closure error:")]
+    assert len(line) == 1 and "against cumulant:4" in line[0]
+    worst = float(line[0].split("error ")[-1].split(" %")[0])
+    assert 5.0 < worst < 50.0
+    assert "ClosureErrorWarning" in cap.err and "error_threshold = 0.05" in cap.err
+
+
+def test_run_says_exact_when_no_closure_error(capsys):
+    # Ornstein-Uhlenbeck is linear: every moment equation is exact, nothing to estimate.
+    assert main(["run", "ornstein-uhlenbeck", "--t-final", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "estimated closure error: 0 (every moment is propagated exactly)" in cap.out
+    assert "ClosureErrorWarning" not in cap.err
+
+
+def test_warnings_are_exported():
+    import casmom
+    from casmom.propagate import ClosureErrorWarning, NotRealizableWarning
+
+    assert casmom.ClosureErrorWarning is ClosureErrorWarning and casmom.NotRealizableWarning is NotRealizableWarning

@@ -315,7 +315,8 @@ def closure_label(desc: dict) -> str:
     return str(desc.get("name"))
 
 
-def print_summary(sol, out=sys.stdout) -> None:
+def print_summary(sol, out=None) -> None:
+    out = sys.stdout if out is None else out  # looked up per call (a redirected stdout is honoured)
     k = len(sol.t) - 1
     print(f"model {sol.meta.get('model')}  closure {closure_label(sol.meta.get('closure', {}))}  "
           f"status {sol.status}  t = {sol.t[0]:g} .. {sol.t[-1]:g} ({len(sol.t)} outputs)", file=out)
@@ -331,6 +332,21 @@ def print_summary(sol, out=sys.stdout) -> None:
                 print(f"{'':>10} bounds on {label}: [{lo[k]:.7g}, {hi[k]:.7g}]", file=out)
     exact = [n for n, e in sol.meta.get("equations", {}).items() if e.get("value_exact")]
     print(f"exact (no closure error): {', '.join(exact) if exact else 'none'}", file=out)
+    print(error_line(sol), file=out)
+
+
+def error_line(sol) -> str:
+    """One line: the worst estimated relative error of the variances (``sol.error``), its
+    estimator and refinement, or why there is none."""
+    err = sol.error
+    if err is None:
+        note = sol.meta.get("error_estimate", {}).get("note")
+        return f"estimated closure error: not estimated{' (' + note + ')' if note else ''}"
+    if err.estimator == "exact":
+        return "estimated closure error: 0 (every moment is propagated exactly)"
+    kind = "heuristic scale" if err.estimator == "heuristic" else "refinement"
+    return (f"estimated closure error: worst relative variance error {100 * err.worst_relative_variance:.3g} % "
+            f"({kind}: against {err.refinement})")
 
 
 def case_inputs(args):
