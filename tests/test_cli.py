@@ -513,3 +513,29 @@ def test_warnings_are_exported():
     from casmom.propagate import ClosureErrorWarning, NotRealizableWarning
 
     assert casmom.ClosureErrorWarning is ClosureErrorWarning and casmom.NotRealizableWarning is NotRealizableWarning
+
+
+def test_two_body_mixture_runs_in_the_models_coordinates(tmp_path, capsys):
+    # `casmom run two-body --closure mixture` propagates the mixture in the equinoctial-mean
+    # elements the model declares (Case.coordinates) and maps it back: a Cartesian solution with
+    # components.  Reference: an independent 3000-path Monte Carlo (the model's validated step),
+    # every state variance within 4 Monte Carlo standard errors of it at t = 10 -- where the
+    # Cartesian Gaussian closure is 50-63 % off (docs/coordinates.md), i.e. > 10 standard errors.
+    import casmom
+    from casmom.models import MODELS
+
+    out = tmp_path / "mix.json"
+    assert main(["run", "two-body", "--closure", "mixture", "--t-final", "10", "--dt-out", "2.5",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "coordinates 'equinoctial-mean'" in text and "component rule sr3" in text
+    d = json.loads(out.read_text())
+    assert d["meta"]["coordinates"]["name"] == "equinoctial-mean" and d["components"]["weight"]
+    case = MODELS["two-body"]
+    mc = casmom.monte_carlo(case.factory(), np.array(d["t"]), mean0=case.mean0, cov0=case.cov0, samples=3000,
+                            seed=3, dt=case.mc_dt)
+    var = np.diagonal(np.array(d["cov"]), axis1=1, axis2=2)
+    mcv = np.diagonal(mc.cov, axis1=1, axis2=2)
+    se = np.diagonal(mc.cov_se, axis1=1, axis2=2)
+    assert np.all(np.abs(var[1:] - mcv[1:]) <= 4 * se[1:]), (var[-1] / mcv[-1] - 1)
+    assert np.all(np.abs(np.array(d["mean"])[1:] - mc.mean[1:]) <= 4 * mc.mean_se[1:])

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
+from ..closures import Mixture, resolve_closure
 from ..montecarlo import monte_carlo
 from ..plot import nonnegative_invariants, plot_invariant, plot_states, time_label
 from ..propagate import propagate
+from ..transform import transform
+from ..transform import propagate as propagate_in_coordinates
 from ..validate import validate
 from .common import (
     PLOT_SUFFIXES,
@@ -50,14 +55,39 @@ def add_run_parsers(sub) -> None:
 
 def _cmd_run(args) -> int:
     case, sde, params, mean0, cov0, t = case_inputs(args)
-    system = build_system(sde, args.closure or case.closure)
-    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    spec = args.closure or case.closure
+    closure = resolve_closure(spec)
+    if isinstance(closure, Mixture) and case.coordinates is not None:
+        sol = mixture_in_coordinates(case, sde, t, mean0, cov0, params, closure, rule_given="rule=" in spec)
+        c = sol.meta["coordinates"]
+        mx = sol.meta.get("mixture", {})
+        print(f"mixture propagated in the model's coordinates {c['name']!r} (component rule "
+              f"{sol.meta['closure']['rule']}; {mx.get('components')} components at the end, at most "
+              f"{mx.get('max_components_reached')}), mapped back to the states by the {c['back_rule']['rule']} rule")
+    else:
+        system = build_system(sde, spec)
+        sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
     print_summary(sol)
     write_result(sol, args.out)
     if args.plot:
         _plot_run(sol, args.plot, nonnegative_invariants(sde, sol.meta.get("params")))
         print(f"wrote {args.plot}")
     return 0 if sol.success else 1
+
+
+def mixture_in_coordinates(case, sde, t, mean0, cov0, params, closure: Mixture, *, rule_given: bool = True):
+    """The mixture ``closure`` propagated in the coordinates ``case.coordinates()`` declares and
+    mapped back (:func:`casmom.transform.propagate`); with ``rule_given=False`` each component
+    uses the coordinates' recommended Gaussian rule (``gaussian:sr3`` for the two-body
+    elements: the same variances as ``fifth`` within 0.3 %, 5x faster)."""
+    coords = case.coordinates()
+    if not rule_given:
+        kind, _, rule = coords.closure.partition(":")
+        if kind == "gaussian" and rule:
+            closure = replace(closure, rule=rule)
+    tr = transform(sde, coords)
+    return propagate_in_coordinates(tr, t, mean0=mean0, cov0=cov0, params=params, closure=closure,
+                                    raise_on_failure=False)
 
 
 def _plot_run(sol, path: str, nonnegative=frozenset()) -> None:

@@ -9,10 +9,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..sde import SDE
+from ..transform.coordinates import Coordinates
 from .ornstein_uhlenbeck import ornstein_uhlenbeck as ornstein_uhlenbeck
 from .rigid_body import PAPER_CASE as _RB
 from .rigid_body import rigid_body as rigid_body
+from .two_body import COORDINATES as _TB_COORDINATES
 from .two_body import DEFAULT_CASE as _TB
+from .two_body import DEFAULT_COORDINATES as _TB_DEFAULT_COORDINATES
 from .two_body import two_body as two_body
 
 
@@ -38,6 +41,10 @@ class Case:
         Monte Carlo step whose discretization bias is below the statistical error of the
         study's sample size (`None`: `monte_carlo`'s default rule); `casmom mc` and
         `casmom validate` use it.
+    coordinates : callable or None
+        Returns the model's better [`Coordinates`][casmom.transform.coordinates.Coordinates]
+        (`None`: none declared). `casmom run MODEL --closure mixture` then propagates the
+        mixture in them and maps it back ([`casmom.transform.propagate`][casmom.transform.propagate.propagate]).
     """
 
     factory: Callable[[], SDE]
@@ -51,6 +58,8 @@ class Case:
     #: Monte Carlo step whose discretization bias is below the statistical error of the
     #: study's sample size (None: monte_carlo's default rule); `casmom mc/validate` use it.
     mc_dt: float | None = None
+    #: The model's better coordinates (a factory of casmom.transform.Coordinates), or None.
+    coordinates: Callable[[], Coordinates] | None = None
 
 
 #: name on the command line -> Case.  Other modules add their models here at import.
@@ -71,6 +80,8 @@ MODELS: dict[str, Case] = {
         # the step study of docs/two_body.md: at 0.05/32 the noise-free orbit's error is 0.29
         # Monte Carlo standard errors of the mean at 10^5 paths (1.14 at 0.05/16)
         mc_dt=0.0015625,
+        # one Gaussian in these maps back within 1.4 % on every variance (docs/coordinates.md)
+        coordinates=_TB_COORDINATES[_TB_DEFAULT_COORDINATES],
     ),
 }
 

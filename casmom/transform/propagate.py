@@ -6,11 +6,11 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..closures import Closure
+from ..closures import Closure, Mixture, resolve_closure
 from ..closures.sigma_points import Rule
 from ..propagate import Cvodes, IntegrationError
 from ..propagate import propagate as propagate_moments
-from ..solution import InvariantMoments, Solution
+from ..solution import InvariantMoments, MixtureComponents, Solution
 from ..status import Status
 from .backmap import DEFAULT_BACK_RULE
 from .ito import Transformed
@@ -63,8 +63,21 @@ def propagate(
             f"back_rule must be a cubature rule such as GaussHermite(5) or FifthDegree(), got {back_rule!r}"
         )
     my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
-    system = transformed.system(transformed.coords.closure if closure is None else closure, invariants=invariants)
+    closure = resolve_closure(transformed.coords.closure if closure is None else closure)
+    if isinstance(closure, Mixture) and invariants:
+        raise ValueError(
+            "casmom.transform.propagate: closure='mixture' maps the invariants back from each component "
+            "(invariants=False); invariants=True is for a single closure in y"
+        )
+    system = transformed.system(closure, invariants=invariants)
     bm = transformed.backmap(back_rule)
+    if isinstance(closure, Mixture):
+        sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
+                                  raise_on_failure=False)
+        sol = _mixture_in_x(transformed, system, bm, sol_y, mean0, params, back_rule)
+        if raise_on_failure and sol.status == Status.INTEGRATOR_FAILED:
+            raise IntegrationError(sol.message, sol)
+        return sol
     try:
         sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
                                   raise_on_failure=raise_on_failure)
@@ -102,3 +115,54 @@ def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, 
     }
     return Solution(sol_y.t, mean_x, cov_x, inv_out, transformed.original.state_names, sol_y.status,
                     sol_y.message, meta)
+
+
+def _mixture_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, back_rule: Rule) -> Solution:
+    """The mixture solution ``sol_y`` in ``y`` as a solution in ``x``: every live component
+    ``N(m_c, S_c)`` at every output time mapped back by the rule (one batched evaluation),
+    then combined by the laws of total expectation and covariance (:meth:`BackMap.mixture`'s
+    formulas).  ``components`` holds each component's back-mapped mean and covariance in
+    ``x`` (the moments of the image of its Gaussian, which is not itself Gaussian); the
+    components in ``y`` are in ``meta['coordinates']['components']``."""
+    comp = sol_y.components
+    alive = comp.alive  # (k, nt)
+    kk, tt = np.nonzero(alive)
+    n = transformed.original.n
+    clip = sol_y.status != Status.SUCCESS
+    mx, cx, inv = bm.moments(comp.mean[kk, tt], comp.cov[kk, tt], params, clip=clip)
+    nt = len(sol_y.t)
+    w = np.where(alive, comp.weight[:, None], 0.0)  # (k, nt); each column sums to 1
+    wk = w[kk, tt]
+    mean = np.zeros((nt, n))
+    np.add.at(mean, tt, wk[:, None] * mx)
+    d = mx - mean[tt]
+    cov = np.zeros((nt, n, n))
+    np.add.at(cov, tt, wk[:, None, None] * (cx + d[:, :, None] * d[:, None, :]))
+    invariants = {}
+    for u, (e, v) in inv.items():
+        eu = np.zeros(nt)
+        np.add.at(eu, tt, wk * e)
+        vu = np.zeros(nt)
+        np.add.at(vu, tt, wk * (v + (e - eu[tt]) ** 2))
+        invariants[u] = InvariantMoments(eu, vu, vu + eu**2)
+    cmean = np.full(comp.mean.shape[:2] + (n,), np.nan)
+    ccov = np.full(comp.cov.shape[:2] + (n, n), np.nan)
+    cmean[kk, tt], ccov[kk, tt] = mx, cx
+    comps_x = MixtureComponents(weight=comp.weight, mean=cmean, cov=ccov, born=comp.born, parent=comp.parent,
+                                split_times=comp.split_times)
+    meta = dict(sol_y.meta)
+    meta["model"] = transformed.original.name
+    meta["mean0"] = np.asarray(mean0, float).tolist()
+    meta["coordinates"] = {
+        **transformed.coords.describe(),
+        "propagated_model": transformed.sde.name,
+        "closure_in_coordinates": system.closure.describe(),
+        "back_rule": bm.describe(),
+        "initial_rule": back_rule.label(n),
+        "invariants": "back-mapped from each component N(mean_y, cov_y) by the back rule, then combined",
+        "mean": sol_y.mean,
+        "cov": sol_y.cov,
+        "components": comp.to_dict(),
+    }
+    return Solution(sol_y.t, mean, cov, invariants, transformed.original.state_names, sol_y.status,
+                    sol_y.message, meta, components=comps_x)
