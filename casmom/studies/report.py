@@ -381,8 +381,31 @@ def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: M
     ):
         if name in figures:
             rep.figure(figures[name], caption)
+    accuracy = getattr(result, "accuracy", ())
+    if accuracy:
+        rep.section("The paper's closure and casmom's recommended one")
+        rows = []
+        for a in accuracy:
+            est = a["estimated_worst_relative_variance"]
+            est = "—" if est is None else f"{100 * est:.2f} % (against `{a['estimate_against']}`)"
+            for r in a["at"]:
+                rows.append((f"`{a['closure']}`", f"{r['t']:g}",
+                             f"{100 * r['worst_state_var_rel']:.2f} % ({r['worst_state']})",
+                             f"{100 * r['mc_rel_se']:.2f} %",
+                             f"{100 * r['worst_invariant_var_rel']:.2f} % ({r['worst_invariant']})",
+                             f"{r['worst_mean_sd']:.3f}", est))
+        rep.table(["closure", "$t$", "worst state variance error", "MC s.e. of it", "worst invariant variance error",
+                   "worst mean error (MC sd)", "estimated error (whole run)"], rows,
+                  caption="relative variance errors $|\\text{closure} - \\text{MC}| / \\text{MC}$ against the same "
+                  "Monte Carlo; the estimated error is the closure's own (`Solution.error`), without Monte Carlo")
+        if "variances" in figures:
+            rep.figure(figures["variances"], "State variances over time: each closure against the Monte Carlo "
+                       "(grey: $\\pm 2$ s.e.)")
     rep.section("Agreement with the Monte Carlo")
     validation_table(rep, val, times)
+    if getattr(result, "recommended_report", None) is not None:
+        rep.text(f"The recommended closure `{accuracy[-1]['closure']}` against the same Monte Carlo:")
+        validation_table(rep, result.recommended_report, times)
     rep.closure(meta)
     rep.monte_carlo(mc.meta, mc.samples)
     timings = {k2: f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s" for k2, v in result.timings.items()}

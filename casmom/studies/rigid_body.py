@@ -24,10 +24,15 @@ from ..solution import jsonable
 from ..validate import validate
 from .report import rigid_body_report
 
-__all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES"]
+__all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy"]
 
 #: Times (s) at which the agreement table is printed.
 TABLE_TIMES = (10.0, 25.0, 50.0, 75.0, 100.0)
+
+#: The closure casmom recommends for the paper's case: every variance within ~0.6 % of a
+#: 4e5-path Monte Carlo at t = 100 (benchmarks/bench_cumulant.py), estimated error (against
+#: cumulant:7) 0.9 %; the paper's Gaussian closure is 14 % off in Var w2 there.
+RECOMMENDED_CLOSURE = "cumulant:6"
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,65 @@ class StudyResult:
     report: object
     files: dict
     timings: dict
+    #: The recommended closure's solution and its validation against the same Monte Carlo
+    #: (None when the study ran with ``recommended=None`` or it equals ``closure``).
+    recommended: object = None
+    recommended_report: object = None
+    #: Per closure (the study's, then the recommended): :func:`closure_accuracy` at the table times.
+    accuracy: tuple = ()
+
+
+def closure_accuracy(sol, mc, times) -> dict:
+    """How close ``sol`` is to the Monte Carlo ``mc`` at ``times``: the worst relative error of
+    a state variance and of an invariant variance, ``|var - var_mc| / var_mc``, the Monte
+    Carlo's relative standard error of that variance, the worst mean error in Monte Carlo
+    standard deviations, and the closure's own estimate (``sol.error.worst_relative_variance``,
+    over the whole grid)."""
+    t = np.asarray(sol.t)
+    rows = []
+    for tt in times:
+        k = int(np.argmin(np.abs(t - tt)))
+        v, vm, vse = np.diag(sol.cov[k]), np.diag(mc.cov[k]), np.diag(mc.cov_se[k])
+        rel = np.abs(v - vm) / vm
+        i = int(np.argmax(rel))
+        inv = {u: abs(float(sol.invariants[u].var[k]) / float(mc.invariants[u].var[k]) - 1) for u in sol.invariants}
+        u = max(inv, key=inv.get) if inv else None
+        rows.append({
+            "t": float(t[k]),
+            "worst_state_var_rel": float(rel[i]), "worst_state": sol.state_names[i],
+            "mc_rel_se": float(vse[i] / vm[i]),
+            "worst_invariant_var_rel": inv.get(u, float("nan")), "worst_invariant": u,
+            "worst_mean_sd": float(np.max(np.abs(sol.mean[k] - mc.mean[k]) / np.sqrt(vm))),
+        })
+    err = sol.error
+    return {
+        "closure": closure_name(sol.meta.get("closure", {})),
+        "estimated_worst_relative_variance": None if err is None else float(err.worst_relative_variance),
+        "estimate_against": None if err is None else err.refinement,
+        "at": rows,
+    }
+
+
+def closure_name(desc) -> str:
+    """``'cumulant:6'``, ``'gaussian'``: the closure as a spec."""
+    name = desc.get("name", "?")
+    return f"cumulant:{desc['order']}" if name == "cumulant" and "order" in desc else name
+
+
+def accuracy_table(accuracy, t_final=None) -> str:
+    """The accuracy rows as a markdown table (one row per closure and time)."""
+    lines = ["| closure | t | worst state variance error | MC s.e. of it | worst invariant variance error | "
+             "worst mean error (MC sd) | estimated error (whole run) |", "|---|---|---|---|---|---|---|"]
+    for a in accuracy:
+        est = a["estimated_worst_relative_variance"]
+        est = "—" if est is None else f"{100 * est:.2f} % (vs {a['estimate_against']})"
+        for r in a["at"]:
+            lines.append(
+                f"| `{a['closure']}` | {r['t']:g} | {100 * r['worst_state_var_rel']:.2f} % ({r['worst_state']}) | "
+                f"{100 * r['mc_rel_se']:.2f} % | {100 * r['worst_invariant_var_rel']:.2f} % ({r['worst_invariant']}) | "
+                f"{r['worst_mean_sd']:.3f} | {est} |"
+            )
+    return "\n".join(lines)
 
 
 def rigid_body_study(
@@ -45,6 +109,7 @@ def rigid_body_study(
     seed: int = 0,
     out: str | Path | None = "results/rigid-body",
     closure: str = "gaussian",
+    recommended: str | None = RECOMMENDED_CLOSURE,
     t_final: float | None = None,
     dt_out: float | None = None,
     mc_dt: float | None = None,
@@ -55,6 +120,12 @@ def rigid_body_study(
     ``agreement.md`` / ``summary.json`` (moment value, Monte Carlo value, its standard
     error and the z-score at :data:`TABLE_TIMES`), ``moments.json``, ``monte_carlo.json``
     and ``report.html`` (all of it on one self-contained page).
+
+    ``recommended`` (default :data:`RECOMMENDED_CLOSURE`; ``None`` or the same as ``closure``
+    skips it) is solved too and shown beside ``closure`` against the same Monte Carlo in
+    the figures (``variances.png``: the state variances over time), in ``agreement.md``,
+    ``summary.json`` and the report: per closure the worst relative variance error at
+    :data:`TABLE_TIMES` and its own error estimate (:func:`closure_accuracy`).
     """
 
     case = get_case("rigid-body")
@@ -75,38 +146,71 @@ def rigid_body_study(
     report = validate(sol, mc)
     times = [tt for tt in TABLE_TIMES if tt <= t_final] or [t_final]
     table = report.format(times=times)
+    rec = rec_report = None
+    if recommended is not None and recommended != closure:
+        tic = time.perf_counter()
+        rec_system = make_system(sde, recommended)
+        timings["recommended_build_s"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        rec = propagate(rec_system, t, mean0=case.mean0, cov0=case.cov0)
+        timings["recommended_propagate_s"] = time.perf_counter() - tic
+        rec_report = validate(rec, mc)
+    accuracy = tuple(closure_accuracy(s_, mc, times) for s_ in (sol, rec) if s_ is not None)
+    acc_table = accuracy_table(accuracy)
     files = {}
     if out is not None:
         outdir = Path(out)
         outdir.mkdir(parents=True, exist_ok=True)
         files["kinetic_energy"] = _figure_energy(sol, mc, outdir / "kinetic_energy.png")
         files["angular_velocity"] = _figure_states(sol, mc, outdir / "angular_velocity.png")
+        files["variances"] = _figure_variances([x for x in (sol, rec) if x is not None], mc, outdir / "variances.png")
+        if rec is not None:
+            files["recommended_moments"] = outdir / "moments_recommended.json"
+            rec.to_json(files["recommended_moments"])
         files["moments"] = outdir / "moments.json"
         sol.to_json(files["moments"])
         files["monte_carlo"] = outdir / "monte_carlo.json"
         mc.to_json(files["monte_carlo"])
         files["agreement"] = outdir / "agreement.md"
-        files["agreement"].write_text(_markdown(sol, mc, table, timings))
+        files["agreement"].write_text(_markdown(sol, mc, table, timings, acc_table, rec, rec_report, times))
         files["summary"] = outdir / "summary.json"
         files["summary"].write_text(
             json.dumps(jsonable({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
-                                 "report": report.to_dict()}), indent=1, default=str)
+                                 "recommended": None if rec is None else recommended,
+                                 "report": report.to_dict(), "accuracy": list(accuracy),
+                                 **({"recommended_report": rec_report.to_dict()} if rec_report is not None else {})}),
+                       indent=1, default=str)
         )
-        files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings), outdir / "report.html",
+        files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings, rec, rec_report, accuracy),
+                                            outdir / "report.html",
                                             times=times, figures=files)
     if echo:
         print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
         print(f"build {timings['build_s'] * 1e3:.0f} ms, moment ODE {timings['propagate_s'] * 1e3:.1f} ms, "
               f"Monte Carlo {timings['monte_carlo_s']:.2f} s")
         print(table)
+        if rec is not None:
+            print(f"recommended closure {recommended}: build {timings['recommended_build_s'] * 1e3:.0f} ms, "
+                  f"moment ODE {timings['recommended_propagate_s'] * 1e3:.1f} ms (with its error estimate)")
+            print(rec_report.format(times=times))
+        print(acc_table)
         for v in files.values():
             print(f"wrote {v}")
-    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings)
+    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings, rec, rec_report, accuracy)
 
 
-def _markdown(sol, mc, table, timings) -> str:
+def _markdown(sol, mc, table, timings, acc_table="", rec=None, rec_report=None, times=()) -> str:
     eq = sol.meta.get("equations", {})
     exact = [k for k, v in eq.items() if v.get("value_exact")]
+    more = ""
+    if acc_table:
+        more += ("\n## Against the Monte Carlo, per closure\n\nRelative variance errors "
+                 "|closure - MC| / MC; the estimated error is the closure's own "
+                 "(`Solution.error.worst_relative_variance`, worst over the run).\n\n" + acc_table + "\n")
+    if rec is not None:
+        more += (f"\n## Recommended closure `{closure_name(rec.meta['closure'])}`\n\n"
+                 f"Moment ODE solve (with its error estimate): {timings['recommended_propagate_s'] * 1e3:.1f} ms.\n\n"
+                 "```\n" + rec_report.format(times=times) + "\n```\n")
     return (
         "# Rigid-body study (Joshi & Subbarao's case)\n\n"
         f"Closure: `{sol.meta['closure']['name']}`; Monte Carlo: {mc.samples} paths, scheme "
@@ -114,7 +218,7 @@ def _markdown(sol, mc, table, timings) -> str:
         f"Moment ODE solve: {timings['propagate_s'] * 1e3:.1f} ms; Monte Carlo: {timings['monte_carlo_s']:.2f} s.\n\n"
         f"Exact equations (no closure error): {', '.join(exact) or 'none'}.\n\n"
         "z = (moment ODE - Monte Carlo) / (Monte Carlo standard error).\n\n"
-        "```\n" + table + "\n```\n"
+        "```\n" + table + "\n```\n" + more
     )
 
 
@@ -130,6 +234,34 @@ def _figure_energy(sol, mc, path: Path) -> Path:
     plot_invariant(sol, "K", ax=axes[1], mc=mc, which="var")
     axes[0].set_title("Kinetic energy: mean ± 3σ and variance (moment ODE vs Monte Carlo)")
     axes[1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _figure_variances(sols, mc, path: Path) -> Path:
+    """The state variances over time: the Monte Carlo (+-2 s.e. band) and each closure in ``sols``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = mc.cov.shape[1]
+    fig, axes = plt.subplots(n, 1, figsize=(7, 2.3 * n), sharex=True, squeeze=False)
+    styles = ("-", "--", ":")
+    for i, ax in enumerate(axes[:, 0]):
+        v, se = mc.cov[:, i, i], mc.cov_se[:, i, i]
+        ax.fill_between(mc.t, v - 2 * se, v + 2 * se, color="0.8", label=f"Monte Carlo ±2 s.e. ({mc.samples} paths)")
+        ax.plot(mc.t, v, color="k", lw=0.8)
+        for s_, ls in zip(sols, styles, strict=False):
+            est = s_.error.worst_relative_variance if s_.error is not None else float("nan")
+            ax.plot(s_.t, s_.cov[:, i, i], ls, lw=1.4,
+                    label=f"{closure_name(s_.meta['closure'])} (estimated error {100 * est:.2g} %)")
+        ax.set_ylabel(f"Var {mc.state_names[i]}")
+    axes[0, 0].set_title("State variances: closures against Monte Carlo")
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -17,6 +17,9 @@ from .ito import Transformed
 
 __all__ = ["propagate"]
 
+_NOT_ESTIMATED = {"estimator": "none",
+                  "note": "not computed in transformed coordinates: an estimate of the error in y does not map back to x"}
+
 
 def propagate(
     transformed: Transformed,
@@ -79,8 +82,10 @@ def propagate(
             raise IntegrationError(sol.message, sol)
         return sol
     try:
+        # error_estimate=False: an estimate of the error in y would not map back to x (and it cost
+        # a second solve of the large element system: 16 s against 5 s on the two-body default)
         sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
-                                  raise_on_failure=raise_on_failure)
+                                  raise_on_failure=raise_on_failure, error_estimate=False)
     except IntegrationError as exc:  # the partial solution, mapped back too
         raise IntegrationError(str(exc), _in_x(transformed, system, bm, exc.solution, mean0, params,
                                                invariants, back_rule)) from None
@@ -102,6 +107,7 @@ def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, 
     meta = dict(sol_y.meta)
     meta["model"] = transformed.original.name
     meta["mean0"] = np.asarray(mean0, float).tolist()
+    meta["error_estimate"] = _NOT_ESTIMATED
     meta["coordinates"] = {
         **transformed.coords.describe(),
         "propagated_model": transformed.sde.name,
@@ -153,6 +159,7 @@ def _mixture_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, 
     meta = dict(sol_y.meta)
     meta["model"] = transformed.original.name
     meta["mean0"] = np.asarray(mean0, float).tolist()
+    meta["error_estimate"] = _NOT_ESTIMATED
     meta["coordinates"] = {
         **transformed.coords.describe(),
         "propagated_model": transformed.sde.name,
