@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ..solution import jsonable
 from .report import paper_report
-from .rigid_body import TABLE_TIMES, rigid_body_study
+from .rigid_body import TABLE_TIMES, accuracy_table, rigid_body_study
 from .two_body import two_body_study
 
 __all__ = ["paper"]
@@ -58,7 +58,8 @@ def paper(
     (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
     paper_report(summary, rb, tb, out / "report.html", times=[t for t in TABLE_TIMES if t <= rb.solution.t[-1]]
                  or [float(rb.solution.t[-1])], rigid_figures=rb.files,
-                 two_body_figure=out / "two-body" / "two_body_study.png")
+                 two_body_figure=out / "two-body" / "two_body_study.png",
+                 two_body_best_figure=out / "two-body" / "two_body_best.png")
     if echo:
         print((out / "summary.md").read_text())
         print(f"wrote {out}/report.html, summary.md, summary.json, rigid-body/, two-body/")
@@ -81,6 +82,8 @@ def _summary(rb, tb, t_rb, t_tb) -> dict:
             (rep[f"cov[{nm},{nm}]"].worst, nm) for nm in sol.state_names
         ),
         "verdict": rep.verdict,
+        # per closure (the paper's Gaussian, casmom's recommended): worst variance errors vs MC, own estimate
+        "accuracy": list(rb.accuracy),
     }
     b = tb["bounds"]["at_t_final"]
     two = {
@@ -97,6 +100,7 @@ def _summary(rb, tb, t_rb, t_tb) -> dict:
         "first_time_state_var_abs_z_over_5": tb["first_time_var_abs_z_over_5"],
         "isotropic_rate_over_p_E[h|r|^2]": {k2: tb["isotropic_check"][k2] for k2 in ("ratio", "ratio_se", "z_vs_8",
                                                                                   "z_vs_24")},
+        "best": tb.get("best"),
     }
     return {"rigid_body": rigid, "two_body": two}
 
@@ -127,6 +131,11 @@ the Gaussian closure, not exact: the worst state variance is Var {nm} at |z| = {
 {rb_table}
 ```
 
+The paper's closure against casmom's recommended one (same Monte Carlo; the estimated error is
+each closure's own, `Solution.error`):
+
+{_accuracy_md(r.get("accuracy", ()))}
+
 ## Two-body (canonical units, mu = 1, Q = diag(1e-5, 2e-5, 4e-5))
 
 Gaussian closure (fifth-degree rule) against {t['samples']} Monte Carlo paths, t = 0 ... {t['t_final']:g}
@@ -143,7 +152,32 @@ The bounds (integrated from the closure's second moments) are violated by the Mo
 orbit: a state variance first exceeds |z| = 5 (beyond chance over all output times) at
 t = {t['first_time_state_var_abs_z_over_5']}, a state mean at t = {t['first_time_state_mean_abs_z_over_5']}.
 
+casmom's best answers, in the equinoctial elements with the mean longitude, mapped back
+(figure `two-body/two_body_best.png`):
+
+{_best_md(t.get("best"))}
+
 Isotropic noise Q = pI: the sampled rate of E[h²] divided by p E[h|r|²] is
 {iso['ratio']:.2f} ± {iso['ratio_se']:.2f} (z = {iso['z_vs_8']:+.1f} against our 8, z = {iso['z_vs_24']:+.1f}
 against the paper's 24; erratum E7 in `docs/errata.md`).
 """
+
+
+def _accuracy_md(accuracy) -> str:
+    if not accuracy:
+        return "(not run)"
+    return accuracy_table(accuracy)
+
+
+def _best_md(best) -> str:
+    if not best:
+        return "(not run)"
+    lines = ["| answer | t | worst state variance error | MC s.e. (largest) | worst mean error (MC sd) | components | "
+             "wall time |", "|---|---|---|---|---|---|---|"]
+    for name, a in best["answers"].items():
+        for k, tk in enumerate(best["times"]):
+            lines.append(f"| {name} | {tk:g} | {100 * a['worst_var_rel_err'][k]:.2f} % | "
+                         f"{100 * max(best['mc_var_rel_se'][k]):.2f} % | {a['worst_mean_err_sd'][k]:.4f} | "
+                         f"{'—' if a['components'] is None else a['components']} | "
+                         f"{'—' if a['seconds'] is None else format(a['seconds'], '.1f') + ' s'} |")
+    return "\n".join(lines)

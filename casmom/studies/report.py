@@ -426,7 +426,41 @@ def rigid_body_report(result, path: str | Path, *, times: Sequence[float], figur
     return rep.write(path)
 
 
-def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None) -> None:
+def _two_body_best(rep: Report, study: Mapping, figure: str | Path | None) -> None:
+    """casmom's best two-body answers (``study['best']``) against the Monte Carlo."""
+    b = study.get("best")
+    if not b:
+        return
+    rep.section("casmom's best answer: the distribution in orbital elements")
+    rep.text(
+        "The paper's Gaussian closure in Cartesian coordinates loses the state covariance after half an orbit. "
+        "casmom propagates the moments in the coordinates the model declares (equinoctial elements with the mean "
+        "longitude, `casmom.transform`) and maps them back to the states; the adaptive mixture runs in the same "
+        "elements (`casmom run two-body --closure mixture`)."
+    )
+    rows = []
+    for name, a in b["answers"].items():
+        for k, tk in enumerate(b["times"]):
+            rows.append((f"`{name}`", f"{tk:g}", f"{100 * a['worst_var_rel_err'][k]:.2f} %",
+                         f"{100 * max(b['mc_var_rel_se'][k]):.2f} %", f"{a['worst_mean_err_sd'][k]:.4f}",
+                         f"{a['z_E[h]'][k]:+.2f}", f"{a['z_Var_h'][k]:+.2f}",
+                         "—" if a["components"] is None else a["components"],
+                         "—" if a["seconds"] is None else f"{a['seconds']:.1f} s"))
+    rep.table(["answer", "$t$", "worst state variance error", "MC s.e. (largest)", "worst mean error (MC sd)",
+               r"$z$ of $\mathbb{E}[h]$", r"$z$ of $\operatorname{Var} h$", "components", "wall time"], rows,
+              caption="relative variance error $\\max_i |\\Sigma_{ii} / \\Sigma^{MC}_{ii} - 1|$ over the six states")
+    if figure is not None:
+        rep.figure(figure, "State standard deviations along the orbit: the Monte Carlo, the paper's Cartesian "
+                   "Gaussian closure and casmom's answers in orbital elements")
+
+
+def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None,
+                       best_figure: str | Path | None = None) -> None:
+    _two_body_main(rep, study, figure)
+    _two_body_best(rep, study, best_figure)
+
+
+def _two_body_main(rep: Report, study: Mapping, figure: str | Path | None) -> None:
     case = study["case"]
     rep.section("Model")
     rep.text(
@@ -543,13 +577,14 @@ def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None) -
     )
 
 
-def two_body_report(study: Mapping, path: str | Path, *, figure: str | Path | None = None) -> Path:
+def two_body_report(study: Mapping, path: str | Path, *, figure: str | Path | None = None,
+                    best_figure: str | Path | None = None) -> Path:
     """``report.html`` of ``casmom study two-body`` from the study's result dict."""
     rep = Report(
         "Two-body study: the Gaussian closure against Monte Carlo",
         f"{study['samples']} Monte Carlo paths, step {study['dt']:g}, seed {study['seed']}",
     )
-    _two_body_sections(rep, study, figure)
+    _two_body_sections(rep, study, figure, best_figure)
     rep.versions(study.get("solution_meta", {}).get("versions"))
     return rep.write(path)
 
@@ -563,6 +598,7 @@ def paper_report(
     times: Sequence[float],
     rigid_figures: Mapping[str, str | Path],
     two_body_figure: str | Path | None,
+    two_body_best_figure: str | Path | None = None,
 ) -> Path:
     """``report.html`` of ``casmom paper``: the headline numbers, then both studies' pages."""
     r, t = summary["rigid_body"], summary["two_body"]
@@ -613,6 +649,6 @@ def paper_report(
     with rep.part("Part 1 — the rigid body"):
         _rigid_body_sections(rep, rigid, times, rigid_figures)
     with rep.part("Part 2 — the two-body problem"):
-        _two_body_sections(rep, two_body, two_body_figure)
+        _two_body_sections(rep, two_body, two_body_figure, two_body_best_figure)
     rep.versions(rigid.solution.meta.get("versions"))
     return rep.write(path)

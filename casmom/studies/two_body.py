@@ -14,8 +14,13 @@ the mean position, and (unless ``--no-halving``) a whole second Monte Carlo at
 z-scores, the paper's bounds on E[h] and E[h^2] against the Monte Carlo, and how far
 the distribution is from Gaussian (the cloud bends along the orbit).
 
-Writes ``two_body_study.png``, ``two_body_study.json`` and ``report.html`` (one self-contained page)
-into ``--out``.
+casmom's best answer beside the paper's: the Gaussian closure (``gaussian:sr3``) in the
+model's coordinates (``Case.coordinates``: equinoctial elements with the mean longitude)
+mapped back, and the adaptive mixture in the same elements, against the same Monte Carlo
+along the orbit (``report['best']``, ``two_body_best.png``).
+
+Writes ``two_body_study.png``, ``two_body_best.png``, ``two_body_study.json`` and
+``report.html`` (one self-contained page) into ``--out``.
 """
 
 from __future__ import annotations
@@ -30,10 +35,13 @@ import casadi as ca
 import numpy as np
 
 from ..bounds import h_rate_coefficients
+from ..closures import Mixture
 from ..models import MODELS, two_body
 from ..montecarlo.sampler import monte_carlo
 from ..propagate import propagate
 from ..solution import jsonable
+from ..transform import propagate as propagate_in_coordinates
+from ..transform import transform
 from .report import two_body_report
 
 __all__ = ["two_body_study"]
@@ -153,6 +161,7 @@ def two_body_study(
             for name in ("gaussian", "gaussian:sr3", "linearized")}
     sol = sols["gaussian"]
     report["moment_ode_seconds"] = time.perf_counter() - tic
+    best, best_seconds = _best_answers(case, sde, t)
     tic = time.perf_counter()
     mc = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed, dt=dt)
     report["monte_carlo_seconds"] = time.perf_counter() - tic
@@ -219,6 +228,8 @@ def two_body_study(
         }
     report["closures"] = other
 
+    report["best"] = _best_report(best, best_seconds, sol, mc, picks)
+
     # -- 3. the bounds -----------------------------------------------------------------
     x = sol.invariants["h"].extra
     coef = h_rate_coefficients(np.diag(sde.resolve_params()["Q"]))
@@ -262,10 +273,86 @@ def two_body_study(
     out.mkdir(parents=True, exist_ok=True)
     (out / "two_body_study.json").write_text(json.dumps(report, indent=1) + "\n")
     _figure(out / "two_body_study.png", t, sol, sols, mc, report, kept)
-    two_body_report(report, out / "report.html", figure=out / "two_body_study.png")
+    _figure_best(out / "two_body_best.png", t, sol, best, mc)
+    two_body_report(report, out / "report.html", figure=out / "two_body_study.png",
+                    best_figure=out / "two_body_best.png")
     if echo:
-        print(f"wrote {out / 'two_body_study.json'}, {out / 'two_body_study.png'} and {out / 'report.html'}")
+        print(f"wrote {out / 'two_body_study.json'}, {out / 'two_body_study.png'}, {out / 'two_body_best.png'} "
+              f"and {out / 'report.html'}")
     return report
+
+
+#: Labels of casmom's best two-body answers (in the model's coordinates), in the order shown.
+BEST_GAUSSIAN = "gaussian:sr3 in equinoctial-mean"
+BEST_MIXTURE = "mixture (sr3) in equinoctial-mean"
+
+
+def _best_answers(case, sde, t):
+    """casmom's best answers on the case: one Gaussian (``sr3``) in the coordinates the case
+    declares, and the adaptive mixture there (default options, component rule ``sr3``), both
+    mapped back to the states; with their wall times (the transform's build counted once, in
+    the first)."""
+    tic = time.perf_counter()
+    tr = transform(sde, case.coordinates())
+    one = propagate_in_coordinates(tr, t, mean0=case.mean0, cov0=case.cov0, closure="gaussian:sr3")
+    t1 = time.perf_counter() - tic
+    tic = time.perf_counter()
+    mix = propagate_in_coordinates(tr, t, mean0=case.mean0, cov0=case.cov0, closure=Mixture(rule="sr3"))
+    t2 = time.perf_counter() - tic
+    return {BEST_GAUSSIAN: one, BEST_MIXTURE: mix}, {BEST_GAUSSIAN: t1, BEST_MIXTURE: t2}
+
+
+def _best_report(best, seconds, sol, mc, picks) -> dict:
+    """Per answer (and the Cartesian ``gaussian`` for contrast): at the table times, every
+    state variance's relative error ``var / var_mc - 1``, the worst mean error in Monte
+    Carlo standard deviations, z of E[h] and Var h; the Monte Carlo's relative standard
+    error of each variance; components and wall time."""
+    vm = np.diagonal(mc.cov, axis1=1, axis2=2)
+    out = {"times": [float(mc.t[k]) for k in picks],
+           "mc_var_rel_se": (np.diagonal(mc.cov_se, axis1=1, axis2=2)[picks] / vm[picks]).tolist(), "answers": {}}
+    for name, s in {"gaussian (Cartesian, the paper's)": sol, **best}.items():
+        v = np.diagonal(s.cov, axis1=1, axis2=2)
+        h, mh = s.invariants["h"], mc.invariants["h"]
+        out["answers"][name] = {
+            "var_rel_err": (v[picks] / vm[picks] - 1).tolist(),
+            "worst_var_rel_err": np.abs(v[picks] / vm[picks] - 1).max(axis=1).tolist(),
+            "worst_mean_err_sd": np.max(np.abs(s.mean[picks] - mc.mean[picks]) / np.sqrt(vm[picks]), axis=1).tolist(),
+            "z_E[h]": _z(h.mean[picks], mh.mean[picks], mh.mean_se[picks]).tolist(),
+            "z_Var_h": _z(h.var[picks], mh.var[picks], mh.var_se[picks]).tolist(),
+            "components": None if s.components is None else int(s.components.count[-1]),
+            "seconds": seconds.get(name),
+            "status": str(s.status),
+        }
+    return out
+
+
+def _figure_best(path: Path, t, sol, best, mc) -> None:
+    """Every state's standard deviation along the orbit: the Monte Carlo (+-3 s.e. of the
+    std), the paper's Cartesian Gaussian closure, and casmom's best answers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8.5), sharex=True)
+    se_std = np.diagonal(mc.cov_se, axis1=1, axis2=2) / (2 * np.maximum(mc.std, 1e-300))
+    for i, ax in enumerate(axes.T.ravel()):
+        ax.fill_between(t, mc.std[:, i] - 3 * se_std[:, i], mc.std[:, i] + 3 * se_std[:, i], color="0.75",
+                        label=f"Monte Carlo ±3 s.e. ({mc.samples} paths)")
+        ax.plot(t, mc.std[:, i], "k", lw=0.8)
+        ax.plot(t, sol.std[:, i], "C3--", label="gaussian, Cartesian (the paper's)")
+        for (name, s), style in zip(best.items(), ("C0-", "C2:"), strict=False):
+            comps = "" if s.components is None else f", {int(s.components.count[-1])} component(s)"
+            ax.plot(t, s.std[:, i], style, lw=1.6, label=f"{name}{comps}")
+        ax.set_ylabel(f"std {sol.state_names[i]}")
+    axes[0, 0].legend(fontsize=7)
+    axes[-1, 0].set_xlabel("t [TU]")
+    axes[-1, 1].set_xlabel("t [TU]")
+    fig.suptitle("two-body: state standard deviations along the orbit, casmom's best answers vs Monte Carlo",
+                 fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _print(report: dict) -> None:
@@ -284,6 +371,16 @@ def _print(report: dict) -> None:
     print(f"bounds from the closure violated by the Monte Carlo (beyond 3 s.e.): E[h] at "
           f"{b['closure_bounds_violated_E[h]']} times, E[h^2] at {b['closure_bounds_violated_E[h2]']} times; "
           f"at t_final {json.dumps({k: round(v, 7) for k, v in b['at_t_final'].items()})}")
+    b = report["best"]
+    print("\nstate variances against the Monte Carlo (var / var_mc - 1; MC relative s.e. "
+          + ", ".join(f"t = {tk:g}: <= {100 * max(se):.2f} %" for tk, se in zip(b["times"], b["mc_var_rel_se"], strict=True)) + ")")
+    for name, a in b["answers"].items():
+        extra = f", {a['components']} components" if a["components"] is not None else ""
+        secs = f", {a['seconds']:.1f} s" if a["seconds"] is not None else ""
+        print(f"{name}{extra}{secs}: " + "; ".join(
+            f"t = {tk:g}: worst var {100 * wv:.2f} %, mean {wm:.4f} sd, z E[h] {zh:+.1f}"
+            for tk, wv, wm, zh in zip(b["times"], a["worst_var_rel_err"], a["worst_mean_err_sd"], a["z_E[h]"],
+                                      strict=True)))
     iso = report["isotropic_check"]
     print(f"Q = {iso['p']:g} I: (E[h^2](T) - E[h^2](0)) / (p int E[h|r|^2]) = {iso['ratio']:.3f} "
           f"+- {iso['ratio_se']:.3f} "
