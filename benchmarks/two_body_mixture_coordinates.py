@@ -54,7 +54,8 @@ def main() -> None:
     t_mc = time.perf_counter() - s0
     print(f"mixture in {mix.meta['coordinates']['name']} (rule {mix.meta['closure']['rule']}, threshold "
           f"{a.threshold}): {mix.meta['mixture']['components']} components at the end (max "
-          f"{mix.meta['mixture']['max_components_reached']}, largest index {mix.meta['mixture']['largest_index']:.3g}); "
+          f"{mix.meta['mixture']['max_components_reached']}, "
+          f"largest index {mix.meta['mixture']['largest_index']:.3g}); "
           f"status {mix.status}")
     print(f"wall s: mixture, first call (transform + moment system build + solve + back-map) {t_mix:.2f}; "
           f"transform build alone {t_tr:.2f}; mixture again on that transform (system build + solve + back-map) "
@@ -71,7 +72,8 @@ def main() -> None:
             print(f"{name:>26} t = {tt:g}: max |mean err| {np.abs(dm).max():.4f} sd; var err "
                   + " ".join(f"{nm} {100 * x:+.2f}%" for nm, x in zip(sde.state_names, dv, strict=True))
                   + f" (worst {100 * np.abs(dv).max():.2f}%, MC s.e. <= {100 * se.max():.2f}%); "
-                  f"z E[h] {(h.mean[k] - mh.mean[k]) / mh.mean_se[k]:+.2f}, z Var h {(h.var[k] - mh.var[k]) / mh.var_se[k]:+.2f}")
+                  f"z E[h] {(h.mean[k] - mh.mean[k]) / mh.mean_se[k]:+.2f}, "
+                  f"z Var h {(h.var[k] - mh.var[k]) / mh.var_se[k]:+.2f}")
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ from ..closures import Mixture, resolve_closure
 from ..montecarlo import monte_carlo
 from ..plot import nonnegative_invariants, plot_invariant, plot_states, time_label
 from ..propagate import propagate
-from ..transform import transform
 from ..transform import propagate as propagate_in_coordinates
+from ..transform import transform
 from ..validate import validate
 from .common import (
     PLOT_SUFFIXES,

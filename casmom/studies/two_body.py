@@ -373,7 +373,8 @@ def _print(report: dict) -> None:
           f"at t_final {json.dumps({k: round(v, 7) for k, v in b['at_t_final'].items()})}")
     b = report["best"]
     print("\nstate variances against the Monte Carlo (var / var_mc - 1; MC relative s.e. "
-          + ", ".join(f"t = {tk:g}: <= {100 * max(se):.2f} %" for tk, se in zip(b["times"], b["mc_var_rel_se"], strict=True)) + ")")
+          + ", ".join(f"t = {tk:g}: <= {100 * max(se):.2f} %"
+                      for tk, se in zip(b["times"], b["mc_var_rel_se"], strict=True)) + ")")
     for name, a in b["answers"].items():
         extra = f", {a['components']} components" if a["components"] is not None else ""
         secs = f", {a['seconds']:.1f} s" if a["seconds"] is not None else ""

@@ -18,7 +18,8 @@ from .ito import Transformed
 __all__ = ["propagate"]
 
 _NOT_ESTIMATED = {"estimator": "none",
-                  "note": "not computed in transformed coordinates: an estimate of the error in y does not map back to x"}
+                  "note": "not computed in transformed coordinates: an estimate of the error in y does not map "
+                          "back to x"}
 
 
 def propagate(
