@@ -285,3 +285,27 @@ def test_fifth_degree_back_rule_reports_its_negative_weight():
     bm = BackMap(two_body(), equinoctial(), FifthDegree())
     assert bm.describe()["negative_weights"] is True
     assert BackMap(two_body(), equinoctial()).describe()["negative_weights"] is False
+
+
+def test_mixture_in_coordinates_maps_back_by_the_mixture_back_map():
+    # casmom.transform.propagate(closure=Mixture) combines its batched per-component back-map
+    # by the laws of total expectation and covariance; the second implementation is
+    # BackMap.mixture on the same components in y (meta['coordinates']['components']).
+    case_t = np.linspace(0.0, 1.0, 3)
+    tr = transform(two_body(), equinoctial("mean"))
+    mix = casmom.Mixture(rule="sr3", threshold=1e-9, max_components=5, initial_splits=1)  # forces splits
+    sol = propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix)
+    assert sol.success and sol.components is not None and sol.components.count[-1] > 1
+    comp = sol.meta["coordinates"]["components"]
+    bm = tr.backmap()
+    w_all, my, Sy = (np.asarray(comp[k], float) for k in ("weight", "mean", "cov"))
+    for k in range(len(case_t)):
+        alive = np.isfinite(my[:, k, 0])
+        w = w_all[alive] / w_all[alive].sum()
+        m, S, inv = bm.mixture(w, my[alive, k], Sy[alive, k])
+        np.testing.assert_allclose(sol.mean[k], m, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(sol.cov[k], S, rtol=1e-8, atol=1e-16)
+        np.testing.assert_allclose(sol.invariants["h"].var[k], inv["h"][1], rtol=1e-8, atol=1e-16)
+        assert np.all(np.isfinite(sol.components.mean[alive, k]))
+    with pytest.raises(ValueError, match="invariants=True"):
+        propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix, invariants=True)
