@@ -449,6 +449,12 @@ def _two_body_best(rep: Report, study: Mapping, figure: str | Path | None) -> No
     rep.table(["answer", "$t$", "worst state variance error", "MC s.e. (largest)", "worst mean error (MC sd)",
                r"$z$ of $\mathbb{E}[h]$", r"$z$ of $\operatorname{Var} h$", "components", "wall time"], rows,
               caption="relative variance error $\\max_i |\\Sigma_{ii} / \\Sigma^{MC}_{ii} - 1|$ over the six states")
+    for name, a in b["answers"].items():
+        if a.get("estimated_error") is not None:
+            rep.text(f"`{name}`: its own error estimate (against `{a['estimate_against']}`, without Monte Carlo) "
+                     f"reaches {100 * a['estimated_error']:.3g} % over the run, above the 5 % warning threshold "
+                     "— it flags the failure the table measures." if a["estimated_error"] > 0.05 else
+                     f"`{name}`: its own error estimate reaches {100 * a['estimated_error']:.3g} % over the run.")
     if figure is not None:
         rep.figure(figure, "State standard deviations along the orbit: the Monte Carlo, the paper's Cartesian "
                    "Gaussian closure and casmom's answers in orbital elements")

@@ -157,7 +157,9 @@ def two_body_study(
                              "Q": sde.resolve_params()["Q"].tolist(), "mu": 1.0, "t_final": float(t[-1]),
                              "dt_out": case.dt_out}, "samples": samples, "seed": seed, "dt": dt}
     tic = time.perf_counter()
-    sols = {name: propagate(sde, t, mean0=case.mean0, cov0=case.cov0, closure=name)
+    # the error estimate of the paper's closure is shown (report['best']); the other two skip theirs
+    sols = {name: propagate(sde, t, mean0=case.mean0, cov0=case.cov0, closure=name,
+                            error_estimate=name == "gaussian")
             for name in ("gaussian", "gaussian:sr3", "linearized")}
     sol = sols["gaussian"]
     report["moment_ode_seconds"] = time.perf_counter() - tic
@@ -320,6 +322,10 @@ def _best_report(best, seconds, sol, mc, picks) -> dict:
             "z_E[h]": _z(h.mean[picks], mh.mean[picks], mh.mean_se[picks]).tolist(),
             "z_Var_h": _z(h.var[picks], mh.var[picks], mh.var_se[picks]).tolist(),
             "components": None if s.components is None else int(s.components.count[-1]),
+            # the closure's own estimate (worst over the run), or None where none is computed
+            "estimated_error": None if s.error is None else float(s.error.worst_relative_variance),
+            "estimate_against": None if s.error is None else s.error.refinement,
+            "estimator": None if s.error is None else s.error.estimator,
             "seconds": seconds.get(name),
             "status": str(s.status),
         }
@@ -378,6 +384,8 @@ def _print(report: dict) -> None:
     for name, a in b["answers"].items():
         extra = f", {a['components']} components" if a["components"] is not None else ""
         secs = f", {a['seconds']:.1f} s" if a["seconds"] is not None else ""
+        if a.get("estimated_error") is not None:
+            secs += f", estimated error {100 * a['estimated_error']:.3g} % (vs {a['estimate_against']}, {a['estimator']})"
         print(f"{name}{extra}{secs}: " + "; ".join(
             f"t = {tk:g}: worst var {100 * wv:.2f} %, mean {wm:.4f} sd, z E[h] {zh:+.1f}"
             for tk, wv, wm, zh in zip(b["times"], a["worst_var_rel_err"], a["worst_mean_err_sd"], a["z_E[h]"],
