@@ -385,7 +385,8 @@ def _print(report: dict) -> None:
         extra = f", {a['components']} components" if a["components"] is not None else ""
         secs = f", {a['seconds']:.1f} s" if a["seconds"] is not None else ""
         if a.get("estimated_error") is not None:
-            secs += f", estimated error {100 * a['estimated_error']:.3g} % (vs {a['estimate_against']}, {a['estimator']})"
+            secs += (f", estimated error {100 * a['estimated_error']:.3g} % "
+                     f"(vs {a['estimate_against']}, {a['estimator']})")
         print(f"{name}{extra}{secs}: " + "; ".join(
             f"t = {tk:g}: worst var {100 * wv:.2f} %, mean {wm:.4f} sd, z E[h] {zh:+.1f}"
             for tk, wv, wm, zh in zip(b["times"], a["worst_var_rel_err"], a["worst_mean_err_sd"], a["z_E[h]"],
