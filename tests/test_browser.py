@@ -180,9 +180,11 @@ def test_report_is_self_contained_and_renders(driver, report):
     state = _open(driver, report.as_uri())
     _check_page(state, report.name)
     assert state["typeset"] >= 10, f"only {state['typeset']} equations typeset in the report"
-    assert len(state["images"]) == 2 and all(src.startswith("data:image/png") for src, _, _ in state["images"])
+    # the paper's two figures and variances.png (the paper's closure beside the recommended one)
+    assert len(state["images"]) == 3 and all(src.startswith("data:image/png") for src, _, _ in state["images"])
     # one file: nothing fetched, from the network or from disk beside it
     assert not [r for r in state["resources"] if not r.startswith("data:")], state["resources"]
     text = driver.find_element("tag name", "body").text
-    for heading in ("Model", "Closure", "Monte Carlo", "Versions", "Agreement with the Monte Carlo"):
+    for heading in ("Model", "Closure", "Monte Carlo", "Versions", "Agreement with the Monte Carlo",
+                    "The paper's closure and casmom's recommended one"):
         assert heading in text, heading
