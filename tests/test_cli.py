@@ -107,6 +107,22 @@ def test_paper_runs_end_to_end(tmp_path, capsys):
     eh = s["two_body"]["E[h]"]
     assert eh["lower_bound"] <= eh["closure"] <= eh["upper_bound"]
     assert {"ratio", "z_vs_8", "z_vs_24"} <= set(s["two_body"]["isotropic_rate_over_p_E[h|r|^2]"])
+    # issue 12: the studies show casmom's best answer beside the paper's
+    for f in ["rigid-body/variances.png", "rigid-body/moments_recommended.json", "two-body/two_body_best.png"]:
+        assert (out / f).stat().st_size > 0, f
+    acc = s["rigid_body"]["accuracy"]
+    assert [a["closure"] for a in acc] == ["gaussian", "cumulant:6"]
+    # the estimates need no Monte Carlo: |cumulant:4 - gaussian| 14.2 %, |cumulant:7 - cumulant:6| 0.9 %
+    # (docs/rigid_body.md), so the recommended closure must estimate itself an order smaller
+    assert acc[1]["estimated_worst_relative_variance"] < 0.1 * acc[0]["estimated_worst_relative_variance"]
+    best = s["two_body"]["best"]
+    se = max(best["mc_var_rel_se"][-1])  # relative s.e. of a variance at t = 10, ~5 % at 2000 paths
+    worst = {name: a["worst_var_rel_err"][-1] for name, a in best["answers"].items()}
+    # at t = 10 the Cartesian Gaussian is 63 % off (docs/two_body.md §5.1), the elements 1.8 %:
+    # at 2000 paths the first is beyond 4 s.e., the second within it
+    assert worst["gaussian (Cartesian, the paper's)"] > 4 * se
+    assert worst["gaussian:sr3 in equinoctial-mean"] <= 4 * se
+    assert worst["mixture (sr3) in equinoctial-mean"] <= 4 * se
 
 
 def test_mc_uses_the_models_validated_step(tmp_path):
