@@ -107,6 +107,22 @@ def test_paper_runs_end_to_end(tmp_path, capsys):
     eh = s["two_body"]["E[h]"]
     assert eh["lower_bound"] <= eh["closure"] <= eh["upper_bound"]
     assert {"ratio", "z_vs_8", "z_vs_24"} <= set(s["two_body"]["isotropic_rate_over_p_E[h|r|^2]"])
+    # issue 12: the studies show casmom's best answer beside the paper's
+    for f in ["rigid-body/variances.png", "rigid-body/moments_recommended.json", "two-body/two_body_best.png"]:
+        assert (out / f).stat().st_size > 0, f
+    acc = s["rigid_body"]["accuracy"]
+    assert [a["closure"] for a in acc] == ["gaussian", "cumulant:6"]
+    # the estimates need no Monte Carlo: |cumulant:4 - gaussian| 14.2 %, |cumulant:7 - cumulant:6| 0.9 %
+    # (docs/rigid_body.md), so the recommended closure must estimate itself an order smaller
+    assert acc[1]["estimated_worst_relative_variance"] < 0.1 * acc[0]["estimated_worst_relative_variance"]
+    best = s["two_body"]["best"]
+    se = max(best["mc_var_rel_se"][-1])  # relative s.e. of a variance at t = 10, ~5 % at 2000 paths
+    worst = {name: a["worst_var_rel_err"][-1] for name, a in best["answers"].items()}
+    # at t = 10 the Cartesian Gaussian is 63 % off (docs/two_body.md §5.1), the elements 1.8 %:
+    # at 2000 paths the first is beyond 4 s.e., the second within it
+    assert worst["gaussian (Cartesian, the paper's)"] > 4 * se
+    assert worst["gaussian:sr3 in equinoctial-mean"] <= 4 * se
+    assert worst["mixture (sr3) in equinoctial-mean"] <= 4 * se
 
 
 def test_mc_uses_the_models_validated_step(tmp_path):
@@ -485,3 +501,57 @@ def test_a_monte_carlo_write_killed_midway_leaves_the_old_file(suffix, tmp_path,
     with pytest.raises(_Killed):
         main(argv[:-2] + ["--seed", "1", "--out", str(out)])
     assert out.read_bytes() == old and [p.name for p in tmp_path.iterdir()] == [out.name]
+
+
+# -- issue 12: the estimated closure error on every run ---------------------------------------
+def test_run_prints_the_estimated_error_and_warns_above_threshold(capsys):
+    # rigid body, t <= 100, gaussian: |cumulant:4 - gaussian| reaches 14.2 % in Var w2 (the
+    # estimate propagate computes; docs/error_estimate.md), above the 5 % default threshold.
+    assert main(["run", "rigid-body"]) == 0
+    cap = capsys.readouterr()
+    line = [s for s in cap.out.splitlines() if s.startswith("estimated closure error:")]
+    assert len(line) == 1 and "against cumulant:4" in line[0]
+    worst = float(line[0].split("error ")[-1].split(" %")[0])
+    assert 5.0 < worst < 50.0
+    assert "ClosureErrorWarning" in cap.err and "error_threshold = 0.05" in cap.err
+
+
+def test_run_says_exact_when_no_closure_error(capsys):
+    # Ornstein-Uhlenbeck is linear: every moment equation is exact, nothing to estimate.
+    assert main(["run", "ornstein-uhlenbeck", "--t-final", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "estimated closure error: 0 (every moment is propagated exactly)" in cap.out
+    assert "ClosureErrorWarning" not in cap.err
+
+
+def test_warnings_are_exported():
+    import casmom
+    from casmom.propagate import ClosureErrorWarning, NotRealizableWarning
+
+    assert casmom.ClosureErrorWarning is ClosureErrorWarning and casmom.NotRealizableWarning is NotRealizableWarning
+
+
+def test_two_body_mixture_runs_in_the_models_coordinates(tmp_path, capsys):
+    # `casmom run two-body --closure mixture` propagates the mixture in the equinoctial-mean
+    # elements the model declares (Case.coordinates) and maps it back: a Cartesian solution with
+    # components.  Reference: an independent 3000-path Monte Carlo (the model's validated step),
+    # every state variance within 4 Monte Carlo standard errors of it at t = 10 -- where the
+    # Cartesian Gaussian closure is 50-63 % off (docs/coordinates.md), i.e. > 10 standard errors.
+    import casmom
+    from casmom.models import MODELS
+
+    out = tmp_path / "mix.json"
+    assert main(["run", "two-body", "--closure", "mixture", "--t-final", "10", "--dt-out", "2.5",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "coordinates 'equinoctial-mean'" in text and "component rule sr3" in text
+    d = json.loads(out.read_text())
+    assert d["meta"]["coordinates"]["name"] == "equinoctial-mean" and d["components"]["weight"]
+    case = MODELS["two-body"]
+    mc = casmom.monte_carlo(case.factory(), np.array(d["t"]), mean0=case.mean0, cov0=case.cov0, samples=3000,
+                            seed=3, dt=case.mc_dt)
+    var = np.diagonal(np.array(d["cov"]), axis1=1, axis2=2)
+    mcv = np.diagonal(mc.cov, axis1=1, axis2=2)
+    se = np.diagonal(mc.cov_se, axis1=1, axis2=2)
+    assert np.all(np.abs(var[1:] - mcv[1:]) <= 4 * se[1:]), (var[-1] / mcv[-1] - 1)
+    assert np.all(np.abs(np.array(d["mean"])[1:] - mc.mean[1:]) <= 4 * mc.mean_se[1:])

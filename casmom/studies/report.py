@@ -381,8 +381,31 @@ def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: M
     ):
         if name in figures:
             rep.figure(figures[name], caption)
+    accuracy = getattr(result, "accuracy", ())
+    if accuracy:
+        rep.section("The paper's closure and casmom's recommended one")
+        rows = []
+        for a in accuracy:
+            est = a["estimated_worst_relative_variance"]
+            est = "—" if est is None else f"{100 * est:.2f} % (against `{a['estimate_against']}`)"
+            for r in a["at"]:
+                rows.append((f"`{a['closure']}`", f"{r['t']:g}",
+                             f"{100 * r['worst_state_var_rel']:.2f} % ({r['worst_state']})",
+                             f"{100 * r['mc_rel_se']:.2f} %",
+                             f"{100 * r['worst_invariant_var_rel']:.2f} % ({r['worst_invariant']})",
+                             f"{r['worst_mean_sd']:.3f}", est))
+        rep.table(["closure", "$t$", "worst state variance error", "MC s.e. of it", "worst invariant variance error",
+                   "worst mean error (MC sd)", "estimated error (whole run)"], rows,
+                  caption="relative variance errors $|\\text{closure} - \\text{MC}| / \\text{MC}$ against the same "
+                  "Monte Carlo; the estimated error is the closure's own (`Solution.error`), without Monte Carlo")
+        if "variances" in figures:
+            rep.figure(figures["variances"], "State variances over time: each closure against the Monte Carlo "
+                       "(grey: $\\pm 2$ s.e.)")
     rep.section("Agreement with the Monte Carlo")
     validation_table(rep, val, times)
+    if getattr(result, "recommended_report", None) is not None:
+        rep.text(f"The recommended closure `{accuracy[-1]['closure']}` against the same Monte Carlo:")
+        validation_table(rep, result.recommended_report, times)
     rep.closure(meta)
     rep.monte_carlo(mc.meta, mc.samples)
     timings = {k2: f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s" for k2, v in result.timings.items()}
@@ -403,7 +426,47 @@ def rigid_body_report(result, path: str | Path, *, times: Sequence[float], figur
     return rep.write(path)
 
 
-def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None) -> None:
+def _two_body_best(rep: Report, study: Mapping, figure: str | Path | None) -> None:
+    """casmom's best two-body answers (``study['best']``) against the Monte Carlo."""
+    b = study.get("best")
+    if not b:
+        return
+    rep.section("casmom's best answer: the distribution in orbital elements")
+    rep.text(
+        "The paper's Gaussian closure in Cartesian coordinates loses the state covariance after half an orbit. "
+        "casmom propagates the moments in the coordinates the model declares (equinoctial elements with the mean "
+        "longitude, `casmom.transform`) and maps them back to the states; the adaptive mixture runs in the same "
+        "elements (`casmom run two-body --closure mixture`)."
+    )
+    rows = []
+    for name, a in b["answers"].items():
+        for k, tk in enumerate(b["times"]):
+            rows.append((f"`{name}`", f"{tk:g}", f"{100 * a['worst_var_rel_err'][k]:.2f} %",
+                         f"{100 * max(b['mc_var_rel_se'][k]):.2f} %", f"{a['worst_mean_err_sd'][k]:.4f}",
+                         f"{a['z_E[h]'][k]:+.2f}", f"{a['z_Var_h'][k]:+.2f}",
+                         "—" if a["components"] is None else a["components"],
+                         "—" if a["seconds"] is None else f"{a['seconds']:.1f} s"))
+    rep.table(["answer", "$t$", "worst state variance error", "MC s.e. (largest)", "worst mean error (MC sd)",
+               r"$z$ of $\mathbb{E}[h]$", r"$z$ of $\operatorname{Var} h$", "components", "wall time"], rows,
+              caption="relative variance error $\\max_i |\\Sigma_{ii} / \\Sigma^{MC}_{ii} - 1|$ over the six states")
+    for name, a in b["answers"].items():
+        if a.get("estimated_error") is not None:
+            rep.text(f"`{name}`: its own error estimate (against `{a['estimate_against']}`, without Monte Carlo) "
+                     f"reaches {100 * a['estimated_error']:.3g} % over the run, above the 5 % warning threshold "
+                     "— it flags the failure the table measures." if a["estimated_error"] > 0.05 else
+                     f"`{name}`: its own error estimate reaches {100 * a['estimated_error']:.3g} % over the run.")
+    if figure is not None:
+        rep.figure(figure, "State standard deviations along the orbit: the Monte Carlo, the paper's Cartesian "
+                   "Gaussian closure and casmom's answers in orbital elements")
+
+
+def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None,
+                       best_figure: str | Path | None = None) -> None:
+    _two_body_main(rep, study, figure)
+    _two_body_best(rep, study, best_figure)
+
+
+def _two_body_main(rep: Report, study: Mapping, figure: str | Path | None) -> None:
     case = study["case"]
     rep.section("Model")
     rep.text(
@@ -520,13 +583,14 @@ def _two_body_sections(rep: Report, study: Mapping, figure: str | Path | None) -
     )
 
 
-def two_body_report(study: Mapping, path: str | Path, *, figure: str | Path | None = None) -> Path:
+def two_body_report(study: Mapping, path: str | Path, *, figure: str | Path | None = None,
+                    best_figure: str | Path | None = None) -> Path:
     """``report.html`` of ``casmom study two-body`` from the study's result dict."""
     rep = Report(
         "Two-body study: the Gaussian closure against Monte Carlo",
         f"{study['samples']} Monte Carlo paths, step {study['dt']:g}, seed {study['seed']}",
     )
-    _two_body_sections(rep, study, figure)
+    _two_body_sections(rep, study, figure, best_figure)
     rep.versions(study.get("solution_meta", {}).get("versions"))
     return rep.write(path)
 
@@ -540,6 +604,7 @@ def paper_report(
     times: Sequence[float],
     rigid_figures: Mapping[str, str | Path],
     two_body_figure: str | Path | None,
+    two_body_best_figure: str | Path | None = None,
 ) -> Path:
     """``report.html`` of ``casmom paper``: the headline numbers, then both studies' pages."""
     r, t = summary["rigid_body"], summary["two_body"]
@@ -590,6 +655,6 @@ def paper_report(
     with rep.part("Part 1 — the rigid body"):
         _rigid_body_sections(rep, rigid, times, rigid_figures)
     with rep.part("Part 2 — the two-body problem"):
-        _two_body_sections(rep, two_body, two_body_figure)
+        _two_body_sections(rep, two_body, two_body_figure, two_body_best_figure)
     rep.versions(rigid.solution.meta.get("versions"))
     return rep.write(path)
