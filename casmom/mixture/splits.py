@@ -1,25 +1,30 @@
-"""Moment-preserving splits of a Gaussian component along one direction.
+r"""Moment-preserving splits of a Gaussian component along one direction.
 
-A univariate split replaces ``N(0, 1)`` by ``sum_j a_j N(m_j, s^2)`` with
+A univariate split replaces $N(0, 1)$ by $\sum_j a_j\,N(m_j, s^2)$ with
 
-    sum_j a_j = 1,    sum_j a_j m_j = 0,    sum_j a_j (m_j^2 + s^2) = 1
+$$
+\sum_j a_j = 1, \qquad \sum_j a_j m_j = 0, \qquad \sum_j a_j\,(m_j^2 + s^2) = 1,
+$$
 
-so the mixture has the same mean and variance as ``N(0, 1)`` exactly.  The tables below
-fix the spread ``s`` to the values of DeMars, Bishop & Jah (J. Guid. Control Dyn. 36(4),
-2013, Table 1: s = 0.6715662887 for 3 pieces, 0.4422555386 for 5) and minimize the L2
-distance ``||N(0,1) - sum_j a_j N(m_j, s^2)||_2`` over the remaining symmetric weights and
+so the mixture has the same mean and variance as $N(0, 1)$ exactly. The tables below
+fix the spread $s$ to the values of DeMars, Bishop & Jah (J. Guid. Control Dyn. 36(4),
+2013, Table 1: $s = 0.6715662887$ for 3 pieces, $0.4422555386$ for 5) and minimize the $L_2$
+distance $\|N(0,1) - \sum_j a_j N(m_j, s^2)\|_2$ over the remaining symmetric weights and
 means *subject to* the variance condition (their published table matches the variance only
 to 0.955 for 3 pieces; here the outermost mean is solved from the condition, so it holds to
-rounding).  L2 distances: 1.58e-4 (3 pieces), 1.77e-4 (5 pieces).
+rounding). $L_2$ distances: 1.58e-4 (3 pieces), 1.77e-4 (5 pieces).
 
-Applied to ``N(mu, P)`` along a vector ``v`` with ``v^T P^-1 v = 1`` (e.g. ``v = sqrt(lam) u``
-for an eigenpair ``(lam, u)`` of P, or ``v = L a`` for any factor ``P = L L^T`` and unit ``a``)::
+Applied to $N(\mu, P)$ along a vector $v$ with $v^\top P^{-1} v = 1$ (e.g. $v = \sqrt{\lambda}\,u$
+for an eigenpair $(\lambda, u)$ of $P$, or $v = L a$ for any factor $P = L L^\top$ and unit $a$):
 
-    w_j = w a_j,    mu_j = mu + m_j v,    P_j = P - (1 - s^2) v v^T
+$$
+w_j = w\,a_j, \qquad \mu_j = \mu + m_j v, \qquad P_j = P - (1 - s^2)\,v v^\top .
+$$
 
-Then ``sum_j a_j mu_j = mu`` and ``sum_j a_j (P_j + (mu_j - mu)(mu_j - mu)^T) = P - (1 - s^2)
-v v^T + (1 - s^2) v v^T = P``: the component's mean and covariance are preserved exactly,
-and ``P_j = L (I - (1 - s^2) a a^T) L^T`` stays positive semi-definite.
+Then $\sum_j a_j \mu_j = \mu$ and
+$\sum_j a_j \big(P_j + (\mu_j - \mu)(\mu_j - \mu)^\top\big) = P - (1 - s^2)\,v v^\top + (1 - s^2)\,v v^\top = P$:
+the component's mean and covariance are preserved exactly, and
+$P_j = L\,(I - (1 - s^2)\,a a^\top)\,L^\top$ stays positive semi-definite.
 """
 
 from __future__ import annotations
@@ -33,7 +38,17 @@ __all__ = ["UnivariateSplit", "SPLITS", "split_gaussian"]
 
 @dataclass(frozen=True)
 class UnivariateSplit:
-    """``N(0,1) = sum_j weights[j] N(means[j], spread^2)`` in mean and variance (exactly)."""
+    r"""$N(0,1) = \sum_j a_j\,N(m_j, s^2)$ in mean and variance (exactly).
+
+    Attributes
+    ----------
+    weights : numpy.ndarray
+        The weights $a_j$, shape `(k,)`, summing to 1.
+    means : numpy.ndarray
+        The means $m_j$, shape `(k,)`, symmetric about 0.
+    spread : float
+        The common standard deviation $s$ of the pieces.
+    """
 
     weights: np.ndarray
     means: np.ndarray
@@ -41,9 +56,23 @@ class UnivariateSplit:
 
     @classmethod
     def symmetric(cls, outer_weights, inner_means, spread: float) -> UnivariateSplit:
-        """From the weights of the off-centre pieces (outermost first), the means of all but
-        the outermost (outermost first, positive), and the spread: the centre weight closes
-        ``sum a = 1`` and the outermost mean closes ``sum a (m^2 + s^2) = 1``."""
+        r"""A symmetric split, with the two conditions the free parameters leave solved exactly.
+
+        Parameters
+        ----------
+        outer_weights : array_like
+            The weights of the off-centre pieces on one side, outermost first.
+        inner_means : array_like
+            The positive means of all but the outermost piece on one side, outermost first.
+        spread : float
+            The spread $s$.
+
+        Returns
+        -------
+        UnivariateSplit
+            The centre weight closes $\sum_j a_j = 1$ and the outermost mean closes
+            $\sum_j a_j\,(m_j^2 + s^2) = 1$.
+        """
         a = np.asarray(outer_weights, float)
         inner = np.asarray(inner_means, float)
         rest = (1.0 - spread**2) / 2.0 - float(np.sum(a[1:] * inner**2))
@@ -56,11 +85,11 @@ class UnivariateSplit:
 
     @property
     def variance_left(self) -> float:
-        """The split direction's variance in each piece, a fraction of the parent's: ``s^2``."""
+        """The split direction's variance in each piece, a fraction of the parent's: $s^2$."""
         return self.spread**2
 
 
-#: pieces -> split.  Weights and means: L2-optimal at the fixed spread under the exact
+#: pieces -> split.  Weights and means: $L_2$-optimal at the fixed spread under the exact
 #: variance condition (the derivation is in the module docstring and docs/mixture.md).
 SPLITS: dict[int, UnivariateSplit] = {
     3: UnivariateSplit.symmetric([0.212961915970], [], 0.6715662887),
@@ -69,9 +98,42 @@ SPLITS: dict[int, UnivariateSplit] = {
 
 
 def split_gaussian(mean: np.ndarray, cov: np.ndarray, v: np.ndarray, pieces: int = 3):
-    """Split ``N(mean, cov)`` along ``v`` (scaled so that ``v^T cov^-1 v = 1``; the caller
-    passes ``sqrt(lam) u`` or ``L a``): returns ``(a (k,), means (k, n), covs (k, n, n))``
-    with ``sum a_j = 1`` and the mixture's mean and covariance equal to ``mean``, ``cov``."""
+    r"""Split $N(\mu, P)$ along $v$ into `pieces` Gaussians (module docstring).
+
+    Parameters
+    ----------
+    mean : numpy.ndarray
+        The component's mean $\mu$, shape `(n,)`.
+    cov : numpy.ndarray
+        Its covariance $P$, shape `(n, n)`.
+    v : numpy.ndarray
+        The split direction, scaled so that $v^\top P^{-1} v = 1$: the caller passes
+        $\sqrt{\lambda}\,u$ for an eigenpair of $P$ or $L a$ for a factor $P = L L^\top$.
+    pieces : int
+        3 or 5 (a key of `SPLITS`).
+
+    Returns
+    -------
+    a : numpy.ndarray
+        The relative weights $a_j$, shape `(k,)`, $\sum_j a_j = 1$.
+    means : numpy.ndarray
+        $\mu_j = \mu + m_j v$, shape `(k, n)`.
+    covs : numpy.ndarray
+        $P_j = P - (1 - s^2)\,v v^\top$, shape `(k, n, n)`: the mixture's mean and covariance
+        are `mean` and `cov`.
+
+    Raises
+    ------
+    ValueError
+        If `pieces` is not a key of `SPLITS`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> a, means, covs = split_gaussian(np.zeros(2), np.eye(2), np.array([1.0, 0.0]))
+    >>> bool(np.isclose(a.sum(), 1.0)), means.shape, covs.shape
+    (True, (3, 2), (3, 2, 2))
+    """
     if pieces not in SPLITS:
         raise ValueError(f"split_gaussian: pieces must be one of {sorted(SPLITS)}, got {pieces!r}")
     s = SPLITS[pieces]
