@@ -1,31 +1,38 @@
-"""Per-component nonlinearity tests: when does one Gaussian stop describing a component?
+r"""Per-component nonlinearity tests: when does one Gaussian stop describing a component?
 
-Curvature test (``test='curvature'``; in the spirit of Kulik & LeGrand 2024, whose
+**Curvature test** (`test='curvature'`; in the spirit of Kulik & LeGrand 2024, whose
 nonlinearity index measures the flow's departure from its linearization along
-directions of the covariance).  For a component ``N(m, P)`` with ``P = sum_k s_k s_k^T``,
-``s_k = sqrt(lam_k) u_k`` (eigenpairs of P), propagate the ``2n + 1`` points ``m`` and
-``m +- s_k`` through the noise-free flow ``phi`` over the horizon ``H`` and form
+directions of the covariance). For a component $N(m, P)$ with $P = \sum_k s_k s_k^\top$,
+$s_k = \sqrt{\lambda_k}\,u_k$ (eigenpairs of $P$), propagate the $2n + 1$ points $m$ and
+$m \pm s_k$ through the noise-free flow $\phi$ over the horizon $H$ and form
 
-    l_k = (phi(m + s_k) - phi(m - s_k)) / 2          (the linear push of s_k)
-    d_k = (phi(m + s_k) + phi(m - s_k) - 2 phi(m)) / 2   (= 1/2 phi''[s_k, s_k] + O(s^4))
+$$
+l_k = \tfrac12\big(\phi(m + s_k) - \phi(m - s_k)\big), \qquad
+d_k = \tfrac12\big(\phi(m + s_k) + \phi(m - s_k) - 2\,\phi(m)\big)
+    = \tfrac12\,\phi''[s_k, s_k] + O(|s|^4),
+$$
 
-``nu_k = |Lend^+ d_k|`` with ``Lend = [l_1 ... l_n]``: the shift of the mean that the
-curvature along ``s_k`` causes over ``H``, in units of the component's linearly propagated
-standard deviations.  A Gaussian fit is good while every ``nu_k`` is small; the test
-fails when ``max_k nu_k > threshold``, and the split direction is the ``s_k`` of the
-largest ``nu_k`` (``direction='curvature'``) or of the largest eigenvalue
-(``direction='eigen'``).  Splitting along ``s_k`` with a split of spread ``s`` scales
-``nu_k`` of the pieces by about ``s^2`` (0.45 for 3 pieces, 0.20 for 5).
+($l_k$ is the linear push of $s_k$) and $\nu_k = \|L^+ d_k\|$ with $L = [l_1 \cdots l_n]$: the
+shift of the mean that the curvature along $s_k$ causes over $H$, in units of the
+component's linearly propagated standard deviations. A Gaussian fit is good while every
+$\nu_k$ is small; the test fails when $\max_k \nu_k$ exceeds the threshold, and the split
+direction is the $s_k$ of the largest $\nu_k$ (`direction='curvature'`) or of the largest
+eigenvalue (`direction='eigen'`). Splitting along $s_k$ with a split of spread $s$ scales
+$\nu_k$ of the pieces by about $s^2$ (0.45 for 3 pieces, 0.20 for 5).
 
-Entropy test (``test='entropy'``, DeMars, Bishop & Jah, J. Guid. Control Dyn. 36(4),
-2013).  The entropy of ``N(m, P)`` is ``1/2 log det(2 pi e P)``; its rate under the
-closed covariance ODE is ``1/2 tr(P^-1 dP/dt)``, under the linearized one
-``tr(A(m)) + 1/2 tr(P^-1 D(m))`` with ``A = df/dx``.  By Stein's lemma the closed rate is
-``tr(E[A]) + 1/2 tr(P^-1 E[D])``, so the mismatch is
+**Entropy test** (`test='entropy'`, DeMars, Bishop & Jah, J. Guid. Control Dyn. 36(4),
+2013). The entropy of $N(m, P)$ is $\frac12 \log\det(2\pi e P)$; its rate under the
+closed covariance ODE is $\frac12 \operatorname{tr}(P^{-1} \dot P)$, under the linearized one
+$\operatorname{tr} A(m) + \frac12 \operatorname{tr}(P^{-1} D(m))$ with $A = \partial f/\partial x$.
+By Stein's lemma the closed rate is
+$\operatorname{tr} \mathbb{E}[A] + \frac12 \operatorname{tr}(P^{-1} \mathbb{E}[D])$, so the mismatch is
 
-    nu = H |tr(E[A] - A(m)) + 1/2 tr(P^-1 (E[D] - D(m)))|.
+$$
+\nu = H\,\Big|\operatorname{tr}\big(\mathbb{E}[A] - A(m)\big)
+      + \tfrac12 \operatorname{tr}\big(P^{-1} (\mathbb{E}[D] - D(m))\big)\Big| .
+$$
 
-It vanishes whenever ``tr A`` is constant and ``D`` is additive -- divergence-free
+It vanishes whenever $\operatorname{tr} A$ is constant and $D$ is additive -- divergence-free
 (Hamiltonian: the two-body problem, the rigid body) and linearly damped oscillators
 (Duffing, the pendulum) -- however bent the flow: the instantaneous entropy test is
 blind there, and the curvature test is the default.
@@ -40,30 +47,82 @@ __all__ = ["principal_directions", "curvature_index", "entropy_index", "FlowProb
 
 
 def principal_directions(cov: np.ndarray) -> np.ndarray:
-    """``S (N, n, n)`` with columns ``s_k = sqrt(lam_k) u_k`` (largest ``lam`` first) of each
-    ``cov (N, n, n)``: ``cov = S S^T`` and ``s_k^T cov^+ s_k = 1`` for ``lam_k > 0``."""
+    r"""The scaled principal directions of each covariance.
+
+    Parameters
+    ----------
+    cov : numpy.ndarray
+        Covariances $P$, shape `(N, n, n)`.
+
+    Returns
+    -------
+    numpy.ndarray
+        `S`, shape `(N, n, n)`, with columns $s_k = \sqrt{\lambda_k}\,u_k$ (largest
+        $\lambda$ first): $P = S S^\top$ and $s_k^\top P^+ s_k = 1$ for $\lambda_k > 0$.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> principal_directions(np.diag([1.0, 4.0])[None])[0]
+    array([[0., 1.],
+           [2., 0.]])
+    """
     lam, U = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
     lam = np.clip(lam[:, ::-1], 0.0, None)
     return U[:, :, ::-1] * np.sqrt(lam)[:, None, :]
 
 
 def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
-    """``nu (N, n)`` from the flow images ``phi0 (N, n)`` of the means and ``plus``/``minus``
-    ``(N, n, n)`` (column ``k``: image of ``m +- s_k``), as in the module docstring."""
+    r"""The curvature index $\nu_k = \|L^+ d_k\|$ of the module docstring.
+
+    Parameters
+    ----------
+    phi0 : numpy.ndarray
+        Flow images $\phi(m)$ of the means, shape `(N, n)`.
+    plus, minus : numpy.ndarray
+        Flow images $\phi(m \pm s_k)$, shape `(N, n, n)` (column `k` for $s_k$).
+
+    Returns
+    -------
+    numpy.ndarray
+        $\nu$, shape `(N, n)`: one index per component and principal direction.
+    """
     lin = 0.5 * (plus - minus)
     d = 0.5 * (plus + minus) - phi0[:, :, None]
     return np.linalg.norm(np.linalg.pinv(lin, rcond=1e-10) @ d, axis=1)
 
 
 def entropy_index(rate_closed: np.ndarray, rate_linear: np.ndarray, horizon: float) -> np.ndarray:
-    """``nu (N,) = H |closed - linearized entropy rate|`` (module docstring)."""
+    r"""The entropy index $\nu = H\,|\dot h_{\mathrm{closed}} - \dot h_{\mathrm{lin}}|$ (module docstring).
+
+    Parameters
+    ----------
+    rate_closed, rate_linear : numpy.ndarray
+        The closed and linearized entropy rates, shape `(N,)`.
+    horizon : float
+        The horizon $H$.
+
+    Returns
+    -------
+    numpy.ndarray
+        $\nu$, shape `(N,)`.
+    """
     return horizon * np.abs(rate_closed - rate_linear)
 
 
 class FlowProbe:
-    """The noise-free flow ``x' = f(t, x, p)`` of many points at once over ``[t0, t0 + H]``:
-    one CVODES call for all points (the drift mapped over them), cached per point count in
-    ``system.cache`` (so it is built once per system and count)."""
+    r"""The noise-free flow $\dot x = f(t, x, p)$ of many points at once over $[t_0, t_0 + H]$.
+
+    One CVODES call for all points (the drift mapped over them), cached per point count in
+    `system.cache` (so it is built once per system and count).
+
+    Parameters
+    ----------
+    system : MomentSystem
+        The component moment system; its SDE gives the drift $f$.
+    options : dict
+        CVODES options.
+    """
 
     def __init__(self, system, options: dict):
         self.system = system
@@ -84,15 +143,34 @@ class FlowProbe:
         return self.system.cache.integrator(("mixture_flow", npts, tuple(sorted(self.options.items()))), build)
 
     def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
-        """``phi_{t0 -> t0 + h}(points)`` for ``points (npts, n)``."""
+        r"""The flow map $\phi_{t_0 \to t_0 + h}$ at `points`, shape `(npts, n)`; same shape out."""
         npts, n = points.shape
         F = self._integrator(npts)
         x = F(x0=points.reshape(-1), p=np.concatenate([pvec, [t0, h]]))["xf"]
         return np.asarray(x, float).reshape(npts, n)
 
     def curvature(self, mean: np.ndarray, cov: np.ndarray, t0: float, h: float, pvec: np.ndarray):
-        """``(nu (N, n), S (N, n, n))``: the curvature index of each component along each
-        principal direction ``S[:, :, k]`` over ``[t0, t0 + h]``."""
+        r"""The curvature index of each component along each principal direction over $[t_0, t_0 + h]$.
+
+        Parameters
+        ----------
+        mean : numpy.ndarray
+            Component means, shape `(N, n)`.
+        cov : numpy.ndarray
+            Component covariances, shape `(N, n, n)`.
+        t0, h : float
+            Start and length of the horizon.
+        pvec : numpy.ndarray
+            The flat parameter vector.
+
+        Returns
+        -------
+        nu : numpy.ndarray
+            Shape `(N, n)` ([`curvature_index`][casmom.mixture.nonlinearity.curvature_index]).
+        S : numpy.ndarray
+            Shape `(N, n, n)`: the directions `S[:, :, k]`
+            ([`principal_directions`][casmom.mixture.nonlinearity.principal_directions]).
+        """
         N, n = mean.shape
         S = principal_directions(cov)
         pts = np.concatenate(
@@ -107,8 +185,17 @@ class FlowProbe:
 
 
 class EntropyProbe:
-    """Closed and linearized entropy rates of components from their packed moments
-    (one CasADi call for all components)."""
+    r"""Closed and linearized entropy rates of components from their packed moments.
+
+    One CasADi call for all components: the closed rate
+    $\frac12 \operatorname{tr}(P^{-1} \dot P)$ and the linearized rate
+    $\operatorname{tr} A(m) + \frac12 \operatorname{tr}(P^{-1} D(m))$ (module docstring).
+
+    Parameters
+    ----------
+    system : MomentSystem
+        The component moment system (its right-hand side gives $\dot P$).
+    """
 
     def __init__(self, system):
         sde = system.sde
@@ -133,7 +220,7 @@ class EntropyProbe:
         self.rates = ca.Function("entropy_rates", [t, m, p], [closed, linear])
 
     def index(self, t: float, M: np.ndarray, pvec: np.ndarray, horizon: float) -> np.ndarray:
-        """``nu (N,)`` for packed moments ``M (size, N)``."""
+        r"""The entropy index $\nu$, shape `(N,)`, for packed moments `M`, shape `(size, N)`."""
         N = M.shape[1]
         c, lin = self.rates.map(N)(t, M, np.repeat(pvec[:, None], N, axis=1))
         return entropy_index(np.asarray(c, float).ravel(), np.asarray(lin, float).ravel(), horizon)
