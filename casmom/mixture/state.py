@@ -1,15 +1,19 @@
-"""A Gaussian mixture ``sum_i w_i N(mu_i, P_i)`` (a user's initial state) and the laws that
+r"""A Gaussian mixture $\sum_i w_i\,N(\mu_i, P_i)$ (a user's initial state) and the laws that
 give a mixture's moments from its components'.
 
-Law of total expectation and of total covariance::
+Laws of total expectation and of total covariance:
 
-    E[X]   = sum_i w_i mu_i
-    Cov X  = sum_i w_i (P_i + (mu_i - E X)(mu_i - E X)^T)
+$$
+\mathbb{E}[X] = \sum_i w_i \mu_i, \qquad
+\operatorname{Cov} X = \sum_i w_i \big(P_i + (\mu_i - \mathbb{E}X)(\mu_i - \mathbb{E}X)^\top\big),
+$$
 
-and, per scalar invariant ``U`` with component moments ``E_i[U]``, ``Var_i U``::
+and, per scalar invariant $U$ with component moments $\mathbb{E}_i[U]$, $\operatorname{Var}_i U$,
 
-    E[U]   = sum_i w_i E_i[U]
-    Var U  = sum_i w_i (Var_i U + (E_i[U] - E[U])^2)
+$$
+\mathbb{E}[U] = \sum_i w_i\,\mathbb{E}_i[U], \qquad
+\operatorname{Var} U = \sum_i w_i \big(\operatorname{Var}_i U + (\mathbb{E}_i[U] - \mathbb{E}[U])^2\big).
+$$
 """
 
 from __future__ import annotations
@@ -25,11 +29,35 @@ __all__ = ["GaussianMixture", "total_mean_cov", "total_mean_var"]
 
 @dataclass(frozen=True)
 class GaussianMixture:
-    """``X0 ~ sum_i weights[i] N(means[i], covs[i])``: pass as ``mean0`` (with ``cov0=None``)
-    to :func:`casmom.propagate` with ``closure='mixture'`` for a non-Gaussian initial state.
+    r"""An initial state $X_0 \sim \sum_i w_i\,N(\mu_i, P_i)$.
 
-    ``weights (k,)`` positive, summing to 1 (to 1e-12; they are renormalized);
-    ``means (k, n)``; ``covs (k, n, n)`` symmetric positive semi-definite."""
+    Pass it as `mean0` (with `cov0=None`) to [`propagate`][casmom.propagate.propagate] with
+    `closure='mixture'` for a non-Gaussian initial state.
+
+    Parameters
+    ----------
+    weights : array_like
+        The weights $w_i$, shape `(k,)`: positive, summing to 1 (to 1e-12; they are
+        renormalized).
+    means : array_like
+        The means $\mu_i$, shape `(k, n)`.
+    covs : array_like
+        The covariances $P_i$, shape `(k, n, n)`, symmetric positive semi-definite.
+
+    Raises
+    ------
+    ValueError
+        On a shape mismatch, a weight that is not finite and positive, weights that do not
+        sum to 1, non-finite means, or a covariance that is not positive semi-definite.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X0 = GaussianMixture([0.5, 0.5], [[-1.0], [1.0]], [[[1.0]], [[1.0]]])
+    >>> mean, cov = X0.moments()
+    >>> mean, cov
+    (array([0.]), array([[2.]]))
+    """
 
     weights: np.ndarray
     means: np.ndarray
@@ -65,21 +93,39 @@ class GaussianMixture:
 
     @classmethod
     def gaussian(cls, mean, cov) -> GaussianMixture:
+        r"""The one-component mixture $N(\mu, P)$ of `mean` `(n,)` and `cov` `(n, n)`."""
         return cls(np.ones(1), np.asarray(mean, float)[None], np.asarray(cov, float)[None])
 
     @property
     def n(self) -> int:
+        """The state dimension $n$."""
         return self.means.shape[1]
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
-        """The mixture's mean (n,) and covariance (n, n)."""
+        """The mixture's mean, shape `(n,)`, and covariance, shape `(n, n)` (module docstring)."""
         m, P = total_mean_cov(self.weights, self.means[None], self.covs[None])
         return m[0], P[0]
 
 
 def total_mean_cov(w: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mixture mean ``(nt, n)`` and covariance ``(nt, n, n)`` from weights ``(k,)``, component
-    means ``(nt, k, n)`` and covariances ``(nt, k, n, n)`` (law of total covariance)."""
+    r"""The mixture's mean and covariance at each time, by the law of total covariance.
+
+    Parameters
+    ----------
+    w : numpy.ndarray
+        Weights $w_i$, shape `(k,)`.
+    means : numpy.ndarray
+        Component means $\mu_i$, shape `(nt, k, n)`.
+    covs : numpy.ndarray
+        Component covariances $P_i$, shape `(nt, k, n, n)`.
+
+    Returns
+    -------
+    mean : numpy.ndarray
+        $\mathbb{E}[X] = \sum_i w_i \mu_i$, shape `(nt, n)`.
+    cov : numpy.ndarray
+        $\operatorname{Cov} X$, shape `(nt, n, n)`, symmetrized.
+    """
     mean = np.einsum("k,tki->ti", w, means)
     dev = means - mean[:, None, :]
     cov = np.einsum("k,tkij->tij", w, covs) + np.einsum("k,tki,tkj->tij", w, dev, dev)
@@ -87,6 +133,19 @@ def total_mean_cov(w: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tuple[
 
 
 def total_mean_var(w: np.ndarray, e: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``E[U] (nt,)``, ``Var U (nt,)`` from component ``E_i[U]``, ``Var_i U`` ``(nt, k)``."""
+    r"""A scalar's mean and variance under the mixture, by the law of total variance.
+
+    Parameters
+    ----------
+    w : numpy.ndarray
+        Weights $w_i$, shape `(k,)`.
+    e, v : numpy.ndarray
+        Component moments $\mathbb{E}_i[U]$ and $\operatorname{Var}_i U$, shape `(nt, k)`.
+
+    Returns
+    -------
+    mean, var : numpy.ndarray
+        $\mathbb{E}[U]$ and $\operatorname{Var} U$, shape `(nt,)`.
+    """
     mean = e @ w
     return mean, v @ w + ((e - mean[:, None]) ** 2) @ w
