@@ -1,9 +1,12 @@
-"""Adaptive Gaussian-mixture propagation (``closure='mixture'``, options :class:`casmom.Mixture`).
+"""Adaptive Gaussian-mixture propagation (`closure='mixture'`, options
+[`Mixture`][casmom.closures.mixture.Mixture]).
 
-:mod:`~casmom.mixture.splits` the moment-preserving split library,
-:mod:`~casmom.mixture.nonlinearity` the per-component tests,
-:mod:`~casmom.mixture.state` a user's mixture and the laws of total (co)variance,
-:mod:`~casmom.mixture.propagate` the batched propagation that :func:`casmom.propagate` calls.
+- [`casmom.mixture.splits`][casmom.mixture.splits]: the moment-preserving split library;
+- [`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]: the per-component tests;
+- [`casmom.mixture.state`][casmom.mixture.state]: a user's mixture and the laws of total
+  (co)variance;
+- [`casmom.mixture.propagate`][casmom.mixture.propagate]: the batched propagation that
+  [`casmom.propagate`][casmom.propagate.propagate] calls.
 """
 
 from __future__ import annotations

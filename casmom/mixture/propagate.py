@@ -1,19 +1,26 @@
-"""Adaptive Gaussian-mixture propagation: all components in one CVODES call per test interval.
+r"""Adaptive Gaussian-mixture propagation: all components in one CVODES call per test interval.
 
-The density is approximated by ``sum_i w_i N(mu_i(t), P_i(t))``.  Each component follows
-the Gaussian-closure moment ODE of the one shared :class:`~casmom.moments.MomentSystem`
-(mean, covariance, per invariant ``E_i[U]`` and ``Var_i U``); the ``N`` components are
-stacked into one state ``(size, N)`` whose right-hand side is the system's ``rhs`` mapped
-over the columns (``rhs.map(N)``), integrated by CVODES from one test time to the next
-with outputs at the output times between.  At every test time each component's
-nonlinearity index (:mod:`casmom.mixture.nonlinearity`) is computed for all components
-at once; the components above the threshold are split, worst first, while the count
-stays within ``max_components`` (:mod:`casmom.mixture.splits`: the mean and covariance of
-a split component are preserved exactly, and so are its tracked ``E[U]``, ``Var U``).
+The density is approximated by
+
+$$
+p(x, t) \approx \sum_i w_i\,N\big(x;\ \mu_i(t), P_i(t)\big).
+$$
+
+Each component follows the Gaussian-closure moment ODE of the one shared
+[`MomentSystem`][casmom.moments.system.MomentSystem] (mean, covariance, per invariant
+$\mathbb{E}_i[U]$ and $\operatorname{Var}_i U$); the $N$ components are stacked into one state
+of shape `(size, N)` whose right-hand side is the system's `rhs` mapped over the columns
+(`rhs.map(N)`), integrated by CVODES from one test time to the next with outputs at the
+output times between. At every test time each component's nonlinearity index $\nu$
+([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]) is computed for all components
+at once; the components above the threshold are split, worst first (largest $w_i \nu_i$),
+while the count stays within `max_components`
+([`casmom.mixture.splits`][casmom.mixture.splits]: the mean and covariance of a split
+component are preserved exactly, and so are its tracked $\mathbb{E}[U]$, $\operatorname{Var} U$).
 
 Weights are constant between splits: the component ODEs transport each Gaussian with
 its own closed dynamics and the weights are not re-fitted to the Fokker-Planck equation
-(the usual choice of DeMars 2013 and of Kulik & LeGrand 2024).  For a linear SDE each
+(the usual choice of DeMars 2013 and of Kulik & LeGrand 2024). For a linear SDE each
 component's moments are exact, so the mixture's are exact for any splits.
 """
 
@@ -40,19 +47,57 @@ __all__ = ["propagate_mixture", "wants_mixture"]
 
 
 def wants_mixture(system, mean0) -> bool:
-    """True when :func:`casmom.propagate` must propagate a mixture: the system's closure is a
-    :class:`Mixture` or the initial state is a :class:`GaussianMixture`."""
+    """Whether [`casmom.propagate`][casmom.propagate.propagate] must propagate a mixture.
+
+    Parameters
+    ----------
+    system : MomentSystem
+        The moment system passed to `propagate`.
+    mean0 : array_like or GaussianMixture
+        The initial state passed to `propagate`.
+
+    Returns
+    -------
+    bool
+        True when the system's closure is a [`Mixture`][casmom.closures.mixture.Mixture] or
+        the initial state is a [`GaussianMixture`][casmom.mixture.state.GaussianMixture].
+    """
     return isinstance(system.closure, Mixture) or isinstance(mean0, GaussianMixture)
 
 
 def propagate_mixture(system, t, *, mean0, cov0, params=None, solver) -> Solution:
-    """Propagate a Gaussian mixture (see the module docstring); called by :func:`casmom.propagate`.
+    """Propagate a Gaussian mixture (module docstring); called by
+    [`casmom.propagate`][casmom.propagate.propagate].
 
-    ``mean0, cov0``: the Gaussian initial state (split at ``t[0]`` while the test fails), or
-    ``mean0=GaussianMixture(weights, means, covs)`` with ``cov0=None``.  Returns a
-    :class:`~casmom.Solution` with the mixture's moments and ``components``; a CVODES
-    failure returns the solution up to the last output time reached with
-    ``status='integrator_failed'`` (the caller raises or warns).
+    Parameters
+    ----------
+    system : MomentSystem
+        A system built with the [`Mixture`][casmom.closures.mixture.Mixture] closure: the
+        one component system all components share.
+    t : array_like
+        The output times, increasing.
+    mean0 : array_like or GaussianMixture
+        The Gaussian initial mean (split at `t[0]` while the test fails), or
+        `GaussianMixture(weights, means, covs)` with `cov0=None`.
+    cov0 : array_like or None
+        The Gaussian initial covariance; `None` with a `GaussianMixture`.
+    params : Mapping, optional
+        Parameter values (default: the SDE's defaults).
+    solver : Cvodes
+        The CVODES options.
+
+    Returns
+    -------
+    Solution
+        The mixture's moments and its `components`; a CVODES failure returns the solution
+        up to the last output time reached with `status='integrator_failed'` (the caller
+        raises or warns).
+
+    Raises
+    ------
+    ValueError
+        If the system's closure is not the mixture closure, if `cov0` is given with a
+        `GaussianMixture`, or if the mixture's dimension is not the system's.
     """
     opts = system.closure
     if not isinstance(opts, Mixture):
@@ -161,7 +206,7 @@ class _Run:
         return Status.SUCCESS, ""
 
     def _segment(self, k: int) -> int:
-        """Output intervals integrated in one call from ``t[k]``: ``check_every``, fewer at the
+        """Output intervals integrated in one call from `t[k]`: `check_every`, fewer at the
         end of the grid or where the spacing is not uniform."""
         t = self.t
         K = min(self.opts.check_every, len(t) - 1 - k)
@@ -180,8 +225,8 @@ class _Run:
         return np.asarray(out, float).reshape(-1, K)
 
     def _stacked(self, N: int, K: int) -> ca.Function:
-        """CVODES over ``tau in [0, K]`` (``t = t0 + h tau``) for ``N`` stacked components,
-        outputs at ``tau = 1..K``; cached in ``system.cache`` per ``(N, K, solver)``."""
+        r"""CVODES over $\tau \in [0, K]$ ($t = t_0 + h\tau$) for `N` stacked components,
+        outputs at $\tau = 1, \dots, K$; cached in `system.cache` per `(N, K, solver)`."""
         system = self.system
 
         def build():
@@ -197,7 +242,7 @@ class _Run:
 
     # -- test and split --------------------------------------------------------------
     def _measure(self, t0: float, horizon: float):
-        """Per active component: the nonlinearity index ``nu (N,)`` and split direction ``(N, n)``."""
+        r"""Per active component: the nonlinearity index $\nu$ `(N,)` and split direction `(N, n)`."""
         mean, cov, _ = self.system.unpack(self.M)
         S = nu_dir = None
         if self.flow is not None:
@@ -242,11 +287,11 @@ class _Run:
         return True
 
     def _children(self, parent: np.ndarray, a, means, covs) -> np.ndarray:
-        """Packed moments of the pieces of a split: the Gaussian initial maps at the pieces'
-        means and covariances, then each invariant's ``E[U]`` shifted and ``Var U`` offset
-        by the parent's departure from those Gaussian values, so that the pieces' mixture
-        keeps the parent's tracked ``E[U]`` and ``Var U`` exactly; integrals (quadratures)
-        are inherited."""
+        r"""Packed moments of the pieces of a split: the Gaussian initial maps at the pieces'
+        means and covariances, then each invariant's $\mathbb{E}[U]$ shifted and
+        $\operatorname{Var} U$ offset by the parent's departure from those Gaussian values, so
+        that the pieces' mixture keeps the parent's tracked $\mathbb{E}[U]$ and
+        $\operatorname{Var} U$ exactly; integrals (quadratures) are inherited."""
         C = self._initial_moments(means, covs)
         for u in range(self.n_inv):
             ie, iv = self.base + 2 * u, self.base + 2 * u + 1
@@ -259,9 +304,9 @@ class _Run:
         return C
 
     def _merge(self, t0: float) -> None:
-        """Merge near-duplicate pairs, moment-preserving: components ``i, j`` whose means are
-        closer than ``merge`` in the metric ``(P_i + P_j)^-1`` and whose covariances differ by
-        less than ``merge`` relative to ``|P_i + P_j|`` (Frobenius), closest pairs first, each
+        r"""Merge near-duplicate pairs, moment-preserving: components $i, j$ whose means are
+        closer than `merge` in the metric $(P_i + P_j)^{-1}$ and whose covariances differ by
+        less than `merge` relative to $\|P_i + P_j\|_F$, closest pairs first, each
         component in at most one merge per test time."""
         tol = float(self.opts.merge)
         N = len(self.ids)
@@ -295,8 +340,8 @@ class _Run:
         self.M = np.hstack([self.M[:, keep], np.column_stack(cols)])
 
     def _combine(self, a: np.ndarray, M: np.ndarray) -> np.ndarray:
-        """Packed moments of one Gaussian with the mean, covariance, ``E[U]``, ``Var U`` and
-        integrals of the mixture ``sum_j a_j`` (columns of ``M``)."""
+        r"""Packed moments of one Gaussian with the mean, covariance, $\mathbb{E}[U]$,
+        $\operatorname{Var} U$ and integrals of the mixture with weights $a_j$ of the columns of `M`."""
         mean, cov, inv = self.system.unpack(M)
         m, P = total_mean_cov(a, mean[None], cov[None])
         out = (M @ a).copy()
