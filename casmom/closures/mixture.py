@@ -1,11 +1,18 @@
-"""Gaussian-mixture closure: the options of an adaptive Gaussian-mixture propagation.
+r"""Gaussian-mixture closure: the options of an adaptive Gaussian-mixture propagation.
 
-The density is carried as ``p(x, t) ~ sum_i w_i N(x; mu_i(t), Sigma_i(t))``.  Each
-component is propagated with the Gaussian-closure moment ODE (this object's
-:meth:`expectation` *is* that closure, so ``make_system(sde, Mixture())`` builds the one
-component system all components share); :func:`casmom.propagate` sees the
-:class:`Mixture` and propagates the components together, testing each one between
-output times and splitting the ones the dynamics bend (:mod:`casmom.mixture`).
+The density is carried as
+
+$$
+p(x, t) \approx \sum_i w_i\,N\big(x;\ \mu_i(t), \Sigma_i(t)\big),
+\qquad \mathbb{E}[\varphi(X)] \approx \sum_i w_i\,\mathbb{E}_i[\varphi].
+$$
+
+Each component is propagated with the Gaussian-closure moment ODE (this object's
+[`expectation`][casmom.closures.mixture.Mixture.expectation] *is* that closure, so
+`make_system(sde, Mixture())` builds the one component system all components share);
+[`casmom.propagate`][casmom.propagate.propagate] sees the `Mixture` and propagates the
+components together, testing each one between output times and splitting the ones the
+dynamics bend ([`casmom.mixture`][casmom.mixture]).
 """
 
 from __future__ import annotations
@@ -26,43 +33,68 @@ _DIRECTIONS = ("curvature", "eigen")
 
 @dataclass(frozen=True)
 class Mixture(Closure):
-    """Options of the adaptive Gaussian-mixture propagation (``closure='mixture'``).
+    r"""Options of the adaptive Gaussian-mixture propagation (`closure='mixture'`).
 
     Parameters
     ----------
-    rule : the cubature rule of each component's Gaussian closure (a name of
-        :func:`~casmom.closures.sigma_points.parse_rule`: ``'fifth'`` (default),
-        ``'sr3'``, ``'ut'``, ``'gh3'``, ... or ``'isserlis'`` for polynomial models only).
-        Smaller components make a low-degree rule more accurate: ``'sr3'`` is 6x cheaper
-        than ``'fifth'`` for n = 6.
-    max_components : cap on the number of components (>= 1; 1 is the Gaussian closure).
-    threshold : a component is split when its nonlinearity measure ``nu`` exceeds this
-        (:mod:`casmom.mixture.nonlinearity`; ``nu`` is the curvature displacement of the
-        component's mean over the test horizon in units of its linearly propagated
-        standard deviation for ``test='curvature'``, or the entropy-rate mismatch times
-        the horizon for ``test='entropy'``).  Lower: more components, more accurate.
-    split : pieces per split, 3 or 5 (:mod:`casmom.mixture.splits`).  5 shrinks the
-        split direction's variance more (0.196 against 0.451 of the parent's) per split.
-    test : ``'curvature'`` (flow curvature along the covariance's principal directions,
-        Kulik & LeGrand 2024-style, default), ``'entropy'`` (DeMars, Bishop & Jah 2013:
-        closure vs linearized entropy rate; blind to divergence-free and
-        constant-divergence drifts, see docs/mixture.md) or ``'none'`` (no adaptive
-        splitting: propagate the initial mixture as given).
-    direction : ``'curvature'`` (the principal direction of the covariance along which
-        the flow bends most, default) or ``'eigen'`` (the largest eigenvector, DeMars 2013).
-    horizon : look-ahead time of the curvature test (default: the test interval).
-    check_every : output intervals between tests (default 1); the moments of all
-        components are integrated in one CVODES call per test interval.
-    merge : merge two components when the symmetric Mahalanobis distance of their means
-        and the relative difference of their covariances are both below this (a
-        moment-preserving merge; default ``None``: never merge).
-    initial_splits : split the initial Gaussian ``N(mean0, cov0)`` at ``t0`` while the
-        test fails, up to this many passes (default 4).
+    rule : str
+        The cubature rule of each component's Gaussian closure (a name of
+        [`parse_rule`][casmom.closures.sigma_points.parse_rule]: `'fifth'` (default), `'sr3'`,
+        `'ut'`, `'gh3'`, ... or `'isserlis'` for polynomial models only). Smaller components
+        make a low-degree rule more accurate: `'sr3'` is 6x cheaper than `'fifth'` for
+        $n = 6$.
+    max_components : int
+        Cap on the number of components ($\ge 1$; 1 is the Gaussian closure). Default 64.
+    threshold : float
+        A component is split when its nonlinearity measure $\nu$ exceeds this
+        ([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]; $\nu$ is the curvature
+        displacement of the component's mean over the test horizon in units of its linearly
+        propagated standard deviation for `test='curvature'`, or the entropy-rate mismatch
+        times the horizon for `test='entropy'`). Lower: more components, more accurate.
+        Default 0.05.
+    split : int
+        Pieces per split, 3 or 5 ([`casmom.mixture.splits`][casmom.mixture.splits]). 5 shrinks
+        the split direction's variance more per split: to $s^2 = 0.196$ of the parent's,
+        against 0.451 for 3. Default 3.
+    test : {'curvature', 'entropy', 'none'}
+        `'curvature'` (flow curvature along the covariance's principal directions, Kulik &
+        LeGrand 2024-style, default), `'entropy'` (DeMars, Bishop & Jah 2013: closure vs
+        linearized entropy rate; blind to divergence-free and constant-divergence drifts,
+        see docs/mixture.md) or `'none'` (no adaptive splitting: propagate the initial
+        mixture as given).
+    direction : {'curvature', 'eigen'}
+        `'curvature'` (the principal direction of the covariance along which the flow bends
+        most, default) or `'eigen'` (the largest eigenvector, DeMars 2013).
+    horizon : float or None
+        Look-ahead time of the curvature test (default `None`: the test interval).
+    check_every : int
+        Output intervals between tests (default 1); the moments of all components are
+        integrated in one CVODES call per test interval.
+    merge : float or None
+        Merge two components when the symmetric Mahalanobis distance of their means and the
+        relative difference of their covariances are both below this (a moment-preserving
+        merge; default `None`: never merge).
+    initial_splits : int
+        Split the initial Gaussian $N(\mu_0, \Sigma_0)$ at $t_0$ while the test fails, up to
+        this many passes (default 4).
+
+    Raises
+    ------
+    ValueError
+        On an unknown rule, test or direction, or an option out of its range (the message
+        names the option and what it accepts).
+    TypeError
+        If `rule` is not a string.
 
     Notes
     -----
     Weights are constant during propagation: they change only at splits and merges, both
     of which preserve the mean and covariance exactly.
+
+    Examples
+    --------
+    >>> Mixture(max_components=16, split=5).component.name
+    'gaussian'
     """
 
     name: str = "mixture"
@@ -111,8 +143,9 @@ class Mixture(Closure):
         return GaussianClosure.from_name(self.rule)
 
     def expectation(self, phi: ca.SX, sym: MomentSymbols, *, what: str) -> ClosedExpectation:
-        """The component closure's ``E[phi]`` under ``N(mu_i, Sigma_i)``: what each component's
-        moment ODE needs (the mixture's expectation is ``sum_i w_i E_i[phi]``)."""
+        r"""The component closure's $\mathbb{E}_i[\varphi]$ under $N(\mu_i, \Sigma_i)$: what each
+        component's moment ODE needs (the mixture's expectation is
+        $\sum_i w_i\,\mathbb{E}_i[\varphi]$)."""
         return self.component.expectation(phi, sym, what=what)
 
     def explain_failure(self, system, t0, t1, m0, p, advance):
@@ -125,8 +158,28 @@ class Mixture(Closure):
 
 
 def mixture_from_spec(arg: str | None) -> Mixture:
-    """``'mixture'`` -> ``Mixture()``; ``'mixture:key=value,key=value'`` -> those options,
-    e.g. ``'mixture:max_components=200,threshold=0.02,rule=sr3'``."""
+    """The `Mixture` of a closure spec string (the CLI's `--closure mixture:...`).
+
+    Parameters
+    ----------
+    arg : str or None
+        The part after `'mixture:'`: empty or `None` for `Mixture()`, else
+        `'key=value,key=value'` pairs of `Mixture`'s fields.
+
+    Returns
+    -------
+    Mixture
+
+    Raises
+    ------
+    ValueError
+        On a pair without `=`, an unknown key, or a value of the wrong type.
+
+    Examples
+    --------
+    >>> mixture_from_spec("max_components=200,threshold=0.02,rule=sr3").max_components
+    200
+    """
     if not arg:
         return Mixture()
     known = {f.name: f for f in fields(Mixture) if f.name != "name"}
