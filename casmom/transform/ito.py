@@ -1,7 +1,10 @@
-"""The SDE of ``y = phi(x)`` by Ito's lemma, applied symbolically with :mod:`casmom.generator`::
+r"""The SDE of $y = \phi(x)$ by Itô's lemma, applied symbolically with
+[`casmom.generator`][casmom.generator]:
 
-    dy = (L phi)(x) dt + phi_x(x) g(x) dB,   x = phi^-1(y),   same Q,
-    (L phi)_k = (phi_k)_x^T f + 1/2 tr((phi_k)_xx D).
+$$
+dy = (L\phi)(x)\,dt + \phi_x(x)\,g(x)\,dB, \qquad x = \phi^{-1}(y), \quad \text{same } Q,
+\qquad (L\phi)_k = (\phi_k)_x^\top f + \tfrac12 \operatorname{tr}\big((\phi_k)_{xx} D\big).
+$$
 """
 
 from __future__ import annotations
@@ -23,20 +26,24 @@ from .coordinates import Coordinates, param_substitution
 
 __all__ = ["Transformed", "transform", "ROUND_TRIP_RTOL"]
 
-#: Relative tolerance of the round-trip check ``phi^-1(phi(x0)) = x0`` at the initial mean.
+#: Relative tolerance of the round-trip check $\phi^{-1}(\phi(x_0)) = x_0$ at the initial mean.
 ROUND_TRIP_RTOL = 1e-9
 
 
 class Transformed:
-    """An SDE carried into coordinates ``y = phi(x)`` by Ito's lemma (:func:`transform`).
+    r"""An SDE carried into coordinates $y = \phi(x)$ by Itô's lemma
+    ([`transform`][casmom.transform.ito.transform]).
 
     Attributes
     ----------
-    original : the SDE of ``x``
-    coords : the :class:`Coordinates`
-    sde : the SDE of ``y``: drift ``(L phi)(phi^-1(y))``, diffusion ``phi_x g`` at
-        ``phi^-1(y)``, the same ``Q``, invariants ``U(phi^-1(y))`` (or the coordinates'
-        simpler declared forms)
+    original : SDE
+        The SDE of $x$.
+    coords : Coordinates
+        The change of coordinates.
+    sde : SDE
+        The SDE of $y$: drift $(L\phi)(\phi^{-1}(y))$, diffusion $\phi_x g$ at
+        $\phi^{-1}(y)$, the same $Q$, invariants $U(\phi^{-1}(y))$ (or the coordinates'
+        simpler declared forms).
     """
 
     def __init__(self, original: SDE, coords: Coordinates, sde: SDE, transport_check: ca.Function | None = None):
@@ -60,18 +67,38 @@ class Transformed:
         self._backmaps: dict = {}
 
     def phi(self, x, params: Mapping | None = None) -> np.ndarray:
-        """``y = phi(x)`` numerically, ``x (n,)``."""
+        r"""$y = \phi(x)$ numerically, for `x` of shape `(n,)`."""
         p = self.original.flat_params(self.original.resolve_params(params))
         return np.asarray(self._forward(np.asarray(x, float), p)).ravel()
 
     def phi_inv(self, y, params: Mapping | None = None) -> np.ndarray:
-        """``x = phi^-1(y)`` numerically, ``y (n,)``."""
+        r"""$x = \phi^{-1}(y)$ numerically, for `y` of shape `(n,)`."""
         p = self.original.flat_params(self.original.resolve_params(params))
         return np.asarray(self._inverse(np.asarray(y, float), p)).ravel()
 
     def check(self, x0, params: Mapping | None = None, *, rtol: float = ROUND_TRIP_RTOL) -> np.ndarray:
-        """Raise ``ValueError`` unless ``phi^-1(phi(x0)) = x0`` to ``rtol`` (relative to
-        ``max(|x0|, 1)``) and the declared invariant forms equal ``U(phi^-1(y0))``; return ``y0``."""
+        r"""Check the coordinates at `x0` and return $y_0 = \phi(x_0)$.
+
+        Parameters
+        ----------
+        x0 : array_like
+            A state, shape `(n,)` (the initial mean).
+        params : Mapping, optional
+            Parameter values (default: the SDE's defaults).
+        rtol : float
+            Tolerance of the round trip, relative to $\max(|x_0|_\infty, 1)$.
+
+        Returns
+        -------
+        numpy.ndarray
+            $y_0$, shape `(n,)`.
+
+        Raises
+        ------
+        ValueError
+            Unless $\phi^{-1}(\phi(x_0)) = x_0$ to `rtol`, the declared invariant forms equal
+            $U(\phi^{-1}(y_0))$ and a declared transport equals $(\phi_x f)(\phi^{-1}(y_0))$.
+        """
         x0 = np.asarray(x0, float)
         y0 = self.phi(x0, params)
         back = self.phi_inv(y0, params)
@@ -106,8 +133,30 @@ class Transformed:
         return y0
 
     def initial(self, mean0, cov0, params: Mapping | None = None, rule: Rule = DEFAULT_BACK_RULE):
-        """Moments of ``Y0 = phi(X0)``, ``X0 ~ N(mean0, cov0)``, by ``rule`` (angles unwrapped
-        to within pi of ``phi(mean0)``): ``(mean_y (n,), cov_y (n, n))``."""
+        r"""Moments of $Y_0 = \phi(X_0)$, $X_0 \sim N(\mu_0, \Sigma_0)$, by a cubature rule.
+
+        Parameters
+        ----------
+        mean0, cov0 : array_like
+            $\mu_0$, shape `(n,)`, and $\Sigma_0$, shape `(n, n)`.
+        params : Mapping, optional
+            Parameter values (default: the SDE's defaults).
+        rule : Rule
+            The cubature rule; angles are unwrapped to within $\pi$ of $\phi(\mu_0)$.
+
+        Returns
+        -------
+        mean_y : numpy.ndarray
+            Shape `(n,)`.
+        cov_y : numpy.ndarray
+            Shape `(n, n)`.
+
+        Raises
+        ------
+        ValueError
+            If the round-trip check fails ([`check`][casmom.transform.ito.Transformed.check])
+            or $\phi$ is not finite at some cubature point.
+        """
         mean0, cov0 = self.original.initial_state(mean0, cov0)
         y0 = self.check(mean0, params)
         xi, w = rule.nodes(self.original.n)
@@ -126,17 +175,31 @@ class Transformed:
         return m, (w[:, None] * d).T @ d
 
     def system(self, closure: Closure | str = "gaussian", *, invariants: bool = False) -> MomentSystem:
-        """The moment system of :attr:`sde` under ``closure``, built once per closure.
+        r"""The moment system of `sde` under `closure`, built once per closure.
 
-        ``invariants=False`` (default) tracks the mean and covariance of ``y`` only: the
-        invariants' moments then come from the back-map (:class:`BackMap`), which for an
-        invariant affine in ``y`` (the two-body ``h = mu p``) is the same number, and the
-        ODE is much smaller.  ``invariants=True`` also propagates ``E[U]``, ``Var U``.
+        Parameters
+        ----------
+        closure : Closure or str
+            The closure, an object or a name. Default `'gaussian'`.
+        invariants : bool
+            `False` (default) tracks the mean and covariance of $y$ only: the invariants'
+            moments then come from the back-map ([`BackMap`][casmom.transform.backmap.BackMap]),
+            which for an invariant affine in $y$ (the two-body $h = \mu p$ in
+            equinoctial elements) is the same number, and the ODE is much smaller. `True`
+            also propagates $\mathbb{E}[U]$, $\operatorname{Var} U$.
 
-        The invariance check is skipped: in ``y`` the drift carries the Ito correction
-        ``1/2 tr(phi_xx D)``, so ``U_y^T f_y`` is not zero even for an invariant ``U`` of the
-        noise-free ``x`` system, and ``d/dt E[U] = E[L_y U]`` keeps that term, which is exact
-        (``L_y (U o phi^-1) = (L_x U) o phi^-1``)."""
+        Returns
+        -------
+        MomentSystem
+
+        Notes
+        -----
+        The invariance check is skipped: in $y$ the drift carries the Itô correction
+        $\frac12 \operatorname{tr}(\phi_{xx} D)$, so $U_y^\top f_y$ is not zero even for an
+        invariant $U$ of the noise-free $x$ system, and
+        $\frac{d}{dt}\mathbb{E}[U] = \mathbb{E}[L_y U]$ keeps that term, which is exact
+        ($L_y (U \circ \phi^{-1}) = (L_x U) \circ \phi^{-1}$).
+        """
         closure = resolve_closure(closure)
         key = (closure, bool(invariants))
         if key not in self._systems:
@@ -152,7 +215,8 @@ class Transformed:
         return self._systems[key]
 
     def backmap(self, rule: Rule = DEFAULT_BACK_RULE) -> BackMap:
-        """The :class:`BackMap` of ``y`` moments to ``x`` moments by ``rule``, built once per rule."""
+        """The [`BackMap`][casmom.transform.backmap.BackMap] of $y$ moments to $x$ moments by
+        `rule`, built once per rule."""
         if rule not in self._backmaps:
             self._backmaps[rule] = BackMap(self.original, self.coords, rule)
         return self._backmaps[rule]
@@ -162,16 +226,38 @@ class Transformed:
 
 
 def transform(sde: SDE, coords: Coordinates) -> Transformed:
-    """The SDE of ``y = phi(x)`` by Ito's lemma (module docstring), as a :class:`Transformed`.
+    r"""The SDE of $y = \phi(x)$ by Itô's lemma (module docstring).
 
-    ``drift_y = (L phi)(phi^-1(y))`` with ``L`` the generator of ``sde``
-    (:func:`casmom.generator`): the transport ``phi_x f`` (or the coordinates' declared
-    closed form ``coords.transport``) plus the Ito correction ``1/2 tr(phi_xx D)``;
-    ``g_y = phi_x g`` at ``phi^-1(y)``; ``Q``, time and parameters unchanged; each invariant
-    ``U`` becomes ``coords.invariants[U]`` when declared, else ``U(phi^-1(y))``.  Drift and
-    diffusion share one common-subexpression-eliminated graph (``casadi.cse``), since every
-    node is copied once per cubature point by the closure.  Derived outputs
-    (``sde.derived``, e.g. the angular-momentum bounds) are not carried over.
+    Parameters
+    ----------
+    sde : SDE
+        The Itô SDE $dx = f\,dt + g\,dB$ of $x$.
+    coords : Coordinates
+        The change of coordinates, of the same dimension.
+
+    Returns
+    -------
+    Transformed
+        With $f_y = (L\phi)(\phi^{-1}(y))$, $L$ the generator of `sde`
+        ([`casmom.generator`][casmom.generator.generator]): the transport $\phi_x f$ (or the
+        coordinates' declared closed form `coords.transport`) plus the Itô correction
+        $\frac12 \operatorname{tr}(\phi_{xx} D)$; $g_y = \phi_x g$ at $\phi^{-1}(y)$; $Q$, time
+        and parameters unchanged; each invariant $U$ becomes `coords.invariants[U]` when
+        declared, else $U(\phi^{-1}(y))$.
+
+    Raises
+    ------
+    TypeError
+        If `sde` is not an `SDE` or `coords` not a `Coordinates`.
+    ValueError
+        On a dimension mismatch, declared invariants the SDE lacks, a declared transport with a
+        time-dependent drift, or parameters that do not match the SDE's.
+
+    Notes
+    -----
+    Drift and diffusion share one common-subexpression-eliminated graph (`casadi.cse`),
+    since every node is copied once per cubature point by the closure. Derived outputs
+    (`sde.derived`, e.g. the angular-momentum bounds) are not carried over.
     """
     if not isinstance(sde, SDE):
         raise TypeError(f"transform needs a casmom.SDE, got {type(sde).__name__}")
