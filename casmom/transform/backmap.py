@@ -1,9 +1,16 @@
-"""Moments of ``x = phi^-1(Y)`` for a Gaussian (or a Gaussian mixture) ``Y``, by a stated cubature rule.
+r"""Moments of $x = \phi^{-1}(Y)$ for a Gaussian (or a Gaussian mixture) $Y$, by a stated cubature rule.
 
-For ``Y ~ N(m, S)``, ``S = L L^T``, and the rule's nodes ``xi_i``, weights ``w_i`` for ``N(0, I)``::
+For $Y \sim N(m, S)$, $S = L L^\top$, and the rule's nodes $\xi_i$, weights $w_i$ for $N(0, I)$:
 
-    x_i = phi^-1(m + L xi_i),  E[x] ~= sum_i w_i x_i,  Cov x ~= sum_i w_i (x_i - E[x]) (x_i - E[x])^T,
-    E[U] ~= sum_i w_i U(x_i),  Var U ~= sum_i w_i (U(x_i) - E[U])^2.
+$$
+\begin{aligned}
+x_i &= \phi^{-1}(m + L\xi_i), &
+\mathbb{E}[x] &\approx \sum_i w_i x_i, &
+\operatorname{Cov} x &\approx \sum_i w_i\,(x_i - \mathbb{E}[x])(x_i - \mathbb{E}[x])^\top,\\
+& & \mathbb{E}[U] &\approx \sum_i w_i\,U(x_i), &
+\operatorname{Var} U &\approx \sum_i w_i\,\big(U(x_i) - \mathbb{E}[U]\big)^2 .
+\end{aligned}
+$$
 """
 
 from __future__ import annotations
@@ -20,8 +27,8 @@ from .coordinates import Coordinates, param_substitution
 
 __all__ = ["BackMap", "DEFAULT_BACK_RULE", "factor"]
 
-#: The default rule of the back-map (and of the initial map through ``phi``): Gauss-Hermite
-#: with 4 points per axis (degree 7, 4^n points, all weights positive, so the mapped-back
+#: The default rule of the back-map (and of the initial map through $\phi$): Gauss-Hermite
+#: with 4 points per axis (degree 7, $4^n$ points, all weights positive, so the mapped-back
 #: covariance is positive semi-definite).  It is evaluated numerically, not in the ODE.
 DEFAULT_BACK_RULE: Rule = GaussHermite(order=4)
 
@@ -30,14 +37,31 @@ _CHUNK_POINTS = 100_000
 
 
 class BackMap:
-    """Moments of ``x = phi^-1(Y)`` (and of the invariants ``U(x)``) for ``Y ~ N(m, S)``,
-    by a cubature ``rule`` (module docstring); a mixture componentwise (:meth:`mixture`).
+    r"""Moments of $x = \phi^{-1}(Y)$ (and of the invariants $U(x)$) for $Y \sim N(m, S)$,
+    by a cubature rule (module docstring); a mixture componentwise
+    ([`mixture`][casmom.transform.backmap.BackMap.mixture]).
 
-    ``rule`` must have non-negative weights for the covariance to be positive
-    semi-definite by construction (Gauss-Hermite, sr3, the unscented transform with
-    ``kappa >= 0``); the fifth-degree rule has a negative weight for ``n >= 5`` (allowed,
-    stated in :meth:`describe`).  Evaluated numerically: the rule's size costs time in
-    this post-processing only, never in the moment ODE.
+    Parameters
+    ----------
+    sde : SDE
+        The SDE of $x$ (its invariants are mapped back too).
+    coords : Coordinates
+        The change of coordinates $y = \phi(x)$.
+    rule : Rule
+        The cubature rule. It must have non-negative weights for the covariance to be
+        positive semi-definite by construction (Gauss-Hermite, sr3, the unscented transform
+        with $\kappa \ge 0$); the fifth-degree rule has a negative weight for $n \ge 5$
+        (allowed, stated in `describe()`). Default `DEFAULT_BACK_RULE`.
+
+    Raises
+    ------
+    TypeError
+        If `rule` is not a cubature rule.
+
+    Notes
+    -----
+    Evaluated numerically: the rule's size costs time in this post-processing only, never
+    in the moment ODE.
     """
 
     def __init__(self, sde: SDE, coords: Coordinates, rule: Rule = DEFAULT_BACK_RULE):
@@ -65,13 +89,13 @@ class BackMap:
                 "negative_weights": bool(np.any(self.w < 0))}
 
     def points(self, mean, cov, *, clip: bool = False) -> np.ndarray:
-        """Cubature points ``m + L xi_i``: ``(nt, N, n)`` for ``mean (nt, n)``, ``cov (nt, n, n)``
-        (``clip``: see :func:`factor`)."""
+        r"""Cubature points $m + L\xi_i$, shape `(nt, N, n)`, for `mean` `(nt, n)` and `cov`
+        `(nt, n, n)` (`clip`: see [`factor`][casmom.transform.backmap.factor])."""
         L = np.stack([factor(S, clip=clip) for S in np.asarray(cov, float)])
         return np.asarray(mean, float)[:, None, :] + np.einsum("ij,klj->kil", self.xi, L)
 
     def _evaluate(self, Y: np.ndarray, pvec: np.ndarray) -> np.ndarray:
-        """``(x, U...)`` at the points ``Y (P, n)``: ``(P, n + k)``."""
+        """`(x, U...)` at the points `Y` `(P, n)`: shape `(P, n + k)`."""
         out = np.empty((self.sde.n + len(self.invariant_names), Y.shape[0]))
         for s in range(0, Y.shape[0], _CHUNK_POINTS):
             blk = np.ascontiguousarray(Y[s : s + _CHUNK_POINTS].T)
@@ -79,10 +103,35 @@ class BackMap:
         return out.T
 
     def moments(self, mean, cov, params: Mapping | None = None, *, clip: bool = False):
-        """``(mean_x (nt, n), cov_x (nt, n, n), {U: (E[U] (nt,), Var U (nt,))})`` from the
-        moments of ``y``: ``mean (nt, n)`` (or ``(n,)``) and ``cov (nt, n, n)`` (or ``(n, n)``).
-        A covariance of ``y`` that is not positive semi-definite is a ValueError, unless
-        ``clip=True`` (used for a solution already flagged as failed; see :func:`factor`)."""
+        r"""The moments of $x$ (and of the invariants) from the moments of $y$ (module docstring).
+
+        Parameters
+        ----------
+        mean : array_like
+            $m$, shape `(nt, n)` (or `(n,)`: then the results have no time axis).
+        cov : array_like
+            $S$, shape `(nt, n, n)` (or `(n, n)`).
+        params : Mapping, optional
+            Parameter values (default: the SDE's defaults).
+        clip : bool
+            Clip a covariance of $y$ that is not positive semi-definite (used for a solution
+            already flagged as failed; see [`factor`][casmom.transform.backmap.factor]).
+
+        Returns
+        -------
+        mean_x : numpy.ndarray
+            $\mathbb{E}[x]$, shape `(nt, n)`.
+        cov_x : numpy.ndarray
+            $\operatorname{Cov} x$, shape `(nt, n, n)`.
+        invariants : dict
+            `{U: (E[U], Var U)}`, each of shape `(nt,)`.
+
+        Raises
+        ------
+        ValueError
+            On a shape mismatch, or (unless `clip`) a covariance of $y$ that is not positive
+            semi-definite.
+        """
         mean = np.asarray(mean, float)
         cov = np.asarray(cov, float)
         single = mean.ndim == 1
@@ -105,17 +154,46 @@ class BackMap:
         return mx, cx, inv
 
     def mixture(self, weights, means, covs, params: Mapping | None = None):
-        """Moments of ``x`` for a Gaussian mixture ``sum_c w_c N(m_c, S_c)`` in ``y``.
+        r"""Moments of $x$ for a Gaussian mixture $\sum_c w_c\,N(m_c, S_c)$ in $y$.
 
-        ``weights (nc,)`` or ``(nt, nc)`` (non-negative, summing to 1), ``means (nt, nc, n)``,
-        ``covs (nt, nc, n, n)``; or one time: ``means (nc, n)``, ``covs (nc, n, n)`` (then
-        the results have no time axis).  Each component maps back by the rule, then::
+        Each component maps back by the rule ([`moments`][casmom.transform.backmap.BackMap.moments]),
+        then
 
-            E[x]   = sum_c w_c E_c[x]
-            Cov x  = sum_c w_c (Cov_c x + (E_c[x] - E[x]) (E_c[x] - E[x])^T)
-            E[U]   = sum_c w_c E_c[U],   Var U = sum_c w_c (Var_c U + (E_c[U] - E[U])^2)
+        $$
+        \begin{aligned}
+        \mathbb{E}[x] &= \sum_c w_c\,\mathbb{E}_c[x], &
+        \operatorname{Cov} x &= \sum_c w_c \big(\operatorname{Cov}_c x
+            + (\mathbb{E}_c[x] - \mathbb{E}[x])(\mathbb{E}_c[x] - \mathbb{E}[x])^\top\big),\\
+        \mathbb{E}[U] &= \sum_c w_c\,\mathbb{E}_c[U], &
+        \operatorname{Var} U &= \sum_c w_c \big(\operatorname{Var}_c U + (\mathbb{E}_c[U] - \mathbb{E}[U])^2\big).
+        \end{aligned}
+        $$
 
-        Returns ``(mean_x (nt, n), cov_x (nt, n, n), {U: (E[U], Var U)})``.
+        Parameters
+        ----------
+        weights : array_like
+            $w_c$, shape `(nc,)` or `(nt, nc)`: non-negative, summing to 1.
+        means : array_like
+            $m_c$, shape `(nt, nc, n)`, or `(nc, n)` for one time (then the results have no
+            time axis).
+        covs : array_like
+            $S_c$, shape `(nt, nc, n, n)`, or `(nc, n, n)` for one time.
+        params : Mapping, optional
+            Parameter values (default: the SDE's defaults).
+
+        Returns
+        -------
+        mean_x : numpy.ndarray
+            Shape `(nt, n)`.
+        cov_x : numpy.ndarray
+            Shape `(nt, n, n)`.
+        invariants : dict
+            `{U: (E[U], Var U)}`.
+
+        Raises
+        ------
+        ValueError
+            On a shape mismatch or weights that are negative or do not sum to 1.
         """
         means = np.asarray(means, float)
         covs = np.asarray(covs, float)
@@ -149,10 +227,36 @@ class BackMap:
 
 
 def factor(S: np.ndarray, *, clip: bool = False) -> np.ndarray:
-    """A factor ``L`` with ``S = L L^T``: Cholesky, or for a semidefinite ``S`` the symmetric
-    square root of its eigen-decomposition with eigenvalues clipped at 0.  A non-finite or
-    clearly indefinite ``S`` is a ValueError, unless ``clip`` (a solution already flagged as
-    failed): then its negative eigenvalues are clipped and a non-finite ``S`` gives NaNs."""
+    r"""A factor $L$ with $S = L L^\top$.
+
+    Parameters
+    ----------
+    S : numpy.ndarray
+        A covariance, shape `(n, n)`.
+    clip : bool
+        For a solution already flagged as failed: clip negative eigenvalues, and return NaNs
+        for a non-finite `S`, instead of raising.
+
+    Returns
+    -------
+    numpy.ndarray
+        The Cholesky factor, or for a semidefinite $S$ the scaled eigenvectors
+        $V \operatorname{diag}(\sqrt{\lambda})$ of its eigen-decomposition, eigenvalues
+        clipped at 0.
+
+    Raises
+    ------
+    ValueError
+        For a non-finite or clearly indefinite `S`, unless `clip`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> S = np.array([[4.0, 2.0], [2.0, 1.0]])  # rank 1: no Cholesky factor
+    >>> L = factor(S)
+    >>> bool(np.allclose(L @ L.T, S))
+    True
+    """
     if not np.all(np.isfinite(S)):
         if clip:
             return np.full(S.shape, np.nan)
