@@ -1,4 +1,4 @@
-"""A change of coordinates ``y = phi(x, p)``, ``x = phi^-1(y, p)``, as CasADi ``SX`` expressions."""
+r"""A change of coordinates $y = \phi(x, p)$, $x = \phi^{-1}(y, p)$, as CasADi `SX` expressions."""
 
 from __future__ import annotations
 
@@ -21,32 +21,61 @@ def _symbols(expr: ca.SX) -> set[int]:
 @dataclass(frozen=True, eq=False)
 
 class Coordinates:
-    """A change of coordinates ``y = phi(x, p)``, ``x = phi^-1(y, p)``.
+    r"""A change of coordinates $y = \phi(x, p)$, $x = \phi^{-1}(y, p)$.
 
     Parameters
     ----------
-    name : short name (metadata, messages), e.g. ``'equinoctial'``.
-    x : SX (n, 1), the symbol of the original state used in ``forward``.
-    forward : SX (n, 1), ``phi(x, p)``.
-    y : SX (n, 1), the symbol of the new state used in ``inverse``.
-    inverse : SX (n, 1), ``phi^-1(y, p)``.
-    names : the names of the components of ``y``.
-    params : mapping parameter name -> symbol used in ``forward`` / ``inverse``; matched by
-        name to the SDE's parameters by :func:`transform`.
-    angles : indices of components of ``y`` that are angles: when ``phi`` is evaluated at
-        cubature points (the initial map) they are unwrapped to within ``pi`` of the value
-        at the mean, so a branch cut of ``atan2`` between two points does not tear the cloud.
-    invariants : optional mapping invariant name -> a simpler SX form of ``U(phi^-1(y))`` in
-        ``y`` (and ``params``); checked numerically against ``U(phi^-1(y))`` at the initial
-        mean by :func:`propagate` (and by :meth:`Transformed.check`).
-    transport : optional SX (n, 1) in ``y`` (and ``params``): a closed form of the noise-free
-        rates ``(phi_x f)(phi^-1(y))`` of the SDE these coordinates are for (e.g. the Kepler
-        rates of orbital elements, all zero but one), used in place of the generic expression,
-        which is large; checked numerically against it at the initial mean.  The Ito
-        correction ``1/2 tr(phi_xx D)`` and ``phi_x g`` are always derived.
-    closure : the closure :func:`propagate` uses in these coordinates when none is given
-        (a name, e.g. ``'gaussian:sr3'``): the coordinates' measured recommendation.
-    description : what the coordinates are and why they are chosen.
+    name : str
+        Short name (metadata, messages), e.g. `'equinoctial'`.
+    x : casadi.SX
+        The symbol of the original state used in `forward`, shape `(n, 1)`.
+    forward : casadi.SX
+        $\phi(x, p)$, shape `(n, 1)`.
+    y : casadi.SX
+        The symbol of the new state used in `inverse`, shape `(n, 1)`.
+    inverse : casadi.SX
+        $\phi^{-1}(y, p)$, shape `(n, 1)`.
+    names : tuple of str
+        The names of the components of $y$.
+    params : Mapping
+        Parameter name to the symbol used in `forward` / `inverse`; matched by name to the
+        SDE's parameters by [`transform`][casmom.transform.ito.transform].
+    angles : tuple of int
+        Indices of components of $y$ that are angles: when $\phi$ is evaluated at cubature
+        points (the initial map) they are unwrapped to within $\pi$ of the value at the
+        mean, so a branch cut of `atan2` between two points does not tear the cloud.
+    invariants : Mapping
+        Optional: invariant name to a simpler `SX` form of $U(\phi^{-1}(y))$ in $y$ (and
+        `params`); checked numerically against $U(\phi^{-1}(y))$ at the initial mean by
+        `casmom.transform.propagate` (and by
+        [`Transformed.check`][casmom.transform.ito.Transformed.check]).
+    transport : casadi.SX or None
+        Optional, shape `(n, 1)` in $y$ (and `params`): a closed form of the noise-free
+        rates $(\phi_x f)(\phi^{-1}(y))$ of the SDE these coordinates are for (e.g. the
+        Kepler rates of orbital elements, all zero but one), used in place of the generic
+        expression, which is large; checked numerically against it at the initial mean. The
+        Itô correction $\frac12 \operatorname{tr}(\phi_{xx} D)$ and $\phi_x g$ are always
+        derived.
+    closure : str
+        The closure `casmom.transform.propagate` uses in these coordinates when none is
+        given (a name, e.g. `'gaussian:sr3'`): the coordinates' measured recommendation.
+    description : str
+        What the coordinates are and why they are chosen.
+
+    Raises
+    ------
+    TypeError
+        If `x`, `y` or a parameter is not a purely symbolic `SX`.
+    ValueError
+        On a shape mismatch, an expression that depends on undeclared symbols, an angle
+        index out of range, or an unknown closure name.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    >>> Coordinates("log", x, ca.log(x), y, ca.exp(y), ("log_x",)).n
+    1
     """
 
     name: str
@@ -135,6 +164,7 @@ class Coordinates:
 
     @property
     def n(self) -> int:
+        """The state dimension $n$."""
         return self.x.shape[0]
 
     def describe(self) -> dict:
@@ -143,8 +173,26 @@ class Coordinates:
 
 
 def param_substitution(sde: SDE, coords: Coordinates) -> tuple[list[ca.SX], list[ca.SX]]:
-    """``(coordinate param symbols, the SDE's symbols of the same names)``: what :func:`casadi.substitute`
-    needs to carry ``coords`` onto ``sde``; a parameter the SDE lacks, or of another shape, is a ValueError."""
+    """The substitution that carries `coords` onto `sde`'s parameters.
+
+    Parameters
+    ----------
+    sde : SDE
+        The SDE whose parameter symbols are used.
+    coords : Coordinates
+        The coordinates whose parameters are matched by name.
+
+    Returns
+    -------
+    old, new : list of casadi.SX
+        The coordinates' parameter symbols and the SDE's symbols of the same names: what
+        `casadi.substitute` needs.
+
+    Raises
+    ------
+    ValueError
+        For a parameter the SDE lacks, or of another shape.
+    """
     old, new = [], []
     declared = set(sde.param_names)
     for nm, s in coords.params.items():
