@@ -44,18 +44,17 @@ class Mixture(Closure):
         make a low-degree rule more accurate: `'sr3'` is 6x cheaper than `'fifth'` for
         $n = 6$.
     max_components : int
-        Cap on the number of components ($\ge 1$; 1 is the Gaussian closure). Default 64.
+        Cap on the number of components ($\ge 1$; 1 is the Gaussian closure).
     threshold : float
         A component is split when its nonlinearity measure $\nu$ exceeds this
         ([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]; $\nu$ is the curvature
         displacement of the component's mean over the test horizon in units of its linearly
         propagated standard deviation for `test='curvature'`, or the entropy-rate mismatch
         times the horizon for `test='entropy'`). Lower: more components, more accurate.
-        Default 0.05.
     split : int
         Pieces per split, 3 or 5 ([`casmom.mixture.splits`][casmom.mixture.splits]). 5 shrinks
         the split direction's variance more per split: to $s^2 = 0.196$ of the parent's,
-        against 0.451 for 3. Default 3.
+        against 0.451 for 3.
     test : {'curvature', 'entropy', 'none'}
         `'curvature'` (flow curvature along the covariance's principal directions, Kulik &
         LeGrand 2024-style, default), `'entropy'` (DeMars, Bishop & Jah 2013: closure vs

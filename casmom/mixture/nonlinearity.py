@@ -7,9 +7,11 @@ $s_k = \sqrt{\lambda_k}\,u_k$ (eigenpairs of $P$), propagate the $2n + 1$ points
 $m \pm s_k$ through the noise-free flow $\phi$ over the horizon $H$ and form
 
 $$
-l_k = \tfrac12\big(\phi(m + s_k) - \phi(m - s_k)\big), \qquad
-d_k = \tfrac12\big(\phi(m + s_k) + \phi(m - s_k) - 2\,\phi(m)\big)
-    = \tfrac12\,\phi''[s_k, s_k] + O(|s|^4),
+\begin{aligned}
+l_k &= \tfrac12\big(\phi(m + s_k) - \phi(m - s_k)\big),\\
+d_k &= \tfrac12\big(\phi(m + s_k) + \phi(m - s_k) - 2\,\phi(m)\big)
+     = \tfrac12\,\phi''[s_k, s_k] + O(|s|^4)
+\end{aligned}
 $$
 
 ($l_k$ is the linear push of $s_k$) and $\nu_k = \|L^+ d_k\|$ with $L = [l_1 \cdots l_n]$: the

@@ -6,8 +6,10 @@ the SDE of $y$ by Itô's lemma, applied symbolically with
 [`casmom.generator`][casmom.generator.generator]:
 
 $$
-dy = (L\phi)(x)\,dt + \phi_x(x)\,g(x)\,dB, \qquad x = \phi^{-1}(y), \quad \text{same } Q,
-\qquad (L\phi)_k = (\phi_k)_x^\top f + \tfrac12 \operatorname{tr}\big((\phi_k)_{xx} D\big)
+\begin{aligned}
+dy &= (L\phi)(x)\,dt + \phi_x(x)\,g(x)\,dB, \qquad x = \phi^{-1}(y), \quad \text{same } Q,\\
+(L\phi)_k &= (\phi_k)_x^\top f + \tfrac12 \operatorname{tr}\big((\phi_k)_{xx} D\big)
+\end{aligned}
 $$
 
 (the generator, per component), and every invariant $U(x)$ becomes $U(\phi^{-1}(y))$ (or a
@@ -19,11 +21,11 @@ $Y \sim N(m, S)$, $S = L L^\top$, and the rule's nodes $\xi_i$ and weights $w_i$
 
 $$
 \begin{aligned}
-x_i &= \phi^{-1}(m + L\xi_i), &
-\mathbb{E}[x] &\approx \sum_i w_i x_i, &
-\operatorname{Cov} x &\approx \sum_i w_i\,(x_i - \mathbb{E}[x])(x_i - \mathbb{E}[x])^\top,\\
-& & \mathbb{E}[U] &\approx \sum_i w_i\,U(x_i), &
-\operatorname{Var} U &\approx \sum_i w_i\,\big(U(x_i) - \mathbb{E}[U]\big)^2 .
+x_i &= \phi^{-1}(m + L\xi_i),\\
+\mathbb{E}[x] &\approx \sum_i w_i x_i, \qquad
+\operatorname{Cov} x \approx \sum_i w_i\,(x_i - \mathbb{E}[x])(x_i - \mathbb{E}[x])^\top,\\
+\mathbb{E}[U] &\approx \sum_i w_i\,U(x_i), \qquad
+\operatorname{Var} U \approx \sum_i w_i\,\big(U(x_i) - \mathbb{E}[U]\big)^2 .
 \end{aligned}
 $$
 

@@ -4,11 +4,11 @@ For $Y \sim N(m, S)$, $S = L L^\top$, and the rule's nodes $\xi_i$, weights $w_i
 
 $$
 \begin{aligned}
-x_i &= \phi^{-1}(m + L\xi_i), &
-\mathbb{E}[x] &\approx \sum_i w_i x_i, &
-\operatorname{Cov} x &\approx \sum_i w_i\,(x_i - \mathbb{E}[x])(x_i - \mathbb{E}[x])^\top,\\
-& & \mathbb{E}[U] &\approx \sum_i w_i\,U(x_i), &
-\operatorname{Var} U &\approx \sum_i w_i\,\big(U(x_i) - \mathbb{E}[U]\big)^2 .
+x_i &= \phi^{-1}(m + L\xi_i),\\
+\mathbb{E}[x] &\approx \sum_i w_i x_i, \qquad
+\operatorname{Cov} x \approx \sum_i w_i\,(x_i - \mathbb{E}[x])(x_i - \mathbb{E}[x])^\top,\\
+\mathbb{E}[U] &\approx \sum_i w_i\,U(x_i), \qquad
+\operatorname{Var} U \approx \sum_i w_i\,\big(U(x_i) - \mathbb{E}[U]\big)^2 .
 \end{aligned}
 $$
 """
@@ -161,10 +161,10 @@ class BackMap:
 
         $$
         \begin{aligned}
-        \mathbb{E}[x] &= \sum_c w_c\,\mathbb{E}_c[x], &
+        \mathbb{E}[x] &= \sum_c w_c\,\mathbb{E}_c[x],\\
         \operatorname{Cov} x &= \sum_c w_c \big(\operatorname{Cov}_c x
             + (\mathbb{E}_c[x] - \mathbb{E}[x])(\mathbb{E}_c[x] - \mathbb{E}[x])^\top\big),\\
-        \mathbb{E}[U] &= \sum_c w_c\,\mathbb{E}_c[U], &
+        \mathbb{E}[U] &= \sum_c w_c\,\mathbb{E}_c[U],\\
         \operatorname{Var} U &= \sum_c w_c \big(\operatorname{Var}_c U + (\mathbb{E}_c[U] - \mathbb{E}[U])^2\big).
         \end{aligned}
         $$

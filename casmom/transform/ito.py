@@ -2,8 +2,10 @@ r"""The SDE of $y = \phi(x)$ by Itô's lemma, applied symbolically with
 [`casmom.generator`][casmom.generator]:
 
 $$
-dy = (L\phi)(x)\,dt + \phi_x(x)\,g(x)\,dB, \qquad x = \phi^{-1}(y), \quad \text{same } Q,
-\qquad (L\phi)_k = (\phi_k)_x^\top f + \tfrac12 \operatorname{tr}\big((\phi_k)_{xx} D\big).
+\begin{aligned}
+dy &= (L\phi)(x)\,dt + \phi_x(x)\,g(x)\,dB, \qquad x = \phi^{-1}(y), \quad \text{same } Q,\\
+(L\phi)_k &= (\phi_k)_x^\top f + \tfrac12 \operatorname{tr}\big((\phi_k)_{xx} D\big).
+\end{aligned}
 $$
 """
 
