@@ -90,7 +90,7 @@ class BackMap:
 
     def points(self, mean, cov, *, clip: bool = False) -> np.ndarray:
         r"""Cubature points $m + L\xi_i$, shape `(nt, N, n)`, for `mean` `(nt, n)` and `cov`
-        `(nt, n, n)` (`clip`: see [`factor`][casmom.transform.backmap.factor])."""
+        `(nt, n, n)` (`clip`: see `casmom.transform.backmap.factor`)."""
         L = np.stack([factor(S, clip=clip) for S in np.asarray(cov, float)])
         return np.asarray(mean, float)[:, None, :] + np.einsum("ij,klj->kil", self.xi, L)
 
@@ -115,7 +115,7 @@ class BackMap:
             Parameter values (default: the SDE's defaults).
         clip : bool
             Clip a covariance of $y$ that is not positive semi-definite (used for a solution
-            already flagged as failed; see [`factor`][casmom.transform.backmap.factor]).
+            already flagged as failed; see `casmom.transform.backmap.factor`).
 
         Returns
         -------
