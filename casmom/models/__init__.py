@@ -44,7 +44,7 @@ class Case:
     coordinates : callable or None
         Returns the model's better [`Coordinates`][casmom.transform.coordinates.Coordinates]
         (`None`: none declared). `casmom run MODEL --closure mixture` then propagates the
-        mixture in them and maps it back ([`casmom.transform.propagate`][casmom.transform.propagate.propagate]).
+        mixture in them and maps it back (`casmom.transform.propagate`).
     """
 
     factory: Callable[[], SDE]
