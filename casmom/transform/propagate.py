@@ -105,6 +105,16 @@ def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, 
             inv_out[nm] = InvariantMoments(im.mean, im.var, im.second_moment, extra)
     else:
         inv_out = {nm: InvariantMoments(e, v, v + e**2) for nm, (e, v) in inv_b.items()}
+    how = ("propagated in y by the closure (d/dt E[U] = E[L_y U]); back-mapped values in extra"
+           if invariants else "back-mapped from N(mean_y, cov_y) by the back rule")
+    meta = _meta_in_x(transformed, system, bm, sol_y, mean0, back_rule, how)
+    return Solution(sol_y.t, mean_x, cov_x, inv_out, transformed.original.state_names, sol_y.status,
+                    sol_y.message, meta)
+
+
+def _meta_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, back_rule: Rule, invariants: str) -> dict:
+    """The metadata of a solution mapped back to ``x``: the solve's own, with the model, the
+    initial mean, and what the coordinates, the closure in them and the rules were."""
     meta = dict(sol_y.meta)
     meta["model"] = transformed.original.name
     meta["mean0"] = np.asarray(mean0, float).tolist()
@@ -115,13 +125,11 @@ def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, 
         "closure_in_coordinates": system.closure.describe(),
         "back_rule": bm.describe(),
         "initial_rule": back_rule.label(transformed.original.n),
-        "invariants": ("propagated in y by the closure (d/dt E[U] = E[L_y U]); back-mapped values in extra"
-                       if invariants else "back-mapped from N(mean_y, cov_y) by the back rule"),
+        "invariants": invariants,
         "mean": sol_y.mean,
         "cov": sol_y.cov,
     }
-    return Solution(sol_y.t, mean_x, cov_x, inv_out, transformed.original.state_names, sol_y.status,
-                    sol_y.message, meta)
+    return meta
 
 
 def _mixture_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, back_rule: Rule) -> Solution:
@@ -157,20 +165,8 @@ def _mixture_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, 
     cmean[kk, tt], ccov[kk, tt] = mx, cx
     comps_x = MixtureComponents(weight=comp.weight, mean=cmean, cov=ccov, born=comp.born, parent=comp.parent,
                                 split_times=comp.split_times)
-    meta = dict(sol_y.meta)
-    meta["model"] = transformed.original.name
-    meta["mean0"] = np.asarray(mean0, float).tolist()
-    meta["error_estimate"] = _NOT_ESTIMATED
-    meta["coordinates"] = {
-        **transformed.coords.describe(),
-        "propagated_model": transformed.sde.name,
-        "closure_in_coordinates": system.closure.describe(),
-        "back_rule": bm.describe(),
-        "initial_rule": back_rule.label(n),
-        "invariants": "back-mapped from each component N(mean_y, cov_y) by the back rule, then combined",
-        "mean": sol_y.mean,
-        "cov": sol_y.cov,
-        "components": comp.to_dict(),
-    }
+    meta = _meta_in_x(transformed, system, bm, sol_y, mean0, back_rule,
+                      "back-mapped from each component N(mean_y, cov_y) by the back rule, then combined")
+    meta["coordinates"]["components"] = comp.to_dict()
     return Solution(sol_y.t, mean, cov, invariants, transformed.original.state_names, sol_y.status,
                     sol_y.message, meta, components=comps_x)
