@@ -6,6 +6,14 @@ Cases (parameters below, so each can be rerun):
                 X0 ~ N((2, 0), 0.1 I), t = 0..20
 * ``pendulum``  dx1 = x2, dx2 = -sin x1 - c x2 + dB,  c = 0.1, Q = 0.05, X0 ~ N((2, 0), 0.1 I), t = 0..20
 * ``vanderpol`` dx1 = x2, dx2 = mu (1 - x1^2) x2 - x1 + dB,  mu = 0.5, Q = 0.05, X0 ~ N((1, 0), 0.1 I), t = 0..20
+* ``pendulum-lownoise``  the pendulum with c = 0.1, Q = 0.002, X0 ~ N((1.5, 0), 0.02 I), t = 0..20
+* ``vanderpol-lownoise`` Van der Pol with mu = 0.5, Q = 0.002, X0 ~ N((1, 0), 0.02 I), t = 0..20
+* ``duffing-softening``  the Duffing form with eps = -0.1 (softening; barrier at |x1| = sqrt(10)),
+                c = 0.1, Q = 0.002, X0 ~ N((2, 0), 0.02 I), t = 0..20
+
+  The three low-noise cases share ``Mixture(max_components=300, threshold=0.02, horizon=2)``:
+  there the dynamics (amplitude-dependent frequency, the limit cycle), not the noise, make the
+  distribution non-Gaussian, and components stay small once split.
 * ``rigid-body-q10``  casmom.models.rigid_body with Q = 10x the paper's, the paper's X0, t = 0..100
 * ``two-body``  casmom.models.two_body defaults, the default case, t = 0..10
 
@@ -17,6 +25,7 @@ invariant variance, the largest mean error in standard deviations, the number of
 components, and solve times (mixture, Monte Carlo in the same run).
 
     python benchmarks/mixture_accuracy.py duffing pendulum vanderpol [--samples 100000]
+    python benchmarks/mixture_accuracy.py pendulum-lownoise vanderpol-lownoise duffing-softening
     python benchmarks/mixture_accuracy.py rigid-body-q10 two-body
 """
 
@@ -42,21 +51,25 @@ from casmom.models.rigid_body import PAPER_CASE  # noqa: E402
 SOLVER = casmom.Cvodes(rtol=1e-7, atol=1e-13, compiled=True)
 
 
-def oscillator(kind: str) -> casmom.SDE:
+def oscillator(kind: str, q0: float = 0.05, c0: float = 0.1, eps0: float = 1.0, mu0: float = 0.5) -> casmom.SDE:
+    """``kind``: 'duffing' (eps0 < 0 softens), 'pendulum', 'vanderpol' or 'doublewell'
+    (dx2 = x1 - x1^3 - c x2 + dB); noise intensity ``q0``, damping ``c0``."""
     x = ca.SX.sym("x", 2)
     q = ca.SX.sym("q")
     c = ca.SX.sym("c")
-    params = [casmom.Param("q", q, 0.05), casmom.Param("c", c, 0.1)]
+    params = [casmom.Param("q", q, q0), casmom.Param("c", c, c0)]
     if kind == "duffing":
         eps = ca.SX.sym("eps")
         acc = -x[0] - eps * x[0] ** 3 - c * x[1]
-        params.append(casmom.Param("eps", eps, 1.0))
+        params.append(casmom.Param("eps", eps, eps0))
+    elif kind == "doublewell":
+        acc = x[0] - x[0] ** 3 - c * x[1]
     elif kind == "pendulum":
         acc = -ca.sin(x[0]) - c * x[1]
     else:
         mu = ca.SX.sym("mu")
         acc = mu * (1 - x[0] ** 2) * x[1] - x[0] + 0 * c
-        params.append(casmom.Param("mu", mu, 0.5))
+        params.append(casmom.Param("mu", mu, mu0))
     return casmom.SDE(
         state=x,
         drift=ca.vertcat(x[1], acc),
@@ -86,6 +99,20 @@ def cases():
     )
     out["vanderpol"] = dict(
         sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **wide
+    )
+    # the dynamics, not the noise, bend the distribution: Q = 0.002, a narrower X0
+    low = dict(osc, mixture=casmom.Mixture(max_components=300, threshold=0.02, horizon=2.0))
+    out["pendulum-lownoise"] = dict(
+        sde=lambda: oscillator("pendulum", q0=0.002), mean0=np.array([1.5, 0.0]), cov0=0.02 * np.eye(2), **low
+    )
+    out["vanderpol-lownoise"] = dict(
+        sde=lambda: oscillator("vanderpol", q0=0.002), mean0=np.array([1.0, 0.0]), cov0=0.02 * np.eye(2), **low
+    )
+    out["duffing-softening"] = dict(
+        sde=lambda: oscillator("duffing", q0=0.002, eps0=-0.1),
+        mean0=np.array([2.0, 0.0]),
+        cov0=0.02 * np.eye(2),
+        **low,
     )
     out["rigid-body-q10"] = dict(
         sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]),
