@@ -14,6 +14,9 @@ Cases (parameters below, so each can be rerun):
   The three low-noise cases share ``Mixture(max_components=300, threshold=0.02, horizon=2)``:
   there the dynamics (amplitude-dependent frequency, the limit cycle), not the noise, make the
   distribution non-Gaussian, and components stay small once split.
+* ``doublewell`` dx1 = x2, dx2 = x1 - x1^3 - c x2 + dB,  c = 0.1, Q = 0.005, X0 ~ N((1.5, 0), 0.02 I),
+                t = 0..20, ``Mixture(max_components=1000, threshold=0.01, horizon=2)``: a miss
+                (energy above the barrier: paths cross the separatrix and settle in either well)
 * ``rigid-body-q10``  casmom.models.rigid_body with Q = 10x the paper's, the paper's X0, t = 0..100
 * ``two-body``  casmom.models.two_body defaults, the default case, t = 0..10
 
@@ -113,6 +116,14 @@ def cases():
         mean0=np.array([2.0, 0.0]),
         cov0=0.02 * np.eye(2),
         **low,
+    )
+    # a miss, kept to rerun: the initial energy is just above the barrier, paths cross the
+    # separatrix and damping traps them in either well (a bimodal, x1-symmetric-ish state)
+    out["doublewell"] = dict(
+        sde=lambda: oscillator("doublewell", q0=0.005),
+        mean0=np.array([1.5, 0.0]),
+        cov0=0.02 * np.eye(2),
+        **dict(osc, mixture=casmom.Mixture(max_components=1000, threshold=0.01, horizon=2.0)),
     )
     out["rigid-body-q10"] = dict(
         sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]),
