@@ -315,7 +315,10 @@ class _Plan:
 
     ``flags``: ``Q(t0)`` ok, ``cov0`` ok, ``m0`` finite, ``d/dt m(t0)`` finite (sufficient
     conditions of the exact start checks); ``M (size, nt)``: the packed moments at every
-    output time (CasADi writes its transpose, so each moment's series is a contiguous row);
+    output time, returned as the transposed view of the ``(nt, size)`` array CasADi writes
+    (its column-major ``xf``: one output time after the other), so no copy is made for the
+    Gaussian closure; a closure with a realizability test gets one contiguous copy, which
+    its row-wise test over many moments reads faster;
     ``real (nt,)``: the closure's realizability test per output (1 without one).
     The covariance check of every output runs in numpy (:func:`_psd_fast`): a CasADi map
     over the output times costs more per column than the whole check in numpy.
@@ -351,7 +354,7 @@ class _Plan:
         p = ca.MX.sym("p", sde.param_vector.shape[0])
         _, m0, _, start_flags = start(self.t0, mu0, c0, p)
         M = self.integrator(x0=m0, p=p)["xf"]
-        outs, names = [start_flags, M.T], ["flags", "M"]
+        outs, names = [start_flags, M], ["flags", "M"]
         # the realizability test: in numpy on the rows of M when the moment matrix only selects
         # tracked moments (cumulant closures; a CasADi map over 1001 outputs costs 3x the solve)
         self.real_index = None
@@ -371,7 +374,7 @@ class _Plan:
         ``None`` where CasADi fails (its printout collected, not shown: the slow path gives
         the diagnosis)."""
         flags = np.empty(4)
-        M = np.empty((self.size, self.nt))
+        MT = np.empty((self.nt, self.size))
         real = np.empty(self.nt) if self.realizability is not None and self.real_index is None else None
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
@@ -382,7 +385,7 @@ class _Plan:
             buf.set_arg(1, memoryview(cov0))
             buf.set_arg(2, memoryview(pvec))
             buf.set_res(0, memoryview(flags))
-            buf.set_res(1, memoryview(M))
+            buf.set_res(1, memoryview(MT))
             if real is not None:
                 buf.set_res(2, memoryview(real))
             old, sys.stderr = sys.stderr, io.StringIO()
@@ -394,15 +397,18 @@ class _Plan:
                 sys.stderr = old
             if buf.ret():
                 return None
+        if self.realizability is None:
+            return flags, MT.T, real
+        M = np.ascontiguousarray(MT.T)
         if self.real_index is not None:
             real = _realizable_rows(M, self.real_index, *self.tolerances)
         return flags, M, real
 
     def unpack(self, M: np.ndarray):
-        """``mean (nt, n)`` (a view), ``cov (nt, n, n)`` (one gather, a transposed view) and per
+        """``mean (nt, n)`` (a view), ``cov (nt, n, n)`` (one gather, contiguous) and per
         invariant ``(E[U], Var U, E[U^2])`` (views but the last) from ``M (size, nt)``."""
         mean = M[: self.n].T
-        cov = M[self.cov_index].transpose(2, 0, 1)
+        cov = M.T[:, self.cov_index]
         inv = []
         for a, b in self.inv_cols:
             e, v = M[a], M[b]
