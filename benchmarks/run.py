@@ -69,10 +69,23 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
 
 
 # -- the rows: which figures of each benchmark's JSON are the headline ---------------------
-def _row(compared: str, baseline: str, casmom_s: float, baseline_s: float, unit: str = "s", note: str = "") -> dict:
-    """One comparison; figures in seconds (or ``unit`` per item), ratio = baseline / casmom."""
+def _row(
+    compared: str,
+    baseline: str,
+    casmom_s: float,
+    baseline_s: float,
+    unit: str = "s",
+    note: str = "",
+    aim: tuple | None = None,
+) -> dict:
+    """One comparison; figures in seconds (or ``unit`` per item), ratio = baseline / casmom.
+
+    ``aim``: issue 14's target for this row, ``("ratio>=", x)`` (the ratio at least ``x``) or
+    ``("casmom<=", seconds)`` (casmom's figure at most that), with an optional third item, the
+    aim as the issue words it; the row then says whether it was met, and the aims table
+    (:func:`aims_markdown`) lists it."""
     casmom_s, baseline_s = float(casmom_s), float(baseline_s)
-    return {
+    row = {
         "compared": compared,
         "baseline": baseline,
         "casmom": casmom_s,
@@ -81,6 +94,17 @@ def _row(compared: str, baseline: str, casmom_s: float, baseline_s: float, unit:
         "ratio": baseline_s / casmom_s,
         "note": note,
     }
+    if aim is not None:
+        kind, x, *words = aim
+        if kind == "ratio>=":
+            row["aim"], row["met"] = f"ratio >= {x:.4g}", bool(row["ratio"] >= x)
+        elif kind == "casmom<=":
+            row["aim"], row["met"] = f"casmom <= {fmt_value(x, unit)}", bool(casmom_s <= x)
+        else:
+            raise ValueError(f"unknown aim kind {kind!r}")
+        if words:
+            row["aim"] = f"{words[0]} ({row['aim']})"
+    return row
 
 
 def _fastest(seconds: dict, prefix: str) -> tuple[str, float]:
@@ -103,19 +127,44 @@ def rows_rigid_body(d: dict) -> list[dict]:
             base,
             s["casmom_fair"],
             base_s,
-            note=(f"max rel. diff. {acc:.1e}; " if acc is not None else "") + "aim >= 10x",
+            note=f"max rel. diff. {acc:.1e}" if acc is not None else "",
+            aim=("ratio>=", 10.0),
         )
     ]
     if "casmom_fair_error_estimate" in s:
         out.append(_row("the same with the error estimate on", base, s["casmom_fair_error_estimate"], base_s))
+    if "casmom_fair_compiled" in s:
+        out.append(_row("the same, Cvodes(compiled=True)", base, s["casmom_fair_compiled"], base_s))
+    if "cvodes_buffer_fair" in s:
+        # propagate calls CVODES through a preallocated buffer (casmom/propagate.py _Plan): that
+        # call, not CasADi's slower dict call, is the one its overhead is counted against
+        over = s["casmom_fair"] / s["cvodes_buffer_fair"] - 1
+        out.append(
+            _row(
+                "casmom.propagate (same case) against the bare CVODES call it makes",
+                "bare CVODES buffer call (CasADi integrator, preallocated buffers)",
+                s["casmom_fair"],
+                s["cvodes_buffer_fair"],
+                note=f"overhead {over:+.0%} (aim <= 30 %)",
+                aim=("ratio>=", 1 / 1.3, "overhead <= 30 %"),
+            )
+        )
+        out.append(
+            _row(
+                "the bare CVODES buffer call alone (the ceiling of the first row)",
+                base,
+                s["cvodes_buffer_fair"],
+                base_s,
+            )
+        )
     over = s["casmom_fair"] / s["cvodes_call_fair"] - 1
     out.append(
         _row(
-            "casmom.propagate (same case) against the bare CVODES call it makes",
-            "bare CVODES call (CasADi integrator)",
+            "casmom.propagate (same case) against CasADi's dict call of the same integrator",
+            "bare CVODES dict call (integrator(x0=, p=))",
             s["casmom_fair"],
             s["cvodes_call_fair"],
-            note=f"overhead {over:+.0%} (aim <= 30%; ratio >= 0.77)",
+            note=f"overhead {over:+.0%}",
         )
     )
     return out
@@ -173,7 +222,8 @@ def rows_cumulant(d: dict) -> list[dict]:
                     top["solve_s"],
                     c["mc_time_same_accuracy_s"],
                     note=f"variance error {c['max_rel_err_var']:.2%}; Monte Carlo time estimated: paths x measured "
-                    "cost per path" + ("; a lower bound (error unresolved)" if bound else "") + "; aim >= 1000x",
+                    "cost per path" + ("; a lower bound (error unresolved)" if bound else ""),
+                    aim=("ratio>=", 1000.0) if key == "rigid_body" else None,
                 )
             )
     return out
@@ -194,7 +244,8 @@ def rows_montecarlo(d: dict) -> list[dict]:
             "vectorized numpy Euler-Maruyama + mean/cov",
             s["casmom monte_carlo C, em"],
             s["baseline numpy EM + mean/cov"],
-            note="aim >= 4x" + cpu_note("casmom monte_carlo C, em", "baseline numpy EM + mean/cov"),
+            note=cpu_note("casmom monte_carlo C, em", "baseline numpy EM + mean/cov").lstrip("; "),
+            aim=("ratio>=", 4.0),
         )
     ]
     if "baseline numpy Heun + mean/cov" in s:
@@ -204,7 +255,8 @@ def rows_montecarlo(d: dict) -> list[dict]:
                 "vectorized numpy stochastic Heun + mean/cov",
                 s["casmom monte_carlo C, heun"],
                 s["baseline numpy Heun + mean/cov"],
-                note="aim >= 3x" + cpu_note("casmom monte_carlo C, heun", "baseline numpy Heun + mean/cov"),
+                note=cpu_note("casmom monte_carlo C, heun", "baseline numpy Heun + mean/cov").lstrip("; "),
+                aim=("ratio>=", 3.0),
             )
         )
     normals = next((k for k in s if k.startswith("C ") and "normals alone" in k), None)
@@ -245,7 +297,14 @@ def rows_sweep(d: dict) -> list[dict]:
             pp["sweep_all_threads"],
             base_pp,
             unit="s/point",
-            note=f"whole sweep {pp['sweep_all_threads'] * n:.3g} s (aim <= 2 s); aim >= 40x",
+            aim=("ratio>=", 40.0),
+        ),
+        _row(
+            f"casmom.sweep, the whole {n}-point sweep, default backend",
+            f"{n} x the per-point time of the loop over the fastest scipy solve_ivp ({fast[len('scipy_'):].upper()})",
+            pp["sweep_all_threads"] * n,
+            base_pp * n,
+            aim=("casmom<=", 2.0),
         ),
         _row(
             f"casmom.sweep, {n} points, best variant ({best[len('sweep_') :]}), per point",
@@ -263,7 +322,8 @@ def rows_sweep(d: dict) -> list[dict]:
                 pp["sweep_grid101_all_threads"],
                 pp["sweep_all_threads"],
                 unit="s/point",
-                note="aim: ratio 1 (cost independent of the grid)",
+                note="independent of the grid: ratio 1 within the run's noise",
+                aim=("ratio>=", 0.9, "cost independent of the grid, within 10 %"),
             )
         )
     sec = d["seconds"]
@@ -589,6 +649,29 @@ def markdown(summary: dict) -> str:
         out.append("| " + " | ".join(x.replace("|", "\\|") for x in c) + " |")
     sources = dict.fromkeys(r["source"] for r in rows if r["status"] == "ok")
     out += ["", "Sources: " + ", ".join(f"`{s}`" for s in sources) + "."]
+    if any("aim" in r for r in rows if r["status"] == "ok"):
+        out += ["", "The aims of issue 14, from the same run:", "", aims_markdown(rows)]
+    return "\n".join(out)
+
+
+AIMS_HEAD = ["measure", "casmom", "baseline", "ratio", "aim", "met"]
+
+
+def aims_markdown(rows: list[dict]) -> str:
+    """Issue 14's table: every row with an aim, its two figures, the ratio and whether it was met."""
+    out = ["| " + " | ".join(AIMS_HEAD) + " |", "|" + "---|" * len(AIMS_HEAD)]
+    for r in rows:
+        if r.get("status") != "ok" or "aim" not in r:
+            continue
+        cells = [
+            f"{r['benchmark']}: {r['compared']}",
+            fmt_value(r["casmom"], r["unit"]),
+            f"{fmt_value(r['baseline_value'], r['unit'])} ({r['baseline']})",
+            fmt_ratio(r["ratio"]),
+            r["aim"],
+            "yes" if r["met"] else "**no**",
+        ]
+        out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(out)
 
 
@@ -675,6 +758,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"benchmarks ({summary['mode']} mode), ratio = baseline / casmom; machine: {summary['machine']}")
     print(text_table(rows))
+    aimed = [r for r in rows if r.get("status") == "ok" and "aim" in r]
+    if aimed:
+        print("\naims: " + "; ".join(f"{r['benchmark']} {fmt_ratio(r['ratio'])} ({r['aim']}: "
+                                      f"{'met' if r['met'] else 'MISSED'})" for r in aimed))
     a.summary.parent.mkdir(parents=True, exist_ok=True)
     a.summary.write_text(json.dumps(summary, indent=2, default=float) + "\n")
     print(f"\nwrote {_rel(a.summary)}")
