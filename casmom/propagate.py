@@ -176,20 +176,51 @@ def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.n
 #: through it) and reuse a plan's buffer: synchronization only, no state that changes a result.
 _CASADI_CALL = threading.RLock()
 
+#: Largest state dimension whose covariance test runs as an elementwise LDL^T (n^3/6
+#: vector operations); larger ones go to the exact eigenvalue check.
+PSD_MAX_N = 8
+
+
+# -- one LDL^T for every positive-definiteness test -------------------------------------------
+def _ldl_pivots(a, N: int) -> list:
+    r"""The pivots $d_j$ of $A = L D L^T$ ($L$ unit lower triangular, no pivoting) of the
+    symmetric $N \times N$ matrix whose lower entries are ``a[i][j]`` ($i \ge j$):
+    $d_j = a_{jj} - \sum_{k<j} L_{jk} u_{jk}$, $u_{ij} = a_{ij} - \sum_{k<j} L_{ik} u_{jk}$,
+    $L_{ij} = u_{ij} / d_j$.  $A$ is positive definite iff every $d_j > 0$ ($d_j = \det A_j /
+    \det A_{j-1}$, Sylvester); a zero or NaN pivot makes the later ones NaN, which fail
+    ``> 0`` too.  Works entrywise on anything with ``+ - * /``: numpy rows (one matrix per
+    element), CasADi MX rows (one matrix per output time, vectorized inside the solve's
+    Function) or SX scalars."""
+    u: dict = {}
+    low: dict = {}
+    d = []
+    for j in range(N):
+        dj = a[j][j]
+        for k in range(j):
+            dj = dj - low[j, k] * u[j, k]
+        d.append(dj)
+        for i in range(j + 1, N):
+            uij = a[i][j]
+            for k in range(j):
+                uij = uij - low[i, k] * u[j, k]
+            u[i, j] = uij
+            low[i, j] = uij / dj
+    return d
+
+
+def _all_positive(pivots, logic_and, start):
+    """The elementwise AND of ``pivot > 0`` over ``pivots``, from ``start`` (1 or True)."""
+    ok = start
+    for d in pivots:
+        ok = logic_and(ok, d > 0)
+    return ok
+
 
 # -- symbolic checks (SX), evaluated inside the one CasADi call of a solve --------------------
 def _positive_definite(S: ca.SX) -> ca.SX:
-    """1 where the symmetric ``S`` is positive definite (every Cholesky pivot > 0), else 0."""
+    """1 where the symmetric ``S`` is positive definite (every LDL^T pivot > 0), else 0."""
     n = S.shape[0]
-    L: dict[tuple[int, int], ca.SX] = {}
-    ok = ca.SX(1)
-    for j in range(n):
-        d = S[j, j] - sum((L[j, k] ** 2 for k in range(j)), ca.SX(0))
-        ok = ca.logic_and(ok, d > 0)
-        r = ca.sqrt(ca.fmax(d, 1e-300))
-        for i in range(j + 1, n):
-            L[i, j] = (S[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), ca.SX(0))) / r
-    return ok
+    return _all_positive(_ldl_pivots([[S[i, j] for j in range(i + 1)] for i in range(n)], n), ca.logic_and, ca.SX(1))
 
 
 def _finite(v: ca.SX) -> ca.SX:
@@ -257,37 +288,53 @@ def _selection_index(fun: ca.Function, size: int) -> np.ndarray | None:
     return index
 
 
-def _realizable_rows(M: np.ndarray, index: np.ndarray, atol: float, rtol: float) -> np.ndarray:
-    """Per output time of ``M (size, nt)``, the test of :func:`_realizable_np` on the moment
-    matrix whose entries ``index`` selects (:func:`_selection_index`), without building the
-    matrices: an elementwise LDL^T of ``R + diag(100 atol + 1e3 rtol N max(d, tiny))``, which is
-    ``D^1/2 (S + shift) D^1/2`` of the normalized test (the same criterion, no division by the
-    diagonal)."""
+def _realizability_entries(M, index: np.ndarray, atol: float, rtol: float, fmax) -> list:
+    """The lower entries of ``R + diag(100 atol + 1e3 rtol N max(d, tiny))`` per output time,
+    ``R`` the moment matrix whose entries ``index`` selects (:func:`_selection_index`) from the
+    rows of ``M (size, nt)`` (numpy or MX; ``fmax`` the matching maximum).  The shifted ``R``
+    is ``D^1/2 (S + shift) D^1/2`` of the normalized test of :func:`_realizable_np`: the same
+    criterion, no division by the diagonal."""
     N = index.shape[0]
-    nt = M.shape[1]
 
     def entry(i, j):
         k = index[i, j]
-        return M[k] if k >= 0 else (0.0 if k == -1 else 1.0)
+        return M[int(k), :] if k >= 0 else (0.0 if k == -1 else 1.0)
 
-    a = [[entry(i, j) for j in range(N)] for i in range(N)]
-    ok = np.ones(nt, dtype=bool)
-    low: dict = {}
-    u: dict = {}
+    a = [[entry(i, j) for j in range(i + 1)] for i in range(N)]
+    for j in range(N):
+        a[j][j] = a[j][j] + (100 * atol + 1e3 * rtol * N * fmax(a[j][j], 1e-300))
+    return a
+
+
+def _realizable_rows(M: np.ndarray, index: np.ndarray, atol: float, rtol: float) -> np.ndarray:
+    """Per output time of ``M (size, nt)`` (numpy), the test of :func:`_realizable_np` on the
+    moment matrix whose entries ``index`` selects, without building the matrices: every pivot
+    of the LDL^T of the shifted matrix (:func:`_realizability_entries`) positive, and every
+    moment finite.  The solve itself runs the same test inside its CasADi call
+    (:func:`_realizable_mx`); this one serves the slow paths and the tests."""
+    N = index.shape[0]
     with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: caught by "> 0"
-        for j in range(N):
-            dj = a[j][j]
-            dj = dj + (100 * atol + 1e3 * rtol * N * np.maximum(dj, 1e-300))
-            for k in range(j):
-                dj = dj - low[j, k] * u[j, k]
-            ok &= dj > 0
-            for i in range(j + 1, N):
-                uij = a[i][j]
-                for k in range(j):
-                    uij = uij - low[i, k] * u[j, k]
-                u[i, j] = uij
-                low[i, j] = uij / dj
+        pivots = _ldl_pivots(_realizability_entries(M, index, atol, rtol, np.maximum), N)
+        ok = _all_positive(pivots, np.logical_and, np.ones(M.shape[1], dtype=bool))
     return ok & np.isfinite(M).all(axis=0)
+
+
+def _realizable_mx(M: ca.MX, index: np.ndarray, atol: float, rtol: float) -> ca.MX:
+    """:func:`_realizable_rows` on the MX trajectory ``M (size x nt)``: ``(1 x nt)``, 1 where
+    the output is realizable.  Vectorized over the output times (each operation one loop in
+    CasADi's C), so the test costs no Python calls and no copy of ``M``."""
+    N = index.shape[0]
+    pivots = _ldl_pivots(_realizability_entries(M, index, atol, rtol, ca.fmax), N)
+    finite = ca.mtimes(ca.DM.ones(1, M.shape[0]), ca.fabs(M) < ca.inf) == M.shape[0]
+    return _all_positive(pivots, ca.logic_and, finite)
+
+
+def _psd_mx(M: ca.MX, n: int, cov_index: np.ndarray) -> ca.MX:
+    """1 when the covariance at every output time of the MX trajectory ``M (size x nt)`` is
+    positive definite (every LDL^T pivot > 0 at every time; NaN fails), else 0: the test of
+    :func:`_psd_fast`, vectorized over the output times inside the solve's Function."""
+    a = [[M[int(cov_index[i, j]), :] for j in range(i + 1)] for i in range(n)]
+    return ca.mmin(_all_positive(_ldl_pivots(a, n), ca.logic_and, 1))
 
 
 def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray, np.ndarray]:
@@ -309,19 +356,21 @@ def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray,
 # -- one solve -------------------------------------------------------------------------------
 class _Plan:
     """Everything a solve on one (system, time grid, solver) reuses: the integrator, the one
-    composite CasADi Function ``G(mean0, cov0, p) -> (flags (4), M, real)`` with its buffer
-    (written straight into numpy memory), the index maps that unpack ``M`` with one gather,
-    and the default parameter vector.
+    composite CasADi Function ``G(mean0, cov0, p) -> (flags (4), M, real, psd)`` with its
+    buffer (written straight into numpy memory), the index maps that unpack ``M`` with one
+    gather, and the default parameter vector.
 
     ``flags``: ``Q(t0)`` ok, ``cov0`` ok, ``m0`` finite, ``d/dt m(t0)`` finite (sufficient
     conditions of the exact start checks); ``M (size, nt)``: the packed moments at every
     output time, returned as the transposed view of the ``(nt, size)`` array CasADi writes
-    (its column-major ``xf``: one output time after the other), so no copy is made for the
-    Gaussian closure; a closure with a realizability test gets one contiguous copy, which
-    its row-wise test over many moments reads faster;
-    ``real (nt,)``: the closure's realizability test per output (1 without one).
-    The covariance check of every output runs in numpy (:func:`_psd_fast`): a CasADi map
-    over the output times costs more per column than the whole check in numpy.
+    (its column-major ``xf``: one output time after the other), no copy;
+    ``real (nt,)``: the closure's realizability test per output (only with one);
+    ``psd``: 1 when the covariance is positive definite at every output (only for
+    ``n <= PSD_MAX_N``).  Both tests run inside the call, vectorized over the output times
+    (:func:`_realizable_mx`, :func:`_psd_mx`: each operation one C loop over the times):
+    after CVODES has run, the same tests as numpy calls cost 3-4x more (measured: 80 vs 20 us
+    for the rigid body's covariance at 1001 outputs), and a CasADi ``map`` over the times
+    more still.
     """
 
     def __init__(self, system: MomentSystem, t: np.ndarray, solver: Cvodes):
@@ -355,27 +404,36 @@ class _Plan:
         _, m0, _, start_flags = start(self.t0, mu0, c0, p)
         M = self.integrator(x0=m0, p=p)["xf"]
         outs, names = [start_flags, M], ["flags", "M"]
-        # the realizability test: in numpy on the rows of M when the moment matrix only selects
-        # tracked moments (cumulant closures; a CasADi map over 1001 outputs costs 3x the solve)
+        # the realizability test: vectorized over the rows of M when the moment matrix only
+        # selects tracked moments (cumulant closures), else a CasADi map of the symbolic test
         self.real_index = None
         self.tolerances = (solver.atol, solver.rtol)
         if self.realizability is not None:
             self.real_index = _selection_index(self.realizability.matrix, size)
-        if self.realizability is not None and self.real_index is None:
-            m = ca.SX.sym("m", size)
-            ok = _realizable_sx(self.realizability.matrix(m), solver.atol, solver.rtol)
-            outs.append(ca.Function("realizable", [m], [ok]).map(nt)(M))
+            if self.real_index is not None:
+                outs.append(_realizable_mx(M, self.real_index, solver.atol, solver.rtol))
+            else:
+                m = ca.SX.sym("m", size)
+                ok = _realizable_sx(self.realizability.matrix(m), solver.atol, solver.rtol)
+                outs.append(ca.Function("realizable", [m], [ok]).map(nt)(M))
             names.append("real")
+        self.has_psd = n <= PSD_MAX_N
+        if self.has_psd:
+            outs.append(_psd_mx(M, n, self.cov_index))
+            names.append("psd")
+        self.out_index = {name: k for k, name in enumerate(names)}
         self.G = ca.Function("solve", [mu0, c0, p], outs, ["mean0", "cov0", "p"], names)
         self.buf, self.run = self.G.buffer()
 
     def __call__(self, mean0: np.ndarray, cov0: np.ndarray, pvec: np.ndarray):
-        """``(flags, M, real)`` as numpy arrays (``real`` None without a realizability test), or
-        ``None`` where CasADi fails (its printout collected, not shown: the slow path gives
-        the diagnosis)."""
+        """``(flags, M, real, psd_ok)``: numpy arrays (``real`` None without a realizability
+        test) and whether every output's covariance passed the fast test (False also when it
+        did not run: then the caller checks); or ``None`` where CasADi fails (its printout
+        collected, not shown: the slow path gives the diagnosis)."""
         flags = np.empty(4)
         MT = np.empty((self.nt, self.size))
-        real = np.empty(self.nt) if self.realizability is not None and self.real_index is None else None
+        real = np.empty(self.nt) if self.realizability is not None else None
+        psd = np.zeros(1)
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
         pvec = np.ascontiguousarray(pvec, dtype=float)
@@ -387,7 +445,9 @@ class _Plan:
             buf.set_res(0, memoryview(flags))
             buf.set_res(1, memoryview(MT))
             if real is not None:
-                buf.set_res(2, memoryview(real))
+                buf.set_res(self.out_index["real"], memoryview(real))
+            if self.has_psd:
+                buf.set_res(self.out_index["psd"], memoryview(psd))
             old, sys.stderr = sys.stderr, io.StringIO()
             try:
                 self.run()
@@ -397,12 +457,7 @@ class _Plan:
                 sys.stderr = old
             if buf.ret():
                 return None
-        if self.realizability is None:
-            return flags, MT.T, real
-        M = np.ascontiguousarray(MT.T)
-        if self.real_index is not None:
-            real = _realizable_rows(M, self.real_index, *self.tolerances)
-        return flags, M, real
+        return flags, MT.T, real, bool(psd[0] == 1)
 
     def unpack(self, M: np.ndarray):
         """``mean (nt, n)`` (a view), ``cov (nt, n, n)`` (one gather, contiguous) and per
@@ -418,32 +473,16 @@ class _Plan:
 
 def _psd_fast(M: np.ndarray, n: int, cov_index: np.ndarray) -> bool:
     """True when every covariance of the trajectory ``M (size, nt)`` is positive definite: an
-    elementwise LDL^T factorization on the packed rows (about n^3/6 array operations of
-    length nt, no matrices built; every pivot ``d_j > 0``).  Sufficient for
+    elementwise LDL^T factorization on the packed rows (:func:`_ldl_pivots`: about n^3/6 array
+    operations of length nt, no matrices built; every pivot ``d_j > 0``).  Sufficient for
     :func:`casmom.checks.first_not_psd` to pass (it only adds a tolerance); False means
-    "check exactly" (a singular or indefinite covariance, a NaN, or n > 8)."""
-    if n > 8:
+    "check exactly" (a singular or indefinite covariance, a NaN, or n > 8).  The solve runs it
+    inside its CasADi call (:func:`_psd_mx`); this one checks a prefix of the outputs."""
+    if n > PSD_MAX_N:
         return False
-    a = [[M[cov_index[i, j]] for j in range(n)] for i in range(n)]
-    u: dict = {}  # u[i, j] = L[i, j] d[j]
-    low: dict = {}  # L[i, j]
-    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: caught below
-        d = []
-        for j in range(n):
-            dj = a[j][j]
-            for k in range(j):
-                dj = dj - low[j, k] * u[j, k]
-            d.append(dj)
-            for i in range(j + 1, n):
-                uij = a[i][j]
-                for k in range(j):
-                    uij = uij - low[i, k] * u[j, k]
-                u[i, j] = uij
-                low[i, j] = uij / dj
-        smallest = d[0]
-        for dj in d[1:]:
-            smallest = np.minimum(smallest, dj)
-        return bool((smallest > 0).all())  # NaN propagates through minimum: False
+    a = [[M[cov_index[i, j]] for j in range(i + 1)] for i in range(n)]
+    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: fails "> 0"
+        return bool(_all_positive(_ldl_pivots(a, n), np.logical_and, True).all())
 
 
 def _plan(system: MomentSystem, t: np.ndarray, key: bytes, solver: Cvodes) -> _Plan:
@@ -529,7 +568,7 @@ def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run
             out = plan(state[0], state[1], pvec)
         if out is None:
             return _failed(system, t, m0, values, pvec, solver, plan.solver_meta)
-    _, M, real = out
+    _, M, real, psd_ok = out
     mean, cov, inv = plan.unpack(M)
     status, message, warning = Status.SUCCESS, "", None
     stop = len(t)
@@ -538,7 +577,7 @@ def _solve(system: MomentSystem, t, mean0, cov0, params, solver: Cvodes) -> _Run
         status, warning = Status.NOT_REALIZABLE, NotRealizableWarning
         message = _not_realizable_message(system, plan.realizability, M[:, k], t, k, solver)
         stop = k
-    if not _psd_fast(M[:, :stop], system.n, plan.cov_index):
+    if not psd_ok and not _psd_fast(M[:, :stop], system.n, plan.cov_index):
         bad = first_not_psd(cov[:stop], solver.atol, solver.rtol)
         if bad is not None:
             k, lam = bad

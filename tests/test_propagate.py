@@ -282,6 +282,47 @@ def test_realizability_test_on_packed_rows_equals_the_eigenvalue_test():
     R = np.moveaxis(np.array(fun.map(M.shape[1])(M)).reshape(10, 10, -1, order="F"), -1, 0)
     ok_eig, lam = pm._realizable_np(R, 1e-14, 1e-10)
     ok_rows = pm._realizable_rows(M, index, 1e-14, 1e-10)
+    # the version the solve runs inside its CasADi call, vectorized over the columns
+    Mx = ca.MX.sym("M", *M.shape)
+    ok_mx = np.array(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)).ravel() == 1
     clear = np.abs(lam) > 1e-6
     assert 0.2 < ok_eig[clear].mean() < 0.8
     np.testing.assert_array_equal(ok_rows[clear], ok_eig[clear])
+    np.testing.assert_array_equal(ok_mx, ok_rows)
+    M[3, 7] = np.nan  # a NaN moment fails its output time in both
+    assert not pm._realizable_rows(M, index, 1e-14, 1e-10)[7]
+    assert float(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)[7]) == 0
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_the_in_solve_covariance_test_agrees_with_the_eigenvalues(n):
+    """Second implementation: the covariance test the solve runs in its CasADi call
+    (``_psd_mx``, an LDL^T vectorized over the output times) and its numpy twin
+    (``_psd_fast``) against numpy's eigenvalues, on random covariance trajectories packed as
+    a MomentSystem packs them (upper triangle after the mean): positive definite ones pass;
+    one indefinite or NaN matrix among 50 fails."""
+    import importlib
+
+    pm = importlib.import_module("casmom.propagate")
+    rng = np.random.default_rng(n)
+    tri = [(i, j) for j in range(n) for i in range(j + 1)]
+    idx = np.empty((n, n), dtype=np.intp)
+    for k, (i, j) in enumerate(tri):
+        idx[i, j] = idx[j, i] = n + k
+    Mx = ca.MX.sym("M", n + len(tri), 50)
+    fmx = ca.Function("psd", [Mx], [pm._psd_mx(Mx, n, idx)])
+    for case in ("pd", "indefinite", "nan"):
+        A = rng.standard_normal((50, n, n))
+        C = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(n)
+        if case == "indefinite":
+            C[17] -= (np.linalg.eigvalsh(C[17])[-1] + 0.1) * np.eye(n)  # every eigenvalue now negative
+        if case == "nan":
+            C[31, 0, n - 1] = C[31, n - 1, 0] = np.nan
+        M = np.zeros((n + len(tri), 50))
+        for k, (i, j) in enumerate(tri):
+            M[n + k] = C[:, i, j]
+        with np.errstate(invalid="ignore"):
+            want = case == "pd" and bool((np.linalg.eigvalsh(C)[:, 0] > 0).all())
+        assert want == (case == "pd")
+        assert (float(fmx(M)) == 1) == want
+        assert pm._psd_fast(M, n, idx) == want
