@@ -154,7 +154,9 @@ def vm_timings(system, m0, pvec) -> dict:
 
 
 def propagate_timings(make_system, t, case_args) -> dict:
-    kw = {"mean0": case_args["mean0"], "cov0": case_args["cov0"]}
+    # no error estimate: it solves a second (refined) system in the VM either way, which would
+    # dilute the comparison of the two ways of evaluating this system's right-hand side
+    kw = {"mean0": case_args["mean0"], "cov0": case_args["cov0"], "error_estimate": False}
     out = {}
     for label, solver in (("vm", casmom.Cvodes()), ("compiled", casmom.Cvodes(compiled=True))):
         system = make_system()
@@ -162,11 +164,11 @@ def propagate_timings(make_system, t, case_args) -> dict:
         casmom.propagate(system, t, **kw, solver=solver)  # builds (and for 'compiled' compiles)
         out[f"{label}_first_call_s"] = time.perf_counter() - t0
         out[f"{label}_s"] = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv), repeat=5)
-        integ = casmom.propagate.__globals__["_integrator"](system, t, solver)
+        integ = system.cache.integrators[(np.asarray(t, float).tobytes(), solver)].integrator  # propagate's plan
         # propagate evaluates the integrator through a numpy buffer, which keeps no stats:
         # one direct call for the evaluation count.
         pvec = system.sde.flat_params(system.sde.resolve_params())
-        integ(x0=casmom.initial_moments(system, kw["mean0"], kw["cov0"]), p=pvec)
+        integ(x0=casmom.initial_moments(system, case_args["mean0"], case_args["cov0"]), p=pvec)
         out[f"{label}_nfevals"] = int(integ.stats().get("nfevals", -1))
     system = make_system()  # fresh system: the library comes from the warm disk cache
     t0 = time.perf_counter()
