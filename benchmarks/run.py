@@ -54,7 +54,8 @@ SCALING_FIGURE = ROOT / "docs" / "figures" / "scaling.png"
 
 #: benchmark name -> (script, arguments of a full run, arguments of a --quick run)
 BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
-    "rigid_body": ("bench_rigid_body.py", [], ["--repeat", "2"]),
+    # 30 repeats: a solve is a quarter of a millisecond, and the best of few is noise-bound
+    "rigid_body": ("bench_rigid_body.py", ["--repeat", "30", "--profile"], ["--repeat", "2"]),
     "codegen": ("bench_codegen.py", [], []),
     "cumulant": ("bench_cumulant.py", [], ["--mc-samples", "2000", "--repeat", "2"]),
     "montecarlo": (
