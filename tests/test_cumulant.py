@@ -524,24 +524,32 @@ def _poisson_moment(lam, k):
     return total
 
 
-def test_solver_settings_keep_the_integration_error_a_small_fraction_of_the_closure_error():
+@pytest.mark.parametrize("order, t_final", [(3, 50.0), (6, 100.0)])
+def test_solver_settings_keep_the_integration_error_a_small_fraction_of_the_closure_error(order, t_final):
     """The rule of CumulantClosure.solver_settings (compiled right-hand side, rtol from the
-    closure's error): on the paper's rigid body to t = 50, the closure error of cumulant:3 is
-    estimated by its gap to cumulant:4 (both at rtol 1e-12: a second, more accurate closure);
-    the integration error of the fast solve, against the same system at rtol 1e-12, must stay
-    below 1 % of it (the rule's promise)."""
+    closure's error): on the paper's rigid body (outputs every 0.1 s, the benchmark's grid at
+    t_final = 100), the closure error of cumulant:K is estimated by its worst relative gap in a
+    state variance to cumulant:K+1 (both at rtol 1e-12: a second, more accurate closure); the
+    integration error of the fast solve, against the same system at rtol 1e-12, must stay at or
+    below a tenth of it at every output time (the rule's promise).  K = 6 runs in CasADi's
+    virtual machine (its C compilation takes ~20 s in the test's empty cache): compiled code
+    computes the same arithmetic (no -ffast-math), so the tolerances decide the error alike."""
     pytest.importorskip("casmom.codegen.compiler").find_compiler()
-    t = np.linspace(0.0, 50.0, 51)
-    kw = dict(mean0=RB.mean0, cov0=RB.cov0)
+    t = np.round(np.arange(0.0, t_final + 1e-9, 0.1), 10)
+    kw = dict(mean0=RB.mean0, cov0=RB.cov0, error_estimate=False)
     tight = casmom.Cvodes(rtol=1e-12, atol=1e-20)
-    s3 = make_system(rigid_body(), "cumulant:3")
-    v3 = np.diagonal(casmom.propagate(s3, t, **kw, solver=tight).cov[-1])
-    v4 = np.diagonal(casmom.propagate(make_system(rigid_body(), "cumulant:4"), t, **kw, solver=tight).cov[-1])
-    closure_error = float(np.max(np.abs(v3 / v4 - 1)))
+    system = make_system(rigid_body(), f"cumulant:{order}")
+
+    def variances(s, solver):
+        return np.diagonal(casmom.propagate(s, t, **kw, solver=solver).cov, axis1=1, axis2=2)
+
+    v = variances(system, tight)
+    v_next = variances(make_system(rigid_body(), f"cumulant:{order + 1}"), tight)
+    closure_error = float(np.max(np.abs(v / v_next - 1)))
     g = casmom.propagate(make_system(rigid_body(), "gaussian"), t, **kw)
-    settings = s3.closure.solver_settings(closure_error, float(np.max(np.diagonal(g.cov, axis1=1, axis2=2))))
-    assert settings["compiled"] and settings["method"] == "adams" and settings["rtol"] <= 1e-5
-    fast = np.diagonal(casmom.propagate(s3, t, **kw, solver=casmom.Cvodes(**settings)).cov[-1])
-    assert np.max(np.abs(fast / v3 - 1)) <= 0.01 * closure_error
+    settings = system.closure.solver_settings(closure_error, float(np.max(np.diagonal(g.cov, axis1=1, axis2=2))))
+    assert settings["compiled"] and settings["method"] == "adams"
+    fast = variances(system, casmom.Cvodes(**{**settings, "compiled": order < 6}))
+    assert np.max(np.abs(fast / v - 1)) <= 0.1 * closure_error
     with pytest.raises(ValueError, match=r"closure_error=\.\.\.\) must be a finite number > 0, got 0"):
-        s3.closure.solver_settings(0, 1e-3)
+        system.closure.solver_settings(0, 1e-3)

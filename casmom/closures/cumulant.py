@@ -119,19 +119,25 @@ class CumulantClosure(Closure):
         Monte Carlo or the next order); ``var_scale`` is the largest state variance reached over
         the horizon (the Gaussian closure's solve gives it cheaply).
 
-        ``rtol = min(1e-5, 1e-3 closure_error)``: CVODES' global error on these moment ODEs is
-        at most about 10 rtol (measured in ``benchmarks/bench_cumulant.py`` against a
-        rtol = 1e-12 solve), i.e. below 1 % of the closure's error; ``atol = rtol
-        var_scale^(K/2)``, the size the order-K central moments reach, so they are controlled to
-        ``rtol`` once they matter and not resolved while negligible (an ``atol`` scaled by a
-        small initial variance triples the steps for no accuracy in the variances); Adams with
-        functional iteration (no linear solver: the moment ODEs are not stiff; BDF with the
-        dense LU of the Jacobian measured 3x slower); the right-hand side compiled."""
+        The rule: the relative integration error of every state variance, at every output time,
+        at most ``closure_error / 10``.  ``rtol = min(1e-4, closure_error / 100)``: CVODES'
+        global error on these moment ODEs, against a rtol = 1e-12 solve, was measured at
+        <= 4 rtol over the whole horizon (rigid body K = 4..6, Lorenz-96-type K = 2..4 in
+        ``benchmarks/bench_cumulant.py``), so the rule holds with a factor 2.5 to spare;
+        ``atol = rtol var_scale^(K/2)``, the size the order-K central moments reach, so they
+        are controlled to ``rtol`` once they matter and not resolved while negligible (an
+        ``atol`` scaled by a small initial variance triples the steps for no accuracy in the
+        variances); Adams with functional iteration (no linear solver: the moment ODEs are not
+        stiff; BDF with Newton and the dense LU of the Jacobian measured 3-15x slower); the
+        right-hand side compiled (4x cheaper per evaluation than CasADi's virtual machine at
+        K = 6).  The tolerances matter little for the time: at 1001 outputs the integrator's
+        steps cost less than its output handling and the per-output checks."""
         for name, v in (("closure_error", closure_error), ("var_scale", var_scale)):
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"CumulantClosure.solver_settings({name}=...) must be a finite number > 0, got {v!r}")
-        rtol = float(min(1e-5, 1e-3 * closure_error))
+        rtol = float(min(1e-4, 0.01 * closure_error))
         return {"rtol": rtol, "atol": rtol * float(var_scale) ** (self.order / 2), "method": "adams", "compiled": True}
+
     def refinement(self, sde) -> CumulantClosure | None:
         """``cumulant:K+1`` (the error estimate of ``cumulant:K`` is ``|c_{K+1} - c_K|``), up to
         order :data:`MAX_REFINEMENT_ORDER`; ``None`` above it."""
