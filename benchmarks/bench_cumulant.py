@@ -11,23 +11,34 @@ Cases
 Measured (best of ``--repeat``, seconds)
     build: ``make_system(sde, 'cumulant:K')`` (symbolic construction and casadi Functions);
     first solve: ``propagate`` including CVODES integrator creation (cached afterwards);
-    solve: ``propagate`` with the cached integrator and the solver of :func:`cumulant_solver`
-    (compiled right-hand side, tolerances from the closure's error: the rule is there), beside
-    ``Cvodes()``'s default solve; the integration error of each against a rtol = 1e-12 solve;
+    solve: ``propagate(..., error_estimate=False)`` with the cached integrator and the solver of
+    :func:`cumulant_solver` (compiled right-hand side, tolerances from the closure's error: the
+    rule is there), beside ``Cvodes()``'s default solve and the same solve with the error
+    estimate on (``error_estimate=True``, the default: it solves cumulant:K+1 beside it); the
+    integration error of each (worst relative state-variance error over every output time)
+    against a rtol = 1e-12 solve;
     baseline: the Gaussian closure's ``MomentSystem`` (casmom's other code path) solved in
     the same process; ratios are reported against it.
 Accuracy and Monte Carlo
-    One seeded Monte Carlo run per case (``casmom.montecarlo``, weak order 2) gives the cost
-    per path; the accuracy reference is that run, or for the rigid body the 10^6-path
-    reference of the convergence study (docs/figures/closure_convergence.json) when present.
-    For each K the
-    largest relative error of a state variance at the last time (of the closure: from the
-    rtol = 1e-12 solve), and the number of paths a Monte Carlo needs for its standard error to
-    equal that error, ``N = (s/err)^2`` with
-    ``s`` the reference's relative standard error per path; its time from the reference's
-    measured cost per path.  An error below two reference standard errors is unresolved:
-    then ``err`` is replaced by that bound and the Monte Carlo time is a lower bound.  Both
-    counts are kept (``counts``): against the recorded reference and against this run's.
+    One seeded Monte Carlo run per case (``casmom.montecarlo``, compiled kernel, weak order 2,
+    one thread like the solve) gives the reference's standard errors; the accuracy reference is
+    that run, or for the rigid body the 10^6-path reference of the convergence study
+    (docs/figures/closure_convergence.json) when present.  For each K the largest relative
+    error of a state variance at the last time (of the closure: from the rtol = 1e-12 solve),
+    and the number of paths a Monte Carlo needs for its standard error to equal that error,
+    ``N = (s/err)^2`` with ``s`` the reference's relative standard error per path.  An error
+    below two reference standard errors is unresolved: then ``err`` is replaced by that bound
+    and the Monte Carlo time is a lower bound.  Both counts are kept (``counts``): against the
+    recorded reference and against this run's.
+Monte Carlo time of the same accuracy
+    ``N`` paths times the cost per path *at N paths*: a Monte Carlo of exactly ``ceil(N)``
+    paths is run and timed (best of up to ``--repeat``, seeds differ), so its fixed cost (kernel
+    set-up, ~10 ms) counts as much as it does for a user running N paths -- neither amortized
+    over a larger run nor inflated by a smaller one.  Timed on the solve's own output grid
+    (``mc_time_same_accuracy_s``: the same outputs, mean and covariance at every output time;
+    the headline) and on ``[t0, t_final]`` only (``mc_time_final_only_s``: the Monte Carlo's
+    cheapest form, no statistics in between).  For comparison ``N`` times the amortized cost per
+    path of the large reference run (``mc_time_amortized_s``).
 
 Writes ``benchmarks/results/cumulant.json``.
 """
@@ -36,8 +47,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import casadi as ca
@@ -48,6 +61,7 @@ from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 import casmom  # noqa: E402
 from casmom.closures.cumulant import CumulantClosure  # noqa: E402
+from casmom.codegen.compiler import load_library  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.moments import make_system  # noqa: E402
 from casmom.montecarlo import monte_carlo  # noqa: E402
@@ -98,17 +112,30 @@ def mc_reference(factory, mean0, cov0, t, samples, dt, seed=11):
     }
 
 
-def mc_cost_per_path(factory, mean0, cov0, t, dt, samples: int, repeat: int = 3) -> float:
-    """Seconds per path of the Monte Carlo (same scheme, step and horizon as the reference run),
-    best of ``repeat`` runs of ``samples`` paths: timed like the solves (best of several), so a
-    load spike on the shared machine cannot inflate the Monte Carlo side of the ratio."""
-    t_mc = np.array([t[0], t[-1]])
-    best = np.inf
-    for k in range(repeat):
-        t0 = time.perf_counter()
-        monte_carlo(factory(), t_mc, mean0=mean0, cov0=cov0, samples=samples, seed=100 + k, dt=dt)
-        best = min(best, time.perf_counter() - t0)
-    return best / samples
+class McTimer:
+    """Wall time of ``casmom.montecarlo.monte_carlo`` at a given number of paths (best of
+    ``repeat`` runs with different seeds, fewer when one run is long), cached per (paths, grid)."""
+
+    def __init__(self, factory, mean0, cov0, t, dt, repeat: int, budget_s: float = 4.0):
+        self.args = (factory, mean0, cov0)
+        self.grids = {"same_grid": t, "final_only": np.array([t[0], t[-1]])}
+        self.dt, self.repeat, self.budget_s = dt, repeat, budget_s
+        self.times: dict = {}
+
+    def __call__(self, paths: float, grid: str) -> float:
+        n = max(2, int(np.ceil(paths)))
+        key = (n, grid)
+        if key not in self.times:
+            factory, mean0, cov0 = self.args
+            best = np.inf
+            for k in range(self.repeat):
+                t0 = time.perf_counter()
+                monte_carlo(factory(), self.grids[grid], mean0=mean0, cov0=cov0, samples=n, seed=100 + k, dt=self.dt)
+                best = min(best, time.perf_counter() - t0)
+                if best * (k + 1) > self.budget_s:
+                    break
+            self.times[key] = best
+        return self.times[key]
 
 
 def recorded_reference(path: Path, t_final: float) -> dict | None:
@@ -150,48 +177,127 @@ def _paths_needed(err: np.ndarray, var_ref: np.ndarray, se_ref: np.ndarray, samp
     return (rel_se_per_path / used) ** 2, resolved, worst
 
 
+def solve_breakdown(system, t, mean0, cov0, solver, repeat: int) -> dict:
+    """Where one solve's time goes (best of ``repeat``): the bare CVODES call that ``propagate``
+    makes (its cached integrator, called through a buffer: no conversions) and the per-output
+    realizability test that ``propagate`` runs in numpy (``_realizable_rows``) -- private
+    internals, timed here to show what is left beside the integrator."""
+    prop = sys.modules["casmom.propagate"]
+    casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=solver, error_estimate=False)
+    plan = next(v for k, v in system.cache.integrators.items() if k[1] == solver)
+    m0 = np.ascontiguousarray(casmom.initial_moments(system, mean0, cov0), dtype=float)
+    pvec = np.ascontiguousarray(plan.default_pvec, dtype=float)
+    F = plan.integrator
+    buf, run = F.buffer()
+    buf.set_arg(F.index_in("x0"), memoryview(m0))
+    buf.set_arg(F.index_in("p"), memoryview(pvec))
+    xf = np.empty(system.size * t.size)
+    buf.set_res(F.index_out("xf"), memoryview(xf))
+    out = {"cvodes_call_s": timeit_best(run, repeat=repeat)}
+    F(x0=m0, p=pvec)
+    st = F.stats()
+    out.update(steps=int(st["nsteps"]), rhs_evaluations=int(st["nfevals"]))
+    if plan.real_index is not None:
+        M = np.ascontiguousarray(xf.reshape(t.size, system.size).T)
+        out["moment_matrix_size"] = int(plan.real_index.shape[0])
+        out["realizability_numpy_s"] = timeit_best(
+            lambda: prop._realizable_rows(M, plan.real_index, *plan.tolerances), repeat=repeat)
+        ok = prop._realizable_rows(M, plan.real_index, *plan.tolerances)
+        run_c, res = compiled_realizability(plan.real_index, system.size, t.size, *plan.tolerances, M)
+        run_c()
+        out["realizability_compiled_agrees"] = bool(np.array_equal(res.astype(bool), ok))
+        out["realizability_compiled_s"] = timeit_best(run_c, repeat=repeat)
+    return out
+
+
+def compiled_realizability(index, size: int, nt: int, atol: float, rtol: float, M: np.ndarray):
+    """The test of ``propagate``'s ``_realizable_rows`` (LDL^T of the shifted moment matrix, every
+    pivot > 0) written as one CasADi SX function of a moment column, mapped over the ``nt``
+    output columns and compiled (``casmom.codegen.compiler``): a measured alternative to the
+    numpy loop, reading ``M``'s columns where CVODES writes them (no transpose).  Returns the
+    buffer call and its result array."""
+    N = index.shape[0]
+    m = ca.SX.sym("m", size)
+    a = [[m[int(index[i, j])] if index[i, j] >= 0 else ca.SX(0.0 if index[i, j] == -1 else 1.0)
+          for j in range(N)] for i in range(N)]
+    ok, low, u = ca.SX(1), {}, {}
+    for j in range(N):
+        dj = a[j][j] + (100 * atol + 1e3 * rtol * N * ca.fmax(a[j][j], 1e-300))
+        for k in range(j):
+            dj = dj - low[j, k] * u[j, k]
+        ok = ca.logic_and(ok, dj > 0)
+        for i in range(j + 1, N):
+            uij = a[i][j]
+            for k in range(j):
+                uij = uij - low[i, k] * u[j, k]
+            u[i, j], low[i, j] = uij, uij / dj
+    one = ca.Function("real1", [m], [ok])
+    Ms = ca.MX.sym("M", size, nt)
+    name = "casmom_real_bench"
+    f = ca.Function(name, [Ms], [one.map(nt)(Ms)])
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg.add(f)
+    ext = load_library(cg.dump(), lambda lib: ca.external(name, str(lib)), stem=name)
+    buf, run = ext.buffer()
+    cols = np.ascontiguousarray(M.T)  # (nt, size) C order: CasADi's (size, nt) column-major
+    res = np.empty(nt)
+    buf.set_arg(0, memoryview(cols))
+    buf.set_res(0, memoryview(res))
+
+    def call(_keep=(cols, buf)):  # the buffer reads and writes these arrays' memory: keep them alive
+        run()
+
+    return call, res
+
+
 def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
     factory, mean0, cov0, t, mc_dt = case_setup(name)
-    kw = dict(mean0=mean0, cov0=cov0)
+    kw = dict(mean0=mean0, cov0=cov0, raise_on_failure=False)
+    load = [os.getloadavg()[0]]
     timing = mc_reference(factory, mean0, cov0, t, mc_samples, mc_dt)
     recorded = recorded_reference(RECORDED, float(t[-1])) if name == "rigid-body" else None
     # Two counts of the accuracy: against the recorded large reference when there is one, and
-    # against this run's own Monte Carlo.  The Monte Carlo cost per path is always measured here.
+    # against this run's own Monte Carlo.  The Monte Carlo cost is always measured here.
     this_run = {"source": "this benchmark's run", **{k: timing[k] for k in ("samples", "dt", "var", "var_se")}}
     refs = {"recorded": recorded, "this_run": this_run} if recorded else {"this_run": this_run}
     ref = refs.get("recorded") or this_run
 
     g = make_system(factory(), "gaussian")
-    gsol = casmom.propagate(g, t, **kw)
+    gsol = casmom.propagate(g, t, **kw, error_estimate=False)
     var_scale = float(np.max(np.diagonal(gsol.cov, axis1=1, axis2=2)))
-    base = timeit_best(lambda: casmom.propagate(g, t, **kw), repeat=repeat)
+    base = timeit_best(lambda: casmom.propagate(g, t, **kw, error_estimate=False), repeat=repeat)
     rows = []
     for K in orders:
         build = timeit_best(lambda K=K: make_system(factory(), f"cumulant:{K}"), repeat=max(1, repeat // 2))
         system = make_system(factory(), f"cumulant:{K}")
         t0 = time.perf_counter()
-        sol_default = casmom.propagate(system, t, **kw, raise_on_failure=False)
+        sol_default = casmom.propagate(system, t, **kw, error_estimate=False)
         first = time.perf_counter() - t0
-        solve_default = timeit_best(
-            lambda s=system: casmom.propagate(s, t, **kw, raise_on_failure=False), repeat=repeat
-        )
-        tight = casmom.propagate(system, t, **kw, solver=TIGHT, raise_on_failure=False)
-        var_tight = np.diagonal(tight.cov[-1])
+        solve_default = timeit_best(lambda s=system: casmom.propagate(s, t, **kw, error_estimate=False), repeat=repeat)
+        tight = casmom.propagate(system, t, **kw, solver=TIGHT, error_estimate=False)
+        v_tight = np.diagonal(tight.cov, axis1=1, axis2=2)
+        var_tight = v_tight[-1]
         counts = {}
         for key, r in refs.items():
             var_ref, se_ref = np.array(r["var"]), np.array(r["var_se"])
             n_eq, resolved, worst = _paths_needed(var_tight / var_ref - 1, var_ref, se_ref, r["samples"])
             counts[key] = {"max_rel_err_var": worst, "error_resolved": resolved, "mc_paths_same_accuracy": n_eq,
-                           "mc_time_same_accuracy_s": n_eq * timing["s_per_path"]}
+                           "mc_time_is_lower_bound": not resolved}
         main = counts["recorded" if "recorded" in counts else "this_run"]
         solver = cumulant_solver(main["max_rel_err_var"], K, var_scale)
-        sol = casmom.propagate(system, t, **kw, solver=solver, raise_on_failure=False)
-        int_err = float(np.max(np.abs(np.diagonal(sol.cov[-1]) / var_tight - 1)))
-        default_err = float(np.max(np.abs(np.diagonal(sol_default.cov[-1]) / var_tight - 1)))
-        solve = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, raise_on_failure=False),
+        sol = casmom.propagate(system, t, **kw, solver=solver, error_estimate=False)
+
+        def worst_rel(s, ref=v_tight):  # over every output time reached and every state variance
+            v = np.diagonal(s.cov, axis1=1, axis2=2)
+            return float(np.max(np.abs(v / ref[: len(v)] - 1)))
+
+        int_err, default_err = worst_rel(sol), worst_rel(sol_default)
+        solve = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, error_estimate=False),
                             repeat=repeat)
-        for c in counts.values():
-            c["mc_time_is_lower_bound"] = not c["error_resolved"]
+        with warnings.catch_warnings():  # the estimate's own warning (error above its threshold)
+            warnings.simplefilter("ignore", casmom.ClosureErrorWarning)
+            casmom.propagate(system, t, **kw, solver=solver)  # the refinement's integrator, built once
+            solve_ee = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv), repeat=repeat)
         rows.append(
             {
                 "K": K,
@@ -201,6 +307,7 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
                 "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method,
                            "compiled": solver.compiled},
                 "solve_s": solve,
+                "solve_with_error_estimate_s": solve_ee,
                 "solve_default_cvodes_s": solve_default,
                 "speedup_over_default_cvodes": solve_default / solve,
                 "integration_error_var": int_err,
@@ -211,20 +318,34 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
                 "rel_err_var": (var_tight / np.array(ref["var"]) - 1).tolist(),
                 "counts": counts,
                 "_main": main,
+                "_solver": solver,
+                "_system": system,
             }
         )
-    # The Monte Carlo cost per path: the best of the reference run and of a few timed runs now.
-    s_per_path = min(timing["s_per_path"], mc_cost_per_path(factory, mean0, cov0, t, mc_dt, max(2000, mc_samples // 8)))
-    timing["s_per_path_best"] = s_per_path
+    # The Monte Carlo of the same accuracy, run and timed at exactly the paths it needs (after
+    # the solves, so both sides see the same machine load).
+    mc = McTimer(factory, mean0, cov0, t, mc_dt, repeat=max(1, repeat // 2 + 1))
     for row in rows:
         main = row.pop("_main")
+        solver, system = row.pop("_solver"), row.pop("_system")
         for c in row["counts"].values():
-            c["mc_time_same_accuracy_s"] = c["mc_paths_same_accuracy"] * s_per_path
+            n_eq = c["mc_paths_same_accuracy"]
+            c["mc_time_same_accuracy_s"] = mc(n_eq, "same_grid")
+            c["mc_time_final_only_s"] = mc(n_eq, "final_only")
+            c["mc_time_amortized_s"] = n_eq * timing["s_per_path"]
+            c["mc_cost_per_path_s"] = c["mc_time_same_accuracy_s"] / max(2, int(np.ceil(n_eq)))
             c["mc_over_solve"] = c["mc_time_same_accuracy_s"] / row["solve_s"]
+            c["mc_final_only_over_solve"] = c["mc_time_final_only_s"] / row["solve_s"]
+            c["mc_amortized_over_solve"] = c["mc_time_amortized_s"] / row["solve_s"]
+            c["mc_over_solve_with_error_estimate"] = c["mc_time_same_accuracy_s"] / row["solve_with_error_estimate_s"]
         row.update({k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
-                                         "mc_time_same_accuracy_s", "mc_time_is_lower_bound", "mc_over_solve")})
+                                         "mc_time_same_accuracy_s", "mc_time_final_only_s", "mc_time_is_lower_bound",
+                                         "mc_over_solve", "mc_final_only_over_solve")})
+        if row is rows[-1]:
+            row["breakdown"] = solve_breakdown(system, t, mean0, cov0, solver, repeat)
         other = row["counts"].get("this_run") if "recorded" in row["counts"] else None
         unresolved = "" if main["error_resolved"] else " (unresolved)"
+        ge = ">=" if unresolved else ""
         also = ""
         if other:
             also = (f"; vs this run's MC: err {other['max_rel_err_var']:.2e}"
@@ -232,14 +353,26 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         print(
             f"{name:10s} K={row['K']} size={row['size']:3d} build {row['build_s']:6.3f} s  "
             f"first {row['first_solve_s'] * 1e3:7.1f} ms  solve {row['solve_s'] * 1e3:7.2f} ms "
-            f"(default Cvodes {row['solve_default_cvodes_s'] * 1e3:6.2f} ms; rtol {row['solver']['rtol']:.0e}, "
+            f"(+error estimate {row['solve_with_error_estimate_s'] * 1e3:6.2f} ms; "
+            f"default Cvodes {row['solve_default_cvodes_s'] * 1e3:6.2f} ms; rtol {row['solver']['rtol']:.0e}, "
             f"int. err {row['integration_error_var']:.1e} = "
             f"{row['integration_over_closure_error']:.1e} of closure err)  "
             f"max|err var| {main['max_rel_err_var']:.2e}{unresolved}  "
-            f"MC same accuracy {'>=' if unresolved else ''}{main['mc_time_same_accuracy_s']:8.2f} s "
-            f"({main['mc_over_solve']:8.3g} x){also}",
+            f"MC same accuracy ({main['mc_paths_same_accuracy']:.3g} paths) "
+            f"{ge}{main['mc_time_same_accuracy_s']:7.3f} s ({ge}{main['mc_over_solve']:7.3g} x; "
+            f"final time only {main['mc_time_final_only_s']:7.3f} s, "
+            f"{main['mc_final_only_over_solve']:7.3g} x){also}",
             flush=True,
         )
+        if "breakdown" in row:
+            b = row["breakdown"]
+            print(f"{'':10s} K={row['K']} breakdown: CVODES call {b['cvodes_call_s'] * 1e3:.3f} ms "
+                  f"({b['steps']} steps, {b['rhs_evaluations']} rhs evaluations)"
+                  + (f", realizability test in numpy {b['realizability_numpy_s'] * 1e3:.3f} ms "
+                     f"({b['moment_matrix_size']}x{b['moment_matrix_size']} per output; compiled "
+                     f"{b['realizability_compiled_s'] * 1e3:.3f} ms, agrees: {b['realizability_compiled_agrees']})"
+                     if "realizability_numpy_s" in b else ""), flush=True)
+    load.append(os.getloadavg()[0])
     return {
         "n": len(mean0),
         "t_final": float(t[-1]),
@@ -248,6 +381,8 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         "mc_reference": ref,
         "mc_references": refs,
         "mc_timing": timing,
+        "mc_timed_runs": [{"paths": n, "grid": g_, "best_s": v} for (n, g_), v in sorted(mc.times.items())],
+        "load_average_1min": {"start": load[0], "end": load[1]},
         "orders": rows,
     }
 
