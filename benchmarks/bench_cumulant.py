@@ -112,6 +112,23 @@ def mc_reference(factory, mean0, cov0, t, samples, dt, seed=11):
     }
 
 
+def best_wall_cpu(fn, repeat: int, budget_s: float = np.inf) -> tuple[float, float]:
+    """Best-of-``repeat`` wall time and, separately, best-of-``repeat`` CPU time of this process
+    (``time.process_time``) of one call to ``fn``; stops early once ``budget_s`` of wall time is
+    spent.  Both sides of the ratio run on one thread, so the CPU-time ratio is the cross-check
+    that load on the shared machine (time spent waiting for a core) cannot move."""
+    wall = cpu = np.inf
+    spent = 0.0
+    for _ in range(repeat):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        w, c = time.perf_counter() - w0, time.process_time() - c0
+        wall, cpu, spent = min(wall, w), min(cpu, c), spent + w
+        if spent > budget_s:
+            break
+    return wall, cpu
+
+
 class McTimer:
     """Wall time of ``casmom.montecarlo.monte_carlo`` at a given number of paths (best of
     ``repeat`` runs with different seeds, fewer when one run is long), cached per (paths, grid)."""
@@ -122,19 +139,17 @@ class McTimer:
         self.dt, self.repeat, self.budget_s = dt, repeat, budget_s
         self.times: dict = {}
 
-    def __call__(self, paths: float, grid: str) -> float:
+    def __call__(self, paths: float, grid: str) -> tuple[float, float]:
+        """(best wall, best CPU) seconds of a run of ``ceil(paths)`` paths on ``grid``."""
         n = max(2, int(np.ceil(paths)))
         key = (n, grid)
         if key not in self.times:
             factory, mean0, cov0 = self.args
-            best = np.inf
-            for k in range(self.repeat):
-                t0 = time.perf_counter()
-                monte_carlo(factory(), self.grids[grid], mean0=mean0, cov0=cov0, samples=n, seed=100 + k, dt=self.dt)
-                best = min(best, time.perf_counter() - t0)
-                if best * (k + 1) > self.budget_s:
-                    break
-            self.times[key] = best
+            seeds = iter(range(100, 100 + self.repeat))
+            self.times[key] = best_wall_cpu(
+                lambda: monte_carlo(factory(), self.grids[grid], mean0=mean0, cov0=cov0, samples=n,
+                                    seed=next(seeds), dt=self.dt),
+                self.repeat, self.budget_s)
         return self.times[key]
 
 
@@ -292,8 +307,8 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
             return float(np.max(np.abs(v / ref[: len(v)] - 1)))
 
         int_err, default_err = worst_rel(sol), worst_rel(sol_default)
-        solve = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, error_estimate=False),
-                            repeat=repeat)
+        solve, solve_cpu = best_wall_cpu(
+            lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv, error_estimate=False), repeat)
         with warnings.catch_warnings():  # the estimate's own warning (error above its threshold)
             warnings.simplefilter("ignore", casmom.ClosureErrorWarning)
             casmom.propagate(system, t, **kw, solver=solver)  # the refinement's integrator, built once
@@ -307,6 +322,7 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
                 "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method,
                            "compiled": solver.compiled},
                 "solve_s": solve,
+                "solve_cpu_s": solve_cpu,
                 "solve_with_error_estimate_s": solve_ee,
                 "solve_default_cvodes_s": solve_default,
                 "speedup_over_default_cvodes": solve_default / solve,
@@ -330,17 +346,20 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         solver, system = row.pop("_solver"), row.pop("_system")
         for c in row["counts"].values():
             n_eq = c["mc_paths_same_accuracy"]
-            c["mc_time_same_accuracy_s"] = mc(n_eq, "same_grid")
-            c["mc_time_final_only_s"] = mc(n_eq, "final_only")
+            (c["mc_time_same_accuracy_s"], c["mc_time_same_accuracy_cpu_s"]) = mc(n_eq, "same_grid")
+            (c["mc_time_final_only_s"], c["mc_time_final_only_cpu_s"]) = mc(n_eq, "final_only")
             c["mc_time_amortized_s"] = n_eq * timing["s_per_path"]
             c["mc_cost_per_path_s"] = c["mc_time_same_accuracy_s"] / max(2, int(np.ceil(n_eq)))
             c["mc_over_solve"] = c["mc_time_same_accuracy_s"] / row["solve_s"]
             c["mc_final_only_over_solve"] = c["mc_time_final_only_s"] / row["solve_s"]
+            c["mc_over_solve_cpu"] = c["mc_time_same_accuracy_cpu_s"] / row["solve_cpu_s"]
+            c["mc_final_only_over_solve_cpu"] = c["mc_time_final_only_cpu_s"] / row["solve_cpu_s"]
             c["mc_amortized_over_solve"] = c["mc_time_amortized_s"] / row["solve_s"]
             c["mc_over_solve_with_error_estimate"] = c["mc_time_same_accuracy_s"] / row["solve_with_error_estimate_s"]
         row.update({k: main[k] for k in ("max_rel_err_var", "error_resolved", "mc_paths_same_accuracy",
                                          "mc_time_same_accuracy_s", "mc_time_final_only_s", "mc_time_is_lower_bound",
-                                         "mc_over_solve", "mc_final_only_over_solve")})
+                                         "mc_over_solve", "mc_final_only_over_solve", "mc_over_solve_cpu",
+                                         "mc_final_only_over_solve_cpu")})
         if row is rows[-1]:
             row["breakdown"] = solve_breakdown(system, t, mean0, cov0, solver, repeat)
         other = row["counts"].get("this_run") if "recorded" in row["counts"] else None
@@ -361,7 +380,8 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
             f"MC same accuracy ({main['mc_paths_same_accuracy']:.3g} paths) "
             f"{ge}{main['mc_time_same_accuracy_s']:7.3f} s ({ge}{main['mc_over_solve']:7.3g} x; "
             f"final time only {main['mc_time_final_only_s']:7.3f} s, "
-            f"{main['mc_final_only_over_solve']:7.3g} x){also}",
+            f"{main['mc_final_only_over_solve']:7.3g} x; CPU-time ratios {main['mc_over_solve_cpu']:.3g} x, "
+            f"{main['mc_final_only_over_solve_cpu']:.3g} x){also}",
             flush=True,
         )
         if "breakdown" in row:
@@ -381,7 +401,8 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         "mc_reference": ref,
         "mc_references": refs,
         "mc_timing": timing,
-        "mc_timed_runs": [{"paths": n, "grid": g_, "best_s": v} for (n, g_), v in sorted(mc.times.items())],
+        "mc_timed_runs": [{"paths": n, "grid": g_, "best_s": w, "best_cpu_s": c}
+                          for (n, g_), (w, c) in sorted(mc.times.items())],
         "load_average_1min": {"start": load[0], "end": load[1]},
         "orders": rows,
     }
