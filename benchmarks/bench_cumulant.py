@@ -193,35 +193,63 @@ def _paths_needed(err: np.ndarray, var_ref: np.ndarray, se_ref: np.ndarray, samp
 
 
 def solve_breakdown(system, t, mean0, cov0, solver, repeat: int) -> dict:
-    """Where one solve's time goes (best of ``repeat``): the bare CVODES call that ``propagate``
-    makes (its cached integrator, called through a buffer: no conversions) and the per-output
-    realizability test that ``propagate`` runs in numpy (``_realizable_rows``) -- private
-    internals, timed here to show what is left beside the integrator."""
+    """Where one solve's time goes, in best-of CPU seconds (``5 repeat`` calls each, interleaved
+    rounds): ``propagate(..., error_estimate=False)``; its cached plan's call (``_Plan.__call__``:
+    the composite CasADi Function and the numpy realizability test); that Function alone (start
+    checks, the CVODES call, the transpose of M); the bare CVODES call it makes (the cached
+    integrator through a buffer: no conversions); the per-output realizability test that
+    ``propagate`` runs in numpy (``_realizable_rows``) and the same test compiled
+    (:func:`compiled_realizability`) -- private internals, timed here to show what is left
+    beside the integrator."""
     prop = sys.modules["casmom.propagate"]
-    casmom.propagate(system, t, mean0=mean0, cov0=cov0, solver=solver, error_estimate=False)
+    kw = dict(mean0=mean0, cov0=cov0, solver=solver, error_estimate=False)
+    casmom.propagate(system, t, **kw)
     plan = next(v for k, v in system.cache.integrators.items() if k[1] == solver)
     m0 = np.ascontiguousarray(casmom.initial_moments(system, mean0, cov0), dtype=float)
     pvec = np.ascontiguousarray(plan.default_pvec, dtype=float)
+    state = (np.ascontiguousarray(mean0, dtype=float), np.ascontiguousarray(cov0, dtype=float))
     F = plan.integrator
     buf, run = F.buffer()
     buf.set_arg(F.index_in("x0"), memoryview(m0))
     buf.set_arg(F.index_in("p"), memoryview(pvec))
     xf = np.empty(system.size * t.size)
     buf.set_res(F.index_out("xf"), memoryview(xf))
-    out = {"cvodes_call_s": timeit_best(run, repeat=repeat)}
     F(x0=m0, p=pvec)
     st = F.stats()
-    out.update(steps=int(st["nsteps"]), rhs_evaluations=int(st["nfevals"]))
+    # the plan's Function through its own buffer, pointed at arrays kept alive here (the plan
+    # points it at its call's locals, freed after each call)
+    outs = [np.empty(4), np.empty((system.size, t.size))] + [np.empty(t.size) for _ in range(plan.G.n_out() - 2)]
+
+    def solve_function():
+        plan.buf.set_arg(0, memoryview(state[0]))
+        plan.buf.set_arg(1, memoryview(state[1]))
+        plan.buf.set_arg(2, memoryview(pvec))
+        for k, a in enumerate(outs):
+            plan.buf.set_res(k, memoryview(a))
+        plan.run()
+
+    parts = {
+        "propagate_cpu_s": lambda: casmom.propagate(system, t, **kw),
+        "plan_call_cpu_s": lambda: plan(*state, pvec),
+        "solve_function_cpu_s": solve_function,
+        "cvodes_call_cpu_s": run,
+    }
+    out = {"steps": int(st["nsteps"]), "rhs_evaluations": int(st["nfevals"])}
     if plan.real_index is not None:
+        run()
         M = np.ascontiguousarray(xf.reshape(t.size, system.size).T)
-        out["moment_matrix_size"] = int(plan.real_index.shape[0])
-        out["realizability_numpy_s"] = timeit_best(
-            lambda: prop._realizable_rows(M, plan.real_index, *plan.tolerances), repeat=repeat)
         ok = prop._realizable_rows(M, plan.real_index, *plan.tolerances)
         run_c, res = compiled_realizability(plan.real_index, system.size, t.size, *plan.tolerances, M)
         run_c()
+        out["moment_matrix_size"] = int(plan.real_index.shape[0])
         out["realizability_compiled_agrees"] = bool(np.array_equal(res.astype(bool), ok))
-        out["realizability_compiled_s"] = timeit_best(run_c, repeat=repeat)
+        parts["realizability_numpy_cpu_s"] = lambda: prop._realizable_rows(M, plan.real_index, *plan.tolerances)
+        parts["realizability_compiled_cpu_s"] = run_c
+    best = dict.fromkeys(parts, np.inf)
+    for _ in range(5):  # interleaved rounds: a load spike hits every part alike
+        for k, fn in parts.items():
+            best[k] = min(best[k], best_wall_cpu(fn, repeat)[1])
+    out.update(best)
     return out
 
 
@@ -386,12 +414,15 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
         )
         if "breakdown" in row:
             b = row["breakdown"]
-            print(f"{'':10s} K={row['K']} breakdown: CVODES call {b['cvodes_call_s'] * 1e3:.3f} ms "
+            print(f"{'':10s} K={row['K']} breakdown (CPU): propagate {b['propagate_cpu_s'] * 1e3:.3f} ms, "
+                  f"_Plan.__call__ {b['plan_call_cpu_s'] * 1e3:.3f} ms, "
+                  f"its Function {b['solve_function_cpu_s'] * 1e3:.3f} ms, "
+                  f"bare CVODES call {b['cvodes_call_cpu_s'] * 1e3:.3f} ms "
                   f"({b['steps']} steps, {b['rhs_evaluations']} rhs evaluations)"
-                  + (f", realizability test in numpy {b['realizability_numpy_s'] * 1e3:.3f} ms "
+                  + (f", realizability test in numpy {b['realizability_numpy_cpu_s'] * 1e3:.3f} ms "
                      f"({b['moment_matrix_size']}x{b['moment_matrix_size']} per output; compiled "
-                     f"{b['realizability_compiled_s'] * 1e3:.3f} ms, agrees: {b['realizability_compiled_agrees']})"
-                     if "realizability_numpy_s" in b else ""), flush=True)
+                     f"{b['realizability_compiled_cpu_s'] * 1e3:.3f} ms, agrees: {b['realizability_compiled_agrees']})"
+                     if "realizability_numpy_cpu_s" in b else ""), flush=True)
     load.append(os.getloadavg()[0])
     return {
         "n": len(mean0),
