@@ -2,6 +2,7 @@
 beside the Monte Carlo time needed for the same accuracy.
 
     python benchmarks/bench_cumulant.py [--mc-samples 200000] [--quick] [--cases rigid-body,lorenz96]
+    python benchmarks/bench_cumulant.py --cases solver-scan   # what the solver rule rests on
 
 Cases
     rigid body (n = 3, the paper's case, t = 0..100 s, 1001 output times), K = 2..6;
@@ -61,7 +62,7 @@ from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 import casmom  # noqa: E402
 from casmom.closures.cumulant import CumulantClosure  # noqa: E402
-from casmom.codegen.compiler import load_library  # noqa: E402
+from casmom.codegen.compiler import compiled_dae, load_library  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.moments import make_system  # noqa: E402
 from casmom.montecarlo import monte_carlo  # noqa: E402
@@ -439,6 +440,68 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
     }
 
 
+SCAN_RTOLS = (1e-6, 1e-5, 1e-4, 1e-3)
+SCAN_METHODS = {
+    "adams, functional iteration": {"linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional"},
+    "bdf, newton, dense LU": {"linear_multistep_method": "bdf", "nonlinear_solver_iteration": "newton"},
+    "bdf, newton, csparse": {"linear_multistep_method": "bdf", "nonlinear_solver_iteration": "newton",
+                             "linear_solver": "csparse"},
+    "bdf, newton, qr": {"linear_multistep_method": "bdf", "nonlinear_solver_iteration": "newton",
+                        "linear_solver": "qr"},
+    "bdf, newton, gmres": {"linear_multistep_method": "bdf", "nonlinear_solver_iteration": "newton",
+                           "newton_scheme": "gmres"},
+    "adams, newton, csparse": {"linear_multistep_method": "adams", "nonlinear_solver_iteration": "newton",
+                               "linear_solver": "csparse"},
+}
+
+
+def solver_scan(name: str, orders, repeat: int) -> dict:
+    """What the solver rule rests on: for each K, the integration error (worst relative state-
+    variance error over every output, against a rtol = 1e-12 solve) and the solve time of
+    ``propagate`` for rtol in :data:`SCAN_RTOLS` (atol as in the rule); and the bare CVODES call
+    (compiled right-hand side, buffer) with each method / linear solver of :data:`SCAN_METHODS`
+    at the rule's rtol for the top order."""
+    factory, mean0, cov0, t, _ = case_setup(name)
+    kw = dict(mean0=mean0, cov0=cov0, raise_on_failure=False, error_estimate=False)
+    g = casmom.propagate(make_system(factory(), "gaussian"), t, **kw)
+    var_scale = float(np.max(np.diagonal(g.cov, axis1=1, axis2=2)))
+    out: dict = {"rtol": [], "methods": []}
+    for K in orders:
+        system = make_system(factory(), f"cumulant:{K}")
+        v_tight = np.diagonal(casmom.propagate(system, t, **kw, solver=TIGHT).cov, axis1=1, axis2=2)
+        for rtol in SCAN_RTOLS:
+            solver = casmom.Cvodes(rtol=rtol, atol=rtol * var_scale ** (K / 2), compiled=True)
+            sol = casmom.propagate(system, t, **kw, solver=solver)
+            v = np.diagonal(sol.cov, axis1=1, axis2=2)
+            err = float(np.max(np.abs(v / v_tight[: len(v)] - 1)))
+            wall = timeit_best(lambda s=system, sv=solver: casmom.propagate(s, t, **kw, solver=sv), repeat=repeat)
+            out["rtol"].append({"K": K, "rtol": rtol, "error": err, "error_over_rtol": err / rtol, "solve_s": wall})
+            print(f"{name:10s} K={K} rtol {rtol:.0e}: integration error {err:.2e} = {err / rtol:4.2f} rtol, "
+                  f"solve {wall * 1e3:6.2f} ms", flush=True)
+    rtol = 1e-4 if name == "rigid-body" else 3e-5
+    m0 = np.ascontiguousarray(casmom.initial_moments(system, mean0, cov0), dtype=float)
+    pvec = np.ascontiguousarray(system.sde.flat_params(system.sde.resolve_params(None)), dtype=float)
+    dae = compiled_dae(system.rhs, system.cache.compiled)
+    base = {k: v for k, v in casmom.Cvodes(rtol=rtol, atol=rtol * var_scale ** (orders[-1] / 2)).options().items()
+            if k not in ("linear_multistep_method", "nonlinear_solver_iteration")}
+    for label, extra in SCAN_METHODS.items():
+        F = ca.integrator("scan", "cvodes", dae, float(t[0]), [float(v) for v in t], {**base, **extra})
+        F(x0=m0, p=pvec)
+        st = F.stats()
+        buf, run = F.buffer()
+        buf.set_arg(F.index_in("x0"), memoryview(m0))
+        buf.set_arg(F.index_in("p"), memoryview(pvec))
+        xf = np.empty(system.size * t.size)
+        buf.set_res(F.index_out("xf"), memoryview(xf))
+        wall = timeit_best(run, repeat=repeat)
+        out["methods"].append({"K": orders[-1], "rtol": rtol, "method": label, "cvodes_call_s": wall,
+                               "steps": int(st["nsteps"]), "rhs_evaluations": int(st["nfevals"]),
+                               "linear_setups": int(st["nlinsetups"])})
+        print(f"{name:10s} K={orders[-1]} {label:28s} bare CVODES call {wall * 1e3:8.3f} ms, {st['nsteps']} steps, "
+              f"{st['nlinsetups']} linear setups", flush=True)
+    return out
+
+
 def build_scaling(ns, orders) -> list[dict]:
     """Build time, state size and right-hand-side size (CasADi instructions) of lorenz96(n)."""
     rows = []
@@ -463,7 +526,8 @@ def main(argv=None) -> int:
     p.add_argument("--mc-samples", type=int, default=200_000)
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="K <= 3, 2000 Monte Carlo paths, 2 repeats (a smoke run)")
-    p.add_argument("--cases", default="rigid-body,lorenz96", help="comma-separated: rigid-body, lorenz96, scaling")
+    p.add_argument("--cases", default="rigid-body,lorenz96",
+                   help="comma-separated: rigid-body, lorenz96, scaling, solver-scan")
     args = p.parse_args(argv)
     cases = set(args.cases.split(","))
     if args.quick:
@@ -479,6 +543,9 @@ def main(argv=None) -> int:
         result["rigid_body"] = bench_case("rigid-body", rb_orders, args.repeat, args.mc_samples)
     if "lorenz96" in cases:
         result["lorenz96_6"] = bench_case("lorenz96", l96_orders, args.repeat, args.mc_samples)
+    if "solver-scan" in cases:
+        result["solver_scan"] = {"rigid_body": solver_scan("rigid-body", [4, 5, 6], args.repeat),
+                                 "lorenz96_6": solver_scan("lorenz96", [2, 3, 4], args.repeat)}
     if "scaling" in cases or "lorenz96" in cases:
         result["build_scaling_lorenz96"] = build_scaling(
             [4, 6] if args.quick else [4, 6, 8], [2, 3] if args.quick else [2, 3, 4]
