@@ -122,13 +122,15 @@ class CumulantClosure(Closure):
         The rule: the relative integration error of every state variance, at every output time,
         at most ``closure_error / 10``.  ``rtol = min(1e-4, closure_error / 100)``: CVODES'
         global error on these moment ODEs, against a rtol = 1e-12 solve, was measured at
-        <= 4 rtol over the whole horizon (rigid body K = 4..6, Lorenz-96-type K = 2..4 in
-        ``benchmarks/bench_cumulant.py``), so the rule holds with a factor 2.5 to spare;
+        <= 3.7 rtol over the whole horizon (rigid body K = 4..6, Lorenz-96-type K = 2..4, rtol
+        1e-6..1e-3: ``benchmarks/bench_cumulant.py --cases solver-scan``), so the rule holds
+        with a factor 2.7 to spare;
         ``atol = rtol var_scale^(K/2)``, the size the order-K central moments reach, so they
         are controlled to ``rtol`` once they matter and not resolved while negligible (an
         ``atol`` scaled by a small initial variance triples the steps for no accuracy in the
         variances); Adams with functional iteration (no linear solver: the moment ODEs are not
-        stiff; BDF with Newton and the dense LU of the Jacobian measured 3-15x slower); the
+        stiff; BDF with Newton measured 9-56x slower with a dense, csparse, qr or GMRES linear
+        solver, in the same scan); the
         right-hand side compiled (4x cheaper per evaluation than CasADi's virtual machine at
         K = 6).  The tolerances matter little for the time: at 1001 outputs the integrator's
         steps cost less than its output handling and the per-output checks."""
