@@ -41,7 +41,7 @@ from .checks import (
     first_not_psd,
 )
 from .closures import resolve_closure
-from .codegen.compiler import compiled_dae
+from .codegen.compiler import compiled_dae, load_library
 from .mixture import propagate_mixture, wants_mixture
 from .moments import MomentSystem, make_system
 from .sde import SDE
@@ -320,21 +320,69 @@ def _realizable_rows(M: np.ndarray, index: np.ndarray, atol: float, rtol: float)
 
 
 def _realizable_mx(M: ca.MX, index: np.ndarray, atol: float, rtol: float) -> ca.MX:
-    """:func:`_realizable_rows` on the MX trajectory ``M (size x nt)``: ``(1 x nt)``, 1 where
-    the output is realizable.  Vectorized over the output times (each operation one loop in
-    CasADi's C), so the test costs no Python calls and no copy of ``M``."""
+    """The pivot test of :func:`_realizable_rows` on the MX (or SX) trajectory ``M (size x nt)``:
+    ``(1 x nt)``, 1 where every pivot of the output's shifted moment matrix is positive.
+    Vectorized over the output times (each operation one loop in CasADi's C), so the test
+    costs no Python calls and no copy of ``M``.  The finiteness of every moment, the other
+    half of :func:`_realizable_rows`, is the caller's (:meth:`_Plan.__call__`: one numpy
+    pass over ``M``, 10x cheaper than the same test written per output in CasADi)."""
     N = index.shape[0]
-    pivots = _ldl_pivots(_realizability_entries(M, index, atol, rtol, ca.fmax), N)
-    finite = ca.mtimes(ca.DM.ones(1, M.shape[0]), ca.fabs(M) < ca.inf) == M.shape[0]
-    return _all_positive(pivots, ca.logic_and, finite)
+    return _all_positive(_ldl_pivots(_realizability_entries(M, index, atol, rtol, ca.fmax), N), ca.logic_and, 1)
+
+
+def _psd_columns(M, n: int, cov_index: np.ndarray):
+    """Per column of the trajectory ``M (size x nt)`` (MX or SX), 1 when its covariance is
+    positive definite (every LDL^T pivot > 0; NaN fails), else 0: the test of
+    :func:`_psd_fast`."""
+    a = [[M[int(cov_index[i, j]), :] for j in range(i + 1)] for i in range(n)]
+    return _all_positive(_ldl_pivots(a, n), ca.logic_and, 1)
 
 
 def _psd_mx(M: ca.MX, n: int, cov_index: np.ndarray) -> ca.MX:
     """1 when the covariance at every output time of the MX trajectory ``M (size x nt)`` is
-    positive definite (every LDL^T pivot > 0 at every time; NaN fails), else 0: the test of
-    :func:`_psd_fast`, vectorized over the output times inside the solve's Function."""
-    a = [[M[int(cov_index[i, j]), :] for j in range(i + 1)] for i in range(n)]
-    return ca.mmin(_all_positive(_ldl_pivots(a, n), ca.logic_and, 1))
+    positive definite, else 0 (:func:`_psd_columns`, vectorized over the output times inside
+    the solve's Function)."""
+    return ca.mmin(_psd_columns(M, n, cov_index))
+
+
+def _compiled_checks(system: MomentSystem, plan: _Plan, M: ca.MX, solver: Cvodes) -> list[ca.MX]:
+    """The per-output tests of a ``Cvodes(compiled=True)`` solve as compiled C, called on the
+    MX trajectory ``M``: ``[real (1 x nt)]`` with a realizability test, then ``[psd (1)]`` for
+    ``n <= PSD_MAX_N`` -- the same tests as :func:`_realizable_mx`/:func:`_realizable_sx` and
+    :func:`_psd_mx`, written once per output column in SX and mapped over the ``nt`` columns
+    inside the generated code (one C loop; the tolerances are inputs).  Used for closures
+    with a realizability test, where CasADi's own evaluation of the tests is a large part of
+    the solve (``cumulant:6`` of the rigid body at 1001 outputs: 0.86 -> 0.72 ms CPU per
+    solve).  One library per system and grid length (compiled once, about 0.2 s, then cached
+    on disk by its source like the compiled right-hand side)."""
+    size, nt = plan.size, plan.nt
+    key = ("checks", nt, plan.real_index is not None, plan.has_psd, solver.atol, solver.rtol)
+    cache = system.cache.compiled
+    if key not in cache:
+        m = ca.SX.sym("m", size)
+        tol = ca.SX.sym("tol", 2)  # (atol, rtol)
+        outs = []
+        if plan.realizability is not None:
+            if plan.real_index is not None:
+                outs.append(_realizable_mx(m, plan.real_index, tol[0], tol[1]))
+            else:
+                outs.append(_realizable_sx(plan.realizability.matrix(m), tol[0], tol[1]))
+        if plan.has_psd:
+            outs.append(_psd_columns(m, plan.n, plan.cov_index))
+        column = ca.Function("casmom_checks_column", [m, tol], outs)
+        mapped = column.map(nt, [False, True], [False] * len(outs))
+        name = "casmom_checks"
+        Ms, ts = ca.MX.sym("M", size, nt), ca.MX.sym("tol", 2)
+        r = mapped(Ms, ts)
+        f = ca.Function(name, [Ms, ts], list(r) if isinstance(r, (list, tuple)) else [r])
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(f)
+        cache[key] = load_library(cg.dump(), lambda lib: ca.external(name, str(lib)), stem=name)
+    res = cache[key](M, ca.DM([solver.atol, solver.rtol]))
+    res = list(res) if isinstance(res, (list, tuple)) else [res]
+    if plan.has_psd:
+        res[-1] = ca.mmin(res[-1])
+    return res
 
 
 def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray, np.ndarray]:
@@ -408,19 +456,25 @@ class _Plan:
         # selects tracked moments (cumulant closures), else a CasADi map of the symbolic test
         self.real_index = None
         self.tolerances = (solver.atol, solver.rtol)
+        self.has_psd = n <= PSD_MAX_N
         if self.realizability is not None:
             self.real_index = _selection_index(self.realizability.matrix, size)
-            if self.real_index is not None:
+            names.append("real")
+        if self.has_psd:
+            names.append("psd")
+        # compiled only where the tests cost (a closure's moment matrix): one more library per
+        # grid length is not worth the covariance test's 20 us
+        if solver.compiled and self.realizability is not None:
+            outs += _compiled_checks(system, self, M, solver)
+        else:
+            if self.realizability is not None and self.real_index is not None:
                 outs.append(_realizable_mx(M, self.real_index, solver.atol, solver.rtol))
-            else:
+            elif self.realizability is not None:
                 m = ca.SX.sym("m", size)
                 ok = _realizable_sx(self.realizability.matrix(m), solver.atol, solver.rtol)
                 outs.append(ca.Function("realizable", [m], [ok]).map(nt)(M))
-            names.append("real")
-        self.has_psd = n <= PSD_MAX_N
-        if self.has_psd:
-            outs.append(_psd_mx(M, n, self.cov_index))
-            names.append("psd")
+            if self.has_psd:
+                outs.append(_psd_mx(M, n, self.cov_index))
         self.out_index = {name: k for k, name in enumerate(names)}
         self.G = ca.Function("solve", [mu0, c0, p], outs, ["mean0", "cov0", "p"], names)
         self.buf, self.run = self.G.buffer()
@@ -457,6 +511,8 @@ class _Plan:
                 sys.stderr = old
             if buf.ret():
                 return None
+        if real is not None and self.real_index is not None and not np.isfinite(MT).all():
+            real = real * np.isfinite(MT).all(axis=1)  # the pivot test passed; a moment is not finite
         return flags, MT.T, real, bool(psd[0] == 1)
 
     def unpack(self, M: np.ndarray):

@@ -220,6 +220,37 @@ def test_cumulant_closure_not_realizable(capfd):
     assert "rhs failed" not in capfd.readouterr().err
 
 
+def test_compiled_per_output_tests_agree_with_the_virtual_machine_ones():
+    """Cvodes(compiled=True) runs the realizability and covariance tests of every output as
+    compiled C (``_compiled_checks``): second implementation of the vectorized CasADi ones.
+    On the Duffing case of test_cumulant_closure_not_realizable (cumulant:4) both stop at the
+    same output with the same message; on the rigid body's cumulant:4 (realizable throughout)
+    both pass every output with identical moments."""
+    from casmom.codegen.compiler import CompilerNotFoundError, find_compiler
+
+    try:
+        find_compiler()
+    except CompilerNotFoundError:
+        pytest.skip("no C compiler on this machine")
+    system = casmom.make_system(_duffing(), "cumulant:4")
+    t = np.round(np.linspace(0, 10, 101), 10)
+    kw = dict(mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), raise_on_failure=False, error_estimate=False)
+    out = {}
+    for compiled in (False, True):
+        with pytest.warns(RuntimeWarning, match="stopped being realizable at t = 1.3"):
+            out[compiled] = casmom.propagate(system, t, solver=casmom.Cvodes(compiled=compiled), **kw)
+    assert out[True].status == out[False].status == "not_realizable"
+    np.testing.assert_array_equal(out[True].t, out[False].t)
+    assert out[True].message == out[False].message
+    rb4 = casmom.make_system(rigid_body(), "cumulant:4")
+    t = np.linspace(0, 100, 201)
+    kw = dict(mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate=False)
+    a = casmom.propagate(rb4, t, solver=casmom.Cvodes(compiled=True), **kw)
+    b = casmom.propagate(rb4, t, solver=casmom.Cvodes(compiled=False), **kw)
+    assert a.success and b.success and len(a.t) == len(b.t) == 201
+    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-20)
+
+
 def test_realizable_cumulant_solve_passes_the_guard():
     """dx = -x^3 dt + dB from N(0, 9): the cumulant:4 moments stay realizable, and settle at the
     closed hierarchy's fixed point (closed form): with odd moments 0, c2' = 1 - 2 c4,
@@ -285,11 +316,12 @@ def test_realizability_test_on_packed_rows_equals_the_eigenvalue_test():
     # the version the solve runs inside its CasADi call, vectorized over the columns
     Mx = ca.MX.sym("M", *M.shape)
     ok_mx = np.array(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)).ravel() == 1
+    ok_mx &= np.isfinite(M).all(axis=0)  # the finiteness half, which the plan adds in numpy
     clear = np.abs(lam) > 1e-6
     assert 0.2 < ok_eig[clear].mean() < 0.8
     np.testing.assert_array_equal(ok_rows[clear], ok_eig[clear])
     np.testing.assert_array_equal(ok_mx, ok_rows)
-    M[3, 7] = np.nan  # a NaN moment fails its output time in both
+    M[3, 7] = np.nan  # a NaN moment of the moment matrix fails its output time in both
     assert not pm._realizable_rows(M, index, 1e-14, 1e-10)[7]
     assert float(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)[7]) == 0
 
