@@ -196,10 +196,11 @@ def _paths_needed(err: np.ndarray, var_ref: np.ndarray, se_ref: np.ndarray, samp
 def solve_breakdown(system, t, mean0, cov0, solver, repeat: int) -> dict:
     """Where one solve's time goes, in best-of CPU seconds (``5 repeat`` calls each, interleaved
     rounds): ``propagate(..., error_estimate=False)``; its cached plan's call (``_Plan.__call__``:
-    the composite CasADi Function and the numpy realizability test); that Function alone (start
-    checks, the CVODES call, the transpose of M); the bare CVODES call it makes (the cached
-    integrator through a buffer: no conversions); the per-output realizability test that
-    ``propagate`` runs in numpy (``_realizable_rows``) and the same test compiled
+    the start checks, the CVODES call and the per-output tests, each a CasADi Function through
+    its buffer); the per-output tests alone (``plan.checks``: realizability and covariance,
+    compiled C with ``Cvodes(compiled=True)``); the bare CVODES call (the cached integrator
+    through a buffer: no conversions); and, for comparison, the realizability test in numpy
+    (``_realizable_rows``) and this script's own compiled version of it
     (:func:`compiled_realizability`) -- private internals, timed here to show what is left
     beside the integrator."""
     prop = sys.modules["casmom.propagate"]
@@ -217,22 +218,20 @@ def solve_breakdown(system, t, mean0, cov0, solver, repeat: int) -> dict:
     buf.set_res(F.index_out("xf"), memoryview(xf))
     F(x0=m0, p=pvec)
     st = F.stats()
-    # the plan's Function through its own buffer, pointed at arrays kept alive here (the plan
-    # points it at its call's locals, freed after each call)
-    outs = [np.empty(4), np.empty((system.size, t.size))] + [np.empty(t.size) for _ in range(plan.G.n_out() - 2)]
+    # the plan's per-output tests through their own buffer, pointed at arrays kept alive here
+    # (the plan points it at its call's locals, freed after each call)
+    outs = [np.empty(plan.checks.nnz_out(k)) for k in range(plan.checks.n_out())]
 
-    def solve_function():
-        plan.buf.set_arg(0, memoryview(state[0]))
-        plan.buf.set_arg(1, memoryview(state[1]))
-        plan.buf.set_arg(2, memoryview(pvec))
+    def checks_function():
+        plan.checks_buf.set_arg(0, memoryview(xf))
         for k, a in enumerate(outs):
-            plan.buf.set_res(k, memoryview(a))
-        plan.run()
+            plan.checks_buf.set_res(k, memoryview(a))
+        plan.checks_run()
 
     parts = {
         "propagate_cpu_s": lambda: casmom.propagate(system, t, **kw),
         "plan_call_cpu_s": lambda: plan(*state, pvec),
-        "solve_function_cpu_s": solve_function,
+        "checks_function_cpu_s": checks_function,
         "cvodes_call_cpu_s": run,
     }
     out = {"steps": int(st["nsteps"]), "rhs_evaluations": int(st["nfevals"])}
@@ -417,7 +416,7 @@ def bench_case(name: str, orders, repeat: int, mc_samples: int) -> dict:
             b = row["breakdown"]
             print(f"{'':10s} K={row['K']} breakdown (CPU): propagate {b['propagate_cpu_s'] * 1e3:.3f} ms, "
                   f"_Plan.__call__ {b['plan_call_cpu_s'] * 1e3:.3f} ms, "
-                  f"its Function {b['solve_function_cpu_s'] * 1e3:.3f} ms, "
+                  f"its per-output tests {b['checks_function_cpu_s'] * 1e3:.3f} ms, "
                   f"bare CVODES call {b['cvodes_call_cpu_s'] * 1e3:.3f} ms "
                   f"({b['steps']} steps, {b['rhs_evaluations']} rhs evaluations)"
                   + (f", realizability test in numpy {b['realizability_numpy_cpu_s'] * 1e3:.3f} ms "

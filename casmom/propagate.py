@@ -403,22 +403,26 @@ def _realizable_np(R: np.ndarray, atol: float, rtol: float) -> tuple[np.ndarray,
 
 # -- one solve -------------------------------------------------------------------------------
 class _Plan:
-    """Everything a solve on one (system, time grid, solver) reuses: the integrator, the one
-    composite CasADi Function ``G(mean0, cov0, p) -> (flags (4), M, real, psd)`` with its
-    buffer (written straight into numpy memory), the index maps that unpack ``M`` with one
-    gather, and the default parameter vector.
+    """Everything a solve on one (system, time grid, solver) reuses: three CasADi Functions
+    called through preallocated buffers that read and write numpy memory -- the start
+    ``(t0, mean0, cov0, p) -> (m0, flags (4))``, the integrator ``(m0, p) -> M`` and the
+    per-output tests ``M -> (real, psd)`` -- the index maps that unpack ``M`` with one gather,
+    and the default parameter vector.
 
     ``flags``: ``Q(t0)`` ok, ``cov0`` ok, ``m0`` finite, ``d/dt m(t0)`` finite (sufficient
     conditions of the exact start checks); ``M (size, nt)``: the packed moments at every
-    output time, returned as the transposed view of the ``(nt, size)`` array CasADi writes
+    output time, returned as the transposed view of the ``(nt, size)`` array CVODES writes
     (its column-major ``xf``: one output time after the other), no copy;
     ``real (nt,)``: the closure's realizability test per output (only with one);
     ``psd``: 1 when the covariance is positive definite at every output (only for
-    ``n <= PSD_MAX_N``).  Both tests run inside the call, vectorized over the output times
-    (:func:`_realizable_mx`, :func:`_psd_mx`: each operation one C loop over the times):
-    after CVODES has run, the same tests as numpy calls cost 3-4x more (measured: 80 vs 20 us
-    for the rigid body's covariance at 1001 outputs), and a CasADi ``map`` over the times
-    more still.
+    ``n <= PSD_MAX_N``).  Both tests are vectorized over the output times
+    (:func:`_realizable_mx`, :func:`_psd_mx`: each operation one C loop over the times; with
+    ``Cvodes(compiled=True)`` and a realizability test, compiled C): after CVODES has run,
+    the same tests as numpy calls cost 3-4x more (measured: 80 vs 20 us for the rigid body's
+    covariance at 1001 outputs), and a CasADi ``map`` over the times more still.  Three calls,
+    not one composite Function: a composite copies ``M`` from its work vector to its output
+    (0.1 ms of a 0.9 ms ``cumulant:6`` solve), and the integrator's own buffer writes it in
+    place.
     """
 
     def __init__(self, system: MomentSystem, t: np.ndarray, solver: Cvodes):
@@ -445,13 +449,13 @@ class _Plan:
         # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation
         self.integrator = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t], solver.options())
 
-        start = _start_function(system)
-        mu0 = ca.MX.sym("mean0", n)
-        c0 = ca.MX.sym("cov0", n, n)
-        p = ca.MX.sym("p", sde.param_vector.shape[0])
-        _, m0, _, start_flags = start(self.t0, mu0, c0, p)
-        M = self.integrator(x0=m0, p=p)["xf"]
-        outs, names = [start_flags, M], ["flags", "M"]
+        self.start = _start_function(system)  # (t0, mean0, cov0, p) -> (q, m0, rate, flags)
+        self.start_buf, self.start_run = self.start.buffer()
+        self.integ_buf, self.integ_run = self.integrator.buffer()
+        self.x0_in, self.p_in = self.integrator.index_in("x0"), self.integrator.index_in("p")
+        self.xf_out = self.integrator.index_out("xf")
+        M = ca.MX.sym("M", size, nt)
+        outs, names = [], []
         # the realizability test: vectorized over the rows of M when the moment matrix only
         # selects tracked moments (cumulant closures), else a CasADi map of the symbolic test
         self.real_index = None
@@ -476,8 +480,9 @@ class _Plan:
             if self.has_psd:
                 outs.append(_psd_mx(M, n, self.cov_index))
         self.out_index = {name: k for k, name in enumerate(names)}
-        self.G = ca.Function("solve", [mu0, c0, p], outs, ["mean0", "cov0", "p"], names)
-        self.buf, self.run = self.G.buffer()
+        self.checks = ca.Function("checks", [M], outs, ["M"], names) if outs else None
+        if self.checks is not None:
+            self.checks_buf, self.checks_run = self.checks.buffer()
 
     def __call__(self, mean0: np.ndarray, cov0: np.ndarray, pvec: np.ndarray):
         """``(flags, M, real, psd_ok)``: numpy arrays (``real`` None without a realizability
@@ -485,32 +490,42 @@ class _Plan:
         did not run: then the caller checks); or ``None`` where CasADi fails (its printout
         collected, not shown: the slow path gives the diagnosis)."""
         flags = np.empty(4)
+        m0 = np.empty(self.size)
         MT = np.empty((self.nt, self.size))
         real = np.empty(self.nt) if self.realizability is not None else None
         psd = np.zeros(1)
+        t0 = np.array([self.t0])
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
         pvec = np.ascontiguousarray(pvec, dtype=float)
-        with _CASADI_CALL:  # the buffer and sys.stderr are shared: one call at a time
-            buf = self.buf
-            buf.set_arg(0, memoryview(mean0))
-            buf.set_arg(1, memoryview(cov0))
-            buf.set_arg(2, memoryview(pvec))
-            buf.set_res(0, memoryview(flags))
-            buf.set_res(1, memoryview(MT))
-            if real is not None:
-                buf.set_res(self.out_index["real"], memoryview(real))
-            if self.has_psd:
-                buf.set_res(self.out_index["psd"], memoryview(psd))
+        with _CASADI_CALL:  # the buffers and sys.stderr are shared: one call at a time
+            b = self.start_buf
+            for k, a in enumerate((t0, mean0, cov0, pvec)):
+                b.set_arg(k, memoryview(a))
+            b.set_res(1, memoryview(m0))
+            b.set_res(3, memoryview(flags))
+            b = self.integ_buf
+            b.set_arg(self.x0_in, memoryview(m0))
+            b.set_arg(self.p_in, memoryview(pvec))
+            b.set_res(self.xf_out, memoryview(MT))
             old, sys.stderr = sys.stderr, io.StringIO()
             try:
-                self.run()
+                self.start_run()
+                self.integ_run()
             except RuntimeError:
                 return None
             finally:
                 sys.stderr = old
-            if buf.ret():
+            if self.start_buf.ret() or b.ret():
                 return None
+            if self.checks is not None:
+                b = self.checks_buf
+                b.set_arg(0, memoryview(MT))
+                if real is not None:
+                    b.set_res(self.out_index["real"], memoryview(real))
+                if self.has_psd:
+                    b.set_res(self.out_index["psd"], memoryview(psd))
+                self.checks_run()
         if real is not None and self.real_index is not None and not np.isfinite(MT).all():
             real = real * np.isfinite(MT).all(axis=1)  # the pivot test passed; a moment is not finite
         return flags, MT.T, real, bool(psd[0] == 1)
