@@ -57,7 +57,8 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     # 30 repeats: a solve is a quarter of a millisecond, and the best of few is noise-bound
     "rigid_body": ("bench_rigid_body.py", ["--repeat", "30", "--profile"], ["--repeat", "2"]),
     "codegen": ("bench_codegen.py", [], []),
-    "cumulant": ("bench_cumulant.py", [], ["--mc-samples", "2000", "--repeat", "2"]),
+    # 4e5 paths: issue 14's second count is against a reference of that size
+    "cumulant": ("bench_cumulant.py", ["--mc-samples", "400000", "--repeat", "7"], ["--mc-samples", "2000", "--repeat", "2"]),
     "montecarlo": (
         "bench_montecarlo.py",
         [],
@@ -196,6 +197,10 @@ def rows_codegen(d: dict) -> list[dict]:
 
 
 def rows_cumulant(d: dict) -> list[dict]:
+    """The top order's solve against the Gaussian closure's, and against the Monte Carlo of the
+    same accuracy, run and timed at the paths it needs (bench_cumulant.py): by wall time and,
+    the figure load cannot move (both sides run on one thread), by CPU time; one pair of rows
+    per accuracy count (against the recorded large reference; against the run's own)."""
     out = []
     for key, label in (("rigid_body", "rigid body"), ("lorenz96_6", "Lorenz-96, n = 6")):
         case = d[key]
@@ -209,24 +214,22 @@ def rows_cumulant(d: dict) -> list[dict]:
                 note=f"max variance error {top['max_rel_err_var']:.2%}",
             )
         )
-        # one row per accuracy count when the benchmark keeps several (against a recorded large
-        # reference and against its own run: issue 14 asks for both), else the headline one
         counts = top.get("counts") or {"": top}
         for which, c in counts.items():
             bound = ">= " if c.get("mc_time_is_lower_bound", not c.get("error_resolved", True)) else ""
             against = {"recorded": ", error against the recorded large reference",
                        "this_run": ", error against this run's Monte Carlo"}.get(which, "")
-            out.append(
-                _row(
-                    f"cumulant:{top['K']} solve, {label}",
-                    f"Monte Carlo of the same accuracy ({bound}{c['mc_paths_same_accuracy']:.3g} paths{against})",
-                    top["solve_s"],
-                    c["mc_time_same_accuracy_s"],
-                    note=f"variance error {c['max_rel_err_var']:.2%}; Monte Carlo time estimated: paths x measured "
-                    "cost per path" + ("; a lower bound (error unresolved)" if bound else ""),
-                    aim=("ratio>=", 1000.0) if key == "rigid_body" else None,
-                )
-            )
+            base = f"Monte Carlo of the same accuracy ({bound}{c['mc_paths_same_accuracy']:.3g} paths{against})"
+            note = f"variance error {c['max_rel_err_var']:.2%}; Monte Carlo run at those paths on the solve's grid"
+            if bound:
+                note += "; a lower bound (error unresolved)"
+            aim = ("ratio>=", 1000.0) if key == "rigid_body" else None
+            out.append(_row(f"cumulant:{top['K']} solve, {label}, wall time", base, top["solve_s"],
+                            c["mc_time_same_accuracy_s"], note=note, aim=aim))
+            if "mc_time_same_accuracy_cpu_s" in c and "solve_cpu_s" in top:
+                out.append(_row(f"cumulant:{top['K']} solve, {label}, CPU time", base, top["solve_cpu_s"],
+                                c["mc_time_same_accuracy_cpu_s"], note="both on one thread: load cannot move it",
+                                aim=aim))
     return out
 
 
