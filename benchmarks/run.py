@@ -58,7 +58,11 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "rigid_body": ("bench_rigid_body.py", ["--repeat", "30", "--profile"], ["--repeat", "2"]),
     "codegen": ("bench_codegen.py", [], []),
     # 4e5 paths: issue 14's second count is against a reference of that size
-    "cumulant": ("bench_cumulant.py", ["--mc-samples", "400000", "--repeat", "7"], ["--mc-samples", "2000", "--repeat", "2"]),
+    "cumulant": (
+        "bench_cumulant.py",
+        ["--mc-samples", "400000", "--repeat", "7"],
+        ["--mc-samples", "2000", "--repeat", "2"],
+    ),
     "montecarlo": (
         "bench_montecarlo.py",
         [],
