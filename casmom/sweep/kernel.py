@@ -240,17 +240,22 @@ class SweepPlan:
             cols = M[:, list(sel.times)]
             ys.append(ca.vec(outputs.map(len(sel.times))(cols)[sel.index]))
         y = ca.vertcat(*ys)
-        # ... but the checks still cover every time: the sum of all moments (non-finite iff
-        # some moment is NaN/inf, or they overflow), and the covariance over the grid, whose
-        # PSD check runs vectorized over the chunk (casmom.checks).
+        # ... but the checks still cover every time, inside the mapped call, so that only
+        # two numbers per point leave it: the sum of all moments (non-finite iff some moment
+        # is NaN/inf, or they overflow), and whether the covariance passes the fast PSD test
+        # of casmom.checks.first_not_psd at every grid time (a Cholesky factorization of
+        # S + tol/2 I).  Only a point that fails it has its covariance trajectory computed
+        # again (``trajectory``) for the exact test.
         outs = [y, ca.sum1(ca.sum2(M))]
-        cov = _cov_trajectory(outputs, self.size, len(self.t))
-        if cov is not None:
-            outs.append(cov(M))
+        psd = _psd_pass(outputs, self.size, len(self.t), self.solver.atol, self.solver.rtol)
+        trajectory = None
+        if psd is not None:
+            outs.append(psd(M))
+            trajectory = ca.Function("sweep_cov", [z], [_cov_trajectory(outputs, self.size, len(self.t))(M)])
         if self.seeds is not None:
             outs.append(directional_derivatives(y, z, self.seeds, self.sens_mode))
         point = ca.Function("sweep_point", [z], outs)
-        return {"point": point, "outputs": outputs, "noise": noise, "has_cov": cov is not None}
+        return {"point": point, "outputs": outputs, "noise": noise, "trajectory": trajectory}
 
     def _mapped(self, N: int) -> ca.Function:
         with self._lock:
@@ -301,15 +306,17 @@ class SweepPlan:
 
     def _integrate(self, Z, ok, Y, D, status, messages) -> None:
         """Requested outputs ``Y[ok]`` (and derivatives ``D[ok]``) of the points ``ok``: one
-        mapped call, written by CasADi straight into numpy memory; then the checks
-        :func:`casmom.propagate` makes at every time of the grid, vectorized over the chunk:
-        finite moments, and the covariance PSD (:func:`_psd_failures`)."""
-        N, nt, n = len(Z[0]), len(self.t), self.n
+        mapped call, written by CasADi straight into numpy memory, which also makes the
+        checks :func:`casmom.propagate` makes at every time of the grid: finite moments,
+        and the covariance PSD (the fast test inside the call; the exact one,
+        :func:`_psd_failures`, on the trajectories of the points that fail it)."""
+        N = len(Z[0])
         sums = np.full(N, np.nan)
-        C = np.full((N, nt, n, n), np.nan) if self._functions()["has_cov"] else None
+        has_psd = self._functions()["trajectory"] is not None
+        passed = np.ones(N) if not has_psd else np.full(N, np.nan)
         try:
             with _casadi_output_captured() as captured:
-                self._call_mapped(Z, ok, Y, D, sums, C)
+                self._call_mapped(Z, ok, Y, D, sums, passed if has_psd else None)
             captured.replay()
         except RuntimeError:
             # One failing point fails the whole mapped call: re-run this chunk point by point.
@@ -325,8 +332,8 @@ class SweepPlan:
                     continue
                 Y[j] = np.array(r[0]).ravel()
                 sums[j] = float(r[1])
-                if C is not None:
-                    C[j] = np.array(r[2]).T.reshape(nt, n, n)
+                if has_psd:
+                    passed[j] = float(r[2])
                 if D is not None:
                     D[j] = np.array(r[-1]).T
         alive = ok[status[ok] == SUCCESS]
@@ -340,9 +347,11 @@ class SweepPlan:
             if D is not None:
                 D[j] = np.nan
         alive = alive[np.isfinite(sums[alive])]
-        if C is not None and alive.size:
-            for g, (kt, lam) in _psd_failures(C[alive], self.solver.atol, self.solver.rtol).items():
-                j = int(alive[g])
+        suspect = alive[~(passed[alive] > 0.5)]
+        if suspect.size:
+            C = self._cov_trajectories(Z[:, suspect])
+            for g, (kt, lam) in _psd_failures(C, self.solver.atol, self.solver.rtol).items():
+                j = int(suspect[g])
                 status[j] = NOT_PSD
                 messages[j] = (
                     f"covariance lost positive semi-definiteness at t = {self.t[kt]:g} (smallest eigenvalue "
@@ -350,7 +359,22 @@ class SweepPlan:
                     f"loose for the covariance's scale"
                 )
 
-    def _call_mapped(self, Z, ok, Y, D, sums, C) -> None:
+    def _cov_trajectories(self, Zs: np.ndarray) -> np.ndarray:
+        """``(G, nt, n, n)`` covariances over the grid of the points ``Zs`` (``nz x G``), which
+        integrated before (so they do again: the same calls, the same numbers)."""
+        G, nt, n = Zs.shape[1], len(self.t), self.n
+        fn = self._functions()["trajectory"].map(G)
+        c = np.empty((G, nt, n, n))  # column-major (n, n nt G): [point, time, column, row]
+        buf, run = fn.buffer()
+        zin = np.ascontiguousarray(Zs.T)
+        buf.set_arg(0, memoryview(zin))
+        buf.set_res(0, memoryview(c))
+        with _casadi_output_captured() as captured:
+            run()
+        captured.replay()
+        return c  # symmetric: [column, row] is [row, column]
+
+    def _call_mapped(self, Z, ok, Y, D, sums, passed) -> None:
         fn = self._mapped(len(ok))
         buf, run = fn.buffer()
         zin = np.ascontiguousarray(Z[:, ok].T)  # row-major (N, nz) is CasADi's column-major (nz, N)
@@ -360,8 +384,8 @@ class SweepPlan:
         buf.set_res(0, memoryview(y))
         buf.set_res(1, memoryview(f))
         c = d = None
-        if C is not None:
-            c = np.empty((len(ok),) + C.shape[1:])  # column-major (n, n nt N): [point, time, column, row]
+        if passed is not None:
+            c = np.empty(len(ok))
             buf.set_res(2, memoryview(c))
         if D is not None:
             d = np.empty((len(ok), D.shape[1], self.ny))  # column-major (ny, k N)
@@ -372,7 +396,7 @@ class SweepPlan:
         Y[ok] = y
         sums[ok] = f
         if c is not None:
-            C[ok] = c  # symmetric: [column, row] is [row, column]
+            passed[ok] = c
         if d is not None:
             D[ok] = d
 
@@ -415,13 +439,11 @@ def run_chunk(plan: SweepPlan, spec: ChunkSpec) -> dict:
 
 def _dae(rhs: ca.Function, solver) -> dict:
     if solver.compiled:
-
-
         return compiled_dae(rhs, {})
+    # No ca.cse here: MomentSystem merges the common subexpressions of its right-hand side
+    # once at build, so the sweep's integrator evaluates the same instructions as propagate's.
     t, m, p = rhs.sx_in()
-    # Common subexpressions merged once here: each CVODES step evaluates the right-hand
-    # side, which is most of a point's cost (same operations, so the same numbers).
-    return {"t": t, "x": m, "p": p, "ode": ca.cse(rhs(t, m, p))}
+    return {"t": t, "x": m, "p": p, "ode": rhs(t, m, p)}
 
 
 def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | None:
@@ -439,6 +461,39 @@ def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | N
         return ca.Function("cov_trajectory", [Mm], [one.map(nt)(Mm)])
     Ms = ca.SX.sym("M", size, nt)
     return ca.Function("cov_trajectory", [Ms], [ca.horzcat(*[one(Ms[:, k]) for k in range(nt)])])
+
+
+def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float) -> ca.Function | None:
+    r"""``M (size x nt) -> 1`` if the covariance ``S`` of every column of ``M`` passes the fast
+    test of :func:`casmom.checks.first_not_psd` -- ``S + \tau/2 I`` positive definite, with
+    :math:`\tau` = :func:`casmom.checks.psd_tolerance` of ``|tr S|`` -- else 0 (also for NaN).
+
+    The same Cholesky recursion as :func:`casmom.checks.all_positive_definite`, symbolic
+    (``n^3/6`` operations a time), evaluated inside the mapped sweep call.  It only sorts
+    out the points whose trajectories need the exact test: rounding can only flip it where
+    ``S + tau/2 I`` is within rounding of singular, i.e. where the smallest eigenvalue is
+    about ``-tau/2``, which the exact test (``< -tau``) passes.  None without a ``cov`` output.
+    """
+    if "cov" not in outputs.name_out():
+        return None
+    fn = outputs if outputs.is_a("SXFunction") else outputs.expand()
+    i = fn.index_out("cov")
+    m = ca.SX.sym("m", size)
+    S = fn(m)[i] if fn.n_out() > 1 else fn(m)
+    n = S.shape[0]
+    tol = 100 * atol + 1e3 * rtol * ca.fmax(ca.fabs(ca.trace(S)), 1e-300)
+    A = S + 0.5 * tol * ca.SX.eye(n)
+    L = [[None] * n for _ in range(n)]
+    ok = ca.SX(1)
+    for j in range(n):
+        d = A[j, j] - sum((L[j][k] ** 2 for k in range(j)), ca.SX(0))
+        ok = ok * (d > 0)
+        L[j][j] = ca.sqrt(ca.fmax(d, 1e-300))
+        for r in range(j + 1, n):
+            L[r][j] = (A[r, j] - sum((L[r][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    one = ca.Function("psd_pass", [m], [ok])
+    Mm = ca.MX.sym("M", size, nt)
+    return ca.Function("psd_pass_trajectory", [Mm], [ca.mmin(one.map(nt)(Mm))])
 
 
 def _psd_failures(C: np.ndarray, atol: float, rtol: float) -> dict[int, tuple[int, float]]:
