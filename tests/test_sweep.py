@@ -617,6 +617,96 @@ def test_chunk_psd_check_equals_first_not_psd_per_trajectory():
     assert _psd_failures(C[good], atol, rtol) == {}
 
 
+def test_in_call_psd_filter_agrees_with_the_fast_test_of_first_not_psd():
+    # Second implementation: the fast test of casmom.checks.first_not_psd (numpy's
+    # all_positive_definite of S + tol/2 I) on each trajectory alone. The symbolic filter the
+    # mapped sweep call evaluates must give the same verdict, and pass no trajectory that
+    # first_not_psd rejects.
+    import casadi as ca
+
+    from casmom.checks import all_positive_definite, psd_tolerance
+    from casmom.sweep.kernel import _psd_pass
+
+    rng = np.random.default_rng(5)
+    atol, rtol = 1e-8, 1e-6
+    G, nt = 80, 5
+    m = ca.SX.sym("m", 9)
+    outputs = ca.Function("outputs", [m], [ca.reshape(m, 3, 3), m[0]], ["m"], ["cov", "other"])
+    check = _psd_pass(outputs, 9, nt, atol, rtol)
+    agree = flagged = 0
+    for _ in range(G):
+        C = np.empty((nt, 3, 3))
+        for k in range(nt):
+            V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            lam = rng.uniform(0.1, 2.0, 3)
+            if rng.random() < 0.1:  # an eigenvalue around the tolerance (~1e-3 here)
+                lam[0] = rng.choice([1, -1]) * 10 ** rng.uniform(-6, -1)
+            C[k] = V @ np.diag(lam) @ V.T
+        tol = psd_tolerance(np.abs(np.einsum("tii->t", C)), atol, rtol)
+        fast = all_positive_definite(C + (0.5 * tol)[:, None, None] * np.eye(3))
+        got = float(check(C.transpose(1, 2, 0).reshape(9, nt, order="F")))
+        assert got in (0.0, 1.0)
+        agree += (got == 1.0) == fast
+        flagged += got == 0.0
+        if first_not_psd(C, atol, rtol) is not None:
+            assert got == 0.0
+    assert agree == G and 5 <= flagged < G  # both kinds present
+    nan = np.full((9, nt), np.nan)
+    assert float(check(nan)) == 0.0
+
+
+def test_default_solver_compiles_the_rhs_and_equals_the_virtual_machine(rb):
+    # Second implementation: the same sweep with the right-hand side in CasADi's virtual
+    # machine (solver=Cvodes()); the compiled C performs the same operations.
+    from casmom.codegen.compiler import find_compiler
+
+    try:
+        find_compiler()
+    except RuntimeError:
+        pytest.skip("no C compiler on this machine")
+    kw = _rb_kw(grid={"J[1]": [11.0, 13.0], "Q[0]": [0.004, 0.006]}, outputs=["K.mean", "K.var", "cov"])
+    auto = sweep(rb, **kw)
+    vm = sweep(rb, solver=Cvodes(), **kw)
+    assert auto.meta["rhs_evaluation"]["compiled"] is True and auto.meta["solver"]["compiled"] is True
+    assert "compiled C" in auto.meta["rhs_evaluation"]["reason"]
+    assert vm.meta["rhs_evaluation"] == {"compiled": False, "chosen": "solver= as given"}
+    for var in ("K_mean", "K_var", "cov"):
+        np.testing.assert_allclose(auto[var], vm[var], rtol=1e-12, atol=1e-22)
+
+
+def test_default_solver_falls_back_to_the_virtual_machine_without_a_compiler(rb, monkeypatch):
+    # Provenance: single propagate calls (virtual machine) at the same points.
+    import importlib
+
+    from casmom.codegen.compiler import CompilerNotFoundError
+
+    driver = importlib.import_module("casmom.sweep.driver")  # casmom.sweep is also the function's name
+
+    def missing():
+        raise CompilerNotFoundError("no C compiler found (test)")
+
+    monkeypatch.setattr(driver, "find_compiler", missing)
+    res = sweep(rb, **_rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var"]))
+    assert res.success.all()
+    info = res.meta["rhs_evaluation"]
+    assert info["compiled"] is False and res.meta["solver"]["compiled"] is False
+    assert "virtual machine" in info["reason"] and "no C compiler found" in info["reason"]
+    for i, j1 in enumerate([11.0, 13.0]):
+        sol = propagate(rb, [0.0, 100.0], mean0=CASE.mean0, cov0=CASE.cov0, params={"J": [10.0, j1, 14.0]},
+                        error_estimate=False)
+        np.testing.assert_allclose(res["K_var"][i], sol.invariants["K"].var[-1], rtol=1e-12)
+
+
+def test_sensitivities_with_a_compiled_rhs_are_refused_and_the_default_uses_the_vm(rb):
+    # Forward/adjoint sensitivities differentiate the right-hand side twice; the compiled
+    # library only has first derivatives.
+    kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var"], sensitivities=["J[1]"])
+    with pytest.raises(ValueError, match=r"sensitivities= with Cvodes\(compiled=True\).*solver=Cvodes\(\)"):
+        sweep(rb, solver=Cvodes(compiled=True), **kw)
+    res = sweep(rb, **kw)
+    assert res.meta["rhs_evaluation"]["compiled"] is False and "sensitivities" in res.meta["rhs_evaluation"]["reason"]
+
+
 # -- checkpoints that cannot lie ---------------------------------------------------------------
 def _store_kw(**over):
     kw = dict(grid={"J[1]": np.linspace(11, 13, 4), "Q[0]": [0.004, 0.006]}, outputs=["K.var", "mean"],

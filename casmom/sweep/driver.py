@@ -24,13 +24,15 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..checks import check_memory, check_time_grid
+from ..codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_rhs, find_compiler
 from ..files import check_writable
 from ..moments.system import MomentSystem
 from ..propagate import Cvodes, system_and_solver
@@ -60,21 +62,22 @@ _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments 
 # -- memory --------------------------------------------------------------------------------
 def estimate_bytes(
     npoints: int, outputs: Sequence[OutputSel], *, k: int, size: int, n_out: int, nt: int, chunk: int,
-    threads: int = 1, n: int = 0,
+    threads: int = 1,
 ) -> dict:
     """Bytes the sweep holds: the results of every point (its outputs and ``k``
     derivatives of each, 8 bytes a number, plus status and a message slot), and the
     working arrays of one chunk: its inputs, the requested outputs and derivatives of its
-    points, and their ``n x n`` covariances over the grid (for the PSD check at every
-    time), each twice (CasADi's buffers and the chunk's arrays), and per CasADi
-    thread the one point in flight: its moments and output map over the ``nt`` grid times
-    (``size + n_out`` numbers a time) and CVODES' vectors (about 25 of ``size``).  The
-    other moments over the grid never leave CasADi: the output map is evaluated and copied
-    out at the requested times only."""
+    points and two check numbers each, twice (CasADi's buffers and the chunk's arrays), and
+    per CasADi thread the one point in flight: its moments and output map over the ``nt``
+    grid times (``size + n_out`` numbers a time) and CVODES' vectors (about 25 of
+    ``size``).  The other moments over the grid never leave CasADi: the output map is
+    evaluated and copied out at the requested times only, and the finiteness and PSD
+    checks at every grid time run inside the call (only a point that fails the PSD test
+    has its covariance trajectory computed again, one point's worth)."""
     per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in outputs)
     results = npoints * (8 * per_point * (1 + k) + 1 + 16)
     in_flight = max(1, int(threads)) * 8 * (nt * (size + n_out) * (1 + k) + 25 * size)
-    working = chunk * 8 * (2 * per_point * (1 + k) + 2 * (size + 2) + 2 * n * n * nt) + in_flight
+    working = chunk * 8 * (2 * per_point * (1 + k) + 2 * (size + 4)) + in_flight
     return {"results": int(results), "per_chunk": int(working)}
 
 
@@ -113,7 +116,11 @@ def sweep(
     t : time grid (``t[0]`` initial), or a final time ``T`` meaning ``[0, T]``
     mean0, cov0 : initial state as for :func:`casmom.propagate` (swept names override)
     params : fixed parameter values (defaults fill the rest; swept names override)
-    solver : :class:`casmom.Cvodes` options (the same as propagate's)
+    solver : :class:`casmom.Cvodes` options (the same as propagate's).  Default: ``Cvodes()``
+        with the right-hand side compiled to C (``compiled=True``) when a C compiler is found,
+        else in CasADi's virtual machine (same tolerances and numbers either way;
+        ``meta['rhs_evaluation']`` says which and why).  Pass ``solver=Cvodes()`` for the
+        virtual machine regardless
     sensitivities : ``True`` (w.r.t. every swept scalar name) or names (any scalar
         quantity, swept or not): adds ``d out / d name`` from CVODES' sensitivities
     sensitivity_mode : ``'forward'``, ``'adjoint'`` or ``'auto'`` (see :mod:`casmom.sensitivity`)
@@ -136,6 +143,7 @@ def sweep(
     ``ValueError``/``TypeError`` before any work.
     """
     tic = time.perf_counter()
+    default_solver = solver is None
     system, solver = system_and_solver(system, closure, solver, "sweep")
     sde = system.sde
     t = check_time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
@@ -152,14 +160,14 @@ def sweep(
         not isinstance(chunk_size, (int, np.integer)) or isinstance(chunk_size, bool) or chunk_size < 1
     ):
         raise ValueError(f"chunk_size must be a positive int (points per chunk), got {chunk_size!r}")
+    solver, rhs_info = _rhs_evaluation(system, solver, default_solver, bool(wrt))
     backend_obj, owned = resolve_backend(backend, scheduler=scheduler)
     try:
         per_point = sum(int(np.prod(s.per_point, dtype=np.int64)) for s in sels) * (1 + len(wrt))
-        per_point += system.n**2 * len(t)  # the covariance over the grid, for the PSD check
         chunk = _chunk_size(chunk_size, npoints, per_point, store, backend_obj.concurrency)
         n_out = sum(system.outputs.numel_out(i) for i in range(system.outputs.n_out()))
         est = estimate_bytes(npoints, sels, k=len(wrt), size=system.size, n_out=n_out, nt=len(t), chunk=chunk,
-                             threads=backend_obj.threads_per_task, n=system.n)
+                             threads=backend_obj.threads_per_task)
         # Working arrays of the chunks in flight live in this process only for the local backend.
         in_flight = backend_obj.concurrency if isinstance(backend_obj, LocalBackend) else 1
         _check_memory(est, in_flight, npoints, memory_limit)
@@ -218,6 +226,7 @@ def sweep(
             "closure": system.closure.describe(),
             "state_names": list(system.state_names),
             "solver": {"name": "cvodes", **asdict(solver)},
+            "rhs_evaluation": rhs_info,
             "backend": backend_info,
             "chunk_size": chunk,
             "chunks": len(specs),
@@ -237,6 +246,46 @@ def sweep(
     if store is not None:
         out.save(store)
     return out
+
+
+def _rhs_evaluation(system: MomentSystem, solver: Cvodes, default: bool, sens: bool) -> tuple[Cvodes, dict]:
+    """The solver a sweep runs with, and how its right-hand side is evaluated.
+
+    Asked for (``solver=`` given): as given.  Default (``solver=None``): ``Cvodes()`` with
+    ``compiled=True`` when a C compiler is found -- the right-hand side and its Jacobian as
+    C, compiled once into the on-disk cache (``casmom.codegen.compiler``; a later sweep of the
+    same system, in any process, only loads the library) and evaluated at a fraction of the
+    cost of CasADi's virtual machine, with the same operations and hence the same numbers.
+    Without a compiler, or when compiling fails (a warning then says why), the virtual
+    machine; also with ``sensitivities=``, whose CVODES sensitivity equations need second
+    derivatives, which the compiled library does not provide.  ``meta['rhs_evaluation']``
+    records which, and why."""
+    if not default:
+        if solver.compiled and sens:
+            raise ValueError(
+                "sensitivities= with Cvodes(compiled=True): CVODES' sensitivity equations need second "
+                "derivatives of the right-hand side, which the compiled library does not provide; pass "
+                "solver=Cvodes() (or leave solver= out) for sensitivities"
+            )
+        return solver, {"compiled": solver.compiled, "chosen": "solver= as given"}
+    if sens:
+        return solver, {"compiled": False, "chosen": "default", "reason": (
+            "CasADi's virtual machine: sensitivities need second derivatives of the right-hand side")}
+    try:
+        compiler = find_compiler()
+    except CompilerNotFoundError as exc:
+        return solver, {"compiled": False, "chosen": "default", "reason": f"CasADi's virtual machine: {exc}"}
+    try:
+        compiled_rhs(system.rhs, system.cache.compiled)  # compiled (or loaded) once, here
+    except (CompileError, UnsafeCacheError, OSError) as exc:
+        warnings.warn(
+            f"sweep: compiling the right-hand side failed, so it runs in CasADi's virtual machine (slower, same "
+            f"numbers): {exc}", RuntimeWarning, stacklevel=3,
+        )
+        return solver, {"compiled": False, "chosen": "default", "reason": f"CasADi's virtual machine: {exc}"}
+    return replace(solver, compiled=True), {
+        "compiled": True, "chosen": "default", "reason": f"compiled C ({' '.join(compiler)})",
+    }
 
 
 def _sensitivity_setup(sde, sensitivities, mode, info, sels, system):
@@ -274,7 +323,7 @@ def _chunk_size(chunk_size, npoints, per_point, store, concurrency) -> int:
     """Points per chunk: as asked; else the size an existing checkpoint of ``store`` was
     made with (resuming must cut the grid the same way); else about four chunks per
     concurrent task (balance, and progress to report), at most 4096 points and at most
-    the points whose requested outputs (and covariances over the grid) fill ``_CHUNK_BYTES``."""
+    the points whose requested outputs (and derivatives) fill ``_CHUNK_BYTES``."""
     if chunk_size is not None:
         return int(min(chunk_size, npoints))
     if store is not None:
