@@ -17,4 +17,7 @@ from .result import plot_heatmap as plot_heatmap
 from .result import plot_line as plot_line
 from .spec import parse_output as parse_output
 
-__all__ = ['sweep', 'estimate_bytes', 'Backend', 'LocalBackend', 'DaskBackend', 'SweepResult', 'plot_heatmap', 'plot_line', 'parse_output']
+__all__ = [
+    'sweep', 'estimate_bytes', 'Backend', 'LocalBackend', 'DaskBackend', 'SweepResult', 'plot_heatmap', 'plot_line',
+    'parse_output',
+]
