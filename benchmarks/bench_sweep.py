@@ -9,21 +9,30 @@ intensity), 100 x 100 values around the paper's J = (10, 12, 14), Q = (0.005, 0.
 Timed in the same run, best of ``--repeat``, the variants in turn within each repeat (so
 that the load other jobs put on a shared machine affects them alike):
 
-* ``sweep``: ``casmom.sweep`` on the local backend (all cores, CasADi threads), CVODES at
-  its defaults (rtol 1e-10, atol 1e-14); again with one thread, on a pool of one process
-  per core (``LocalBackend(processes=True)``, started once before timing), and with the
-  right-hand side compiled to C (``Cvodes(compiled=True)``) when a C compiler is present.
-* the same default sweep with ``t`` a 101-point grid (outputs still at the end): its
-  cost must not grow with the grid (the output map is evaluated at the requested times
-  only; the PSD/finiteness checks at every grid time run inside the mapped call).
+* ``sweep``: ``casmom.sweep`` as a user calls it (``solver=`` left out: CVODES at its
+  defaults, rtol 1e-10, atol 1e-14, with the right-hand side compiled to C when a C
+  compiler is found -- recorded under ``rhs_evaluation``), on the local backend (all
+  cores, CasADi threads); again with one thread, on a pool of one process per core
+  (``LocalBackend(processes=True)``, started once before timing), and with the
+  right-hand side in CasADi's virtual machine (``solver=Cvodes()``).
+* the same sweeps with ``t`` a 101-point grid (outputs still at the end): the cost should
+  not grow with the grid (the output map is evaluated at the requested times only; the
+  finiteness and PSD checks at every grid time run inside the mapped call, and only two
+  numbers per point leave it).
 * the baseline: a Python loop over ``scipy.integrate.solve_ivp`` (RK45, DOP853 and
   LSODA; the fastest is the reference) with the hand-written numpy
-  right-hand side of ``bench_rigid_body.numpy_rhs``, at the same tolerances, on a subset
+  right-hand side of ``bench_rigid_body.numpy_rhs``, at the sweep's tolerances (the same
+  rtol and atol, stated in the JSON under ``tolerances``), on a subset
   of ``--subset`` points of the grid (per point: the loop's cost is linear in points).
   Its values are checked against the sweep's at those points.
 * Dask: a ``distributed.LocalCluster`` on 127.0.0.1 with 2 worker processes (1 thread
   each) against one with 1 worker (both clusters up, timed in turn), on 2 x 10^4 points
   (each run includes shipping the plan and building the CVODES integrator on each worker).
+
+Every variant is timed both in wall-clock seconds and in CPU seconds of this process (all
+its threads; not for the process pool, whose work is in other processes): on the shared
+machine the wall time of a threaded sweep depends on how much of the second core other
+jobs leave it, its CPU time much less.
 
 Run from the project root::
 
@@ -36,6 +45,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import os
+import time
 
 import numpy as np
 from _common import timeit_best, write_result
@@ -52,21 +62,13 @@ Q_GRID = np.linspace(0.001, 0.01, 100)
 T = 100.0
 
 
-def _kw(system, solver, n_j=100):
+def _kw(system, solver=None, n_j=100):
+    """The sweep's arguments; ``solver=None``: what a user gets by leaving ``solver=`` out."""
     grid = {"J[1]": np.linspace(11.0, 13.0, n_j), "Q[0]": Q_GRID}
-    return dict(
-        grid=grid, t=T, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], outputs=["K.mean", "K.var"], solver=solver
-    )
-
-
-def _has_compiler() -> bool:
-    try:
-        from casmom.codegen.compiler import find_compiler
-
-        find_compiler()
-        return True
-    except Exception:  # no compiler: the compiled variant is skipped, not fatal
-        return False
+    kw = dict(grid=grid, t=T, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], outputs=["K.mean", "K.var"])
+    if solver is not None:
+        kw["solver"] = solver
+    return kw
 
 
 def scipy_loop(system, points, method, rtol, atol):
@@ -98,14 +100,20 @@ def check_rhs(system) -> float:
     return worst
 
 
-def interleaved_best(fns: dict, repeat: int) -> dict[str, float]:
+def interleaved_best(fns: dict, repeat: int, cpu: dict | None = None) -> dict[str, float]:
     """Best-of-``repeat`` seconds of each callable, timed in turn within every repeat (not
     all repeats of one, then the next), so that a change in the machine's load during the
-    run affects all of them alike and their ratios stay meaningful."""
+    run affects all of them alike and their ratios stay meaningful.  ``cpu``, if given,
+    receives the best-of-``repeat`` CPU seconds of this process (all threads) per callable."""
     best = {k: float("inf") for k in fns}
+    if cpu is not None:
+        cpu.update({k: float("inf") for k in fns})
     for _ in range(repeat):
         for k, fn in fns.items():
+            c0 = time.process_time()
             best[k] = min(best[k], timeit_best(fn, 1))
+            if cpu is not None:
+                cpu[k] = min(cpu[k], time.process_time() - c0)
     return best
 
 
@@ -113,7 +121,7 @@ def dask_timings(system, repeat: int) -> dict:
     """2 x 10^4 points on a 1-worker and a 2-worker LocalCluster, both running, timed in turn."""
     import distributed
 
-    kw = _kw(system, casmom.Cvodes(), n_j=200)
+    kw = _kw(system, n_j=200)
     opts = dict(threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0")
     with (
         distributed.LocalCluster(n_workers=1, **opts) as c1,
@@ -141,21 +149,28 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     faulthandler.dump_traceback_later(1800, exit=True)
     load_before = os.getloadavg()
     system = casmom.MomentSystem(rigid_body(), "gaussian")
-    solver = casmom.Cvodes()
-    kw = _kw(system, solver)
+    solver = casmom.Cvodes()  # the tolerances of both the sweep (its default) and the scipy loop
+    kw = _kw(system)  # solver= left out: the default (compiled when a C compiler is found)
     gkw = {**kw, "t": GRID_101}  # the same sweep with t a 101-point grid, outputs still at the end
+    vkw = _kw(system, solver)  # the virtual machine
     npts = J_GRID.size * Q_GRID.size
-    res = sweep(system, **kw)  # warm-up, and the values checked below
+    tic = time.perf_counter()
+    res = sweep(system, **kw)  # compiles the right-hand side (or loads it from the disk cache); warm-up
+    first_s = time.perf_counter() - tic
     resg = sweep(system, **gkw)
-    assert res.success.all() and resg.success.all(), res.failures()[:3]
-    grid_vs_final_max_rel = max(float(np.max(np.abs(resg[v] - res[v]) / np.abs(res[v]))) for v in ("K_mean", "K_var"))
+    resv = sweep(system, **vkw)
+    assert res.success.all() and resg.success.all() and resv.success.all(), res.failures()[:3]
+    assert (res.meta["solver"]["rtol"], res.meta["solver"]["atol"]) == (solver.rtol, solver.atol)
+
+    def max_rel(a, b):
+        return max(float(np.max(np.abs(a[v] - b[v]) / np.abs(b[v]))) for v in ("K_mean", "K_var"))
+
     rng = np.random.default_rng(1)
     idx = rng.choice(npts, size=subset, replace=False)
     ij = np.array(np.unravel_index(idx, res.shape)).T
     points = [(J_GRID[i], Q_GRID[j]) for i, j in ij]  # the baseline's subset, spread over the grid
 
-    compiled = _has_compiler()
-    ckw = {**kw, "solver": casmom.Cvodes(compiled=True)}
+    cpu: dict[str, float] = {}
     with LocalBackend(processes=True) as pool:  # one process per core, started once
         sweep(system, backend=pool, **{**kw, "grid": {"J[1]": [12.0], "Q[0]": [0.005]}})
         fns = {
@@ -163,42 +178,57 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
             "sweep_grid101_all_threads": lambda: sweep(system, **gkw),
             "sweep_1_thread": lambda: sweep(system, backend=LocalBackend(threads=1), **kw),
             "sweep_processes": lambda: sweep(system, backend=pool, **kw),
+            "sweep_vm_all_threads": lambda: sweep(system, **vkw),
+            "sweep_vm_grid101_all_threads": lambda: sweep(system, **{**vkw, "t": GRID_101}),
         }
         for method in BASELINES:
             fns[f"scipy_{method.lower()}_subset"] = (
                 lambda m=method: scipy_loop(system, points, m, solver.rtol, solver.atol)
             )
-        if compiled:
-            sweep(system, **ckw)  # compiles (or loads from the disk cache) once
-            fns["sweep_compiled_all_threads"] = lambda: sweep(system, **ckw)
-            fns["sweep_compiled_grid101_all_threads"] = lambda: sweep(system, **{**ckw, "t": GRID_101})
-            fns["sweep_compiled_processes"] = lambda: sweep(system, backend=pool, **ckw)
-        seconds = interleaved_best(fns, repeat)
+        seconds = interleaved_best(fns, repeat, cpu)
+    cpu.pop("sweep_processes")  # its work is in the pool's processes
 
-    per_point = {}
-    agreement = {"sweep_grid101_vs_final_time_max_rel": grid_vs_final_max_rel}
+    per_point, cpu_per_point = {}, {}
+    agreement = {
+        "sweep_grid101_vs_final_time_max_rel": max_rel(resg, res),
+        "sweep_compiled_vs_vm_max_rel": max_rel(res, resv),
+    }
     ours = np.column_stack([res["K_mean"][tuple(ij.T)], res["K_var"][tuple(ij.T)]])
     for method in BASELINES:
-        per_point[f"scipy_{method.lower()}"] = seconds.pop(f"scipy_{method.lower()}_subset") / subset
+        key = f"scipy_{method.lower()}"
+        per_point[key] = seconds.pop(f"{key}_subset") / subset
+        cpu_per_point[key] = cpu.pop(f"{key}_subset") / subset
         vals = scipy_loop(system, points, method, solver.rtol, solver.atol)
         agreement[f"sweep_vs_scipy_{method.lower()}_max_rel"] = float(np.max(np.abs(ours - vals) / np.abs(vals)))
     for k, v in seconds.items():
         per_point[k] = v / npts
+    for k, v in cpu.items():
+        cpu_per_point[k] = v / npts
     if with_dask:
         dsec = dask_timings(system, repeat)
         seconds.update(dsec)
     load_after = os.getloadavg()
 
     fastest = min(BASELINES, key=lambda m: per_point[f"scipy_{m.lower()}"]).lower()
+    fastest_cpu = min(BASELINES, key=lambda m: cpu_per_point[f"scipy_{m.lower()}"]).lower()
     best_sweep = min(v for k, v in seconds.items() if k.startswith("sweep_"))
     ratios = {
         f"per_point_speedup_vs_{b}": per_point[b] / (best_sweep / npts) for b in per_point if b.startswith("scipy")
     }
     g = per_point["sweep_grid101_all_threads"]
-    ratios["grid101_default_per_point_vs_scipy_dop853"] = per_point["scipy_dop853"] / g
     ratios[f"grid101_default_per_point_vs_fastest_scipy_{fastest}"] = per_point[f"scipy_{fastest}"] / g
-    ratios["per_point_speedup_default_threads_vs_scipy_rk45"] = per_point["scipy_rk45"] / per_point["sweep_all_threads"]
+    ratios[f"grid101_default_per_point_vs_fastest_scipy_{fastest_cpu}_cpu"] = (
+        cpu_per_point[f"scipy_{fastest_cpu}"] / cpu_per_point["sweep_grid101_all_threads"]
+    )
+    ratios["grid101_default_per_point_vs_scipy_dop853"] = per_point["scipy_dop853"] / g
+    ratios["default_per_point_vs_scipy_rk45"] = per_point["scipy_rk45"] / per_point["sweep_all_threads"]
     ratios["grid101_over_final_time_cost"] = seconds["sweep_grid101_all_threads"] / seconds["sweep_all_threads"]
+    ratios["grid101_over_final_time_cost_cpu"] = cpu["sweep_grid101_all_threads"] / cpu["sweep_all_threads"]
+    ratios["vm_grid101_over_final_time_cost"] = (
+        seconds["sweep_vm_grid101_all_threads"] / seconds["sweep_vm_all_threads"]
+    )
+    ratios["compiled_vs_vm"] = seconds["sweep_vm_all_threads"] / seconds["sweep_all_threads"]
+    ratios["compiled_vs_vm_cpu"] = cpu["sweep_vm_all_threads"] / cpu["sweep_all_threads"]
     ratios["threads_speedup"] = seconds["sweep_1_thread"] / seconds["sweep_all_threads"]
     ratios["processes_vs_1_thread"] = seconds["sweep_1_thread"] / seconds["sweep_processes"]
     if with_dask:
@@ -206,28 +236,37 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     result = {
         "case": "rigid body, paper case, J[1] x Q[0] = 100 x 100 points, t 0..100 s (t = 100.0, and a 101-point "
         "grid), outputs E[K](100), Var K(100)",
+        "tolerances": {"rtol": solver.rtol, "atol": solver.atol,
+                       "note": "the same for the sweep (its default solver) and every scipy method"},
         "solver": {"rtol": solver.rtol, "atol": solver.atol, "method": solver.method},
+        "rhs_evaluation": res.meta["rhs_evaluation"],
+        "first_sweep_seconds_incl_compile_or_cache_load": first_s,
         "points": npts,
         "repeat": repeat,
         "baseline_subset_points": subset,
         "seconds": seconds,
+        "cpu_seconds": cpu,
         "seconds_per_point": per_point,
+        "cpu_seconds_per_point": cpu_per_point,
         "ratios": ratios,
         "aims": {
-            "grid101_default_under_2_s": seconds["sweep_grid101_all_threads"] < 2.0,
-            "grid101_cost_independent_of_grid (<= 1.15x)": ratios["grid101_over_final_time_cost"] <= 1.15,
-            "grid101_default_40x_vs_dop853": ratios["grid101_default_per_point_vs_scipy_dop853"] >= 40,
+            "(a) grid101_cost_independent_of_grid (<= 1.05x)": ratios["grid101_over_final_time_cost"] <= 1.05,
+            f"(b) grid101_default_40x_vs_fastest_scipy_{fastest}": (
+                ratios[f"grid101_default_per_point_vs_fastest_scipy_{fastest}"] >= 40
+            ),
+            "(c) grid101_default_under_2_s": seconds["sweep_grid101_all_threads"] < 2.0,
             "dask_2_workers_1.6x": (ratios.get("dask_2_vs_1_workers", 0) >= 1.6) if with_dask else None,
         },
         "agreement": {**agreement, "numpy_rhs_vs_system_rhs_max_rel": check_rhs(system)},
         "load_average_before_after": [load_before, load_after],
         "note": "2-core VM shared with other agents' jobs while measuring; compare the ratios, taken in one run",
     }
-    print(f"sweep of {npts} points (E[K](100), Var K(100)), CVODES rtol {solver.rtol:g}; best of {repeat}")
+    print(f"sweep of {npts} points (E[K](100), Var K(100)), CVODES and scipy at rtol {solver.rtol:g}, "
+          f"atol {solver.atol:g}; best of {repeat}; rhs: {res.meta['rhs_evaluation']}")
     for k, v in seconds.items():
-        print(f"  {k:<36}{v:9.3f} s")
+        print(f"  {k:<36}{v:9.3f} s   cpu {cpu.get(k, float('nan')):9.3f} s")
     for k, v in per_point.items():
-        print(f"  per point {k:<32}{v * 1e6:9.1f} us")
+        print(f"  per point {k:<32}{v * 1e6:9.1f} us   cpu {cpu_per_point.get(k, float('nan')) * 1e6:9.1f} us")
     for k, v in ratios.items():
         print(f"  {k:<52}{v:8.2f}x")
     for k, v in result["agreement"].items():

@@ -492,8 +492,14 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
         for r in range(j + 1, n):
             L[r][j] = (A[r, j] - sum((L[r][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
     one = ca.Function("psd_pass", [m], [ok])
-    Mm = ca.MX.sym("M", size, nt)
-    return ca.Function("psd_pass_trajectory", [Mm], [ca.mmin(one.map(nt)(Mm))])
+    if nt > 1000:
+        Mm = ca.MX.sym("M", size, nt)
+        return ca.Function("psd_pass_trajectory", [Mm], [ca.mmin(one.map(nt)(Mm))])
+    # Flat SX up to 1000 times: one call, no per-time call overhead; the product of the 0/1
+    # verdicts is 1 iff every time passes.
+    Ms = ca.SX.sym("M", size, nt)
+    verdicts = one.map(nt)(Ms)
+    return ca.Function("psd_pass_trajectory", [Ms], [ca.mmin(verdicts)])
 
 
 def _psd_failures(C: np.ndarray, atol: float, rtol: float) -> dict[int, tuple[int, float]]:
