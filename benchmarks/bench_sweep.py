@@ -178,6 +178,7 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
             "sweep_grid101_all_threads": lambda: sweep(system, **gkw),
             "sweep_1_thread": lambda: sweep(system, backend=LocalBackend(threads=1), **kw),
             "sweep_processes": lambda: sweep(system, backend=pool, **kw),
+            "sweep_processes_grid101": lambda: sweep(system, backend=pool, **gkw),
             "sweep_vm_all_threads": lambda: sweep(system, **vkw),
             "sweep_vm_grid101_all_threads": lambda: sweep(system, **{**vkw, "t": GRID_101}),
         }
@@ -186,7 +187,8 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
                 lambda m=method: scipy_loop(system, points, m, solver.rtol, solver.atol)
             )
         seconds = interleaved_best(fns, repeat, cpu)
-    cpu.pop("sweep_processes")  # its work is in the pool's processes
+    for k in ("sweep_processes", "sweep_processes_grid101"):
+        cpu.pop(k)  # its work is in the pool's processes
 
     per_point, cpu_per_point = {}, {}
     agreement = {
@@ -231,6 +233,7 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     ratios["compiled_vs_vm_cpu"] = cpu["sweep_vm_all_threads"] / cpu["sweep_all_threads"]
     ratios["threads_speedup"] = seconds["sweep_1_thread"] / seconds["sweep_all_threads"]
     ratios["processes_vs_1_thread"] = seconds["sweep_1_thread"] / seconds["sweep_processes"]
+    ratios["processes_grid101_over_final_time_cost"] = seconds["sweep_processes_grid101"] / seconds["sweep_processes"]
     if with_dask:
         ratios["dask_2_vs_1_workers"] = seconds["dask_1_workers"] / seconds["dask_2_workers"]
     result = {
@@ -255,6 +258,7 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
                 ratios[f"grid101_default_per_point_vs_fastest_scipy_{fastest}"] >= 40
             ),
             "(c) grid101_default_under_2_s": seconds["sweep_grid101_all_threads"] < 2.0,
+            "(c') grid101_process_pool_under_2_s": seconds["sweep_processes_grid101"] < 2.0,
             "dask_2_workers_1.6x": (ratios.get("dask_2_vs_1_workers", 0) >= 1.6) if with_dask else None,
         },
         "agreement": {**agreement, "numpy_rhs_vs_system_rhs_max_rel": check_rhs(system)},
