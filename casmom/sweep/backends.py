@@ -90,8 +90,11 @@ class LocalBackend(Backend):
     ``processes=True`` runs the ``workers`` chunk functions in a pool of worker
     processes (``spawn``: nothing inherited but what is pickled), created at the first
     :meth:`map` and kept until :meth:`close` -- reuse one backend for several sweeps.
-    CasADi's threaded map scales poorly on some machines (measured in
-    ``benchmarks/bench_sweep.py``), separate processes do not share its contention.
+    CasADi's threaded map scales poorly (measured in ``benchmarks/bench_sweep.py``:
+    1.04-1.2x on 2 threads): its CVODES interface reads the process CPU clock twice per
+    right-hand-side call, and each read sums the CPU time of all the process's threads,
+    taking the other running thread's run-queue lock in the kernel; separate processes do
+    not share that contention (1.8x over one thread in the same run).
     """
 
     name = "local"

@@ -35,7 +35,7 @@ from ..checks import (
     not_psd,
     psd_tolerance,
 )
-from ..codegen.compiler import compiled_dae
+from ..codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_dae, load_library
 from ..status import SWEEP_CODES, Status
 from .sensitivity import directional_derivatives, integrator_options
 
@@ -248,6 +248,8 @@ class SweepPlan:
         # again (``trajectory``) for the exact test.
         outs = [y, ca.sum1(ca.sum2(M))]
         psd = _psd_pass(outputs, self.size, len(self.t), self.solver.atol, self.solver.rtol)
+        if psd is not None and self.solver.compiled:
+            psd = _compiled_check(psd)
         trajectory = None
         if psd is not None:
             outs.append(psd(M))
@@ -500,6 +502,22 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
     Ms = ca.SX.sym("M", size, nt)
     verdicts = one.map(nt)(Ms)
     return ca.Function("psd_pass_trajectory", [Ms], [ca.mmin(verdicts)])
+
+
+def _compiled_check(fn: ca.Function) -> ca.Function:
+    """``fn`` (the flat SX PSD test, ~40 instructions a grid time) as compiled C, cached on
+    disk like the right-hand side: about a tenth of its cost in CasADi's virtual machine,
+    the same operations.  ``fn`` itself where it cannot be compiled (it only saves time)."""
+    if not fn.is_a("SXFunction"):
+        return fn
+    name = "casmom_psd_pass"
+    one = ca.Function(name, fn.sx_in(), fn.call(fn.sx_in()))
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg.add(one)
+    try:
+        return load_library(cg.dump(), lambda lib: ca.external(name, str(lib)), stem=name)
+    except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError):
+        return fn
 
 
 def _psd_failures(C: np.ndarray, atol: float, rtol: float) -> dict[int, tuple[int, float]]:
