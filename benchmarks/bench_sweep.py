@@ -38,6 +38,13 @@ Run from the project root::
 
     python benchmarks/bench_sweep.py             # writes benchmarks/results/sweep.json
     python benchmarks/bench_sweep.py --repeat 2 --no-dask
+
+Instructions per point, which the machine's load does not change (valgrind counts the
+user-space instructions inside the mapped sweep call; the kernel's share, such as the
+clock reads, is not counted)::
+
+    valgrind --tool=callgrind --callgrind-out-file=/tmp/cg.out '--toggle-collect=casadi::Map::eval(*' \
+        python benchmarks/bench_sweep.py --only compiled grid101 --points 100   # "I refs" / 100
 """
 
 from __future__ import annotations
@@ -284,10 +291,26 @@ def main(repeat: int = 3, subset: int = 20, with_dask: bool = True) -> dict:
     return result
 
 
+def only(rhs: str, grid: str, points: int) -> None:
+    """One sweep of ``points`` points on one thread (for an instruction count under valgrind)."""
+    system = casmom.MomentSystem(rigid_body(), "gaussian")
+    kw = _kw(system, casmom.Cvodes() if rhs == "vm" else None, n_j=max(1, points // 100))
+    kw["grid"]["Q[0]"] = Q_GRID[: min(points, 100)]
+    if grid == "grid101":
+        kw["t"] = GRID_101
+    res = sweep(system, backend=LocalBackend(threads=1), **kw)
+    print(int(np.prod(res.shape)), "points,", res.meta["rhs_evaluation"])
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs=2, metavar=("RHS", "GRID"), help="one sweep: RHS vm|compiled, GRID final|grid101")
+    ap.add_argument("--points", type=int, default=100, help="points of the --only sweep")
     ap.add_argument("--repeat", type=int, default=3, help="repeats per timing (best is reported)")
     ap.add_argument("--subset", type=int, default=20, help="points of the scipy loop")
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask LocalCluster timings")
     a = ap.parse_args()
-    main(a.repeat, a.subset, not a.no_dask)
+    if a.only:
+        only(*a.only, a.points)
+    else:
+        main(a.repeat, a.subset, not a.no_dask)
