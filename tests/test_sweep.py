@@ -697,6 +697,33 @@ def test_default_solver_falls_back_to_the_virtual_machine_without_a_compiler(rb,
         np.testing.assert_allclose(res["K_var"][i], sol.invariants["K"].var[-1], rtol=1e-12)
 
 
+def test_a_worker_that_cannot_compile_the_default_rhs_uses_the_vm(rb, monkeypatch):
+    # A Dask worker on a machine without a compiler: the driver chose the compiled default,
+    # the worker cannot build it. Second implementation: the same sweep in the VM.
+    import importlib
+
+    from casmom.codegen.compiler import CompilerNotFoundError, find_compiler
+
+    try:
+        find_compiler()
+    except RuntimeError:
+        pytest.skip("no C compiler on this machine: the driver would not choose the compiled default")
+    kernel = importlib.import_module("casmom.sweep.kernel")
+
+    def no_compiler(*args, **kwargs):
+        raise CompilerNotFoundError("no C compiler found (test: worker)")
+
+    monkeypatch.setattr(kernel, "compiled_dae", no_compiler)
+    kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var", "cov"])
+    with pytest.warns(RuntimeWarning, match="virtual machine here .*no C compiler found"):
+        res = sweep(rb, **kw)
+    vm = sweep(rb, solver=Cvodes(), **kw)
+    assert res.success.all()
+    np.testing.assert_allclose(res["K_var"], vm["K_var"], rtol=1e-12)
+    with pytest.raises(CompilerNotFoundError):  # asked for explicitly: not silently replaced
+        sweep(rb, solver=Cvodes(compiled=True), **kw)
+
+
 def test_sensitivities_with_a_compiled_rhs_are_refused_and_the_default_uses_the_vm(rb):
     # Forward/adjoint sensitivities differentiate the right-hand side twice; the compiled
     # library only has first derivatives.

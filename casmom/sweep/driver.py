@@ -197,6 +197,7 @@ def sweep(
             check_noise=bool(swept_params),
             check_cov0=any(a.target == "cov0" for a in axes),
             threads=backend_obj.threads_per_task,
+            compiled_by_default=rhs_info["chosen"] == "default" and rhs_info["compiled"],
         )
         specs = [ChunkSpec(i, s, min(s + chunk, npoints)) for i, s in enumerate(range(0, npoints, chunk))]
         fingerprint = _fingerprint(system, plan, dims, sels, wrt, chunk)

@@ -22,6 +22,7 @@ import contextlib
 import io
 import sys
 import threading
+import warnings
 from dataclasses import dataclass
 
 import casadi as ca
@@ -119,6 +120,7 @@ class SweepPlan:
         check_noise: bool,
         check_cov0: bool,
         threads: int = 1,
+        compiled_by_default: bool = False,
     ):
         self.blobs = dict(blobs)
         self.solver = solver
@@ -134,6 +136,10 @@ class SweepPlan:
         self.check_noise = check_noise
         self.check_cov0 = check_cov0
         self.threads = int(threads)
+        # The compiled right-hand side was the sweep's default choice, not the user's: a worker
+        # that cannot compile it (a Dask worker on a machine without a C compiler) falls back
+        # to CasADi's virtual machine, the same operations, instead of failing its chunks.
+        self.compiled_by_default = bool(compiled_by_default)
         self._init_runtime()
 
     def _init_runtime(self) -> None:
@@ -226,7 +232,8 @@ class SweepPlan:
         noise = ca.Function.deserialize(self.blobs["noise"])
         opts = {**self.solver.options(), **integrator_options(self.sens_mode)}
         F = ca.integrator(
-            "sweep", "cvodes", _dae(rhs, self.solver), float(self.t[0]), [float(v) for v in self.t[1:]], opts
+            "sweep", "cvodes", _dae(rhs, self.solver, self.compiled_by_default), float(self.t[0]),
+            [float(v) for v in self.t[1:]], opts
         )
         n, n_p = self.n, self.n_p
         z = ca.MX.sym("z", n_p + n + n * n)
@@ -439,9 +446,17 @@ def run_chunk(plan: SweepPlan, spec: ChunkSpec) -> dict:
     return plan.run(spec)
 
 
-def _dae(rhs: ca.Function, solver) -> dict:
+def _dae(rhs: ca.Function, solver, fallback: bool = False) -> dict:
+    """The CVODES DAE of ``rhs``: compiled C if ``solver.compiled`` (with ``fallback``, the
+    virtual machine where compiling fails here), else CasADi's virtual machine."""
     if solver.compiled:
-        return compiled_dae(rhs, {})
+        try:
+            return compiled_dae(rhs, {})
+        except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError) as exc:
+            if not fallback:
+                raise
+            warnings.warn(f"sweep worker: the right-hand side runs in CasADi's virtual machine here ({exc})",
+                          RuntimeWarning, stacklevel=2)
     # No ca.cse here: MomentSystem merges the common subexpressions of its right-hand side
     # once at build, so the sweep's integrator evaluates the same instructions as propagate's.
     t, m, p = rhs.sx_in()
