@@ -358,7 +358,14 @@ class SweepPlan:
         alive = alive[np.isfinite(sums[alive])]
         suspect = alive[~(passed[alive] > 0.5)]
         if suspect.size:
-            C = self._cov_trajectories(Z[:, suspect])
+            try:
+                C = self._cov_trajectories(Z[:, suspect])
+            except RuntimeError as exc:  # they integrated once; if not again, say so per point
+                for j in suspect:
+                    status[j] = FAILED
+                    messages[int(j)] = _failure_message(str(exc), self.solver)
+                    Y[j] = np.nan
+                return
             for g, (kt, lam) in _psd_failures(C, self.solver.atol, self.solver.rtol).items():
                 j = int(suspect[g])
                 status[j] = NOT_PSD
@@ -380,6 +387,8 @@ class SweepPlan:
         buf.set_res(0, memoryview(c))
         with _casadi_output_captured() as captured:
             run()
+        if buf.ret():
+            raise RuntimeError(f"integrating again for the covariance trajectories returned status {buf.ret()}")
         captured.replay()
         return c  # symmetric: [column, row] is [row, column]
 
