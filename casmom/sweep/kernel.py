@@ -365,6 +365,8 @@ class SweepPlan:
                     status[j] = FAILED
                     messages[int(j)] = _failure_message(str(exc), self.solver)
                     Y[j] = np.nan
+                    if D is not None:
+                        D[j] = np.nan
                 return
             for g, (kt, lam) in _psd_failures(C, self.solver.atol, self.solver.rtol).items():
                 j = int(suspect[g])
