@@ -291,49 +291,71 @@ def rows_montecarlo(d: dict) -> list[dict]:
 
 
 def rows_sweep(d: dict) -> list[dict]:
+    """Issue 14's sweep: 10^4 (J, Q) points, K.mean/K.var at the end, ``t`` a 101-point grid,
+    default backend (the aims are on that grid), against a Python loop over the fastest scipy
+    method (timed on a subset of the points, per point); the same with ``t = 100.0``; the
+    grid's cost against it; the best variant; Dask."""
     pp = d["seconds_per_point"]
+    cpu = d.get("cpu_seconds_per_point", {})
     sweeps = {k: v for k, v in pp.items() if k.startswith("sweep_")}
     best = min(sweeps, key=sweeps.get)
     n = d["points"]
     fast, base_pp = _fastest(pp, "scipy_")
-    base = (f"Python loop over the fastest scipy solve_ivp ({fast[len('scipy_'):].upper()}), "
-            f"{d['baseline_subset_points']} points")
+    name = fast[len("scipy_"):].upper()
+    base = f"Python loop over the fastest scipy solve_ivp ({name}), {d['baseline_subset_points']} points"
+    grid = "sweep_grid101_all_threads" if "sweep_grid101_all_threads" in pp else "sweep_all_threads"
+    where = "t a 101-point grid" if grid != "sweep_all_threads" else "t = 100.0"
+    cpu_note = ""
+    if grid in cpu and fast in cpu:
+        cpu_note = f"CPU-time ratio {cpu[fast] / cpu[grid]:.3g}x"
     out = [
         _row(
-            f"casmom.sweep, {n} points, K.mean/K.var at t = 100, default backend, per point",
+            f"casmom.sweep, {n} points, K.mean/K.var at the end, {where}, default backend, per point",
             base,
-            pp["sweep_all_threads"],
+            pp[grid],
             base_pp,
             unit="s/point",
+            note=cpu_note,
             aim=("ratio>=", 40.0),
         ),
         _row(
-            f"casmom.sweep, the whole {n}-point sweep, default backend",
-            f"{n} x the per-point time of the loop over the fastest scipy solve_ivp ({fast[len('scipy_'):].upper()})",
-            pp["sweep_all_threads"] * n,
+            f"casmom.sweep, the whole {n}-point sweep ({where}), default backend",
+            f"{n} x the per-point time of the loop over the fastest scipy solve_ivp ({name})",
+            pp[grid] * n,
             base_pp * n,
             aim=("casmom<=", 2.0),
         ),
-        _row(
-            f"casmom.sweep, {n} points, best variant ({best[len('sweep_') :]}), per point",
-            base,
-            sweeps[best],
-            base_pp,
-            unit="s/point",
-        ),
     ]
-    if "sweep_grid101_all_threads" in pp:
+    if grid != "sweep_all_threads":
         out.append(
             _row(
-                "the same default sweep with t a 101-point grid (outputs still at the end)",
+                "the same default sweep with t = 100.0, per point",
+                base,
+                pp["sweep_all_threads"],
+                base_pp,
+                unit="s/point",
+            )
+        )
+        out.append(
+            _row(
+                "the default sweep with t a 101-point grid (outputs still at the end)",
                 "the same sweep with t = 100.0",
-                pp["sweep_grid101_all_threads"],
+                pp[grid],
                 pp["sweep_all_threads"],
                 unit="s/point",
                 note="independent of the grid: ratio 1 within the run's noise",
                 aim=("ratio>=", 0.9, "cost independent of the grid, within 10 %"),
             )
         )
+    out.append(
+        _row(
+            f"casmom.sweep, {n} points, best variant ({best[len('sweep_') :]}), per point",
+            base,
+            sweeps[best],
+            base_pp,
+            unit="s/point",
+        )
+    )
     sec = d["seconds"]
     if "dask_2_workers" in sec:
         out.append(
