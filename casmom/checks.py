@@ -12,6 +12,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .algebra.linalg import all_positive, ldl_pivots
+
 __all__ = [
     "MemoryBudgetError",
     "check_time_grid",
@@ -159,9 +161,10 @@ def all_positive_definite(a: np.ndarray) -> bool:
 
     Notes
     -----
-    A Cholesky factorization vectorized over the stack ($n^3/6$ array operations of length
-    $n_t$), which for the small $n$ of moment systems beats $n_t$ separate LAPACK calls
-    several times over; for $n > 6$ it calls `numpy.linalg.cholesky` on the stack.
+    Every LDL^T pivot positive (:func:`casmom.algebra.linalg.ldl_pivots`, Sylvester's
+    criterion), vectorized over the stack ($n^3/6$ array operations of length $n_t$), which
+    for the small $n$ of moment systems beats $n_t$ separate LAPACK calls several times over;
+    for $n > 6$ it calls `numpy.linalg.cholesky` on the stack.
     """
     nt, n, _ = a.shape
     if n > 6:
@@ -170,15 +173,9 @@ def all_positive_definite(a: np.ndarray) -> bool:
             return True
         except np.linalg.LinAlgError:
             return False
-    L = np.zeros_like(a)
-    for j in range(n):
-        d = a[:, j, j] - np.einsum("tk,tk->t", L[:, j, :j], L[:, j, :j])
-        if not np.all(d > 0):
-            return False
-        L[:, j, j] = np.sqrt(d)
-        for i in range(j + 1, n):
-            L[:, i, j] = (a[:, i, j] - np.einsum("tk,tk->t", L[:, i, :j], L[:, j, :j])) / L[:, j, j]
-    return True
+    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: fails "> 0"
+        pivots = ldl_pivots([[a[:, i, j] for j in range(i + 1)] for i in range(n)], n)
+        return bool(all_positive(pivots, np.logical_and, True).all())
 
 
 def psd_tolerance(scale: np.ndarray, atol: float, rtol: float) -> np.ndarray:

@@ -32,6 +32,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .algebra.linalg import all_positive, ldl_pivots
 from .checks import (
     PSD_EPS_FACTOR,
     SYMMETRY_RTOL,
@@ -181,46 +182,11 @@ _CASADI_CALL = threading.RLock()
 PSD_MAX_N = 8
 
 
-# -- one LDL^T for every positive-definiteness test -------------------------------------------
-def _ldl_pivots(a, N: int) -> list:
-    r"""The pivots $d_j$ of $A = L D L^T$ ($L$ unit lower triangular, no pivoting) of the
-    symmetric $N \times N$ matrix whose lower entries are ``a[i][j]`` ($i \ge j$):
-    $d_j = a_{jj} - \sum_{k<j} L_{jk} u_{jk}$, $u_{ij} = a_{ij} - \sum_{k<j} L_{ik} u_{jk}$,
-    $L_{ij} = u_{ij} / d_j$.  $A$ is positive definite iff every $d_j > 0$ ($d_j = \det A_j /
-    \det A_{j-1}$, Sylvester); a zero or NaN pivot makes the later ones NaN, which fail
-    ``> 0`` too.  Works entrywise on anything with ``+ - * /``: numpy rows (one matrix per
-    element), CasADi MX rows (one matrix per output time, vectorized inside the solve's
-    Function) or SX scalars."""
-    u: dict = {}
-    low: dict = {}
-    d = []
-    for j in range(N):
-        dj = a[j][j]
-        for k in range(j):
-            dj = dj - low[j, k] * u[j, k]
-        d.append(dj)
-        for i in range(j + 1, N):
-            uij = a[i][j]
-            for k in range(j):
-                uij = uij - low[i, k] * u[j, k]
-            u[i, j] = uij
-            low[i, j] = uij / dj
-    return d
-
-
-def _all_positive(pivots, logic_and, start):
-    """The elementwise AND of ``pivot > 0`` over ``pivots``, from ``start`` (1 or True)."""
-    ok = start
-    for d in pivots:
-        ok = logic_and(ok, d > 0)
-    return ok
-
-
 # -- symbolic checks (SX), evaluated inside the one CasADi call of a solve --------------------
 def _positive_definite(S: ca.SX) -> ca.SX:
     """1 where the symmetric ``S`` is positive definite (every LDL^T pivot > 0), else 0."""
     n = S.shape[0]
-    return _all_positive(_ldl_pivots([[S[i, j] for j in range(i + 1)] for i in range(n)], n), ca.logic_and, ca.SX(1))
+    return all_positive(ldl_pivots([[S[i, j] for j in range(i + 1)] for i in range(n)], n), ca.logic_and, ca.SX(1))
 
 
 def _finite(v: ca.SX) -> ca.SX:
@@ -314,8 +280,8 @@ def _realizable_rows(M: np.ndarray, index: np.ndarray, atol: float, rtol: float)
     (:func:`_realizable_mx`); this one serves the slow paths and the tests."""
     N = index.shape[0]
     with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: caught by "> 0"
-        pivots = _ldl_pivots(_realizability_entries(M, index, atol, rtol, np.maximum), N)
-        ok = _all_positive(pivots, np.logical_and, np.ones(M.shape[1], dtype=bool))
+        pivots = ldl_pivots(_realizability_entries(M, index, atol, rtol, np.maximum), N)
+        ok = all_positive(pivots, np.logical_and, np.ones(M.shape[1], dtype=bool))
     return ok & np.isfinite(M).all(axis=0)
 
 
@@ -327,7 +293,7 @@ def _realizable_mx(M: ca.MX, index: np.ndarray, atol: float, rtol: float) -> ca.
     half of :func:`_realizable_rows`, is the caller's (:meth:`_Plan.__call__`: one numpy
     pass over ``M``, 10x cheaper than the same test written per output in CasADi)."""
     N = index.shape[0]
-    return _all_positive(_ldl_pivots(_realizability_entries(M, index, atol, rtol, ca.fmax), N), ca.logic_and, 1)
+    return all_positive(ldl_pivots(_realizability_entries(M, index, atol, rtol, ca.fmax), N), ca.logic_and, 1)
 
 
 def _psd_columns(M, n: int, cov_index: np.ndarray):
@@ -335,7 +301,7 @@ def _psd_columns(M, n: int, cov_index: np.ndarray):
     positive definite (every LDL^T pivot > 0; NaN fails), else 0: the test of
     :func:`_psd_fast`."""
     a = [[M[int(cov_index[i, j]), :] for j in range(i + 1)] for i in range(n)]
-    return _all_positive(_ldl_pivots(a, n), ca.logic_and, 1)
+    return all_positive(ldl_pivots(a, n), ca.logic_and, 1)
 
 
 def _psd_mx(M: ca.MX, n: int, cov_index: np.ndarray) -> ca.MX:
@@ -544,7 +510,7 @@ class _Plan:
 
 def _psd_fast(M: np.ndarray, n: int, cov_index: np.ndarray) -> bool:
     """True when every covariance of the trajectory ``M (size, nt)`` is positive definite: an
-    elementwise LDL^T factorization on the packed rows (:func:`_ldl_pivots`: about n^3/6 array
+    elementwise LDL^T factorization on the packed rows (:func:`casmom.algebra.linalg.ldl_pivots`: about n^3/6 array
     operations of length nt, no matrices built; every pivot ``d_j > 0``).  Sufficient for
     :func:`casmom.checks.first_not_psd` to pass (it only adds a tolerance); False means
     "check exactly" (a singular or indefinite covariance, a NaN, or n > 8).  The solve runs it
@@ -553,7 +519,7 @@ def _psd_fast(M: np.ndarray, n: int, cov_index: np.ndarray) -> bool:
         return False
     a = [[M[cov_index[i, j]] for j in range(i + 1)] for i in range(n)]
     with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: fails "> 0"
-        return bool(_all_positive(_ldl_pivots(a, n), np.logical_and, True).all())
+        return bool(all_positive(ldl_pivots(a, n), np.logical_and, True).all())
 
 
 def _plan(system: MomentSystem, t: np.ndarray, key: bytes, solver: Cvodes) -> _Plan:

@@ -1,11 +1,13 @@
-"""Symbolic linear algebra on CasADi SX: the Cholesky factor used by the sigma-point
-rules (of the tracked covariance) and by the Monte Carlo (of a diffusion matrix given as ``D``)."""
+"""Linear algebra for the moment systems: the symbolic Cholesky factor used by the
+sigma-point rules (of the tracked covariance) and by the Monte Carlo (of a diffusion matrix
+given as ``D``), and the one LDL^T pivot recursion behind every positive-definiteness test
+(numpy stacks, CasADi MX trajectories, SX expressions)."""
 
 from __future__ import annotations
 
 import casadi as ca
 
-__all__ = ["PIVOT_RTOL", "cholesky_sx"]
+__all__ = ["PIVOT_RTOL", "all_positive", "cholesky_sx", "ldl_pivots"]
 
 #: A Cholesky pivot with ``|d_j| <= PIVOT_RTOL |S_jj|`` is a direction of zero variance.
 PIVOT_RTOL = 1e-10
@@ -49,3 +51,46 @@ def cholesky_sx(S: ca.SX, *, rtol: float = PIVOT_RTOL) -> ca.SX:
                 acc = acc - L[i, k] * L[j, k]
             L[i, j] = ca.if_else(ljj > 0, acc / ljj, 0)
     return L
+
+
+def ldl_pivots(a, N: int) -> list:
+    r"""The pivots $d_j$ of $A = L D L^\top$ ($L$ unit lower triangular, no pivoting) of the
+    symmetric $N \times N$ matrix whose lower entries are ``a[i][j]`` ($i \ge j$).
+
+    $$
+    d_j = a_{jj} - \sum_{k<j} L_{jk} u_{jk}, \qquad
+    u_{ij} = a_{ij} - \sum_{k<j} L_{ik} u_{jk}, \qquad L_{ij} = u_{ij} / d_j \quad (i > j).
+    $$
+
+    $A$ is positive definite iff every $d_j > 0$ ($d_j = \det A_j / \det A_{j-1}$, Sylvester's
+    criterion); a zero or NaN pivot makes the later ones NaN (or infinite), which fail
+    ``> 0`` too, so no pivoting or guard is needed for the test.  No square roots: the same
+    test as a Cholesky factorization in $N^3/6$ multiply-adds.  Works entrywise on anything
+    with ``+ - * /``: numpy arrays (one matrix per element: a stack's ``a[:, i, j]``, or the
+    rows of a packed trajectory), CasADi MX rows (one matrix per output time, each operation
+    one C loop) or SX scalars.
+    """
+    u: dict = {}
+    low: dict = {}
+    d = []
+    for j in range(N):
+        dj = a[j][j]
+        for k in range(j):
+            dj = dj - low[j, k] * u[j, k]
+        d.append(dj)
+        for i in range(j + 1, N):
+            uij = a[i][j]
+            for k in range(j):
+                uij = uij - low[i, k] * u[j, k]
+            u[i, j] = uij
+            low[i, j] = uij / dj
+    return d
+
+
+def all_positive(pivots, logic_and, start):
+    """The elementwise AND of ``pivot > 0`` over ``pivots`` (:func:`ldl_pivots`), from
+    ``start`` (``1``/``True``): ``logic_and`` is ``numpy.logical_and`` or ``casadi.logic_and``."""
+    ok = start
+    for d in pivots:
+        ok = logic_and(ok, d > 0)
+    return ok

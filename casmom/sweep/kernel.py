@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..algebra.linalg import all_positive, ldl_pivots
 from ..checks import (
     all_positive_definite,
     check_covariance,
@@ -496,7 +497,8 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
     test of :func:`casmom.checks.first_not_psd` -- ``S + \tau/2 I`` positive definite, with
     :math:`\tau` = :func:`casmom.checks.psd_tolerance` of ``|tr S|`` -- else 0 (also for NaN).
 
-    The same Cholesky recursion as :func:`casmom.checks.all_positive_definite`, symbolic
+    The LDL^T pivot test of :func:`casmom.algebra.linalg.ldl_pivots` (the one behind
+    :func:`casmom.checks.all_positive_definite` and propagate's per-output test), symbolic
     (``n^3/6`` operations a time), evaluated inside the mapped sweep call.  It only sorts
     out the points whose trajectories need the exact test: rounding can only flip it where
     ``S + tau/2 I`` is within rounding of singular, i.e. where the smallest eigenvalue is
@@ -511,14 +513,7 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
     n = S.shape[0]
     tol = 100 * atol + 1e3 * rtol * ca.fmax(ca.fabs(ca.trace(S)), 1e-300)
     A = S + 0.5 * tol * ca.SX.eye(n)
-    L = [[None] * n for _ in range(n)]
-    ok = ca.SX(1)
-    for j in range(n):
-        d = A[j, j] - sum((L[j][k] ** 2 for k in range(j)), ca.SX(0))
-        ok = ok * (d > 0)
-        L[j][j] = ca.sqrt(ca.fmax(d, 1e-300))
-        for r in range(j + 1, n):
-            L[r][j] = (A[r, j] - sum((L[r][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    ok = all_positive(ldl_pivots([[A[i, j] for j in range(i + 1)] for i in range(n)], n), ca.logic_and, ca.SX(1))
     one = ca.Function("psd_pass", [m], [ok])
     if nt > 1000:
         Mm = ca.MX.sym("M", size, nt)
