@@ -946,16 +946,19 @@ def _worst_relative_variance(t, series) -> tuple[float, str]:
     non-finite variance or error skipped), and where it is reached.  The larger of the two
     variances is the denominator: the truth is unknown, and a closure whose variance collapses
     (far too small) must not turn a 100 % error into a 2000 % estimate."""
-    best, where = 0.0, "no variance"
-    for label, (v, vr, e) in series.items():
-        den = np.fmax(np.abs(v), np.abs(vr))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.where((den > 0) & np.isfinite(e), e / den, np.nan)
-        if np.isfinite(rel).any():
-            k = int(np.nanargmax(rel))
-            if rel[k] > best:
-                best, where = float(rel[k]), f"{label} at t = {t[k]:g}"
-    return best, where
+    if not series:
+        return 0.0, "no variance"
+    labels = list(series)
+    # one (series, time) array and one argmax: the first maximum in series order, as a loop
+    # over the series would find it, in a tenth of the numpy calls
+    V, VR, E = (np.array([x[k] for x in series.values()], dtype=float) for k in range(3))
+    den = np.fmax(np.abs(V), np.abs(VR))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where((den > 0) & np.isfinite(E), E / den, -np.inf)
+    i, k = divmod(int(np.argmax(rel)), rel.shape[1])
+    if not rel[i, k] > 0:
+        return 0.0, "no variance"
+    return float(rel[i, k]), f"{labels[i]} at t = {t[k]:g}"
 
 
 # -- failures --------------------------------------------------------------------------------

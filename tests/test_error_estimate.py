@@ -187,3 +187,38 @@ def test_refinement_system_is_built_once_per_system(rb):
     first = rb.cache.refinement["system"]
     casmom.propagate(rb, np.linspace(0, 2, 5), params={"J": [1.0, 2.0, 3.0]}, **kw)
     assert rb.cache.refinement["system"] is first and first.closure == CumulantClosure(4)
+
+
+def test_worst_relative_variance_is_the_first_largest_over_series_and_times():
+    """Second implementation: the vectorized worst relative variance error against a plain
+    loop over the series (first series, then first time, wins a tie; NaN errors, zero
+    variances and infinite entries skipped; nothing left gives (0, 'no variance'))."""
+    import importlib
+
+    pm = importlib.import_module("casmom.propagate")
+    t = np.linspace(0.0, 9.0, 10)
+
+    def loop(series):
+        best, where = 0.0, "no variance"
+        for label, (v, vr, e) in series.items():
+            for k in range(len(t)):
+                den = max(abs(v[k]), abs(vr[k]))
+                if den > 0 and np.isfinite(e[k]) and e[k] / den > best:
+                    best, where = e[k] / den, f"{label} at t = {t[k]:g}"
+        return best, where
+
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        series = {}
+        for name in ("Var x", "Var y", "Var U"):
+            v, vr, e = rng.uniform(0, 2, (3, len(t)))
+            e[rng.integers(0, len(t), 2)] = np.nan
+            v[rng.integers(0, len(t))] = vr[rng.integers(0, len(t))] = 0.0
+            if trial % 5 == 0:
+                e[:] = np.round(e, 1)  # ties
+            series[name] = (v, vr, e)
+        got, want = pm._worst_relative_variance(t, series), loop(series)
+        assert got[1] == want[1] and got[0] == pytest.approx(want[0], rel=1e-15)
+    nothing = {"Var x": (np.zeros(10), np.zeros(10), np.full(10, np.nan))}
+    assert pm._worst_relative_variance(t, nothing) == (0.0, "no variance")
+    assert pm._worst_relative_variance(t, {}) == (0.0, "no variance")
