@@ -38,9 +38,17 @@ def polynomial_degrees(expr: ca.SX, x: ca.SX) -> list[int | None]:
     need; a structurally zero entry has degree 0. Each slot of the instruction list
     (`casmom.algebra.sxgraph`) carries `(degree, constant value or None)`; the
     constant is known only for literal constants, which is what an integer power needs.
+
+    The subexpressions free of `x` have degree 0 whatever they compute, so they are replaced
+    by placeholder symbols first (`casadi.extract_parametric`) and the walk, in Python, visits
+    only the part of the graph that involves `x` (for the Ornstein-Uhlenbeck covariance
+    integrands, the $2n^3$ instructions of a symbolic $B Q B^\top$ are skipped).
     """
     expr = ca.SX(expr)
     others = [s for s in ca.symvar(expr) if not ca.depends_on(s, x)]
+    if others:
+        expr, holders, _ = ca.extract_parametric(expr, ca.vertcat(*others))
+        others += holders
     fun = sx_function("deg", [x, ca.vertcat(*others) if others else ca.SX(0, 1)], [expr])
     out = evaluate(
         fun,
