@@ -1,27 +1,44 @@
 """How cost grows: build and solve time against problem size, output times and sweep points.
 
-    python benchmarks/bench_scaling.py [--budget 600] [--case-timeout 120] [--memory-gib 8] [--quick]
+    python benchmarks/bench_scaling.py [--budget 660] [--case-timeout 120] [--memory-gib 8] [--quick]
+    python benchmarks/bench_scaling.py --profile ornstein-uhlenbeck:32:gaussian   # cProfile of one build
 
 Parts (each figure the best of ``--repeat`` runs unless said; times in seconds)
     size     ``make_system(sde, closure)`` (build), the first ``propagate`` (integrator
-             creation included) and a repeated one (solve), t = 0..10 with 101 outputs,
-             for the closures ``gaussian``, ``cumulant:3``, ``cumulant:4`` on
-             Ornstein-Uhlenbeck (``casmom.models.ornstein_uhlenbeck``, A = -I, n = 2..32) and
-             a Lorenz-96-type system (quadratic advection, damping, additive noise, n = 4..40).
+             creation included) and a repeated one (solve), t = 0..10 with 101 outputs, each
+             with ``error_estimate=False`` (the estimate would build and solve the refinement,
+             ``cumulant:4`` for a Gaussian closure of Lorenz-96, ``cumulant:K+1`` for
+             ``cumulant:K``: another closure's cost, not this one's; OU is exact, no refinement),
+             for the closures ``gaussian``, ``cumulant:3``, ``cumulant:4`` and ``mixture``
+             on Ornstein-Uhlenbeck (``casmom.models.ornstein_uhlenbeck``, A = -I, n = 2..32)
+             and a Lorenz-96-type system (quadratic advection, damping, additive noise,
+             n = 4..40). ``mixture`` is ``casmom.Mixture()`` with its defaults (component rule
+             ``fifth``, unused here: both models are polynomial, so every component equation
+             is the exact Isserlis series; ``max_components=64``, ``threshold=0.05``,
+             ``split=3``, ``test='curvature'``, ``check_every=1``: a test at each of the 100
+             output intervals). On the linear OU model the curvature index is zero, so the
+             mixture never splits (one component: the Gaussian system plus the tests); on
+             Lorenz-96 the defaults split up to the 64-component cap, so its series is the
+             split-forcing one (components recorded per size). A mixture's build is the
+             component system's (the same as ``gaussian`` for these models); its solve is
+             the components' CVODES calls, one per output interval, plus the flow-probe tests.
              Each (closure, model) series runs in its own process under an address-space
              limit of ``--memory-gib`` and stops at the first size that fails, exceeds
              ``--case-timeout`` or is predicted to (from the growth of the last two sizes).
              Recorded per case: moment equations (``system.size``), CasADi instructions of
              the right-hand side (the cost of one evaluation) and build time per instruction
              (constant if the build does work proportional to the equations it emits).
-    outputs  ``propagate`` of the paper's rigid body (Gaussian closure, prebuilt system)
-             against the number of output times on t = 0..100: 10 .. 10^5.
+    outputs  ``propagate`` of the paper's rigid body (Gaussian closure, prebuilt system,
+             ``error_estimate=False``) against the number of output times on t = 0..100:
+             10 .. 10^5.
     sweep    ``casmom.sweep`` of the rigid body over (J[1], Q[0]) points, outputs K.mean and
-             K.var at t = 100: 10^2 .. 10^5 points (default backend).
+             K.var at t = 100: 10^2 .. 10^5 points (default backend), stopped before a size
+             predicted to pass the total budget.
 Fitted exponents: least squares slope of log(time) against log(size) (size = n, the number
 of moment equations, output times or points) over every measured point of a series.
 
-``mixture`` is not benchmarked: ``casmom/mixture`` does not exist on this branch.
+``--profile MODEL:N:CLOSURE`` prints the cProfile top entries of one build (and the share of
+``casadi.cse``) instead of running the benchmark; nothing is written.
 
 Writes ``benchmarks/results/scaling.json``.
 """
@@ -45,7 +62,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, timeit_best, write_result  # noqa: E402
 
-CLOSURES = ("gaussian", "cumulant:3", "cumulant:4")
+CLOSURES = ("gaussian", "cumulant:3", "cumulant:4", "mixture")
+#: what the JSON and the docs say about the mixture series (see the module docstring)
+MIXTURE_NOTE = (
+    "casmom.Mixture() defaults (max_components=64, threshold=0.05, split=3, test='curvature', check_every=1; "
+    "the component rule is unused: both models are polynomial, so each component is the exact Isserlis "
+    "Gaussian system). OU is linear: the curvature index is 0, the mixture never splits, one component "
+    "(its curve is the Gaussian system plus 100 tests). Lorenz-96: the defaults split up to the 64-component "
+    "cap (the split-forcing series; components per size in the rows)"
+)
 SIZES = {"ornstein-uhlenbeck": (2, 4, 8, 16, 32), "lorenz96": (4, 6, 8, 12, 16, 20, 24, 32, 40)}
 QUICK_SIZES = {"ornstein-uhlenbeck": (2, 4, 8), "lorenz96": (4, 6, 8)}
 
@@ -109,14 +134,23 @@ def series_child(closure: str, name: str, sizes: list[int], case_timeout: float,
         system = make_system(sde, closure)
         build = time.perf_counter() - t0
         t0 = time.perf_counter()
-        casmom.propagate(system, t, mean0=mean0, cov0=cov0)
+        sol = casmom.propagate(system, t, mean0=mean0, cov0=cov0, error_estimate=False)
         first = time.perf_counter() - t0
-        solve = timeit_best(lambda s=system, m=mean0, c=cov0: casmom.propagate(s, t, mean0=m, cov0=c), repeat)
+        # a solve over 5 s is timed once more only (the repeats would eat the series' budget)
+        solve = timeit_best(
+            lambda s=system, m=mean0, c=cov0: casmom.propagate(s, t, mean0=m, cov0=c, error_estimate=False),
+            repeat if first < 5.0 else 1,
+        )
         row = {
             "n": n, "equations": int(system.size), "rhs_instructions": int(system.rhs.n_instructions()),
             "build_s": build, "first_solve_s": first, "solve_s": solve, "total_s": build + first,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "status": str(sol.status),
         }
+        mix = sol.meta.get("mixture")
+        if mix is not None:
+            row.update(components=int(mix["components"]), max_components_reached=int(mix["max_components_reached"]),
+                       splits=int(mix["splits"]), largest_index=float(mix["largest_index"]))
         row["build_us_per_instruction"] = 1e6 * build / max(row["rhs_instructions"], 1)
         done.append(row)
         print(json.dumps(row), flush=True)
@@ -149,9 +183,10 @@ def run_series(closure: str, name: str, sizes, case_timeout: float, memory_gib: 
             stop = f"n = {rec['n']}: {rec['skipped']}"
             return
         rows.append(rec)
+        comps = f"  components {rec['components']} (splits {rec['splits']})" if "components" in rec else ""
         print(f"   {closure:11s} {name:18s} n={rec['n']:3d} eq={rec['equations']:6d} "
               f"build {rec['build_s']:8.3f} s  first solve {rec['first_solve_s']:8.3f} s  "
-              f"solve {rec['solve_s']:8.4f} s", flush=True)
+              f"solve {rec['solve_s']:8.4f} s{comps}", flush=True)
 
     while True:
         try:
@@ -196,6 +231,32 @@ def run_series(closure: str, name: str, sizes, case_timeout: float, memory_gib: 
     return out
 
 
+def profile_build(name: str, n: int, closure: str, top: int = 12) -> None:
+    """cProfile of ``make_system`` for one case: the top entries by cumulative and by own time,
+    and the time in ``casadi.cse`` (the right-hand side's common subexpressions, merged once)."""
+    import cProfile
+    import pstats
+    import warnings
+
+    from casmom.moments import make_system
+
+    warnings.simplefilter("ignore")
+    sde, _ = model(name, n)
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    system = make_system(sde, closure)
+    prof.disable()
+    wall = time.perf_counter() - t0
+    print(f"{closure} {name} n = {n}: build {wall:.3f} s, {system.size} equations, "
+          f"{system.rhs.n_instructions()} instructions")
+    stats = pstats.Stats(prof)
+    cse = sum(v[3] for k, v in stats.stats.items() if k[2] == "<built-in method casadi._casadi.cse>")
+    print(f"casadi.cse: {cse:.3f} s ({100 * cse / wall:.0f} % of the build)")
+    stats.sort_stats("cumulative").print_stats(top)
+    stats.sort_stats("tottime").print_stats(top)
+
+
 # -- output times and sweep points ------------------------------------------------------------
 def outputs_part(counts, repeat: int) -> dict:
     import casmom
@@ -207,12 +268,14 @@ def outputs_part(counts, repeat: int) -> dict:
     for nt in counts:
         t = np.linspace(0.0, 100.0, nt)
         t0 = time.perf_counter()
-        casmom.propagate(system, t, mean0=case.mean0, cov0=case.cov0)
+        casmom.propagate(system, t, mean0=case.mean0, cov0=case.cov0, error_estimate=False)
         first = time.perf_counter() - t0
-        solve = timeit_best(lambda t=t: casmom.propagate(system, t, mean0=case.mean0, cov0=case.cov0), repeat)
+        solve = timeit_best(
+            lambda t=t: casmom.propagate(system, t, mean0=case.mean0, cov0=case.cov0, error_estimate=False), repeat
+        )
         rows.append({"outputs": nt, "first_solve_s": first, "solve_s": solve})
         print(f"   outputs {nt:7d}: first solve {first:8.4f} s  solve {solve:8.4f} s", flush=True)
-    return {"model": "rigid-body, gaussian", "rows": rows,
+    return {"model": "rigid-body, gaussian", "error_estimate": False, "rows": rows,
             "exponents": {"solve_vs_outputs": fit_exponent(counts, [r["solve_s"] for r in rows]),
                           "solve_vs_outputs_upper_half": fit_exponent(counts[len(counts) // 2:],
                                                                       [r["solve_s"] for r in rows][len(counts) // 2:])}}
@@ -236,7 +299,7 @@ def sweep_part(counts, deadline: float) -> dict:
         res = casmom.sweep(system, **kw)
         sec = time.perf_counter() - t0
         got = int(np.prod([len(v) for v in grid.values()]))
-        ok = int(np.sum(np.asarray(res.status) == 0)) if hasattr(res, "status") else got
+        ok = int(np.sum(res.success))
         rows.append({"points": got, "seconds": sec, "seconds_per_point": sec / got, "ok_points": ok})
         print(f"   sweep {got:7d} points: {sec:8.3f} s ({1e6 * sec / got:7.1f} us/point)", flush=True)
     return {"model": "rigid-body, gaussian", "rows": rows, "stopped": stop,
@@ -249,12 +312,19 @@ def main() -> None:
         series_child(closure, name, [int(v) for v in sizes.split(",")], float(timeout), int(repeat))
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=float, default=600.0, help="seconds for the whole benchmark (default 600)")
+    ap.add_argument("--budget", type=float, default=660.0,
+                    help="seconds for the whole benchmark (default 660: within 12 minutes in all)")
     ap.add_argument("--case-timeout", type=float, default=120.0, help="seconds per size case (default 120)")
     ap.add_argument("--memory-gib", type=float, default=8.0, help="address-space limit per series (default 8)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
+    ap.add_argument("--profile", metavar="MODEL:N:CLOSURE", default=None,
+                    help="print the cProfile of one build (e.g. ornstein-uhlenbeck:32:gaussian) and exit")
     args = ap.parse_args()
+    if args.profile:
+        name, n, closure = args.profile.split(":", 2)
+        profile_build(name, int(n), closure)
+        return
     t_start = time.monotonic()
     deadline = t_start + args.budget
     sizes = QUICK_SIZES if args.quick else SIZES
@@ -292,8 +362,9 @@ def main() -> None:
     path = write_result("scaling", {
         "size": series, "outputs": outputs, "sweep": sweeps,
         "settings": {"budget_s": args.budget, "case_timeout_s": args.case_timeout, "memory_gib": args.memory_gib,
-                     "repeat": args.repeat, "quick": args.quick, "solve_grid": "t = 0..10, 101 outputs",
-                     "mixture": "not benchmarked: casmom/mixture does not exist on this branch"},
+                     "repeat": args.repeat, "quick": args.quick,
+                     "solve_grid": "t = 0..10, 101 outputs, error_estimate=False",
+                     "mixture": MIXTURE_NOTE},
         "wall_s": time.monotonic() - t_start,
         "machine": {**machine_info(), "load_average": list(os.getloadavg())},
     })
