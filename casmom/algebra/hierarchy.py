@@ -66,6 +66,9 @@ __all__ = [
     "poly_mul",
     "poly_add",
     "monomial_label",
+    "sx_add",
+    "sx_mul",
+    "sx_sub",
 ]
 
 MultiIndex = tuple[int, ...]
@@ -181,6 +184,43 @@ def _is_zero(v) -> bool:
     return isinstance(v, ca.SX) and v.is_zero()
 
 
+# Scalar arithmetic on SX from Python: CasADi's overloaded ``*`` and ``+`` cost 12-27 us a call
+# (SWIG's overload dispatch), ``SX.binary`` 2-4 us for the same node (the same simplifications
+# apply: ``SXElem::binary`` either way).  The hierarchy and the polynomial products make one
+# call per term, so every term of every cumulant build goes through these two.
+_OP_MUL, _OP_ADD, _OP_SUB = ca.OP_MUL, ca.OP_ADD, ca.OP_SUB
+
+
+def _as_sx(v):
+    return v if type(v) is ca.SX else ca.SX(v)
+
+
+def sx_mul(a, b):
+    """``a * b`` for scalars (SX or numbers): one ``SX.binary`` node when either is SX."""
+    if type(a) is ca.SX or type(b) is ca.SX:
+        return ca.SX.binary(_OP_MUL, _as_sx(a), _as_sx(b))
+    return a * b
+
+
+def sx_add(a, b):
+    """``a + b`` for scalars (SX or numbers): one ``SX.binary`` node when either is SX."""
+    if type(a) is ca.SX or type(b) is ca.SX:
+        return ca.SX.binary(_OP_ADD, _as_sx(a), _as_sx(b))
+    return a + b
+
+
+def sx_sub(a, b):
+    """``a - b`` for scalars (SX or numbers): one ``SX.binary`` node when either is SX."""
+    if type(a) is ca.SX or type(b) is ca.SX:
+        return ca.SX.binary(_OP_SUB, _as_sx(a), _as_sx(b))
+    return a - b
+
+
+def _term(coef: int, k, m):
+    """``coef * k * m`` (no multiplication by a unit coefficient)."""
+    return sx_mul(k, m) if coef == 1 else sx_mul(sx_mul(coef, k), m)
+
+
 def moments_from_cumulants(kappa: Mapping[MultiIndex, object], alpha: MultiIndex, memo: dict | None = None):
     """`E[X^alpha]` from the cumulants `kappa` (a mapping; missing entries are zero) by the
     recursion of the module docstring.  Gives raw moments from all cumulants, or central moments
@@ -203,7 +243,7 @@ def _moment(alpha: MultiIndex, kap: Callable[[MultiIndex], object], memo: dict):
         m = _moment(rest, kap, memo)
         if _is_zero(m):
             continue
-        total = total + (coef * k * m if coef != 1 else k * m)
+        total = sx_add(total, _term(coef, k, m))
     memo[alpha] = total
     return total
 
@@ -234,7 +274,7 @@ def cumulants_from_moments(moments: Mapping[MultiIndex, object], alpha: MultiInd
             k = kap(block)
             if _is_zero(k):
                 continue
-            total = total - (coef * k * m if coef != 1 else k * m)
+            total = sx_sub(total, _term(coef, k, m))
         memo[a] = total
         return total
 
@@ -292,7 +332,7 @@ class CumulantNeglect:
                 m = self.moment(rest)
                 if _is_zero(m):
                     continue
-                total = total + (coef * kap * m if coef != 1 else kap * m)
+                total = sx_add(total, _term(coef, kap, m))
             memo[alpha] = total
         return memo[alpha]
 
@@ -302,7 +342,8 @@ def poly_add(a: Poly, b: Poly, scale: float = 1.0) -> Poly:
     """`a + scale * b`, dropping structural zeros."""
     out = dict(a)
     for k, v in b.items():
-        out[k] = out[k] + scale * v if k in out else scale * v
+        w = v if scale == 1.0 else sx_mul(scale, v)
+        out[k] = sx_add(out[k], w) if k in out else w
     return {k: v for k, v in out.items() if not _is_zero(v)}
 
 
@@ -312,8 +353,8 @@ def poly_mul(a: Poly, b: Poly) -> Poly:
     for ka, va in a.items():
         for kb, vb in b.items():
             k = tuple(i + j for i, j in zip(ka, kb, strict=True))
-            v = va * vb
-            out[k] = out[k] + v if k in out else v
+            v = sx_mul(va, vb)
+            out[k] = sx_add(out[k], v) if k in out else v
     return {k: v for k, v in out.items() if not _is_zero(v)}
 
 

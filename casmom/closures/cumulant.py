@@ -43,6 +43,8 @@ from ..algebra.hierarchy import (
     Poly,
     expand,
     order,
+    sx_add,
+    sx_mul,
 )
 from .base import ClosedExpectation, Closure, Exactness, MomentSymbols, Realizability
 
@@ -201,7 +203,7 @@ class NeglectCloser:
             m = self.hier.moment(beta)
             if isinstance(m, (int, float)) and m == 0:
                 continue
-            total = total + coef * m
+            total = sx_add(total, sx_mul(coef, m))  # SX.binary: 3-5x cheaper from Python than + and *
         status: Exactness = "exact" if deg <= self.K else ("exact_if_gaussian" if self.K == 2 else "approximate")
         return total, status, deg
 
