@@ -18,8 +18,10 @@ Parts (each figure the best of ``--repeat`` runs unless said; times in seconds)
              ``split=3``, ``test='curvature'``, ``check_every=1``: a test at each of the 100
              output intervals). On the linear OU model the curvature index is zero, so the
              mixture never splits (one component: the Gaussian system plus the tests); on
-             Lorenz-96 the defaults split up to the 64-component cap, so its series is the
-             split-forcing one (components recorded per size). A mixture's build is the
+             Lorenz-96 the default threshold splits to the 63-component cap up to n = 12 and
+             not above (the curvature index falls with n), so Lorenz-96 also runs the
+             split-forcing ``mixture:threshold=0.01,max_components=9`` (9 components at every
+             size; components recorded per size). A mixture's build is the
              component system's (the same as ``gaussian`` for these models); its solve is
              the components' CVODES calls, one per output interval, plus the flow-probe tests.
              Each (closure, model) series runs in its own process under an address-space
@@ -63,13 +65,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 CLOSURES = ("gaussian", "cumulant:3", "cumulant:4", "mixture")
+#: a split-forcing mixture for Lorenz-96: the default threshold 0.05 splits only up to n = 12
+#: (the curvature index falls from 0.06 at n = 4 to 0.03 at n = 40), this one splits at every
+#: size, to the same 9 components, so its curve is the cost of a fixed mixture against size
+FORCED_MIXTURE = "mixture:threshold=0.01,max_components=9"
+MODEL_CLOSURES = {"ornstein-uhlenbeck": CLOSURES, "lorenz96": (*CLOSURES, FORCED_MIXTURE)}
 #: what the JSON and the docs say about the mixture series (see the module docstring)
 MIXTURE_NOTE = (
     "casmom.Mixture() defaults (max_components=64, threshold=0.05, split=3, test='curvature', check_every=1; "
     "the component rule is unused: both models are polynomial, so each component is the exact Isserlis "
     "Gaussian system). OU is linear: the curvature index is 0, the mixture never splits, one component "
-    "(its curve is the Gaussian system plus 100 tests). Lorenz-96: the defaults split up to the 64-component "
-    "cap (the split-forcing series; components per size in the rows)"
+    "(its solve curve is the Gaussian system integrated interval by interval plus 100 curvature tests). "
+    "Lorenz-96: the default threshold 0.05 splits to the 63-component cap up to n = 12 and not at all above "
+    "(the curvature index falls with n); the split-forcing series " + FORCED_MIXTURE + " reaches 9 "
+    "components at every size. Components per size in the table"
 )
 SIZES = {"ornstein-uhlenbeck": (2, 4, 8, 16, 32), "lorenz96": (4, 6, 8, 12, 16, 20, 24, 32, 40)}
 QUICK_SIZES = {"ornstein-uhlenbeck": (2, 4, 8), "lorenz96": (4, 6, 8)}
@@ -332,7 +341,7 @@ def main() -> None:
     size_deadline = t_start + 0.7 * args.budget
     series = []
     print(f"size scaling (case timeout {args.case_timeout:g} s, {args.memory_gib:g} GiB per series)", flush=True)
-    jobs = [(c, m) for m in sizes for c in CLOSURES]
+    jobs = [(c, m) for m in sizes for c in MODEL_CLOSURES[m]]
     for i, (closure, name) in enumerate(jobs):
         share = (size_deadline - time.monotonic()) / (len(jobs) - i)
         own = time.monotonic() + max(share, 0.0) + 0.5 * max(size_deadline - time.monotonic() - share, 0.0)

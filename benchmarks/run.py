@@ -316,21 +316,31 @@ def _exp(v) -> str:
 
 
 def scaling_cells(d: dict) -> tuple[list[str], list[list[str]]]:
+    """The size table: one row per (closure, model) series; ``components`` is the mixture's
+    component count at each measured size (final, and the most at once when larger), "–" for
+    the other closures."""
     head = ["closure", "model", "n measured", "equations (largest)", "build (largest)", "solve (largest)",
-            "eq ~ n^", "build ~ eq^", "build ~ instructions^", "solve ~ eq^", "stopped at"]
+            "eq ~ n^", "build ~ eq^", "build ~ instructions^", "solve ~ eq^", "components", "stopped at"]
     rows = []
     for srs in d["size"]:
         r = srs["rows"]
         e = srs.get("exponents", {})
         if not r:
-            rows.append([srs["closure"], srs["model"], "–", "–", "–", "–", "–", "–", "–", "–", srs["stopped"] or ""])
+            rows.append([srs["closure"], srs["model"], *["–"] * 9, srs["stopped"] or ""])
             continue
         big = r[-1]
+        comps = "–"
+        if "components" in big:
+            comps = ", ".join(
+                str(x["components"]) + (f" (max {x['max_components_reached']})"
+                                        if x.get("max_components_reached", 0) > x["components"] else "")
+                for x in r
+            )
         rows.append([
             srs["closure"], srs["model"], ", ".join(str(x["n"]) for x in r), str(big["equations"]),
             fmt_value(big["build_s"], "s"), fmt_value(big["solve_s"], "s"), _exp(e.get("equations_vs_n")),
             _exp(e.get("build_vs_equations")), _exp(e.get("build_vs_rhs_instructions")),
-            _exp(e.get("solve_vs_equations")), srs["stopped"] or "",
+            _exp(e.get("solve_vs_equations")), comps, srs["stopped"] or "",
         ])
     return head, rows
 
@@ -374,27 +384,30 @@ def scaling_plot(d: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5.0))
-    colors = {"gaussian": "C0", "cumulant:3": "C1", "cumulant:4": "C2"}
+    fig, ax = plt.subplots(figsize=(11.0, 5.5))
+    colors = {"gaussian": "C0", "cumulant:3": "C1", "cumulant:4": "C2", "mixture": "C3"}
     marks = {"ornstein-uhlenbeck": "o", "lorenz96": "s"}
     for srs in d["size"]:
         r = srs["rows"]
         if not r:
             continue
         eq = [x["equations"] for x in r]
-        c, m = colors.get(srs["closure"], "k"), marks.get(srs["model"], "^")
+        c = colors.get(srs["closure"], "C4" if srs["closure"].startswith("mixture") else "k")
+        m = marks.get(srs["model"], "^")
         e = srs.get("exponents", {})
+        comps = f", {r[-1]['components']} comp." if "components" in r[-1] else ""
         ax.loglog(eq, [x["build_s"] for x in r], "-", color=c, marker=m,
                   label=f"build, {srs['closure']}, {srs['model']} (~eq^{_exp(e.get('build_vs_equations'))})")
-        ax.loglog(eq, [x["solve_s"] for x in r], ":", color=c, marker=m, mfc="none")
+        ax.loglog(eq, [x["solve_s"] for x in r], ":", color=c, marker=m, mfc="none",
+                  label=f"solve, {srs['closure']}, {srs['model']} (~eq^{_exp(e.get('solve_vs_equations'))}{comps})")
     x = np.array([5.0, 5000.0])
     ax.loglog(x, 2e-3 * x / x[0], color="0.6", lw=0.8)
     ax.text(x[1], 2e-3 * x[1] / x[0], " slope 1", color="0.4", va="center", fontsize=8)
     ax.set_xlabel("moment equations")
     ax.set_ylabel("time [s]  (solid: build, dotted: solve, t = 0..10, 101 outputs)")
-    ax.set_title("casmom: cost against problem size")
+    ax.set_title("casmom: cost against problem size (mixture: components at the largest n in the legend)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=6.5, loc="upper left")
+    ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
