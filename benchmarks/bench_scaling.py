@@ -1,6 +1,6 @@
 """How cost grows: build and solve time against problem size, output times and sweep points.
 
-    python benchmarks/bench_scaling.py [--budget 660] [--case-timeout 120] [--memory-gib 8] [--quick]
+    python benchmarks/bench_scaling.py [--budget 680] [--case-timeout 120] [--memory-gib 8] [--quick]
     python benchmarks/bench_scaling.py --profile ornstein-uhlenbeck:32:gaussian   # cProfile of one build
 
 Parts (each figure the best of ``--repeat`` runs unless said; times in seconds)
@@ -26,7 +26,9 @@ Parts (each figure the best of ``--repeat`` runs unless said; times in seconds)
              the components' CVODES calls, one per output interval, plus the flow-probe tests.
              Each (closure, model) series runs in its own process under an address-space
              limit of ``--memory-gib`` and stops at the first size that fails, exceeds
-             ``--case-timeout`` or is predicted to (from the growth of the last two sizes).
+             ``--case-timeout`` or is predicted to (from the growth of the last two sizes,
+             with a margin of 1.5), or when its share of the budget runs out (78 % of
+             ``--budget`` for all sizes; the Gaussian and mixture series run first).
              Recorded per case: moment equations (``system.size``), CasADi instructions of
              the right-hand side (the cost of one evaluation) and build time per instruction
              (constant if the build does work proportional to the equations it emits).
@@ -70,6 +72,12 @@ CLOSURES = ("gaussian", "cumulant:3", "cumulant:4", "mixture")
 #: size, to the same 9 components, so its curve is the cost of a fixed mixture against size
 FORCED_MIXTURE = "mixture:threshold=0.01,max_components=9"
 MODEL_CLOSURES = {"ornstein-uhlenbeck": CLOSURES, "lorenz96": (*CLOSURES, FORCED_MIXTURE)}
+#: a size is skipped when this times its predicted time (build + first solve, extrapolated
+#: from the last two sizes) exceeds the case timeout: a case killed at the timeout costs the
+#: whole timeout and measures nothing (OU cumulant:3 at n = 32, predicted 100 s, ran over 120 s)
+PREDICTION_MARGIN = 1.5
+#: the share of the budget for the size series (the rest: output times and sweep points)
+SIZE_SHARE = 0.78
 #: what the JSON and the docs say about the mixture series (see the module docstring)
 MIXTURE_NOTE = (
     "casmom.Mixture() defaults (max_components=64, threshold=0.05, split=3, test='curvature', check_every=1; "
@@ -134,8 +142,9 @@ def series_child(closure: str, name: str, sizes: list[int], case_timeout: float,
             a, b = done[-2], done[-1]
             g = np.log(b["total_s"] / a["total_s"]) / np.log(b["n"] / a["n"]) if b["total_s"] > a["total_s"] else 1.0
             predicted = b["total_s"] * (n / b["n"]) ** max(g, 1.0)
-            if predicted > case_timeout:
-                print(json.dumps({"n": n, "skipped": f"predicted {predicted:.3g} s > {case_timeout:g} s"}), flush=True)
+            if PREDICTION_MARGIN * predicted > case_timeout:
+                print(json.dumps({"n": n, "skipped": f"predicted {predicted:.3g} s (x {PREDICTION_MARGIN:g} > "
+                                                     f"{case_timeout:g} s)"}), flush=True)
                 return
         sde, mean0 = model(name, n)
         cov0 = 0.01 * np.eye(n)
@@ -212,7 +221,8 @@ def run_series(closure: str, name: str, sizes, case_timeout: float, memory_gib: 
         if now - last > case_timeout or now > deadline:
             proc.kill()
             proc.wait()
-            killed = f"over {case_timeout:g} s" if now - last > case_timeout else "the benchmark's total budget ran out"
+            killed = (f"over {case_timeout:g} s" if now - last > case_timeout
+                      else "its share of the size budget ran out")
             break
     nxt = [n for n in sizes if n not in {r["n"] for r in rows}]
     if killed:
@@ -321,8 +331,8 @@ def main() -> None:
         series_child(closure, name, [int(v) for v in sizes.split(",")], float(timeout), int(repeat))
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=float, default=660.0,
-                    help="seconds for the whole benchmark (default 660: within 12 minutes in all)")
+    ap.add_argument("--budget", type=float, default=680.0,
+                    help="seconds for the whole benchmark (default 680: within 12 minutes in all)")
     ap.add_argument("--case-timeout", type=float, default=120.0, help="seconds per size case (default 120)")
     ap.add_argument("--memory-gib", type=float, default=8.0, help="address-space limit per series (default 8)")
     ap.add_argument("--repeat", type=int, default=3)
@@ -337,11 +347,13 @@ def main() -> None:
     t_start = time.monotonic()
     deadline = t_start + args.budget
     sizes = QUICK_SIZES if args.quick else SIZES
-    # the size part gets 70% of the budget, shared by its series in turn
-    size_deadline = t_start + 0.7 * args.budget
+    # the size part gets SIZE_SHARE of the budget, shared by its series in turn: the cheap
+    # series (Gaussian, mixture) first, so that the cumulant ones inherit what they leave
+    size_deadline = t_start + SIZE_SHARE * args.budget
     series = []
     print(f"size scaling (case timeout {args.case_timeout:g} s, {args.memory_gib:g} GiB per series)", flush=True)
-    jobs = [(c, m) for m in sizes for c in MODEL_CLOSURES[m]]
+    jobs = [(c, m) for m in sizes for c in MODEL_CLOSURES[m] if not c.startswith("cumulant")]
+    jobs += [(c, m) for m in sizes for c in MODEL_CLOSURES[m] if c.startswith("cumulant")]
     for i, (closure, name) in enumerate(jobs):
         share = (size_deadline - time.monotonic()) / (len(jobs) - i)
         own = time.monotonic() + max(share, 0.0) + 0.5 * max(size_deadline - time.monotonic() - share, 0.0)
@@ -371,6 +383,7 @@ def main() -> None:
     path = write_result("scaling", {
         "size": series, "outputs": outputs, "sweep": sweeps,
         "settings": {"budget_s": args.budget, "case_timeout_s": args.case_timeout, "memory_gib": args.memory_gib,
+                     "prediction_margin": PREDICTION_MARGIN, "size_share": SIZE_SHARE,
                      "repeat": args.repeat, "quick": args.quick,
                      "solve_grid": "t = 0..10, 101 outputs, error_estimate=False",
                      "mixture": MIXTURE_NOTE},
