@@ -244,6 +244,7 @@ def run_series(closure: str, name: str, sizes, case_timeout: float, memory_gib: 
             "build_vs_rhs_instructions": fit_exponent([r["rhs_instructions"] for r in rows],
                                                       [r["build_s"] for r in rows]),
             "rhs_instructions_vs_equations": fit_exponent(eq, [r["rhs_instructions"] for r in rows]),
+            "first_solve_vs_equations": fit_exponent(eq, [r["first_solve_s"] for r in rows]),
             "solve_vs_n": fit_exponent(ns, [r["solve_s"] for r in rows]),
             "solve_vs_equations": fit_exponent(eq, [r["solve_s"] for r in rows]),
         }

@@ -319,14 +319,15 @@ def scaling_cells(d: dict) -> tuple[list[str], list[list[str]]]:
     """The size table: one row per (closure, model) series; ``components`` is the mixture's
     component count at each measured size (final, and the most at once when larger), "–" for
     the other closures."""
-    head = ["closure", "model", "n measured", "equations (largest)", "build (largest)", "solve (largest)",
-            "eq ~ n^", "build ~ eq^", "build ~ instructions^", "solve ~ eq^", "components", "stopped at"]
+    head = ["closure", "model", "n measured", "equations (largest)", "build (largest)", "first solve (largest)",
+            "solve (largest)", "eq ~ n^", "build ~ eq^", "build ~ instructions^", "first solve ~ eq^", "solve ~ eq^",
+            "components", "stopped at"]
     rows = []
     for srs in d["size"]:
         r = srs["rows"]
         e = srs.get("exponents", {})
         if not r:
-            rows.append([srs["closure"], srs["model"], *["–"] * 9, srs["stopped"] or ""])
+            rows.append([srs["closure"], srs["model"], *["–"] * 11, srs["stopped"] or ""])
             continue
         big = r[-1]
         comps = "–"
@@ -336,11 +337,17 @@ def scaling_cells(d: dict) -> tuple[list[str], list[list[str]]]:
                                         if x.get("max_components_reached", 0) > x["components"] else "")
                 for x in r
             )
+        first = e.get("first_solve_vs_equations")
+        if first is None and len(r) >= 2:  # JSON written before the exponent was recorded: fit it here
+            import numpy as np  # here, not at the top: a benchmark child must set its BLAS threads first
+
+            eq, fs = [x["equations"] for x in r], [x["first_solve_s"] for x in r]
+            first = float(np.polyfit(np.log(eq), np.log(fs), 1)[0])
         rows.append([
             srs["closure"], srs["model"], ", ".join(str(x["n"]) for x in r), str(big["equations"]),
-            fmt_value(big["build_s"], "s"), fmt_value(big["solve_s"], "s"), _exp(e.get("equations_vs_n")),
-            _exp(e.get("build_vs_equations")), _exp(e.get("build_vs_rhs_instructions")),
-            _exp(e.get("solve_vs_equations")), comps, srs["stopped"] or "",
+            fmt_value(big["build_s"], "s"), fmt_value(big["first_solve_s"], "s"), fmt_value(big["solve_s"], "s"),
+            _exp(e.get("equations_vs_n")), _exp(e.get("build_vs_equations")), _exp(e.get("build_vs_rhs_instructions")),
+            _exp(first), _exp(e.get("solve_vs_equations")), comps, srs["stopped"] or "",
         ])
     return head, rows
 
