@@ -1,8 +1,10 @@
-"""Polynomial degree read off the expression graph (closed forms by inspection)."""
+"""Polynomial degree read off the expression graph, and the Hessian contraction of the
+Gaussian series (closed forms by inspection)."""
 
 import casadi as ca
 import numpy as np
 
+from casmom.algebra.hessian import hessian_contraction
 from casmom.algebra.polynomial import polynomial_degree, polynomial_degrees
 
 x = ca.SX.sym("x", 2)
@@ -36,8 +38,6 @@ def test_degrees_through_extracted_parameter_parts():
 def test_hessian_contraction_closed_forms():
     # sum_kl S_kl d2 v / dx_k dx_l for v = x^T A x (= tr(S (A + A^T))) and for
     # v = p^2 x0^3 x1 + sin(p) (= p^2 (6 x0 x1 S00 + 6 x0^2 S01), S symmetric); x-free parts dropped
-    from casmom.algebra.linalg import hessian_contraction
-
     A = np.array([[1.0, 2.0], [-3.0, 0.5]])
     s = ca.SX.sym("s", 3)
     S = ca.vertcat(ca.horzcat(s[0], s[1]), ca.horzcat(s[1], s[2]))

@@ -22,7 +22,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from ..algebra.linalg import hessian_contraction
+from ..algebra.hessian import hessian_contraction
 from ..algebra.polynomial import polynomial_degrees
 from .base import ClosedExpectation, Closure, MomentSymbols, is_polynomial_model
 from .cumulant import CumulantClosure
@@ -42,7 +42,7 @@ ISSERLIS = "isserlis"
 
 def _t_operator(vec: ca.SX, x: ca.SX, Sigma: ca.SX) -> ca.SX:
     """`T v = 1/2 sum_ij Sigma_ij d^2 v / dx_i dx_j` for a column `v` (work proportional to the
-    Hessians' nonzeros: `casmom.algebra.linalg.hessian_contraction`)."""
+    Hessians' nonzeros: `casmom.algebra.hessian.hessian_contraction`)."""
     return 0.5 * hessian_contraction(vec, x, Sigma)
 
 
