@@ -358,3 +358,48 @@ def test_the_in_solve_covariance_test_agrees_with_the_eigenvalues(n):
         assert want == (case == "pd")
         assert (float(fmx(M)) == 1) == want
         assert pm._psd_fast(M, n, idx) == want
+
+
+def test_large_systems_integrate_without_the_symbolic_jacobian_to_the_same_numbers():
+    """dae(symbolic_jacobian=False) (an MX call with finite-difference derivatives, which
+    propagate uses for right-hand sides above JACOBIAN_FREE_MIN_INSTRUCTIONS with Adams and
+    functional iteration) integrates to the same numbers as the SX expressions, on the
+    Ornstein-Uhlenbeck model n = 16 (26k instructions); and propagate's solution there
+    matches the exact linear moments (mean e^{At} mu0, covariance by the Lyapunov ODE
+    integrated at rtol 1e-12 by scipy) to 1e-7."""
+    import importlib
+
+    from scipy.integrate import solve_ivp
+
+    pm = importlib.import_module("casmom.propagate")
+    n = 16
+    system = casmom.MomentSystem(ornstein_uhlenbeck(n), "gaussian")
+    assert system.rhs.n_instructions() > pm.JACOBIAN_FREE_MIN_INSTRUCTIONS
+    p = system.sde.flat_params(system.sde.resolve_params(None))
+    m0 = casmom.initial_moments(system, np.ones(n), 0.1 * np.eye(n))
+    opts = casmom.Cvodes(rtol=1e-10, atol=1e-12).options()
+    a = ca.integrator("a", "cvodes", system.dae(), 0.0, [1.0, 2.0], opts)(x0=m0, p=p)["xf"]
+    b = ca.integrator("b", "cvodes", system.dae(symbolic_jacobian=False), 0.0, [1.0, 2.0], opts)(x0=m0, p=p)["xf"]
+    np.testing.assert_array_equal(np.array(a), np.array(b))
+    t = np.linspace(0.0, 2.0, 5)
+    sol = casmom.propagate(system, t, mean0=np.ones(n), cov0=0.1 * np.eye(n), error_estimate=False,
+                           solver=casmom.Cvodes(rtol=1e-10, atol=1e-12))
+    drift = ca.Function("drift", [system.sde.state, system.sde.param_vector], [ca.jacobian(system.sde.drift, system.sde.state)])
+    A = np.array(drift(np.zeros(n), p), dtype=float)
+    G = ca.Function("G", [system.sde.state, system.sde.param_vector], [system.sde.diffusion_matrix])
+    D = np.array(G(np.zeros(n), p), dtype=float)
+
+    def lyap(_, y):
+        S = y.reshape(n, n)
+        return (A @ S + S @ A.T + D).ravel()
+
+    ref = solve_ivp(lyap, (0.0, 2.0), (0.1 * np.eye(n)).ravel(), t_eval=t, rtol=1e-12, atol=1e-14, method="DOP853")
+    for k in range(len(t)):
+        np.testing.assert_allclose(sol.cov[k], ref.y[:, k].reshape(n, n), rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(sol.mean[k], expm_mean(A, t[k]), rtol=1e-7, atol=1e-12)
+
+
+def expm_mean(A, t):
+    from scipy.linalg import expm
+
+    return expm(A * t) @ np.ones(A.shape[0])

@@ -61,6 +61,14 @@ from .common import (
 __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indices"]
 
 
+#: Right-hand sides up to this many instructions get their common subexpressions merged at
+#: build: ``ca.cse`` grows faster than the expression (0.07 s at 26k instructions, 1.4 s at
+#: 200k -- 70 % of the Ornstein-Uhlenbeck n = 32 build), while the 10-25 % it saves per
+#: evaluation pays back only over many solves; compiled code (sweeps, ``Cvodes(compiled=True)``)
+#: gets the C compiler's own elimination either way.
+CSE_MAX_INSTRUCTIONS = 50_000
+
+
 @dataclass
 class SolveCache:
     """What the solvers build once per system and reuse: integrators per (time grid, solver
@@ -74,6 +82,7 @@ class SolveCache:
     steppers: dict = field(default_factory=dict)
     compiled: dict = field(default_factory=dict)
     start: object = None
+    rhs_no_jacobian: object = None  # the rhs Function of dae(symbolic_jacobian=False)
     static_meta: dict | None = None
     refinement: dict = field(default_factory=dict)  # propagate's error estimate: {'system': refined system | why none}
 
@@ -183,16 +192,19 @@ class MomentSystem:
         eq_names += [f"quad[{qn}]" for qn in self.quadrature_names]
 
         m = ca.vertcat(mu, s, *inv_syms, high_sym, *q_syms)
-        # Identical subexpressions merged once here (same operations, so the same numbers): every
-        # CVODES step, sweep point and compiled kernel evaluates this 17-25 % fewer instructions.
-        rhs = ca.cse(ca.vertcat(*[c.value for c in closed]))
         p = sde.param_vector
+        rhs = ca.vertcat(*[c.value for c in closed])
+        self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
+        if self.rhs.n_instructions() <= CSE_MAX_INSTRUCTIONS:
+            # Identical subexpressions merged (same operations, so the same numbers): each
+            # evaluation runs 10-25 % fewer instructions (rigid body, Gaussian: 305 -> 227)
+            rhs = ca.cse(rhs)
+            self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
         self._m_sym = m
         self._p_sym = p
         self._rhs_expr = rhs
         self.size = m.shape[0]
         self.names = tuple(eq_names)
-        self.rhs = ca.Function("rhs", [sde.time, m, p], [rhs], ["t", "m", "p"], ["dm"])
 
         # Per-equation exactness and its transitive closure through the dependencies.
         own = [e for c in closed for e in c.exactness]
@@ -241,9 +253,25 @@ class MomentSystem:
         return []
 
     # -- what a solver needs -------------------------------------------------------
-    def dae(self) -> dict:
-        """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}` (SX): `dm/dt = rhs(t, m, p)`."""
-        return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
+    def dae(self, *, symbolic_jacobian: bool = True) -> dict:
+        """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}`: `dm/dt = rhs(t, m, p)`.
+
+        `symbolic_jacobian=True`: the SX expressions themselves.  `False`: the ODE as an MX call
+        of the right-hand side Function with finite-difference derivatives only, for a solver
+        that never evaluates the Jacobian (CVODES' Adams method with functional iteration):
+        CasADi builds the symbolic Jacobian `d rhs/d m` when it creates an integrator from
+        expressions, which for large systems costs many times the build (Ornstein-Uhlenbeck,
+        n = 32, Gaussian closure: 12 s against a 2 s build) and is never used there.
+        """
+        if symbolic_jacobian:
+            return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
+        if self.cache.rhs_no_jacobian is None:
+            self.cache.rhs_no_jacobian = ca.Function(
+                "rhs", [self.sde.time, self._m_sym, self._p_sym], [self._rhs_expr],
+                {"enable_jacobian": False, "enable_forward": False, "enable_reverse": False, "enable_fd": True},
+            )
+        t, m, p = ca.MX.sym("t"), ca.MX.sym("m", self.size), ca.MX.sym("p", self._p_sym.shape[0])
+        return {"t": t, "x": m, "p": p, "ode": self.cache.rhs_no_jacobian(t, m, p)}
 
     def stepper_dae(self) -> dict:
         """One interval `[t0, t0 + h]` over `tau in [0, 1]`: `dm/dtau = h rhs(t0 + h tau, m, p)`,
