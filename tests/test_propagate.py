@@ -384,7 +384,8 @@ def test_large_systems_integrate_without_the_symbolic_jacobian_to_the_same_numbe
     t = np.linspace(0.0, 2.0, 5)
     sol = casmom.propagate(system, t, mean0=np.ones(n), cov0=0.1 * np.eye(n), error_estimate=False,
                            solver=casmom.Cvodes(rtol=1e-10, atol=1e-12))
-    drift = ca.Function("drift", [system.sde.state, system.sde.param_vector], [ca.jacobian(system.sde.drift, system.sde.state)])
+    x, pp = system.sde.state, system.sde.param_vector
+    drift = ca.Function("drift", [x, pp], [ca.jacobian(system.sde.drift, x)])
     A = np.array(drift(np.zeros(n), p), dtype=float)
     G = ca.Function("G", [system.sde.state, system.sde.param_vector], [system.sde.diffusion_matrix])
     D = np.array(G(np.zeros(n), p), dtype=float)
