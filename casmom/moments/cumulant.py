@@ -195,8 +195,9 @@ class CumulantSystem(MomentSystem):
         M = np.asarray(M, dtype=float)  # not copied: the Solution owns it and never writes to it
         if M.ndim == 1:
             M = M[:, None]
-        pvec = self.sde.flat_params(self.sde.resolve_params(params))
-        series = _LazySeries(self._extra, M, pvec, self._extra_names)
+        # the parameters resolved on first access too: validating them is most of this call
+        series = _LazySeries(self._extra, M, lambda: self.sde.flat_params(self.sde.resolve_params(params)),
+                             self._extra_names)
         for name in self.invariant_names:
             view = _InvariantView(series, name)
             out[name] = {**out[name], **view} if name in out else view
@@ -357,15 +358,15 @@ _INVARIANT_STATS = ("third_central", "fourth_central", "skewness", "kurtosis")
 
 
 class _LazySeries:
-    """`fun(M, p)` evaluated once, on first use, into `{(invariant, stat): (nt,)}`."""
+    """`fun(M, p())` evaluated once, on first use, into `{(invariant, stat): (nt,)}`."""
 
-    def __init__(self, fun: ca.Function, M: np.ndarray, p: np.ndarray, keys):
+    def __init__(self, fun: ca.Function, M: np.ndarray, p, keys):
         self._fun, self._M, self._p, self._keys = fun, M, p, list(keys)
         self._values: dict | None = None
 
     def values(self) -> dict:
         if self._values is None:
-            vals = self._fun(self._M, self._p)
+            vals = self._fun(self._M, self._p())
             vals = vals if isinstance(vals, (list, tuple)) else [vals]
             self._values = {k: np.array(v, dtype=float).ravel() for k, v in zip(self._keys, vals, strict=True)}
             self._M = self._p = None
