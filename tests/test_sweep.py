@@ -655,7 +655,7 @@ def test_in_call_psd_filter_agrees_with_the_fast_test_of_first_not_psd():
     assert float(check(nan)) == 0.0
 
 
-def test_default_solver_compiles_the_rhs_and_equals_the_virtual_machine(rb):
+def test_default_solver_compiles_the_rhs_and_equals_the_virtual_machine(rb, monkeypatch):
     # Second implementation: the same sweep with the right-hand side in CasADi's virtual
     # machine (solver=Cvodes()); the compiled C performs the same operations.
     from casmom.codegen.compiler import find_compiler
@@ -664,6 +664,10 @@ def test_default_solver_compiles_the_rhs_and_equals_the_virtual_machine(rb):
         find_compiler()
     except RuntimeError:
         pytest.skip("no C compiler on this machine")
+    import importlib
+
+    driver = importlib.import_module("casmom.sweep.driver")  # casmom.sweep is also the function's name
+    monkeypatch.setattr(driver, "SWEEP_COMPILE_MIN_INSTRUCTIONS", 0)  # the rigid body's rhs is below it
     kw = _rb_kw(grid={"J[1]": [11.0, 13.0], "Q[0]": [0.004, 0.006]}, outputs=["K.mean", "K.var", "cov"])
     auto = sweep(rb, **kw)
     vm = sweep(rb, solver=Cvodes(), **kw)
@@ -686,6 +690,7 @@ def test_default_solver_falls_back_to_the_virtual_machine_without_a_compiler(rb,
         raise CompilerNotFoundError("no C compiler found (test)")
 
     monkeypatch.setattr(driver, "find_compiler", missing)
+    monkeypatch.setattr(driver, "SWEEP_COMPILE_MIN_INSTRUCTIONS", 0)  # the rigid body's rhs is below it
     res = sweep(rb, **_rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var"]))
     assert res.success.all()
     info = res.meta["rhs_evaluation"]
@@ -714,6 +719,7 @@ def test_a_worker_that_cannot_compile_the_default_rhs_uses_the_vm(rb, monkeypatc
         raise CompilerNotFoundError("no C compiler found (test: worker)")
 
     monkeypatch.setattr(kernel, "compiled_dae", no_compiler)
+    monkeypatch.setattr(importlib.import_module("casmom.sweep.driver"), "SWEEP_COMPILE_MIN_INSTRUCTIONS", 0)
     kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var", "cov"])
     with pytest.warns(RuntimeWarning, match="virtual machine here .*no C compiler found"):
         res = sweep(rb, **kw)
@@ -828,3 +834,19 @@ def test_store_paths_checked_before_any_work(rb, tmp_path):
     with pytest.raises(ValueError, match=r"checkpoint directory .*f.npz.parts is not a writable directory"):
         sweep(rb, store=tmp_path / "f.npz", **_store_kw())
     assert not (tmp_path / "d.npz.parts").exists()
+
+
+def test_a_small_rhs_runs_in_the_virtual_machine_by_default(rb):
+    # The Gaussian rigid body's 230 instructions: below SWEEP_COMPILE_MIN_INSTRUCTIONS the
+    # compiled call costs more than it saves (measured, see the constant), so the default is
+    # the VM, said in the metadata; the numbers equal an explicit Cvodes() sweep exactly.
+    import importlib
+
+    driver = importlib.import_module("casmom.sweep.driver")
+    assert rb.rhs.n_instructions() < driver.SWEEP_COMPILE_MIN_INSTRUCTIONS
+    kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var"])
+    res = sweep(rb, **kw)
+    info = res.meta["rhs_evaluation"]
+    assert info["compiled"] is False and info["chosen"] == "default"
+    assert f"{rb.rhs.n_instructions()} instructions" in info["reason"]
+    np.testing.assert_array_equal(res["K_var"], sweep(rb, solver=Cvodes(), **kw)["K_var"])

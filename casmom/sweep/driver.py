@@ -58,6 +58,13 @@ __all__ = [
 
 _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments over time)
 
+#: The default sweep compiles its right-hand side from this many instructions up. Measured
+#: (10^4-point and 4000-point rigid-body sweeps, quiet machine, interleaved best of 3): the
+#: Gaussian closure's 230 instructions ran 1.84 s in the VM against 2.19 s compiled (calling
+#: the compiled library costs more than it saves); cumulant:3's 461 ran 9 % and cumulant:4's
+#: 970 20 % faster compiled.
+SWEEP_COMPILE_MIN_INSTRUCTIONS = 400
+
 
 # -- memory --------------------------------------------------------------------------------
 def estimate_bytes(
@@ -253,7 +260,9 @@ def _rhs_evaluation(system: MomentSystem, solver: Cvodes, default: bool, sens: b
     """The solver a sweep runs with, and how its right-hand side is evaluated.
 
     Asked for (``solver=`` given): as given.  Default (``solver=None``): ``Cvodes()`` with
-    ``compiled=True`` when a C compiler is found -- the right-hand side and its Jacobian as
+    ``compiled=True`` when the right-hand side has at least
+    :data:`SWEEP_COMPILE_MIN_INSTRUCTIONS` instructions and a C compiler is found -- the
+    right-hand side and its Jacobian as
     C, compiled once into the on-disk cache (``casmom.codegen.compiler``; a later sweep of the
     same system, in any process, only loads the library) and evaluated at a fraction of the
     cost of CasADi's virtual machine, with the same operations and hence the same numbers.
@@ -272,6 +281,11 @@ def _rhs_evaluation(system: MomentSystem, solver: Cvodes, default: bool, sens: b
     if sens:
         return solver, {"compiled": False, "chosen": "default", "reason": (
             "CasADi's virtual machine: sensitivities need second derivatives of the right-hand side")}
+    size = system.rhs.n_instructions()
+    if size < SWEEP_COMPILE_MIN_INSTRUCTIONS:
+        return solver, {"compiled": False, "chosen": "default", "reason": (
+            f"CasADi's virtual machine: the right-hand side has {size} instructions, fewer than "
+            f"{SWEEP_COMPILE_MIN_INSTRUCTIONS}, below which a compiled call costs more than it saves")}
     try:
         compiler = find_compiler()
     except CompilerNotFoundError as exc:
