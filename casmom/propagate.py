@@ -177,12 +177,6 @@ def _initial_vector(system: MomentSystem, mean0, cov0, pvec: np.ndarray) -> np.n
 #: through it) and reuse a plan's buffer: synchronization only, no state that changes a result.
 _CASADI_CALL = threading.RLock()
 
-#: Right-hand sides above this many instructions get an integrator without the symbolic
-#: Jacobian when the method never uses it (Adams, functional iteration): creating it cost
-#: 0.4 s for Ornstein-Uhlenbeck n = 16 (26k instructions) and 12 s for n = 32, against 0.015 s
-#: without; below, the SX expressions save an MX call per evaluation.
-JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
-
 #: Largest state dimension whose covariance test runs as an elementwise LDL^T (n^3/6
 #: vector operations); larger ones go to the exact eigenvalue check.
 PSD_MAX_N = 8
@@ -418,10 +412,8 @@ class _Plan:
             dae = compiled_dae(system.rhs, system.cache.compiled)
         else:
             # Adams with functional iteration never evaluates the Jacobian that CasADi builds
-            # symbolically when it creates the integrator: skipped where it costs (large rhs);
-            # a small one keeps its SX expressions (an MX call costs ~1 us per evaluation)
-            big = system.rhs.n_instructions() > JACOBIAN_FREE_MIN_INSTRUCTIONS
-            dae = system.dae(symbolic_jacobian=not (big and solver.method == "adams"))
+            # symbolically when it creates the integrator: skipped where it costs (large rhs)
+            dae = system.dae(symbolic_jacobian=not system.jacobian_free(solver.method))
         # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation
         self.integrator = ca.integrator("moments", "cvodes", dae, float(t[0]), [float(v) for v in t], solver.options())
 

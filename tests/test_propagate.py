@@ -362,19 +362,17 @@ def test_the_in_solve_covariance_test_agrees_with_the_eigenvalues(n):
 
 def test_large_systems_integrate_without_the_symbolic_jacobian_to_the_same_numbers():
     """dae(symbolic_jacobian=False) (an MX call with finite-difference derivatives, which
-    propagate uses for right-hand sides above JACOBIAN_FREE_MIN_INSTRUCTIONS with Adams and
+    propagate uses where MomentSystem.jacobian_free says so: above JACOBIAN_FREE_MIN_INSTRUCTIONS with Adams and
     functional iteration) integrates to the same numbers as the SX expressions, on the
     Ornstein-Uhlenbeck model n = 16 (26k instructions); and propagate's solution there
     matches the exact linear moments (mean e^{At} mu0, covariance by the Lyapunov ODE
     integrated at rtol 1e-12 by scipy) to 1e-7."""
-    import importlib
-
     from scipy.integrate import solve_ivp
 
-    pm = importlib.import_module("casmom.propagate")
     n = 16
     system = casmom.MomentSystem(ornstein_uhlenbeck(n), "gaussian")
-    assert system.rhs.n_instructions() > pm.JACOBIAN_FREE_MIN_INSTRUCTIONS
+    assert system.jacobian_free("adams") and not system.jacobian_free("bdf")
+    assert not casmom.MomentSystem(rigid_body(), "gaussian").jacobian_free("adams")
     p = system.sde.flat_params(system.sde.resolve_params(None))
     m0 = casmom.initial_moments(system, np.ones(n), 0.1 * np.eye(n))
     opts = casmom.Cvodes(rtol=1e-10, atol=1e-12).options()

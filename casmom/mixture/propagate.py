@@ -233,7 +233,10 @@ class _Run:
             tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
             X = ca.MX.sym("X", system.size, N)
             p = ca.MX.sym("p", self.pvec.size)
-            rhs = compiled_rhs(system.rhs, system.cache.compiled) if self.solver.compiled else system.rhs
+            if self.solver.compiled:
+                rhs = compiled_rhs(system.rhs, system.cache.compiled)
+            else:  # no symbolic Jacobian for a large rhs that Adams never differentiates
+                rhs = system.rhs_function(symbolic_jacobian=not system.jacobian_free(self.solver.method))
             ode = h * rhs.map(N)(t0 + h * tau, X, ca.repmat(p, 1, N))
             dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
             return ca.integrator("mixture", "cvodes", dae, 0.0, [float(j) for j in range(1, K + 1)], self.cvodes)

@@ -68,6 +68,13 @@ __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indi
 #: gets the C compiler's own elimination either way.
 CSE_MAX_INSTRUCTIONS = 50_000
 
+#: Right-hand sides above this many instructions get integrators without the symbolic
+#: Jacobian when the method never uses it (Adams, functional iteration; see
+#: :meth:`MomentSystem.jacobian_free`): creating one cost 0.4 s for Ornstein-Uhlenbeck n = 16
+#: (26k instructions) and 12 s for n = 32, against 0.015 s without; below, the SX
+#: expressions save an MX call per evaluation (~1 us).
+JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
+
 
 @dataclass
 class SolveCache:
@@ -253,6 +260,26 @@ class MomentSystem:
         return []
 
     # -- what a solver needs -------------------------------------------------------
+    def jacobian_free(self, method: str) -> bool:
+        """Whether a CVODES integrator of this system with linear multistep `method` should be
+        built without the symbolic Jacobian (:meth:`rhs_function`): `'adams'` (casmom runs it
+        with functional iteration, which never evaluates the Jacobian) and a right-hand side of
+        more than `JACOBIAN_FREE_MIN_INSTRUCTIONS` instructions."""
+        return method == "adams" and self.rhs.n_instructions() > JACOBIAN_FREE_MIN_INSTRUCTIONS
+
+    def rhs_function(self, *, symbolic_jacobian: bool = True) -> ca.Function:
+        """`rhs(t, m, p)` as a Function: `self.rhs` itself, or (`symbolic_jacobian=False`) the
+        same expressions with finite-difference derivatives only, so that a CasADi integrator
+        built on a call of it does not form the symbolic Jacobian (see :meth:`dae`)."""
+        if symbolic_jacobian:
+            return self.rhs
+        if self.cache.rhs_no_jacobian is None:
+            self.cache.rhs_no_jacobian = ca.Function(
+                "rhs", [self.sde.time, self._m_sym, self._p_sym], [self._rhs_expr],
+                {"enable_jacobian": False, "enable_forward": False, "enable_reverse": False, "enable_fd": True},
+            )
+        return self.cache.rhs_no_jacobian
+
     def dae(self, *, symbolic_jacobian: bool = True) -> dict:
         """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}`: `dm/dt = rhs(t, m, p)`.
 
@@ -265,13 +292,8 @@ class MomentSystem:
         """
         if symbolic_jacobian:
             return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
-        if self.cache.rhs_no_jacobian is None:
-            self.cache.rhs_no_jacobian = ca.Function(
-                "rhs", [self.sde.time, self._m_sym, self._p_sym], [self._rhs_expr],
-                {"enable_jacobian": False, "enable_forward": False, "enable_reverse": False, "enable_fd": True},
-            )
         t, m, p = ca.MX.sym("t"), ca.MX.sym("m", self.size), ca.MX.sym("p", self._p_sym.shape[0])
-        return {"t": t, "x": m, "p": p, "ode": self.cache.rhs_no_jacobian(t, m, p)}
+        return {"t": t, "x": m, "p": p, "ode": self.rhs_function(symbolic_jacobian=False)(t, m, p)}
 
     def stepper_dae(self) -> dict:
         """One interval `[t0, t0 + h]` over `tau in [0, 1]`: `dm/dtau = h rhs(t0 + h tau, m, p)`,
