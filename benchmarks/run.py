@@ -246,27 +246,16 @@ def rows_montecarlo(d: dict) -> list[dict]:
         return f"; CPU-time ratio {cpu[base] / cpu[mine]:.2f}x" if mine in cpu and base in cpu else ""
 
     size = f"{c['paths']} paths x {c['steps']} steps, mean/cov at every step"
-    out = [
-        _row(
-            f"casmom.monte_carlo, C, em, end to end ({size})",
-            "vectorized numpy Euler-Maruyama + mean/cov",
-            s["casmom monte_carlo C, em"],
-            s["baseline numpy EM + mean/cov"],
-            note=cpu_note("casmom monte_carlo C, em", "baseline numpy EM + mean/cov").lstrip("; "),
-            aim=("ratio>=", 4.0),
-        )
-    ]
-    if "baseline numpy Heun + mean/cov" in s:
-        out.append(
-            _row(
-                f"casmom.monte_carlo, C, heun, end to end ({size})",
-                "vectorized numpy stochastic Heun + mean/cov",
-                s["casmom monte_carlo C, heun"],
-                s["baseline numpy Heun + mean/cov"],
-                note=cpu_note("casmom monte_carlo C, heun", "baseline numpy Heun + mean/cov").lstrip("; "),
-                aim=("ratio>=", 3.0),
-            )
-        )
+    out = []
+    # (scheme, baseline key, its description, issue 14's aim)
+    for scheme, base, what, aim in (
+        ("em", "baseline numpy EM + mean/cov", "vectorized numpy Euler-Maruyama + mean/cov", 4.0),
+        ("heun", "baseline numpy Heun + mean/cov", "vectorized numpy stochastic Heun + mean/cov", 3.0),
+    ):
+        mine = f"casmom monte_carlo C, {scheme}"
+        if base in s:
+            out.append(_row(f"casmom.monte_carlo, C, {scheme}, end to end ({size})", what, s[mine], s[base],
+                            note=cpu_note(mine, base).lstrip("; "), aim=("ratio>=", aim)))
     normals = next((k for k in s if k.startswith("C ") and "normals alone" in k), None)
     if normals:
         ps = c["paths"] * c["steps"]
