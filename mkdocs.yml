@@ -41,6 +41,10 @@ nav:
       - casmom.mixture: api/mixture.md
       - casmom.invariants: api/invariants.md
       - casmom.propagate: api/propagate.md
+      - casmom.solver: api/solver.md
+      - casmom.realizability: api/realizability.md
+      - casmom.failure: api/failure.md
+      - casmom.estimate: api/estimate.md
       - casmom.solution: api/solution.md
       - casmom.montecarlo: api/montecarlo.md
       - casmom.validate: api/validate.md

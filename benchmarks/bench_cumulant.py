@@ -62,7 +62,7 @@ from _common import machine_info, timeit_best, write_result  # noqa: E402
 
 import casmom  # noqa: E402
 from casmom.closures.cumulant import CumulantClosure  # noqa: E402
-from casmom.codegen.compiler import compiled_dae, load_library  # noqa: E402
+from casmom.codegen.compiler import compiled_rhs, load_library  # noqa: E402
 from casmom.models import MODELS, rigid_body  # noqa: E402
 from casmom.moments import make_system  # noqa: E402
 from casmom.montecarlo import monte_carlo  # noqa: E402
@@ -480,7 +480,9 @@ def solver_scan(name: str, orders, repeat: int) -> dict:
     rtol = 1e-4 if name == "rigid-body" else 3e-5
     m0 = np.ascontiguousarray(casmom.initial_moments(system, mean0, cov0), dtype=float)
     pvec = np.ascontiguousarray(system.sde.flat_params(system.sde.resolve_params(None)), dtype=float)
-    dae = compiled_dae(system.rhs, system.cache.compiled)
+    f = compiled_rhs(system.rhs, system.cache.compiled)
+    tt, mm, pp = ca.MX.sym("t"), ca.MX.sym("m", system.size), ca.MX.sym("p", pvec.size)
+    dae = {"t": tt, "x": mm, "p": pp, "ode": f(tt, mm, pp)}
     base = {k: v for k, v in casmom.Cvodes(rtol=rtol, atol=rtol * var_scale ** (orders[-1] / 2)).options().items()
             if k not in ("linear_multistep_method", "nonlinear_solver_iteration")}
     for label, extra in SCAN_METHODS.items():

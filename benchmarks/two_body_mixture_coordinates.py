@@ -2,7 +2,8 @@
 against a Monte Carlo of 10^5 paths, with the times of both in the same run.
 
 Runs ``casmom run two-body --closure mixture`` the way the CLI does
-(:func:`casmom.cli.run.mixture_in_coordinates`), the single Gaussian ``gaussian:sr3`` in the
+(:func:`casmom.cli.run.solve_case`: in the model's coordinates, each component with the
+coordinates' recommended rule ``sr3``), the single Gaussian ``gaussian:sr3`` in the
 same elements, and ``casmom.monte_carlo`` (the model's validated step ``Case.mc_dt``, seed 1;
 what ``casmom mc two-body --samples 100000`` runs).  Printed at t = 5 and 10: the largest
 mean error in Monte Carlo standard deviations, every state variance's relative error, the z
@@ -19,7 +20,6 @@ import time
 import numpy as np
 
 import casmom
-from casmom.cli.run import mixture_in_coordinates
 from casmom.models import MODELS
 from casmom.transform import propagate, transform
 
@@ -34,9 +34,8 @@ def main() -> None:
     sde = case.factory()
     t = np.linspace(0.0, case.t_final, int(round(case.t_final / case.dt_out)) + 1)
     s0 = time.perf_counter()
-    mix = mixture_in_coordinates(case, sde, t, case.mean0, case.cov0, None,
-                                 casmom.Mixture(threshold=a.threshold, max_components=a.max_components),
-                                 rule_given=False)
+    mix = propagate(transform(sde, case.coordinates()), t, mean0=case.mean0, cov0=case.cov0, closure=casmom.Mixture(
+        rule="sr3", threshold=a.threshold, max_components=a.max_components), raise_on_failure=False)
     t_mix = time.perf_counter() - s0
     s0 = time.perf_counter()
     tr = transform(sde, case.coordinates())

@@ -1,5 +1,6 @@
-"""The one version of each input and result check: time grids, covariances (one matrix, a
-stack, a trajectory), positive integers, the memory budget, and the cause of a CVODES failure.
+"""The one version of each input check: time grids, covariance inputs, positive integers and
+the memory budget (the PSD and realizability tests of results live in `casmom.realizability`,
+the diagnosis of a failed solve in `casmom.failure`).
 
 Every entry point (`propagate`, `sweep`, `monte_carlo`, the CLI, the C export) calls these,
 so a check and its message are written once.
@@ -12,20 +13,16 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .algebra.linalg import all_positive, ldl_pivots
+from .realizability import SYMMETRY_RTOL, not_psd
 
 __all__ = [
     "MemoryBudgetError",
     "check_time_grid",
     "check_covariance",
-    "not_psd",
-    "all_positive_definite",
-    "first_not_psd",
-    "psd_tolerance",
+    "state_shapes",
     "positive_int",
     "physical_memory",
     "check_memory",
-    "cvodes_failure_cause",
 ]
 
 
@@ -72,14 +69,26 @@ def check_time_grid(t) -> np.ndarray:
     return t
 
 
+# -- the initial state -----------------------------------------------------------------------
+def state_shapes(n: int, mean0, cov0) -> tuple[np.ndarray, np.ndarray] | None:
+    """``mean0 (n,)``, ``cov0 (n, n)`` as float arrays when their shapes are right (``cov0`` a
+    scalar times I, ``n`` variances or a matrix), else None; the values are not checked (a
+    solve checks them inside its first CasADi call, exactly by `SDE.initial_state` on failure)."""
+    try:
+        mean0 = np.asarray(mean0, dtype=float)
+        cov0 = np.asarray(cov0, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if cov0.ndim == 0:
+        cov0 = float(cov0) * np.eye(n)
+    elif cov0.shape == (n,):
+        cov0 = np.diag(cov0)
+    if mean0.shape != (n,) or cov0.shape != (n, n):
+        return None
+    return mean0, cov0
+
+
 # -- covariances -----------------------------------------------------------------------------
-#: A matrix S is accepted as symmetric when max|S - S^T| <= SYMMETRY_RTOL * max|S|, and as PSD
-#: when its smallest eigenvalue is >= -PSD_EPS_FACTOR * eps * max|S| * n (rounding of an
-#: eigen-decomposition of a PSD matrix of that scale).
-SYMMETRY_RTOL = 1e-10
-PSD_EPS_FACTOR = 1e3
-
-
 def check_covariance(S: np.ndarray, what: str, *, fix: str) -> None:
     r"""Raise a `ValueError` unless `S` is a finite, symmetric, positive semi-definite matrix.
 
@@ -118,126 +127,6 @@ def check_covariance(S: np.ndarray, what: str, *, fix: str) -> None:
         raise ValueError(f"{what} is not symmetric (max |S - S^T| = {asym:.3g}); {fix}")
     lam = np.linalg.eigvalsh(0.5 * (S + S.T))
     raise ValueError(f"{what} is not positive semi-definite (smallest eigenvalue {lam[0]:.3g}); {fix}")
-
-
-def not_psd(S: np.ndarray) -> list[int]:
-    """Indices of the matrices of a stack that [`check_covariance`][casmom.checks.check_covariance]
-    rejects (the same tests, vectorized over the stack).
-
-    Parameters
-    ----------
-    S : numpy.ndarray (N, m, m)
-        The stack of matrices.
-
-    Returns
-    -------
-    list of int
-        The indices of the rejected matrices, in increasing order (empty when all pass).
-    """
-    S = np.asarray(S, dtype=float)
-    if S.shape[0] == 0 or S.shape[1] == 0:
-        return []
-    finite = np.isfinite(S).all(axis=(1, 2))
-    Sf = np.where(finite[:, None, None], S, 0.0)
-    scale = np.maximum(np.abs(Sf).max(axis=(1, 2)), np.finfo(float).tiny)
-    asym = np.abs(Sf - Sf.transpose(0, 2, 1)).max(axis=(1, 2))
-    lam = np.linalg.eigvalsh(0.5 * (Sf + Sf.transpose(0, 2, 1)))[:, 0]
-    bad = ~finite | (asym > SYMMETRY_RTOL * scale) | (lam < -PSD_EPS_FACTOR * np.finfo(float).eps * scale * S.shape[1])
-    return [int(j) for j in np.flatnonzero(bad)]
-
-
-def all_positive_definite(a: np.ndarray) -> bool:
-    r"""Whether every matrix of a stack is positive definite.
-
-    Parameters
-    ----------
-    a : numpy.ndarray (nt, n, n)
-        The stack (symmetric matrices).
-
-    Returns
-    -------
-    bool
-        `True` iff every Cholesky factorization succeeds.
-
-    Notes
-    -----
-    Every LDL^T pivot positive (:func:`casmom.algebra.linalg.ldl_pivots`, Sylvester's
-    criterion), vectorized over the stack ($n^3/6$ array operations of length $n_t$), which
-    for the small $n$ of moment systems beats $n_t$ separate LAPACK calls several times over;
-    for $n > 6$ it calls `numpy.linalg.cholesky` on the stack.
-    """
-    nt, n, _ = a.shape
-    if n > 6:
-        try:
-            np.linalg.cholesky(a)
-            return True
-        except np.linalg.LinAlgError:
-            return False
-    with np.errstate(all="ignore"):  # a zero or NaN pivot makes later ones NaN: fails "> 0"
-        pivots = ldl_pivots([[a[:, i, j] for j in range(i + 1)] for i in range(n)], n)
-        return bool(all_positive(pivots, np.logical_and, True).all())
-
-
-def psd_tolerance(scale: np.ndarray, atol: float, rtol: float) -> np.ndarray:
-    r"""How negative an eigenvalue of an integrated covariance may be before it counts as a
-    loss of positive semi-definiteness:
-
-    $$
-    \tau = 100\,\mathrm{atol} + 10^3\,\mathrm{rtol}\,|\lambda|_{\max},
-    $$
-
-    the integrator's own error at that scale.
-
-    Parameters
-    ----------
-    scale : numpy.ndarray
-        $|\lambda|_{\max}$ (or a bound on it, such as the trace), per matrix.
-    atol, rtol : float
-        The integrator's tolerances.
-
-    Returns
-    -------
-    numpy.ndarray
-        $\tau$, the shape of `scale`.
-    """
-    return 100 * atol + 1e3 * rtol * np.maximum(scale, 1e-300)
-
-
-def first_not_psd(cov: np.ndarray, atol: float, rtol: float) -> tuple[int, float] | None:
-    r"""The first covariance of a trajectory that is not positive semi-definite within
-    [`psd_tolerance`][casmom.checks.psd_tolerance].
-
-    Parameters
-    ----------
-    cov : numpy.ndarray (nt, n, n)
-        The covariance trajectory.
-    atol, rtol : float
-        The integrator's tolerances.
-
-    Returns
-    -------
-    tuple of (int, float) or None
-        The first index $k$ with $\lambda_{\min}(P_k) < -\tau_k$ and that eigenvalue (NaN for a
-        non-finite matrix); `None` when every one passes.
-    """
-    n = cov.shape[-1]
-    if cov.shape[0] == 0 or n == 0:
-        return None
-    # Fast path: cov + tol/2 I is positive definite iff no eigenvalue is below -tol/2 (the
-    # trace bounds lambda_max of a PSD matrix); eigenvalues only when that fails.
-    tol = psd_tolerance(np.abs(np.einsum("tii->t", cov)), atol, rtol)
-    if np.all(np.isfinite(cov)) and all_positive_definite(cov + (0.5 * tol)[:, None, None] * np.eye(n)):
-        return None
-    finite = np.isfinite(cov).all(axis=(1, 2))
-    if not finite.all():
-        k = int(np.flatnonzero(~finite)[0])
-        return k, float("nan")
-    lam = np.linalg.eigvalsh(cov)
-    tol = psd_tolerance(np.abs(lam).max(axis=1), atol, rtol)
-    bad = np.flatnonzero(lam[:, 0] < -tol)
-    if bad.size == 0:
-        return None
-    return int(bad[0]), float(lam[bad[0], 0])
 
 
 # -- sizes -----------------------------------------------------------------------------------
@@ -325,43 +214,3 @@ def check_memory(parts: Mapping[str, int], memory_limit, *, who: str, fix: str) 
 
 def _size(nbytes: float) -> str:
     return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
-
-
-# -- integrator failures ---------------------------------------------------------------------
-def cvodes_failure_cause(casadi_msg: str, *, rtol: float, atol: float, max_num_steps: int,
-                         last: np.ndarray | None = None) -> str:
-    """The likely cause of a CVODES failure: the one diagnosis used by
-    [`propagate`][casmom.propagate.propagate] and [`sweep`][casmom.sweep.sweep].
-
-    Parameters
-    ----------
-    casadi_msg : str
-        CasADi's error message.
-    rtol, atol : float
-        The tolerances of the failed solve.
-    max_num_steps : int
-        Its step limit.
-    last : numpy.ndarray, optional
-        The last moments reached, when known: non-finite or above $10^{12}$ in magnitude
-        means the moments grow without bound.
-
-    Returns
-    -------
-    str
-        One sentence: the cause and the fix.
-    """
-    if last is not None and (not np.all(np.isfinite(last)) or np.max(np.abs(last)) > 1e12):
-        return "the moments grow without bound (finite escape of the closed moment ODE, or a model singularity)"
-    said = casadi_msg.lower().replace("_", " ")
-    if "max num steps" in said or "mxstep" in said or "too much work" in said:
-        return (
-            f"max_num_steps={max_num_steps} was reached before the next output time: the moments may be "
-            f"growing without bound (finite escape), or the problem is stiff (try Cvodes(method='bdf')); "
-            f"otherwise raise Cvodes(max_num_steps=...)"
-        )
-    if "conv failure" in said or "err failure" in said:
-        return "the moment ODE is too stiff or grows without bound at these parameters"
-    return (
-        f"the tolerances (rtol={rtol:g}, atol={atol:g}) may be too tight for the scale of the moments, "
-        f"or the model is singular there"
-    )

@@ -23,6 +23,7 @@ __all__ = [
     "InvariantMoments",
     "MixtureComponents",
     "MomentHistory",
+    "Run",
     "Solution",
     "Status",
     "jsonable",
@@ -162,6 +163,44 @@ class MixtureComponents:
             parent=np.asarray(d["parent"], int),
             split_times=np.asarray(d["split_times"], float),
         )
+
+
+@dataclass
+class Run:
+    """The outcome of one propagation before it becomes a [`Solution`][casmom.solution.Solution]:
+    what every propagator returns (the moment ODE's one solve, the mixture's), so that
+    `casmom.propagate` builds every solution, and applies every warning, in one place.
+
+    ``t (nt,)``, ``mean (nt, n)``, ``cov (nt, n, n)``, ``invariants`` (name ->
+    [`InvariantMoments`][casmom.solution.InvariantMoments]), ``status`` and ``message``;
+    ``M (size, nt)`` the packed moments of a single moment system (for its output hooks:
+    derived series, higher moments; ``None`` for a mixture), ``warning`` the warning class of
+    a completed solve with a problem, ``components`` a mixture's, ``meta`` what the
+    propagator adds to the solution's metadata."""
+
+    t: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    invariants: dict
+    status: Status
+    message: str = ""
+    M: np.ndarray | None = None
+    warning: type | None = None
+    components: MixtureComponents | None = None
+    meta: dict = field(default_factory=dict)
+
+    def head(self, k: int) -> Run:
+        """The first ``k`` output times (at least one)."""
+        k = max(int(k), 1)
+        inv = {u: InvariantMoments(m.mean[:k], m.var[:k], m.second_moment[:k], m.extra)
+               for u, m in self.invariants.items()}
+        comps = self.components
+        if comps is not None:
+            comps = MixtureComponents(comps.weight, comps.mean[:, :k], comps.cov[:, :k], comps.born, comps.parent,
+                                      comps.split_times[comps.split_times <= self.t[k - 1]])
+        M = None if self.M is None else self.M[:, :k]
+        return Run(self.t[:k], self.mean[:k], self.cov[:k], inv, self.status, self.message, M, self.warning,
+                   comps, self.meta)
 
 
 class MomentHistory:
@@ -330,6 +369,24 @@ class Solution(MomentHistory):
     error: ErrorEstimate | None = None
 
     # -- conversions -------------------------------------------------------
+    @classmethod
+    def from_run(cls, run: Run, system, values: Mapping, meta: Mapping, error: ErrorEstimate | None = None) -> Solution:
+        """The one builder of a solution from any propagator's [`Run`][casmom.solution.Run]:
+        views into the run's arrays, no copies; a single moment system's output hooks
+        (`system.extra_outputs`: derived series per invariant; `system.higher_moments`) from
+        its packed moments, with the parameter `values` of the solve."""
+        invariants = run.invariants
+        if run.M is not None:
+            extra = system.extra_outputs(run.M, values)
+            if extra:
+                invariants = {u: InvariantMoments(m.mean, m.var, m.second_moment, {**m.extra, **extra.get(u, {})})
+                              for u, m in invariants.items()}
+            higher = system.higher_moments(run.M)
+            if higher:
+                meta = {**meta, "higher_moments": higher}
+        return cls(run.t, run.mean, run.cov, invariants, system.state_names, run.status, run.message, meta,
+                   error=error, components=run.components)
+
     def to_dict(self) -> dict:
         out = {
             "t": self.t.tolist(),

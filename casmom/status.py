@@ -18,7 +18,30 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-__all__ = ["Status", "SWEEP_CODES"]
+__all__ = [
+    "Status", "SWEEP_CODES", "IntegrationError", "CovarianceNotPSDWarning", "NotRealizableWarning",
+    "ClosureErrorWarning",
+]
+
+
+class IntegrationError(RuntimeError):
+    """CVODES failed; `solution` holds the moments up to the last time reached."""
+
+    def __init__(self, message: str, solution):
+        super().__init__(message)
+        self.solution = solution
+
+
+class CovarianceNotPSDWarning(UserWarning):
+    """The propagated covariance lost positive semi-definiteness."""
+
+
+class NotRealizableWarning(UserWarning):
+    """The tracked moments of a closure stopped being those of any distribution."""
+
+
+class ClosureErrorWarning(UserWarning):
+    """The estimated error of the closure exceeds ``error_threshold`` (or cannot be estimated)."""
 
 
 class Status(StrEnum):

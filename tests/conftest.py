@@ -29,3 +29,24 @@ def _private_compile_cache(tmp_path_factory):
         os.environ.pop("CASMOM_CACHE_DIR", None)
     else:
         os.environ["CASMOM_CACHE_DIR"] = old
+
+
+#: The slow part of the suite -- what compiles C, runs a Monte Carlo or an SSA, or starts a
+#: subprocess, a process pool, a Dask cluster or a browser -- marked `slow` here in one place, so
+#: that `python -m pytest -m "not slow"` is the quick run (README).  Whole modules, then test names
+#: containing one of the words.
+SLOW_MODULES = {
+    "test_browser.py", "test_examples.py", "test_docs.py", "test_montecarlo.py", "test_codegen.py",
+    "test_paper_rigid_body.py", "test_validate.py",
+}
+SLOW_WORDS = (
+    "monte_carlo", "montecarlo", "dask", "process", "compiled", "compile", "paper_runs", "ssa", "cle_", "killed",
+    "subprocess", "scheduler", "study", "against_mc", "sampled", "mixture_runs", "validate_prints",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.nodeid.split("::", 1)[-1].lower()
+        if item.path.name in SLOW_MODULES or any(w in name for w in SLOW_WORDS):
+            item.add_marker(pytest.mark.slow)

@@ -343,7 +343,7 @@ def test_compiled_failure_path_reports_like_the_virtual_machine(tmp_path, monkey
     assert np.array_equal(errs[0].solution.t, errs[1].solution.t)
     # The compiled one-interval stepper itself (dm/dtau = h rhs(t0 + h tau, m, p)) against
     # the virtual-machine one, on an interval where it succeeds.
-    from casmom.propagate import _stepper
+    from casmom.failure import stepper as _stepper
 
     m0 = casmom.initial_moments(s, CASE.mean0, CASE.cov0)
     pt = np.concatenate([s.sde.flat_params(s.sde.resolve_params()), [3.0, 7.5]])

@@ -307,5 +307,11 @@ def test_mixture_in_coordinates_maps_back_by_the_mixture_back_map():
         np.testing.assert_allclose(sol.cov[k], S, rtol=1e-8, atol=1e-16)
         np.testing.assert_allclose(sol.invariants["h"].var[k], inv["h"][1], rtol=1e-8, atol=1e-16)
         assert np.all(np.isfinite(sol.components.mean[alive, k]))
-    with pytest.raises(ValueError, match="invariants=True"):
-        propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix, invariants=True)
+    # invariants=True: the moments the mixture propagates in y (its laws of total E[U], Var U over the
+    # components' tracked moments), with the back-mapped ones above in extra -- the same path as a
+    # single closure's
+    with pytest.warns(casmom.NotInvariantWarning):
+        own = propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix,
+                        invariants=True)
+    np.testing.assert_allclose(own.invariants["E"].extra["backmap_var"], sol.invariants["E"].var, rtol=1e-8)
+    assert own.invariants["E"].var[-1] != sol.invariants["E"].var[-1]  # propagated, not back-mapped

@@ -169,9 +169,9 @@ def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():
     sde = pendulum()
     t = np.linspace(0, 10, 51)
     kw = dict(mean0=[2.5, 0.0], cov0=0.05 * np.eye(2))
-    with pytest.warns(ClosureErrorWarning, match="estimate .mixture - gaussian"):
+    with pytest.warns(ClosureErrorWarning, match=r"estimate .mixture(:\S*)? - gaussian"):
         sol = casmom.propagate(sde, t, error_estimate="mixture:max_components=16", **kw)
-    assert sol.error.estimator == "refinement" and sol.error.refinement == "mixture"
+    assert sol.error.estimator == "refinement" and sol.error.refinement == "mixture:max_components=16"
     mc = casmom.monte_carlo(sde, t, samples=3000, seed=11, dt=0.025, **kw)
     vmc = np.diagonal(mc.cov, axis1=1, axis2=2)[1:]
     true = np.max(np.abs(np.diagonal(sol.cov, axis1=1, axis2=2)[1:] - vmc) / vmc)
@@ -193,9 +193,8 @@ def test_worst_relative_variance_is_the_first_largest_over_series_and_times():
     """Second implementation: the vectorized worst relative variance error against a plain
     loop over the series (first series, then first time, wins a tie; NaN errors, zero
     variances and infinite entries skipped; nothing left gives (0, 'no variance'))."""
-    import importlib
+    from casmom import estimate as pm
 
-    pm = importlib.import_module("casmom.propagate")
     t = np.linspace(0.0, 9.0, 10)
 
     def loop(series):
@@ -217,8 +216,8 @@ def test_worst_relative_variance_is_the_first_largest_over_series_and_times():
             if trial % 5 == 0:
                 e[:] = np.round(e, 1)  # ties
             series[name] = (v, vr, e)
-        got, want = pm._worst_relative_variance(t, series), loop(series)
+        got, want = pm.worst_relative_variance(t, series), loop(series)
         assert got[1] == want[1] and got[0] == pytest.approx(want[0], rel=1e-15)
     nothing = {"Var x": (np.zeros(10), np.zeros(10), np.full(10, np.nan))}
-    assert pm._worst_relative_variance(t, nothing) == (0.0, "no variance")
-    assert pm._worst_relative_variance(t, {}) == (0.0, "no variance")
+    assert pm.worst_relative_variance(t, nothing) == (0.0, "no variance")
+    assert pm.worst_relative_variance(t, {}) == (0.0, "no variance")

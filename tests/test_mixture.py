@@ -261,5 +261,5 @@ def test_plot_mixture_density(tmp_path):
 
 
 def test_sweep_refuses_a_mixture_instead_of_answering_gaussian():
-    with pytest.raises(ValueError, match="does not propagate Gaussian mixtures"):
+    with pytest.raises(ValueError, match="needs a closure whose solve is one CVODES integration"):
         casmom.sweep(ornstein_uhlenbeck(2), t=[0, 1], mean0=[1, 1], cov0=0.1, closure="mixture")

@@ -297,9 +297,8 @@ def test_realizability_test_on_packed_rows_equals_the_eigenvalue_test():
     from the packed rows) against the eigenvalues of the normalized matrices built by
     CumulantSystem.moment_matrix_function, on cumulant:4 moments of the rigid body perturbed at
     random (about half of them unrealizable), away from the boundary (|lambda_min| > 1e-6)."""
-    import importlib
+    from casmom import realizability as rz
 
-    pm = importlib.import_module("casmom.propagate")
     system = casmom.make_system(rigid_body(), "cumulant:4")
     t = np.linspace(0, 50, 51)
     sol = casmom.propagate(system, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate=False)
@@ -308,41 +307,43 @@ def test_realizability_test_on_packed_rows_equals_the_eigenvalue_test():
     rng = np.random.default_rng(5)
     M = m[:, None] * (1 + 0.4 * rng.standard_normal((m.size, 400)))
     fun = system.moment_matrix_function()
-    index = pm._selection_index(fun, system.size)
+    index = rz.selection_index(fun, system.size)
     assert index is not None
     R = np.moveaxis(np.array(fun.map(M.shape[1])(M)).reshape(10, 10, -1, order="F"), -1, 0)
-    ok_eig, lam = pm._realizable_np(R, 1e-14, 1e-10)
-    ok_rows = pm._realizable_rows(M, index, 1e-14, 1e-10)
+    ok_eig, lam = rz.realizable_np(R, 1e-14, 1e-10)
+    ok_rows = rz.realizable_rows(M, index, 1e-14, 1e-10)
     # the version the solve runs inside its CasADi call, vectorized over the columns
     Mx = ca.MX.sym("M", *M.shape)
-    ok_mx = np.array(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)).ravel() == 1
+    in_solve = rz.moment_matrix_passes(rz.moment_matrix_entries(Mx, index), 10, 1e-14, 1e-10, rz.CASADI)
+    ok_mx = np.array(ca.Function("real", [Mx], [in_solve])(M)).ravel() == 1
     ok_mx &= np.isfinite(M).all(axis=0)  # the finiteness half, which the plan adds in numpy
     clear = np.abs(lam) > 1e-6
     assert 0.2 < ok_eig[clear].mean() < 0.8
     np.testing.assert_array_equal(ok_rows[clear], ok_eig[clear])
     np.testing.assert_array_equal(ok_mx, ok_rows)
     M[3, 7] = np.nan  # a NaN moment of the moment matrix fails its output time in both
-    assert not pm._realizable_rows(M, index, 1e-14, 1e-10)[7]
-    assert float(ca.Function("real", [Mx], [pm._realizable_mx(Mx, index, 1e-14, 1e-10)])(M)[7]) == 0
+    assert not rz.realizable_rows(M, index, 1e-14, 1e-10)[7]
+    assert float(ca.Function("real", [Mx], [in_solve])(M)[7]) == 0
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5])
 def test_the_in_solve_covariance_test_agrees_with_the_eigenvalues(n):
     """Second implementation: the covariance test the solve runs in its CasADi call
-    (``_psd_mx``, an LDL^T vectorized over the output times) and its numpy twin
-    (``_psd_fast``) against numpy's eigenvalues, on random covariance trajectories packed as
-    a MomentSystem packs them (upper triangle after the mean): positive definite ones pass;
-    one indefinite or NaN matrix among 50 fails."""
-    import importlib
+    (``covariance_passes`` on MX rows, an LDL^T of S + tau/2 I vectorized over the output times) and
+    its numpy twin (``psd_fast``) against numpy's eigenvalues, on random covariance trajectories
+    packed as a MomentSystem packs them (upper triangle after the mean): positive definite ones
+    pass; one indefinite or NaN matrix among 50 fails (tau, of order 1e-13 here, does not rescue
+    an eigenvalue of -0.1)."""
+    from casmom import realizability as rz
 
-    pm = importlib.import_module("casmom.propagate")
     rng = np.random.default_rng(n)
     tri = [(i, j) for j in range(n) for i in range(j + 1)]
     idx = np.empty((n, n), dtype=np.intp)
     for k, (i, j) in enumerate(tri):
         idx[i, j] = idx[j, i] = n + k
     Mx = ca.MX.sym("M", n + len(tri), 50)
-    fmx = ca.Function("psd", [Mx], [pm._psd_mx(Mx, n, idx)])
+    in_solve = ca.mmin(rz.covariance_passes(rz.covariance_entries(Mx, idx), n, 1e-14, 1e-10, rz.CASADI))
+    fmx = ca.Function("psd", [Mx], [in_solve])
     for case in ("pd", "indefinite", "nan"):
         A = rng.standard_normal((50, n, n))
         C = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(n)
@@ -357,27 +358,30 @@ def test_the_in_solve_covariance_test_agrees_with_the_eigenvalues(n):
             want = case == "pd" and bool((np.linalg.eigvalsh(C)[:, 0] > 0).all())
         assert want == (case == "pd")
         assert (float(fmx(M)) == 1) == want
-        assert pm._psd_fast(M, n, idx) == want
+        assert rz.psd_fast(M, idx, 1e-14, 1e-10) == want
 
 
 def test_large_systems_integrate_without_the_symbolic_jacobian_to_the_same_numbers():
-    """dae(symbolic_jacobian=False) (an MX call with finite-difference derivatives, which
-    propagate uses where MomentSystem.jacobian_free says so: above JACOBIAN_FREE_MIN_INSTRUCTIONS with Adams and
-    functional iteration) integrates to the same numbers as the SX expressions, on the
+    """The Jacobian-free integrator (an MX call with finite-difference derivatives, which
+    casmom.solver.integrator builds where Cvodes.jacobian_free says so: above JACOBIAN_FREE_MIN_INSTRUCTIONS
+    with Adams and functional iteration) integrates to the same numbers as the SX expressions, on the
     Ornstein-Uhlenbeck model n = 16 (26k instructions); and propagate's solution there
     matches the exact linear moments (mean e^{At} mu0, covariance by the Lyapunov ODE
     integrated at rtol 1e-12 by scipy) to 1e-7."""
     from scipy.integrate import solve_ivp
 
+    from casmom.solver import integrator
+
     n = 16
     system = casmom.MomentSystem(ornstein_uhlenbeck(n), "gaussian")
-    assert system.jacobian_free("adams") and not system.jacobian_free("bdf")
-    assert not casmom.MomentSystem(rigid_body(), "gaussian").jacobian_free("adams")
+    adams = casmom.Cvodes(rtol=1e-10, atol=1e-12)
+    assert adams.jacobian_free(system.rhs) and not casmom.Cvodes(method="bdf").jacobian_free(system.rhs)
+    assert not adams.jacobian_free(casmom.MomentSystem(rigid_body(), "gaussian").rhs)
     p = system.sde.flat_params(system.sde.resolve_params(None))
     m0 = casmom.initial_moments(system, np.ones(n), 0.1 * np.eye(n))
-    opts = casmom.Cvodes(rtol=1e-10, atol=1e-12).options()
-    a = ca.integrator("a", "cvodes", system.dae(), 0.0, [1.0, 2.0], opts)(x0=m0, p=p)["xf"]
-    b = ca.integrator("b", "cvodes", system.dae(symbolic_jacobian=False), 0.0, [1.0, 2.0], opts)(x0=m0, p=p)["xf"]
+    a = ca.integrator("a", "cvodes", system.dae(), 0.0, [1.0, 2.0], adams.options())(x0=m0, p=p)["xf"]
+    free = integrator("b", system.rhs, adams, [1.0, 2.0], t0=0.0)
+    b = free(x0=m0, p=p)["xf"]
     np.testing.assert_array_equal(np.array(a), np.array(b))
     t = np.linspace(0.0, 2.0, 5)
     sol = casmom.propagate(system, t, mean0=np.ones(n), cov0=0.1 * np.eye(n), error_estimate=False,
@@ -402,3 +406,27 @@ def expm_mean(A, t):
     from scipy.linalg import expm
 
     return expm(A * t) @ np.ones(A.shape[0])
+
+
+@pytest.mark.parametrize("closure", ["lognormal", "gamma"])
+def test_a_positive_closure_leaving_its_domain_is_not_realizable(closure):
+    """dx = (-1 - x - 0.1 x^2) dt + 0.1 dB from N(1, 0.01): the mean reaches 0 near t = 0.7 (its
+    noise-free flow from 1 does: dx/dt <= -1 while x > 0), where the log-normal and gamma laws stop
+    existing. The solve ends with status 'not_realizable' at the first output outside the
+    closure's domain (or, when CVODES stops inside the step where the boundary is crossed, there),
+    with a message naming the closure and the positive mean -- never the tolerances -- and the
+    solution up to there, every returned mean positive. The valid twin: the same closure from
+    N(1, 0.01) on t = 0..0.5 succeeds."""
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -1 - x - 0.1 * x**2, ca.SX(0.1))
+    t = np.linspace(0.0, 3.0, 31)
+    with pytest.warns((casmom.NotRealizableWarning, RuntimeWarning)):
+        sol = casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, closure=closure, raise_on_failure=False)
+    assert sol.status == "not_realizable"
+    assert f"'{closure}' closure" in sol.message and "positive mean" in sol.message
+    assert "may be too tight" not in sol.message  # the old diagnosis blamed the tolerances
+    assert np.all(sol.mean > 0) and 0.5 <= sol.t[-1] < 0.75
+    ok = casmom.propagate(sde, t[:6], mean0=[1.0], cov0=0.01, closure=closure, error_estimate=False)
+    assert ok.success and np.all(ok.mean > 0)
+    with pytest.raises(ValueError, match=f"outside the domain of the '{closure}' closure"):
+        casmom.propagate(sde, t, mean0=[-1.0], cov0=0.01, closure=closure)

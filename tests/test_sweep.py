@@ -17,7 +17,7 @@ import pytest
 from exact import linear_moments
 
 from casmom import Cvodes, propagate
-from casmom.checks import first_not_psd
+from casmom.realizability import first_not_psd
 from casmom.closures import LinearizedClosure
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.moments import make_system
@@ -593,10 +593,10 @@ def test_covariance_losing_psd_between_requested_times_is_reported():
 
 
 def test_chunk_psd_check_equals_first_not_psd_per_trajectory():
-    # Second implementation: casmom.checks.first_not_psd (the check propagate makes), called
+    # Second implementation: casmom.realizability.first_not_psd (the check propagate makes), called
     # on each trajectory alone. The chunk-wide check must flag exactly the same trajectories,
     # at the same first time, with the same eigenvalue; an all-PSD chunk passes in one test.
-    from casmom.sweep.kernel import _psd_failures
+    from casmom.realizability import psd_failures as _psd_failures
 
     rng = np.random.default_rng(3)
     atol, rtol = 1e-8, 1e-6
@@ -618,13 +618,13 @@ def test_chunk_psd_check_equals_first_not_psd_per_trajectory():
 
 
 def test_in_call_psd_filter_agrees_with_the_fast_test_of_first_not_psd():
-    # Second implementation: the fast test of casmom.checks.first_not_psd (numpy's
+    # Second implementation: the fast test of casmom.realizability.first_not_psd (numpy's
     # all_positive_definite of S + tol/2 I) on each trajectory alone. The symbolic filter the
     # mapped sweep call evaluates must give the same verdict, and pass no trajectory that
     # first_not_psd rejects.
     import casadi as ca
 
-    from casmom.checks import all_positive_definite, psd_tolerance
+    from casmom.realizability import all_positive_definite, psd_tolerance
     from casmom.sweep.kernel import _psd_pass
 
     rng = np.random.default_rng(5)
@@ -713,12 +713,10 @@ def test_a_worker_that_cannot_compile_the_default_rhs_uses_the_vm(rb, monkeypatc
         find_compiler()
     except RuntimeError:
         pytest.skip("no C compiler on this machine: the driver would not choose the compiled default")
-    kernel = importlib.import_module("casmom.sweep.kernel")
-
     def no_compiler(*args, **kwargs):
         raise CompilerNotFoundError("no C compiler found (test: worker)")
 
-    monkeypatch.setattr(kernel, "compiled_dae", no_compiler)
+    monkeypatch.setattr(importlib.import_module("casmom.solver"), "compiled_rhs", no_compiler)
     monkeypatch.setattr(importlib.import_module("casmom.sweep.driver"), "SWEEP_COMPILE_MIN_INSTRUCTIONS", 0)
     kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var", "cov"])
     with pytest.warns(RuntimeWarning, match="virtual machine here .*no C compiler found"):

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..closures import Mixture, resolve_closure
+from ..closures import resolve_closure
 from ..montecarlo import monte_carlo
 from ..plot import nonnegative_invariants, plot_invariant, plot_states, time_label
 from ..propagate import propagate
@@ -15,6 +15,7 @@ from ..transform import transform
 from ..validate import validate
 from .common import (
     PLOT_SUFFIXES,
+    CliError,
     HelpFormatter,
     add_case_options,
     add_mc_options,
@@ -36,6 +37,7 @@ def add_run_parsers(sub) -> None:
     r = sub.add_parser("run", help="propagate the moment ODE of a built-in model",
                        formatter_class=HelpFormatter)
     add_case_options(r)
+    _add_coordinates_option(r)
     r.add_argument("--plot", default=None, help=f"write a figure to FILE ({', '.join(PLOT_SUFFIXES)})")
     r.set_defaults(func=_cmd_run)
 
@@ -48,46 +50,67 @@ def add_run_parsers(sub) -> None:
     v = sub.add_parser("validate", help="moment ODE against Monte Carlo: z-scores and verdicts",
                        formatter_class=HelpFormatter)
     add_case_options(v, out=False)
+    _add_coordinates_option(v)
     add_mc_options(v)
     v.add_argument("--level", type=positive_float, default=4.0, help="|z| above which a comparison fails")
     v.set_defaults(func=_cmd_validate)
 
 
-def _cmd_run(args) -> int:
-    case, sde, params, mean0, cov0, t = case_inputs(args)
+def _add_coordinates_option(q) -> None:
+    q.add_argument("--coordinates", choices=["auto", "model", "state"], default="auto",
+                   help="propagate in the model's declared coordinates and map back (model), in the state "
+                        "(state), or as the model recommends for the closure (auto: e.g. two-body's mixture "
+                        "in its orbital elements)")
+
+
+def solve_case(args, case, sde, params, mean0, cov0, t):
+    """The moment solve of ``casmom run`` and ``casmom validate`` (the same computation for
+    both): the closure of ``--closure`` (default the model's), in the model's coordinates
+    when ``--coordinates model`` or, with ``auto``, when the model recommends them for this
+    closure (`Case.coordinates_for`), mapped back by `casmom.transform.propagate`; else in
+    the state.  Returns the solution and a line saying how it was computed (or None)."""
     spec = args.closure or case.closure
     closure = resolve_closure(spec)
-    if isinstance(closure, Mixture) and case.coordinates is not None:
-        sol = mixture_in_coordinates(case, sde, t, mean0, cov0, params, closure, rule_given="rule=" in spec)
-        c = sol.meta["coordinates"]
-        mx = sol.meta.get("mixture", {})
-        print(f"mixture propagated in the model's coordinates {c['name']!r} (component rule "
-              f"{sol.meta['closure']['rule']}; {mx.get('components')} components at the end, at most "
-              f"{mx.get('max_components_reached')}), mapped back to the states by the {c['back_rule']['rule']} rule")
-    else:
+    where = args.coordinates
+    if where == "auto":
+        where = "model" if case.coordinates is not None and closure.name in case.coordinates_for else "state"
+    if where == "model" and case.coordinates is None:
+        raise CliError(f"--coordinates model: the model {args.model!r} declares no coordinates; use "
+                       f"--coordinates state")
+    if where == "state":
         system = build_system(sde, spec)
-        sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+        return propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False), None
+    coords = case.coordinates()
+    kind, _, rule = coords.closure.partition(":")
+    if args.closure is None and closure.name == kind:
+        closure = resolve_closure(coords.closure)  # the model's default closure, as the coordinates recommend it
+    elif "rule=" not in spec and kind == "gaussian" and rule and isinstance(getattr(closure, "rule", None), str):
+        # a component rule the user did not choose: the coordinates' recommended one (gaussian:sr3
+        # for the two-body elements: the same variances as fifth within 0.3 %, 5x faster)
+        closure = replace(closure, rule=rule)
+    sol = propagate_in_coordinates(transform(sde, coords), t, mean0=mean0, cov0=cov0, params=params,
+                                   closure=closure, raise_on_failure=False)
+    c = sol.meta["coordinates"]
+    rule = closure.rule if isinstance(getattr(closure, "rule", None), str) else None
+    line = (f"{closure.spec}{f' (component rule {rule})' if rule else ''} propagated in the model's coordinates "
+            f"{c['name']!r}, mapped back to the states by the {c['back_rule']['rule']} rule")
+    mx = sol.meta.get("mixture")
+    if mx:
+        line += f" ({mx.get('components')} mixture components at the end, at most {mx.get('max_components_reached')})"
+    return sol, line
+
+
+def _cmd_run(args) -> int:
+    case, sde, params, mean0, cov0, t = case_inputs(args)
+    sol, how = solve_case(args, case, sde, params, mean0, cov0, t)
+    if how:
+        print(how)
     print_summary(sol)
     write_result(sol, args.out)
     if args.plot:
         _plot_run(sol, args.plot, nonnegative_invariants(sde, sol.meta.get("params")))
         print(f"wrote {args.plot}")
     return 0 if sol.success else 1
-
-
-def mixture_in_coordinates(case, sde, t, mean0, cov0, params, closure: Mixture, *, rule_given: bool = True):
-    """The mixture ``closure`` propagated in the coordinates ``case.coordinates()`` declares and
-    mapped back (:func:`casmom.transform.propagate`); with ``rule_given=False`` each component
-    uses the coordinates' recommended Gaussian rule (``gaussian:sr3`` for the two-body
-    elements: the same variances as ``fifth`` within 0.3 %, 5x faster)."""
-    coords = case.coordinates()
-    if not rule_given:
-        kind, _, rule = coords.closure.partition(":")
-        if kind == "gaussian" and rule:
-            closure = replace(closure, rule=rule)
-    tr = transform(sde, coords)
-    return propagate_in_coordinates(tr, t, mean0=mean0, cov0=cov0, params=params, closure=closure,
-                                    raise_on_failure=False)
 
 
 def _plot_run(sol, path: str, nonnegative=frozenset()) -> None:
@@ -138,8 +161,9 @@ def _cmd_mc(args) -> int:
 
 def _cmd_validate(args) -> int:
     case, sde, params, mean0, cov0, t = case_inputs(args)
-    system = build_system(sde, args.closure or case.closure)
-    sol = propagate(system, t, mean0=mean0, cov0=cov0, params=params, raise_on_failure=False)
+    sol, how = solve_case(args, case, sde, params, mean0, cov0, t)
+    if how:
+        print(how)
     mc = _monte_carlo(args, case, sde, params, mean0, cov0, t)
     report = validate(sol, mc, level=args.level)
     print(report.format())

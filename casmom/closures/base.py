@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import casadi as ca
 
@@ -110,6 +110,26 @@ class Closure(ABC):
     def describe(self) -> dict:
         return {"name": self.name}
 
+    @property
+    def spec(self) -> str:
+        """The closure's name as a user would pass it (`'cumulant:4'`, `'gaussian'`): how
+        messages name it."""
+        d = self.describe()
+        return str(d.get("spec", d.get("name", self.name)))
+
+    #: How a system closed by this closure is propagated, a key of casmom.propagate's
+    #: propagators: ``'moment_ode'`` (the default: the closed moment ODE in one CVODES solve
+    #: over the grid) or another strategy (the Gaussian mixture's ``'mixture'``: many
+    #: components, split and merged between solves).  Whatever needs a single CVODES solve
+    #: (a sweep, the C export, a differentiable moment function) asks :attr:`one_solve`.
+    propagator: ClassVar[str] = "moment_ode"
+
+    @property
+    def one_solve(self) -> bool:
+        """Whether a solve under this closure is one CVODES integration of a fixed moment ODE
+        (what a sweep, the C export and `casmom.moment_function` need)."""
+        return self.propagator == "moment_ode"
+
     # -- extension points (defaults; a closure overrides what it can do better) -----------
     def explain_failure(self, system, t0: float, t1: float, m0, p, advance) -> str | None:
         """Why the moment ODE of `system` failed in `[t0, t1]` from the last good moments
@@ -122,7 +142,8 @@ class Closure(ABC):
         """Whether propagated moments ``mean (nt, n)``, ``cov (nt, n, n)`` at ``t`` lie where
         the closure's assumed law exists (a log-normal or gamma law needs a positive mean):
         a message naming the first time they do not, or ``None``. Called by
-        :func:`casmom.propagate` after the solve."""
+        :func:`casmom.propagate` on every solve (its first failure ends the solution there
+        with ``status='not_realizable'``)."""
         return None
 
     def refinement(self, sde) -> Closure | str | None:

@@ -154,6 +154,15 @@ class GaussianClosure(Closure):
         summary = "+".join(dict.fromkeys(rules)) or ISSERLIS
         return ClosedExpectation(value, exactness, tuple(degs), summary, rules)
 
+    @property
+    def spec(self) -> str:
+        """`'gaussian'` (the default rule), `'gaussian:<rule>'` or `'gaussian:isserlis'` (no rule);
+        `polynomials='rule'` has no name (the object is the only way to ask for it)."""
+        if self.rule is None:
+            return "gaussian:isserlis"
+        suffix = "" if self.rule == DEFAULT_RULE else f":{self.rule.spec}"
+        return f"gaussian{suffix}" + (" (polynomials='rule')" if self.polynomials == "rule" else "")
+
     def describe(self) -> dict:
         return {
             "name": self.name,

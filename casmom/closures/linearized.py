@@ -97,6 +97,10 @@ class LinearizedClosure(Closure):
 
         return ClosedExpectation(value, tuple(level(d) for d in degs), tuple(degs), f"taylor{self.order}")
 
+    @property
+    def spec(self) -> str:
+        return "linearized" if self.order == 2 else f"linearized:{self.order}"
+
     def describe(self) -> dict:
         return {**super().describe(), "order": self.order}
 

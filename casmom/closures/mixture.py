@@ -18,7 +18,7 @@ dynamics bend ([`casmom.mixture`][casmom.mixture]).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import ClassVar, Literal
 
 import casadi as ca
 
@@ -96,6 +96,9 @@ class Mixture(Closure):
     'gaussian'
     """
 
+    #: Its own propagator (`casmom.mixture.propagate_mixture`): components split between solves.
+    propagator: ClassVar[str] = "mixture"
+
     name: str = "mixture"
     rule: str = "fifth"
     max_components: int = 64
@@ -149,6 +152,13 @@ class Mixture(Closure):
 
     def explain_failure(self, system, t0, t1, m0, p, advance):
         return self.component.explain_failure(system, t0, t1, m0, p, advance)
+
+    @property
+    def spec(self) -> str:
+        """`'mixture'` with the options that differ from the defaults (`'mixture:max_components=9'`)."""
+        changed = [f"{f.name}={getattr(self, f.name)}" for f in fields(self)
+                   if f.name != "name" and getattr(self, f.name) != f.default]
+        return "mixture" + (":" + ",".join(changed) if changed else "")
 
     def describe(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -85,6 +85,14 @@ class Rule(ABC):
         """`'<key> (degree d, N points)'`: what the exactness report prints per equation."""
         return f"{self.key} (degree {self.degree}, {self.num_points(n)} points)"
 
+    @property
+    def spec(self) -> str:
+        """The rule's name as [`parse_rule`][casmom.closures.sigma_points.parse_rule] reads it
+        back: the key, with the options that differ from the defaults (`'ut(alpha=1)'`)."""
+        fields = getattr(self, "__dataclass_fields__", {})
+        changed = [f"{k}={getattr(self, k)!r}" for k, f in fields.items() if getattr(self, k) != f.default]
+        return f"{self.key}({','.join(changed)})" if changed else self.key
+
     def describe(self) -> dict:
         out = {"rule": self.key, "degree": self.degree}
         out.update({k: v for k, v in self.__dict__.items()})

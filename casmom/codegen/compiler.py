@@ -48,7 +48,7 @@ __all__ = [
     "library_key",
     "load_library",
     "compile_c",
-    "compiled_dae",
+    "compiled_function",
     "compiled_rhs",
     "find_compiler",
     "shared_library",
@@ -330,23 +330,19 @@ def compiled_rhs(rhs_function: ca.Function, cache: dict, *, cache_dir: str | os.
     return cache[key]
 
 
-def compiled_dae(rhs_function: ca.Function, cache: dict, *, stepper: bool = False) -> dict:
-    """CVODES DAE dict whose ``ode`` calls the compiled right-hand side.
-
-    ``stepper=False``: ``dm/dt = rhs(t, m, p)``.  ``stepper=True``: the one-interval form
-    used to localize failures, ``dm/dtau = h rhs(t0 + h tau, m, p)`` for ``tau in [0, 1]``
-    with parameters ``(p, t0, h)``.
-    """
-    f = compiled_rhs(rhs_function, cache)
-    m = ca.MX.sym("m", rhs_function.size1_in(1))
-    p = ca.MX.sym("p", rhs_function.size1_in(2))
-    if not stepper:
-        t = ca.MX.sym("t")
-        return {"t": t, "x": m, "p": p, "ode": f(t, m, p)}
-    tau = ca.MX.sym("tau")
-    t0 = ca.MX.sym("t0")
-    h = ca.MX.sym("h")
-    return {"t": tau, "x": m, "p": ca.vertcat(p, t0, h), "ode": h * f(t0 + h * tau, m, p)}
+def compiled_function(fn: ca.Function, name: str, *, required: bool = False) -> ca.Function:
+    """``fn`` (an SX Function, or an MX map of SX ones: a solve's tests) as compiled C, cached
+    on disk by its source like the compiled right-hand side: the same operations at about a
+    tenth of their cost in CasADi's virtual machine.  ``fn`` itself where it cannot be compiled
+    (it only saves time), unless ``required``."""
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg.add(_renamed(fn, name))
+    try:
+        return load_library(cg.dump(), lambda lib: ca.external(name, str(lib)), stem=name)
+    except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError):
+        if required:
+            raise
+        return fn
 
 
 def _renamed(f: ca.Function, name: str) -> ca.Function:

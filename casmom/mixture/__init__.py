@@ -13,12 +13,11 @@ from __future__ import annotations
 
 from ..closures.mixture import Mixture as Mixture
 from .propagate import propagate_mixture as propagate_mixture
-from .propagate import wants_mixture as wants_mixture
 from .splits import SPLITS as SPLITS
 from .splits import UnivariateSplit as UnivariateSplit
 from .splits import split_gaussian as split_gaussian
 from .state import GaussianMixture as GaussianMixture
 
 __all__ = [
-    "Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian", "propagate_mixture", "wants_mixture",
+    "Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian", "propagate_mixture",
 ]

@@ -42,8 +42,12 @@ blind there, and the curvature test is the default.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
+
+from ..solver import integrator
 
 __all__ = ["principal_directions", "curvature_index", "entropy_index", "FlowProbe", "EntropyProbe"]
 
@@ -122,27 +126,21 @@ class FlowProbe:
     ----------
     system : MomentSystem
         The component moment system; its SDE gives the drift $f$.
-    options : dict
-        CVODES options.
+    solver : Cvodes
+        The CVODES settings (the right-hand side in CasADi's virtual machine: the drift is small).
     """
 
-    def __init__(self, system, options: dict):
+    def __init__(self, system, solver):
         self.system = system
-        self.options = options
+        self.solver = replace(solver, compiled=False)
         sde = system.sde
         self.f = ca.Function("drift", [sde.time, sde.state, sde.param_vector], [sde.drift])
 
     def _integrator(self, npts: int) -> ca.Function:
-        def build():
-            n = self.system.n
-            tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
-            X = ca.MX.sym("X", n, npts)
-            p = ca.MX.sym("p", self.system.sde.param_vector.shape[0])
-            ode = h * self.f.map(npts)(t0 + h * tau, X, ca.repmat(p, 1, npts))
-            dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
-            return ca.integrator("mixture_flow", "cvodes", dae, 0.0, 1.0, self.options)
-
-        return self.system.cache.integrator(("mixture_flow", npts, tuple(sorted(self.options.items()))), build)
+        return self.system.cache.integrator(
+            ("mixture_flow", npts, self.solver),
+            lambda: integrator("mixture_flow", self.f, self.solver, [1.0], t0=0.0, scaled=True, columns=npts),
+        )
 
     def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
         r"""The flow map $\phi_{t_0 \to t_0 + h}$ at `points`, shape `(npts, n)`; same shape out."""

@@ -27,108 +27,60 @@ component's moments are exact, so the mixture's are exact for any splits.
 from __future__ import annotations
 
 import time as _time
-from dataclasses import asdict
 
-import casadi as ca
 import numpy as np
 
-from ..checks import check_time_grid, first_not_psd
 from ..closures.mixture import Mixture
-from ..codegen.compiler import compiled_rhs
 from ..moments.system import triu_indices
-from ..solution import InvariantMoments, MixtureComponents, Solution
-from ..status import Status
-from ..versions import versions
+from ..realizability import first_not_psd
+from ..solution import InvariantMoments, MixtureComponents, Run
+from ..solver import integrator
+from ..status import CovarianceNotPSDWarning, Status
 from .nonlinearity import EntropyProbe, FlowProbe, principal_directions
 from .splits import split_gaussian
-from .state import GaussianMixture, total_mean_cov, total_mean_var
+from .state import total_mean_cov, total_mean_var
 
-__all__ = ["propagate_mixture", "wants_mixture"]
-
-
-def wants_mixture(system, mean0) -> bool:
-    """Whether [`casmom.propagate`][casmom.propagate.propagate] must propagate a mixture.
-
-    Parameters
-    ----------
-    system : MomentSystem
-        The moment system passed to `propagate`.
-    mean0 : array_like or GaussianMixture
-        The initial state passed to `propagate`.
-
-    Returns
-    -------
-    bool
-        True when the system's closure is a [`Mixture`][casmom.closures.mixture.Mixture] or
-        the initial state is a [`GaussianMixture`][casmom.mixture.state.GaussianMixture].
-    """
-    return isinstance(system.closure, Mixture) or isinstance(mean0, GaussianMixture)
+__all__ = ["propagate_mixture"]
 
 
-def propagate_mixture(system, t, *, mean0, cov0, params=None, solver) -> Solution:
-    """Propagate a Gaussian mixture (module docstring); called by
-    [`casmom.propagate`][casmom.propagate.propagate].
+def propagate_mixture(system, inputs, solver) -> Run:
+    """The propagator of the mixture closure (`Closure.propagator == 'mixture'`): the
+    components of the initial state, tested and split between output times, merged where
+    they coincide (module docstring); called by [`casmom.propagate`][casmom.propagate.propagate].
 
     Parameters
     ----------
     system : MomentSystem
         A system built with the [`Mixture`][casmom.closures.mixture.Mixture] closure: the
         one component system all components share.
-    t : array_like
-        The output times, increasing.
-    mean0 : array_like or GaussianMixture
-        The Gaussian initial mean (split at `t[0]` while the test fails), or
-        `GaussianMixture(weights, means, covs)` with `cov0=None`.
-    cov0 : array_like or None
-        The Gaussian initial covariance; `None` with a `GaussianMixture`.
-    params : Mapping, optional
-        Parameter values (default: the SDE's defaults).
+    inputs : casmom.propagate.Inputs
+        The parsed grid, initial state (a Gaussian, split at `t[0]` while the test fails, or a
+        `GaussianMixture`) and parameters.
     solver : Cvodes
         The CVODES options.
 
     Returns
     -------
-    Solution
-        The mixture's moments and its `components`; a CVODES failure returns the solution
-        up to the last output time reached with `status='integrator_failed'` (the caller
-        raises or warns).
-
-    Raises
-    ------
-    ValueError
-        If the system's closure is not the mixture closure, if `cov0` is given with a
-        `GaussianMixture`, or if the mixture's dimension is not the system's.
+    Run
+        The mixture's moments and its `components`; a CVODES failure returns the moments up
+        to the last output time reached with `status='integrator_failed'` (the caller raises
+        or warns).
     """
     opts = system.closure
     if not isinstance(opts, Mixture):
-        raise ValueError(
-            f"a GaussianMixture initial state needs the mixture closure; the system was built with "
-            f"{system.closure.name!r}: pass closure='mixture' (or casmom.Mixture(...)) with the SDE"
-        )
+        raise ValueError(f"the mixture propagator needs the mixture closure, got {system.closure.spec!r}")
     started = _time.perf_counter()
     sde = system.sde
-    t = check_time_grid(t)
-    values = sde.resolve_params(params)
-    pvec = sde.flat_params(values)
-    sde.check_noise_cov(values, float(t[0]))
-    if isinstance(mean0, GaussianMixture):
-        if cov0 is not None:
-            raise ValueError(
-                "propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its covariances)"
-            )
-        init = mean0
-        if init.n != system.n:
-            raise ValueError(f"GaussianMixture has n = {init.n} states; {sde.name!r} has {system.n}")
-    else:
-        init = GaussianMixture.gaussian(*sde.initial_state(mean0, cov0))
-    run = _Run(system, opts, solver, pvec, t)
+    t = inputs.t
+    sde.check_noise_cov(inputs.values, float(t[0]))
+    init = inputs.mixture(sde)
+    run = _Mixture(system, opts, solver, inputs.pvec, t)
     run.start(init)
     status, message = run.go()
-    sol = run.solution(status, message, values, init, _time.perf_counter() - started)
-    return sol
+    return run.result(status, message, _time.perf_counter() - started)
 
 
-class _Run:
+class _Mixture:
     """The state of one mixture propagation: active components and their history."""
 
     def __init__(self, system, opts: Mixture, solver, pvec, t):
@@ -136,9 +88,8 @@ class _Run:
         self.n = system.n
         self.base = self.n + self.n * (self.n + 1) // 2
         self.n_inv = len(system.invariant_names)
-        self.cvodes = solver.options()
         needs_flow = opts.test == "curvature" or opts.direction == "curvature"
-        self.flow = FlowProbe(system, self.cvodes) if needs_flow else None
+        self.flow = FlowProbe(system, solver) if needs_flow else None
         self.entropy = EntropyProbe(system) if opts.test == "entropy" else None
         self.weight: list[float] = []
         self.born: list[float] = []
@@ -159,7 +110,7 @@ class _Run:
         f = self.system.initial.map(k)
         return np.asarray(f(means.T, np.hstack(list(covs)), np.repeat(self.pvec[:, None], k, axis=1)), float)
 
-    def start(self, init: GaussianMixture) -> None:
+    def start(self, init) -> None:
         t0 = float(self.t[0])
         self.M = self._initial_moments(init.means, init.covs)
         if not np.all(np.isfinite(self.M)):
@@ -224,24 +175,15 @@ class _Run:
         out = F(x0=self.M.ravel(order="F"), p=np.concatenate([self.pvec, [t0, h]]))["xf"]
         return np.asarray(out, float).reshape(-1, K)
 
-    def _stacked(self, N: int, K: int) -> ca.Function:
+    def _stacked(self, N: int, K: int):
         r"""CVODES over $\tau \in [0, K]$ ($t = t_0 + h\tau$) for `N` stacked components,
         outputs at $\tau = 1, \dots, K$; cached in `system.cache` per `(N, K, solver)`."""
         system = self.system
-
-        def build():
-            tau, t0, h = ca.MX.sym("tau"), ca.MX.sym("t0"), ca.MX.sym("h")
-            X = ca.MX.sym("X", system.size, N)
-            p = ca.MX.sym("p", self.pvec.size)
-            if self.solver.compiled:
-                rhs = compiled_rhs(system.rhs, system.cache.compiled)
-            else:  # no symbolic Jacobian for a large rhs that Adams never differentiates
-                rhs = system.rhs_function(symbolic_jacobian=not system.jacobian_free(self.solver.method))
-            ode = h * rhs.map(N)(t0 + h * tau, X, ca.repmat(p, 1, N))
-            dae = {"t": tau, "x": ca.vec(X), "p": ca.vertcat(p, t0, h), "ode": ca.vec(ode)}
-            return ca.integrator("mixture", "cvodes", dae, 0.0, [float(j) for j in range(1, K + 1)], self.cvodes)
-
-        return system.cache.integrator(("mixture", N, K, self.solver), build)
+        return system.cache.integrator(
+            ("mixture", N, K, self.solver),
+            lambda: integrator("mixture", system.rhs, self.solver, [float(j) for j in range(1, K + 1)], t0=0.0,
+                               scaled=True, columns=N, cache=system.cache.compiled),
+        )
 
     # -- test and split --------------------------------------------------------------
     def _measure(self, t0: float, horizon: float):
@@ -357,7 +299,9 @@ class _Run:
         return out
 
     # -- the result --------------------------------------------------------------------
-    def solution(self, status, message, values, init, seconds) -> Solution:
+    def result(self, status, message, seconds) -> Run:
+        """The mixture's moments at the output times reached (laws of total expectation and
+        covariance over the live components), its components and its metadata."""
         system, n = self.system, self.n
         nt = len(self.history)
         t = self.t[:nt]
@@ -388,15 +332,6 @@ class _Run:
             split_times=np.asarray(sorted(set(self.split_times)), float),
         )
         meta = {
-            "model": system.sde.name,
-            "closure": system.closure.describe(),
-            "exact": system.exact,
-            "equations": system.exactness(),
-            "units": dict(system.sde.units),
-            "params": {k: v.tolist() for k, v in values.items()},
-            "mean0": init.moments()[0].tolist(),
-            "solver": {"name": "cvodes", **asdict(self.solver)},
-            "versions": versions(),
             "mixture": {
                 "components": int(counts[-1]),
                 "max_components_reached": int(counts.max()),
@@ -407,12 +342,13 @@ class _Run:
                 "seconds": seconds,
             },
         }
+        run = Run(t, mean, cov, invariants, status, message, components=comps, meta=meta)
         if status == Status.SUCCESS:
             bad = first_not_psd(cov, self.solver.atol, self.solver.rtol)
             if bad is not None:
-                status = Status.COVARIANCE_NOT_PSD
-                message = (
+                run.status, run.warning = Status.COVARIANCE_NOT_PSD, CovarianceNotPSDWarning
+                run.message = (
                     f"the mixture covariance lost positive semi-definiteness at t = {t[bad[0]]:g} (smallest "
                     f"eigenvalue {bad[1]:.3g}): a component's closure failed; try a smaller threshold"
                 )
-        return Solution(t, mean, cov, invariants, system.state_names, status, message, meta, components=comps)
+        return run

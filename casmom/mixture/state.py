@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..checks import not_psd
+from ..realizability import not_psd
 
 __all__ = ["GaussianMixture", "total_mean_cov", "total_mean_var"]
 

@@ -43,8 +43,11 @@ class Case:
         `casmom validate` use it.
     coordinates : callable or None
         Returns the model's better [`Coordinates`][casmom.transform.coordinates.Coordinates]
-        (`None`: none declared). `casmom run MODEL --closure mixture` then propagates the
-        mixture in them and maps it back (`casmom.transform.propagate`).
+        (`None`: none declared). `casmom run/validate MODEL --coordinates model` propagates
+        in them and maps back (`casmom.transform.propagate`).
+    coordinates_for : tuple of str
+        The closures (by name) that `casmom run/validate` propagate in `coordinates` by
+        default (`--coordinates auto`).
     """
 
     factory: Callable[[], SDE]
@@ -60,6 +63,8 @@ class Case:
     mc_dt: float | None = None
     #: The model's better coordinates (a factory of casmom.transform.Coordinates), or None.
     coordinates: Callable[[], Coordinates] | None = None
+    #: The closures propagated in those coordinates by default on the command line.
+    coordinates_for: tuple[str, ...] = ()
 
 
 #: name on the command line -> Case.  Other modules add their models here at import.
@@ -82,6 +87,9 @@ MODELS: dict[str, Case] = {
         mc_dt=0.0015625,
         # one Gaussian in these maps back within 1.4 % on every variance (docs/coordinates.md)
         coordinates=_TB_COORDINATES[_TB_DEFAULT_COORDINATES],
+        # the mixture's components are nearly Gaussian in the elements (docs/coordinates.md); the
+        # Gaussian default stays Cartesian, the paper's setting
+        coordinates_for=("mixture",),
     ),
 }
 

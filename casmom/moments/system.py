@@ -68,29 +68,22 @@ __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indi
 #: gets the C compiler's own elimination either way.
 CSE_MAX_INSTRUCTIONS = 50_000
 
-#: Right-hand sides above this many instructions get integrators without the symbolic
-#: Jacobian when the method never uses it (Adams, functional iteration; see
-#: :meth:`MomentSystem.jacobian_free`): creating one cost 0.4 s for Ornstein-Uhlenbeck n = 16
-#: (26k instructions) and 12 s for n = 32, against 0.015 s without; below, the SX
-#: expressions save an MX call per evaluation (~1 us).
-JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
-
-
 @dataclass
 class SolveCache:
     """What the solvers build once per system and reuse: integrators per (time grid, solver
     options) (at most `MAX_INTEGRATORS`, oldest dropped first), the one-interval
     steppers of the failure search per solver, the start function of
-    `casmom.propagate`, the metadata fixed by the system, and the compiled right-hand
-    side per cache directory."""
+    `casmom.propagate`, the metadata fixed by the system, the compiled right-hand
+    side per cache directory, the checked grids and the default parameters."""
 
     MAX_INTEGRATORS = 16
     integrators: dict = field(default_factory=dict)
     steppers: dict = field(default_factory=dict)
-    compiled: dict = field(default_factory=dict)
+    compiled: dict = field(default_factory=dict)  # compiled and Jacobian-free right-hand sides (casmom.solver)
     start: object = None
-    rhs_no_jacobian: object = None  # the rhs Function of dae(symbolic_jacobian=False)
     static_meta: dict | None = None
+    grids: set = field(default_factory=set)  # time grids already checked (their bytes)
+    defaults: tuple | None = None  # (values, pvec) of the SDE's default parameters
     refinement: dict = field(default_factory=dict)  # propagate's error estimate: {'system': refined system | why none}
 
     def integrator(self, key, build):
@@ -260,47 +253,10 @@ class MomentSystem:
         return []
 
     # -- what a solver needs -------------------------------------------------------
-    def jacobian_free(self, method: str) -> bool:
-        """Whether a CVODES integrator of this system with linear multistep `method` should be
-        built without the symbolic Jacobian (:meth:`rhs_function`): `'adams'` (casmom runs it
-        with functional iteration, which never evaluates the Jacobian) and a right-hand side of
-        more than `JACOBIAN_FREE_MIN_INSTRUCTIONS` instructions."""
-        return method == "adams" and self.rhs.n_instructions() > JACOBIAN_FREE_MIN_INSTRUCTIONS
-
-    def rhs_function(self, *, symbolic_jacobian: bool = True) -> ca.Function:
-        """`rhs(t, m, p)` as a Function: `self.rhs` itself, or (`symbolic_jacobian=False`) the
-        same expressions with finite-difference derivatives only, so that a CasADi integrator
-        built on a call of it does not form the symbolic Jacobian (see :meth:`dae`)."""
-        if symbolic_jacobian:
-            return self.rhs
-        if self.cache.rhs_no_jacobian is None:
-            self.cache.rhs_no_jacobian = ca.Function(
-                "rhs", [self.sde.time, self._m_sym, self._p_sym], [self._rhs_expr],
-                {"enable_jacobian": False, "enable_forward": False, "enable_reverse": False, "enable_fd": True},
-            )
-        return self.cache.rhs_no_jacobian
-
-    def dae(self, *, symbolic_jacobian: bool = True) -> dict:
-        """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}`: `dm/dt = rhs(t, m, p)`.
-
-        `symbolic_jacobian=True`: the SX expressions themselves.  `False`: the ODE as an MX call
-        of the right-hand side Function with finite-difference derivatives only, for a solver
-        that never evaluates the Jacobian (CVODES' Adams method with functional iteration):
-        CasADi builds the symbolic Jacobian `d rhs/d m` when it creates an integrator from
-        expressions, which for large systems costs many times the build (Ornstein-Uhlenbeck,
-        n = 32, Gaussian closure: 12 s against a 2 s build) and is never used there.
-        """
-        if symbolic_jacobian:
-            return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
-        t, m, p = ca.MX.sym("t"), ca.MX.sym("m", self.size), ca.MX.sym("p", self._p_sym.shape[0])
-        return {"t": t, "x": m, "p": p, "ode": self.rhs_function(symbolic_jacobian=False)(t, m, p)}
-
-    def stepper_dae(self) -> dict:
-        """One interval `[t0, t0 + h]` over `tau in [0, 1]`: `dm/dtau = h rhs(t0 + h tau, m, p)`,
-        parameters `(p, t0, h)` -- the failure search steps with it without one integrator per interval."""
-        tau, t0, h = ca.SX.sym("tau"), ca.SX.sym("t0"), ca.SX.sym("h")
-        ode = h * ca.substitute(self._rhs_expr, self.sde.time, t0 + h * tau)
-        return {"t": tau, "x": self._m_sym, "p": ca.vertcat(self._p_sym, t0, h), "ode": ode}
+    def dae(self) -> dict:
+        """The moment ODE as a CasADi DAE dict `{'t', 'x', 'p', 'ode'}`: `dm/dt = rhs(t, m, p)`, the SX
+        expressions themselves (casmom's own integrators come from `casmom.solver.integrator`)."""
+        return {"t": self.sde.time, "x": self._m_sym, "p": self._p_sym, "ode": self._rhs_expr}
 
     def _initial_invariant(self, name: str, u: ca.SX, sym0: MomentSymbols) -> tuple[ca.SX, ca.SX, str]:
         """``E[U]``, ``Var U`` under ``X0 ~ N(mean0, cov0)`` and how they were computed:
@@ -397,6 +353,21 @@ class MomentSystem:
         was closed; ``value_exact`` -- whether the propagated value is exact (own closure,
         initial value and every dependency, transitively); ``degree``, ``rule``, ``initial``."""
         return {e.name: e.report() for e in self.equations}
+
+    @property
+    def static_meta(self) -> dict:
+        """The part of every solution's metadata fixed by the system (built once)."""
+        cache = self.cache
+        if cache.static_meta is None:
+            cache.static_meta = {
+                "model": self.sde.name,
+                "closure": self.closure.describe(),
+                "exact": self.exact,
+                "equations": self.exactness(),
+                "invariance": self.describe()["invariance"],
+                "units": dict(self.sde.units),
+            }
+        return cache.static_meta
 
     def describe(self) -> dict:
         return {

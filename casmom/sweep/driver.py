@@ -151,7 +151,7 @@ def sweep(
     """
     tic = time.perf_counter()
     default_solver = solver is None
-    system, solver = system_and_solver(system, closure, solver, "sweep")
+    system, solver = system_and_solver(system, closure, solver, "sweep", one_solve=True)
     sde = system.sde
     t = check_time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
     values = sde.resolve_params(params)

@@ -18,26 +18,18 @@ status and message while the others keep their values.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import sys
 import threading
-import warnings
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from ..algebra.linalg import all_positive, ldl_pivots
-from ..checks import (
-    all_positive_definite,
-    check_covariance,
-    cvodes_failure_cause,
-    first_not_psd,
-    not_psd,
-    psd_tolerance,
-)
-from ..codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_dae, load_library
+from ..checks import check_covariance
+from ..codegen.compiler import compiled_function
+from ..failure import cvodes_failure_cause
+from ..realizability import CASADI, covariance_passes, lower_entries, not_psd, psd_failures
+from ..solver import captured_printout, integrator
 from ..status import SWEEP_CODES, Status
 from .sensitivity import directional_derivatives, integrator_options
 
@@ -231,11 +223,11 @@ class SweepPlan:
         initial = ca.Function.deserialize(self.blobs["initial"])
         outputs = ca.Function.deserialize(self.blobs["outputs"])
         noise = ca.Function.deserialize(self.blobs["noise"])
-        opts = {**self.solver.options(), **integrator_options(self.sens_mode)}
-        F = ca.integrator(
-            "sweep", "cvodes", _dae(rhs, self.solver, self.compiled_by_default), float(self.t[0]),
-            [float(v) for v in self.t[1:]], opts
-        )
+        # No ca.cse here: MomentSystem merges the common subexpressions of its right-hand side
+        # once at build, so the sweep's integrator evaluates the same instructions as propagate's.
+        F = integrator("sweep", rhs, self.solver, self.t[1:], t0=float(self.t[0]), cache={},
+                       fallback=self.compiled_by_default, differentiable=self.seeds is not None,
+                       options=integrator_options(self.sens_mode))
         n, n_p = self.n, self.n_p
         z = ca.MX.sym("z", n_p + n + n * n)
         p, mean0, cov0 = z[:n_p], z[n_p : n_p + n], ca.reshape(z[n_p + n :], n, n)
@@ -251,13 +243,13 @@ class SweepPlan:
         # ... but the checks still cover every time, inside the mapped call, so that only
         # two numbers per point leave it: the sum of all moments (non-finite iff some moment
         # is NaN/inf, or they overflow), and whether the covariance passes the fast PSD test
-        # of casmom.checks.first_not_psd at every grid time (a Cholesky factorization of
+        # of casmom.realizability.first_not_psd at every grid time (a Cholesky factorization of
         # S + tol/2 I).  Only a point that fails it has its covariance trajectory computed
         # again (``trajectory``) for the exact test.
         outs = [y, ca.sum1(ca.sum2(M))]
         psd = _psd_pass(outputs, self.size, len(self.t), self.solver.atol, self.solver.rtol)
-        if psd is not None and self.solver.compiled:
-            psd = _compiled_check(psd)
+        if psd is not None and self.solver.compiled and psd.is_a("SXFunction"):
+            psd = compiled_function(psd, "casmom_psd_pass")
         trajectory = None
         if psd is not None:
             outs.append(psd(M))
@@ -325,17 +317,17 @@ class SweepPlan:
         has_psd = self._functions()["trajectory"] is not None
         passed = np.ones(N) if not has_psd else np.full(N, np.nan)
         try:
-            with _casadi_output_captured() as captured:
+            with _held_back() as captured:
                 self._call_mapped(Z, ok, Y, D, sums, passed if has_psd else None)
-            captured.replay()
+            _replay(captured)
         except RuntimeError:
             # One failing point fails the whole mapped call: re-run this chunk point by point.
             point = self._functions()["point"]
             for j in ok:
                 try:
-                    with _casadi_output_captured() as captured:
+                    with _held_back() as captured:
                         r = point(Z[:, j])
-                    captured.replay()
+                    _replay(captured)
                 except RuntimeError as exc:
                     status[j] = FAILED
                     messages[int(j)] = _failure_message(str(exc), self.solver)
@@ -369,7 +361,7 @@ class SweepPlan:
                     if D is not None:
                         D[j] = np.nan
                 return
-            for g, (kt, lam) in _psd_failures(C, self.solver.atol, self.solver.rtol).items():
+            for g, (kt, lam) in psd_failures(C, self.solver.atol, self.solver.rtol).items():
                 j = int(suspect[g])
                 status[j] = NOT_PSD
                 messages[j] = (
@@ -388,11 +380,11 @@ class SweepPlan:
         zin = np.ascontiguousarray(Zs.T)
         buf.set_arg(0, memoryview(zin))
         buf.set_res(0, memoryview(c))
-        with _casadi_output_captured() as captured:
+        with _held_back() as captured:
             run()
         if buf.ret():
             raise RuntimeError(f"integrating again for the covariance trajectories returned status {buf.ret()}")
-        captured.replay()
+        _replay(captured)
         return c  # symmetric: [column, row] is [row, column]
 
     def _call_mapped(self, Z, ok, Y, D, sums, passed) -> None:
@@ -458,23 +450,6 @@ def run_chunk(plan: SweepPlan, spec: ChunkSpec) -> dict:
     return plan.run(spec)
 
 
-def _dae(rhs: ca.Function, solver, fallback: bool = False) -> dict:
-    """The CVODES DAE of ``rhs``: compiled C if ``solver.compiled`` (with ``fallback``, the
-    virtual machine where compiling fails here), else CasADi's virtual machine."""
-    if solver.compiled:
-        try:
-            return compiled_dae(rhs, {})
-        except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError) as exc:
-            if not fallback:
-                raise
-            warnings.warn(f"sweep worker: the right-hand side runs in CasADi's virtual machine here ({exc})",
-                          RuntimeWarning, stacklevel=2)
-    # No ca.cse here: MomentSystem merges the common subexpressions of its right-hand side
-    # once at build, so the sweep's integrator evaluates the same instructions as propagate's.
-    t, m, p = rhs.sx_in()
-    return {"t": t, "x": m, "p": p, "ode": rhs(t, m, p)}
-
-
 def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | None:
     """``M (size x nt) -> [S(t_1), ..., S(t_nt)] (n x n nt)``: the covariance output of
     the output map at every grid time, and nothing else of it (None without a ``cov``
@@ -494,11 +469,11 @@ def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | N
 
 def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float) -> ca.Function | None:
     r"""``M (size x nt) -> 1`` if the covariance ``S`` of every column of ``M`` passes the fast
-    test of :func:`casmom.checks.first_not_psd` -- ``S + \tau/2 I`` positive definite, with
-    :math:`\tau` = :func:`casmom.checks.psd_tolerance` of ``|tr S|`` -- else 0 (also for NaN).
+    test of :func:`casmom.realizability.first_not_psd` -- ``S + \tau/2 I`` positive definite, with
+    :math:`\tau` = :func:`casmom.realizability.psd_tolerance` of ``|tr S|`` -- else 0 (also for NaN).
 
     The LDL^T pivot test of :func:`casmom.algebra.linalg.ldl_pivots` (the one behind
-    :func:`casmom.checks.all_positive_definite` and propagate's per-output test), symbolic
+    :func:`casmom.realizability.all_positive_definite` and propagate's per-output test), symbolic
     (``n^3/6`` operations a time), evaluated inside the mapped sweep call.  It only sorts
     out the points whose trajectories need the exact test: rounding can only flip it where
     ``S + tau/2 I`` is within rounding of singular, i.e. where the smallest eigenvalue is
@@ -510,10 +485,7 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
     i = fn.index_out("cov")
     m = ca.SX.sym("m", size)
     S = fn(m)[i] if fn.n_out() > 1 else fn(m)
-    n = S.shape[0]
-    tol = 100 * atol + 1e3 * rtol * ca.fmax(ca.fabs(ca.trace(S)), 1e-300)
-    A = S + 0.5 * tol * ca.SX.eye(n)
-    ok = all_positive(ldl_pivots([[A[i, j] for j in range(i + 1)] for i in range(n)], n), ca.logic_and, ca.SX(1))
+    ok = covariance_passes(lower_entries(S), S.shape[0], atol, rtol, CASADI)
     one = ca.Function("psd_pass", [m], [ok])
     if nt > 1000:
         Mm = ca.MX.sym("M", size, nt)
@@ -523,43 +495,6 @@ def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float
     Ms = ca.SX.sym("M", size, nt)
     verdicts = one.map(nt)(Ms)
     return ca.Function("psd_pass_trajectory", [Ms], [ca.mmin(verdicts)])
-
-
-def _compiled_check(fn: ca.Function) -> ca.Function:
-    """``fn`` (the flat SX PSD test, ~40 instructions a grid time) as compiled C, cached on
-    disk like the right-hand side: about a tenth of its cost in CasADi's virtual machine,
-    the same operations.  ``fn`` itself where it cannot be compiled (it only saves time)."""
-    if not fn.is_a("SXFunction"):
-        return fn
-    name = "casmom_psd_pass"
-    one = ca.Function(name, fn.sx_in(), fn.call(fn.sx_in()))
-    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    cg.add(one)
-    try:
-        return load_library(cg.dump(), lambda lib: ca.external(name, str(lib)), stem=name)
-    except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError):
-        return fn
-
-
-def _psd_failures(C: np.ndarray, atol: float, rtol: float) -> dict[int, tuple[int, float]]:
-    """``{g: (first time index, smallest eigenvalue)}`` of the trajectories ``C[g]``
-    (``C (G, nt, n, n)``, finite) that :func:`casmom.checks.first_not_psd` rejects -- the
-    check :func:`casmom.propagate` makes.  Its fast test (``S + tol/2 I`` positive definite)
-    runs once over the whole stack; only when that fails is each trajectory checked on
-    its own."""
-    G, nt, n, _ = C.shape
-    if G == 0 or nt == 0 or n == 0:
-        return {}
-    flat = C.reshape(G * nt, n, n)
-    tol = psd_tolerance(np.abs(np.einsum("tii->t", flat)), atol, rtol)
-    if all_positive_definite(flat + (0.5 * tol)[:, None, None] * np.eye(n)):
-        return {}
-    out = {}
-    for g in range(G):
-        bad = first_not_psd(C[g], atol, rtol)
-        if bad is not None:
-            out[g] = bad
-    return out
 
 
 def _psd_message(S: np.ndarray, what: str, fix: str) -> str:
@@ -579,29 +514,15 @@ def _failure_message(casadi_msg: str, solver) -> str:
     )
 
 
-class _Captured:
-    def __init__(self):
-        self.buffer = io.StringIO()
-
-    def replay(self) -> None:
-        text = self.buffer.getvalue()
-        if text:
-            sys.stderr.write(text)
+def _held_back():
+    """CasADi prints the inputs of every mapped point when one of them fails: thousands of
+    lines for a failed chunk whose points are then re-run and recorded one by one.  Hold that
+    text back (:func:`_replay` writes it out when the call succeeded); only in the main
+    thread, a sweep's worker threads let it through (`casmom.solver.captured_printout`)."""
+    return captured_printout(block=False)
 
 
-@contextlib.contextmanager
-def _casadi_output_captured():
-    """CasADi prints the inputs of every mapped point when one of them fails (through
-    Python's ``sys.stdout``/``sys.stderr``): thousands of lines for a failed chunk whose
-    points are then re-run and recorded one by one.  Hold that text back; it is written
-    out (``replay``) only when the call succeeded.  Only in the main thread: the streams
-    are process-wide (text other threads print meanwhile is held back with it)."""
-    cap = _Captured()
-    if threading.current_thread() is not threading.main_thread():
-        # Swapping the process-wide streams from two threads at once can leave them swapped
-        # for good (each restores what it saw); worker threads (Dask, LocalBackend(workers>1))
-        # let CasADi's text through instead.
-        yield cap
-        return
-    with contextlib.redirect_stdout(cap.buffer), contextlib.redirect_stderr(cap.buffer):
-        yield cap
+def _replay(captured) -> None:
+    text = captured.getvalue()
+    if text:
+        sys.stderr.write(text)

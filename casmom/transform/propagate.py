@@ -6,12 +6,13 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..closures import Closure, Mixture, resolve_closure
+from ..closures import Closure, resolve_closure
 from ..closures.sigma_points import Rule
-from ..propagate import Cvodes, IntegrationError
+from ..mixture import GaussianMixture
 from ..propagate import propagate as propagate_moments
 from ..solution import InvariantMoments, MixtureComponents, Solution
-from ..status import Status
+from ..solver import Cvodes
+from ..status import IntegrationError, Status
 from .backmap import DEFAULT_BACK_RULE
 from .ito import Transformed
 
@@ -38,24 +39,26 @@ def propagate(
     """Propagate ``X(t[0]) ~ N(mean0, cov0)`` in the coordinates ``y`` and map the moments back.
 
     1. ``Y0 = phi(X0)``: its mean and covariance by ``back_rule`` (after the round-trip
-       check ``phi^-1(phi(mean0)) = mean0``, a ValueError otherwise).
+       check ``phi^-1(phi(x)) = x``, a ValueError otherwise).
     2. The moment ODE of ``y`` under ``closure`` (default: the coordinates' recommended
        ``coords.closure``; :meth:`Transformed.system`), integrated by :func:`casmom.propagate`
-       with ``solver``.
-    3. ``E[x]``, ``Cov x`` at every output time by ``back_rule`` from ``N(mean_y, cov_y)``
-       (:class:`BackMap`).  The back-map takes ``Y`` Gaussian whatever the closure: a
-       Gaussian mixture in ``y`` maps back component by component, with
-       :meth:`BackMap.mixture` (``transformed.backmap(rule).mixture(weights, means, covs)``).
+       with ``solver`` (any closure, the mixture included).
+    3. ``E[x]``, ``Cov x`` at every output time by ``back_rule``: every component of the
+       solution in ``y`` (one Gaussian ``N(mean_y, cov_y)`` for a single closure) mapped back,
+       then combined by the laws of total expectation and covariance (:meth:`BackMap.mixture`'s
+       formulas).
 
     Returns a :class:`casmom.Solution` in ``x`` (``state_names`` of the original SDE).
     ``invariants[U]``: with ``invariants=False`` (default) the back-mapped ``E[U(X)]``,
     ``Var U(X)`` (``second_moment = var + mean^2``); with ``invariants=True`` the moments the
     ODE in ``y`` propagates (``d/dt E[U] = E[L_y U]``), the back-mapped values then in
     ``invariants[U].extra['backmap_mean']`` / ``['backmap_var']``.  ``meta['coordinates']``
-    names the coordinates and the rules, and holds the moments of ``y`` (``mean``, ``cov``).
-    ``status`` and ``message`` are those of the solve in ``y``; a CVODES failure raises
-    :class:`casmom.IntegrationError` holding the partial solution mapped back to ``x`` (or,
-    with ``raise_on_failure=False``, returns it).
+    names the coordinates and the rules, and holds the moments of ``y`` (``mean``, ``cov``;
+    a mixture's components in ``y`` under ``'components'``; the solution's ``components``
+    are then each component's back-mapped moments in ``x``).  ``status`` and ``message`` are
+    those of the solve in ``y``; a CVODES failure raises :class:`casmom.IntegrationError`
+    holding the partial solution mapped back to ``x`` (or, with ``raise_on_failure=False``,
+    returns it).
     """
     if not isinstance(transformed, Transformed):
         raise TypeError(
@@ -66,22 +69,16 @@ def propagate(
         raise TypeError(
             f"back_rule must be a cubature rule such as GaussHermite(5) or FifthDegree(), got {back_rule!r}"
         )
+    if isinstance(mean0, GaussianMixture):
+        raise TypeError(
+            "casmom.transform.propagate takes a Gaussian initial state in x (mean0, cov0): its image in y is "
+            "computed by the back rule; for a mixture in x, propagate each component and combine them, or "
+            "pass the mixture's moments (GaussianMixture.moments())"
+        )
     my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
     closure = resolve_closure(transformed.coords.closure if closure is None else closure)
-    if isinstance(closure, Mixture) and invariants:
-        raise ValueError(
-            "casmom.transform.propagate: closure='mixture' maps the invariants back from each component "
-            "(invariants=False); invariants=True is for a single closure in y"
-        )
     system = transformed.system(closure, invariants=invariants)
     bm = transformed.backmap(back_rule)
-    if isinstance(closure, Mixture):
-        sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
-                                  raise_on_failure=False)
-        sol = _mixture_in_x(transformed, system, bm, sol_y, mean0, params, back_rule)
-        if raise_on_failure and sol.status == Status.INTEGRATOR_FAILED:
-            raise IntegrationError(sol.message, sol)
-        return sol
     try:
         # error_estimate=False: an estimate of the error in y would not map back to x (and it cost
         # a second solve of the large element system: 16 s against 5 s on the two-body default)
@@ -93,23 +90,60 @@ def propagate(
     return _in_x(transformed, system, bm, sol_y, mean0, params, invariants, back_rule)
 
 
+def _components(sol: Solution) -> MixtureComponents:
+    """The components of a solution in ``y``: a mixture's own, or the one Gaussian of any other."""
+    if sol.components is not None:
+        return sol.components
+    return MixtureComponents(weight=np.ones(1), mean=sol.mean[None], cov=sol.cov[None], born=np.array([sol.t[0]]),
+                             parent=np.array([-1]), split_times=np.empty(0))
+
+
 def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, invariants: bool,
           back_rule: Rule) -> Solution:
-    """The solution ``sol_y`` of the moments of ``y`` as a solution in ``x``, by the back-map ``bm``."""
-    mean_x, cov_x, inv_b = bm.moments(sol_y.mean, sol_y.cov, params, clip=sol_y.status != Status.SUCCESS)
-    inv_out = {}
+    """The solution ``sol_y`` of the moments of ``y`` as a solution in ``x``: every live
+    component ``N(m_c, S_c)`` at every output time mapped back by the rule (one batched
+    evaluation), then combined by the laws of total expectation and covariance."""
+    comp = _components(sol_y)
+    alive = comp.alive  # (k, nt)
+    kk, tt = np.nonzero(alive)
+    n = transformed.original.n
+    mx, cx, inv = bm.moments(comp.mean[kk, tt], comp.cov[kk, tt], params, clip=sol_y.status != Status.SUCCESS)
+    nt = len(sol_y.t)
+    w = np.where(alive, comp.weight[:, None], 0.0)  # (k, nt); each column sums to 1
+    wk = w[kk, tt]
+    mean = np.zeros((nt, n))
+    np.add.at(mean, tt, wk[:, None] * mx)
+    d = mx - mean[tt]
+    cov = np.zeros((nt, n, n))
+    np.add.at(cov, tt, wk[:, None, None] * (cx + d[:, :, None] * d[:, None, :]))
+    back = {}
+    for u, (e, v) in inv.items():
+        eu = np.zeros(nt)
+        np.add.at(eu, tt, wk * e)
+        vu = np.zeros(nt)
+        np.add.at(vu, tt, wk * (v + (e - eu[tt]) ** 2))
+        back[u] = (eu, vu)
     if invariants:
+        inv_out = {}
         for nm, im in sol_y.invariants.items():
             extra = dict(im.extra)
-            extra["backmap_mean"], extra["backmap_var"] = inv_b[nm]
+            extra["backmap_mean"], extra["backmap_var"] = back[nm]
             inv_out[nm] = InvariantMoments(im.mean, im.var, im.second_moment, extra)
+        how = "propagated in y by the closure (d/dt E[U] = E[L_y U]); back-mapped values in extra"
     else:
-        inv_out = {nm: InvariantMoments(e, v, v + e**2) for nm, (e, v) in inv_b.items()}
-    how = ("propagated in y by the closure (d/dt E[U] = E[L_y U]); back-mapped values in extra"
-           if invariants else "back-mapped from N(mean_y, cov_y) by the back rule")
+        inv_out = {nm: InvariantMoments(e, v, v + e**2) for nm, (e, v) in back.items()}
+        how = "back-mapped from each component N(mean_y, cov_y) by the back rule, then combined"
     meta = _meta_in_x(transformed, system, bm, sol_y, mean0, back_rule, how)
-    return Solution(sol_y.t, mean_x, cov_x, inv_out, transformed.original.state_names, sol_y.status,
-                    sol_y.message, meta)
+    comps_x = None
+    if sol_y.components is not None:
+        cmean = np.full(comp.mean.shape[:2] + (n,), np.nan)
+        ccov = np.full(comp.cov.shape[:2] + (n, n), np.nan)
+        cmean[kk, tt], ccov[kk, tt] = mx, cx
+        comps_x = MixtureComponents(weight=comp.weight, mean=cmean, cov=ccov, born=comp.born, parent=comp.parent,
+                                    split_times=comp.split_times)
+        meta["coordinates"]["components"] = comp.to_dict()
+    return Solution(sol_y.t, mean, cov, inv_out, transformed.original.state_names, sol_y.status,
+                    sol_y.message, meta, components=comps_x)
 
 
 def _meta_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, back_rule: Rule, invariants: str) -> dict:
@@ -130,43 +164,3 @@ def _meta_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, bac
         "cov": sol_y.cov,
     }
     return meta
-
-
-def _mixture_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, back_rule: Rule) -> Solution:
-    """The mixture solution ``sol_y`` in ``y`` as a solution in ``x``: every live component
-    ``N(m_c, S_c)`` at every output time mapped back by the rule (one batched evaluation),
-    then combined by the laws of total expectation and covariance (:meth:`BackMap.mixture`'s
-    formulas).  ``components`` holds each component's back-mapped mean and covariance in
-    ``x`` (the moments of the image of its Gaussian, which is not itself Gaussian); the
-    components in ``y`` are in ``meta['coordinates']['components']``."""
-    comp = sol_y.components
-    alive = comp.alive  # (k, nt)
-    kk, tt = np.nonzero(alive)
-    n = transformed.original.n
-    clip = sol_y.status != Status.SUCCESS
-    mx, cx, inv = bm.moments(comp.mean[kk, tt], comp.cov[kk, tt], params, clip=clip)
-    nt = len(sol_y.t)
-    w = np.where(alive, comp.weight[:, None], 0.0)  # (k, nt); each column sums to 1
-    wk = w[kk, tt]
-    mean = np.zeros((nt, n))
-    np.add.at(mean, tt, wk[:, None] * mx)
-    d = mx - mean[tt]
-    cov = np.zeros((nt, n, n))
-    np.add.at(cov, tt, wk[:, None, None] * (cx + d[:, :, None] * d[:, None, :]))
-    invariants = {}
-    for u, (e, v) in inv.items():
-        eu = np.zeros(nt)
-        np.add.at(eu, tt, wk * e)
-        vu = np.zeros(nt)
-        np.add.at(vu, tt, wk * (v + (e - eu[tt]) ** 2))
-        invariants[u] = InvariantMoments(eu, vu, vu + eu**2)
-    cmean = np.full(comp.mean.shape[:2] + (n,), np.nan)
-    ccov = np.full(comp.cov.shape[:2] + (n, n), np.nan)
-    cmean[kk, tt], ccov[kk, tt] = mx, cx
-    comps_x = MixtureComponents(weight=comp.weight, mean=cmean, cov=ccov, born=comp.born, parent=comp.parent,
-                                split_times=comp.split_times)
-    meta = _meta_in_x(transformed, system, bm, sol_y, mean0, back_rule,
-                      "back-mapped from each component N(mean_y, cov_y) by the back rule, then combined")
-    meta["coordinates"]["components"] = comp.to_dict()
-    return Solution(sol_y.t, mean, cov, invariants, transformed.original.state_names, sol_y.status,
-                    sol_y.message, meta, components=comps_x)

@@ -1,0 +1,280 @@
+r"""CVODES through CasADi: the options, the one function that builds an integrator, and the
+one capture of CasADi's printout.
+
+Every integrator casmom creates -- a solve over the user's grid
+([`casmom.propagate`][casmom.propagate.propagate]), the one-interval stepper of the failure
+search ([`casmom.failure`][casmom.failure]), the stacked components and the flow probe of the
+Gaussian mixture ([`casmom.mixture`][casmom.mixture]), a sweep point
+([`casmom.sweep`][casmom.sweep]) and the differentiable moment function -- comes from
+[`integrator`][casmom.solver.integrator], so that the choice between compiled C, CasADi's
+virtual machine with the symbolic Jacobian, and the virtual machine without it is made in
+one place:
+
+| right-hand side | when |
+|---|---|
+| compiled C (`casmom.codegen.compiler`), with its Jacobian | `Cvodes(compiled=True)` |
+| a call of the Function with finite-difference derivatives only | Adams (functional iteration, never a Jacobian) and more than `JACOBIAN_FREE_MIN_INSTRUCTIONS` instructions |
+| the SX expressions themselves (CVODES gets the exact symbolic Jacobian) | otherwise |
+
+Time scaling: an integrator over $\tau$ with $t = t_0 + h\,\tau$ solves
+$\frac{dm}{d\tau} = h\,\mathrm{rhs}(t_0 + h\tau, m, p)$ with the parameters $(p, t_0, h)$, so
+one integrator serves every interval of a grid (the failure search, the mixture).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+import threading
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+
+from .codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_rhs
+from .moments import MomentSystem, make_system
+from .sde import SDE
+
+__all__ = ["Cvodes", "integrator", "captured_printout", "system_and_solver", "JACOBIAN_FREE_MIN_INSTRUCTIONS"]
+
+#: Right-hand sides above this many instructions get integrators without the symbolic
+#: Jacobian when the method never uses it (Adams with functional iteration): CasADi forms
+#: ``d rhs / d m`` symbolically when it creates an integrator from expressions, which grows
+#: faster than the right-hand side (benchmarks/bench_scaling.py); below, the SX expressions
+#: save an MX call per evaluation.
+JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
+
+
+@dataclass(frozen=True)
+class Cvodes:
+    """CVODES settings.
+
+    Parameters
+    ----------
+    rtol, atol : float
+        CVODES' relative and absolute tolerances.
+    max_num_steps : int
+        Most internal steps between two output times.
+    max_step_size : float
+        Largest internal step; 0 means unlimited.
+    method : {'adams', 'bdf'}
+        The linear multistep family: `'adams'` suits these non-stiff moment ODEs, `'bdf'`
+        stiff ones.
+    compiled : bool
+        Evaluate the right-hand side (and its Jacobian) as C compiled with the system compiler
+        and cached on disk (`casmom.codegen.compiler`), not in CasADi's virtual machine.
+    """
+
+    rtol: float = 1e-10
+    atol: float = 1e-14
+    max_num_steps: int = 100_000
+    max_step_size: float = 0.0
+    method: Literal["adams", "bdf"] = "adams"
+    compiled: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.compiled, bool):
+            raise TypeError(f"Cvodes(compiled=...) must be True or False, got {self.compiled!r}")
+        for name in ("rtol", "atol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < 1):
+                raise ValueError(f"Cvodes({name}=...) must be a number in (0, 1), got {v!r}")
+        if isinstance(self.max_num_steps, bool) or not (isinstance(self.max_num_steps, int) and self.max_num_steps > 0):
+            raise ValueError(f"Cvodes(max_num_steps=...) must be a positive int, got {self.max_num_steps!r}")
+        if not (isinstance(self.max_step_size, (int, float)) and self.max_step_size >= 0):
+            raise ValueError(f"Cvodes(max_step_size=...) must be >= 0 (0: unlimited), got {self.max_step_size!r}")
+        if self.method not in ("adams", "bdf"):
+            raise ValueError(f"Cvodes(method=...) must be 'adams' or 'bdf', got {self.method!r}")
+
+    def options(self) -> dict:
+        """The CasADi integrator options of these settings."""
+        opts = {
+            "reltol": float(self.rtol),
+            "abstol": float(self.atol),
+            "max_num_steps": int(self.max_num_steps),
+            "linear_multistep_method": self.method,
+            "disable_internal_warnings": True,
+            # A NaN/inf right-hand side (a negative Cholesky pivot at the sigma points, a model
+            # singularity) stops CVODES at once instead of shrinking the step until max_num_steps.
+            "regularity_check": True,
+        }
+        if self.max_step_size > 0:
+            opts["max_step_size"] = float(self.max_step_size)
+        if self.method == "adams":
+            opts["nonlinear_solver_iteration"] = "functional"
+        return opts
+
+    def jacobian_free(self, rhs: ca.Function) -> bool:
+        """Whether an integrator of `rhs` with these settings is built without the symbolic
+        Jacobian: Adams (run with functional iteration, which never evaluates it) and more
+        than `JACOBIAN_FREE_MIN_INSTRUCTIONS` instructions."""
+        return self.method == "adams" and rhs.n_instructions() > JACOBIAN_FREE_MIN_INSTRUCTIONS
+
+
+def _without_jacobian(rhs: ca.Function, cache: dict | None) -> ca.Function:
+    """``rhs`` with finite-difference derivatives only: a CasADi integrator built on a call of
+    it does not form the symbolic Jacobian (kept in ``cache['no_jacobian']``)."""
+    if cache is not None and ("no_jacobian",) in cache:
+        return cache[("no_jacobian",)]
+    args = rhs.sx_in() if rhs.is_a("SXFunction") else rhs.mx_in()
+    f = ca.Function(rhs.name(), args, rhs.call(args), rhs.name_in(), rhs.name_out(),
+                    {"enable_jacobian": False, "enable_forward": False, "enable_reverse": False, "enable_fd": True})
+    if cache is not None:
+        cache[("no_jacobian",)] = f
+    return f
+
+
+def _evaluator(rhs: ca.Function, solver: Cvodes, cache: dict | None, fallback: bool,
+               differentiable: bool) -> ca.Function | None:
+    """The Function the integrator calls (compiled, or without Jacobian), or None for the SX
+    expressions of ``rhs`` itself (the table of the module docstring)."""
+    if solver.compiled:
+        try:
+            return compiled_rhs(rhs, cache if cache is not None else {})
+        except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError) as exc:
+            if not fallback:
+                raise
+            # a worker without a compiler (a Dask node) still computes, in the virtual machine
+            warnings.warn(f"the right-hand side runs in CasADi's virtual machine here ({exc})",
+                          RuntimeWarning, stacklevel=3)
+    if not differentiable and solver.jacobian_free(rhs):
+        return _without_jacobian(rhs, cache)
+    if not rhs.is_a("SXFunction"):
+        return rhs
+    return None
+
+
+def integrator(
+    name: str,
+    rhs: ca.Function,
+    solver: Cvodes,
+    grid: Sequence[float],
+    *,
+    t0: float | None = None,
+    scaled: bool = False,
+    columns: int = 1,
+    cache: dict | None = None,
+    fallback: bool = False,
+    differentiable: bool = False,
+    options: dict | None = None,
+) -> ca.Function:
+    r"""A CVODES integrator of $\dot m = \mathrm{rhs}(t, m, p)$: the one place casmom builds one.
+
+    Parameters
+    ----------
+    name : str
+        The integrator's name.
+    rhs : casadi.Function
+        `(t, m, p) -> dm/dt` (an SX Function: a moment system's `rhs`, or a model's drift).
+    solver : Cvodes
+        Tolerances, method, step limits and whether the right-hand side is compiled.
+    grid : sequence of float
+        The output times (in $\tau$ when `scaled`).
+    t0 : float, optional
+        The initial time (in $\tau$ when `scaled`); default `grid[0]`.
+    scaled : bool
+        Integrate over $\tau$ with $t = t_0 + h\tau$: $\frac{dm}{d\tau} = h\,\mathrm{rhs}(t_0
+        + h\tau, m, p)$, the parameters becoming $(p, t_0, h)$.
+    columns : int
+        Integrate `columns` independent copies at once (the state `vec(X)`, `X (size, columns)`,
+        the right-hand side mapped over the columns, the same `p` for every column).
+    cache : dict, optional
+        Where the compiled and the Jacobian-free right-hand sides are kept between calls (a
+        system's `cache.compiled`).
+    fallback : bool
+        With `Cvodes(compiled=True)`: fall back to the virtual machine, with a warning, where
+        the right-hand side cannot be compiled (instead of raising).
+    differentiable : bool
+        The integrator will be differentiated (sensitivities, a moment function inside an
+        optimizer): keep the right-hand side's exact derivatives (never Jacobian-free).
+    options : dict, optional
+        Further CasADi integrator options (e.g. sensitivity settings), over `solver.options()`.
+
+    Returns
+    -------
+    casadi.Function
+        The integrator `(x0, p) -> xf (size*columns, len(grid))`.
+    """
+    f = _evaluator(rhs, solver, cache, fallback, differentiable)
+    if f is None and columns == 1:
+        t, m, p = rhs.sx_in()
+        ode = rhs(t, m, p)  # SX expressions: CVODES gets the exact symbolic Jacobian
+        sym = ca.SX
+    else:
+        f = rhs if f is None else f
+        sym = ca.MX
+        t, p = sym.sym("t"), sym.sym("p", rhs.size1_in(2))
+        m = sym.sym("m", rhs.size1_in(1) * columns)
+        if columns == 1:
+            ode = f(t, m, p)
+        else:
+            X = ca.reshape(m, rhs.size1_in(1), columns)
+            ode = ca.vec(f.map(columns)(t, X, ca.repmat(p, 1, columns)))
+    if scaled:
+        tau, t0s, h = sym.sym("tau"), sym.sym("t0"), sym.sym("h")
+        ode = h * ca.substitute([ode], [t], [t0s + h * tau])[0]
+        dae = {"t": tau, "x": m, "p": ca.vertcat(p, t0s, h), "ode": ode}
+    else:
+        dae = {"t": t, "x": m, "p": p, "ode": ode}
+    grid = [float(v) for v in grid]
+    opts = {**solver.options(), **(options or {})}
+    return ca.integrator(name, "cvodes", dae, float(grid[0] if t0 is None else t0), grid, opts)
+
+
+#: The process-wide ``sys.stdout``/``sys.stderr`` are swapped under this lock only, so that
+#: two threads never swap them at once (each would restore what it saw, leaving them swapped).
+_STREAMS = threading.RLock()
+
+
+@contextlib.contextmanager
+def captured_printout(*, block: bool = True) -> Iterator[io.StringIO]:
+    """Collect what CasADi prints during the block (its failure dumps go through Python's
+    `sys.stdout`/`sys.stderr`) into the yielded buffer instead of the terminal: the callers
+    report the cause in words and keep the dump for the message.
+
+    Parameters
+    ----------
+    block : bool
+        `True`: hold the lock of the process-wide streams for the block (calls serialize;
+        what a solve through shared buffers needs anyway). `False`: redirect only in the
+        main thread, and let the text of other threads through: a sweep's worker threads
+        must not serialize on one lock.
+    """
+    buf = io.StringIO()
+    if not block and threading.current_thread() is not threading.main_thread():
+        yield buf
+        return
+    with _STREAMS:
+        old = sys.stdout, sys.stderr
+        sys.stdout = sys.stderr = buf
+        try:
+            yield buf
+        finally:
+            sys.stdout, sys.stderr = old
+
+
+def system_and_solver(system, closure, solver, who: str, *, one_solve: bool = False) -> tuple[MomentSystem, Cvodes]:
+    """The entry points' shared argument checks: a MomentSystem (built from an SDE with
+    `closure`, default `'gaussian'`) and a Cvodes solver (default `Cvodes()`); with
+    `one_solve`, a closure whose solve is one CVODES integration (`Closure.one_solve`: what a
+    sweep, the C export and `casmom.moment_function` need)."""
+    if isinstance(system, SDE):
+        system = make_system(system, "gaussian" if closure is None else closure)
+    elif closure is not None:
+        raise ValueError("closure= is only for an SDE; a MomentSystem already has its closure")
+    if not isinstance(system, MomentSystem):
+        raise TypeError(f"{who} needs a MomentSystem or an SDE, got {type(system).__name__}")
+    if one_solve and not system.closure.one_solve:
+        raise ValueError(
+            f"{who} needs a closure whose solve is one CVODES integration of a fixed moment ODE; the "
+            f"{system.closure.spec!r} closure is propagated by its own {system.closure.propagator!r} propagator "
+            f"(e.g. a mixture's components split between solves): use casmom.propagate(..., closure="
+            f"{system.closure.spec!r}) per point, or a closure such as 'gaussian' or 'cumulant:4'"
+        )
+    solver = Cvodes() if solver is None else solver
+    if not isinstance(solver, Cvodes):
+        raise TypeError(f"solver must be casmom.Cvodes(...), got {type(solver).__name__}")
+    return system, solver
