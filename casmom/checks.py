@@ -1,5 +1,5 @@
-"""The one version of each input check: time grids, covariance inputs, positive integers and
-the memory budget (the PSD and realizability tests of results live in `casmom.realizability`,
+"""The one version of each input check: time grids, a solve's inputs parsed once (`Inputs`),
+covariance inputs, positive integers and the memory budget (the PSD and realizability tests of results live in `casmom.realizability`,
 the diagnosis of a failed solve in `casmom.failure`).
 
 Every entry point (`propagate`, `sweep`, `monte_carlo`, the CLI, the C export) calls these,
@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .mixture.state import GaussianMixture
 from .realizability import SYMMETRY_RTOL, not_psd
 
 __all__ = [
@@ -20,6 +22,8 @@ __all__ = [
     "check_time_grid",
     "check_covariance",
     "state_shapes",
+    "Inputs",
+    "parse_inputs",
     "positive_int",
     "physical_memory",
     "check_memory",
@@ -86,6 +90,81 @@ def state_shapes(n: int, mean0, cov0) -> tuple[np.ndarray, np.ndarray] | None:
     if mean0.shape != (n,) or cov0.shape != (n, n):
         return None
     return mean0, cov0
+
+
+# -- a solve's inputs, parsed once -----------------------------------------------------------------
+@dataclass(frozen=True)
+class Inputs:
+    """A solve's inputs, parsed once at the entry and passed down (to the propagator, the
+    refinement, the failure search).
+
+    ``t``: the checked output grid; ``mean0 (n,)``, ``cov0 (n, n)``: float arrays of the right
+    shapes (their values -- finite, PSD -- are checked inside the solve's first call, exactly
+    when that fails), or ``None`` with a mixture initial state ``mixture0``; ``values``: the
+    parameter values by name, ``pvec`` their flat vector in the SDE's order."""
+
+    t: np.ndarray
+    mean0: np.ndarray | None
+    cov0: np.ndarray | None
+    mixture0: GaussianMixture | None
+    values: dict
+    pvec: np.ndarray
+    #: A budgeted solve (the error estimate's): stop at this ``time.perf_counter()``, checked
+    #: between output times when ``stepped`` (else only in the failure search).
+    deadline: float | None = None
+    stepped: bool = False
+
+    def on(self, t: np.ndarray, *, deadline: float | None = None, stepped: bool = False) -> Inputs:
+        """The same inputs on the grid ``t`` (a prefix of this one, already checked), with a budget."""
+        return replace(self, t=t, deadline=deadline, stepped=stepped)
+
+    @property
+    def mean_start(self) -> np.ndarray:
+        """The initial mean (of the mixture, for a mixture initial state)."""
+        return self.mixture0.moments()[0] if self.mixture0 is not None else self.mean0
+
+    def mixture(self, sde) -> GaussianMixture:
+        """The initial state as a mixture (one component for a Gaussian one, validated)."""
+        if self.mixture0 is not None:
+            return self.mixture0
+        return GaussianMixture.gaussian(*sde.initial_state(self.mean0, self.cov0))
+
+
+def parse_inputs(system, t, mean0, cov0, params) -> Inputs:
+    """[`Inputs`][casmom.checks.Inputs] from what a user passed: the grid checked (once per
+    distinct grid of a system), the shapes of ``mean0``/``cov0`` checked (a
+    [`GaussianMixture`][casmom.mixture.GaussianMixture] ``mean0`` with ``cov0=None``), the
+    parameters resolved (the defaults once per system)."""
+    sde, cache = system.sde, system.cache
+    try:
+        ta = np.asarray(t, dtype=float)
+        key = ta.tobytes() if ta.ndim == 1 else None
+    except (TypeError, ValueError):
+        key = None
+    if key is None or key not in cache.grids:
+        ta = check_time_grid(t)
+        key = ta.tobytes()
+        if len(cache.grids) >= 64:
+            cache.grids.clear()
+        cache.grids.add(key)
+    if params is None and cache.defaults is not None:
+        values, pvec = cache.defaults
+    else:
+        values = sde.resolve_params(params)
+        pvec = sde.flat_params(values)
+        if params is None:
+            cache.defaults = (values, pvec)
+    if isinstance(mean0, GaussianMixture):
+        if cov0 is not None:
+            raise ValueError("propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its "
+                             "covariances)")
+        if mean0.n != system.n:
+            raise ValueError(f"GaussianMixture has n = {mean0.n} states; {sde.name!r} has {system.n}")
+        return Inputs(ta, None, None, mean0, values, pvec)
+    state = state_shapes(system.n, mean0, cov0)
+    if state is None:  # the exact check raises the message (or takes a shape the fast one does not)
+        state = sde.initial_state(mean0, cov0)
+    return Inputs(ta, state[0], state[1], None, values, pvec)
 
 
 # -- covariances -----------------------------------------------------------------------------

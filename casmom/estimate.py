@@ -1,57 +1,141 @@
-r"""The error estimate of a closure's solve: its refinement solved alongside, compared moment by
-moment (docs/error_estimate.md).
+r"""The certified error estimate of a closure's solve: two independent legs, combined
+(docs/error_estimate.md).
 
-[`casmom.propagate`][casmom.propagate.propagate] solves the problem a second time with the
-closure's refinement ([`Closure.refinement`][casmom.closures.base.Closure.refinement], built
-once per system by [`refined_system`][casmom.estimate.refined_system]) and
-[`compare`][casmom.estimate.compare] turns the two runs into
-[`ErrorEstimate`][casmom.solution.ErrorEstimate]: the entrywise
-$|m_{\text{refined}} - m_{\text{closure}}|$ of the mean, the covariance and the invariant
-moments (zero for a moment the system propagates exactly), and the worst relative variance
-error
+1. **The refinement** ([`Closure.refinement`][casmom.closures.base.Closure.refinement], built
+   once per system by [`refined_system`][casmom.estimate.refined_system]): the problem solved
+   again by a closure of the same family and higher order, [`compare`][casmom.estimate.compare]d
+   moment by moment: $|m_{\text{refined}} - m_{\text{closure}}|$.  Fine-scaled, and blind to
+   what the family shares (a bistable law seen by every unimodal closure).
+2. **The sampled check** ([`sampled_check`][casmom.estimate.sampled_check]): a small seeded Monte
+   Carlo of the SDE itself on the same grid, compared at up to `SAMPLED_CHECKPOINTS` output
+   times: the lower confidence bound $\max(|m_{\text{closure}} - m_{\text{sample}}| - z\,
+   \mathrm{s.e.}, 0)$ with $z$ Bonferroni-corrected over every comparison (family-wise false
+   alarm rate `SAMPLED_ALPHA`), blind to nothing the closure family shares, but coarse: it
+   cannot see errors below its detection floor $z\,\mathrm{s.e.}$.
+
+The estimate is the larger of the two, entry by entry; its worst relative variance error
 
 $$
-e = \max_{k,\,i} \frac{|\Sigma^{\text{ref}}_{ii}(t_k) - \Sigma_{ii}(t_k)|}
-{\max(|\Sigma_{ii}(t_k)|, |\Sigma^{\text{ref}}_{ii}(t_k)|)}
+e = \max_{k,\,i} \frac{\text{error}(\Sigma_{ii}(t_k))}{\max(|\Sigma_{ii}(t_k)|, |\Sigma^{\text{other}}_{ii}(t_k)|)}
 $$
 
-over the state variances and every $\operatorname{Var} U$, with where it is reached.
+over the state variances and every $\operatorname{Var} U$ is reported with where it is reached
+and which leg decided it.  **Cost**: both legs together within a budget of
+`ESTIMATE_BUDGET_FACTOR` times the solve's own wall time, or `ESTIMATE_BUDGET_FLOOR` seconds,
+whichever is larger: the refinement is skipped when its predicted cost exceeds the budget,
+stepped output by output against the deadline when it is a sizeable part of it, and the sample
+takes as many paths (`SAMPLED_PATHS`) as the rest of the budget pays for.
 """
 
 from __future__ import annotations
 
+import math
+import time
 import warnings
 from dataclasses import replace
+from statistics import NormalDist
 
 import numpy as np
 
 from .closures import resolve_closure
+from .closures.base import is_polynomial_model
 from .moments import MomentSystem, make_system
+from .montecarlo import monte_carlo
 from .solution import ErrorEstimate, InvariantError, Run
+from .status import ClosureErrorWarning, Status
 
-__all__ = ["error_estimate", "refined_system", "compare", "exact_estimate", "estimator_of", "worst_relative_variance"]
+__all__ = [
+    "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
+    "SAMPLED_SEED", "error_estimate", "sampled_check", "refined_system", "compare", "exact_estimate",
+    "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MAX_SECONDS",
+]
+
+#: The estimate's budget: its two legs together cost at most this many times the solve ...
+ESTIMATE_BUDGET_FACTOR = 20.0
+#: ... or this many seconds, whichever is larger (what a small sample of a fast model needs).
+ESTIMATE_BUDGET_FLOOR = 0.5
+#: The sampled check's paths: at least (else it is skipped, unless forced), at most.
+SAMPLED_PATHS = (256, 20_000)
+#: Output times the sample is compared at (evenly spread over the grid reached).
+SAMPLED_CHECKPOINTS = 20
+#: The family-wise probability that an exact closure gets a positive sampled lower bound.
+SAMPLED_ALPHA = 0.01
+#: The sampled check's seed: the estimate is reproducible.
+SAMPLED_SEED = 20_261_222
+
+#: The modes of ``propagate(error_estimate=...)``.
+MODES = ("both", "refinement", "sampled")
 
 
-def error_estimate(system: MomentSystem, run: Run, inputs, solver, threshold: float, refinement=None, *, solve):
-    """``(ErrorEstimate | None, meta)`` of the solve ``run``: the closure's refinement solved by
-    ``solve(system, inputs, solver) -> Run`` (the driver's propagator dispatch) on the grid
-    ``run`` reached, and compared (:func:`compare`)."""
+def error_estimate(system: MomentSystem, run: Run, inputs, solver, threshold: float, refinement=None, *, solve,
+                   solve_seconds: float, mode: str = "both"):
+    """``(ErrorEstimate | None, meta)`` of the solve ``run`` (which took ``solve_seconds``): the
+    refinement solved by ``solve(system, inputs, solver) -> Run`` (the driver's propagator
+    dispatch) and the sampled check, within the budget, combined (module docstring).  ``mode``:
+    ``'both'`` (the default: the sample when the budget affords its minimum), ``'refinement'``
+    (no sample) or ``'sampled'`` (the sample always, at least its minimum size)."""
+    info: dict = {"threshold": float(threshold)}
     if system.exact:
-        err, info = exact_estimate(system, run.t)
-        return err, {"threshold": float(threshold), **info}
+        err, more = exact_estimate(system, run.t)
+        return err, {**info, **more}
+    budget = _Budget(max(ESTIMATE_BUDGET_FACTOR * solve_seconds, ESTIMATE_BUDGET_FLOOR))
+    info["budget_seconds"] = budget.seconds
+    ref, ref_info = _refinement(system, run, inputs, solver, threshold, refinement, solve, budget, solve_seconds)
+    info.update(ref_info)
+    sample = None
+    if mode in ("both", "sampled"):
+        sample, info["sampled"] = sampled_check(system, run, inputs, budget, force=mode == "sampled")
+    info["seconds"] = budget.spent
+    return _combine(system, run, ref, sample, info, threshold)
+
+
+class _Budget:
+    """The estimate's time budget: what its legs' solves have spent (the one-time builds -- the
+    refined system, the Monte Carlo's compiled kernel -- are not charged: a system builds them
+    once) and what is left."""
+
+    def __init__(self, seconds: float):
+        self.seconds, self.spent = float(seconds), 0.0
+
+    @property
+    def left(self) -> float:
+        return self.seconds - self.spent
+
+    def deadline(self) -> float:
+        """The ``time.perf_counter()`` at which what is left runs out, from now."""
+        return time.perf_counter() + self.left
+
+    def charge(self, started: float) -> None:
+        self.spent += time.perf_counter() - started
+
+
+def _refinement(system, run, inputs, solver, threshold, refinement, solve, budget, solve_seconds):
+    """The refinement leg: ``(ErrorEstimate | None, meta)``."""
     refined = refined_system(system, refinement)
     if not isinstance(refined, MomentSystem):
-        return None, {"threshold": float(threshold), "estimator": "none", "refinement": None, "note": refined}
+        return None, {"estimator": "none", "refinement": None, "note": refined}
     if len(run.t) < 2:
-        return None, {"threshold": float(threshold), "estimator": "none", "refinement": refined.closure.spec,
+        return None, {"estimator": "none", "refinement": refined.closure.spec,
                       "note": "fewer than two output times reached"}
+    # its cost predicted from the solve's: the same steps, each costing its right-hand side
+    predicted = solve_seconds * refined.rhs.n_instructions() / max(system.rhs.n_instructions(), 1)
+    left = budget.left
+    if predicted > left:
+        return None, {"estimator": "none", "refinement": refined.closure.spec,
+                      "note": f"refinement skipped: its predicted cost {predicted:.3g} s exceeds what is left of the "
+                              f"estimate's budget ({left:.3g} s)"}
+    stepped = refined.closure.one_solve and predicted > left / 4
+    started = time.perf_counter()
     try:
         # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
         # right-hand side costs seconds, many times the solve it would speed up
-        r = solve(refined, inputs.on(run.t), replace(solver, compiled=False))
+        r = solve(refined, inputs.on(run.t, deadline=budget.deadline(), stepped=stepped),
+                  replace(solver, compiled=False))
     except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start
-        return None, {"threshold": float(threshold), "estimator": "none", "refinement": refined.closure.spec,
+        return None, {"estimator": "none", "refinement": refined.closure.spec,
                       "note": f"the refinement could not start: {exc}"}
+    finally:
+        budget.charge(started)
     return compare(system, run, refined, r, threshold, refinement)
 
 
@@ -64,8 +148,7 @@ def refined_system(system: MomentSystem, refinement=None) -> MomentSystem | str:
     if key not in cache:
         ref = system.closure.refinement(system.sde) if refinement is None else refinement
         if ref is None:
-            cache[key] = (f"no refinement of the {system.closure.spec!r} closure is known "
-                          f"(cumulant orders refine up to 8)")
+            cache[key] = f"no refinement of the {system.closure.spec!r} closure is known"
         else:
             try:
                 with warnings.catch_warnings():
@@ -162,11 +245,14 @@ def compare(system: MomentSystem, run: Run, refined: MomentSystem, r: Run, thres
             f"here; try a higher-order or a mixture closure, or check with casmom.monte_carlo"
         )
     if k < nt:
-        info["warning"] = (info.get("warning", "") + "; " if info.get("warning") else "") + (
-            f"the error of the {spec!r} closure could not be estimated after t = {r.t[-1]:g}: its "
-            f"refinement {rspec!r} stopped there ({r.status}), which itself marks a regime where "
-            f"closures disagree (error set to NaN after it)"
+        why = "budget" if r.message.endswith(": budget") else str(r.status)
+        info["note"] = f"refinement stopped at t = {r.t[-1]:g}: {why}"
+        info["refinement_stopped"] = (
+            f"the error of the {spec!r} closure could not be estimated after t = {r.t[-1]:g}: its refinement "
+            f"{rspec!r} stopped there ({why}), which itself marks a regime where closures disagree (its error "
+            f"set to NaN after it)"
         )
+        info["warning"] = (info.get("warning", "") + "; " if info.get("warning") else "") + info["refinement_stopped"]
     return err, info
 
 
@@ -189,3 +275,257 @@ def worst_relative_variance(t, series) -> tuple[float, str]:
     if not rel[i, k] > 0:
         return 0.0, "no variance"
     return float(rel[i, k]), f"{labels[i]} at t = {t[k]:g}"
+
+
+# -- the sampled check -------------------------------------------------------------------------
+def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool = False):
+    """The sampled leg: ``(sample | None, meta)``.
+
+    A seeded `casmom.monte_carlo` of ``system.sde`` from the solve's initial state and parameters
+    on the grid ``run`` reached (its default step rule, weak order 2), with as many paths as
+    what is left of ``budget`` pays for (a pilot of the minimum size measures the cost
+    per path), within `SAMPLED_PATHS`; below the minimum it is skipped unless ``force``.  At
+    up to `SAMPLED_CHECKPOINTS` output times every mean, covariance entry and invariant moment
+    of the closure is compared with the sample's: the lower confidence bound
+    ``max(|closure - sample| - z s.e., 0)``, ``z`` the Bonferroni quantile of `SAMPLED_ALPHA`
+    over all the comparisons, zero for a moment the system propagates exactly.  ``sample`` holds
+    the bounds (``mean (nt, n)``, ``cov (nt, n, n)``, ``invariants {U: (mean, var)}``, NaN off the
+    checkpoints), the worst relative variance bound and where, and the summary
+    (`ErrorEstimate.sampled`)."""
+    sde = system.sde
+    why = None
+    if sde.jumps:
+        why = "a jump process (its exact sample is the SSA: casmom.reactions)"
+    elif inputs.mixture0 is not None:
+        why = "a Gaussian-mixture initial state"
+    elif len(run.t) < 2:
+        why = "fewer than two output times reached"
+    if why is not None:
+        return None, {"note": f"sampled check skipped: {why}"}
+    lo, hi = SAMPLED_PATHS
+    kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED)
+    nt = len(run.t)
+    idx = np.unique(np.round(np.linspace(0, nt - 1, SAMPLED_CHECKPOINTS + 1)).astype(int))[1:]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta
+            # two paths on the whole grid: build (or load) the compiled kernel and learn the step rule's dt
+            # (not charged), and the fixed cost of a run
+            mc = monte_carlo(sde, run.t, samples=2, **kw)
+            dt, grid = mc.meta.get("dt"), run.t[np.r_[0, idx]]
+            steps = np.diff(grid) / dt if isinstance(dt, float) and dt > 0 else np.array([0.5])
+            # the same step on the checkpoints only: the statistics at the other outputs are not needed
+            on_checkpoints = bool(np.all(np.abs(steps - np.round(steps)) <= 1e-9 * np.maximum(steps, 1)))
+            if on_checkpoints:
+                kw["dt"] = dt
+            else:
+                grid = run.t
+            pos = np.arange(1, len(idx) + 1) if on_checkpoints else idx
+            started = time.perf_counter()
+            monte_carlo(sde, grid, samples=2, **kw)  # a run's fixed cost on this grid
+            fixed = time.perf_counter() - started
+            started = time.perf_counter()
+            mc = monte_carlo(sde, grid, samples=lo, **kw)  # the pilot: the cost per path
+            per_path = max(time.perf_counter() - started - fixed, 0.0) / lo
+            budget.charge(started)
+            left = budget.left - fixed
+            paths = int(min(hi, left / per_path)) if per_path > 0 else hi
+            if paths < lo and not force:
+                return None, {"note": f"sampled check skipped: {lo} paths cost {lo * per_path + fixed:.3g} s, more "
+                                      f"than the {max(budget.left, 0):.3g} s left of the estimate's budget "
+                                      f"(error_estimate='sampled' forces it)", "seconds_per_path": per_path}
+            if paths > lo:
+                started = time.perf_counter()
+                mc = monte_carlo(sde, grid, samples=paths, **kw)
+                budget.charge(started)
+    except (ValueError, MemoryError, RuntimeError) as exc:
+        return None, {"note": f"sampled check skipped: the Monte Carlo cannot run here ({exc})"}
+    return _lower_bounds(system, run, mc, idx, pos, per_path, budget.spent)
+
+
+def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.ndarray, per_path: float,
+                  seconds: float):
+    """The sampled lower bounds of the closure's errors at the outputs ``idx`` of ``run`` against
+    the Monte Carlo ``mc`` at its outputs ``pos`` (see :func:`sampled_check`)."""
+    t = run.t
+    nt, n = len(t), system.n
+    exact = {e.name: e.value_exact for e in system.equations}
+    names = system.state_names
+    inv_names = [u for u in system.invariant_names if u in mc.invariants]
+    m = len(idx) * (n + n * (n + 1) // 2 + 2 * len(inv_names))
+    z = NormalDist().inv_cdf(1 - SAMPLED_ALPHA / (2 * m))
+
+    def bound(c, s, se, is_exact):
+        out = np.full(nt, np.nan)
+        out[idx] = 0.0 if is_exact else np.maximum(np.abs(c[idx] - s[pos]) - z * se[pos], 0.0)
+        return out
+
+    def at(s):  # the sample's series on the closure's grid (NaN off the checkpoints)
+        out = np.full(nt, np.nan)
+        out[idx] = s[pos]
+        return out
+
+    e_mean = np.full((nt, n), np.nan)
+    e_cov = np.full((nt, n, n), np.nan)
+    series, floors = {}, []
+    for i in range(n):
+        e_mean[:, i] = bound(run.mean[:, i], mc.mean[:, i], mc.mean_se[:, i], exact.get(f"mean[{names[i]}]"))
+        for j in range(i, n):
+            e = bound(run.cov[:, i, j], mc.cov[:, i, j], mc.cov_se[:, i, j], exact.get(f"cov[{names[i]},{names[j]}]"))
+            e_cov[:, i, j] = e_cov[:, j, i] = e
+        series[f"Var {names[i]}"] = (run.cov[:, i, i], at(mc.cov[:, i, i]), e_cov[:, i, i])
+        floors.append(z * mc.cov_se[pos[-1], i, i] / max(abs(mc.cov[pos[-1], i, i]), abs(run.cov[idx[-1], i, i]),
+                                                         1e-300))
+    inv = {}
+    for u in inv_names:
+        a, b = run.invariants[u], mc.invariants[u]
+        em = bound(a.mean, b.mean, b.mean_se, exact.get(f"{u}.mean"))
+        ev = bound(a.var, b.var, b.var_se, exact.get(f"{u}.var"))
+        inv[u] = InvariantError(em, ev)
+        series[f"Var {u}"] = (a.var, at(b.var), ev)
+        if not exact.get(f"{u}.var"):
+            floors.append(z * b.var_se[pos[-1]] / max(abs(b.var[pos[-1]]), abs(a.var[idx[-1]]), 1e-300))
+    worst, where = worst_relative_variance(t, series)
+    summary = {
+        "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": z, "checkpoints": t[idx].tolist(),
+        "worst_relative_variance": worst, "where": where, "detectable": float(max(floors)) if floors else 0.0,
+        "dt": mc.meta.get("dt"), "scheme": mc.meta.get("scheme"), "status": str(mc.status),
+        "seconds": seconds, "seconds_per_path": per_path,
+    }
+    sample = {"mean": e_mean, "cov": e_cov, "invariants": inv, "worst": worst, "where": where, "summary": summary}
+    return sample, summary
+
+
+def _combine(system: MomentSystem, run: Run, ref: tuple | None, sample: dict | None, info: dict, threshold: float):
+    """One estimate from the two legs: entrywise the larger, the worst relative variance error
+    of either, the leg that decided it, and the warning."""
+    spec = system.closure.spec
+    err_ref = ref
+    info.pop("warning", None)
+    if err_ref is None and sample is None:
+        notes = "; ".join(x for x in (info.get("note"), (info.get("sampled") or {}).get("note")) if x)
+        info["estimator"] = "none"
+        info["warning"] = f"the error of the {spec!r} closure could not be estimated: {notes}"
+        return None, info
+    if err_ref is None:
+        mean, cov = sample["mean"], sample["cov"]
+        inv = sample["invariants"]
+    else:
+        mean, cov = err_ref.mean, err_ref.cov
+        inv = dict(err_ref.invariants)
+        if sample is not None:
+            mean, cov = np.fmax(mean, sample["mean"]), np.fmax(cov, sample["cov"])
+            inv = {u: InvariantError(np.fmax(e.mean, sample["invariants"][u].mean),
+                                     np.fmax(e.var, sample["invariants"][u].var))
+                   if u in sample["invariants"] else e for u, e in inv.items()}
+    w_ref = err_ref.worst_relative_variance if err_ref is not None else -1.0
+    w_s = sample["worst"] if sample is not None else -1.0
+    decided = "sampled" if w_s > w_ref else "refinement"
+    worst = max(w_ref, w_s, 0.0)
+    where = sample["where"] if decided == "sampled" else info.get("where", "")
+    estimator = err_ref.estimator if err_ref is not None else "sampled"
+    err = ErrorEstimate(mean, cov, inv, estimator, err_ref.refinement if err_ref is not None else None,
+                        err_ref.valid_until if err_ref is not None else float(run.t[-1]), worst, decided,
+                        sample["summary"] if sample is not None else None)
+    info.update(estimator=estimator, worst_relative_variance=worst, decided_by=decided, where=where,
+                refinement_worst=w_ref if err_ref is not None else None,
+                sampled_worst=w_s if sample is not None else None)
+    parts = []
+    if worst > threshold:
+        how = (f"a {sample['summary']['paths']}-path sampled check: at least this much with {1 - SAMPLED_ALPHA:.0%} "
+               f"confidence" if decided == "sampled" else f"|{err.refinement} - {spec}|"
+               + (", a heuristic" if estimator == "heuristic" else ""))
+        parts.append(
+            f"the estimated error of the {spec!r} closure reaches {worst:.1%} in {where} ({how}), above "
+            f"error_threshold = {threshold:g}: the closure is likely inadequate here; closure='auto' (with tol=...) "
+            f"returns the cheapest method certified to a tolerance"
+        )
+    if info.get("refinement_stopped"):
+        parts.append(info["refinement_stopped"])
+    if parts:
+        info["warning"] = "; ".join(parts)
+    return err, info
+
+
+# -- closure='auto' ------------------------------------------------------------------------------
+def auto_candidates(sde) -> list[str]:
+    """The closures ``closure='auto'`` tries on ``sde``, from cheap to expensive: the Gaussian
+    closure, then on a polynomial model the cumulant neglects of orders 3, 4 and 6, then the
+    Gaussian mixture."""
+    out = ["gaussian"]
+    if is_polynomial_model(sde):
+        out += ["cumulant:3", "cumulant:4", "cumulant:6"]
+    return out + ["mixture"]
+
+
+#: closure='auto' stops trying closures once it has spent this long, when it cannot tell what a
+#: Monte Carlo meeting the tolerance would cost (else it stops once it has spent that).
+AUTO_MAX_SECONDS = 120.0
+
+
+def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, raise_on_failure: bool = True,
+         propagate):
+    """``propagate(sde, t, closure='auto', tol=...)``: the cheapest closure whose certified error
+    estimate meets ``tol`` (a relative error of the state variances and of every ``Var U``).
+
+    An exact system is solved once.  Otherwise the closures of :func:`auto_candidates` are
+    solved in turn, each with the full estimate (refinement and sampled check) at
+    ``error_threshold=tol``, and the first whose ``Solution.error.worst_relative_variance`` is
+    at most ``tol`` is returned.  Trying stops when the time spent exceeds what a Monte Carlo
+    meeting ``tol`` would cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
+    at the cost per path the sampled checks measured; `AUTO_MAX_SECONDS` before one is known).
+    When none is certified, the one with the smallest estimate is returned with
+    ``status='not_certified'`` and a message naming what was tried and what meeting ``tol``
+    would cost.  ``meta['auto']`` records every try: closure, status, estimate, the leg that
+    decided it, seconds.
+
+    ``propagate`` is `casmom.propagate` (passed in: this module sits below the driver).
+    """
+    if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and 0 < tol < 1):
+        raise ValueError(f"closure='auto' needs tol, a relative error in (0, 1) such as 0.01, got {tol!r}")
+    if isinstance(sde, MomentSystem):
+        raise ValueError("closure='auto' chooses the closure: pass the SDE, not a MomentSystem built with one")
+    started = time.perf_counter()
+    tried, best = [], None
+    kw = dict(mean0=mean0, cov0=cov0, params=params, solver=solver)
+    mc_paths = int(math.ceil(8.0 / tol**2))
+    per_path = None
+    for spec in auto_candidates(sde):
+        spent = time.perf_counter() - started
+        limit = AUTO_MAX_SECONDS if per_path is None else min(AUTO_MAX_SECONDS, mc_paths * per_path)
+        if tried and spent > limit:
+            tried.append({"closure": spec, "status": "not tried", "note": f"budget: {spent:.3g} s spent > {limit:.3g} s"})
+            continue
+        s0 = time.perf_counter()
+        try:
+            system = make_system(sde, spec)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # each try's own warnings: the verdict is auto's
+                sol = propagate(system, t, raise_on_failure=False, error_threshold=tol, **kw)
+        except ValueError as exc:
+            tried.append({"closure": spec, "status": "does not fit", "note": str(exc)[:300],
+                          "seconds": time.perf_counter() - s0})
+            continue
+        err = sol.error
+        sampled = (sol.meta.get("error_estimate") or {}).get("sampled") or {}
+        per_path = sampled.get("seconds_per_path", per_path)
+        worst = err.worst_relative_variance if err is not None else math.inf
+        tried.append({"closure": system.closure.spec, "status": str(sol.status), "estimate": worst,
+                      "decided_by": err.decided_by if err is not None else None, "seconds": time.perf_counter() - s0})
+        ok = sol.success and err is not None and worst <= tol
+        if sol.success and err is not None and (best is None or worst < best[1]):
+            best = (sol, worst, system.closure.spec)
+        if ok or system.exact:
+            return replace(sol, meta={**sol.meta, "auto": {"tol": tol, "chosen": system.closure.spec, "tried": tried}})
+    if best is None:
+        raise ValueError(f"closure='auto' found no closure that solves this problem; tried: {tried}")
+    sol, worst, chosen = best
+    cost = f"~{mc_paths * per_path:.3g} s" if per_path else "its cost unknown (no sampled check ran)"
+    summary = ", ".join(f"{r['closure']} ({r['status']}" + (f", {r['estimate']:.1%}" if "estimate" in r else "") + ")"
+                        for r in tried)
+    message = (f"closure='auto' certified no method to tol = {tol:g}: tried {summary}; returned "
+               f"{chosen} (estimated {worst:.1%}); a Monte Carlo meeting tol needs about "
+               f"{mc_paths} paths ({cost}): casmom.monte_carlo(..., samples={mc_paths})")
+    warnings.warn(message, ClosureErrorWarning, stacklevel=3)
+    return replace(sol, status=Status.NOT_CERTIFIED, message=message,
+                   meta={**sol.meta, "auto": {"tol": tol, "chosen": None, "best": chosen, "tried": tried}})

@@ -19,19 +19,66 @@ not shown: the message says which right-hand side entry became NaN or inf.
 from __future__ import annotations
 
 import re
+import time
 
+import casadi as ca
 import numpy as np
 
 from .checks import check_covariance
-from .realizability import first_outside_domain, realizable_np
+from .realizability import covariance_ok_sx, finite_sx, first_outside_domain, realizable_np
 from .solution import InvariantMoments, Run
 from .solver import Cvodes, captured_printout, integrator
 from .status import Status
 
 __all__ = [
-    "localize", "diagnose", "check_start", "cvodes_failure_cause", "not_realizable_message", "domain_message",
+    "start_function", "guard_weights", "localize", "diagnose", "check_start", "cvodes_failure_cause", "not_realizable_message", "domain_message",
     "escape_cause",
 ]
+
+
+def start_function(system) -> ca.Function:
+    """``(t0, mean0, cov0, p, bound) -> (Q(t0, p), m0, d/dt m(t0), flags (4), g)``, built once per
+    system: flags are the sufficient conditions of the start checks (Q ok, cov0 ok, m0 finite,
+    rate finite; the exact checks run in numpy only when one fails), ``g`` the growth guard's
+    weights ([`guard_weights`][casmom.failure.guard_weights])."""
+    cache = system.cache
+    if cache.start is None:
+        sde = system.sde
+        t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
+        p, bound = ca.SX.sym("p", sde.param_vector.shape[0]), ca.SX.sym("bound")
+        q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
+        m = system.initial(mu0, c0, p)
+        rate = system.rhs(t, m, p)
+        flags = ca.vertcat(covariance_ok_sx(q), covariance_ok_sx(c0), finite_sx(m), finite_sx(rate))
+        g = guard_weights(system, mu0, c0, m, bound)
+        cache.start = ca.Function("start", [t, mu0, c0, p, bound], [q, m, rate, flags, g])
+    return cache.start
+
+
+def guard_weights(system, mean0, cov0, m0, bound):
+    r"""The growth guard's weights $g_i = 1/(\mathrm{bound}\,S_i)$ (0: unguarded) of the packed
+    moments, from the initial state: with $a = \max_i \max(|\mu_{0,i}|, \sqrt{\Sigma_{0,ii}})$
+    (1 if zero), a moment of order $d$ (mean, covariance, a tracked central moment;
+    `MomentSystem.entry_degrees`) has the scale $S = \max(|m_0|, a^d)$, an invariant's
+    $\mathbb{E}[U]$ the scale $\max(|\mathbb{E}U_0|, \sqrt{\operatorname{Var}U_0})$ and its
+    $\operatorname{Var} U$ the square of that; a quadrature, a zero scale or ``bound = 0`` is
+    unguarded.  The solve stops as soon as $\max_i |m_i| g_i > 1$: a moment beyond ``bound``
+    times its scale (`Cvodes.max_growth`), the signature of a finite escape."""
+    d = system.entry_degrees()
+    a = ca.fmax(ca.mmax(ca.fabs(mean0)), ca.mmax(ca.sqrt(ca.fmax(ca.diag(cov0), 0))))
+    a = ca.if_else(a > 0, a, 1)
+    scales = []
+    for i, di in enumerate(d):
+        if di > 0:
+            scales.append(ca.fmax(ca.fabs(m0[i]), a ** int(di)))
+        elif di == -1:
+            scales.append(ca.fmax(ca.fabs(m0[i]), ca.sqrt(ca.fabs(m0[i + 1]))))
+        elif di == -2:
+            scales.append(ca.fmax(ca.fabs(m0[i]), m0[i - 1] ** 2))
+        else:
+            scales.append(ca.SX(0))
+    S = ca.vertcat(*scales)
+    return ca.if_else(bound * S > 0, 1 / (bound * S), 0)
 
 
 def cvodes_failure_cause(casadi_msg: str, *, rtol: float, atol: float, max_num_steps: int,
@@ -75,12 +122,12 @@ def cvodes_failure_cause(casadi_msg: str, *, rtol: float, atol: float, max_num_s
 
 def stepper(system, solver: Cvodes):
     """One interval `[t0, t0 + h]` as an integrator over `tau in [0, 1]` with parameters
-    `(p, t0, h)` (built once per system and solver): the failure search steps with it without
-    building one integrator per interval."""
+    `(p, g, t0, h)` (`g` the growth guard's weights; built once per system and solver): the
+    failure search steps with it without building one integrator per interval."""
     steppers = system.cache.steppers
     if solver not in steppers:
         steppers[solver] = integrator("moment_step", system.rhs, solver, [1.0], t0=0.0, scaled=True,
-                                      cache=system.cache.compiled)
+                                      cache=system.cache.compiled, guard=True)
     return steppers[solver]
 
 
@@ -113,13 +160,18 @@ def not_realizable_message(system, real, m, t, k, solver, *, covariance=None, be
     )
 
 
-def localize(system, t, m0, pvec, solver):
+def localize(system, t, m0, pvec, solver, *, deadline: float | None = None):
     """``(M (size, k), message, status)``: step interval by interval to the one where CVODES
-    stops, and name the cause (module docstring)."""
+    stops, and name the cause (module docstring); ``pvec`` holds the parameters and the growth
+    guard's weights ``(p, g)``.  Every interval passing gives ``status='success'``; past the
+    wall-clock ``deadline`` (``time.perf_counter()``), checked between output times, the moments
+    up to there with ``status='integrator_failed'`` and a message saying so (a budget)."""
     step = stepper(system, solver)
     real = system.closure.realizability(system)
     cols = [m0]
     for k in range(len(t) - 1):
+        if deadline is not None and time.perf_counter() > deadline:
+            return np.column_stack(cols), f"stopped at t = {t[k]:g}: budget", Status.INTEGRATOR_FAILED
         m, fail = _quiet(step, x0=cols[-1], p=np.concatenate([pvec, [t[k], t[k + 1] - t[k]]]))
         if fail is None and np.all(np.isfinite(m)):
             cols.append(m)
@@ -146,11 +198,12 @@ def localize(system, t, m0, pvec, solver):
                 Status.NOT_REALIZABLE
         cause = _closure_cause(system, t, k, cols[-1], pvec, step)
         if cause is None:
-            cause = escape_cause(system, t[k], cols[-1], reached, m_reached, casadi_msg, solver)
+            cause = escape_cause(system, t[k], cols[-1], reached, m_reached, casadi_msg, solver,
+                                 guard=pvec[len(pvec) - system.size:])
         if cause is None:
             cause = cvodes_failure_cause(casadi_msg, rtol=solver.rtol, atol=solver.atol,
                                          max_num_steps=solver.max_num_steps, last=m if m is not None else None)
-        said = _printout_summary(system, fail[1] if fail is not None else "")
+        said = "" if "growth guard" in cause else _printout_summary(system, fail[1] if fail is not None else "")
         if fail is None:
             msg = f"the moments became non-finite between t = {t[k]:g} and t = {t[k + 1]:g}; likely cause: {cause}"
         else:
@@ -159,8 +212,7 @@ def localize(system, t, m0, pvec, solver):
                 f"t = {t[k]:g}); likely cause: {cause}. CasADi said: {casadi_msg}{said}"
             )
         return M, msg, Status.INTEGRATOR_FAILED
-    msg = "CVODES failed on the whole grid but not interval by interval"
-    return np.column_stack(cols), msg, Status.INTEGRATOR_FAILED
+    return np.column_stack(cols), "", Status.SUCCESS
 
 
 def _last_reached(step, m, pvec, t0, t1):
@@ -217,18 +269,23 @@ def _leaving_domain(system, t0, m0, reached, m_reached, t1) -> str | None:
     )
 
 
-def escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver) -> str | None:
+def escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver, guard=None) -> str | None:
     """A finite escape of the closed moment ODE: the moments grow by more than 1e3 (or without
-    bound) between the last output time and the last time CVODES reached."""
+    bound, or past the growth guard's bound, whose weights are ``guard``) between the last
+    output time and the last time CVODES reached."""
     a = float(np.max(np.abs(m0))) if np.all(np.isfinite(m0)) else np.inf
     b = float(np.max(np.abs(m_reached))) if np.all(np.isfinite(m_reached)) else np.inf
-    if not (b > 1e3 * max(a, 1e-300) or b > 1e12):
+    guarded = guard is not None and np.all(np.isfinite(m_reached)) and float(np.max(np.abs(m_reached) * guard)) > 0.5
+    if not (b > 1e3 * max(a, 1e-300) or b > 1e12 or guarded):
         return None
     said = casadi_msg.lower().replace("_", " ")
     steps = (
         f" (CVODES reached max_num_steps={solver.max_num_steps} chasing it)"
         if ("max num steps" in said or "too much work" in said) else ""
     )
+    if guarded:
+        steps = (f" and was stopped there by the growth guard (a moment beyond Cvodes(max_growth="
+                 f"{solver.max_growth:g}) times its initial scale)")
     return (
         f"a finite escape of the closed moment ODE: the largest moment grew from {a:.3g} at t = {t0:g} to "
         f"{b:.3g} at t = {reached:.6g}{steps}; the {system.closure.spec!r} closure (or the model itself) drives the "
@@ -268,11 +325,13 @@ def domain_message(system, msg: str, t, k: int) -> str:
     )
 
 
-def diagnose(system, t, m0: np.ndarray, pvec: np.ndarray, solver: Cvodes) -> Run:
+def diagnose(system, t, m0: np.ndarray, pvec: np.ndarray, solver: Cvodes, *, deadline: float | None = None) -> Run:
     """The slow path of an integrator failure from ``m0`` on the grid ``t``: localize it, and
     name the cause (a departure from the closure's domain before the failure is the cause
-    when there is one)."""
-    M, message, status = localize(system, t, m0, pvec, solver)
+    when there is one); within the ``deadline`` when there is one."""
+    M, message, status = localize(system, t, m0, pvec, solver, deadline=deadline)
+    if status == Status.SUCCESS:
+        message, status = "CVODES failed on the whole grid but not interval by interval", Status.INTEGRATOR_FAILED
     t = t[: M.shape[1]]
     mean, cov, inv = system.unpack(M)
     inv = {u: InvariantMoments(e, v, v + e**2) for u, (e, v) in inv.items()}

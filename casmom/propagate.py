@@ -3,7 +3,7 @@
 [`propagate`][casmom.propagate.propagate] parses its inputs once ([`Inputs`][casmom.propagate.Inputs]),
 hands them to the closure's propagator (`Closure.propagator`: the moment ODE's one CVODES solve,
 [`solve_ode`][casmom.propagate.solve_ode], or the Gaussian mixture's
-[`casmom.mixture.propagate_mixture`][casmom.mixture.propagate_mixture]), estimates the closure's
+[`casmom.mixture.propagate.propagate_mixture`][casmom.mixture.propagate.propagate_mixture]), estimates the closure's
 error ([`casmom.estimate`][casmom.estimate]) and builds the one
 [`Solution`][casmom.solution.Solution], with one policy for warnings and failures.
 
@@ -15,27 +15,27 @@ which gives the exact diagnosis ([`casmom.failure`][casmom.failure]).
 from __future__ import annotations
 
 import functools
+import time
 import warnings
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict
 
 import casadi as ca
 import numpy as np
 
-from .checks import check_time_grid, state_shapes
+from .checks import Inputs, parse_inputs
 from .closures import Closure, resolve_closure
 from .codegen.compiler import compiled_function
+from .estimate import MODES, auto
 from .estimate import error_estimate as estimate_error
-from .failure import check_start, diagnose, domain_message, not_realizable_message
-from .mixture import GaussianMixture, propagate_mixture
+from .failure import check_start, diagnose, domain_message, localize, not_realizable_message, start_function
+from .mixture.propagate import propagate_mixture
 from .moments import MomentSystem
 from .realizability import (
     CASADI,
     PSD_MAX_N,
     covariance_entries,
-    covariance_ok_sx,
     covariance_passes,
-    finite_sx,
     first_not_psd,
     first_outside_domain,
     moment_matrix_entries,
@@ -72,77 +72,6 @@ __all__ = [
 ]
 
 
-# -- the inputs, parsed once -----------------------------------------------------------------
-@dataclass(frozen=True)
-class Inputs:
-    """A solve's inputs, parsed once at the entry and passed down (to the propagator, the
-    refinement, the failure search).
-
-    ``t``: the checked output grid; ``mean0 (n,)``, ``cov0 (n, n)``: float arrays of the right
-    shapes (their values -- finite, PSD -- are checked inside the solve's first call, exactly
-    when that fails), or ``None`` with a mixture initial state ``mixture0``; ``values``: the
-    parameter values by name, ``pvec`` their flat vector in the SDE's order."""
-
-    t: np.ndarray
-    mean0: np.ndarray | None
-    cov0: np.ndarray | None
-    mixture0: GaussianMixture | None
-    values: dict
-    pvec: np.ndarray
-
-    def on(self, t: np.ndarray) -> Inputs:
-        """The same inputs on the grid ``t`` (a prefix of this one, already checked)."""
-        return replace(self, t=t)
-
-    @property
-    def mean_start(self) -> np.ndarray:
-        """The initial mean (of the mixture, for a mixture initial state)."""
-        return self.mixture0.moments()[0] if self.mixture0 is not None else self.mean0
-
-    def mixture(self, sde: SDE) -> GaussianMixture:
-        """The initial state as a mixture (one component for a Gaussian one, validated)."""
-        if self.mixture0 is not None:
-            return self.mixture0
-        return GaussianMixture.gaussian(*sde.initial_state(self.mean0, self.cov0))
-
-
-def parse_inputs(system: MomentSystem, t, mean0, cov0, params) -> Inputs:
-    """[`Inputs`][casmom.propagate.Inputs] from what a user passed: the grid checked (once per
-    distinct grid of a system), the shapes of ``mean0``/``cov0`` checked (a
-    [`GaussianMixture`][casmom.mixture.GaussianMixture] ``mean0`` with ``cov0=None``), the
-    parameters resolved (the defaults once per system)."""
-    sde, cache = system.sde, system.cache
-    try:
-        ta = np.asarray(t, dtype=float)
-        key = ta.tobytes() if ta.ndim == 1 else None
-    except (TypeError, ValueError):
-        key = None
-    if key is None or key not in cache.grids:
-        ta = check_time_grid(t)
-        key = ta.tobytes()
-        if len(cache.grids) >= 64:
-            cache.grids.clear()
-        cache.grids.add(key)
-    if params is None and cache.defaults is not None:
-        values, pvec = cache.defaults
-    else:
-        values = sde.resolve_params(params)
-        pvec = sde.flat_params(values)
-        if params is None:
-            cache.defaults = (values, pvec)
-    if isinstance(mean0, GaussianMixture):
-        if cov0 is not None:
-            raise ValueError("propagate: with mean0=GaussianMixture(...) pass cov0=None (the mixture has its "
-                             "covariances)")
-        if mean0.n != system.n:
-            raise ValueError(f"GaussianMixture has n = {mean0.n} states; {sde.name!r} has {system.n}")
-        return Inputs(ta, None, None, mean0, values, pvec)
-    state = state_shapes(system.n, mean0, cov0)
-    if state is None:  # the exact check raises the message (or takes a shape the fast one does not)
-        state = sde.initial_state(mean0, cov0)
-    return Inputs(ta, state[0], state[1], None, values, pvec)
-
-
 def initial_moments(system: MomentSystem, mean0, cov0, params: Mapping | None = None) -> np.ndarray:
     r"""The packed initial moment vector `m0` for $X_0 \sim N(\mu_0, \Sigma_0)$ (`mean0`, `cov0`)."""
     values = system.sde.resolve_params(params)
@@ -175,9 +104,12 @@ class _Plan:
         self.cov_index = idx
         self.inv_cols = {u: (n + len(tri) + 2 * k, n + len(tri) + 2 * k + 1)
                          for k, u in enumerate(system.invariant_names)}
-        # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation
-        self.integrator = integrator("moments", system.rhs, solver, t, cache=system.cache.compiled)
-        self.start = _start_function(system)  # (t0, mean0, cov0, p) -> (q, m0, rate, flags)
+        # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation;
+        # the integrator's parameters are (p, g): the growth guard's weights follow p
+        self.integrator = integrator("moments", system.rhs, solver, t, cache=system.cache.compiled, guard=True)
+        self.n_p = system.sde.param_vector.shape[0]
+        self.bound = np.array([0.0 if system.exact else float(solver.max_growth)])
+        self.start = start_function(system)  # (t0, mean0, cov0, p, bound) -> (q, m0, rate, flags, g)
         self.start_buf, self.start_run = self.start.buffer()
         self.integ_buf, self.integ_run = self.integrator.buffer()
         self.x0_in, self.p_in = self.integrator.index_in("x0"), self.integrator.index_in("p")
@@ -250,16 +182,19 @@ class _Plan:
         t0 = np.array([self.t0])
         mean0 = np.ascontiguousarray(mean0, dtype=float)
         cov0 = np.ascontiguousarray(cov0, dtype=float)  # CasADi reads its transpose: every check is symmetric
-        pvec = np.ascontiguousarray(pvec, dtype=float)
+        pg = np.empty(self.n_p + self.size)  # (p, g): the start writes the guard's weights g
+        pg[: self.n_p] = pvec
+        pvec = pg[: self.n_p]
         with captured_printout():  # also serializes the calls: the buffers are shared
             b = self.start_buf
-            for k, a in enumerate((t0, mean0, cov0, pvec)):
+            for k, a in enumerate((t0, mean0, cov0, pvec, self.bound)):
                 b.set_arg(k, memoryview(a))
             b.set_res(1, memoryview(m0))
             b.set_res(3, memoryview(flags))
+            b.set_res(4, memoryview(pg[self.n_p:]))
             b = self.integ_buf
             b.set_arg(self.x0_in, memoryview(m0))
-            b.set_arg(self.p_in, memoryview(pvec))
+            b.set_arg(self.p_in, memoryview(pg))
             b.set_res(self.xf_out, memoryview(MT))
             try:
                 self.start_run()
@@ -289,27 +224,12 @@ class _Plan:
         return mean, cov, inv
 
 
-def _start_function(system: MomentSystem) -> ca.Function:
-    """``(t0, mean0, cov0, p) -> (Q(t0, p), m0, d/dt m(t0), flags (4))``, built once per system:
-    flags are the sufficient conditions of the start checks (Q ok, cov0 ok, m0 finite, rate
-    finite); the exact checks run in numpy only when one fails."""
-    cache = system.cache
-    if cache.start is None:
-        sde = system.sde
-        t, mu0, c0 = ca.SX.sym("t"), ca.SX.sym("mean0", system.n), ca.SX.sym("cov0", system.n, system.n)
-        p = ca.SX.sym("p", sde.param_vector.shape[0])
-        q = ca.substitute([sde.noise_cov], [sde.time, sde.param_vector], [t, p])[0]
-        m = system.initial(mu0, c0, p)
-        rate = system.rhs(t, m, p)
-        flags = ca.vertcat(covariance_ok_sx(q), covariance_ok_sx(c0), finite_sx(m), finite_sx(rate))
-        cache.start = ca.Function("start", [t, mu0, c0, p], [q, m, rate, flags])
-    return cache.start
-
-
 def solve_ode(system: MomentSystem, inputs: Inputs, solver: Cvodes) -> Run:
     """The propagator of every closure whose solve is one CVODES integration (`'moment_ode'`):
-    the fast path (one CasADi call), the slow path where it reports a problem, and the
-    closure's domain test (`Closure.check_moments`) on the result."""
+    the fast path (one CasADi call), the slow path where it reports a problem, and the tests of
+    every output (covariance PSD, the closure's realizability and domain).  With
+    ``inputs.stepped`` (a budgeted solve: the error estimate's refinement) it steps output
+    interval by output interval and stops at ``inputs.deadline``."""
     if inputs.mixture0 is not None:
         raise ValueError(
             f"a GaussianMixture initial state needs a closure that propagates mixtures (closure='mixture' or "
@@ -318,14 +238,22 @@ def solve_ode(system: MomentSystem, inputs: Inputs, solver: Cvodes) -> Run:
         )
     t = inputs.t
     plan = system.cache.integrator((t.tobytes(), solver), lambda: _Plan(system, t, solver))
-    out = plan(inputs.mean0, inputs.cov0, inputs.pvec)
+    out = None if inputs.stepped else plan(inputs.mean0, inputs.cov0, inputs.pvec)
     if out is None or not out[0].all():
         # a start check failed (or CasADi did): the exact checks raise their message here
         mean0, cov0 = system.sde.initial_state(inputs.mean0, inputs.cov0)
-        q, m0, rate, _ = (v.full() for v in _start_function(system)(t[0], mean0, cov0, inputs.pvec))
+        q, m0, rate, _, g = (v.full() for v in start_function(system)(t[0], mean0, cov0, inputs.pvec,
+                                                                        plan.bound))
         check_start(system, float(t[0]), mean0, cov0, q, m0.ravel(), rate.ravel())
-        if out is None:
-            return diagnose(system, t, m0.ravel(), inputs.pvec, solver)
+        pg = np.concatenate([inputs.pvec, g.ravel()])
+        if inputs.stepped:
+            M, message, status = localize(system, t, m0.ravel(), pg, solver, deadline=inputs.deadline)
+            if status != Status.SUCCESS:
+                mean, cov, inv = plan.unpack(M)
+                return Run(t[: M.shape[1]], mean, cov, inv, status, message, M)
+            out = (None, M, None, False)
+        elif out is None:
+            return diagnose(system, t, m0.ravel(), pg, solver, deadline=inputs.deadline)
     _, M, real, psd_ok = out
     mean, cov, inv = plan.unpack(M)
     run = Run(t, mean, cov, inv, Status.SUCCESS, "", M)
@@ -383,6 +311,7 @@ def propagate(
     raise_on_failure: bool = True,
     error_estimate: bool | Closure | str = True,
     error_threshold: float = 0.05,
+    tol: float | None = None,
 ) -> Solution:
     r"""Integrate the moment ODE of `system` from $X(t_0) \sim N(\mu_0, \Sigma_0)$ over `t`.
 
@@ -403,24 +332,29 @@ def propagate(
     closure : Closure or str, optional
         Only with an SDE: the closure to build with (default `'gaussian'`). `'mixture'` or
         `casmom.Mixture(...)` propagates an adaptive Gaussian mixture (`casmom.mixture`; the
-        solution then carries `components`).
+        solution then carries `components`). `'auto'`: the cheapest method whose certified
+        estimate meets `tol` (`casmom.estimate.auto`; `meta['auto']` lists every try), or the
+        best one tried with `status='not_certified'`.
     solver : Cvodes, optional
         CVODES options (default `Cvodes()`).
     raise_on_failure : bool
         If CVODES fails, raise `IntegrationError` (holding the partial solution); with
         `False`, return it with `status='integrator_failed'`. Default `True`.
-    error_estimate : bool or Closure or str
-        Also solve with the closure's refinement (`Closure.refinement`: `cumulant:K` $\to$
-        `K+1`; `gaussian`/`linearized` $\to$ `cumulant:4` on a polynomial model, the other of
-        the two on a non-polynomial one, a heuristic) and return `Solution.error`, the
-        entrywise $|m_{\text{refined}} - m_{\text{closure}}|$ of mean, covariance and
-        invariant moments (zero for moments propagated exactly; no second solve when all
-        are). `False` skips it; a closure or a name (`'mixture'`, `'cumulant:6'`) is the
-        refinement to use (docs/error_estimate.md).
+    error_estimate : bool or str or Closure
+        `True` (default): `Solution.error`, the certified estimate of `casmom.estimate` --
+        the closure's refinement (`Closure.refinement`: `cumulant:K` $\to$ `K+1`, ...) and a
+        small seeded Monte Carlo on the same grid, entrywise the larger, within a budget of
+        20 times the solve (or 0.25 s); zero, with no second solve, when every moment is
+        exact. `'refinement'` skips the sample, `'sampled'` always runs it, `False` skips
+        both; a closure or a name (`'mixture'`, `'cumulant:6'`) is the refinement to use
+        (docs/error_estimate.md).
     error_threshold : float
         A `ClosureErrorWarning` when the worst estimated relative error of a variance,
         $e_{ii}/\max(\Sigma_{ii}, \Sigma^{\text{refined}}_{ii})$ (and of each $\operatorname{Var} U$:
         `Solution.error.worst_relative_variance`), exceeds it. Default 0.05.
+    tol : float, optional
+        With `closure='auto'`: the relative error of the state and invariant variances to
+        certify (default `error_threshold`).
 
     Returns
     -------
@@ -450,23 +384,32 @@ def propagate(
     >>> sol.success, sol.mean.shape
     (True, (11, 3))
     """
-    system, solver = system_and_solver(system, closure, solver, "propagate")
-    refinement = None
-    if not isinstance(error_estimate, bool):
-        try:
-            refinement = resolve_closure(error_estimate)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(
-                f"error_estimate must be True, False, or the closure to estimate the error against (e.g. "
-                f"'cumulant:6', 'mixture', casmom.Mixture(...)), got {error_estimate!r}: {exc}"
-            ) from None
-        error_estimate = True
     if isinstance(error_threshold, bool) or not isinstance(error_threshold, (int, float)) or not error_threshold > 0:
         raise ValueError(
             f"error_threshold must be a positive number (a relative error, e.g. 0.05), got {error_threshold!r}"
         )
+    if isinstance(closure, str) and closure == "auto":
+        return auto(system, t, mean0=mean0, cov0=cov0, params=params, solver=solver, tol=tol or error_threshold,
+                    raise_on_failure=raise_on_failure, propagate=propagate)
+    if tol is not None:
+        raise ValueError(f"tol={tol!r} is for closure='auto'; with a chosen closure use error_threshold=...")
+    system, solver = system_and_solver(system, closure, solver, "propagate")
+    refinement, mode = None, "both"
+    if isinstance(error_estimate, str) and error_estimate in MODES:
+        mode, error_estimate = error_estimate, True
+    elif not isinstance(error_estimate, bool):
+        try:
+            refinement = resolve_closure(error_estimate)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"error_estimate must be True, False, 'refinement', 'sampled', or the closure to estimate the error "
+                f"against (e.g. 'cumulant:6', 'mixture', casmom.Mixture(...)), got {error_estimate!r}: {exc}"
+            ) from None
+        error_estimate = True
     inputs = parse_inputs(system, t, mean0, cov0, params)
+    started = time.perf_counter()
     run = run_closure(system, inputs, solver)
+    seconds = time.perf_counter() - started
     meta = {
         **system.static_meta,
         "params": {k: v.tolist() for k, v in inputs.values.items()},
@@ -480,7 +423,8 @@ def propagate(
     if error_estimate and failed:
         meta["error_estimate"] = {"estimator": "none", "note": "not estimated: the solve itself failed"}
     elif error_estimate:
-        error, info = estimate_error(system, run, inputs, solver, error_threshold, refinement, solve=run_closure)
+        error, info = estimate_error(system, run, inputs, solver, error_threshold, refinement, solve=run_closure,
+                                     solve_seconds=seconds, mode=mode)
         meta["error_estimate"] = info
         if info.get("warning"):
             warnings.warn(info["warning"], ClosureErrorWarning, stacklevel=2)

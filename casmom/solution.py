@@ -73,15 +73,20 @@ class InvariantError:
 @dataclass(frozen=True)
 class ErrorEstimate:
     """An estimate of a closure's error: ``mean (nt, n)``, ``cov (nt, n, n)``, per invariant
-    ``mean``, ``var`` (:class:`InvariantError`), each the entrywise ``|refined - closure|``
-    against the solution of the closure's refinement on the same grid (zero for a moment the
-    system propagates exactly; NaN after ``valid_until`` when the refinement stopped early).
+    ``mean``, ``var`` (:class:`InvariantError`), entrywise, the larger of two independent legs
+    (docs/error_estimate.md): ``|refined - closure|`` against the closure's refinement solved on
+    the same grid (NaN after ``valid_until`` when it stopped early), and the sampled check's
+    lower confidence bound ``max(|closure - sample| - z s.e., 0)`` at its checkpoint times (NaN
+    at the others); zero for a moment the system propagates exactly.
 
     ``estimator``: ``'exact'`` (no closure error), ``'refinement'`` (a strictly higher-order
-    closure: the difference is the leading error term) or ``'heuristic'`` (a closure of similar
-    order: a scale, not a bound); ``refinement`` names the closure solved alongside;
-    ``worst_relative_variance`` is ``max_k error(Var) / max(|Var|, |Var_refined|)`` over the
-    state variances and every ``Var U``."""
+    closure: the difference is the leading error term), ``'heuristic'`` (a closure of similar
+    order: a scale, not a bound) or ``'sampled'`` (no refinement: the sample alone);
+    ``refinement`` names the closure solved alongside; ``worst_relative_variance`` is the
+    largest relative error of a state variance or a ``Var U`` over both legs, and
+    ``decided_by`` the leg that gave it (``'refinement'``, ``'sampled'``, ``'exact'``);
+    ``sampled`` summarizes the sampled check (paths, seed, ``z``, its own worst lower bound,
+    and ``detectable``: the smallest relative variance error it could detect) or is None."""
 
     mean: np.ndarray
     cov: np.ndarray
@@ -90,6 +95,8 @@ class ErrorEstimate:
     refinement: str | None
     valid_until: float
     worst_relative_variance: float
+    decided_by: str = "refinement"
+    sampled: Mapping | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -100,6 +107,8 @@ class ErrorEstimate:
             "refinement": self.refinement,
             "valid_until": self.valid_until,
             "worst_relative_variance": self.worst_relative_variance,
+            "decided_by": self.decided_by,
+            "sampled": jsonable(self.sampled) if self.sampled is not None else None,
         }
 
     @classmethod
@@ -113,6 +122,8 @@ class ErrorEstimate:
             d.get("refinement"),
             float(d.get("valid_until", np.nan)),
             float(d.get("worst_relative_variance", np.nan)),
+            str(d.get("decided_by", "refinement")),
+            d.get("sampled"),
         )
 
 

@@ -66,6 +66,12 @@ class Cvodes:
     compiled : bool
         Evaluate the right-hand side (and its Jacobian) as C compiled with the system compiler
         and cached on disk (`casmom.codegen.compiler`), not in CasADi's virtual machine.
+    max_growth : float
+        The growth guard of a moment solve that is not exact: the integration stops (and the
+        solve reports a finite escape, with the time) as soon as a moment exceeds `max_growth`
+        times its scale at the start ([`casmom.propagate`][casmom.propagate.propagate]), instead
+        of CVODES chasing the escape to `max_num_steps`. `0` switches it off (for a closed
+        moment ODE whose moments legitimately grow by more than that).
     """
 
     rtol: float = 1e-10
@@ -74,6 +80,7 @@ class Cvodes:
     max_step_size: float = 0.0
     method: Literal["adams", "bdf"] = "adams"
     compiled: bool = False
+    max_growth: float = 1e10
 
     def __post_init__(self) -> None:
         if not isinstance(self.compiled, bool):
@@ -88,6 +95,10 @@ class Cvodes:
             raise ValueError(f"Cvodes(max_step_size=...) must be >= 0 (0: unlimited), got {self.max_step_size!r}")
         if self.method not in ("adams", "bdf"):
             raise ValueError(f"Cvodes(method=...) must be 'adams' or 'bdf', got {self.method!r}")
+        g = self.max_growth
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not (g == 0 or 1 < g < float("inf")):
+            raise ValueError(f"Cvodes(max_growth=...) must be a number > 1, or 0 to switch the growth guard off; "
+                             f"got {g!r}")
 
     def options(self) -> dict:
         """The CasADi integrator options of these settings."""
@@ -159,6 +170,7 @@ def integrator(
     cache: dict | None = None,
     fallback: bool = False,
     differentiable: bool = False,
+    guard: bool = False,
     options: dict | None = None,
 ) -> ca.Function:
     r"""A CVODES integrator of $\dot m = \mathrm{rhs}(t, m, p)$: the one place casmom builds one.
@@ -190,6 +202,11 @@ def integrator(
     differentiable : bool
         The integrator will be differentiated (sensitivities, a moment function inside an
         optimizer): keep the right-hand side's exact derivatives (never Jacobian-free).
+    guard : bool
+        The growth guard: a parameter block `g` (one weight per state entry) follows `p`
+        (before `t0, h` when `scaled`), and the right-hand side is NaN wherever
+        $\max_i |m_i| g_i > 1$, which stops CVODES at once (its regularity check): the caller
+        sets $g_i = 1/(\text{bound}_i)$, 0 for an unguarded entry.
     options : dict, optional
         Further CasADi integrator options (e.g. sensitivity settings), over `solver.options()`.
 
@@ -213,6 +230,10 @@ def integrator(
         else:
             X = ca.reshape(m, rhs.size1_in(1), columns)
             ode = ca.vec(f.map(columns)(t, X, ca.repmat(p, 1, columns)))
+    if guard:
+        g = sym.sym("g", m.shape[0])
+        ode = ode * ca.if_else(ca.mmax(ca.fabs(m) * g) > 1, float("nan"), 1)
+        p = ca.vertcat(p, g)
     if scaled:
         tau, t0s, h = sym.sym("tau"), sym.sym("t0"), sym.sym("h")
         ode = h * ca.substitute([ode], [t], [t0s + h * tau])[0]

@@ -50,7 +50,8 @@ class Status(StrEnum):
     Members: `SUCCESS`, `INTEGRATOR_FAILED` (CVODES stopped early), `COVARIANCE_NOT_PSD`
     (the closed covariance lost positive semi-definiteness), `NOT_REALIZABLE` (the tracked
     moments are those of no distribution), `INVALID_INPUT` (a sweep point rejected before
-    integration), `NONFINITE_PATHS` (Monte Carlo paths that became non-finite).
+    integration), `NONFINITE_PATHS` (Monte Carlo paths that became non-finite), `NOT_CERTIFIED`
+    (`closure='auto'` found no method whose certified error estimate meets the tolerance).
     """
 
     SUCCESS = "success"
@@ -59,6 +60,7 @@ class Status(StrEnum):
     NOT_REALIZABLE = "not_realizable"
     INVALID_INPUT = "invalid_input"
     NONFINITE_PATHS = "nonfinite_paths"
+    NOT_CERTIFIED = "not_certified"
 
     @property
     def hint(self) -> str:
@@ -81,6 +83,10 @@ _HINTS = {
     ),
     Status.INVALID_INPUT: "the inputs of this point were rejected before integration; the message names the input",
     Status.NONFINITE_PATHS: "some Monte Carlo paths became non-finite; reduce dt or check the model",
+    Status.NOT_CERTIFIED: (
+        "no method tried met the tolerance within the budget: the best one is returned with its estimate; "
+        "meta['auto'] lists what was tried, and the message what meeting the tolerance would cost"
+    ),
 }
 
 #: The order of the integer status codes a sweep stores per point (never reorder: checkpoints hold codes).

@@ -346,7 +346,8 @@ def test_compiled_failure_path_reports_like_the_virtual_machine(tmp_path, monkey
     from casmom.failure import stepper as _stepper
 
     m0 = casmom.initial_moments(s, CASE.mean0, CASE.cov0)
-    pt = np.concatenate([s.sde.flat_params(s.sde.resolve_params()), [3.0, 7.5]])
+    # its parameters: (p, the growth guard's weights g -- 0: unguarded --, t0, h)
+    pt = np.concatenate([s.sde.flat_params(s.sde.resolve_params()), np.zeros(s.size), [3.0, 7.5]])
     got = [np.array(_stepper(s, casmom.Cvodes(compiled=c))(x0=m0, p=pt)["xf"]) for c in (False, True)]
     assert rel(got[1], got[0]) <= 1e-12 and rel(got[0], m0) > 1e-3  # it did move
 

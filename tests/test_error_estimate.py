@@ -32,11 +32,11 @@ def rb():
 
 
 def test_refinement_hooks():
-    """The refinements the estimate uses (Closure.refinement): cumulant K -> K+1 up to 8; the
+    """The refinements the estimate uses (Closure.refinement): cumulant K -> K+1 for every K; the
     Gaussian and linearized closures -> cumulant:4 on a polynomial model, each other otherwise."""
     poly, nonpoly = rigid_body(), pendulum()
     assert CumulantClosure(3).refinement(poly) == CumulantClosure(4)
-    assert CumulantClosure(8).refinement(poly) is None
+    assert CumulantClosure(8).refinement(poly) == CumulantClosure(9)
     assert GaussianClosure().refinement(poly) == CumulantClosure(4)
     assert LinearizedClosure().refinement(poly) == CumulantClosure(4)
     assert GaussianClosure().refinement(nonpoly) == "linearized"
@@ -92,7 +92,7 @@ def test_paper_case_gaussian_error_is_flagged_near_its_monte_carlo_size(rb):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=0.5)
     with pytest.raises(ValueError, match="error_threshold must be a positive number"):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_threshold=-1)
-    with pytest.raises(TypeError, match="error_estimate must be True, False, or the closure"):
+    with pytest.raises(TypeError, match="error_estimate must be True, False, .refinement., .sampled., or the closure"):
         casmom.propagate(rb, t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], error_estimate="yes")
 
 
@@ -120,14 +120,21 @@ def test_duffing_gaussian_flagged_and_small_monte_carlo_confirms():
 
 def test_refinement_that_stops_leaves_nan_and_says_so():
     """On the same Duffing case the refinement cumulant:4 itself stops being realizable at
-    t = 1.3 (see test_propagate.py::test_cumulant_closure_not_realizable): the error after the
-    last time it reached is NaN, valid_until says where, and the warning says why."""
+    t = 1.3 (see test_propagate.py::test_cumulant_closure_not_realizable): valid_until says
+    where, the warning says why, and after it only the sampled check estimates the error -- at
+    its checkpoints (the other times are NaN): with the refinement alone everything after it is
+    NaN."""
     t = np.linspace(0, 3, 31)
     with pytest.warns(ClosureErrorWarning, match=r"could not be estimated after t = 1.2: its refinement 'cumulant:4'"):
         sol = casmom.propagate(duffing(), t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2))
     assert sol.error.valid_until == pytest.approx(1.2)
     k = int(np.searchsorted(t, 1.2 + 1e-9))
-    assert np.isfinite(sol.error.cov[:k]).all() and np.isnan(sol.error.cov[k:]).all()
+    checkpoints = np.isin(t, sol.error.sampled["checkpoints"])
+    assert np.isfinite(sol.error.cov[:k]).all()
+    assert np.isfinite(sol.error.cov[k:][checkpoints[k:]]).all() and np.isnan(sol.error.cov[k:][~checkpoints[k:]]).all()
+    with pytest.warns(ClosureErrorWarning, match=r"could not be estimated after t = 1.2"):
+        ref = casmom.propagate(duffing(), t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), error_estimate="refinement")
+    assert np.isfinite(ref.error.cov[:k]).all() and np.isnan(ref.error.cov[k:]).all()
 
 
 def test_non_polynomial_model_gets_a_heuristic_estimate():
@@ -137,12 +144,13 @@ def test_non_polynomial_model_gets_a_heuristic_estimate():
     assert np.all(np.isfinite(sol.error.cov)) and np.any(sol.error.cov > 0)
 
 
-def test_no_refinement_above_order_8_is_reported():
+def test_cumulant_8_is_refined_by_cumulant_9():
+    """cumulant:K is refined by cumulant:K+1 however high K (the estimate used to stop at 8)."""
     x = ca.SX.sym("x")
     sde = casmom.SDE(x, -x - x**3, ca.SX(0.5))
     sol = casmom.propagate(sde, np.linspace(0, 1, 11), mean0=[0.5], cov0=0.1, closure="cumulant:8")
-    assert sol.error is None
-    assert sol.meta["error_estimate"]["estimator"] == "none" and "refine up to 8" in sol.meta["error_estimate"]["note"]
+    assert sol.error is not None and sol.error.refinement == "cumulant:9"
+    assert sol.meta["error_estimate"]["estimator"] == "refinement"
 
 
 def test_error_round_trips_through_json_and_npz(tmp_path, rb):
@@ -169,7 +177,7 @@ def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():
     sde = pendulum()
     t = np.linspace(0, 10, 51)
     kw = dict(mean0=[2.5, 0.0], cov0=0.05 * np.eye(2))
-    with pytest.warns(ClosureErrorWarning, match=r"estimate .mixture(:\S*)? - gaussian"):
+    with pytest.warns(ClosureErrorWarning, match=r"\|mixture(:\S*)? - gaussian\|"):
         sol = casmom.propagate(sde, t, error_estimate="mixture:max_components=16", **kw)
     assert sol.error.estimator == "refinement" and sol.error.refinement == "mixture:max_components=16"
     mc = casmom.monte_carlo(sde, t, samples=3000, seed=11, dt=0.025, **kw)

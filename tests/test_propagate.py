@@ -75,9 +75,15 @@ def test_finite_escape_reports_time_reached():
     solver = casmom.Cvodes(max_num_steps=5000)
     with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 .*likely cause") as ei:
         casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=solver)
-    # blamed on the escape of the closed moment ODE, not on the tolerances (issue 13 item 8)
-    assert "finite escape" in str(ei.value) and "max_num_steps=5000" in str(ei.value)
+    # blamed on the escape of the closed moment ODE, not on the tolerances; stopped by the growth
+    # guard (a moment beyond 1e10 times its initial scale), not after CVODES ran out of steps
+    assert "finite escape" in str(ei.value) and "growth guard" in str(ei.value)
+    assert "max_num_steps" not in str(ei.value)
     assert "tolerances" not in str(ei.value).replace("not a tolerance problem", "")
+    # the twin without the guard: the same diagnosis, found after max_num_steps
+    with pytest.raises(casmom.IntegrationError, match=r"CVODES failed between t = 0.9 and t = 1 ") as off:
+        casmom.propagate(sde, t, mean0=[1.0], cov0=0.01, solver=casmom.Cvodes(max_num_steps=5000, max_growth=0))
+    assert "finite escape" in str(off.value) and "max_num_steps=5000" in str(off.value)
     part = ei.value.solution
     assert part.status == "integrator_failed"
     assert part.t[-1] == pytest.approx(0.9) and len(part.t) == 10

@@ -336,17 +336,29 @@ def print_summary(sol, out=None) -> None:
 
 
 def error_line(sol) -> str:
-    """One line: the worst estimated relative error of the variances (``sol.error``), its
-    estimator and refinement, or why there is none."""
+    """One line: the certified estimate of the worst relative variance error (``sol.error``),
+    which leg decided it, what each leg said, or why there is none."""
     err = sol.error
+    info = sol.meta.get("error_estimate", {}) if isinstance(sol.meta, dict) else {}
     if err is None:
-        note = sol.meta.get("error_estimate", {}).get("note")
+        note = info.get("warning") or info.get("note")
         return f"estimated closure error: not estimated{' (' + note + ')' if note else ''}"
     if err.estimator == "exact":
         return "estimated closure error: 0 (every moment is propagated exactly)"
-    kind = "heuristic scale" if err.estimator == "heuristic" else "refinement"
+    legs = []
+    if err.refinement is not None and info.get("refinement_worst") is not None:
+        kind = "heuristic scale" if err.estimator == "heuristic" else "refinement"
+        legs.append(f"{kind} against {err.refinement}: {100 * info['refinement_worst']:.3g} %")
+    elif err.refinement is not None:
+        legs.append(f"against {err.refinement}")
+    s = err.sampled
+    if s:
+        legs.append(f"{s['paths']}-path sampled check: at least {100 * s['worst_relative_variance']:.3g} %, "
+                    f"detects errors above {100 * s['detectable']:.3g} %")
+    elif (info.get("sampled") or {}).get("note"):
+        legs.append(info["sampled"]["note"])
     return (f"estimated closure error: worst relative variance error {100 * err.worst_relative_variance:.3g} % "
-            f"({kind}: against {err.refinement})")
+            f"(decided by the {err.decided_by}; {'; '.join(legs)})")
 
 
 def case_inputs(args):

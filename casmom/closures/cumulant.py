@@ -48,12 +48,7 @@ from ..algebra.hierarchy import (
 )
 from .base import ClosedExpectation, Closure, Exactness, MomentSymbols, Realizability
 
-#: The highest order :meth:`CumulantClosure.refinement` refines to (the state grows like
-#: C(n + K, K): order 9 of a 3-state model tracks 220 moments).
-MAX_REFINEMENT_ORDER = 8
-
 __all__ = [
-    "MAX_REFINEMENT_ORDER",
     "FITS_NON_POLYNOMIAL",
     "CumulantClosure",
     "NeglectCloser",
@@ -143,9 +138,10 @@ class CumulantClosure(Closure):
         return {"rtol": rtol, "atol": rtol * float(var_scale) ** (self.order / 2), "method": "adams", "compiled": True}
 
     def refinement(self, sde) -> CumulantClosure | None:
-        """``cumulant:K+1`` (the error estimate of ``cumulant:K`` is ``|c_{K+1} - c_K|``), up to
-        order :data:`MAX_REFINEMENT_ORDER`; ``None`` above it."""
-        return CumulantClosure(self.order + 1) if self.order < MAX_REFINEMENT_ORDER else None
+        """``cumulant:K+1`` for every ``K`` (the error estimate of ``cumulant:K`` is
+        ``|c_{K+1} - c_K|``); when the order ``K+1`` system is too large to build, the estimate
+        says so and rests on its sampled check (`casmom.estimate`)."""
+        return CumulantClosure(self.order + 1)
 
     def realizability(self, system) -> Realizability:
         """Order >= 4: the moment matrix ``E[b b^T]`` of the monomials ``b = (1, z_i, z_i z_j)``

@@ -6,18 +6,17 @@
 - [`casmom.mixture.state`][casmom.mixture.state]: a user's mixture and the laws of total
   (co)variance;
 - [`casmom.mixture.propagate`][casmom.mixture.propagate]: the batched propagation that
-  [`casmom.propagate`][casmom.propagate.propagate] calls.
+  [`casmom.propagate`][casmom.propagate.propagate] calls (the mixture closure's propagator).
 """
 
 from __future__ import annotations
 
 from ..closures.mixture import Mixture as Mixture
-from .propagate import propagate_mixture as propagate_mixture
 from .splits import SPLITS as SPLITS
 from .splits import UnivariateSplit as UnivariateSplit
 from .splits import split_gaussian as split_gaussian
 from .state import GaussianMixture as GaussianMixture
 
 __all__ = [
-    "Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian", "propagate_mixture",
+    "Mixture", "GaussianMixture", "SPLITS", "UnivariateSplit", "split_gaussian",
 ]

@@ -354,6 +354,27 @@ class MomentSystem:
         initial value and every dependency, transitively); ``degree``, ``rule``, ``initial``."""
         return {e.name: e.report() for e in self.equations}
 
+    def entry_degrees(self) -> np.ndarray:
+        """Per entry of the packed state, its order as a moment of ``x`` (mean 1, covariance 2,
+        a tracked central moment its order), ``-1``/``-2`` for an invariant's ``E[U]``/``Var U``,
+        ``0`` for a derived quadrature: the scale a growth bound of the entry is measured in
+        (``casmom.propagate``'s growth guard)."""
+        out = []
+        for name in self.names:
+            if name.startswith("mean["):
+                out.append(1)
+            elif name.startswith("cov["):
+                out.append(2)
+            elif name.startswith("central["):  # 'central[w1^2*w3]': the exponents add up
+                out.append(sum(int(f.partition("^")[2] or 1) for f in name[8:-1].split("*")))
+            elif name.endswith(".mean") and name[:-5] in self.invariant_names:
+                out.append(-1)
+            elif name.endswith(".var") and name[:-4] in self.invariant_names:
+                out.append(-2)
+            else:
+                out.append(0)
+        return np.array(out, dtype=int)
+
     @property
     def static_meta(self) -> dict:
         """The part of every solution's metadata fixed by the system (built once)."""
