@@ -365,7 +365,8 @@ def test_compiled_library_is_cached_by_source_and_compiler_command(tmp_path, mon
     monkeypatch.setenv("CC", str(wrapper))
     compiles = lambda: [ln for ln in log.read_text().splitlines() if " -o " in f" {ln} "]  # noqa: E731
     libs = lambda: sorted((tmp_path / "compiled").glob("*.so"))  # noqa: E731
-    kw = dict(mean0=CASE.mean0, cov0=CASE.cov0, solver=casmom.Cvodes(compiled=True))
+    # error_estimate=False: the estimate's sampled check compiles a Monte Carlo kernel of its own
+    kw = dict(mean0=CASE.mean0, cov0=CASE.cov0, solver=casmom.Cvodes(compiled=True), error_estimate=False)
     casmom.propagate(casmom.MomentSystem(rigid_body()), [0, 1], **kw)
     assert len(libs()) == 1 and len(compiles()) == 1
     # Same model, new system object: found in the cache, not compiled again.
