@@ -47,7 +47,7 @@ from .status import ClosureErrorWarning, Status
 __all__ = [
     "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
     "SAMPLED_SEED", "error_estimate", "sampled_check", "refined_system", "compare", "exact_estimate",
-    "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MAX_SECONDS",
+    "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MAX_SECONDS", "Budget", "combine",
 ]
 
 #: The estimate's budget: its two legs together cost at most this many times the solve ...
@@ -78,7 +78,7 @@ def error_estimate(system: MomentSystem, run: Run, inputs, solver, threshold: fl
     if system.exact:
         err, more = exact_estimate(system, run.t)
         return err, {**info, **more}
-    budget = _Budget(max(ESTIMATE_BUDGET_FACTOR * solve_seconds, ESTIMATE_BUDGET_FLOOR))
+    budget = Budget(max(ESTIMATE_BUDGET_FACTOR * solve_seconds, ESTIMATE_BUDGET_FLOOR))
     info["budget_seconds"] = budget.seconds
     ref, ref_info = _refinement(system, run, inputs, solver, threshold, refinement, solve, budget, solve_seconds)
     info.update(ref_info)
@@ -86,10 +86,10 @@ def error_estimate(system: MomentSystem, run: Run, inputs, solver, threshold: fl
     if mode in ("both", "sampled"):
         sample, info["sampled"] = sampled_check(system, run, inputs, budget, force=mode == "sampled")
     info["seconds"] = budget.spent
-    return _combine(system, run, ref, sample, info, threshold)
+    return combine(system, run, ref, sample, info, threshold)
 
 
-class _Budget:
+class Budget:
     """The estimate's time budget: what its legs' solves have spent (the one-time builds -- the
     refined system, the Monte Carlo's compiled kernel -- are not charged: a system builds them
     once) and what is left."""
@@ -396,9 +396,10 @@ def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.n
     return sample, summary
 
 
-def _combine(system: MomentSystem, run: Run, ref: tuple | None, sample: dict | None, info: dict, threshold: float):
-    """One estimate from the two legs: entrywise the larger, the worst relative variance error
-    of either, the leg that decided it, and the warning."""
+def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, info: dict, threshold: float):
+    """One estimate from the two legs (the refinement's `ErrorEstimate` from :func:`compare`, the
+    sample from :func:`sampled_check`): entrywise the larger, the worst relative variance error
+    of either, the leg that decided it, and the warning (in ``info``)."""
     spec = system.closure.spec
     err_ref = ref
     info.pop("warning", None)

@@ -229,3 +229,48 @@ def test_worst_relative_variance_is_the_first_largest_over_series_and_times():
     nothing = {"Var x": (np.zeros(10), np.zeros(10), np.full(10, np.nan))}
     assert pm.worst_relative_variance(t, nothing) == (0.0, "no variance")
     assert pm.worst_relative_variance(t, {}) == (0.0, "no variance")
+
+
+def test_transformed_coordinates_get_an_estimate_in_x():
+    """Solves in coordinates carry the certified estimate in x (it used to be absent): the
+    closure's refinement solved in the same coordinates and mapped back by the same rule, and a
+    sampled check of the original SDE. The two-body default case in its equinoctial-mean
+    elements: one Gaussian there is within 1.4 % of a 10^5-path Monte Carlo on every variance
+    (docs/coordinates.md), so the estimate is finite, small and not above 5 %."""
+    from casmom.models import MODELS
+    from casmom.transform import propagate as propagate_in, transform
+
+    case = MODELS["two-body"]
+    sde = case.factory()
+    t = np.linspace(0.0, 5.0, 21)
+    sol = propagate_in(transform(sde, case.coordinates()), t, mean0=case.mean0, cov0=case.cov0)
+    info = sol.meta["error_estimate"]
+    assert sol.error is not None and np.isfinite(sol.error.worst_relative_variance)
+    assert sol.error.worst_relative_variance < 0.05 and info["coordinates"] == "equinoctial-mean"
+    assert sol.error.refinement is not None and sol.error.sampled is not None
+    off = propagate_in(transform(sde, case.coordinates()), t, mean0=case.mean0, cov0=case.cov0,
+                       error_estimate=False)
+    assert off.error is None and off.meta["error_estimate"]["estimator"] == "none"
+
+
+def test_the_sampled_check_is_a_lower_bound_of_the_true_error_and_decides():
+    """Second implementation of the error: a 10^5-path Monte Carlo (seed 3). A Duffing
+    oscillator with a double well (dx = v, dv = x - x^3 - 0.5 v + 0.5 dB) started on the
+    barrier, x0 ~ N(0, 0.01): its law splits into the two wells, which the Gaussian closure
+    cannot follow (Var x about 60 % off at t = 3.6 against the reference). The sampled check's
+    worst lower bound is a true lower bound of the error where it is reached (within 3 of the
+    reference's standard errors), flags it, and decides the estimate, being larger than the
+    refinement's (heuristic) |linearized - gaussian|."""
+    x, v = ca.SX.sym("x"), ca.SX.sym("v")
+    sde = casmom.SDE(ca.vertcat(x, v), ca.vertcat(v, x - x**3 - 0.5 * v), ca.vertcat(0, 0.5), name="double well")
+    t = np.linspace(0.0, 6.0, 31)
+    kw = dict(mean0=[0.0, 0.0], cov0=0.01 * np.eye(2))
+    with pytest.warns(ClosureErrorWarning, match="sampled check"):
+        sol = casmom.propagate(sde, t, **kw, error_estimate="sampled")
+    s = sol.error.sampled
+    assert s["worst_relative_variance"] > 0.05 and sol.error.decided_by == "sampled"
+    ref = casmom.monte_carlo(sde, t, **kw, samples=100_000, seed=3)
+    label, _, when = s["where"].partition(" at t = ")
+    i, k = sol.state_names.index(label.split()[-1]), int(np.argmin(np.abs(t - float(when))))
+    true = abs(sol.cov[k, i, i] - ref.cov[k, i, i]) / max(sol.cov[k, i, i], ref.cov[k, i, i])
+    assert s["worst_relative_variance"] <= true + 3 * ref.cov_se[k, i, i] / ref.cov[k, i, i]

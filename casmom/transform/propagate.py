@@ -2,25 +2,38 @@
 
 from __future__ import annotations
 
+import time
+import warnings
 from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 
+from ..checks import Inputs
 from ..closures import Closure, resolve_closure
 from ..closures.sigma_points import Rule
+from ..estimate import (
+    ESTIMATE_BUDGET_FACTOR,
+    ESTIMATE_BUDGET_FLOOR,
+    MODES,
+    Budget,
+    combine,
+    compare,
+    estimator_of,
+    refined_system,
+    sampled_check,
+)
 from ..mixture import GaussianMixture
+from ..moments import MomentSystem
 from ..propagate import propagate as propagate_moments
-from ..solution import InvariantMoments, MixtureComponents, Solution
+from ..solution import InvariantMoments, MixtureComponents, Run, Solution
 from ..solver import Cvodes
-from ..status import IntegrationError, Status
+from ..status import ClosureErrorWarning, IntegrationError, Status
 from .backmap import DEFAULT_BACK_RULE
 from .ito import Transformed
 
 __all__ = ["propagate"]
 
-_NOT_ESTIMATED = {"estimator": "none",
-                  "note": "not computed in transformed coordinates: an estimate of the error in y does not map "
-                          "back to x"}
 
 
 def propagate(
@@ -35,6 +48,8 @@ def propagate(
     invariants: bool = False,
     solver: Cvodes | None = None,
     raise_on_failure: bool = True,
+    error_estimate: bool | str = True,
+    error_threshold: float = 0.05,
 ) -> Solution:
     """Propagate ``X(t[0]) ~ N(mean0, cov0)`` in the coordinates ``y`` and map the moments back.
 
@@ -75,19 +90,81 @@ def propagate(
             "computed by the back rule; for a mixture in x, propagate each component and combine them, or "
             "pass the mixture's moments (GaussianMixture.moments())"
         )
+    if error_estimate is not False and error_estimate is not True and error_estimate not in MODES:
+        raise TypeError(f"error_estimate must be True, False, 'refinement' or 'sampled', got {error_estimate!r}")
     my0, Sy0 = transformed.initial(mean0, cov0, params, back_rule)
     closure = resolve_closure(transformed.coords.closure if closure is None else closure)
     system = transformed.system(closure, invariants=invariants)
     bm = transformed.backmap(back_rule)
+    started = time.perf_counter()
     try:
-        # error_estimate=False: an estimate of the error in y would not map back to x (and it cost
-        # a second solve of the large element system: 16 s against 5 s on the two-body default)
+        # the estimate is made in x, below: the solve in y carries none
         sol_y = propagate_moments(system, t, mean0=my0, cov0=Sy0, params=params, solver=solver,
                                   raise_on_failure=raise_on_failure, error_estimate=False)
     except IntegrationError as exc:  # the partial solution, mapped back too
         raise IntegrationError(str(exc), _in_x(transformed, system, bm, exc.solution, mean0, params,
                                                invariants, back_rule)) from None
-    return _in_x(transformed, system, bm, sol_y, mean0, params, invariants, back_rule)
+    sol = _in_x(transformed, system, bm, sol_y, mean0, params, invariants, back_rule)
+    seconds = time.perf_counter() - started
+    if not error_estimate or not sol.success:
+        note = "not estimated: the solve itself failed" if error_estimate else "error_estimate=False"
+        return replace(sol, meta={**sol.meta, "error_estimate": {"estimator": "none", "note": note}})
+    mode = "both" if error_estimate is True else error_estimate
+    err, info = _estimate_in_x(transformed, system, bm, sol, my0, Sy0, mean0, cov0, params, solver, invariants,
+                               back_rule, error_threshold, seconds, mode)
+    if info.get("warning"):
+        warnings.warn(info["warning"], ClosureErrorWarning, stacklevel=2)
+    return replace(sol, error=err, meta={**sol.meta, "error_estimate": info})
+
+
+class _InX:
+    """The view of a moment system in ``y`` that the estimate needs, in ``x``: the original SDE,
+    its state and invariant names, the closure; no equation is exact in ``x`` (the back-map is a
+    cubature rule)."""
+
+    def __init__(self, transformed: Transformed, system: MomentSystem):
+        self.sde, self.closure = transformed.original, system.closure
+        self.n, self.state_names = transformed.original.n, transformed.original.state_names
+        self.invariant_names, self.equations, self.exact = system.invariant_names, (), False
+        self.cache = system.cache
+
+
+def _estimate_in_x(transformed, system, bm, sol, my0, Sy0, mean0, cov0, params, solver, invariants, back_rule,
+                   threshold, seconds, mode):
+    """The certified estimate of the solution ``sol`` in ``x`` (see :func:`propagate`)."""
+    view = _InX(transformed, system)
+    run = Run(sol.t, sol.mean, sol.cov, dict(sol.invariants), sol.status)
+    info = {"threshold": float(threshold), "coordinates": transformed.coords.name}
+    if system.exact:
+        info["note"] = "exact in y; the estimate in x is the sampled check's (the back-map is a cubature rule)"
+    budget = Budget(max(ESTIMATE_BUDGET_FACTOR * seconds, ESTIMATE_BUDGET_FLOOR))
+    info["budget_seconds"] = budget.seconds
+    ref = None
+    refined = None if system.exact else refined_system(system)
+    if isinstance(refined, MomentSystem):
+        started = time.perf_counter()
+        try:
+            r_y = propagate_moments(refined, sol.t, mean0=my0, cov0=Sy0, params=params, solver=solver,
+                                    raise_on_failure=False, error_estimate=False)
+            r_x = _in_x(transformed, refined, bm, r_y, mean0, params, invariants, back_rule)
+            r = Run(r_x.t, r_x.mean, r_x.cov, dict(r_x.invariants), r_x.status, r_x.message)
+            ref, more = compare(view, run, refined, r, threshold)
+            more["estimator"] = estimator_of(system)
+            ref = replace(ref, estimator=more["estimator"])
+            info.update(more)
+        except ValueError as exc:
+            info.update(estimator="none", note=f"the refinement in {transformed.coords.name!r} could not start: {exc}")
+        budget.charge(started)
+    elif isinstance(refined, str):
+        info.update(estimator="none", refinement=None, note=refined)
+    sample = None
+    if mode in ("both", "sampled"):
+        sde = transformed.original
+        values = sde.resolve_params(params)
+        inputs = Inputs(sol.t, *sde.initial_state(mean0, cov0), None, values, sde.flat_params(values))
+        sample, info["sampled"] = sampled_check(view, run, inputs, budget, force=mode == "sampled")
+    info["seconds"] = budget.spent
+    return combine(view, run, ref, sample, info, threshold)
 
 
 def _components(sol: Solution) -> MixtureComponents:
@@ -152,7 +229,6 @@ def _meta_in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, bac
     meta = dict(sol_y.meta)
     meta["model"] = transformed.original.name
     meta["mean0"] = np.asarray(mean0, float).tolist()
-    meta["error_estimate"] = _NOT_ESTIMATED
     meta["coordinates"] = {
         **transformed.coords.describe(),
         "propagated_model": transformed.sde.name,
