@@ -47,7 +47,7 @@ from .status import ClosureErrorWarning, Status
 __all__ = [
     "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
     "SAMPLED_SEED", "error_estimate", "sampled_check", "refined_system", "compare", "exact_estimate",
-    "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MAX_SECONDS", "Budget", "combine",
+    "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "Budget", "combine",
 ]
 
 #: The estimate's budget: its two legs together cost at most this many times the solve ...
@@ -180,7 +180,7 @@ def exact_estimate(system: MomentSystem, t: np.ndarray) -> tuple[ErrorEstimate, 
     err = ErrorEstimate(
         np.zeros((nt, n)), np.zeros((nt, n, n)),
         {u: InvariantError(np.zeros(nt), np.zeros(nt)) for u in system.invariant_names},
-        "exact", None, float(t[-1]), 0.0,
+        "exact", None, float(t[-1]), 0.0, "exact",
     )
     info = {"estimator": "exact", "refinement": None, "worst_relative_variance": 0.0,
             "note": "every propagated moment is exact: zero error, no refinement solved"}
@@ -459,9 +459,9 @@ def auto_candidates(sde) -> list[str]:
     return out + ["mixture"]
 
 
-#: closure='auto' stops trying closures once it has spent this long, when it cannot tell what a
-#: Monte Carlo meeting the tolerance would cost (else it stops once it has spent that).
-AUTO_MAX_SECONDS = 120.0
+#: closure='auto' keeps trying closures while it has spent less than what a Monte Carlo meeting
+#: the tolerance would cost, within these bounds (seconds).
+AUTO_MIN_SECONDS, AUTO_MAX_SECONDS = 10.0, 120.0
 
 
 def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, raise_on_failure: bool = True,
@@ -474,7 +474,8 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     ``error_threshold=tol``, and the first whose ``Solution.error.worst_relative_variance`` is
     at most ``tol`` is returned.  Trying stops when the time spent exceeds what a Monte Carlo
     meeting ``tol`` would cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
-    at the cost per path the sampled checks measured; `AUTO_MAX_SECONDS` before one is known).
+    at the cost per path the sampled checks measured), and at least `AUTO_MIN_SECONDS`, at most
+    `AUTO_MAX_SECONDS`.
     When none is certified, the one with the smallest estimate is returned with
     ``status='not_certified'`` and a message naming what was tried and what meeting ``tol``
     would cost.  ``meta['auto']`` records every try: closure, status, estimate, the leg that
@@ -493,7 +494,8 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     per_path = None
     for spec in auto_candidates(sde):
         spent = time.perf_counter() - started
-        limit = AUTO_MAX_SECONDS if per_path is None else min(AUTO_MAX_SECONDS, mc_paths * per_path)
+        limit = AUTO_MAX_SECONDS if per_path is None else min(AUTO_MAX_SECONDS, max(AUTO_MIN_SECONDS,
+                                                                                     mc_paths * per_path))
         if tried and spent > limit:
             tried.append({"closure": spec, "status": "not tried", "note": f"budget: {spent:.3g} s spent > {limit:.3g} s"})
             continue

@@ -274,3 +274,26 @@ def test_the_sampled_check_is_a_lower_bound_of_the_true_error_and_decides():
     i, k = sol.state_names.index(label.split()[-1]), int(np.argmin(np.abs(t - float(when))))
     true = abs(sol.cov[k, i, i] - ref.cov[k, i, i]) / max(sol.cov[k, i, i], ref.cov[k, i, i])
     assert s["worst_relative_variance"] <= true + 3 * ref.cov_se[k, i, i] / ref.cov[k, i, i]
+
+
+def test_auto_returns_the_cheapest_certified_closure(rb):
+    """closure='auto' on the paper's case, t = 0..100 s: the Gaussian closure is 16.6 % off in
+    Var w2 at t = 100 s (a 4e5-path Monte Carlo, docs/cumulant.md), so at tol = 0.05 it must not
+    be chosen; the choice is the first candidate whose certified estimate is within tol, every
+    try is recorded, and an exact model (Ornstein-Uhlenbeck) is solved once."""
+    from casmom.models import ornstein_uhlenbeck, rigid_body
+
+    t = np.linspace(0, 100, 201)
+    sol = casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], closure="auto",
+                           tol=0.05)
+    auto = sol.meta["auto"]
+    assert sol.success and auto["chosen"] not in (None, "gaussian")
+    assert sol.error.worst_relative_variance <= 0.05
+    assert [r["closure"] for r in auto["tried"]][0] == "gaussian" and auto["tried"][0]["estimate"] > 0.05
+    assert auto["tried"][-1]["closure"] == auto["chosen"]
+    ou = casmom.propagate(ornstein_uhlenbeck(), np.linspace(0, 1, 11), mean0=[1.0, 1.0], cov0=0.1, closure="auto")
+    assert [r["closure"] for r in ou.meta["auto"]["tried"]] == ["gaussian"] and ou.error.estimator == "exact"
+    with pytest.raises(ValueError, match="tol"):
+        casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], closure="auto", tol=2)
+    with pytest.raises(ValueError, match="closure='auto'"):
+        casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], tol=0.01)

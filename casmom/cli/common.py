@@ -134,12 +134,16 @@ def closure_help(default: str = "the model's") -> str:
     """The ``--closure`` help: every registered closure name and every accepted rule."""
     return (f"closure: {', '.join(closure_names())}; gaussian:RULE with RULE one of {', '.join(rule_names())} "
             f"(gh<p>: p Gauss-Hermite points per axis, e.g. gh3, gh5; ut(alpha=..,beta=..,kappa=..) sets the "
-            f"unscented transform's options); cumulant:K with K >= 2 (default: {default})")
+            f"unscented transform's options); cumulant:K with K >= 2; auto: the cheapest closure whose certified "
+            f"error estimate meets --tol (default: {default})")
 
 
 def closure_spec(text: str) -> str:
     """An argparse ``type=``: ``text`` if :func:`casmom.closures.resolve_closure` accepts it
-    (any registered name, including ones registered later), else the resolver's message."""
+    (any registered name, including ones registered later) or it is ``auto`` (the cheapest
+    closure certified to ``--tol``), else the resolver's message."""
+    if text == "auto":
+        return text
     try:
         resolve_closure(text)
     except (ValueError, TypeError) as exc:
@@ -150,6 +154,8 @@ def closure_spec(text: str) -> str:
 def check_closure_size(sde, spec: str) -> None:
     """Refuse a closure whose moment state exceeds :data:`MAX_TRACKED_MOMENTS`
     (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments)."""
+    if spec == "auto":
+        return
     closure = resolve_closure(spec)
     if isinstance(closure, CumulantClosure):
         n, k = sde.n, closure.order

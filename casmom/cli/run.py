@@ -57,6 +57,8 @@ def add_run_parsers(sub) -> None:
 
 
 def _add_coordinates_option(q) -> None:
+    q.add_argument("--tol", type=positive_float, default=None,
+                   help="with --closure auto: the relative error of the variances to certify (default 0.05)")
     q.add_argument("--coordinates", choices=["auto", "model", "state"], default="auto",
                    help="propagate in the model's declared coordinates and map back (model), in the state "
                         "(state), or as the model recommends for the closure (auto: e.g. two-body's mixture "
@@ -70,6 +72,18 @@ def solve_case(args, case, sde, params, mean0, cov0, t):
     closure (`Case.coordinates_for`), mapped back by `casmom.transform.propagate`; else in
     the state.  Returns the solution and a line saying how it was computed (or None)."""
     spec = args.closure or case.closure
+    if args.tol is not None and spec != "auto":
+        raise CliError(f"--tol {args.tol:g} is for --closure auto; with --closure {spec} the estimate is reported as is")
+    if spec == "auto":
+        if args.coordinates == "model":
+            raise CliError("--closure auto chooses among closures in the state's coordinates; drop --coordinates model")
+        sol = propagate(sde, t, closure="auto", tol=args.tol or 0.05, mean0=mean0, cov0=cov0, params=params,
+                        raise_on_failure=False)
+        tried = ", ".join(f"{r['closure']} ({r['status']}"
+                          + (f", estimated {100 * r['estimate']:.3g} %" if "estimate" in r else "") + ")"
+                          for r in sol.meta["auto"]["tried"])
+        chosen = sol.meta["auto"]["chosen"] or f"none; best {sol.meta['auto'].get('best')}"
+        return sol, f"closure auto, tol {args.tol or 0.05:g}: chose {chosen}; tried {tried}"
     closure = resolve_closure(spec)
     where = args.coordinates
     if where == "auto":
