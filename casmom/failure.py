@@ -275,7 +275,8 @@ def escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver, guard=N
     output time and the last time CVODES reached."""
     a = float(np.max(np.abs(m0))) if np.all(np.isfinite(m0)) else np.inf
     b = float(np.max(np.abs(m_reached))) if np.all(np.isfinite(m_reached)) else np.inf
-    guarded = guard is not None and np.all(np.isfinite(m_reached)) and float(np.max(np.abs(m_reached) * guard)) > 0.5
+    # the guard turns the right-hand side NaN past its bound: CVODES then reports an rhs failure at once
+    guarded = guard is not None and bool(np.any(guard > 0)) and "rhsfunc" in casadi_msg.lower()
     if not (b > 1e3 * max(a, 1e-300) or b > 1e12 or guarded):
         return None
     said = casadi_msg.lower().replace("_", " ")
@@ -284,8 +285,8 @@ def escape_cause(system, t0, m0, reached, m_reached, casadi_msg, solver, guard=N
         if ("max num steps" in said or "too much work" in said) else ""
     )
     if guarded:
-        steps = (f" and was stopped there by the growth guard (a moment beyond Cvodes(max_growth="
-                 f"{solver.max_growth:g}) times its initial scale)")
+        steps = (f", where CVODES was stopped at once by the growth guard (a moment beyond Cvodes(max_growth="
+                 f"{solver.max_growth:g}) times its initial scale) or by the moments becoming non-finite")
     return (
         f"a finite escape of the closed moment ODE: the largest moment grew from {a:.3g} at t = {t0:g} to "
         f"{b:.3g} at t = {reached:.6g}{steps}; the {system.closure.spec!r} closure (or the model itself) drives the "

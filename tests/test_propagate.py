@@ -436,3 +436,22 @@ def test_a_positive_closure_leaving_its_domain_is_not_realizable(closure):
     assert ok.success and np.all(ok.mean > 0)
     with pytest.raises(ValueError, match=f"outside the domain of the '{closure}' closure"):
         casmom.propagate(sde, t, mean0=[-1.0], cov0=0.01, closure=closure)
+
+
+def test_the_growth_guard_stops_the_j2_linearized_escape():
+    """The two-body problem with J2 (casmom.models.two_body_j2, its default case): the
+    linearized closure's moment ODE escapes to infinity near t = 8.9 (its largest moment goes
+    from about 4 to 1e17 in a fraction of a time unit; issue 27). The solve reports the finite
+    escape with the time, stopped by the growth guard -- not after CVODES ran out of steps --
+    and returns the moments up to the last output time before it."""
+    from casmom.models import MODELS
+
+    case = MODELS["two-body-j2"]
+    t = np.linspace(0.0, case.t_final, int(round(case.t_final / case.dt_out)) + 1)
+    with pytest.warns(casmom.NotInvariantWarning):
+        system = casmom.make_system(case.factory(), "linearized")
+    with pytest.raises(casmom.IntegrationError, match="finite escape") as ei:
+        casmom.propagate(system, t, mean0=case.mean0, cov0=case.cov0, error_estimate=False)
+    msg = str(ei.value)
+    assert "growth guard" in msg and "max_num_steps" not in msg
+    assert 8.0 <= ei.value.solution.t[-1] < 9.0

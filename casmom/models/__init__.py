@@ -16,7 +16,9 @@ from .rigid_body import rigid_body as rigid_body
 from .two_body import COORDINATES as _TB_COORDINATES
 from .two_body import DEFAULT_CASE as _TB
 from .two_body import DEFAULT_COORDINATES as _TB_DEFAULT_COORDINATES
+from .two_body import J2_CASE as _J2
 from .two_body import two_body as two_body
+from .two_body import two_body_j2 as two_body_j2
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,12 @@ MODELS: dict[str, Case] = {
         # the mixture's components are nearly Gaussian in the elements (docs/coordinates.md); the
         # Gaussian default stays Cartesian, the paper's setting
         coordinates_for=("mixture",),
+    ),
+    "two-body-j2": Case(
+        two_body_j2, _J2["mean0"], _J2["cov0"], _J2["t_final"], _J2["dt_out"],
+        "two-body problem with the J2 perturbation, canonical units (R = 0.8, J2 = 1e-3, Q = 1e-6 I); "
+        "invariant h_z, and h2 = |r x v|^2 (not invariant under J2)",
+        "gaussian",
     ),
 }
 

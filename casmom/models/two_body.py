@@ -37,7 +37,10 @@ from ..bounds import angular_momentum_bounds
 from ..sde import SDE, Param
 from ..transform.coordinates import Coordinates
 
-__all__ = ["two_body", "DEFAULT_CASE", "equinoctial", "COORDINATES", "DEFAULT_COORDINATES", "KEPLER_NEWTON_STEPS"]
+__all__ = [
+    "two_body", "two_body_j2", "DEFAULT_CASE", "J2_CASE", "equinoctial", "COORDINATES", "DEFAULT_COORDINATES",
+    "KEPLER_NEWTON_STEPS",
+]
 
 #: The validation study's case (issue 3), canonical units.
 DEFAULT_CASE = {
@@ -119,6 +122,64 @@ def two_body(mu: float = DEFAULT_CASE["mu"], Q=DEFAULT_CASE["Q"]) -> SDE:
         name="two-body",
         units={"state": "DU, DU/TU", "t": "TU", "h": "DU^4/TU^2", "E": "DU^2/TU^2"},
         derived=angular_momentum_bounds(r, v, "h"),
+    )
+
+
+#: The J2 study's case, canonical units: an inclined, slightly eccentric orbit about an oblate
+#: body of radius R = 0.8 DU, velocity noise Q = 1e-6 I.
+J2_CASE = {
+    "J2": 1e-3, "R": 0.8, "Q": 1e-6,
+    "mean0": np.array([1.0, 0.0, 0.1, 0.0, 1.0, 0.2]),
+    "cov0": np.diag([1e-4] * 3 + [1e-5] * 3),
+    "t_final": 10.0,
+    "dt_out": 0.1,
+}
+
+
+def two_body_j2(mu: float = DEFAULT_CASE["mu"], J2: float = J2_CASE["J2"], R: float = J2_CASE["R"],
+                Q: float = J2_CASE["Q"]) -> SDE:
+    r"""The two-body problem with the $J_2$ perturbation of an oblate central body, under
+    white-noise accelerations $Q\,I_3$:
+
+    $$
+    \dot v = -\murac{r}{|r|^3} - rac{3}{2} J_2 \mu rac{R^2}{|r|^5}
+    egin{pmatrix} x (1 - 5 z^2/|r|^2) \ y (1 - 5 z^2/|r|^2) \ z (3 - 5 z^2/|r|^2) \end{pmatrix} .
+    $$
+
+    The perturbation is axisymmetric, so $h_z = (r 	imes v)_z$ is an invariant of the
+    noise-free flow; $h^2 = |r 	imes v|^2$ is not (its moments are still propagated, with the
+    transport term kept). Parameters `mu`, `J2` (both `Param`s, default 1 and 1e-3), `R` (the
+    body's radius, a constant) and `Q` (the noise intensity, a `Param`).
+
+    Examples
+    --------
+    >>> sorted(two_body_j2().invariants)
+    ['h2', 'hz']
+    """
+    if not (np.isfinite(R) and R > 0):
+        raise ValueError(f"two_body_j2: R (the central body's radius) must be a positive number, got {R!r}")
+    x = ca.SX.sym("x", 6)
+    r, v = x[:3], x[3:]
+    mus, j2, q = ca.SX.sym("mu"), ca.SX.sym("J2"), ca.SX.sym("Q")
+    rn = ca.sqrt(ca.dot(r, r))
+    zz = 5 * r[2] ** 2 / rn**2
+    accel = -mus * r / rn**3 - 1.5 * j2 * mus * R**2 / rn**5 * ca.vertcat(r[0] * (1 - zz), r[1] * (1 - zz),
+                                                                         r[2] * (3 - zz))
+    h = ca.cross(r, v)
+    return SDE(
+        state=x,
+        drift=ca.vertcat(v, accel),
+        diffusion=ca.vertcat(ca.SX(3, 3), ca.SX.eye(3)),
+        noise_cov=q * ca.SX.eye(3),
+        params=(
+            Param("mu", mus, mu, unit="DU^3/TU^2", description="gravitational parameter", positive=True),
+            Param("J2", j2, J2, description="the central body's oblateness coefficient"),
+            Param("Q", q, Q, unit="DU^2/TU^3", description="acceleration-noise intensity (Q I)", nonnegative=True),
+        ),
+        invariants={"hz": h[2], "h2": ca.sumsqr(h)},
+        state_names=("rx", "ry", "rz", "vx", "vy", "vz"),
+        name="two-body-j2",
+        units={"state": "DU, DU/TU", "t": "TU", "hz": "DU^2/TU", "h2": "DU^4/TU^2"},
     )
 
 
