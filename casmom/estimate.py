@@ -22,9 +22,12 @@ $$
 over the state variances and every $\operatorname{Var} U$ is reported with where it is reached
 and which leg decided it.  **Cost**: both legs together within a budget of
 `ESTIMATE_BUDGET_FACTOR` times the solve's own wall time, or `ESTIMATE_BUDGET_FLOOR` seconds,
-whichever is larger: the refinement is skipped when its predicted cost exceeds the budget,
-stepped output by output against the deadline when it is a sizeable part of it, and the sample
-takes as many paths (`SAMPLED_PATHS`) as the rest of the budget pays for.
+whichever is larger.  The decisions that shape the numbers are fixed by the model and the grid,
+never by the machine's speed, so that an estimate is reproducible: the refinement is skipped
+when its right-hand side costs more than `ESTIMATE_BUDGET_FACTOR` times the solve's, and
+stepped output by output against a wall-clock deadline (a safety net, reported as "stopped:
+budget") when it costs more than a quarter of that; the sample has `SAMPLED_PATH_STEPS` divided
+by the steps of a path (within `SAMPLED_PATHS`), skipped when a pilot shows it would not fit.
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ from .solution import ErrorEstimate, InvariantError, Run
 from .status import ClosureErrorWarning, Status
 
 __all__ = [
-    "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
+    "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS",
+    "SAMPLED_ALPHA",
     "SAMPLED_SEED", "error_estimate", "sampled_check", "refined_system", "compare", "exact_estimate",
     "estimator_of", "worst_relative_variance", "auto_candidates", "auto", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "Budget", "combine",
 ]
@@ -56,6 +60,10 @@ ESTIMATE_BUDGET_FACTOR = 20.0
 ESTIMATE_BUDGET_FLOOR = 0.5
 #: The sampled check's paths: at least (else it is skipped, unless forced), at most.
 SAMPLED_PATHS = (256, 20_000)
+#: The sampled check's size: this many path-steps (its paths are this divided by the steps of
+#: one path), 0.3-0.7 s at the 15-35 ns per path-step of the compiled sampler on small models
+#: (benchmarks/bench_estimate_cost.py).
+SAMPLED_PATH_STEPS = 2e7
 #: Output times the sample is compared at (evenly spread over the grid reached).
 SAMPLED_CHECKPOINTS = 20
 #: The family-wise probability that an exact closure gets a positive sampled lower bound.
@@ -117,14 +125,15 @@ def _refinement(system, run, inputs, solver, threshold, refinement, solve, budge
     if len(run.t) < 2:
         return None, {"estimator": "none", "refinement": refined.closure.spec,
                       "note": "fewer than two output times reached"}
-    # its cost predicted from the solve's: the same steps, each costing its right-hand side
-    predicted = solve_seconds * refined.rhs.n_instructions() / max(system.rhs.n_instructions(), 1)
-    left = budget.left
-    if predicted > left:
+    # its cost against the solve's, by the work of a right-hand side evaluation (the same steps):
+    # a decision fixed by the model, so that the estimate does not depend on the machine's speed
+    ratio = refined.rhs.n_instructions() / max(system.rhs.n_instructions(), 1)
+    if ratio > ESTIMATE_BUDGET_FACTOR:
         return None, {"estimator": "none", "refinement": refined.closure.spec,
-                      "note": f"refinement skipped: its predicted cost {predicted:.3g} s exceeds what is left of the "
-                              f"estimate's budget ({left:.3g} s)"}
-    stepped = refined.closure.one_solve and predicted > left / 4
+                      "note": f"refinement skipped: its right-hand side costs {ratio:.3g} times the solve's, beyond "
+                              f"the estimate's budget of {ESTIMATE_BUDGET_FACTOR:g} times the solve"}
+    # a sizeable share of the budget: stepped output by output, so that the deadline can stop it
+    stepped = refined.closure.one_solve and ratio > ESTIMATE_BUDGET_FACTOR / 4
     started = time.perf_counter()
     try:
         # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
@@ -282,11 +291,14 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     """The sampled leg: ``(sample | None, meta)``.
 
     A seeded `casmom.monte_carlo` of ``system.sde`` from the solve's initial state and parameters
-    on the grid ``run`` reached (its default step rule, weak order 2), with as many paths as
-    what is left of ``budget`` pays for (a pilot of the minimum size measures the cost
-    per path), within `SAMPLED_PATHS`; below the minimum it is skipped unless ``force``.  At
-    up to `SAMPLED_CHECKPOINTS` output times every mean, covariance entry and invariant moment
-    of the closure is compared with the sample's: the lower confidence bound
+    on the grid ``run`` reached (its default step rule, weak order 2), of
+    ``SAMPLED_PATH_STEPS / steps`` paths (``steps`` the steps of one path) within
+    `SAMPLED_PATHS`: the size is fixed by the model and the grid, never by the machine's
+    speed, so the estimate is reproducible.  When fewer than the minimum would fit, or a
+    minimum-size pilot shows that the sample would not fit what is left of ``budget`` (a
+    pathologically slow model), it is skipped unless ``force``.  At up to
+    `SAMPLED_CHECKPOINTS` output times every mean, covariance entry and invariant moment of the
+    closure is compared with the sample's: the lower confidence bound
     ``max(|closure - sample| - z s.e., 0)``, ``z`` the Bonferroni quantile of `SAMPLED_ALPHA`
     over all the comparisons, zero for a moment the system propagates exactly.  ``sample`` holds
     the bounds (``mean (nt, n)``, ``cov (nt, n, n)``, ``invariants {U: (mean, var)}``, NaN off the
@@ -309,31 +321,41 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta
-            # two paths on the whole grid: build (or load) the compiled kernel and learn the step rule's dt
-            # (not charged), and the fixed cost of a run
+            # two paths on the whole grid: build (or load) the compiled kernel and learn the step
+            # rule's dt (not charged: once per model)
             mc = monte_carlo(sde, run.t, samples=2, **kw)
             dt, grid = mc.meta.get("dt"), run.t[np.r_[0, idx]]
-            steps = np.diff(grid) / dt if isinstance(dt, float) and dt > 0 else np.array([0.5])
-            # the same step on the checkpoints only: the statistics at the other outputs are not needed
-            on_checkpoints = bool(np.all(np.abs(steps - np.round(steps)) <= 1e-9 * np.maximum(steps, 1)))
+            if isinstance(dt, (int, float)) and dt > 0:
+                steps_per_path = float((run.t[-1] - run.t[0]) / dt)
+                k = np.diff(grid) / dt
+                # the same step on the checkpoints only: the statistics at the other outputs are not needed
+                on_checkpoints = bool(np.all(np.abs(k - np.round(k)) <= 1e-9 * np.maximum(k, 1)))
+            else:  # a step per output interval
+                steps_per_path = float(np.sum(np.diff(run.t) / np.asarray(dt, float)))
+                on_checkpoints = False
             if on_checkpoints:
-                kw["dt"] = dt
+                kw["dt"] = float(dt)
             else:
                 grid = run.t
             pos = np.arange(1, len(idx) + 1) if on_checkpoints else idx
+            paths = int(min(hi, SAMPLED_PATH_STEPS / max(steps_per_path, 1.0)))
+            if paths < lo and not force:
+                return None, {"note": f"sampled check skipped: a path takes {steps_per_path:.3g} steps, so "
+                                      f"{lo} paths exceed its budget of {SAMPLED_PATH_STEPS:.3g} path-steps "
+                                      f"(error_estimate='sampled' forces it)"}
+            paths = max(paths, lo)
             started = time.perf_counter()
             monte_carlo(sde, grid, samples=2, **kw)  # a run's fixed cost on this grid
             fixed = time.perf_counter() - started
             started = time.perf_counter()
-            mc = monte_carlo(sde, grid, samples=lo, **kw)  # the pilot: the cost per path
+            mc = monte_carlo(sde, grid, samples=lo, **kw)  # the pilot: what a path costs here
             per_path = max(time.perf_counter() - started - fixed, 0.0) / lo
             budget.charge(started)
-            left = budget.left - fixed
-            paths = int(min(hi, left / per_path)) if per_path > 0 else hi
-            if paths < lo and not force:
-                return None, {"note": f"sampled check skipped: {lo} paths cost {lo * per_path + fixed:.3g} s, more "
-                                      f"than the {max(budget.left, 0):.3g} s left of the estimate's budget "
-                                      f"(error_estimate='sampled' forces it)", "seconds_per_path": per_path}
+            # a safety net for heavy models only (its margin keeps the size fixed on ordinary ones)
+            if paths * per_path > 4 * max(budget.left, 0.0) + ESTIMATE_BUDGET_FLOOR and not force:
+                return None, {"note": f"sampled check skipped: {paths} paths would take about {paths * per_path:.3g} s, "
+                                      f"beyond the estimate's budget ({budget.seconds:.3g} s; "
+                                      f"error_estimate='sampled' forces it)", "seconds_per_path": per_path}
             if paths > lo:
                 started = time.perf_counter()
                 mc = monte_carlo(sde, grid, samples=paths, **kw)
