@@ -46,7 +46,7 @@ from .realizability import (
 )
 from .sde import SDE
 from .solution import InvariantMoments, Run, Solution
-from .solver import Cvodes, captured_printout, integrator, system_and_solver
+from .solver import Cvodes, captured_printout, compiled_when_it_pays, integrator, system_and_solver
 from .status import (
     ClosureErrorWarning,
     CovarianceNotPSDWarning,
@@ -176,7 +176,8 @@ class _Plan:
         self.inv_cols = {u: (n + len(tri) + 2 * k, n + len(tri) + 2 * k + 1)
                          for k, u in enumerate(system.invariant_names)}
         # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation
-        self.integrator = integrator("moments", system.rhs, solver, t, cache=system.cache.compiled)
+        rhs_solver = compiled_when_it_pays(system.rhs, solver, system.cache.compiled)
+        self.integrator = integrator("moments", system.rhs, rhs_solver, t, cache=system.cache.compiled)
         self.start = _start_function(system)  # (t0, mean0, cov0, p) -> (q, m0, rate, flags)
         self.start_buf, self.start_run = self.start.buffer()
         self.integ_buf, self.integ_run = self.integrator.buffer()

@@ -29,7 +29,7 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import casadi as ca
@@ -38,7 +38,10 @@ from .codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheEr
 from .moments import MomentSystem, make_system
 from .sde import SDE
 
-__all__ = ["Cvodes", "integrator", "captured_printout", "system_and_solver", "JACOBIAN_FREE_MIN_INSTRUCTIONS"]
+__all__ = [
+    "Cvodes", "integrator", "captured_printout", "system_and_solver", "compiled_when_it_pays",
+    "JACOBIAN_FREE_MIN_INSTRUCTIONS", "REUSE_COMPILED_MIN_INSTRUCTIONS",
+]
 
 #: Right-hand sides above this many instructions get integrators without the symbolic
 #: Jacobian when the method never uses it (Adams with functional iteration): CasADi forms
@@ -46,6 +49,13 @@ __all__ = ["Cvodes", "integrator", "captured_printout", "system_and_solver", "JA
 #: faster than the right-hand side (benchmarks/bench_scaling.py); below, the SX expressions
 #: save an MX call per evaluation.
 JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
+
+#: A right-hand side from this many instructions up runs compiled when this process already
+#: holds its library (`compiled_when_it_pays`). Measured (benchmarks/bench_design.py, the paper's
+#: rigid body, 1001 outputs, one solve without the Solution): the Gaussian closure's 230
+#: instructions solve no faster compiled (1.83 ms VM, 2.07 ms compiled; bench_codegen.py: 0.84x),
+#: cumulant:3's 461 save 3.4 ms of 9.0 -- the sweep's threshold, for the same reason.
+REUSE_COMPILED_MIN_INSTRUCTIONS = 400
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,14 @@ class Cvodes:
     compiled : bool
         Evaluate the right-hand side (and its Jacobian) as C compiled with the system compiler
         and cached on disk (`casmom.codegen.compiler`), not in CasADi's virtual machine.
+    reuse_compiled : bool
+        With `compiled=False`: still run the compiled right-hand side where it pays and costs
+        nothing to choose -- this process already holds it, compiled or loaded for the same
+        system by a sweep, a moment function or a `compiled=True` solve, and the right-hand
+        side is large enough that the library call costs less than it saves
+        ([`compiled_when_it_pays`][casmom.solver.compiled_when_it_pays]; `casmom.propagate`
+        and `casmom.moment_function` ask it). The same operations in C, hence the same
+        numbers. `False`: CasADi's virtual machine whenever `compiled=False`.
     """
 
     rtol: float = 1e-10
@@ -74,10 +92,12 @@ class Cvodes:
     max_step_size: float = 0.0
     method: Literal["adams", "bdf"] = "adams"
     compiled: bool = False
+    reuse_compiled: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.compiled, bool):
-            raise TypeError(f"Cvodes(compiled=...) must be True or False, got {self.compiled!r}")
+        for name in ("compiled", "reuse_compiled"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"Cvodes({name}=...) must be True or False, got {getattr(self, name)!r}")
         for name in ("rtol", "atol"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < 1):
@@ -112,6 +132,39 @@ class Cvodes:
         Jacobian: Adams (run with functional iteration, which never evaluates it) and more
         than `JACOBIAN_FREE_MIN_INSTRUCTIONS` instructions."""
         return self.method == "adams" and rhs.n_instructions() > JACOBIAN_FREE_MIN_INSTRUCTIONS
+
+
+def compiled_when_it_pays(rhs: ca.Function, solver: Cvodes, cache: dict | None) -> Cvodes:
+    """The settings to integrate `rhs` with: `solver`, or `solver` with `compiled=True` where
+    the compiled right-hand side pays and costs nothing to choose.
+
+    The rule (`Cvodes.reuse_compiled`, on by default): compiled when `cache` (a system's
+    `cache.compiled`) already holds the compiled library of `rhs` -- a sweep, a moment function
+    or a `compiled=True` solve of the same system compiled or loaded it in this process -- and
+    `rhs` has at least `REUSE_COMPILED_MIN_INSTRUCTIONS` instructions.
+
+    Measured on the paper's rigid body (`benchmarks/bench_design.py`, 1001 outputs, a loaded
+    2-core machine), k = one-time cost / saving per solve:
+
+    | closure | saving per solve | compiling (cold cache) | k | finding it on disk | k |
+    |---|---|---|---|---|---|
+    | `cumulant:3` | 3.4 ms | 2.1 s | 620 | 73 ms | 21 |
+    | `cumulant:4` | 3.5 ms | 7.2 s | 2050 | 108 ms | 31 |
+    | `cumulant:6` | 19.6 ms | 61 s | 3110 | 231 ms | 12 |
+
+    So never a compilation (it pays after thousands of solves, more than a solve plan of
+    `propagate` usually serves: that is `compiled=True`'s, or the sweep's, decision), and no
+    look-up on disk either: it generates the library's C source from the symbolic Jacobian,
+    which pays after 12 to 31 solves and is lost on every system without a library. A library
+    this process holds costs nothing to choose. The decision is made when a solve plan is built
+    (once per system, grid and solver): a plan built before the library was loaded stays in
+    the virtual machine."""
+    if solver.compiled or not solver.reuse_compiled or cache is None:
+        return solver
+    # compiled_rhs keeps the library of the default cache directory under the key None
+    if None not in cache or rhs.n_instructions() < REUSE_COMPILED_MIN_INSTRUCTIONS:
+        return solver
+    return replace(solver, compiled=True)
 
 
 def _without_jacobian(rhs: ca.Function, cache: dict | None) -> ca.Function:
