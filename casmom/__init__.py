@@ -11,6 +11,7 @@ from .closures import GaussianClosure as GaussianClosure
 from .closures import LinearizedClosure as LinearizedClosure
 from .closures import Mixture as Mixture
 from .codegen.export import export_c as export_c
+from .design import moment_function as moment_function
 from .generator import generator as generator
 from .invariants import NotInvariantWarning as NotInvariantWarning
 from .invariants import check_invariance as check_invariance
