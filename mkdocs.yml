@@ -25,6 +25,7 @@ nav:
       - The rigid body (the paper's first study): rigid_body.md
       - Two-body angular momentum and its bounds: two_body.md
       - Parameter sweeps and sensitivities: sweeps.md
+      - Robust design (moments inside an optimizer): robust_design.md
       - Monte Carlo validation: montecarlo.md
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
@@ -49,6 +50,7 @@ nav:
       - casmom.montecarlo: api/montecarlo.md
       - casmom.validate: api/validate.md
       - casmom.sweep: api/sweep.md
+      - casmom.design: api/design.md
       - casmom.codegen: api/codegen.md
       - casmom.bounds: api/bounds.md
       - casmom.models: api/models.md

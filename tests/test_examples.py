@@ -17,6 +17,7 @@ REDUCED = {
     "custom_sde.py": ["--t-final", "5"],
     "two_body_study.py": ["--samples", "2000", "--t-final", "1", "--dt", "0.0125", "--no-halving", "--out", "{out}"],
     "closure_convergence.py": ["--samples", "2000", "--t-final", "10", "--out", "{out}"],
+    "robust_design.py": ["--quick"],
 }
 
 
@@ -61,9 +62,27 @@ def _closure_convergence(out, folder):
             assert max(abs(z) for z in err["K_mean"]["z"]) <= 4, closure
 
 
+def _robust_design(out, folder):
+    # The IPOPT optimum against the example's own sweep of the same feasible set (propagate's
+    # moments at every grid point): no grid point is better, and the best one is within a step.
+    diff, gap, step = map(float, re.search(
+        r"sweep best - optimum = ([\d.eE+-]+) J\^2 \(>= 0\), max \|J_best - J_opt\| = ([\d.]+) kg m\^2 "
+        r"\(grid step ([\d.]+)\)", out).groups())
+    assert diff >= -1e-10 and gap <= step, out
+    # the gradient against central differences of propagate (h = 1e-3: truncation ~4e-6 on the
+    # smallest entry, 1e-3 of the others)
+    rel = re.search(r"relative difference\s+\[([^\]]+)\]", out).group(1).split()
+    assert max(map(float, rel)) < 1e-5, out
+    # the chance constraint holds at the optimum and is active (Cantelli's bound at alpha = 0.05)
+    bound = float(re.search(r"largest Cantelli bound ([\d.]+)", out).group(1))
+    assert bound == pytest.approx(0.05, abs=1e-4), out
+    assert out.count("Solve_Succeeded") == 2, out
+
+
 CHECKS = {
     "rigid_body_paper.py": _rigid_body_paper,
     "custom_sde.py": _custom_sde,
     "two_body_study.py": _two_body_study,
     "closure_convergence.py": _closure_convergence,
+    "robust_design.py": _robust_design,
 }
