@@ -46,7 +46,7 @@ from .realizability import (
 )
 from .sde import SDE
 from .solution import InvariantMoments, Run, Solution
-from .solver import Cvodes, captured_printout, integrator, system_and_solver
+from .solver import Cvodes, captured_printout, compiled_when_it_pays, integrator, system_and_solver
 from .status import (
     ClosureErrorWarning,
     CovarianceNotPSDWarning,
@@ -106,7 +106,8 @@ class _Plan:
                          for k, u in enumerate(system.invariant_names)}
         # the output grid includes t0 (CasADi returns x0 there): M comes out whole, no concatenation;
         # the integrator's parameters are (p, g): the growth guard's weights follow p
-        self.integrator = integrator("moments", system.rhs, solver, t, cache=system.cache.compiled, guard=True)
+        rhs_solver = compiled_when_it_pays(system.rhs, solver, system.cache.compiled)
+        self.integrator = integrator("moments", system.rhs, rhs_solver, t, cache=system.cache.compiled, guard=True)
         self.n_p = system.sde.param_vector.shape[0]
         self.bound = np.array([0.0 if system.exact else float(solver.max_growth)])
         self.start = start_function(system)  # (t0, mean0, cov0, p, bound) -> (q, m0, rate, flags, g)
