@@ -390,7 +390,11 @@ class Solution(MomentHistory):
         if run.M is not None:
             extra = system.extra_outputs(run.M, values)
             if extra:
-                invariants = {u: InvariantMoments(m.mean, m.var, m.second_moment, {**m.extra, **extra.get(u, {})})
+                # a lazy mapping stays lazy (a cumulant system's series cost more than the solve:
+                # they are evaluated on first access), unless the run has extra series of its own
+                invariants = {u: InvariantMoments(m.mean, m.var, m.second_moment,
+                                                  ({**m.extra, **extra[u]} if m.extra else extra[u]) if u in extra
+                                                  else m.extra)
                               for u, m in invariants.items()}
             higher = system.higher_moments(run.M)
             if higher:

@@ -319,7 +319,7 @@ def test_compiled_rhs_matches_the_virtual_machine(method, tmp_path, monkeypatch)
     s = casmom.MomentSystem(rigid_body(), "gaussian")
     t = np.linspace(0, 100, 201)
     kw = dict(mean0=CASE.mean0, cov0=CASE.cov0)
-    vm = casmom.propagate(s, t, **kw, solver=casmom.Cvodes(method=method))
+    vm = casmom.propagate(s, t, **kw, solver=casmom.Cvodes(method=method, reuse_compiled=False))
     cc = casmom.propagate(s, t, **kw, solver=casmom.Cvodes(method=method, compiled=True))
     assert cc.meta["solver"]["compiled"] is True
     assert rel(cc.cov, vm.cov) <= 1e-12 and rel(cc.mean, vm.mean) <= 1e-12

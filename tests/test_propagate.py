@@ -244,7 +244,7 @@ def test_compiled_per_output_tests_agree_with_the_virtual_machine_ones():
     out = {}
     for compiled in (False, True):
         with pytest.warns(RuntimeWarning, match="stopped being realizable at t = 1.3"):
-            out[compiled] = casmom.propagate(system, t, solver=casmom.Cvodes(compiled=compiled), **kw)
+            out[compiled] = casmom.propagate(system, t, solver=casmom.Cvodes(compiled=compiled, reuse_compiled=False), **kw)
     assert out[True].status == out[False].status == "not_realizable"
     np.testing.assert_array_equal(out[True].t, out[False].t)
     assert out[True].message == out[False].message
