@@ -23,9 +23,10 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..checks import check_time_grid, positive_int
+from ..checks import check_memory, check_time_grid, positive_int
 from ..montecarlo.lower import lower
 from ..montecarlo.result import MonteCarloResult
+from ..montecarlo.sampler import _seed_sequence
 from ..versions import versions
 
 __all__ = ["ssa", "SSA_BLOCK"]
@@ -35,7 +36,7 @@ SSA_BLOCK = 1024
 
 
 def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
-        max_events: int = 10**8) -> MonteCarloResult:
+        max_events: int = 10**8, memory_limit: float | None = None) -> MonteCarloResult:
     """Exact sample moments of a network's master equation at the output times.
 
     Parameters
@@ -48,13 +49,17 @@ def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object]
         Initial molecule numbers (a deterministic start): non-negative integers.
     samples : int
         Paths, at least 2.
-    seed : int
-        Seed of the random streams (one per block of `SSA_BLOCK` paths).
+    seed : int or numpy.random.SeedSequence
+        Seed of the random streams (one per block of `SSA_BLOCK` paths): a non-negative
+        integer.
     params : mapping, optional
         Parameter values (default: the network's defaults).
     max_events : int
         Bound on the reactions fired over all paths: an explosive network fails with a
         message, not a hang.
+    memory_limit : float, optional
+        Bytes the paths and their statistics may take (default: half the physical memory,
+        as [`monte_carlo`][casmom.montecarlo.monte_carlo]).
 
     Returns
     -------
@@ -66,44 +71,86 @@ def ssa(network, t, *, x0, samples: int, seed: int, params: Mapping[str, object]
     Raises
     ------
     ValueError
-        A bad time grid, sample count or `x0`.
+        A bad time grid, sample count, seed or `x0`, a parameter value that breaks its
+        declaration (a negative rate, `omega <= 0`), or a propensity that is negative or not
+        finite at the initial state or at a state a path reaches (naming the reaction).
+    TypeError
+        A seed or count of the wrong type.
+    MemoryBudgetError
+        If the paths would exceed `memory_limit`.
     RuntimeError
         More than `max_events` reactions fired.
     """
+    root = _seed_sequence(seed)
     t = check_time_grid(t)
     samples = positive_int("samples", samples, minimum=2)
     max_events = positive_int("max_events", max_events)
     n = network.n
-    x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)) or np.any(x0 < 0) or np.any(x0 != np.round(x0)):
-        raise ValueError(f"x0 must be {n} non-negative integers (molecule numbers), got {x0}")
+    x0 = check_counts(x0, n)
+    check_memory({f"paths at {len(t)} output times ({len(t)} x {samples} x {n})": 8 * len(t) * samples * n,
+                  "their deviations and one product at a time": 8 * len(t) * samples * (n + 1)},
+                 memory_limit, who="ssa", fix="use fewer samples or output times, or raise memory_limit")
     sde = network.cme()
     values = sde.resolve_params(params)
     pvec = sde.flat_params(values)
-    a_sym = network.propensities()
-    prop = lower("propensities", [network.state, sde.param_vector], [a_sym])
+    prop = lower("propensities", [network.state, sde.param_vector], [network.propensities()])
+    check_propensities(network, prop, x0[:, None], pvec, "at the initial state")
     S = network.stoichiometry.astype(float)  # (n, R)
     out = np.empty((len(t), samples, n))
     fired = 0
     for start in range(0, samples, SSA_BLOCK):
         stop = min(samples, start + SSA_BLOCK)
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(start // SSA_BLOCK,)))
-        fired += _simulate_block(prop, S, pvec, x0, t, rng, out[:, start:stop], max_events - fired)
+        block = np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, start // SSA_BLOCK))
+        rng = np.random.default_rng(block)
+        fired += _simulate_block(network, prop, S, pvec, x0, t, rng, out[:, start:stop], max_events - fired)
     mean = out.mean(axis=1)
     d = out - mean[:, None, :]
     N = samples
     cov = np.einsum("tpi,tpj->tij", d, d) / (N - 1)
     mean_se = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0) / N)
-    prod4 = np.einsum("tpi,tpj->tpij", d, d)
-    cov_se = np.sqrt(np.maximum(prod4.var(axis=1), 0.0) / N)
-    meta = {"method": "ssa (Gillespie direct)", "seed": int(seed), "block": SSA_BLOCK, "events": int(fired),
+    cov_se = np.empty_like(cov)
+    for i in range(n):  # one (nt, N) product at a time: the (nt, N, n, n) array of all of them is n^2 x the paths
+        for j in range(i + 1):
+            cov_se[:, i, j] = cov_se[:, j, i] = np.sqrt(np.maximum((d[..., i] * d[..., j]).var(axis=1), 0.0) / N)
+    meta = {"method": "ssa (Gillespie direct)", "block": SSA_BLOCK, "events": int(fired),
+            "seed": int(seed) if isinstance(seed, (int, np.integer)) else
+            {"entropy": root.entropy, "spawn_key": list(root.spawn_key)},
             "x0": x0.tolist(), "params": {k: np.asarray(v).tolist() for k, v in values.items()},
             "model": network.name, "versions": versions()}
     return MonteCarloResult(t, mean, cov, mean_se, cov_se, {}, tuple(network.species), samples,
                             np.full(len(t), samples), meta=meta, paths=out)
 
 
-def _simulate_block(prop, S, pvec, x0, t, rng, out, budget) -> int:
+def check_counts(x0, n: int) -> np.ndarray:
+    """`x0` as `n` non-negative integer molecule numbers (floats), or a `ValueError`."""
+    arr = np.asarray(x0, dtype=float)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0) or np.any(arr != np.round(arr)):
+        raise ValueError(f"x0 must be {n} non-negative integers (molecule numbers), got {x0!r}")
+    return arr
+
+
+def check_propensities(network, prop, x: np.ndarray, pvec: np.ndarray, where: str, out: np.ndarray | None = None,
+                       time: np.ndarray | None = None) -> np.ndarray:
+    """The propensities `a (R, P)` at the states `x (n, P)`, or a `ValueError` naming the first
+    reaction, value and state where one is negative or not finite (`where` and `time` say
+    when, for the message)."""
+    a = np.empty((len(network.reactions), x.shape[1])) if out is None else out
+    with np.errstate(all="ignore"):  # a log(0) or 1/0 is reported below, naming the reaction
+        prop(a, x, pvec)
+    bad = ~(np.isfinite(a) & (a >= 0))
+    if bad.any():
+        r, p = (int(v[0]) for v in np.nonzero(bad))
+        state = dict(zip(network.species, x[:, p].astype(int).tolist(), strict=True))
+        when = "" if time is None else f" (t = {time[p]:g})"
+        raise ValueError(
+            f"reaction {network.reactions[r].label!r}: its propensity is {float(a[r, p])!r} {where}{when}, at the "
+            f"state {state}; a propensity must be a finite number >= 0 at every state the network reaches (check the "
+            f"rate's sign, the formula's domain, and the parameter values)"
+        )
+    return a
+
+
+def _simulate_block(network, prop, S, pvec, x0, t, rng, out, budget) -> int:
     """Fill `out (nt, P, n)` with the states of `P` paths at the output times; returns
     the number of reactions fired."""
     nt, P, n = out.shape
@@ -118,9 +165,8 @@ def _simulate_block(prop, S, pvec, x0, t, rng, out, budget) -> int:
     active = np.arange(P)
     while active.size:
         xa = x[:, active]
-        a_act = a[:, : active.size]
-        prop(a_act, xa, pvec)
-        a_act = np.maximum(a_act, 0.0)  # a propensity below 0 is a model error at x; it never fires
+        a_act = check_propensities(network, prop, xa, pvec, "at a state a path reached", a[:, : active.size],
+                                   time[active])
         a0 = a_act.sum(axis=0)
         u1 = rng.random(active.size)
         u2 = rng.random(active.size)
