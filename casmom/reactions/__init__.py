@@ -25,8 +25,10 @@ A birth-death process $\varnothing \to A$ at rate $k$, $A \to \varnothing$ at ra
 
 from __future__ import annotations
 
+from .fsp import FSPResult as FSPResult
+from .fsp import fsp as fsp
 from .network import Reaction as Reaction
 from .network import ReactionNetwork as ReactionNetwork
 from .ssa import ssa as ssa
 
-__all__ = ["Reaction", "ReactionNetwork", "ssa"]
+__all__ = ["FSPResult", "Reaction", "ReactionNetwork", "fsp", "ssa"]

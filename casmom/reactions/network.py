@@ -12,6 +12,7 @@ import casadi as ca
 import numpy as np
 
 from ..sde import SDE, Param
+from .fsp import FSP_TOL, fsp
 from .ssa import ssa
 from .text import parse_reactions
 
@@ -454,6 +455,12 @@ class ReactionNetwork:
         return ssa(self, t, x0=x0, samples=samples, seed=seed, params=params, max_events=max_events,
                    memory_limit=memory_limit)
 
+
+    def fsp(self, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[str, object] | None = None,
+            tol: float = FSP_TOL, memory_limit: float | None = None):
+        """The master equation solved on a box of molecule numbers (finite state projection):
+        [`fsp`][casmom.reactions.fsp.fsp] of this network, with the same arguments."""
+        return fsp(self, t, x0=x0, bounds=bounds, params=params, tol=tol, memory_limit=memory_limit)
 
 def _flag_params(params: tuple, reactions: tuple, omega, name: str) -> tuple:
     """`params` with each rate parameter marked `nonnegative` and omega's `positive`, so that
