@@ -497,16 +497,19 @@ def test_closure_names_and_bad_orders():
 
 
 def test_non_polynomial_model_names_the_closures_that_fit():
+    # a smooth non-polynomial drift or diffusion is Taylor-expanded about the mean (casmom.algebra.taylor,
+    # tests/test_taylor.py) and labelled approximate; an operation with no Taylor series is refused
     x = ca.SX.sym("x")
-    sde = casmom.SDE(x, -ca.sin(x), ca.SX(0.1), name="pendulum")
+    for sde, eq in ((casmom.SDE(x, -ca.sin(x), ca.SX(0.1), name="pendulum"), "mean[x0]"),
+                    (casmom.SDE(x, -x, 0.1 * ca.exp(x), name="expnoise"), "cov[x0,x0]")):
+        report = make_system(sde, "cumulant:3").exactness()
+        assert report[eq]["rule"] == "taylor4 + cumulant neglect" and not report[eq]["value_exact"]
+    kink = casmom.SDE(x, -ca.fabs(x), ca.SX(0.1), name="kink")
     with pytest.raises(
         ValueError,
-        match=r"polynomial in the state; the drift f of 'pendulum' is not \(entry 0: .*sin.*'linearized'.*'gaussian'",
+        match=r"closure 'cumulant:3': the integrand of the drift f of 'kink' .*not smooth.*'gaussian'.*'linearized'",
     ):
-        make_system(sde, "cumulant:3")
-    sde2 = casmom.SDE(x, -x, 0.1 * ca.exp(x), name="expnoise")
-    with pytest.raises(ValueError, match=r"diffusion D = g Q g\^T of 'expnoise' is not"):
-        make_system(sde2, "cumulant:3")
+        make_system(kink, "cumulant:3")
     with pytest.raises(ValueError, match=r"does not carry.*make_system\(sde, 'cumulant:4'\)"):
         casmom.MomentSystem(ornstein_uhlenbeck(1), "cumulant:4")
 

@@ -269,14 +269,19 @@ def test_gamma_closure_matches_momentclosure():
         assert _expect(cl, x[0] * x[1], x, MU, SIG) == pytest.approx(M11 + mx * my, rel=1e-12)
 
 
-def test_positive_closures_refuse_non_polynomials_and_flag_a_negative_mean():
+def test_positive_closures_expand_non_polynomials_and_flag_a_negative_mean():
     x = ca.SX.sym("x")
-    sde = SDE(x, -ca.sin(x), ca.SX(0.1))
-    with pytest.raises(ValueError, match="closes polynomial integrands only"):
-        casmom.make_system(sde, "lognormal")
-    msg = casmom.closures.GammaClosure().check_moments(np.array([0.0, 1.0]), np.array([[1.0], [-0.5]]),
+    # a smooth drift is Taylor-expanded (tests/test_taylor.py); a kink has no expansion
+    assert casmom.make_system(SDE(x, -ca.sin(x), ca.SX(0.1)), "lognormal").exactness()["mean[x0]"]["rule"] == \
+        "taylor4 + lognormal"
+    with pytest.raises(ValueError, match="not smooth"):
+        casmom.make_system(SDE(x, -ca.fabs(x), ca.SX(0.1)), "lognormal")
+    msg = casmom.closures.GammaClosure().check_moments(np.array([0.0, 1.0]), np.array([[0.0], [1.0]]),
                                                        np.ones((2, 1, 1)))
-    assert "positive mean" in msg and "t = 1" in msg
+    assert "positive mean" in msg and "t = 0" in msg  # a zero mean with a positive variance: no law
+    msg = casmom.closures.GammaClosure().check_moments(np.array([0.0, 1.0]), np.array([[0.0], [-0.5]]),
+                                                       np.array([[[0.0]], [[1.0]]]))
+    assert "positive mean" in msg and "t = 1" in msg  # a zero count with zero variance is the point mass
 
 
 def test_linearized_taylor_order():
@@ -489,3 +494,55 @@ def test_cle_counts_clipped_propensities():
     safe = casmom.monte_carlo(_birth_death().cle(count_clipped=True), t, mean0=[50.0, 0.0], cov0=[1.0, 0.0],
                               samples=500, seed=1, dt=0.05)
     assert np.all(safe.mean[:, 1] == 0.0)
+
+
+# -- positive closures from a deterministic start and from zero counts -------------------------
+def _dimerization():
+    return ReactionNetwork.from_text("2 A -> B, k1\nB -> 2 A, k2\n0 -> A, k3\nA -> 0, k4",
+                                     params={"k1": 0.05, "k2": 0.2, "k3": 4.0, "k4": 0.1}, name="dimerization")
+
+
+@pytest.mark.parametrize("closure", ["gamma", "lognormal"])
+def test_positive_closures_take_the_point_mass_limit_at_zero_variance(closure):
+    """At Sigma = 0 both laws are the point mass at mu: E[X^alpha] = mu^alpha, also where a mean
+    is 0 (a zero count); near it the closed moments tend to that value (continuity)."""
+    x = ca.SX.sym("x", 2)
+    cl = casmom.closures.resolve_closure(closure)
+    for mu in ([2.3, 1.4], [0.0, 1.4], [0.0, 0.0]):
+        for alpha in ((3, 0), (2, 1), (1, 3), (2, 2)):
+            phi = x[0] ** alpha[0] * x[1] ** alpha[1]
+            assert _expect(cl, phi, x, np.array(mu), np.zeros((2, 2))) == pytest.approx(
+                mu[0] ** alpha[0] * mu[1] ** alpha[1], rel=1e-14, abs=1e-300), (mu, alpha)
+    mu = np.array([2.3, 1.4])
+    for eps in (1e-4, 1e-7):
+        got = _expect(cl, x[0] ** 2 * x[1], x, mu, eps * SIG)
+        assert got == pytest.approx(mu[0] ** 2 * mu[1], rel=20 * eps)
+
+
+def test_gamma_starts_from_a_deterministic_state_and_from_zero_counts():
+    """The solve from cov0 = 0 is the limit of the solves from cov0 -> 0 (the closed right-hand
+    side is continuous there); from zero counts, the limit of starts at a small Poisson-like
+    state (mean = variance = eps)."""
+    net = _dimerization()
+    t = np.linspace(0.0, 10.0, 6)
+    solver = casmom.Cvodes(rtol=1e-10, atol=1e-12)
+    for mean0, near in (([5.0, 5.0], lambda e: ([5.0, 5.0], e * np.eye(2))),
+                        ([0.0, 0.0], lambda e: ([e, e], e * np.eye(2)))):
+        sol = casmom.propagate(net.cme(), t, mean0=mean0, cov0=0.0, closure="gamma", solver=solver,
+                               error_estimate=False)
+        assert sol.success and np.all(np.isfinite(sol.cov))
+        m, c = near(1e-7)
+        close = casmom.propagate(net.cme(), t, mean0=m, cov0=c, closure="gamma", solver=solver, error_estimate=False)
+        np.testing.assert_allclose(close.cov[1:], sol.cov[1:], rtol=1e-4)
+        np.testing.assert_allclose(close.mean[1:], sol.mean[1:], rtol=1e-5)
+
+
+def test_lognormal_from_zero_counts_names_its_domain():
+    net = _dimerization()
+    t = np.linspace(0.0, 10.0, 6)
+    # a positive deterministic start is its point mass: it runs
+    assert casmom.propagate(net.cme(), t, mean0=[5.0, 5.0], cov0=0.0, closure="lognormal",
+                            error_estimate=False).success
+    with pytest.raises(casmom.IntegrationError, match=r"the lognormal closure cannot follow \['A', 'B'\] from "
+                                                      r"t = 0: a log-normal law with mean mu -> 0"):
+        casmom.propagate(net.cme(), t, mean0=[0.0, 0.0], cov0=0.0, closure="lognormal", error_estimate=False)

@@ -24,6 +24,18 @@ tracked ones by setting the cumulants above $K$ to zero
 closed exactly; the others are `approximate` (`exact_if_gaussian` for $K = 2$, where the
 neglect is the Gaussian closure).
 
+**Non-polynomial models** (a Hill propensity $a/(1 + (x/K_d)^2)$, an exponential drift): the
+part of each integrand that passes through a non-polynomial operation is replaced by its
+Taylor series about the mean to total degree $q$ (`taylor_order`, default
+$q = 2\lceil (K+1)/2 \rceil$, the even order at or above $K + 1$), the polynomial part kept
+exact ([`taylor_expand`][casmom.algebra.taylor.taylor_expand]): MomentClosure.jl's
+`generate_central_moment_eqs(rn, K, q)` followed by its `"normal"` closure (cumulants of orders
+$K+1..q$ set to zero). Those equations are `approximate` (rule `'taylor<q> + cumulant
+neglect'`). Why that default: MomentClosure.jl's P53 tutorial finds odd $q$ numerically
+unstable and even $q$ stable; Lakatos et al. (2015) and MEANS use $q = K + 1$; in a small-noise
+expansion the terms of orders $2j - 1$ and $2j$ are of the same size, so the series is cut after
+an even order.
+
 Central rather than raw moments: with a spread small against the mean (the rigid body:
 $\sigma/\mu \approx 0.2$) raw moments of order 6 are dominated by $\mu^6$ and their central
 information is lost to cancellation; central moments carry it directly, and the cumulants of
@@ -46,6 +58,7 @@ from ..algebra.hierarchy import (
     sx_add,
     sx_mul,
 )
+from ..algebra.taylor import taylor_expand
 from .base import ClosedExpectation, Closure, Exactness, MomentSymbols, Realizability
 
 __all__ = [
@@ -53,6 +66,8 @@ __all__ = [
     "CumulantClosure",
     "NeglectCloser",
     "cumulant_from_spec",
+    "default_taylor_order",
+    "polynomials_of",
     "second_order_indices",
 ]
 
@@ -89,10 +104,15 @@ class CumulantClosure(Closure):
         Also return the tracked central moments of orders $3..K$ as
         `Solution.meta["higher_moments"][name]` `(nt,)`, named like `'central[w1^2*w3]'`.
         Default `False`.
+    taylor_order : int, optional
+        $q \ge K$: the total degree to which the non-polynomial part of each integrand is
+        Taylor-expanded about the mean (module docstring); default
+        `default_taylor_order(K)`. Unused on a polynomial model.
     """
 
     order: int
     higher_moments: bool = False
+    taylor_order: int | None = None
     name: str = field(default="cumulant", init=False)
 
     def __post_init__(self) -> None:
@@ -106,9 +126,18 @@ class CumulantClosure(Closure):
         object.__setattr__(self, "order", int(self.order))
         if not isinstance(self.higher_moments, bool):
             raise TypeError(f"CumulantClosure(higher_moments=...) must be True or False, got {self.higher_moments!r}")
+        check_taylor_order(self.taylor_order, self.order, f"CumulantClosure({self.order}, taylor_order=...)")
+
+    @property
+    def taylor(self) -> int:
+        """$q$, the order of the Taylor expansion of non-polynomial integrands."""
+        return default_taylor_order(self.order) if self.taylor_order is None else self.taylor_order
 
     def describe(self) -> dict:
-        return {"name": self.name, "order": self.order, "spec": f"cumulant:{self.order}", "moments": "central"}
+        out = {"name": self.name, "order": self.order, "spec": f"cumulant:{self.order}", "moments": "central"}
+        if self.taylor_order is not None:
+            out["taylor_order"] = self.taylor_order
+        return out
 
     def solver_settings(self, closure_error: float, var_scale: float) -> dict:
         """``casmom.Cvodes(**settings)`` for which the integration error stays a small fraction
@@ -140,8 +169,12 @@ class CumulantClosure(Closure):
     def refinement(self, sde) -> CumulantClosure | None:
         """``cumulant:K+1`` for every ``K`` (the error estimate of ``cumulant:K`` is
         ``|c_{K+1} - c_K|``); when the order ``K+1`` system is too large to build, the estimate
-        says so and rests on its sampled check (`casmom.estimate`)."""
-        return CumulantClosure(self.order + 1)
+        says so and rests on its sampled check (`casmom.estimate`). A given ``taylor_order`` q
+        refines to ``max(q + 2, default)`` (the series refines too, keeping its parity; at most 24)."""
+        if self.taylor_order is None:
+            return CumulantClosure(self.order + 1)
+        q = min(24, max(self.taylor_order + 2, default_taylor_order(self.order + 1)))
+        return CumulantClosure(self.order + 1, taylor_order=q if q >= self.order + 1 else None)
 
     def realizability(self, system) -> Realizability:
         """Order >= 4: the moment matrix ``E[b b^T]`` of the monomials ``b = (1, z_i, z_i z_j)``
@@ -165,15 +198,11 @@ class CumulantClosure(Closure):
         n = sym.x.shape[0]
         tracked = {a: sym.Sigma[i, j] for a, (i, j) in second_order_indices(n)}
         closer = NeglectCloser(CumulantNeglect(n, 2, tracked), 2)
-        polys = expand(phi, sym.x, sym.mu)
-        bad = [i for i, p in enumerate(polys) if p is None]
-        if bad:
-            raise ValueError(
-                f"closure 'cumulant:2': the integrand of {what} (entry {bad[0]}) is not a polynomial in the state; "
-                f"{FITS_NON_POLYNOMIAL}"
-            )
-        vals, status, degs = zip(*(closer.close(p) for p in polys), strict=True) if polys else ((), (), ())
-        return ClosedExpectation(ca.vertcat(*vals), tuple(status), tuple(degs), "cumulant-neglect")
+        rows = [closer.close(p, taylor) for p, taylor in
+                polynomials_of(phi, sym.x, sym.mu, self.taylor, what=what, closure="cumulant:2")]
+        vals, status, degs, rules = zip(*rows, strict=True) if rows else ((), (), (), ())
+        summary = "+".join(dict.fromkeys(rules)) or "cumulant-neglect"
+        return ClosedExpectation(ca.vertcat(*vals), tuple(status), tuple(degs), summary, tuple(rules))
 
 
 def second_order_indices(n: int) -> list[tuple[MultiIndex, tuple[int, int]]]:
@@ -199,7 +228,10 @@ class NeglectCloser:
         self.hier = hier
         self.K = K
 
-    def close(self, poly: Poly) -> tuple[ca.SX, Exactness, int]:
+    def close(self, poly: Poly, taylor: int | None = None) -> tuple[ca.SX, Exactness, int | None, str]:
+        """`(E[p], exactness, degree, rule)`; `taylor`: the order of the Taylor series `p`
+        truncates (`None`: `p` is the integrand itself), which makes it `approximate` with
+        no polynomial degree."""
         total = ca.SX(0)
         deg = 0
         for beta, coef in poly.items():
@@ -208,8 +240,56 @@ class NeglectCloser:
             if isinstance(m, (int, float)) and m == 0:
                 continue
             total = sx_add(total, sx_mul(coef, m))  # SX.binary: 3-5x cheaper from Python than + and *
+        if taylor is not None:
+            return total, "approximate", None, f"taylor{taylor} + cumulant neglect"
         status: Exactness = "exact" if deg <= self.K else ("exact_if_gaussian" if self.K == 2 else "approximate")
-        return total, status, deg
+        return total, status, deg, "tracked moments" if status == "exact" else "cumulant neglect"
+
+
+def default_taylor_order(K: int) -> int:
+    r"""$q = 2\lceil (K + 1)/2 \rceil$: the even order at or above $K + 1$ (module docstring)."""
+    return K + 1 + (K + 1) % 2
+
+
+def check_taylor_order(q, K: int, who: str) -> None:
+    """A `ValueError` unless `q` is `None` or an integer in `K..24`."""
+    if q is None:
+        return
+    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not K <= q <= 24:
+        raise ValueError(
+            f"{who}: the Taylor order q must be an integer from the closure's order {K} to 24 (below {K} the "
+            f"highest moment equations would lose their leading terms), got {q!r}; default "
+            f"{default_taylor_order(K)}"
+        )
+
+
+def polynomials_of(phi: ca.SX, x: ca.SX, centre: ca.SX, q: int, *, what: str,
+                   closure: str) -> list[tuple[Poly, int | None]]:
+    r"""Each entry of `vec(phi)` as a polynomial in $z = x - \text{centre}$ with the order of the
+    Taylor series it truncates: `(poly, None)` for a polynomial entry (exact, `expand`),
+    `(poly, q)` for a non-polynomial one ([`taylor_expand`][casmom.algebra.taylor.taylor_expand]).
+
+    Raises
+    ------
+    ValueError
+        Naming the closure, the equation `what` and the entry, when an entry applies a
+        non-smooth operation (`fabs`, `fmin`, `if_else`, ...) to the state: no Taylor series.
+    """
+    phi = ca.densify(ca.vec(ca.SX(phi)))
+    polys = expand(phi, x, centre)
+    bad = [i for i, p in enumerate(polys) if p is None]
+    out: list[tuple[Poly, int | None]] = [(p, None) for p in polys]
+    if bad:
+        for i, res in zip(bad, taylor_expand(phi[bad], x, centre, q), strict=True):
+            if res is None:
+                raise ValueError(
+                    f"closure {closure!r}: the integrand of {what} (entry {i}: {phi[i]}) applies an operation that is "
+                    f"not smooth (fabs, fmin/fmax, if_else, floor, a comparison, ...) to the state, so it has no "
+                    f"Taylor expansion about the mean; write the model with smooth functions, or use "
+                    f"closure='gaussian' (sigma-point rules) or 'linearized'"
+                )
+            out[i] = (res[0], q if res[1] else None)
+    return out
 
 
 

@@ -31,7 +31,13 @@ from ..algebra.hierarchy import (
     poly_mul,
 )
 from ..closures.base import ClosedExpectation
-from ..closures.cumulant import FITS_NON_POLYNOMIAL, CumulantClosure, NeglectCloser, second_order_indices
+from ..closures.cumulant import (
+    FITS_NON_POLYNOMIAL,
+    CumulantClosure,
+    NeglectCloser,
+    polynomials_of,
+    second_order_indices,
+)
 from ..generator import generator
 from .system import MomentSystem, SolveCache
 
@@ -62,12 +68,13 @@ class CumulantSystem(MomentSystem):
         if not isinstance(closure, CumulantClosure):
             raise TypeError(f"CumulantSystem needs a CumulantClosure, got {type(closure).__name__}")
         sde, K = self.sde, closure.order
-        x, n = sde.state, sde.n
-        # Drift, diffusion and invariants must be polynomials in x, named before any closing.
-        f, D = sde.drift, sde.diffusion_matrix
-        _non_polynomial("the drift f", expand(f, x), [f[i] for i in range(n)], sde, K)
-        d_entries = [D[i, j] for j in range(n) for i in range(n)]
-        _non_polynomial("the diffusion D = g Q g^T", expand(D, x), d_entries, sde, K)
+        x = sde.state
+        # Drift and diffusion: polynomials, or smooth enough for a Taylor expansion (refused
+        # here, naming the model's own expression, before any closing). Invariants: polynomials.
+        polynomials_of(sde.drift, x, ca.SX.zeros(sde.n), closure.taylor, what=f"the drift f of {sde.name!r}",
+                       closure=f"cumulant:{K}")
+        polynomials_of(sde.diffusion_matrix, x, ca.SX.zeros(sde.n), closure.taylor,
+                       what=f"the diffusion D = g Q g^T of {sde.name!r}", closure=f"cumulant:{K}")
         for name, u in sde.invariants.items():
             _non_polynomial(f"the invariant {name!r}", expand(u, x), [u], sde, K)
         for item in sde.derived:
@@ -92,11 +99,11 @@ class CumulantSystem(MomentSystem):
         return c, tuple(f"central[{monomial_label(a, self.sde.state_names)}]" for a in high)
 
     def _close(self, phi: ca.SX, what: str) -> ClosedExpectation:
-        """``E[vec(phi)]``: each entry expanded in ``z = x - mu`` and closed moment by moment."""
-        polys = expand(phi, self.sde.state, self._sym.mu)
-        entries = [phi[i] for i in range(phi.numel())]
-        _non_polynomial(f"the integrand of {what}", polys, entries, self.sde, self.closure.order)
-        return _closed([self._closer.close(p) for p in polys])
+        """``E[vec(phi)]``: each entry expanded in ``z = x - mu`` (Taylor-expanded where it is
+        not a polynomial) and closed moment by moment."""
+        polys = polynomials_of(phi, self.sde.state, self._sym.mu, self.closure.taylor, what=what,
+                               closure=f"cumulant:{self.closure.order}")
+        return _closed([self._closer.close(p, q) for p, q in polys])
 
     def _higher_block(self, dmu: ca.SX) -> ClosedExpectation:
         """``d/dt c_alpha = E[L z^alpha] - sum_i alpha_i c_{alpha - e_i} d/dt mu_i`` for ``|alpha| >= 3``."""
@@ -104,15 +111,17 @@ class CumulantSystem(MomentSystem):
         z = sde.state - self._sym.mu
         y = ca.vertcat(*[_monomial(z, a) for a in self._high])
         rows = []
-        for a, p in zip(self._high, expand(generator(y, sde), sde.state, self._sym.mu), strict=True):
-            value, status, deg = self._closer.close(p)
+        polys = polynomials_of(generator(y, sde), sde.state, self._sym.mu, self.closure.taylor,
+                               what="d/dt of the central moments", closure=f"cumulant:{self.closure.order}")
+        for a, (p, q) in zip(self._high, polys, strict=True):
+            value, status, deg, rule = self._closer.close(p, q)
             for i in range(n):
                 if a[i] == 0:
                     continue
                 below = tuple(ai - (k == i) for k, ai in enumerate(a))
                 if order(below) >= 2:  # c_{alpha - e_i} of order 1 is zero about the mean
                     value = value - a[i] * self._tracked[below] * dmu[i]
-            rows.append((value, status, deg))
+            rows.append((value, status, deg, rule))
         return _closed(rows)
 
     def _higher_initial(self, cov0: ca.SX) -> list:
@@ -402,20 +411,21 @@ def _monomial(z: ca.SX, alpha: MultiIndex) -> ca.SX:
     return out
 
 def _closed(rows) -> ClosedExpectation:
-    """Closed rows ``(value, status, degree)`` as one block; rule per row: ``'tracked moments'``
-    where the needed moments are all tracked, ``'cumulant neglect'`` otherwise."""
-    vals, status, degs = zip(*rows, strict=True) if rows else ((), (), ())
-    rules = tuple("tracked moments" if s == "exact" else "cumulant neglect" for s in status)
+    """Closed rows ``(value, status, degree, rule)`` as one block (rules of
+    :meth:`NeglectCloser.close`: ``'tracked moments'``, ``'cumulant neglect'``,
+    ``'taylor<q> + cumulant neglect'``)."""
+    vals, status, degs, rules = zip(*rows, strict=True) if rows else ((), (), (), ())
     value = ca.vertcat(*vals) if vals else ca.SX(0, 1)
-    return ClosedExpectation(value, tuple(status), tuple(degs), "cumulant-neglect", rules)
+    return ClosedExpectation(value, tuple(status), tuple(degs), "cumulant-neglect", tuple(rules))
 
 
 def _non_polynomial(what: str, polys, exprs, sde, K: int) -> None:
     bad = [i for i, p in enumerate(polys) if p is None]
     if bad:
         raise ValueError(
-            f"closure 'cumulant:{K}' needs a drift f and a diffusion D = g Q g^T (and invariants) that are "
-            f"polynomial in the state; {what} of {sde.name!r} is not (entry {bad[0]}: {exprs[bad[0]]}). "
+            f"closure 'cumulant:{K}' needs invariants and derived quadratures that are polynomial in the "
+            f"state (a non-polynomial drift or diffusion is Taylor-expanded about the mean; their higher moments "
+            f"are not); {what} of {sde.name!r} is not (entry {bad[0]}: {exprs[bad[0]]}). "
             f"Use one of the {FITS_NON_POLYNOMIAL}"
         )
 
