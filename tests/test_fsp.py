@@ -128,9 +128,15 @@ def test_fsp_refuses_bad_input_and_a_box_over_the_memory_budget():
     with pytest.raises(MemoryBudgetError, match=r"fsp needs about .*generator of the 676 states of the box \[25, 25\]"):
         DIMER.fsp(t, x0=[5, 5], memory_limit=1e5)
     # the automatic box grows into the budget: the message gives the box it needed
-    with pytest.raises(MemoryBudgetError, match=r"2,601 states of the box \[50, 50\].*needs a larger box than the "
+    with pytest.raises(MemoryBudgetError, match=r"1,521 states of the box \[38, 38\].*needs a larger box than the "
                                                 r"budget allows"):
         DIMER.fsp([0.0, 10.0], x0=[5, 5], memory_limit=3e5)
+    # where the dense method would not fit, 'auto' integrates sparse; 'dense' itself is refused
+    assert DIMER.fsp(t, x0=[5, 5], memory_limit=1e6).meta["attempts"][0]["method"] == "expm_multiply"
+    with pytest.raises(MemoryBudgetError, match=r"dense generator .* or method='expm_multiply'"):
+        DIMER.fsp(t, x0=[5, 5], method="dense", memory_limit=1e6)
+    with pytest.raises(ValueError, match=r"method must be one of \['auto', 'dense', 'expm_multiply', 'bdf'\]"):
+        DIMER.fsp(t, x0=[5, 5], method="krylov")
     with pytest.raises(MemoryBudgetError, match=r"1,002,001 states of the box \[1000, 1000\].*pass smaller bounds="):
         DIMER.fsp(t, x0=[5, 5], bounds=[1000, 1000], memory_limit=1e8)
     # a propensity that fires where the reaction would make a count negative, and one negative in the box
@@ -144,3 +150,15 @@ def test_fsp_refuses_bad_input_and_a_box_over_the_memory_budget():
     with pytest.raises(ValueError, match=r"reaction 'fill': its propensity is -1.0 at a state of the FSP box"):
         signed.fsp(t, x0=[0])
     assert signed.fsp(t, x0=[0], bounds=[10]).lost_mass[-1] == 0.0  # the box the propensity allows loses nothing
+
+
+def test_the_three_integrators_agree():
+    """dense expm, expm_multiply (both exact to rounding) and BDF (rtol 1e-10) on one box, on an
+    even and an uneven grid."""
+    for t in (np.linspace(0.0, 1.0, 3), np.array([0.0, 0.2, 1.0])):
+        res = {m: DIMER.fsp(t, x0=[5, 5], bounds=[15, 15], tol=0.1, method=m) for m in ("dense", "expm_multiply", "bdf")}
+        assert res["dense"].meta["method"] == "finite state projection (dense)"
+        d = np.abs(res["dense"].probabilities - res["expm_multiply"].probabilities).sum(axis=1).max()
+        b = np.abs(res["dense"].probabilities - res["bdf"].probabilities).sum(axis=1).max()
+        assert d < 1e-12 and b < 1e-7, (d, b)
+        np.testing.assert_allclose(res["dense"].lost_mass, res["expm_multiply"].lost_mass, rtol=1e-8, atol=1e-15)

@@ -15,9 +15,11 @@ probability, and $\varepsilon \to 0$ as the box grows. The outflow is collected 
 (one absorbing sink for each upper face $x_i > b_i$), which tells the automatic bounds where
 to grow.
 
-$e^{A_B \Delta t} p$ is `scipy.sparse.linalg.expm_multiply` (Al-Mohy & Higham 2011: a
-truncated Taylor series with scaling, error below double precision in the 1-norm) over each
-output interval; the moments are those of the distribution on $B$ renormalized by its mass
+$e^{A_B \Delta t} p$ is `scipy.linalg.expm` of the dense generator for a box of up to
+`DENSE_MAX_STATES` states, `scipy.sparse.linalg.expm_multiply` (Al-Mohy & Higham 2011: a
+truncated Taylor series with scaling, error below double precision in the 1-norm) above, or
+scipy's BDF on the sparse generator when that series would need too many products (a stiff
+box); see `method`. the moments are those of the distribution on $B$ renormalized by its mass
 $1 - \varepsilon$ (they differ from the true ones by the mass outside $B$, weighted by its
 distance).
 """
@@ -31,21 +33,36 @@ from math import prod
 
 import numpy as np
 
-from ..checks import check_memory, check_time_grid
+from ..checks import MemoryBudgetError, check_memory, check_time_grid
 from ..montecarlo.lower import lower
 from ..solution import MomentHistory
 from ..status import Status
 from ..versions import versions
 from .ssa import check_counts, check_propensities
 
-__all__ = ["FSPResult", "fsp", "FSP_TOL"]
+__all__ = ["FSPResult", "fsp", "FSP_TOL", "METHODS"]
 
 #: Default bound on the lost mass at the last output time (the L1 error of the distribution).
 FSP_TOL = 1e-6
 
-#: The automatic box starts at max(2 x0_i, x0_i + 20) per species and doubles a species' bound
-#: while more than its share of `tol` leaves through that face, at most this many times.
-MAX_GROWTH = 30
+#: The automatic box starts at max(2 x0_i, x0_i + 20) per species and grows a species' bound by
+#: half while more than its share of `tol` leaves through that face, at most this many times.
+MAX_GROWTH = 40
+
+#: How `method="auto"` integrates: `"dense"` (scipy.linalg.expm of A h, one per distinct output
+#: step, then a product per output: exact to rounding; O(N^3), 0.5 s at 250 states, 3.7 s at
+#: 1000 on this machine) up to this many states; above, `"expm_multiply"` (sparse, Al-Mohy &
+#: Higham: exact to rounding, but its cost grows like ||A||_1 (t_end - t_0) matrix-vector
+#: products: 35 s for the Schloegl box of 200 states, ||A||_1 t = 3e5) while
+#: ||A||_1 (t_end - t_0) <= `STIFF_NORM`, else `"bdf"` (scipy's BDF on the sparse generator at
+#: rtol `BDF_RTOL`, atol `BDF_ATOL`: an integration error of about 1e-9 in the 1-norm on the
+#: Schloegl box, not covered by the lost-mass bound).
+DENSE_MAX_STATES = 1000
+STIFF_NORM = 1e5
+BDF_RTOL, BDF_ATOL = 1e-10, 1e-16
+
+#: The integration methods of :func:`fsp` (`method=`).
+METHODS = ("auto", "dense", "expm_multiply", "bdf")
 
 
 @dataclass(frozen=True)
@@ -120,7 +137,7 @@ class FSPResult(MomentHistory):
 
 
 def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[str, object] | None = None,
-        tol: float = FSP_TOL, memory_limit: float | None = None) -> FSPResult:
+        tol: float = FSP_TOL, method: str = "auto", memory_limit: float | None = None) -> FSPResult:
     r"""The master equation's distribution on a box of molecule numbers (the module docstring).
 
     Parameters
@@ -133,14 +150,18 @@ def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[
         Initial molecule numbers (a deterministic start).
     bounds : sequence of int, optional
         $b_i \ge x_{0,i}$, the box's upper bound per species. Default: chosen automatically,
-        starting from $\max(2 x_{0,i}, x_{0,i} + 20)$ and doubling the bound of each species
-        through whose face more than `tol / n` is lost, until the lost mass at the last time
-        is at most `tol`.
+        starting from $\max(2 x_{0,i}, x_{0,i} + 20)$ and growing by half the bound of each
+        species through whose face more than `tol / n` is lost, until the lost mass at the
+        last time is at most `tol`.
     params : mapping, optional
         Parameter values (default: the network's defaults).
     tol : float
         Bound on the lost mass at the last output time, in (0, 0.1]. With given `bounds` a lost
         mass above it is warned about (and in `message`).
+    method : str
+        How $e^{A_B \Delta t} p$ is computed: `'dense'` (`scipy.linalg.expm`), `'expm_multiply'`
+        (sparse), `'bdf'` (scipy's BDF on the sparse generator: for large stiff boxes; its
+        integration error adds to the lost mass), or `'auto'` (see :data:`DENSE_MAX_STATES`).
     memory_limit : float, optional
         Bytes the generator and the probabilities may take (default: half the physical memory).
 
@@ -161,10 +182,14 @@ def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[
         Without scipy (the `fsp` extra).
     """
     try:
-        import scipy.sparse as sp
-        from scipy.sparse.linalg import expm_multiply
+        import scipy.integrate
+        import scipy.linalg
+        import scipy.sparse
+        import scipy.sparse.linalg
     except ImportError as exc:  # pragma: no cover - scipy is in the test extras
         raise ImportError("network.fsp needs scipy: pip install 'casmom[fsp]' (or scipy itself)") from exc
+    if method not in METHODS:
+        raise ValueError(f"fsp: method must be one of {list(METHODS)}, got {method!r}")
     t = check_time_grid(t)
     n = network.n
     x0 = check_counts(x0, n)
@@ -179,14 +204,15 @@ def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[
     box = _initial_bounds(x0) if auto else _check_bounds(bounds, x0, network.species)
     attempts = []
     for _ in range(MAX_GROWTH):
-        _check_box_memory(box, len(network.reactions), len(t), memory_limit, auto)
-        A, index0 = _generator(network, prop, pvec, box, x0, sp)
-        P, lost, through = _propagate(A, index0, t, n, expm_multiply)
-        attempts.append({"bounds": list(box), "states": prod(b + 1 for b in box), "lost_mass": float(lost.max())})
+        dense_fits = _check_box_memory(box, len(network.reactions), len(t), memory_limit, auto, method)
+        A, index0 = _generator(network, prop, pvec, box, x0, scipy.sparse)
+        P, lost, through, used = _propagate(A, index0, t, n, method, scipy, dense_fits)
+        attempts.append({"bounds": list(box), "states": prod(b + 1 for b in box), "lost_mass": float(lost.max()),
+                         "method": used})
         if not auto or lost[-1] <= tol:
             break
         grow = [i for i in range(n) if through[i].max() > tol / n] or [int(np.argmax([v.max() for v in through]))]
-        box = tuple(2 * b if i in grow else b for i, b in enumerate(box))
+        box = tuple(b + b // 2 + 1 if i in grow else b for i, b in enumerate(box))
     else:
         raise RuntimeError(f"fsp: the lost mass stayed above tol = {tol:g} after {MAX_GROWTH} doublings of the box "
                            f"(last {attempts[-1]}); the network may be explosive: pass bounds= or shorten t")
@@ -197,7 +223,7 @@ def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[
                    f"or pass bounds=None to grow them automatically")
         warnings.warn(f"fsp: {message}", stacklevel=3)
     mean, cov = _moments(P, box, lost)
-    meta = {"method": "finite state projection (scipy expm_multiply)", "tol": float(tol), "states": P.shape[1],
+    meta = {"method": f"finite state projection ({used})", "tol": float(tol), "states": P.shape[1],
             "bounds": list(box), "automatic_bounds": auto, "attempts": attempts, "x0": x0.tolist(),
             "params": {k: np.asarray(v).tolist() for k, v in values.items()}, "model": network.name,
             "versions": versions()}
@@ -222,20 +248,31 @@ def _box_states(box: Sequence[int]) -> np.ndarray:
     return np.indices(tuple(b + 1 for b in box)).reshape(len(box), -1).astype(float)
 
 
-def _check_box_memory(box, R: int, nt: int, memory_limit, auto: bool) -> None:
+def _check_box_memory(box, R: int, nt: int, memory_limit, auto: bool, method: str) -> bool:
+    """Raise `MemoryBudgetError` when the box's arrays exceed the budget; returns whether the
+    dense method fits too (`method='auto'` uses it only then)."""
     N = prod(b + 1 for b in box)
     n = len(box)
-    check_memory(
-        {f"generator of the {N:,} states of the box {list(box)} ({R + 1} entries a state, built twice)":
-             2 * 16 * N * (R + 1),
-         f"propensities and states ({R + n} x {N:,})": 8 * N * (R + n),
-         f"probabilities at {nt} output times": 8 * nt * N,
-         "expm_multiply's work vectors": 8 * 6 * N},
-        memory_limit, who="fsp",
-        fix=("the lost mass needs a larger box than the budget allows: pass tighter bounds=, a larger tol, a "
-             "shorter t, or raise memory_limit") if auto else
-            "pass smaller bounds= (or bounds=None to size the box to tol), fewer output times, or raise memory_limit",
-    )
+    parts = {f"generator of the {N:,} states of the box {list(box)} ({R + 1} entries a state, built twice)":
+                 2 * 16 * N * (R + 1),
+             f"propensities and states ({R + n} x {N:,})": 8 * N * (R + n),
+             f"probabilities at {nt} output times": 8 * nt * N,
+             "work vectors": 8 * 6 * N}
+    dense = {f"the dense generator and scipy.linalg.expm's work ({N + n:,}^2 x 8)": 8 * 8 * (N + n) ** 2}
+    fix = (("the lost mass needs a larger box than the budget allows: pass tighter bounds=, a larger tol, a "
+            "shorter t, or raise memory_limit") if auto else
+           "pass smaller bounds= (or bounds=None to size the box to tol), fewer output times, or raise memory_limit")
+    if method == "dense":
+        check_memory(parts | dense, memory_limit, who="fsp", fix=fix + ", or method='expm_multiply'")
+        return True
+    check_memory(parts, memory_limit, who="fsp", fix=fix)
+    if method != "auto" or N + n > DENSE_MAX_STATES:
+        return False
+    try:
+        check_memory(parts | dense, memory_limit, who="fsp", fix=fix)
+    except MemoryBudgetError:
+        return False
+    return True
 
 
 def _generator(network, prop, pvec, box, x0, sp):
@@ -277,26 +314,48 @@ def _generator(network, prop, pvec, box, x0, sp):
     return A, int(np.ravel_multi_index(tuple(int(v) for v in x0), shape))
 
 
-def _propagate(A, index0: int, t: np.ndarray, n: int, expm_multiply):
-    """`p_B` at the output times `(nt, N)`, the lost mass `(nt,)` and the mass in each sink
-    `[(nt,)] * n`: one `expm_multiply` over an evenly spaced grid (its interval mode reuses
-    the scaling and the norm estimates: 2x faster than a call per interval on the
-    dimerization box), else one call per output interval."""
+def _propagate(A, index0: int, t: np.ndarray, n: int, method: str, scipy, dense_fits: bool):
+    """`p_B` at the output times `(nt, N)`, the lost mass `(nt,)`, the mass in each sink
+    `[(nt,)] * n` and the method used (see :data:`METHODS`)."""
     N = A.shape[0] - n
     v = np.zeros(N + n)
     v[index0] = 1.0
-    trace = float(A.diagonal().sum())
     steps = np.diff(t)
-    if np.allclose(steps, steps[0], rtol=1e-12, atol=0.0):
-        V = expm_multiply(A, v, start=float(t[0]), stop=float(t[-1]), num=len(t), endpoint=True, traceA=trace)
-    else:
-        V = np.empty((len(t), N + n))
-        V[0] = v
+    uniform = bool(np.allclose(steps, steps[0], rtol=1e-12, atol=0.0))
+    norm_t = float(abs(A).sum(axis=0).max()) * float(t[-1] - t[0])  # ||A||_1 (t_end - t_0)
+    if method == "auto":
+        distinct = 1 if uniform else len(np.unique(np.round(steps, 12)))
+        if dense_fits and distinct <= 4:
+            method = "dense"
+        else:
+            method = "expm_multiply" if norm_t <= STIFF_NORM else "bdf"
+    V = np.empty((len(t), N + n))
+    V[0] = v
+    if method == "dense":
+        cache: dict = {}
+        dense = A.toarray()
         for k, h in enumerate(steps, start=1):
-            V[k] = v = expm_multiply(A * float(h), v, traceA=trace * float(h))
+            key = round(float(h), 12)
+            if key not in cache:
+                cache[key] = scipy.linalg.expm(dense * float(h))
+            V[k] = cache[key] @ V[k - 1]
+    elif method == "expm_multiply":
+        expm_multiply = scipy.sparse.linalg.expm_multiply
+        trace = float(A.diagonal().sum())
+        if uniform:  # its interval mode reuses the scaling and the norm estimates (2x on the dimer box)
+            V = expm_multiply(A, v, start=float(t[0]), stop=float(t[-1]), num=len(t), endpoint=True, traceA=trace)
+        else:
+            for k, h in enumerate(steps, start=1):
+                V[k] = expm_multiply(A * float(h), V[k - 1], traceA=trace * float(h))
+    else:
+        sol = scipy.integrate.solve_ivp(lambda _t, y: A @ y, (float(t[0]), float(t[-1])), v, method="BDF",
+                                        jac=A.tocsc(), t_eval=t, rtol=BDF_RTOL, atol=BDF_ATOL)
+        if not sol.success:
+            raise RuntimeError(f"fsp: the BDF integration of the {N:,}-state master equation failed: {sol.message}")
+        V = sol.y.T
     sinks = V[:, N:]
     lost = sinks.sum(axis=1)  # = 1 - sum(P) but without its cancellation: a lost mass of 1e-12 is resolved
-    return V[:, :N], lost, [sinks[:, i].copy() for i in range(n)]
+    return V[:, :N], lost, [sinks[:, i].copy() for i in range(n)], method
 
 
 def _moments(P: np.ndarray, box, lost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -457,10 +457,10 @@ class ReactionNetwork:
 
 
     def fsp(self, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[str, object] | None = None,
-            tol: float = FSP_TOL, memory_limit: float | None = None):
+            tol: float = FSP_TOL, method: str = "auto", memory_limit: float | None = None):
         """The master equation solved on a box of molecule numbers (finite state projection):
         [`fsp`][casmom.reactions.fsp.fsp] of this network, with the same arguments."""
-        return fsp(self, t, x0=x0, bounds=bounds, params=params, tol=tol, memory_limit=memory_limit)
+        return fsp(self, t, x0=x0, bounds=bounds, params=params, tol=tol, method=method, memory_limit=memory_limit)
 
 def _flag_params(params: tuple, reactions: tuple, omega, name: str) -> tuple:
     """`params` with each rate parameter marked `nonnegative` and omega's `positive`, so that
