@@ -28,7 +28,8 @@ nav:
       - Monte Carlo validation: montecarlo.md
       - C export: c_export.md
       - Cumulant closures of higher order: cumulant.md
-      - Reaction networks (CME, CLE, SSA): reactions.md
+      - Reaction networks (CME, CLE, SSA, FSP): reactions.md
+      - A bistable network against its exact distribution: bistable.md
       - Coordinates in which the distribution stays Gaussian: coordinates.md
       - Gaussian mixtures: mixture.md
   - API reference:

@@ -20,7 +20,7 @@ Unlike MomentClosure.jl, a polynomial (mass-action) part is never truncated, so 
 whose propensities are all polynomials gets exactly the equations of `expand`.
 
 How: the expression graph is evaluated instruction by instruction (the walker of
-[`casmom.algebra.sxgraph`][casmom.algebra.sxgraph]) on pairs $(E, T)$, $E$ the exact
+`casmom.algebra.sxgraph`) on pairs $(E, T)$, $E$ the exact
 polynomial part and $T$ the truncated series (absent until a non-polynomial operation is met):
 sums add both parts, a product is $(E_1 E_2,\ [E_1 T_2 + T_1 E_2 + T_1 T_2]_q)$; a smooth
 operation $f$ of an operand $u = u_0 + \delta u$ ($u_0$ its constant term) becomes
