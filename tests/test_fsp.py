@@ -156,7 +156,8 @@ def test_the_three_integrators_agree():
     """dense expm, expm_multiply (both exact to rounding) and BDF (rtol 1e-10) on one box, on an
     even and an uneven grid."""
     for t in (np.linspace(0.0, 1.0, 3), np.array([0.0, 0.2, 1.0])):
-        res = {m: DIMER.fsp(t, x0=[5, 5], bounds=[15, 15], tol=0.1, method=m) for m in ("dense", "expm_multiply", "bdf")}
+        res = {m: DIMER.fsp(t, x0=[5, 5], bounds=[15, 15], tol=0.1, method=m)
+               for m in ("dense", "expm_multiply", "bdf")}
         assert res["dense"].meta["method"] == "finite state projection (dense)"
         d = np.abs(res["dense"].probabilities - res["expm_multiply"].probabilities).sum(axis=1).max()
         b = np.abs(res["dense"].probabilities - res["bdf"].probabilities).sum(axis=1).max()

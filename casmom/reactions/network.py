@@ -14,7 +14,7 @@ import numpy as np
 from ..sde import SDE, Param
 from .fsp import FSP_TOL, fsp
 from .ssa import ssa
-from .text import parse_reactions
+from .text import formula, parse_reactions
 
 __all__ = ["Reaction", "ReactionNetwork"]
 
@@ -109,12 +109,9 @@ class Reaction:
 
     @property
     def formula(self) -> str:
-        """The reaction written out, e.g. `'2 A + B -> C'` (`0` for no species)."""
-
-        def side(counts):
-            return " + ".join(f"{c} {sp}" if c > 1 else sp for sp, c in counts.items()) or "0"
-
-        return f"{side(self.reactants)} -> {side(self.products)}"
+        """The reaction written out, e.g. `'2 A + B -> C'` (`0` for no species): the text form's
+        grammar ([`casmom.reactions.text`][casmom.reactions.text])."""
+        return formula(self.reactants, self.products)
 
     @property
     def label(self) -> str:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-__all__ = ["ParsedReaction", "parse_reactions"]
+__all__ = ["ParsedReaction", "formula", "parse_reactions"]
 
 _TERM = re.compile(r"^(?:(?P<count>\d+)\s*\*?\s*)?(?P<species>[A-Za-z_][A-Za-z_0-9]*)$")
 _NUMBER = re.compile(r"^[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?$")
@@ -40,16 +40,18 @@ class ParsedReaction:
     direction: str  # "" (an irreversible line), "forward" or "backward" (a '<->' line)
 
     @property
-    def formula(self) -> str:
-        def side(counts):
-            return " + ".join(f"{c} {sp}" if c > 1 else sp for sp, c in counts.items()) or "0"
-
-        return f"{side(self.reactants)} -> {side(self.products)}"
-
-    @property
     def name(self) -> str:
         """The reaction's label in messages: its formula and line, e.g. `'2 A -> B (line 1)'`."""
-        return f"{self.formula} (line {self.line})"
+        return f"{formula(self.reactants, self.products)} (line {self.line})"
+
+
+def formula(reactants, products) -> str:
+    """A reaction written out in this grammar, e.g. `'2 A + B -> C'` (`0` for no species)."""
+
+    def side(counts):
+        return " + ".join(f"{c} {sp}" if c > 1 else sp for sp, c in counts.items()) or "0"
+
+    return f"{side(reactants)} -> {side(products)}"
 
 
 def parse_reactions(text: str) -> list[ParsedReaction]:
