@@ -40,10 +40,14 @@ from statistics import NormalDist
 
 import numpy as np
 
+from .checks import MemoryBudgetError
 from .closures import resolve_closure
 from .closures.base import is_polynomial_model
 from .moments import MomentSystem, make_system
 from .montecarlo import monte_carlo
+from .montecarlo.lower import lower
+from .reactions.fsp import fsp
+from .reactions.ssa import JumpProcess, ssa
 from .solution import ErrorEstimate, InvariantError, Run
 from .status import ClosureErrorWarning, Status
 
@@ -60,6 +64,11 @@ ESTIMATE_BUDGET_FACTOR = 20.0
 ESTIMATE_BUDGET_FLOOR = 0.5
 #: The sampled check's paths: at least (else it is skipped, unless forced), at most.
 SAMPLED_PATHS = (256, 20_000)
+#: A jump process's independent leg: the FSP when its box fits this many bytes (a few thousand
+#: states), else an SSA of this many paths when a path fires at most this many reactions.
+JUMP_FSP_MEMORY = 64 * 2**20
+SAMPLED_SSA_PATHS = 200
+SAMPLED_SSA_EVENTS = 2e4
 #: The sampled check's size: this many path-steps (its paths are this divided by the steps of
 #: one path), 0.3-0.7 s at the 15-35 ns per path-step of the compiled sampler on small models
 #: (benchmarks/bench_estimate_cost.py).
@@ -306,18 +315,18 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     (`ErrorEstimate.sampled`)."""
     sde = system.sde
     why = None
-    if sde.jumps:
-        why = "a jump process (its exact sample is the SSA: casmom.reactions)"
-    elif inputs.mixture0 is not None:
+    if inputs.mixture0 is not None:
         why = "a Gaussian-mixture initial state"
     elif len(run.t) < 2:
         why = "fewer than two output times reached"
     if why is not None:
         return None, {"note": f"sampled check skipped: {why}"}
-    lo, hi = SAMPLED_PATHS
-    kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED)
     nt = len(run.t)
     idx = np.unique(np.round(np.linspace(0, nt - 1, SAMPLED_CHECKPOINTS + 1)).astype(int))[1:]
+    if sde.jumps:
+        return _jump_check(system, run, inputs, budget, idx, force)
+    lo, hi = SAMPLED_PATHS
+    kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta
@@ -365,8 +374,62 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     return _lower_bounds(system, run, mc, idx, pos, per_path, budget.spent)
 
 
+def _jump_check(system: MomentSystem, run: Run, inputs, budget, idx: np.ndarray, force: bool):
+    """The independent leg of a jump process, from the deterministic integer start, on the
+    checkpoints: the master equation solved exactly on a truncated box (`casmom.reactions.fsp`,
+    lost mass at most `FSP_TOL`) when the box fits `JUMP_FSP_MEMORY`, its error then the
+    difference itself; else Gillespie's SSA (`casmom.reactions.ssa`, exact in distribution) of
+    `SAMPLED_SSA_PATHS` paths when a path fires at most `SAMPLED_SSA_EVENTS` reactions (predicted
+    from the closure's mean propensity), its error the lower confidence bound."""
+    mean0, cov0 = inputs.mean0, inputs.cov0
+    if np.any(cov0 != 0) or np.any(mean0 < 0) or np.any(mean0 != np.round(mean0)):
+        return None, {"note": "sampled check skipped: the master equation's reference starts from a deterministic "
+                              "state of whole molecule numbers (cov0 = 0, integer mean0)"}
+    process = JumpProcess(system.sde)
+    grid = run.t[np.r_[0, idx]]
+    pos = np.arange(1, len(idx) + 1)
+    started = time.perf_counter()
+    try:
+        ref = fsp(process, grid, x0=mean0, params=inputs.values, memory_limit=JUMP_FSP_MEMORY)
+        budget.charge(started)
+        return _lower_bounds(system, run, _Exact(ref), idx, pos, 0.0, budget.spent, method="fsp")
+    except MemoryBudgetError:
+        budget.charge(started)
+    except (ValueError, RuntimeError, ImportError) as exc:
+        budget.charge(started)
+        return None, {"note": f"sampled check skipped: the master equation's reference cannot run here ({exc})"}
+    # the reactions a path fires: the integral of the total propensity at the closure's mean
+    a0 = lower("propensities", [process.state, system.sde.param_vector], [process.propensities()])
+    rates = np.empty((len(process.reactions), len(run.t)))
+    with np.errstate(all="ignore"):
+        a0(rates, np.ascontiguousarray(run.mean.T), inputs.pvec)
+    events = float(np.trapezoid(np.nansum(np.maximum(rates, 0), axis=0), run.t))
+    if not (events <= SAMPLED_SSA_EVENTS) and not force:
+        return None, {"note": f"sampled check skipped: a path would fire about {events:.3g} reactions, more than "
+                              f"the SSA's budget of {SAMPLED_SSA_EVENTS:.3g} (error_estimate='sampled' forces it)"}
+    started = time.perf_counter()
+    try:
+        mc = ssa(process, grid, x0=mean0, params=inputs.values, seed=SAMPLED_SEED, samples=SAMPLED_SSA_PATHS)
+    except (ValueError, MemoryError, RuntimeError) as exc:
+        return None, {"note": f"sampled check skipped: the SSA cannot run here ({exc})"}
+    finally:
+        budget.charge(started)
+    return _lower_bounds(system, run, mc, idx, pos, (time.perf_counter() - started) / SAMPLED_SSA_PATHS,
+                         budget.spent, method="ssa")
+
+
+class _Exact:
+    """An exact reference (the FSP) in the shape of a sample with zero standard errors."""
+
+    def __init__(self, ref):
+        self.mean, self.cov, self.invariants, self.meta = ref.mean, ref.cov, {}, {"method": "fsp"}
+        self.mean_se, self.cov_se = np.zeros_like(ref.mean), np.zeros_like(ref.cov)
+        self.samples, self.status = 0, ref.status
+        self.lost_mass = float(np.max(ref.lost_mass))
+
+
 def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.ndarray, per_path: float,
-                  seconds: float):
+                  seconds: float, method: str = "monte_carlo"):
     """The sampled lower bounds of the closure's errors at the outputs ``idx`` of ``run`` against
     the Monte Carlo ``mc`` at its outputs ``pos`` (see :func:`sampled_check`)."""
     t = run.t
@@ -409,7 +472,7 @@ def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.n
             floors.append(z * b.var_se[pos[-1]] / max(abs(b.var[pos[-1]]), abs(a.var[idx[-1]]), 1e-300))
     worst, where = worst_relative_variance(t, series)
     summary = {
-        "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": z, "checkpoints": t[idx].tolist(),
+        "method": method, "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": z, "checkpoints": t[idx].tolist(),
         "worst_relative_variance": worst, "where": where, "detectable": float(max(floors)) if floors else 0.0,
         "dt": mc.meta.get("dt"), "scheme": mc.meta.get("scheme"), "status": str(mc.status),
         "seconds": seconds, "seconds_per_path": per_path,

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import casadi as ca
 import numpy as np
 
 from ..checks import check_memory, check_time_grid, positive_int
@@ -29,7 +30,7 @@ from ..montecarlo.result import MonteCarloResult
 from ..montecarlo.sampler import _seed_sequence
 from ..versions import versions
 
-__all__ = ["ssa", "SSA_BLOCK"]
+__all__ = ["ssa", "SSA_BLOCK", "JumpProcess"]
 
 #: Paths per random stream: the draws of a path depend only on the seed and its block.
 SSA_BLOCK = 1024
@@ -199,3 +200,30 @@ def _simulate_block(network, prop, S, pvec, x0, t, rng, out, budget) -> int:
                 )
         active = active[go]
     return fired
+
+
+class _Jump:
+    def __init__(self, k: int):
+        self.label = f"jump {k}"
+
+
+class JumpProcess:
+    """A jump SDE (`SDE.jumps`: `(stoichiometry, propensity)` pairs, e.g. `ReactionNetwork.cme()`)
+    read as [`ssa`][casmom.reactions.ssa.ssa] reads a network: what its error estimate's sampled
+    check simulates."""
+
+    def __init__(self, sde):
+        if not sde.jumps:
+            raise ValueError(f"{sde.name!r} has no jumps: the SSA simulates jump processes (casmom.monte_carlo "
+                             f"simulates diffusions)")
+        self._sde = sde
+        self.n, self.state, self.name = sde.n, sde.state, sde.name
+        self.species = tuple(sde.state_names)
+        self.reactions = tuple(_Jump(k) for k in range(len(sde.jumps)))
+        self.stoichiometry = np.column_stack([s for s, _ in sde.jumps])
+
+    def cme(self):
+        return self._sde
+
+    def propensities(self):
+        return ca.vertcat(*[a for _, a in self._sde.jumps])
