@@ -411,30 +411,6 @@ def test_mc_prints_dt_as_given(capsys):
     assert " dt 0.05 " in out and "0.04999" not in out
 
 
-def test_no_tqdm_hint_unless_a_bar_was_asked_for(monkeypatch, capsys):
-    import builtins
-    import importlib.util
-
-    real_import = builtins.__import__
-
-    def no_tqdm(name, *a, **k):
-        if name == "tqdm":
-            raise ImportError("No module named 'tqdm'")
-        return real_import(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", no_tqdm)
-    real_find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "tqdm" else real_find_spec(name, *a))
-    argv = ["validate", "ornstein-uhlenbeck", "--samples", "200", "--t-final", "0.2"]
-    main(argv)
-    assert "tqdm" not in capsys.readouterr().err
-    main(argv + ["--progress"])
-    assert "needs tqdm" in capsys.readouterr().err
-    ns = argparse.Namespace(progress=False, quiet=False)
-    assert cli_common.progress_wanted(ns) is False  # neither flag, no tqdm: no bar and no hint
-
-
 # -- plots ---------------------------------------------------------------------------------------
 def test_plot_labels_units_and_non_negative_bands(tmp_path, capsys):
     import matplotlib

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import textwrap
-import importlib.util
 import math
 import os
 import sys
@@ -394,14 +393,33 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
     return path
 
 
-def progress_wanted(args) -> bool:
-    """``--progress``: a bar (and a hint if tqdm is missing); ``--quiet``: none; neither: a bar
-    only when stderr is a terminal and tqdm is installed, never a hint."""
+def progress_wanted(args) -> bool | str:
+    """The ``progress=`` of the work a subcommand starts (:mod:`casmom.progress`): ``--progress``
+    a bar on stderr (``True``), ``--quiet`` none (``False``), neither ``'auto'`` (a bar only
+    when stderr is a terminal)."""
     if args.progress:
         return True
     if args.quiet:
         return False
-    return sys.stderr.isatty() and importlib.util.find_spec("tqdm") is not None
+    return "auto"
+
+
+__all__ += ["add_progress_options", "add_scheduler_option"]
+
+
+def add_progress_options(q) -> None:
+    """``--progress`` / ``--quiet`` (mutually exclusive) of the subcommands that run long work."""
+    bar = q.add_mutually_exclusive_group()
+    bar.add_argument("--progress", action="store_true", help="a progress bar on stderr, even when it is not a terminal")
+    bar.add_argument("--quiet", action="store_true",
+                     help="no progress bar (default: a bar on stderr when it is a terminal)")
+
+
+def add_scheduler_option(q) -> None:
+    """``--scheduler ADDRESS``: run the Monte Carlo's chunks on a Dask cluster."""
+    q.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the Monte Carlo on the Dask cluster of this scheduler, e.g. tcp://HOST:8786 "
+                        "(the same numbers as a local run; needs casmom[dask])")
 
 
 def format_dt(asked: float | None, used) -> str:
@@ -448,7 +466,4 @@ def add_mc_options(q) -> None:
                         "0.05/32 TU -- else the output spacing, refined if stiff)")
     q.add_argument("--scheme", default="auto", choices=["auto", *sorted(SCHEMES)],
                    help="the sampler's scheme (auto: heun for additive noise, else platen)")
-    bar = q.add_mutually_exclusive_group()
-    bar.add_argument("--progress", action="store_true", help="a progress bar (needs tqdm)")
-    bar.add_argument("--quiet", action="store_true",
-                     help="no progress bar (default: a bar only on a terminal with tqdm installed)")
+    add_progress_options(q)

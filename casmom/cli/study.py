@@ -8,6 +8,7 @@ from .common import (
     MAX_SAMPLES,
     CliError,
     HelpFormatter,
+    add_progress_options,
     check_closure_size,
     check_mc_work,
     check_out_dir,
@@ -15,6 +16,7 @@ from .common import (
     closure_spec,
     count,
     positive_float,
+    progress_wanted,
     time_grid,
 )
 
@@ -37,6 +39,7 @@ def add_study_parsers(sub) -> None:
                    help="final time, a whole number of output steps (default: 100 s / 10 TU)")
     s.add_argument("--no-halving", action="store_true", help="two-body only: skip the second Monte Carlo at 2 dt")
     s.add_argument("--out", default=None, help="output folder (default: results/MODEL)")
+    add_progress_options(s)
     s.set_defaults(func=_cmd_study)
 
     pp = sub.add_parser("paper", help="both of the paper's case studies: figures, tables, summary.md/json",
@@ -47,6 +50,7 @@ def add_study_parsers(sub) -> None:
     pp.add_argument("--two-body-samples", type=count(2, MAX_SAMPLES), default=20_000,
                     help="Monte Carlo paths, two-body")
     pp.add_argument("--seed", type=count(0), default=0, help="Monte Carlo seed (an integer >= 0)")
+    add_progress_options(pp)
     pp.set_defaults(func=_cmd_paper)
 
 
@@ -62,7 +66,8 @@ def _cmd_study(args) -> int:
         closure = args.closure or "gaussian"
         check_closure_size(sde, closure)
         check_mc_work(args.samples, t_final, case.mc_dt)
-        rigid_body_study(samples=args.samples, seed=args.seed, out=out, closure=closure, t_final=t_final, echo=True)
+        rigid_body_study(samples=args.samples, seed=args.seed, out=out, closure=closure, t_final=t_final, echo=True,
+                         progress=progress_wanted(args))
     else:
         if args.closure is not None:
             raise CliError(
@@ -72,7 +77,7 @@ def _cmd_study(args) -> int:
         # the halving run adds as many paths at 2 dt: half the steps again
         check_mc_work(args.samples if args.no_halving else args.samples * 3 // 2, t_final, _TWO_BODY_DT)
         two_body_study(samples=args.samples, seed=args.seed, out=out, t_final=t_final, dt=_TWO_BODY_DT,
-                       echo=True, halving=not args.no_halving)
+                       echo=True, halving=not args.no_halving, progress=progress_wanted(args))
     return 0
 
 
@@ -81,5 +86,5 @@ def _cmd_paper(args) -> int:
     tb = get_case("two-body")
     check_mc_work(args.two_body_samples, tb.t_final, _TWO_BODY_DT)
     paper(out=out, rigid_body_samples=args.rigid_body_samples, two_body_samples=args.two_body_samples,
-          seed=args.seed, two_body_dt=_TWO_BODY_DT, echo=True)
+          seed=args.seed, two_body_dt=_TWO_BODY_DT, echo=True, progress=progress_wanted(args))
     return 0

@@ -122,7 +122,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         help="output spacing, for series outputs (@t, @TIME); default: the model's",
     )
     s.add_argument("--chunk-size", type=count(1), default=None, help="points per chunk (and per checkpoint file)")
-    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (default: a bar when stderr is a terminal)")
     s.add_argument("--out", required=True, metavar="FILE", help="result file, .nc (NetCDF) or .npz")
     s.set_defaults(func=_cmd_sweep)
     return s
@@ -180,7 +180,7 @@ def _cmd_sweep(args) -> int:
             scheduler=args.scheduler,
             chunk_size=args.chunk_size,
             store=args.out,
-            progress=not args.quiet,
+            progress=False if args.quiet else "auto",
         )
     except ImportError as exc:  # an optional dependency: a user error with its fix, not a traceback
         raise ValueError(str(exc)) from exc

@@ -17,6 +17,7 @@ import json
 import time
 from pathlib import Path
 
+from ..progress import Progress
 from ..solution import jsonable
 from .report import paper_report
 from .rigid_body import TABLE_TIMES, accuracy_table, rigid_body_study
@@ -35,31 +36,40 @@ def paper(
     two_body_t_final: float = 10.0,
     rigid_body_t_final: float | None = None,
     echo: bool = True,
+    progress="auto",
 ) -> dict:
     """Run the rigid-body study (:func:`casmom.studies.rigid_body_study`) and the two-body
     study (:func:`casmom.studies.two_body_study`, without its second Monte Carlo at 2 dt),
-    and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict."""
+    and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict.
+    ``progress`` (:mod:`casmom.progress`) shows the two studies and their Monte Carlo runs."""
     try:  # fail before the first study, not after it
         import scipy  # noqa: F401
     except ImportError:
         raise ImportError("casmom paper needs scipy for the two-body study: pip install 'casmom[study]'") from None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tic = time.perf_counter()
-    rb = rigid_body_study(samples=rigid_body_samples, seed=seed, out=out / "rigid-body",
-                          t_final=rigid_body_t_final, echo=False)
-    t_rb = time.perf_counter() - tic
-    tic = time.perf_counter()
-    tb = two_body_study(samples=two_body_samples, seed=seed, t_final=two_body_t_final, dt=two_body_dt,
-                        halving=False, out=out / "two-body", echo=False)
-    t_tb = time.perf_counter() - tic
-    summary = _summary(rb, tb, t_rb, t_tb)
-    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1, default=str) + "\n")
-    (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
-    paper_report(summary, rb, tb, out / "report.html", times=[t for t in TABLE_TIMES if t <= rb.solution.t[-1]]
-                 or [float(rb.solution.t[-1])], rigid_figures=rb.files,
-                 two_body_figure=out / "two-body" / "two_body_study.png",
-                 two_body_best_figure=out / "two-body" / "two_body_best.png")
+    with Progress(3, mode=progress, desc="casmom paper", unit="study") as bar:
+        bar.describe("the rigid body")
+        tic = time.perf_counter()
+        rb = rigid_body_study(samples=rigid_body_samples, seed=seed, out=out / "rigid-body",
+                              t_final=rigid_body_t_final, echo=False, progress=progress)
+        t_rb = time.perf_counter() - tic
+        bar.update()
+        bar.describe("the two-body problem")
+        tic = time.perf_counter()
+        tb = two_body_study(samples=two_body_samples, seed=seed, t_final=two_body_t_final, dt=two_body_dt,
+                            halving=False, out=out / "two-body", echo=False, progress=progress)
+        t_tb = time.perf_counter() - tic
+        bar.update()
+        bar.describe("summary and report")
+        summary = _summary(rb, tb, t_rb, t_tb)
+        (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1, default=str) + "\n")
+        (out / "summary.md").write_text(_markdown(summary, rb.report.format()))
+        paper_report(summary, rb, tb, out / "report.html", times=[t for t in TABLE_TIMES if t <= rb.solution.t[-1]]
+                     or [float(rb.solution.t[-1])], rigid_figures=rb.files,
+                     two_body_figure=out / "two-body" / "two_body_study.png",
+                     two_body_best_figure=out / "two-body" / "two_body_best.png")
+        bar.update()
     if echo:
         print((out / "summary.md").read_text())
         print(f"wrote {out}/report.html, summary.md, summary.json, rigid-body/, two-body/")

@@ -19,6 +19,7 @@ from ..models import get_case
 from ..moments import make_system
 from ..montecarlo.sampler import monte_carlo
 from ..plot import plot_invariant, plot_states
+from ..progress import Progress
 from ..propagate import propagate
 from ..solution import jsonable
 from ..validate import validate
@@ -114,6 +115,7 @@ def rigid_body_study(
     dt_out: float | None = None,
     mc_dt: float | None = None,
     echo: bool = False,
+    progress="auto",
 ) -> StudyResult:
     """Run the paper's rigid-body study and (if ``out``) write into that folder:
     ``kinetic_energy.png`` (paper fig. 1), ``angular_velocity.png`` (fig. 2),
@@ -126,6 +128,9 @@ def rigid_body_study(
     the figures (``variances.png``: the state variances over time), in ``agreement.md``,
     ``summary.json`` and the report: per closure the worst relative variance error at
     :data:`TABLE_TIMES` and its own error estimate (:func:`closure_accuracy`).
+
+    ``progress`` (:mod:`casmom.progress`; default ``'auto'``: on stderr when it is a terminal)
+    shows the study's stages, and the Monte Carlo's own bar beneath them.
     """
 
     case = get_case("rigid-body")
@@ -133,21 +138,58 @@ def rigid_body_study(
     t_final = case.t_final if t_final is None else float(t_final)
     dt_out = case.dt_out if dt_out is None else float(dt_out)
     t = np.linspace(0.0, t_final, int(round(t_final / dt_out)) + 1)
+    with_rec = recommended is not None and recommended != closure
+    stages = 3 + with_rec + (out is not None)
+    with Progress(stages, mode=progress, desc="rigid-body study", unit="stage") as bar:
+        sol, mc, report, rec, rec_report, timings = _solve_and_sample(
+            sde, case, t, closure, recommended if with_rec else None, samples, seed, mc_dt, bar, progress)
+        times = [tt for tt in TABLE_TIMES if tt <= t_final] or [t_final]
+        table = report.format(times=times)
+        accuracy = tuple(closure_accuracy(s_, mc, times) for s_ in (sol, rec) if s_ is not None)
+        acc_table = accuracy_table(accuracy)
+        bar.describe("figures and report")
+        files = _write(out, sol, mc, report, rec, rec_report, timings, accuracy, times, table, acc_table,
+                       samples, seed, closure, recommended)
+        bar.update(int(out is not None))
+    if echo:
+        print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
+        print(f"build {timings['build_s'] * 1e3:.0f} ms, moment ODE {timings['propagate_s'] * 1e3:.1f} ms, "
+              f"Monte Carlo {timings['monte_carlo_s']:.2f} s")
+        print(table)
+        if rec is not None:
+            print(f"recommended closure {recommended}: build {timings['recommended_build_s'] * 1e3:.0f} ms, "
+                  f"moment ODE {timings['recommended_propagate_s'] * 1e3:.1f} ms (with its error estimate)")
+            print(rec_report.format(times=times))
+        print(acc_table)
+        for v in files.values():
+            print(f"wrote {v}")
+    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings, rec, rec_report, accuracy)
+
+
+def _solve_and_sample(sde, case, t, closure, recommended, samples, seed, mc_dt, bar, progress):
+    """The study's moment ODE (and the recommended closure's, unless ``None``) and its Monte
+    Carlo, each stage shown on ``bar``; the validations and the timings."""
     timings = {}
+    bar.describe(f"moment ODE, {closure}")
     tic = time.perf_counter()
     system = make_system(sde, closure)
     timings["build_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
     sol = propagate(system, t, mean0=case.mean0, cov0=case.cov0)
     timings["propagate_s"] = time.perf_counter() - tic
+    bar.update()
+    bar.describe(f"Monte Carlo, {samples} paths")
     tic = time.perf_counter()
-    mc = monte_carlo(sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed, dt=mc_dt)
+    mc = monte_carlo(sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed, dt=mc_dt,
+                     progress=progress)
     timings["monte_carlo_s"] = time.perf_counter() - tic
+    bar.update()
+    bar.describe("validation")
     report = validate(sol, mc)
-    times = [tt for tt in TABLE_TIMES if tt <= t_final] or [t_final]
-    table = report.format(times=times)
+    bar.update()
     rec = rec_report = None
-    if recommended is not None and recommended != closure:
+    if recommended is not None:
+        bar.describe(f"moment ODE, {recommended} (recommended)")
         tic = time.perf_counter()
         rec_system = make_system(sde, recommended)
         timings["recommended_build_s"] = time.perf_counter() - tic
@@ -155,8 +197,13 @@ def rigid_body_study(
         rec = propagate(rec_system, t, mean0=case.mean0, cov0=case.cov0)
         timings["recommended_propagate_s"] = time.perf_counter() - tic
         rec_report = validate(rec, mc)
-    accuracy = tuple(closure_accuracy(s_, mc, times) for s_ in (sol, rec) if s_ is not None)
-    acc_table = accuracy_table(accuracy)
+        bar.update()
+    return sol, mc, report, rec, rec_report, timings
+
+
+def _write(out, sol, mc, report, rec, rec_report, timings, accuracy, times, table, acc_table, samples, seed,
+           closure, recommended) -> dict:
+    """The study's files in ``out`` (none when ``out`` is None), by name."""
     files = {}
     if out is not None:
         outdir = Path(out)
@@ -184,19 +231,7 @@ def rigid_body_study(
         files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings, rec, rec_report, accuracy),
                                             outdir / "report.html",
                                             times=times, figures=files)
-    if echo:
-        print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
-        print(f"build {timings['build_s'] * 1e3:.0f} ms, moment ODE {timings['propagate_s'] * 1e3:.1f} ms, "
-              f"Monte Carlo {timings['monte_carlo_s']:.2f} s")
-        print(table)
-        if rec is not None:
-            print(f"recommended closure {recommended}: build {timings['recommended_build_s'] * 1e3:.0f} ms, "
-                  f"moment ODE {timings['recommended_propagate_s'] * 1e3:.1f} ms (with its error estimate)")
-            print(rec_report.format(times=times))
-        print(acc_table)
-        for v in files.values():
-            print(f"wrote {v}")
-    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings, rec, rec_report, accuracy)
+    return files
 
 
 def _markdown(sol, mc, table, timings, acc_table="", rec=None, rec_report=None, times=()) -> str:

@@ -74,14 +74,15 @@ def orbit_check(sde, t, mean0, dts, mc_se_pos) -> dict:
     ref = solve_ivp(kepler, (t[0], t[-1]), mean0, t_eval=t, method="DOP853", rtol=1e-13, atol=1e-14).y.T
     out = {}
     for dt in dts:
-        path = monte_carlo(sde, t, mean0=mean0, cov0=0.0, samples=2, seed=0, dt=dt, params={"Q": [0.0, 0.0, 0.0]})
+        path = monte_carlo(sde, t, mean0=mean0, cov0=0.0, samples=2, seed=0, dt=dt, params={"Q": [0.0, 0.0, 0.0]},
+                           progress=False)
         err = np.abs(path.mean[:, :3] - ref[:, :3]).max(axis=1)
         ratio = err[1:] / mc_se_pos[1:]
         out[f"{dt:g}"] = {"max_position_error": float(err.max()), "max_error_over_se": float(ratio.max())}
     return out
 
 
-def isotropic_check(samples: int, seed: int, dt: float, t_final: float, p: float = 1e-4) -> dict:
+def isotropic_check(samples: int, seed: int, dt: float, t_final: float, p: float = 1e-4, progress="auto") -> dict:
     """Q = p I: the paper's summary says d/dt E[h^2] = 24 p E[h|r|^2]; the derivation gives
     8 p.  Monte Carlo of h^2 and h|r|^2 (the latter integrated by the trapezoid rule):
     the ratio (E[h^2](T) - E[h^2](0)) / (p int_0^T E[h|r|^2] dt), with its standard error."""
@@ -91,7 +92,8 @@ def isotropic_check(samples: int, seed: int, dt: float, t_final: float, p: float
     r = sde.state[:3]
     mc_sde = dataclasses.replace(sde, invariants={"h2": h**2, "hr2": h * ca.dot(r, r)}, derived=())
     t = _grid(t_final, case.dt_out)
-    mc = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed + 200, dt=dt)
+    mc = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed + 200, dt=dt,
+                     progress=progress)
     h2, hr2 = mc.invariants["h2"], mc.invariants["hr2"]
     denom = p * _cumtrapz(t, hr2.mean)[-1]
     ratio = (h2.mean[-1] - h2.mean[0]) / denom
@@ -105,12 +107,12 @@ def _z(model, mc, se):
     return (model - mc) / np.where(se > 0, se, np.nan)
 
 
-def _shape_report(sde, t_pick, case, samples, seed, dt, sol) -> dict:
+def _shape_report(sde, t_pick, case, samples, seed, dt, sol, progress="auto") -> dict:
     """Non-Gaussianity from kept paths at a few times: Mahalanobis distances of the paths
     under the Monte Carlo's own mean/covariance and under the closure's, against the
     chi-square(6) law every Gaussian would follow; the bend of the cloud (E|r| - |E r|)."""
     mc = monte_carlo(sde, t_pick, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed + 100, dt=dt,
-                     keep_paths=True)
+                     keep_paths=True, progress=progress)
     q99 = chi2.ppf(0.99, 6)
     rows = []
     k_sol = [int(np.argmin(np.abs(sol.t - tk))) for tk in t_pick]
@@ -138,9 +140,11 @@ def two_body_study(
     halving: bool = True,
     out: str | Path = "results/two-body",
     echo: bool = False,
+    progress="auto",
 ) -> dict:
     """Run the two-body study (see the module docstring); write ``two_body_study.png``,
-    ``two_body_study.json`` and ``report.html`` into ``out`` and return the report as a dict."""
+    ``two_body_study.json`` and ``report.html`` into ``out`` and return the report as a dict.
+    ``progress`` is that of its Monte Carlo runs (:mod:`casmom.progress`)."""
     if solve_ivp is None:
         raise ImportError("the two-body study needs scipy for its Kepler reference: pip install 'casmom[study]'")
     out = Path(out)
@@ -165,7 +169,8 @@ def two_body_study(
     report["moment_ode_seconds"] = time.perf_counter() - tic
     best, best_seconds = _best_answers(case, sde, t)
     tic = time.perf_counter()
-    mc = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed, dt=dt)
+    mc = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed, dt=dt,
+                     progress=progress)
     report["monte_carlo_seconds"] = time.perf_counter() - tic
     if echo:
         print(f"moment ODEs {report['moment_ode_seconds']:.1f} s; Monte Carlo {samples} paths, dt = {dt:g}: "
@@ -175,7 +180,8 @@ def two_body_study(
     se_pos = mc.mean_se[:, :3].min(axis=1)
     report["orbit_check"] = orbit_check(sde, t, case.mean0, (dt, dt / 2), se_pos)
     if halving:
-        mc2 = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed + 1, dt=2 * dt)
+        mc2 = monte_carlo(mc_sde, t, mean0=case.mean0, cov0=case.cov0, samples=samples, seed=seed + 1, dt=2 * dt,
+                          progress=progress)
         zs = {
             "mean": np.abs((mc2.mean - mc.mean) / np.hypot(mc.mean_se, mc2.mean_se))[1:].max(),
             **{f"E[{u}]": np.abs((mc2.invariants[u].mean - mc.invariants[u].mean)
@@ -264,10 +270,10 @@ def two_body_study(
     # -- 4. where the Gaussian assumption breaks -----------------------------------------
     t_pick = t[picks]
     t_pick = np.concatenate([[0.0], t_pick])
-    shape, kept = _shape_report(sde, t_pick, case, min(samples, 20_000), seed, dt, sol)
+    shape, kept = _shape_report(sde, t_pick, case, min(samples, 20_000), seed, dt, sol, progress)
     report["shape"] = shape
 
-    report["isotropic_check"] = isotropic_check(samples, seed, 2 * dt, min(t_final, 5.0))
+    report["isotropic_check"] = isotropic_check(samples, seed, 2 * dt, min(t_final, 5.0), progress=progress)
     if echo:
         _print(report)
     report["solution_meta"] = jsonable(sol.meta)

@@ -23,14 +23,12 @@ No module-level state: a backend is an object the caller creates (and closes).
 from __future__ import annotations
 
 import os
-import sys
-import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from typing import Any
 
-__all__ = ["Backend", "LocalBackend", "DaskBackend", "resolve_backend", "Progress"]
+__all__ = ["Backend", "LocalBackend", "DaskBackend", "resolve_backend"]
 
 
 def _cpu_count() -> int:
@@ -293,55 +291,3 @@ def resolve_backend(backend="local", *, scheduler: str | None = None) -> tuple[B
     raise TypeError(
         f"backend must be 'local', 'dask', a casmom Backend or a distributed.Client, got {type(backend).__name__}"
     )
-
-
-class Progress:
-    """Progress over ``total`` units with an estimate of the time left.
-
-    ``mode``: ``True`` (tqdm when installed, else one text line per update on stderr),
-    ``False`` (silent), or a callable ``f(done, total, elapsed_s, eta_s)``.
-    ``initial`` units were done before (a resumed run): the rate, and hence the
-    estimate, counts only the work done now.
-    """
-
-    def __init__(self, total: int, *, mode=True, initial: int = 0, unit: str = "pt", desc: str = "sweep"):
-        self.total, self.done, self._start_done = int(total), int(initial), int(initial)
-        self._t0 = time.perf_counter()
-        self._callback = mode if callable(mode) else None
-        self._bar = None
-        self._text = False
-        if mode is True:
-            try:
-                from tqdm.auto import tqdm
-            except ImportError:  # optional: fall back to plain lines
-                self._text = True
-            else:
-                self._bar = tqdm(total=self.total, initial=self.done, unit=unit, desc=desc, file=sys.stderr)
-        self.desc = desc
-
-    def eta(self) -> float:
-        """Seconds left at the rate observed in this run (``inf`` before any progress)."""
-        elapsed = time.perf_counter() - self._t0
-        now = self.done - self._start_done
-        if now <= 0:
-            return float("inf")
-        return elapsed / now * (self.total - self.done)
-
-    def update(self, n: int) -> None:
-        self.done += int(n)
-        elapsed = time.perf_counter() - self._t0
-        if self._bar is not None:
-            self._bar.update(n)
-        elif self._text:
-            pct = 100.0 * self.done / max(self.total, 1)
-            print(
-                f"{self.desc}: {self.done}/{self.total} ({pct:.0f}%), {elapsed:.1f} s elapsed, "
-                f"about {self.eta():.1f} s left",
-                file=sys.stderr,
-            )
-        if self._callback is not None:
-            self._callback(self.done, self.total, elapsed, self.eta())
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()

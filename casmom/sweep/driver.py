@@ -35,9 +35,10 @@ from ..checks import check_memory, check_time_grid
 from ..codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_rhs, find_compiler
 from ..files import check_writable
 from ..moments.system import MomentSystem
+from ..progress import Progress, progress_mode
 from ..propagate import Cvodes, system_and_solver
 from ..sde import SDE
-from .backends import Backend, DaskBackend, LocalBackend, Progress, resolve_backend
+from .backends import Backend, DaskBackend, LocalBackend, resolve_backend
 from .kernel import STATUS_NAMES, ChunkSpec, OutputSel, ParamCheck, SweepPlan, run_chunk
 from .result import SweepResult, plot_heatmap, plot_line
 from .sensitivity import choose_mode, seed_matrix
@@ -107,7 +108,7 @@ def sweep(
     scheduler: str | None = None,
     chunk_size: int | None = None,
     store: str | os.PathLike | None = None,
-    progress: bool | object = False,
+    progress: bool | str | object = "auto",
     memory_limit: int | None = None,
 ) -> SweepResult:
     """Moments of ``system`` at every point of a parameter grid.
@@ -138,8 +139,9 @@ def sweep(
         reuses its checkpoint's)
     store : result file (``.nc`` or ``.npz``); chunks are checkpointed in
         ``<store>.parts/`` as they finish, and the same call resumes from them
-    progress : ``True`` for a progress bar with the time left (tqdm if installed),
-        or a callable ``f(done, total, elapsed_s, eta_s)``
+    progress : ``'auto'`` (a bar with the time left when stderr is a terminal), ``True``
+        (a bar on stderr regardless), ``False``, or a callable ``f(done, total, elapsed_s,
+        eta_s)`` (:class:`casmom.progress.Progress`)
     memory_limit : bytes the sweep may hold (default half the physical memory)
 
     Notes
@@ -150,6 +152,7 @@ def sweep(
     ``ValueError``/``TypeError`` before any work.
     """
     tic = time.perf_counter()
+    progress = progress_mode(progress)
     default_solver = solver is None
     system, solver = system_and_solver(system, closure, solver, "sweep")
     sde = system.sde
@@ -474,12 +477,8 @@ def _run(plan, specs, backend, store, fingerprint, progress, npoints, wrt):
                     loaded.add(i)
         todo = [s for s in specs if s.index not in loaded]
         builds = 0
-        bar = (
-            Progress(npoints, mode=progress, initial=sum(s.stop - s.start for s in specs if s.index in loaded))
-            if progress
-            else None
-        )
-        try:
+        done_before = sum(s.stop - s.start for s in specs if s.index in loaded)
+        with Progress(npoints, mode=progress, initial=done_before, desc="sweep", unit="pt") as bar:
             for j, res in backend.map(run_chunk, todo, plan):
                 spec = todo[j]
                 builds += bool(res.get("built"))
@@ -489,11 +488,7 @@ def _run(plan, specs, backend, store, fingerprint, progress, npoints, wrt):
                 if chunk_store is not None:
                     chunk_store.save(spec.index, spec.start, spec.stop, arrays, res["messages"])
                 absorb(spec, arrays, res["messages"])
-                if bar is not None:
-                    bar.update(spec.stop - spec.start)
-        finally:
-            if bar is not None:
-                bar.close()
+                bar.update(spec.stop - spec.start)
     finally:
         if chunk_store is not None:
             chunk_store.close()
