@@ -485,18 +485,24 @@ def test_bad_inputs_raise_clear_errors():
         monte_carlo("rigid-body", t, samples=10, **kw)
 
 
-def test_progress_bar_or_clear_message(capsys):
-    try:
-        import tqdm  # noqa: F401
-    except ImportError:
-        with pytest.warns(UserWarning, match=r"pip install tqdm"):
-            monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=True)
-    else:
-        mc = monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=True)
-        assert mc.success
-        assert "%" in capsys.readouterr().err  # tqdm draws its bar on stderr
-        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=False)
+def test_progress_bar_counts_paths_and_is_silent_when_off(capsys):
+    # tqdm is a core dependency: progress=True draws a bar on stderr, counting paths.
+    mc = monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=True)
+    assert mc.success
+    err = capsys.readouterr().err
+    assert "monte_carlo" in err and "10/10" in err
+    # the default 'auto' and False: nothing, since pytest's stderr is not a terminal
+    for mode in ("auto", False):
+        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=mode)
         assert capsys.readouterr().err == ""
+    calls = []
+    monte_carlo(ou(), np.linspace(0, 1, 5), mean0=M0, cov0=S0, samples=3000, seed=0, chunk_size=1024,
+                progress=lambda done, total, elapsed, eta: calls.append((done, total)))
+    # provenance: 3000 paths in blocks of 1024 (1024, 1024, 952), reported as each chunk finishes
+    assert calls[-1] == (3000, 3000) and all(t == 3000 for _, t in calls)
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+    with pytest.raises(ValueError, match=r"progress must be 'auto', True, False or a callable"):
+        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress="yes")
 
 
 # -- the C kernel ---------------------------------------------------------------

@@ -18,6 +18,7 @@ from .common import (
     HelpFormatter,
     add_case_options,
     add_mc_options,
+    add_scheduler_option,
     build_system,
     case_inputs,
     format_dt,
@@ -43,12 +44,14 @@ def add_run_parsers(sub) -> None:
                         formatter_class=HelpFormatter)
     add_case_options(mc, closure=False)
     add_mc_options(mc)
+    add_scheduler_option(mc)
     mc.set_defaults(func=_cmd_mc)
 
     v = sub.add_parser("validate", help="moment ODE against Monte Carlo: z-scores and verdicts",
                        formatter_class=HelpFormatter)
     add_case_options(v, out=False)
     add_mc_options(v)
+    add_scheduler_option(v)
     v.add_argument("--level", type=positive_float, default=4.0, help="|z| above which a comparison fails")
     v.set_defaults(func=_cmd_validate)
 
@@ -114,7 +117,7 @@ def _plot_run(sol, path: str, nonnegative=frozenset()) -> None:
 def _monte_carlo(args, case, sde, params, mean0, cov0, t):
     dt = args.dt if args.dt is not None else case.mc_dt
     return monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=args.samples, seed=args.seed, params=params,
-                       dt=dt, scheme=args.scheme, progress=progress_wanted(args))
+                       dt=dt, scheme=args.scheme, progress=progress_wanted(args), client=args.scheduler)
 
 
 def _cmd_mc(args) -> int:

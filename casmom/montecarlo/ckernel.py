@@ -762,7 +762,12 @@ _I64, _F64, _VP = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
 @dataclass(frozen=True)
 class CKernel:
     """Compiled kernel of one (model structure, scheme).  ``p`` (flat parameters) and
-    ``L`` (row-major noise factor) are the runtime inputs."""
+    ``L`` (row-major noise factor) are the runtime inputs.
+
+    Picklable: a kernel travels as its C ``source`` (and the runtime inputs) and is loaded
+    again on the other side from the compile cache, compiling it there if that machine has
+    not yet (a Dask worker: :mod:`casmom.montecarlo.cluster`); the library handle never
+    leaves its process."""
 
     n: int
     draws: int
@@ -771,37 +776,18 @@ class CKernel:
     L: np.ndarray
     path: Path
     lib: ctypes.CDLL
+    source: str
 
     @classmethod
     def build(cls, sde, step_expr, values, Lnum: np.ndarray) -> CKernel:
-        path = _compile(_source(step_expr, sde))
-        lib = ctypes.CDLL(str(path))
-        lib.mc_raw.argtypes = [_UP, _I64, _UP]
-        lib.mc_raw.restype = None
-        lib.mc_normals.argtypes = [_UP, _I64, _DP]
-        lib.mc_normals.restype = None
-        lib.mc_normals_flavour.argtypes = [_UP, _I64, _DP, _I64]
-        lib.mc_normals_flavour.restype = ctypes.c_int
-        lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
-        lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
-        lib.mc_step_eval.restype = None
-        # The per-interval calls take raw addresses: ndpointer's checks cost ~3 us an argument.
-        lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
-        lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
-        lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
-        lib.mc_block_stats_flavour.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _I64]
-        lib.mc_block_stats_flavour.restype = ctypes.c_int
-        lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
-                                    _VP, _VP, _VP, _VP]
-        for fn in (lib.mc_run, lib.mc_run_portable):
-            fn.argtypes = [_I64, _I64, _I64, _VP, _VP, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _VP]
-        for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval, lib.mc_run,
-                   lib.mc_run_portable):
-            fn.restype = ctypes.c_int
         p = np.ascontiguousarray(sde.flat_params(values), dtype=float)
         if p.size == 0:
             p = np.zeros(1)
-        return cls(sde.n, step_expr.xi.numel(), len(sde.invariants), p, np.ascontiguousarray(Lnum, float).ravel(), path, lib)
+        return _load_kernel(sde.n, step_expr.xi.numel(), len(sde.invariants), p,
+                            np.ascontiguousarray(Lnum, float).ravel(), _source(step_expr, sde))
+
+    def __reduce__(self):
+        return _load_kernel, (self.n, self.draws, self.nu, self.p, self.L, self.source)
 
     @staticmethod
     def _ok(code: int, what: str) -> None:
@@ -934,6 +920,36 @@ class CKernel:
 
         run.owners = (X, states, alive, count, mean, M, pairs, dead)  # keep the addresses valid
         return run
+
+
+def _load_kernel(n: int, draws: int, nu: int, p: np.ndarray, L: np.ndarray, source: str) -> CKernel:
+    """The kernel of C ``source``: compiled (or found in the cache), loaded and bound."""
+    path = _compile(source)
+    lib = ctypes.CDLL(str(path))
+    lib.mc_raw.argtypes = [_UP, _I64, _UP]
+    lib.mc_raw.restype = None
+    lib.mc_normals.argtypes = [_UP, _I64, _DP]
+    lib.mc_normals.restype = None
+    lib.mc_normals_flavour.argtypes = [_UP, _I64, _DP, _I64]
+    lib.mc_normals_flavour.restype = ctypes.c_int
+    lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
+    lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
+    lib.mc_step_eval.restype = None
+    # The per-interval calls take raw addresses: ndpointer's checks cost ~3 us an argument.
+    lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
+    lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
+    lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]
+    lib.mc_block_stats_flavour.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _I64]
+    lib.mc_block_stats_flavour.restype = ctypes.c_int
+    lib.mc_interval.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP,
+                                _VP, _VP, _VP, _VP]
+    for fn in (lib.mc_run, lib.mc_run_portable):
+        fn.argtypes = [_I64, _I64, _I64, _VP, _VP, _VP, _VP, _VP, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP, _VP]
+    for fn in (lib.mc_init, lib.mc_advance, lib.mc_invariants, lib.mc_block_stats, lib.mc_interval, lib.mc_run,
+               lib.mc_run_portable):
+        fn.restype = ctypes.c_int
+    return CKernel(n, draws, nu, p, L, path, lib, source)
+
 
 def _state_words(state: np.ndarray) -> None:
     if state.dtype != np.uint64 or state.shape != (STATE_WORDS,) or not state.flags.c_contiguous:

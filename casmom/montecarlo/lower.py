@@ -124,6 +124,28 @@ class LoweredFunction:
     def __call__(self, *args):
         return self._fn(*args)
 
+    def __reduce__(self):
+        # Picklable as its source (a Dask worker runs it too): the generated function itself
+        # is not, but executing the same text again gives the same function.
+        names = self._fn.__globals__
+        constants = {k: v for k, v in names.items() if k[:1] == "c" and k[1:].isdigit()}
+        specials = tuple(sorted(k for k in names if k in _SPECIALS))
+        return _load, (self.name, self.source, self.n_in, self.n_out, constants, specials)
+
+
+#: Names in the generated code of the scipy.special functions it may call.
+_SPECIALS = {"_erf": "erf", "_erfinv": "erfinv"}
+
+
+def _load(name: str, source: str, n_in: int, n_out: int, constants: dict, specials=()) -> LoweredFunction:
+    """The function ``name`` defined by the generated ``source``, with its non-finite
+    ``constants`` and the scipy.special functions ``specials`` in its namespace."""
+    namespace: dict = {"np": np, **constants}
+    for key in specials:
+        namespace[key] = _special(_SPECIALS[key])
+    exec(compile(source, f"<casmom lowered {name}>", "exec"), namespace)  # noqa: S102 - our own generated code
+    return LoweredFunction(name, source, n_in, n_out, namespace[name])
+
 
 def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> LoweredFunction:
     """Generate a numpy evaluator of ``outputs(inputs)`` (all SX, any shapes).
@@ -139,7 +161,8 @@ def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> Lower
     outs = range(fun.n_out())
     args = [f"out{i}" for i in range(len(outs))] + [f"a{i}" for i in range(len(inputs))]
     lines = [f"def {name}({', '.join(args)}):"]
-    namespace: dict = {"np": np}
+    constants: dict = {}
+    specials: set = set()
     for ins in instructions(fun):
         if ins.kind == "input":
             lines.append(f"    w{ins.slot} = a{ins.where[0]}[{ins.where[1]}]")
@@ -150,15 +173,15 @@ def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> Lower
                 lines.append(f"    w{ins.slot} = {ins.value!r}")
             else:
                 cname = f"c{ins.k}"
-                namespace[cname] = ins.value
+                constants[cname] = ins.value
                 lines.append(f"    w{ins.slot} = {cname}")
         elif ins.op in _OPS:
             operands = [f"w{i}" for i in ins.args]
             lines.append(f"    w{ins.slot} = {_OPS[ins.op](*operands)}")
             if ins.op == ca.OP_ERF:
-                namespace["_erf"] = _special("erf")
+                specials.add("_erf")
             elif ins.op == ca.OP_ERFINV:
-                namespace["_erfinv"] = _special("erfinv")
+                specials.add("_erfinv")
         else:
             raise UnsupportedOperation(
                 f"lower({name!r}): the CasADi operation {op_name(ins.op)} has no numpy "
@@ -168,5 +191,4 @@ def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> Lower
     if len(lines) == 1:
         lines.append("    pass")
     source = "\n".join(lines) + "\n"
-    exec(compile(source, f"<casmom lowered {name}>", "exec"), namespace)  # noqa: S102 - our own generated code
-    return LoweredFunction(name, source, len(inputs), len(outs), namespace[name])
+    return _load(name, source, len(inputs), len(outs), constants, tuple(sorted(specials)))

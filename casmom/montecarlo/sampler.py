@@ -11,8 +11,10 @@ block ``b`` draws all its variates (initial state, then per step ``n_draws x blo
 standard normals) from its own stream seeded by ``numpy.random.SeedSequence(seed).spawn(...)[b]``
 (numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, :mod:`casmom.montecarlo.rng`).
 ``chunk_size`` only says how many blocks are advanced together, and the
-per-block statistics are merged in block order (:mod:`casmom._mc_stats`), so the same
-seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``.
+per-block statistics are merged in block order (:mod:`casmom.montecarlo.stats`), so the same
+seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``, and on a Dask
+cluster (``client=``: the chunks are tasks, :mod:`casmom.montecarlo.cluster`) the numbers of
+the local run.
 
 Standard errors (``N`` paths, ``s^2`` the unbiased variance, ``m_k`` central moments)::
 
@@ -32,9 +34,11 @@ import casadi as ca
 import numpy as np
 
 from ..checks import MemoryBudgetError, check_memory, check_time_grid
+from ..progress import Progress, progress_mode
 from ..sde import SDE
 from ..status import Status
 from ..versions import versions
+from . import cluster
 from . import stats as st
 from .engines import factor, make_engine
 from .result import InvariantStats, MonteCarloResult
@@ -44,8 +48,10 @@ __all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
 
 #: Paths per random stream; fixed so that results never depend on the chunk size.
 BLOCK_SIZE = 1024
-#: Default number of paths advanced together (a whole number of blocks).
+#: Default number of paths advanced together (a whole number of blocks), at most; smaller
+#: chunks when the run has fewer than :data:`_MIN_CHUNKS` of them, so that its progress shows.
 DEFAULT_CHUNK = 8 * BLOCK_SIZE
+_MIN_CHUNKS = 16
 #: Bytes of standard normal draws buffered per chunk (steps are drawn in groups).
 _NOISE_BUFFER = 16 * 2**20
 
@@ -63,11 +69,12 @@ def monte_carlo(
     scheme: str = "auto",
     chunk_size: int | None = None,
     keep_paths: bool = False,
-    progress: bool = False,
+    progress: bool | str = "auto",
     workers: int = 1,
     memory_limit: int | None = None,
     max_path_steps: int | None = None,
     backend: str = "auto",
+    client=None,
 ) -> MonteCarloResult:
     """Sample moments of ``sde`` on the output grid ``t`` from ``samples`` seeded paths.
 
@@ -96,18 +103,29 @@ def monte_carlo(
         order 2), ``'em'``, ``'heun'`` or ``'platen'``
     chunk_size : paths advanced together (rounded up to whole blocks of 1024);
         bounds the memory; never changes the numbers
-    keep_paths : also return ``paths (nt, samples, n)``
-    progress : show a tqdm progress bar (``pip install tqdm``)
+    keep_paths : also return ``paths (nt, samples, n)`` (not with ``client``)
+    progress : ``'auto'`` (a bar on stderr when it is a terminal and the run takes more than
+        half a second), ``True``, ``False``, or a callable ``f(done, total, elapsed_s, eta_s)``
+        counting paths (:class:`casmom.progress.Progress`)
     workers : threads advancing chunks concurrently; never changes the numbers
-    memory_limit : bytes the run may use (default: half the physical memory); a run
-        that would not fit raises ``casmom.checks.MemoryBudgetError`` (a ``MemoryError``
-        and a ``ValueError``) before any work
+    memory_limit : bytes the run may use on this machine (default: half the physical
+        memory); a run that would not fit raises ``casmom.checks.MemoryBudgetError`` (a
+        ``MemoryError`` and a ``ValueError``) before any work
     max_path_steps : the work budget, ``samples x`` total steps (default ``10^11``, about
         half an hour of one core at ~15 ns per path-step); a larger run raises
         ``MemoryBudgetError`` before any work, with the numbers
     backend : ``'auto'`` (compiled C when a compiler is found and ``Q`` does not depend
         on time, else numpy), ``'c'`` or ``'numpy'``.  The backends draw different
         normals from the same seeded bits: a seed fixes the numbers per backend.
+    client : a ``distributed.Client``, or the address of a Dask scheduler
+        (``'tcp://HOST:8786'``; a client is opened and closed here): the chunks run as
+        tasks on the cluster's workers, the same numbers bitwise as the local run for the
+        seed.  The backend is chosen here and used on every worker (a worker that cannot
+        load it fails the run with the reason, rather than giving other numbers); at most
+        twice as many chunks as the cluster has threads are in flight, so memory stays
+        bounded; a chunk whose worker dies is run again elsewhere.  A chunk must fit a
+        worker's memory limit times its threads (else ``MemoryBudgetError``: use a smaller
+        ``chunk_size``).  Needs ``casmom[dask]``
 
     Returns
     -------
@@ -128,11 +146,18 @@ def monte_carlo(
     workers = _positive_int("workers", workers, fix="pass workers=1 (default) or the number of threads")
     if not isinstance(keep_paths, bool):
         raise TypeError(f"keep_paths must be True or False, got {keep_paths!r}")
+    progress = progress_mode(progress)
+    if client is not None and workers != 1:
+        raise ValueError(f"workers={workers} sets local threads; with client= the cluster's threads run the chunks: "
+                         "leave workers=1")
+    if client is not None and keep_paths:
+        raise ValueError("keep_paths=True gathers every path on this machine, which client= is for avoiding; run "
+                         "without client= to keep the paths, or without keep_paths on the cluster")
     steps, rule = _steps(sde, t, dt, values, mean0, scheme)
     block = min(BLOCK_SIZE, samples)
     nblocks = -(-samples // block)
     if chunk_size is None:
-        chunk_blocks = max(1, DEFAULT_CHUNK // block)
+        chunk_blocks = max(1, min(DEFAULT_CHUNK // block, nblocks // _MIN_CHUNKS))
     else:
         chunk_size = _positive_int("chunk_size", chunk_size, fix="pass e.g. chunk_size=8192 or None")
         chunk_blocks = -(-chunk_size // block)
@@ -140,32 +165,67 @@ def monte_carlo(
     _check_work(samples, steps, rule, max_path_steps)
     engine = make_engine(sde, scheme, values, backend, _NOISE_BUFFER)
     plan = _Plan(t, steps, block, nblocks, samples, chunk_blocks, engine.draws, mean0, factor(cov0))
-    _check_memory(plan, sde, engine, keep_paths, workers, memory_limit)
+    if client is None:
+        _check_memory(plan, sde, engine, keep_paths, workers, memory_limit)
+        return _sample(sde, plan, engine, root, progress, workers, keep_paths, None, (values, seed, cov0, dt, rule))
+    dask_client, owned = cluster.connect(client)
+    try:
+        window = _check_cluster_memory(plan, sde, engine, dask_client, memory_limit)
+        return _sample(sde, plan, engine, root, progress, window, False, dask_client, (values, seed, cov0, dt, rule))
+    finally:
+        if owned:
+            dask_client.close()
 
+
+def _sample(sde: SDE, plan: _Plan, engine, root, progress, concurrency: int, keep_paths: bool, client, inputs):
+    """Every chunk, here (``concurrency`` threads) or on the cluster of ``client`` (at most
+    ``concurrency`` chunks in flight), merged in block order into the result."""
     pairs = st.PairSet.build(sde.n, len(sde.invariants))
     d = sde.n + len(sde.invariants)
-    nt = t.size
+    nt = plan.t.size
     acc = st.Moments.zeros((nt,), d, pairs.I.size)
-    paths = np.full((nt, samples, sde.n), np.nan) if keep_paths else None
-    chunks = [range(c, min(c + chunk_blocks, nblocks)) for c in range(0, nblocks, chunk_blocks)]
-    bar = _progress_bar(progress, len(chunks) * (nt - 1))
+    paths = np.full((nt, plan.samples, sde.n), np.nan) if keep_paths else None
+    chunks = [range(c, min(c + plan.chunk_blocks, plan.nblocks)) for c in range(0, plan.nblocks, plan.chunk_blocks)]
     dead_count, dead_first = 0, None
-    try:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            run = map if workers == 1 else pool.map  # one worker: no thread hand-off
-            for start in range(0, len(chunks), workers):
-                wave = chunks[start : start + workers]
-                results = run(lambda blocks: _run_chunk(plan, engine, pairs, blocks, root, paths, bar), wave)
-                for count, mean, M, ndead, kdead in results:  # in block order
-                    acc = st.fold(acc, count, mean, M, pairs)
-                    dead_count += ndead
-                    if kdead is not None and (dead_first is None or kdead < dead_first):
-                        dead_first = kdead
-    finally:
-        if bar is not None:
-            bar.close()
+    with Progress(plan.samples, mode=progress, desc="monte_carlo", unit="path") as bar:
+        if client is None:
+            results = _local_chunks(plan, engine, pairs, chunks, root, paths, bar, concurrency)
+        else:
+            results = cluster.ordered_map(client, _chunk_task, _Task(plan, engine, pairs, root), chunks,
+                                          window=concurrency, on_done=lambda blocks: bar.update(plan.paths(blocks)))
+        for count, mean, M, ndead, kdead in results:  # in block order
+            acc = st.fold(acc, count, mean, M, pairs)
+            dead_count += ndead
+            if kdead is not None and (dead_first is None or kdead < dead_first):
+                dead_first = kdead
+    values, seed, cov0, dt, rule = inputs
     return _result(sde, plan, engine, acc, pairs, values, root, seed, cov0, paths, dead_count, dead_first,
                    dt, rule)
+
+
+def _local_chunks(plan, engine, pairs, chunks, root, paths, bar, workers: int):
+    """The chunks' results in chunk order, ``workers`` chunks at a time in threads."""
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        run = map if workers == 1 else pool.map  # one worker: no thread hand-off
+        for start in range(0, len(chunks), workers):
+            wave = chunks[start : start + workers]
+            yield from run(lambda blocks: _run_chunk(plan, engine, pairs, blocks, root, paths, bar), wave)
+
+
+@dataclass(frozen=True)
+class _Task:
+    """What every chunk of a cluster run shares (scattered to each worker once)."""
+
+    plan: _Plan
+    engine: object
+    pairs: st.PairSet
+    root: np.random.SeedSequence
+
+
+def _chunk_task(task: _Task, blocks: range):
+    """One chunk on a Dask worker: the blocks' per-block statistics (no paths kept, no bar)."""
+    count, mean, M, ndead, kdead = _run_chunk(task.plan, task.engine, task.pairs, blocks, task.root, None, None)
+    return count, mean, np.ascontiguousarray(M), ndead, kdead
 
 
 # -- inputs ------------------------------------------------------------------
@@ -282,6 +342,10 @@ class _Plan:
     def block_len(self, b: int) -> int:
         return min(self.block, self.samples - b * self.block)
 
+    def paths(self, blocks: range) -> int:
+        """Paths in the blocks ``blocks``."""
+        return sum(self.block_len(b) for b in blocks)
+
 
 def _run_chunk(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root, paths, bar):
     """Advance the blocks ``blocks`` over the whole grid; per-block moments at each time.
@@ -308,7 +372,7 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
     if fused and paths is None:  # the whole grid in one kernel call, no Python per output time
         newly = engine.run_grid(sim, alive, pairs, plan.t, plan.steps, count, mean, M)
         if bar is not None:
-            bar.update(nt - 1)
+            bar.update(int(lens.sum()))
         hit = np.flatnonzero(newly)
         return count, mean, M.transpose(1, 0, 2, 3), int(newly.sum()), (int(hit[0]) if hit.size else None)
     if fused:
@@ -337,25 +401,41 @@ def _run_chunk_quiet(plan: _Plan, engine, pairs: st.PairSet, blocks: range, root
                 paths[k, b * L : b * L + lens[i]] = X[:, i, : lens[i]].T
 
     record(0)
+    total = int(lens.sum())
     for k in range(nt - 1):
         nsub = int(plan.steps[k])
         record(k + 1, float(plan.t[k]), float((plan.t[k + 1] - plan.t[k]) / nsub), nsub)
-        if bar is not None:
-            bar.update(1)
+        if bar is not None:  # the chunk's paths, in proportion to the intervals done
+            bar.update(total * (k + 1) // (nt - 1) - total * k // (nt - 1))
     return count, mean, M.transpose(1, 0, 2, 3), ndead, kdead
 
 
 # -- checks and results ------------------------------------------------------
-def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int, memory_limit) -> None:
+def _chunk_bytes(plan: _Plan, sde: SDE, engine) -> tuple[int, int]:
+    """Bytes one chunk works in (its paths, temporaries and noise buffer) and bytes of its
+    result (per block and output time: count, means and co-moment sums)."""
     n, nt = sde.n, plan.t.size
     d = n + len(sde.invariants)
     npairs = n * (n + 1) // 2 + len(sde.invariants)
     P = plan.chunk_blocks * plan.block
-    per_chunk = 8 * P * (2 * n + d + 4 * npairs + engine.work) + min(_NOISE_BUFFER, 8 * P * engine.draws * int(plan.steps.max()))
-    per_chunk += 8 * nt * plan.chunk_blocks * (1 + d + 4 * npairs)
+    noise = min(_NOISE_BUFFER, 8 * P * engine.draws * int(plan.steps.max()))
+    return 8 * P * (2 * n + d + 4 * npairs + engine.work) + noise, 8 * nt * plan.chunk_blocks * (1 + d + 4 * npairs)
+
+
+def _statistics_bytes(plan: _Plan, sde: SDE) -> int:
+    n, nt = sde.n, plan.t.size
+    d = n + len(sde.invariants)
+    npairs = n * (n + 1) // 2 + len(sde.invariants)
+    return 8 * nt * (2 + 2 * d + 4 * npairs + 2 * n * n)
+
+
+def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int, memory_limit) -> None:
+    n, nt = sde.n, plan.t.size
+    P = plan.chunk_blocks * plan.block
+    per_chunk = sum(_chunk_bytes(plan, sde, engine))
     parts = {
         f"{min(workers, -(-plan.nblocks // plan.chunk_blocks))} chunk(s) of {P} paths": per_chunk * min(workers, -(-plan.nblocks // plan.chunk_blocks)),
-        f"statistics at {nt} output times": 8 * nt * (2 + 2 * d + 4 * npairs + 2 * n * n),
+        f"statistics at {nt} output times": _statistics_bytes(plan, sde),
         f"bookkeeping of {-(-plan.nblocks // plan.chunk_blocks)} chunk(s)": 200 * -(-plan.nblocks // plan.chunk_blocks),
     }
     if keep_paths:
@@ -364,15 +444,31 @@ def _check_memory(plan: _Plan, sde: SDE, engine, keep_paths: bool, workers: int,
                  fix="use a smaller chunk_size, keep_paths=False, fewer output times, or raise memory_limit")
 
 
-def _progress_bar(progress: bool, total: int):
-    if not progress:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        warnings.warn("progress=True needs tqdm (pip install tqdm); running without a progress bar", stacklevel=3)
-        return None
-    return tqdm(total=total, desc="monte_carlo", unit="interval")
+def _check_cluster_memory(plan: _Plan, sde: SDE, engine, client, memory_limit) -> int:
+    """The number of chunks a cluster run keeps in flight (twice the cluster's threads), after
+    checking that a chunk fits every worker (its threads each working on one, and holding the
+    finished results until they are sent) and that the results in flight fit here."""
+    workers = cluster.worker_resources(client)
+    if not workers:
+        raise ValueError("monte_carlo(client=...): the Dask cluster has no workers; start some (`dask worker "
+                         "ADDRESS`) or pass a Client of a cluster that has")
+    work, result = _chunk_bytes(plan, sde, engine)
+    P = plan.chunk_blocks * plan.block
+    for address, threads, limit in workers:
+        need = threads * (work + result)
+        if limit and need > limit:
+            raise MemoryBudgetError(
+                f"monte_carlo: a chunk of {P} paths needs {(work + result) / 2**20:.3g} MiB, and worker {address} "
+                f"runs {threads} at once ({need / 2**20:.3g} MiB) within its memory limit of {limit / 2**20:.3g} MiB; "
+                f"pass a smaller chunk_size (e.g. chunk_size={max(BLOCK_SIZE, P // 4)}), or give the workers more memory"
+            )
+    window = max(2, 2 * sum(threads for _, threads, _ in workers))
+    nchunks = -(-plan.nblocks // plan.chunk_blocks)
+    check_memory({f"results of up to {min(window, nchunks)} chunk(s) in flight": min(window, nchunks) * result,
+                  f"statistics at {plan.t.size} output times": _statistics_bytes(plan, sde)},
+                 memory_limit, who="monte_carlo(client=...)",
+                 fix="use a smaller chunk_size, fewer output times, or raise memory_limit")
+    return window
 
 
 def _result(sde, plan, engine, acc: st.Moments, pairs, values, root, seed, cov0, paths, dead_count, dead_first,
