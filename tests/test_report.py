@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import re
 
+import numpy as np
 import pytest
 
 from casmom.studies.report import KATEX_DIR, Report
@@ -58,3 +59,69 @@ def test_figure_rejects_what_is_not_a_png(tmp_path):
     bad.write_text("<svg/>")
     with pytest.raises(ValueError, match="expected a PNG"):
         Report("t").figure(bad)
+
+
+# -- the verdict box and the closure's own estimate -------------------------------------------
+def _verdicts():
+    """Two closures' verdicts in the shape casmom.studies.rigid_body.closure_verdicts returns;
+    the numbers are made up for the layout (nothing here is computed)."""
+    return (
+        {"closure": "gaussian", "verdict": "disagree", "level": 4.0, "worst_z": 12.5, "worst_z_of": "cov[w2,w2]",
+         "worst_z_t": 99.9, "worst_error": {"error": 0.186, "of": "Var w2", "t": 100.0, "mc_rel_se": 0.015},
+         "estimate": {"worst_relative_variance": 0.142, "estimator": "refinement", "refinement": "cumulant:4",
+                      "where": "Var w2 at t = 100", "sampled": {"sampled_bound": 0.12, "sampled_paths": 2000}}},
+        {"closure": "cumulant:6", "verdict": "agree", "level": 4.0, "worst_z": 2.61, "worst_z_of": "cov[w2,w3]",
+         "worst_z_t": 7.1, "worst_error": None, "estimate": {"worst_relative_variance": None, "note": "no refinement"}},
+    )
+
+
+def test_verdict_box_shows_each_closure_and_what_its_estimate_carries():
+    from types import SimpleNamespace
+
+    from casmom.studies.report import _rigid_body_verdict
+
+    result = SimpleNamespace(verdicts=_verdicts(), monte_carlo=SimpleNamespace(samples=10_000),
+                             report=SimpleNamespace(level=4.0, n_tests=13_000),
+                             accuracy=({"at": [{"t": 10.0}, {"t": 100.0}]},))
+    rep = Report("t")
+    _rigid_body_verdict(rep, result)
+    body = rep.html().split("<body>", 1)[1]
+    box = body.split('<div class="verdict">', 1)[1].split("</div>", 1)[0]
+    assert '<tr class="disagree"><td><code>gaussian</code></td><td class="kind">DISAGREE</td>' in box
+    assert '<tr class="agree"><td><code>cumulant:6</code></td><td class="kind">AGREE</td>' in box
+    assert "<strong>18.6 %</strong> (Var w2 at" in box and "<strong>14.2 %</strong>" in box
+    # how the estimate was made, where, and the fields of a sampled cross-check, read as given
+    assert "refinement against <code>cumulant:4</code>" in box and "in Var w2 at t = 100" in box
+    assert "sampled cross-check: sampled_bound 0.12, sampled_paths 2000" in box
+    assert "none (no refinement)" in box and "10, 100 s" in box
+
+
+def test_estimate_info_reads_what_the_solve_wrote():
+    from types import SimpleNamespace
+
+    from casmom.studies.rigid_body import estimate_info
+
+    err = SimpleNamespace(worst_relative_variance=0.05, estimator="refinement", refinement="cumulant:4")
+    meta = {"error_estimate": {"estimator": "refinement", "refinement": "cumulant:4", "worst_relative_variance": 0.05,
+                               "where": "Var w2 at t = 100", "cross_check": {"paths": 500, "bound": 0.04}}}
+    got = estimate_info(SimpleNamespace(error=err, meta=meta))
+    assert got["worst_relative_variance"] == 0.05 and got["where"] == "Var w2 at t = 100"
+    assert got["sampled"] == {"cross_check": {"paths": 500, "bound": 0.04}}
+    # a solve with no estimate at all (error_estimate=False): every field None, nothing raised
+    none = estimate_info(SimpleNamespace(error=None, meta={}))
+    assert none["worst_relative_variance"] is None and none["sampled"] == {} and none["refinement"] is None
+
+
+def test_bonferroni_p_is_typeset_as_a_power_of_ten():
+    from types import SimpleNamespace
+
+    from casmom.studies.report import validation_table
+
+    comp = SimpleNamespace(name="mean[w1]", exact=False, z=np.array([0.0, 12.0]), worst=12.0, worst_time=1.0,
+                           passed=False, cause="bias")
+    val = SimpleNamespace(t=np.array([0.0, 1.0]), comparisons=[comp], level=4.0, verdict="disagree", worst=12.0,
+                          worst_name="mean[w1]", worst_time=1.0, n_tests=2, p_worst=3.4e-31)
+    rep = Report("t")
+    validation_table(rep, val, [1.0])
+    page = rep.html()
+    assert r'Bonferroni <span class="arithmatex">\(p = 3.4 \times 10^{-31}\)</span>' in page and "3.4e-31" not in page

@@ -41,6 +41,8 @@ __all__ = [
     "rigid_body_report",
     "two_body_report",
     "paper_report",
+    "tex_number",
+    "closure_name",
 ]
 
 KATEX_DIR = Path(__file__).resolve().parent / "katex"
@@ -71,6 +73,14 @@ figure { margin: 1rem 0 1.6rem; }
 figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
 figcaption { color: #444; font-size: .92rem; margin-top: .3rem; }
 div.arithmatex { overflow-x: auto; }
+div.verdict { border: 2px solid #1d1d1f; border-radius: 6px; padding: .3rem 1.1rem .6rem; margin: 1.2rem 0 1.6rem; }
+div.verdict h2 { border: none; margin: .5rem 0 .2rem; font-size: 1.2rem; }
+div.verdict table { margin: .4rem 0 .3rem; }
+div.verdict th, div.verdict td { text-align: left; vertical-align: top; }
+details > summary { cursor: pointer; color: #444; font-size: .92rem; margin: .6rem 0; }
+div.verdict p { margin: .3rem 0; font-size: .92rem; color: #333; }
+tr.agree td.kind { color: #0a6e2a; font-weight: 700; }
+tr.disagree td.kind { color: #b00020; font-weight: 700; }
 footer { margin-top: 3rem; color: #777; font-size: .85rem; }
 """
 
@@ -144,6 +154,16 @@ class Report:
         finally:
             self._depth -= 1
 
+    @contextlib.contextmanager
+    def details(self, summary: str) -> Iterator[None]:
+        """What is written inside is folded away under ``summary`` (a long table the reader
+        opens when wanted)."""
+        self._parts.append(f"<details><summary>{_markup(summary)}</summary>")
+        try:
+            yield
+        finally:
+            self._parts.append("</details>")
+
     def text(self, text: str) -> None:
         """A paragraph: ``$...$`` inline math, `` `...` `` code, ``**...**`` bold."""
         self._parts.append(f"<p>{_markup(text)}</p>")
@@ -182,6 +202,23 @@ class Report:
         lines.append("</table>")
         self._parts.append("\n".join(lines))
 
+    def verdict(self, title: str, header: Sequence[object], rows: Iterable[Sequence[object]],
+                kinds: Sequence[str], notes: Sequence[str] = ()) -> None:
+        """A framed box of conclusions, meant to come first on the page: a table whose first
+        column holds each row's kind (``'agree'`` green, ``'disagree'`` red, in capitals),
+        then notes (markup as in :meth:`text`)."""
+        lines = ['<div class="verdict">', f"<h2>{_markup(title)}</h2>", "<table>",
+                 "<tr>" + "".join(f"<th>{_markup(h)}</th>" for h in header) + "</tr>"]
+        for kind, row in zip(kinds, rows, strict=True):
+            first, *rest = row
+            lines.append(f'<tr class="{html.escape(kind)}"><td>{_cell(first)}</td>'
+                         f'<td class="kind">{html.escape(kind.upper())}</td>'
+                         + "".join(f"<td>{_cell(v)}</td>" for v in rest) + "</tr>")
+        lines.append("</table>")
+        lines += [f"<p>{_markup(n)}</p>" for n in notes]
+        lines.append("</div>")
+        self._parts.append("\n".join(lines))
+
     def items(self, mapping: Mapping[str, object], caption: str = "") -> None:
         """A two-column table of ``name: value`` (nested mappings are written inline)."""
 
@@ -204,28 +241,33 @@ class Report:
         self._parts.append(f'<figure><img src="{src}" alt="{html.escape(alt or caption)}">{cap}</figure>')
 
     # -- the sections every study has ------------------------------------------------
-    def closure(self, meta: Mapping[str, object]) -> None:
+    def closure(self, meta: Mapping[str, object], title: str = "Closure") -> None:
         """The closure of a solution (``Solution.meta``): its name and settings, the
         exactness of each equation, the solver, and the closure's error estimate when the
-        metadata carries one (``meta["error"]``)."""
+        metadata carries one (``meta["error"]``, or ``meta["error_estimate"]``: how it was
+        estimated)."""
         closure = dict(meta.get("closure", {}))
-        self.section("Closure")
+        self.section(title)
         self.items(closure, caption="closure")
         eqs = meta.get("equations", {})
         if eqs:
             rows = [
                 (f"`{k}`", v.get("rhs_closure"), v.get("degree"), v.get("rule"), v.get("value_exact")) for k, v in eqs.items()
             ]
-            self.table(
-                ["equation", "closed as", "integrand degree", "rule", "propagated value exact"],
-                rows,
-                caption="How each moment equation was closed (`exact`: the integrand needs only the tracked "
-                "moments; the last column also asks that everything it reads is exact)",
-            )
+            exact = sum(bool(v.get("value_exact")) for v in eqs.values())
+            with self.details(f"How each of the {len(eqs)} moment equations was closed ({exact} propagated exactly)"):
+                self.table(
+                    ["equation", "closed as", "integrand degree", "rule", "propagated value exact"],
+                    rows,
+                    caption="`exact`: the integrand needs only the tracked moments; the last column also asks "
+                    "that everything it reads is exact",
+                )
         if "error" in meta:
             self.section("Error estimate of the closure")
             err = meta["error"]
             self.items(err if isinstance(err, Mapping) else {"error": err})
+        elif isinstance(meta.get("error_estimate"), Mapping):
+            self.items(meta["error_estimate"], caption="the closure's estimate of its own error")
         if "solver" in meta:
             self.items(meta["solver"], caption="moment ODE solver")
 
@@ -304,7 +346,7 @@ def validation_table(rep: Report, report, times: Sequence[float]) -> None:
         caption=f"$z = (\\text{{moment ODE}} - \\text{{Monte Carlo}}) / \\text{{s.e.}}$; agreement level "
         f"$|z| \\le {report.level:g}$. Verdict: **{report.verdict}** (worst $|z| = {report.worst:.2f}$, "
         f"`{report.worst_name}` at $t = {report.worst_time:g}$; {report.n_tests} comparisons, "
-        f"Bonferroni $p = {report.p_worst:.2g}$)",
+        f"Bonferroni $p = {tex_number(report.p_worst)}$)",
         bad=bad,
     )
 
@@ -321,8 +363,77 @@ TWO_BODY_MODEL = (
 )
 
 
+def tex_number(x: float, digits: int = 2) -> str:
+    r"""``x`` for math mode: ``1.2 \times 10^{-31}`` rather than ``1.2e-31`` (which KaTeX sets as
+    a product and a subtraction); plain below 10^4 and above 10^-3.
+
+    >>> tex_number(1.23e-31), tex_number(0.5), tex_number(1.0), tex_number(float("nan"))
+    ('1.2 \\times 10^{-31}', '0.5', '1', '\\text{NaN}')
+    """
+    if not np.isfinite(x):
+        return r"\text{NaN}" if np.isnan(x) else (r"\infty" if x > 0 else r"-\infty")
+    text = f"{x:.{digits}g}"
+    if "e" not in text:
+        return text
+    mant, exp = text.split("e")
+    exp = str(int(exp))
+    return (f"10^{{{exp}}}" if mant in ("1", "1.0") else f"{mant} \\times 10^{{{exp}}}")
+
+
 def _z(a: float, b: float, se: float) -> str:
     return f"{(a - b) / se:+.2f}" if se > 0 else "—"
+
+
+def _short(value) -> str:
+    if isinstance(value, Mapping):
+        return ", ".join(f"{k} {_short(v)}" for k, v in value.items())
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    return str(value)[:80]
+
+
+def _estimate_cell(est: Mapping) -> str:
+    """A closure's own error estimate (``casmom.studies.rigid_body.estimate_info``) in one cell:
+    the worst relative variance error, how and where, and a sampled cross-check if present."""
+    worst = est.get("worst_relative_variance")
+    if worst is None:
+        return "none" + (f" ({est['note']})" if est.get("note") else "")
+    how = []
+    if est.get("refinement"):
+        how.append(f"{est.get('estimator') or 'refinement'} against `{est['refinement']}`")
+    if est.get("where"):
+        how.append(f"in {est['where']}")
+    if est.get("sampled"):
+        how.append("sampled cross-check: " + _short(est["sampled"]))
+    return f"**{100 * worst:.1f} %**" + (f" ({'; '.join(how)})" if how else "")
+
+
+def _rigid_body_verdict(rep: Report, result) -> None:
+    """The box the rigid-body report opens with: per closure, agree or disagree with the Monte
+    Carlo, the worst ``|z|``, the worst variance error and the closure's own estimate."""
+    verdicts = getattr(result, "verdicts", ())
+    if not verdicts:
+        return
+    mc, val = result.monte_carlo, result.report
+    rows = []
+    for v in verdicts:
+        w = v["worst_error"]
+        worst = "—" if w is None else (f"**{100 * w['error']:.1f} %** ({w['of']} at $t = {w['t']:g}$; "
+                                       f"the Monte Carlo's s.e. there {100 * w['mc_rel_se']:.1f} %)")
+        rows.append((f"`{v['closure']}`", f"{v['worst_z']:.2f} (`{v['worst_z_of']}` at $t = {v['worst_z_t']:g}$)",
+                     worst, _estimate_cell(v["estimate"])))
+    times = ", ".join(f"{r['t']:g}" for r in result.accuracy[0]["at"]) if result.accuracy else ""
+    rep.verdict(
+        f"Verdict: each closure against {mc.samples} Monte Carlo paths",
+        ["closure", "verdict", "worst $|z|$", "worst variance error against the Monte Carlo",
+         "estimated error (the closure's own, without Monte Carlo)"],
+        rows, [v["verdict"] for v in verdicts],
+        notes=[f"**agree**: every moment within $|z| \\le {val.level:g}$ of the Monte Carlo at every output time "
+               f"($z$ = difference / Monte Carlo standard error, {val.n_tests} comparisons per closure). "
+               f"Worst variance error: $|\\text{{closure}} - \\text{{MC}}| / \\text{{MC}}$ of the state and invariant "
+               f"variances at $t$ = {times} s. Estimated error: the closure's own estimate over the whole run "
+               "(`Solution.error.worst_relative_variance`), which needs no Monte Carlo."],
+    )
 
 
 def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: Mapping[str, str | Path]) -> None:
@@ -372,7 +483,8 @@ def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: M
         (
             "kinetic_energy",
             "Kinetic energy: $\\mathbb{E}[K]$ with its $\\pm 3\\sigma$ band and $\\operatorname{Var} K$, "
-            "moment ODE against Monte Carlo (the paper's figure 1)",
+            "moment ODE against Monte Carlo (the paper's figure 1). The band is the paper's, mean $\\pm$ 3 standard "
+            "deviations; it reaches below 0, where $K \\ge 0$ never goes, because $K$ is far from Gaussian",
         ),
         (
             "angular_velocity",
@@ -386,18 +498,18 @@ def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: M
         rep.section("The paper's closure and casmom's recommended one")
         rows = []
         for a in accuracy:
-            est = a["estimated_worst_relative_variance"]
-            est = "—" if est is None else f"{100 * est:.2f} % (against `{a['estimate_against']}`)"
             for r in a["at"]:
                 rows.append((f"`{a['closure']}`", f"{r['t']:g}",
                              f"{100 * r['worst_state_var_rel']:.2f} % ({r['worst_state']})",
                              f"{100 * r['mc_rel_se']:.2f} %",
                              f"{100 * r['worst_invariant_var_rel']:.2f} % ({r['worst_invariant']})",
-                             f"{r['worst_mean_sd']:.3f}", est))
-        rep.table(["closure", "$t$", "worst state variance error", "MC s.e. of it", "worst invariant variance error",
-                   "worst mean error (MC sd)", "estimated error (whole run)"], rows,
+                             f"{r['worst_mean_sd']:.3f}"))
+        estimates = "; ".join(f"`{a['closure']}` {_estimate_cell(a.get('estimate') or {})}" for a in accuracy)
+        rep.table(["closure", "$t$ [s]", "worst state variance error", "MC s.e. of it",
+                   "worst invariant variance error", "worst mean error (MC sd)"], rows,
                   caption="relative variance errors $|\\text{closure} - \\text{MC}| / \\text{MC}$ against the same "
-                  "Monte Carlo; the estimated error is the closure's own (`Solution.error`), without Monte Carlo")
+                  f"Monte Carlo. Each closure's own estimate of its error over the whole run, without Monte Carlo: "
+                  f"{estimates}")
         if "variances" in figures:
             rep.figure(figures["variances"], "State variances over time: each closure against the Monte Carlo "
                        "(grey: $\\pm 2$ s.e.)")
@@ -406,21 +518,37 @@ def _rigid_body_sections(rep: Report, result, times: Sequence[float], figures: M
     if getattr(result, "recommended_report", None) is not None:
         rep.text(f"The recommended closure `{accuracy[-1]['closure']}` against the same Monte Carlo:")
         validation_table(rep, result.recommended_report, times)
-    rep.closure(meta)
+    rep.closure(meta, title=f"Closure `{_closure_spec(meta)}`")
+    if getattr(result, "recommended", None) is not None:
+        rep.closure(result.recommended.meta, title=f"Closure `{_closure_spec(result.recommended.meta)}` (recommended)")
     rep.monte_carlo(mc.meta, mc.samples)
     timings = {k2: f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s" for k2, v in result.timings.items()}
     if timings:
         rep.items(timings, caption="wall-clock time")
 
 
+def closure_name(desc: Mapping) -> str:
+    """``'cumulant:6'``, ``'gaussian'``: the closure of ``Solution.meta["closure"]`` as a spec."""
+    if desc.get("spec"):
+        return str(desc["spec"])
+    name = desc.get("name", "?")
+    return f"cumulant:{desc['order']}" if name == "cumulant" and "order" in desc else name
+
+
+def _closure_spec(meta: Mapping) -> str:
+    return closure_name(meta.get("closure", {}))
+
+
 def rigid_body_report(result, path: str | Path, *, times: Sequence[float], figures: Mapping[str, str | Path]) -> Path:
-    """``report.html`` of ``casmom study rigid-body`` from its :class:`StudyResult`."""
+    """``report.html`` of ``casmom study rigid-body`` from its :class:`StudyResult`: the verdict
+    per closure first, then the model, the results, the agreement tables and the settings."""
     sol, mc = result.solution, result.monte_carlo
     rep = Report(
         "Rigid-body study (Joshi & Subbarao's case)",
-        f"closure `{sol.meta['closure']['name']}` against {mc.samples} Monte Carlo paths "
+        f"closure `{_closure_spec(sol.meta)}` against {mc.samples} Monte Carlo paths "
         f"(scheme `{mc.meta.get('scheme')}`, seed {mc.meta.get('seed')})",
     )
+    _rigid_body_verdict(rep, result)
     _rigid_body_sections(rep, result, times, figures)
     rep.versions(sol.meta.get("versions"))
     return rep.write(path)
@@ -613,6 +741,7 @@ def paper_report(
         "Joshi & Subbarao, *Uncertainty quantification and analysis of dynamical systems with invariants*, "
         "AAS 19-368, recomputed",
     )
+    _rigid_body_verdict(rep, rigid)
     rep.section("Headline numbers")
     ek, vk = r["E[K]"], r["Var K"]
     eh, eh2 = t["E[h]"], t["E[h^2]"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,14 +19,15 @@ import numpy as np
 from ..models import get_case
 from ..moments import make_system
 from ..montecarlo.sampler import monte_carlo
-from ..plot import plot_invariant, plot_states
+from ..plot import plot_invariant, plot_states, state_units, time_label
 from ..progress import Progress
 from ..propagate import propagate
 from ..solution import jsonable
 from ..validate import validate
-from .report import rigid_body_report
+from .report import closure_name, rigid_body_report
 
-__all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy"]
+__all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy",
+           "estimate_info", "closure_verdicts", "verdict_lines"]
 
 #: Times (s) at which the agreement table is printed.
 TABLE_TIMES = (10.0, 25.0, 50.0, 75.0, 100.0)
@@ -49,6 +51,8 @@ class StudyResult:
     recommended_report: object = None
     #: Per closure (the study's, then the recommended): :func:`closure_accuracy` at the table times.
     accuracy: tuple = ()
+    #: Per closure, in the same order: :func:`closure_verdicts` (what the report shows first).
+    verdicts: tuple = ()
 
 
 def closure_accuracy(sol, mc, times) -> dict:
@@ -71,37 +75,97 @@ def closure_accuracy(sol, mc, times) -> dict:
             "worst_state_var_rel": float(rel[i]), "worst_state": sol.state_names[i],
             "mc_rel_se": float(vse[i] / vm[i]),
             "worst_invariant_var_rel": inv.get(u, float("nan")), "worst_invariant": u,
+            "invariant_mc_rel_se": (float(mc.invariants[u].var_se[k] / mc.invariants[u].var[k]) if u is not None
+                                    else float("nan")),
             "worst_mean_sd": float(np.max(np.abs(sol.mean[k] - mc.mean[k]) / np.sqrt(vm))),
         })
-    err = sol.error
+    est = estimate_info(sol)
     return {
         "closure": closure_name(sol.meta.get("closure", {})),
-        "estimated_worst_relative_variance": None if err is None else float(err.worst_relative_variance),
-        "estimate_against": None if err is None else err.refinement,
+        "estimated_worst_relative_variance": est["worst_relative_variance"],
+        "estimate_against": est["refinement"],
+        "estimate": est,
         "at": rows,
     }
 
 
-def closure_name(desc) -> str:
-    """``'cumulant:6'``, ``'gaussian'``: the closure as a spec."""
-    name = desc.get("name", "?")
-    return f"cumulant:{desc['order']}" if name == "cumulant" and "order" in desc else name
+def estimate_info(sol) -> dict:
+    """The closure's own error estimate of ``sol``, as the study shows it: the worst relative
+    variance error (``sol.error.worst_relative_variance``), how it was estimated, where it is
+    reached and any warning (``sol.meta["error_estimate"]``), and the fields of a sampled
+    cross-check when the estimate carries one (any key naming a sample, a cross-check or a
+    Monte Carlo).  Read defensively: a field the solve did not write is ``None``."""
+    meta = sol.meta.get("error_estimate")
+    meta = dict(meta) if isinstance(meta, Mapping) else {}
+    err = getattr(sol, "error", None)
+    worst = err.worst_relative_variance if err is not None else meta.get("worst_relative_variance")
+    return {
+        "worst_relative_variance": None if worst is None else float(worst),
+        "estimator": meta.get("estimator", getattr(err, "estimator", None)),
+        "refinement": meta.get("refinement", getattr(err, "refinement", None)),
+        "where": meta.get("where"),
+        "warning": meta.get("warning"),
+        "note": meta.get("note"),
+        "sampled": {k: v for k, v in meta.items() if any(w in k.lower() for w in ("sampl", "cross", "monte"))},
+    }
+
+
+def closure_verdicts(reports, accuracy) -> list[dict]:
+    """Per closure (``reports[i]`` its :class:`casmom.validate.ValidationReport`,
+    ``accuracy[i]`` its :func:`closure_accuracy`): the verdict against the Monte Carlo, the
+    worst ``|z|`` and where, the worst relative variance error at the table times (state or
+    invariant, with the Monte Carlo's relative standard error there) and the closure's own
+    estimated error.  What the report's verdict box and the study's last lines show."""
+    out = []
+    for rep, acc in zip(reports, accuracy, strict=True):
+        worst = None
+        for r in acc["at"]:
+            for err, name, se in ((r["worst_state_var_rel"], f"Var {r['worst_state']}", r["mc_rel_se"]),
+                                  (r["worst_invariant_var_rel"], f"Var {r['worst_invariant']}",
+                                   r.get("invariant_mc_rel_se", float("nan")))):
+                if np.isfinite(err) and (worst is None or err > worst["error"]):
+                    worst = {"error": float(err), "of": name, "t": r["t"], "mc_rel_se": float(se)}
+        out.append({"closure": acc["closure"], "verdict": rep.verdict, "level": rep.level, "worst_z": rep.worst,
+                    "worst_z_of": rep.worst_name, "worst_z_t": rep.worst_time, "worst_error": worst,
+                    "estimate": acc.get("estimate") or {"worst_relative_variance":
+                                                        acc["estimated_worst_relative_variance"],
+                                                        "refinement": acc["estimate_against"]}})
+    return out
+
+
+def verdict_lines(verdicts, samples: int) -> str:
+    """:func:`closure_verdicts` as the plain-text lines the study prints last."""
+    lines = [f"verdict per closure, against the same {samples}-path Monte Carlo:"]
+    for v in verdicts:
+        w, e = v["worst_error"], v["estimate"]
+        worst = "—" if w is None else (f"{100 * w['error']:.1f} % ({w['of']} at t = {w['t']:g}; MC s.e. "
+                                       f"{100 * w['mc_rel_se']:.1f} %)")
+        est = e.get("worst_relative_variance")
+        est = "none" if est is None else f"{100 * est:.1f} % (against {e.get('refinement')})"
+        lines.append(f"  {v['closure']:<12} {v['verdict'].upper():<8}  worst |z| {v['worst_z']:.2f} "
+                     f"({v['worst_z_of']} at t = {v['worst_z_t']:g});  worst variance error {worst};  "
+                     f"estimated error {est}")
+    return "\n".join(lines)
 
 
 def accuracy_table(accuracy, t_final=None) -> str:
-    """The accuracy rows as a markdown table (one row per closure and time)."""
+    """The accuracy rows as a markdown table (one row per closure and time), then each
+    closure's own estimate of its error over the whole run, once."""
     lines = ["| closure | t | worst state variance error | MC s.e. of it | worst invariant variance error | "
-             "worst mean error (MC sd) | estimated error (whole run) |", "|---|---|---|---|---|---|---|"]
+             "worst mean error (MC sd) |", "|---|---|---|---|---|---|"]
     for a in accuracy:
-        est = a["estimated_worst_relative_variance"]
-        est = "—" if est is None else f"{100 * est:.2f} % (vs {a['estimate_against']})"
         for r in a["at"]:
             lines.append(
                 f"| `{a['closure']}` | {r['t']:g} | {100 * r['worst_state_var_rel']:.2f} % ({r['worst_state']}) | "
                 f"{100 * r['mc_rel_se']:.2f} % | {100 * r['worst_invariant_var_rel']:.2f} % ({r['worst_invariant']}) | "
-                f"{r['worst_mean_sd']:.3f} | {est} |"
+                f"{r['worst_mean_sd']:.3f} |"
             )
-    return "\n".join(lines)
+    est = []
+    for a in accuracy:
+        e = a["estimated_worst_relative_variance"]
+        est.append(f"`{a['closure']}` "
+                   + ("none" if e is None else f"{100 * e:.2f} % (against {a['estimate_against']})"))
+    return "\n".join(lines) + "\n\nEstimated error over the whole run (each closure's own): " + "; ".join(est)
 
 
 def rigid_body_study(
@@ -147,9 +211,10 @@ def rigid_body_study(
         table = report.format(times=times)
         accuracy = tuple(closure_accuracy(s_, mc, times) for s_ in (sol, rec) if s_ is not None)
         acc_table = accuracy_table(accuracy)
+        verdicts = tuple(closure_verdicts([r for r in (report, rec_report) if r is not None], accuracy))
+        result = StudyResult(sol, mc, report, {}, timings, rec, rec_report, accuracy, verdicts)
         bar.describe("figures and report")
-        files = _write(out, sol, mc, report, rec, rec_report, timings, accuracy, times, table, acc_table,
-                       samples, seed, closure, recommended)
+        files = _write(out, result, times, table, acc_table, samples, seed, closure, recommended)
         bar.update(int(out is not None))
     if echo:
         print(f"rigid-body study: closure {closure}, {samples} Monte Carlo paths (seed {seed})")
@@ -163,7 +228,9 @@ def rigid_body_study(
         print(acc_table)
         for v in files.values():
             print(f"wrote {v}")
-    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings, rec, rec_report, accuracy)
+        print(verdict_lines(verdicts, samples))
+    return StudyResult(sol, mc, report, {k: str(v) for k, v in files.items()}, timings, rec, rec_report, accuracy,
+                       verdicts)
 
 
 def _solve_and_sample(sde, case, t, closure, recommended, samples, seed, mc_dt, bar, progress):
@@ -201,9 +268,11 @@ def _solve_and_sample(sde, case, t, closure, recommended, samples, seed, mc_dt, 
     return sol, mc, report, rec, rec_report, timings
 
 
-def _write(out, sol, mc, report, rec, rec_report, timings, accuracy, times, table, acc_table, samples, seed,
-           closure, recommended) -> dict:
+def _write(out, result: StudyResult, times, table, acc_table, samples, seed, closure, recommended) -> dict:
     """The study's files in ``out`` (none when ``out`` is None), by name."""
+    sol, mc, report, rec, rec_report = (result.solution, result.monte_carlo, result.report, result.recommended,
+                                        result.recommended_report)
+    timings, accuracy = result.timings, result.accuracy
     files = {}
     if out is not None:
         outdir = Path(out)
@@ -225,12 +294,11 @@ def _write(out, sol, mc, report, rec, rec_report, timings, accuracy, times, tabl
             json.dumps(jsonable({"timings": timings, "samples": samples, "seed": seed, "closure": closure,
                                  "recommended": None if rec is None else recommended,
                                  "report": report.to_dict(), "accuracy": list(accuracy),
+                                 "verdicts": list(result.verdicts),
                                  **({"recommended_report": rec_report.to_dict()} if rec_report is not None else {})}),
                        indent=1, default=str)
         )
-        files["report"] = rigid_body_report(StudyResult(sol, mc, report, {}, timings, rec, rec_report, accuracy),
-                                            outdir / "report.html",
-                                            times=times, figures=files)
+        files["report"] = rigid_body_report(result, outdir / "report.html", times=times, figures=files)
     return files
 
 
@@ -265,10 +333,15 @@ def _figure_energy(sol, mc, path: Path) -> Path:
 
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    plot_invariant(sol, "K", ax=axes[0], mc=mc, which="mean")
+    arts = plot_invariant(sol, "K", ax=axes[0], mc=mc, which="mean")
     plot_invariant(sol, "K", ax=axes[1], mc=mc, which="var")
+    # The paper's figure: mean +- 3 sd. Short labels in two columns at the top left, where the
+    # band (which widens with t) leaves room; the caption says what a band below 0 means.
+    short = ["E[K], moment ODE", "± 3σ, moment ODE", f"Monte Carlo ({mc.samples} paths)", "MC ± 3 s.e.",
+             "± 3σ, MC sample"]
+    axes[0].legend(arts[:5], short, fontsize=7, ncol=2, loc="upper left", framealpha=0.9)
     axes[0].set_title("Kinetic energy: mean ± 3σ and variance (moment ODE vs Monte Carlo)")
-    axes[1].set_xlabel("t [s]")
+    axes[1].set_xlabel(time_label(sol))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -283,6 +356,7 @@ def _figure_variances(sols, mc, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     n = mc.cov.shape[1]
+    units = state_units(sols[0])
     fig, axes = plt.subplots(n, 1, figsize=(7, 2.3 * n), sharex=True, squeeze=False)
     styles = ("-", "--", ":")
     for i, ax in enumerate(axes[:, 0]):
@@ -293,10 +367,11 @@ def _figure_variances(sols, mc, path: Path) -> Path:
             est = s_.error.worst_relative_variance if s_.error is not None else float("nan")
             ax.plot(s_.t, s_.cov[:, i, i], ls, lw=1.4,
                     label=f"{closure_name(s_.meta['closure'])} (estimated error {100 * est:.2g} %)")
-        ax.set_ylabel(f"Var {mc.state_names[i]}")
+        unit = units[i]
+        ax.set_ylabel(f"Var {mc.state_names[i]}" + (f" [({unit})²]" if unit else ""))
     axes[0, 0].set_title("State variances: closures against Monte Carlo")
     axes[0, 0].legend(fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 0].set_xlabel(time_label(sols[0]))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
