@@ -22,10 +22,11 @@ No module-level state: a backend is an object the caller creates (and closes).
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from typing import Any
 
 __all__ = ["Backend", "LocalBackend", "DaskBackend", "resolve_backend"]
@@ -126,9 +127,6 @@ class LocalBackend(Backend):
             return
         if self.processes:
             if self._pool is None:
-                import multiprocessing
-                from concurrent.futures import ProcessPoolExecutor
-
                 self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
             yield from _bounded(self._pool, fn, specs, shared, self.workers)
             return

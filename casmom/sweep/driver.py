@@ -21,6 +21,7 @@ length) run together along one more dimension named ``'zip'``, last.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import time
@@ -29,6 +30,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from ..checks import check_memory, check_time_grid
@@ -364,8 +366,6 @@ def _check_memory(est: dict, in_flight: int, npoints: int, memory_limit) -> None
 
 def _check_netcdf_writer(path: Path) -> None:
     """Fail before any work, not after it, when the .nc result could not be written."""
-    import importlib.util
-
     if importlib.util.find_spec("xarray") is None:
         raise ImportError(f"writing {path} needs xarray: `pip install casmom[xarray]`, or use a .npz file name")
     if importlib.util.find_spec("netCDF4") is None and importlib.util.find_spec("h5netcdf") is None:
@@ -373,8 +373,6 @@ def _check_netcdf_writer(path: Path) -> None:
 
 
 def _blobs(system: MomentSystem) -> dict[str, str]:
-    import casadi as ca
-
     sde = system.sde
     noise = ca.Function("noise", [sde.time, sde.param_vector], [sde.noise_cov])
     return {
