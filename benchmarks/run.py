@@ -689,7 +689,8 @@ def markdown(summary: dict) -> str:
     sources = dict.fromkeys(r["source"] for r in rows if r["status"] == "ok")
     out += ["", "Sources: " + ", ".join(f"`{s}`" for s in sources) + "."]
     if any("aim" in r for r in rows if r["status"] == "ok"):
-        out += ["", "The aims of issue 14, from the same run:", "", aims_markdown(rows)]
+        out += ["", "The speed aims (the targets set for casmom's defaults), from the same run:", "",
+                aims_markdown(rows)]
     return "\n".join(out)
 
 

@@ -8,7 +8,7 @@ refuses on ``file://``); a report is opened from disk as a user would.
 
 As a script, it screenshots pages of a folder::
 
-    python tests/chromium.py SITE_DIR theory/ docs/figures/theory.png [PATH OUT.png ...]
+    python tests/chromium.py SITE_DIR theory/ /tmp/theory.png [PATH OUT.png ...]
 """
 
 from __future__ import annotations
