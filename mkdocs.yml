@@ -58,6 +58,7 @@ nav:
   - casmom and the peers: peers.md
   - Conventions: conventions.md
   - Benchmarks: benchmarks.md
+  - This site, for its maintainers: maintainers.md
 
 # docs/figures/closure_convergence.md is a data table that examples/closure_convergence.py
 # writes beside its figure; it is linked from no page and not part of the site.
@@ -70,6 +71,10 @@ exclude_docs: |
 # into the site by the hook below): the site renders its equations with no network.
 hooks:
   - docs/hooks/katex.py
+  # the landing page's figure, written by the page's own example when the site is built
+  - docs/hooks/landing.py
+  # wide tables: no right-hand table of contents on their pages, smaller type
+  - docs/hooks/tables.py
 
 extra_javascript:
   - assets/katex/katex.min.js
@@ -77,6 +82,7 @@ extra_javascript:
 
 extra_css:
   - assets/katex/katex.min.css
+  - stylesheets/extra.css
 
 validation:
   nav:
