@@ -4,7 +4,10 @@ Chromium driven by Selenium, tests/chromium.py): what a reader sees, not what th
 Checked on every page: no console error (KaTeX logs one for a formula it cannot parse), every
 equation typeset (no raw ``$`` / ``\\(`` / ``\\[`` left in the visible text, no KaTeX error
 box), every image loaded (``naturalWidth > 0``); on the site, the search box finds the
-``propagate`` API page; the report loads nothing from anywhere (it is one file).
+``propagate`` API page, no table on any page is wider than its column at 1280 px (none
+scrolls sideways) and no code in a table cell breaks over two lines, and the landing and
+getting-started pages' code fits its column; the report loads nothing from anywhere (it is
+one file) and opens with its verdict.
 
 Without Chromium the test skips, with the reason; under ``CI=true`` it fails instead, since
 ``.ci/run`` installs Chromium there.
@@ -28,6 +31,10 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 SITE_PAGES = [
     "",
     "getting_started/",
+    "maintainers/",
+    "mixture/",
+    "coordinates/",
+    "benchmarks/",
     "theory/",
     "cumulant/",
     "choosing_a_closure/",
@@ -113,7 +120,7 @@ def site(tmp_path_factory):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     with chromium.serve(out) as base:
-        yield base
+        yield base, out
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +153,7 @@ def _check_page(state: dict, where: str) -> None:
 
 @pytest.mark.parametrize("page", SITE_PAGES)
 def test_site_page_renders(driver, site, page):
+    site, _ = site
     state = _open(driver, site + page)
     _check_page(state, page or "index")
     outside = [r for r in state["resources"] if not r.startswith((site, "data:"))]
@@ -153,8 +161,50 @@ def test_site_page_renders(driver, site, page):
     if page in ("theory/", "cumulant/", "two_body/", "errata/", "montecarlo/", "reactions/", "api/closures/",
                 "api/moments/", "api/algebra/", "api/sde/", "api/invariants/", "api/models/", "api/reactions/"):
         assert state["typeset"] >= 10, f"{page}: only {state['typeset']} equations typeset"
-    if page in ("getting_started/", "rigid_body/", "two_body/", "cumulant/"):
+    if page in ("", "getting_started/", "rigid_body/", "two_body/", "cumulant/", "mixture/"):
         assert state["images"], f"{page}: its figures are missing"
+
+
+#: tables wider than their column (the scrolling wrapper Material puts round them, or the
+#: content column), code in a table cell on more than one line, code blocks that scroll
+_LAYOUT_JS = r"""
+const content = document.querySelector('.md-content__inner').getBoundingClientRect();
+const out = {tables: [], cells: [], code: []};
+document.querySelectorAll('.md-content table').forEach((t, i) => {
+  const wrap = t.closest('.md-typeset__scrollwrap') || t.parentElement;
+  if (wrap.scrollWidth > wrap.clientWidth + 1 || t.getBoundingClientRect().right > content.right + 1)
+    out.tables.push(`table ${i + 1} (${wrap.scrollWidth} px in ${wrap.clientWidth}): ` + t.innerText.slice(0, 50));
+  t.querySelectorAll('code').forEach(c => {
+    if (c.getClientRects().length > 1) out.cells.push(`table ${i + 1}: ${c.innerText}`);
+  });
+});
+document.querySelectorAll('.md-content pre > code').forEach((c, i) => {
+  if (c.scrollWidth > c.clientWidth + 1) out.code.push(c.innerText.split('\n').reduce((a, b) => b.length > a.length ? b : a));
+});
+return out;
+"""
+
+
+def _site_pages(site_dir: Path) -> list[str]:
+    return sorted("" if p.parent == site_dir else p.parent.relative_to(site_dir).as_posix() + "/"
+                  for p in site_dir.rglob("index.html") if "assets" not in p.parts)
+
+
+def test_tables_and_code_fit_at_1280px(driver, site):
+    assert driver.get_window_size()["width"] == 1280
+    base, folder = site
+    pages = _site_pages(folder)
+    assert "benchmarks/" in pages and "mixture/" in pages and len(pages) > 40
+    problems = []
+    for page in pages:
+        driver.get(base + page)
+        chromium.wait_ready(driver)
+        state = driver.execute_script(_LAYOUT_JS)
+        problems += [f"{page or 'index'}: {t} is clipped" for t in state["tables"]]
+        problems += [f"{page or 'index'}: code broken over two lines in {c}" for c in state["cells"]]
+        if page in ("", "getting_started/"):
+            problems += [f"{page or 'index'}: a code line runs past the column: {c!r}" for c in state["code"]]
+    assert not problems, "\n".join(problems)
 
 
 def test_site_search_finds_propagate(driver, site):
@@ -162,6 +212,7 @@ def test_site_search_finds_propagate(driver, site):
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
+    site, _ = site
     driver.get(site)
     chromium.wait_ready(driver)
     box = WebDriverWait(driver, 10).until(ec.element_to_be_clickable((By.CSS_SELECTOR, "input.md-search__input")))
@@ -188,3 +239,10 @@ def test_report_is_self_contained_and_renders(driver, report):
     for heading in ("Model", "Closure", "Monte Carlo", "Versions", "Agreement with the Monte Carlo",
                     "The paper's closure and casmom's recommended one"):
         assert heading in text, heading
+    # the verdict first: its box above every section, one row per closure, fully on screen
+    box = driver.find_element("css selector", "div.verdict")
+    model = driver.find_element("xpath", "//h2[normalize-space()='Model']")
+    assert box.location["y"] < model.location["y"]
+    rows = box.find_elements("css selector", "tr.agree, tr.disagree")
+    assert [r.find_element("css selector", "code").text for r in rows] == ["gaussian", "cumulant:6"]
+    assert box.location["y"] + box.size["height"] < 900, "the verdict box does not fit the first screen"
