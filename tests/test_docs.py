@@ -1,17 +1,27 @@
-"""The documentation cannot rot: every ``python`` block of docs/*.md and README.md runs, and
-the site builds in MkDocs' strict mode (when MkDocs is installed: the ``docs`` extra).
+"""The documentation cannot rot: every ``python`` block of docs/*.md and README.md runs, what
+it prints is what the page shows under it, and the site builds in MkDocs' strict mode (when
+MkDocs is installed: the ``docs`` extra).
 
 A block is exempt only when its first line says why, as ``# not run: <reason>``.
 Blocks of one file run in order in one fresh namespace (a page's later blocks may use its
 earlier ones), in a temporary working directory, with matplotlib's Agg backend.
+
+Expected output.  A block that prints is followed by its output, in a fence whose info string
+is ``text title="Output"`` (the site shows it under the code, captioned "Output"), and the
+printed text must match it (:func:`output_mismatch`): words and integers exactly, decimals to
+two units of their last printed digit (a rounding flip, not a changed result), runs of spaces
+as one, and ``...`` standing for any text (a timing, lines left out).
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -24,6 +34,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted(ROOT.glob("docs/*.md")) + [ROOT / "README.md"]
 NOT_RUN = re.compile(r"^\s*#\s*not run:\s*(?P<reason>\S.*)$")
 FENCE_OPEN = re.compile(r"^(?P<indent> {0,3})(?P<fence>`{3,}|~{3,})\s*(?P<info>[^`]*)$")
+OUTPUT_INFO = re.compile(r'^text\s+title="Output"\s*$')
+
+#: pages whose printing blocks need not show their output yet, and why (their blocks still
+#: run, and an output they do show is still compared)
+OUTPUT_NOT_REQUIRED: dict[str, str] = {
+    "reactions.md": "being rewritten against the exact finite-state projection of the master equation",
+    "error_estimate.md": "its owner adds the sampled cross-check to the estimate; its output changes then",
+}
 
 #: page -> why its blocks are known not to run yet; the test is a strict xfail, so it fails
 #: (and the entry must go) as soon as the page's blocks all run.
@@ -34,6 +52,26 @@ def python_blocks(path: Path) -> list[tuple[int, str]]:
     """``(line of the first code line, code)`` of every fenced block whose info string is
     ``python`` (or ``py``), in order. Fences follow CommonMark: up to 3 spaces of indent, 3+
     backticks or tildes, closed by a fence of the same character at least as long."""
+    return [(line, code) for line, info, code in fenced_blocks(path) if (info.split() or [""])[0].lower() in
+            ("python", "py")]
+
+
+def output_blocks(path: Path) -> dict[int, tuple[int, str]]:
+    """For each fenced block directly followed (blank lines aside) by an ``Output`` block: its
+    first code line -> ``(first line of the output, expected output)``."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    blocks = fenced_blocks(path)
+    out = {}
+    for (line, _, code), (nline, ninfo, ncode) in zip(blocks, blocks[1:], strict=False):
+        end = line + len(code.splitlines())  # the closing fence of the first block (1-based)
+        between = lines[end : nline - 2]
+        if OUTPUT_INFO.match(ninfo.strip()) and not any(ln.strip() for ln in between):
+            out[line] = (nline, ncode)
+    return out
+
+
+def fenced_blocks(path: Path) -> list[tuple[int, str, str]]:
+    """``(line of the first code line, info string, code)`` of every fenced block, in order."""
     lines = path.read_text(encoding="utf-8").splitlines()
     blocks, i = [], 0
     while i < len(lines):
@@ -41,19 +79,68 @@ def python_blocks(path: Path) -> list[tuple[int, str]]:
         if not m:
             i += 1
             continue
-        fence, lang = m["fence"], (m["info"].split() or [""])[0].lower()
+        fence = m["fence"]
         close = re.compile(rf"^ {{0,3}}{re.escape(fence[0])}{{{len(fence)},}}\s*$")
         j = i + 1
         while j < len(lines) and not close.match(lines[j]):
             j += 1
         if j == len(lines):
             raise ValueError(f"{path.name}:{i + 1}: code fence {fence!r} is never closed")
-        if lang in ("python", "py"):
-            indent = len(m["indent"])
-            body = [ln[indent:] if ln[:indent].strip() == "" else ln for ln in lines[i + 1 : j]]
-            blocks.append((i + 2, "\n".join(body)))
+        indent = len(m["indent"])
+        body = [ln[indent:] if ln[:indent].strip() == "" else ln for ln in lines[i + 1 : j]]
+        blocks.append((i + 2, m["info"].strip(), "\n".join(body)))
         i = j + 1
     return blocks
+
+
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+
+
+def output_mismatch(expected: str, actual: str) -> str | None:
+    """``None`` when ``actual`` (printed) matches ``expected`` (shown), else what differs.
+
+    Words and integers must be equal; a decimal number (a point or an exponent) may differ by
+    two units of its last shown digit; a run of spaces or tabs matches any other; ``...``
+    matches any text, across lines.  Blank lines at either end and trailing spaces are ignored.
+    """
+
+    def clean(text: str) -> str:
+        return "\n".join(ln.rstrip() for ln in text.strip("\n").splitlines()).strip("\n")
+
+    expected, actual = clean(expected), clean(actual)
+    pattern, numbers = [], []
+    for piece in re.split(r"(\.\.\.)", expected):
+        if piece == "...":
+            pattern.append(r"[\s\S]*?")
+            continue
+        pos = 0
+        for m in _NUMBER.finditer(piece):
+            pattern.append(_text_pattern(piece[pos : m.start()]))
+            pattern.append(f"({_NUMBER.pattern})")
+            numbers.append(m.group())
+            pos = m.end()
+        pattern.append(_text_pattern(piece[pos:]))
+    match = re.fullmatch("".join(pattern), actual)
+    if match is None:
+        return f"the printed text does not read as the page shows:\n--- shown\n{expected}\n--- printed\n{actual}"
+    for shown, got in zip(numbers, match.groups(), strict=True):
+        if not _close(shown, got):
+            return f"{got} printed where the page shows {shown}:\n--- printed\n{actual}"
+    return None
+
+
+def _text_pattern(text: str) -> str:
+    return "".join(r"[ \t]+" if part.isspace() and "\n" not in part else re.escape(part)
+                   for part in re.split(r"([ \t]+)", text) if part)
+
+
+def _close(shown: str, got: str) -> bool:
+    if not re.search(r"[.eE]", shown):  # an integer: a count, a seed, an index
+        return shown.lstrip("+") == got.lstrip("+")
+    mantissa, _, exponent = shown.lower().partition("e")
+    decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+    unit = 10.0 ** (int(exponent or 0) - decimals)
+    return abs(float(shown) - float(got)) <= 2 * unit + 1e-12 * abs(float(shown))
 
 
 def exemption(code: str) -> str | None:
@@ -78,6 +165,9 @@ def test_block_extraction_finds_every_python_fence(tmp_path):
     assert blocks[2][1] == "c = b"
     assert [exemption(code) for _, code in blocks] == [None, None, None, "needs a cluster"]
     # and on the real pages: as many blocks as opening ```python fences
+    assert output_blocks(page) == {}
+    page.write_text("```python\nprint(1)\n```\n\n```text title=\"Output\"\n1\n```\n```python\nx = 1\n```\n")
+    assert output_blocks(page) == {2: (6, "1")}
     for path in PAGES:
         text = path.read_text(encoding="utf-8")
         n = len(re.findall(r"^ {0,3}(?:`{3,}|~{3,})\s*(?:python|py)\s*$", text, flags=re.M))
@@ -97,7 +187,21 @@ def test_exemptions_are_rare_and_give_a_reason():
     assert len(exempt) <= max(1, total // 10), f"{len(exempt)} of {total} blocks exempt: {exempt}"
 
 
-def _run_page(path: Path, tmp_path: Path, monkeypatch) -> None:
+def test_output_comparison_can_fail():
+    """The comparison of printed text with the page (what the snippet tests stand on)."""
+    shown = "K.mean exact: True  0.0250\nworst 18.6 % (cov[w2,w2] at t = 99.9); 13000 comparisons\n..."
+    assert output_mismatch(shown, "K.mean exact:   True  0.0251\nworst 18.6 % (cov[w2,w2] at t = 99.9); "
+                                  "13000 comparisons\nwrote x\nwrote y\n") is None
+    assert "0.0253 printed where the page shows 0.0250" in output_mismatch(shown, shown.replace("0.0250", "0.0253"))
+    assert output_mismatch(shown, shown.replace("13000", "13001")) is not None  # integers exactly
+    assert output_mismatch(shown, shown.replace("True", "False")) is not None  # words exactly
+    assert output_mismatch(shown, shown.replace("w2,w2", "w2,w3")) is not None  # digits inside names too
+    assert output_mismatch("1.5e-31", "1.6e-31") is None and output_mismatch("1.5e-31", "1.9e-31") is not None
+    assert output_mismatch("a\n...\nz", "a\nb\nc\nz") is None and output_mismatch("a\nz", "a\nb\nz") is not None
+
+
+def _run_page(path: Path, tmp_path: Path, monkeypatch) -> list[tuple[int, str]]:
+    """Run the page's blocks; ``(line, what it printed)`` of each block that ran."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -105,15 +209,20 @@ def _run_page(path: Path, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("MPLBACKEND", "Agg")
     namespace: dict = {"__name__": "__main__"}
     blocks = python_blocks(path)
+    printed = []
     for line, code in blocks:
         if exemption(code) is not None:
             continue
         # pad so that tracebacks give the line number in the Markdown file
         compiled = compile("\n" * (line - 1) + code, str(path), "exec")
-        exec(compiled, namespace)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            exec(compiled, namespace)
+        printed.append((line, out.getvalue()))
     import matplotlib.pyplot as plt
 
     plt.close("all")
+    return printed
 
 
 @pytest.mark.parametrize("page", [p.name for p in PAGES if python_blocks(p)])
@@ -125,7 +234,48 @@ def test_snippets_run(page, tmp_path, monkeypatch):
         except Exception as exc:  # the known breakage: record it, fail if it ever goes away
             pytest.xfail(f"{KNOWN_BROKEN[page]} ({type(exc).__name__}: {exc})")
         pytest.fail(f"{page} runs now: remove it from KNOWN_BROKEN in tests/test_docs.py")
-    _run_page(path, tmp_path, monkeypatch)
+    printed = _run_page(path, tmp_path, monkeypatch)
+    shown = output_blocks(path)
+    problems = []
+    for line, text in printed:
+        if line in shown:
+            why = output_mismatch(shown[line][1], text)
+            if why:
+                problems.append(f"{page}:{shown[line][0]}: the output under the block at line {line}: {why}")
+        elif text.strip() and page not in OUTPUT_NOT_REQUIRED:
+            problems.append(f"{page}:{line}: the block prints but the page shows no output under it (add a "
+                            f'```text title="Output" block):\n{text}')
+    assert not problems, "\n\n".join(problems)
+
+
+def _command_outputs() -> list[tuple[str, int, str, str]]:
+    """``(page, line, command, shown output)`` of every ``bash`` block ending in a ``casmom``
+    command and followed by an ``Output`` block."""
+    found = []
+    for path in PAGES:
+        shown = output_blocks(path)
+        for line, info, code in fenced_blocks(path):
+            if info.split()[:1] == ["bash"] and line in shown:
+                command = code.split("&&")[-1].strip()
+                assert command.startswith("casmom "), f"{path.name}:{line}: an Output block under {command!r}"
+                found.append((path.name, line, command, shown[line][1]))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page, line, command, shown", _command_outputs(),
+                         ids=[f"{p}:{ln}" for p, ln, _, _ in _command_outputs()])
+def test_commands_print_what_the_page_shows(page, line, command, shown, tmp_path):
+    """The numbers a page quotes beside a command are what the command prints (its output
+    folder here a temporary one, no progress bar)."""
+    argv = shlex.split(command)[1:]
+    if "--out" in argv:
+        argv[argv.index("--out") + 1] = str(tmp_path / "out")
+    proc = subprocess.run([sys.executable, "-m", "casmom", *argv, "--quiet"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600, env={**os.environ, "MPLBACKEND": "Agg"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    why = output_mismatch(shown, proc.stdout)
+    assert why is None, f"{page}:{line} ({command}): {why}"
 
 
 def test_getting_started_has_the_readme_commands():
