@@ -43,6 +43,7 @@ nav:
       - casmom.propagate: api/propagate.md
       - casmom.solution: api/solution.md
       - casmom.montecarlo: api/montecarlo.md
+      - casmom.progress: api/progress.md
       - casmom.validate: api/validate.md
       - casmom.sweep: api/sweep.md
       - casmom.codegen: api/codegen.md

@@ -69,8 +69,10 @@ class Progress:
         Where the bar goes; default ``sys.stderr`` (read when the bar is made, so that a
         redirected stderr is honoured).
 
-    Use as a context manager (the bar is closed on exit, also on an exception), or call
-    :meth:`close`.
+    Notes
+    -----
+    Use it as a context manager (the bar is closed on exit, also on an exception), or call
+    `close`.
     """
 
     def __init__(self, total, *, mode="auto", desc: str = "", unit: str = "it", initial=0, file=None):

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import pytest
 
+from casmom import ClosureErrorWarning
+
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted(ROOT.glob("docs/*.md")) + [ROOT / "README.md"]
 NOT_RUN = re.compile(r"^\s*#\s*not run:\s*(?P<reason>\S.*)$")
@@ -41,6 +43,15 @@ OUTPUT_INFO = re.compile(r'^text\s+title="Output"\s*$')
 OUTPUT_NOT_REQUIRED: dict[str, str] = {
     "reactions.md": "being rewritten against the exact finite-state projection of the master equation",
     "error_estimate.md": "its owner adds the sampled cross-check to the estimate; its output changes then",
+}
+
+#: pages whose example is a closure casmom warns about (its estimate above the threshold): the
+#: warning is part of what the page shows, so it must come, and nothing else is silenced
+EXPECTED_WARNINGS: dict[str, str] = {
+    "README.md": "the estimated error of the 'gaussian' closure",
+    "montecarlo.md": "the estimated error of the 'gaussian' closure",
+    "rigid_body.md": "the estimated error of the 'gaussian' closure",
+    "mixture.md": "the estimated error of the 'gaussian' closure",
 }
 
 #: page -> why its blocks are known not to run yet; the test is a strict xfail, so it fails
@@ -234,7 +245,11 @@ def test_snippets_run(page, tmp_path, monkeypatch):
         except Exception as exc:  # the known breakage: record it, fail if it ever goes away
             pytest.xfail(f"{KNOWN_BROKEN[page]} ({type(exc).__name__}: {exc})")
         pytest.fail(f"{page} runs now: remove it from KNOWN_BROKEN in tests/test_docs.py")
-    printed = _run_page(path, tmp_path, monkeypatch)
+    if page in EXPECTED_WARNINGS:
+        with pytest.warns(ClosureErrorWarning, match=re.escape(EXPECTED_WARNINGS[page])):
+            printed = _run_page(path, tmp_path, monkeypatch)
+    else:
+        printed = _run_page(path, tmp_path, monkeypatch)
     shown = output_blocks(path)
     problems = []
     for line, text in printed:

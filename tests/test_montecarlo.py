@@ -450,6 +450,7 @@ def test_nonfinite_paths_are_counted_and_reported(backend):
 
 
 # -- bad input ------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore:monte_carlo:UserWarning")  # the automatic step of a stiff OU, warned of
 def test_bad_inputs_raise_clear_errors():
     sde, t = ou(), [0.0, 0.1, 0.2]
     kw = dict(mean0=M0, cov0=S0, seed=0)
@@ -487,22 +488,22 @@ def test_bad_inputs_raise_clear_errors():
 
 def test_progress_bar_counts_paths_and_is_silent_when_off(capsys):
     # tqdm is a core dependency: progress=True draws a bar on stderr, counting paths.
-    mc = monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=True)
+    mc = monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, dt=0.02, progress=True)
     assert mc.success
     err = capsys.readouterr().err
     assert "monte_carlo" in err and "10/10" in err
     # the default 'auto' and False: nothing, since pytest's stderr is not a terminal
     for mode in ("auto", False):
-        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress=mode)
+        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, dt=0.02, progress=mode)
         assert capsys.readouterr().err == ""
     calls = []
-    monte_carlo(ou(), np.linspace(0, 1, 5), mean0=M0, cov0=S0, samples=3000, seed=0, chunk_size=1024,
+    monte_carlo(ou(), np.linspace(0, 1, 5), mean0=M0, cov0=S0, samples=3000, seed=0, chunk_size=1024, dt=0.025,
                 progress=lambda done, total, elapsed, eta: calls.append((done, total)))
     # provenance: 3000 paths in blocks of 1024 (1024, 1024, 952), reported as each chunk finishes
     assert calls[-1] == (3000, 3000) and all(t == 3000 for _, t in calls)
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
     with pytest.raises(ValueError, match=r"progress must be 'auto', True, False or a callable"):
-        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, progress="yes")
+        monte_carlo(ou(), [0.0, 0.1], mean0=M0, cov0=S0, samples=10, seed=0, dt=0.02, progress="yes")
 
 
 # -- the C kernel ---------------------------------------------------------------
@@ -663,6 +664,7 @@ def test_c_and_numpy_backends_agree_statistically():
         assert np.abs(z).max() < 4.5
 
 
+@pytest.mark.filterwarnings("ignore:monte_carlo:UserWarning")  # the automatic step of a stiff OU, warned of
 def test_backend_choice_and_its_errors():
     x = ca.SX.sym("x")
     # erfinv has no C translation: 'auto' falls back to numpy, 'c' says why it cannot

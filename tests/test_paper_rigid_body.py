@@ -21,6 +21,11 @@ from casmom.models import rigid_body
 from casmom.models.rigid_body import PAPER_CASE
 from casmom.moments import triu_indices
 
+# The paper's Gaussian closure is inadequate for its own case by t = 100 s (its estimate 14 %):
+# what this module tests, so the warning that says so is expected in every test.
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:the estimated error of the 'gaussian' closure:casmom.ClosureErrorWarning")
+
 TRI = triu_indices(3)  # casmom's packing of Sigma: (0,0),(0,1),(1,1),(0,2),(1,2),(2,2)
 IK, IVK, IH, IVH = 9, 10, 11, 12  # K.mean, K.var, H2.mean, H2.var in the packed state
 
