@@ -140,6 +140,11 @@ def test_unreachable_scheduler_is_explained(monkeypatch, capsys):
     assert main(["mc", "rigid-body", "--samples", "100", "--t-final", "1", "--scheduler", address]) == 2
     err = capsys.readouterr().err
     assert f"casmom mc: error: could not reach the Dask scheduler at '{address}'" in err
+    # a malformed address is named at once, before any connection attempt
+    for bad, why in (("nonsense", "missing port number"), ("tcp://host:port", "invalid literal")):
+        with pytest.raises(ValueError, match=rf"'{bad}' is not a Dask scheduler address \({why}.*tcp://HOST:8786"):
+            monte_carlo(CASE.factory(), [0.0, 1.0], mean0=CASE.mean0, cov0=CASE.cov0, samples=100, seed=0,
+                        client=bad)
 
 
 def test_cli_mc_on_a_scheduler_prints_and_writes_the_local_numbers(client, tmp_path, capsys):

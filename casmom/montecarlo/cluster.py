@@ -57,6 +57,14 @@ def connect(client, timeout: float | None = None):
             f"client must be a distributed.Client or a scheduler address such as 'tcp://HOST:8786', "
             f"got {type(client).__name__}"
         )
+    try:  # a malformed address fails here, before a Client half-exists (its cleanup would hang)
+        scheme, location = distributed.comm.parse_address(client)
+        if scheme in ("tcp", "tls"):
+            distributed.comm.parse_host_port(location)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(
+            f"{client!r} is not a Dask scheduler address ({exc}); give one such as tcp://HOST:8786"
+        ) from exc
     try:
         opened = distributed.Client(client, timeout=timeout, set_as_default=False)
     except (OSError, ValueError, TypeError) as exc:
