@@ -179,7 +179,8 @@ document.querySelectorAll('.md-content table').forEach((t, i) => {
   });
 });
 document.querySelectorAll('.md-content pre > code').forEach((c, i) => {
-  if (c.scrollWidth > c.clientWidth + 1) out.code.push(c.innerText.split('\n').reduce((a, b) => b.length > a.length ? b : a));
+  if (c.scrollWidth > c.clientWidth + 1)
+    out.code.push(c.innerText.split('\n').reduce((a, b) => b.length > a.length ? b : a));
 });
 return out;
 """

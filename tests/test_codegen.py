@@ -237,7 +237,10 @@ def test_c_step_is_classical_rk4_for_a_time_dependent_model(tmp_path):
         assert rel(c["tv_ou_step"](t0, h, m, p)[0].ravel(), _rk4(f, t0, h, m, 3)) <= 1e-13
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_c_propagator_converges_to_cvodes_at_fourth_order(rb_system, rb_export):
     """Step halving over the paper case to T = 100 s: the C error against CVODES
     (rtol 1e-13, its own error ~1e-12 relative) falls by 2^4 per halving."""
@@ -266,7 +269,10 @@ def test_c_propagator_converges_to_cvodes_at_fourth_order(rb_system, rb_export):
     assert np.all(np.abs(np.log2(ratios) - 4) < 0.15), (errors, ratios)
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_main_builds_with_make_and_matches_propagate(rb_system, rb_export):
     res, _ = rb_export
     run_make(res.directory, "main")
@@ -315,7 +321,8 @@ def test_readme_documents_every_entry_of_m_and_p_with_units(rb_system, rb_export
 
 
 # -- the compiled right-hand side inside propagate -----------------------------------------
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 @pytest.mark.parametrize("method", ["adams", "bdf"])
 def test_compiled_rhs_matches_the_virtual_machine(method, tmp_path, monkeypatch):
     monkeypatch.setenv("CASMOM_CACHE_DIR", str(tmp_path))

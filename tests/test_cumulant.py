@@ -395,7 +395,10 @@ def _rigid_body_mc(J, Q, m0, S0, t_end, dt, n_paths, seed):
     return w
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_error_against_monte_carlo_falls_with_order():
     """Rigid body with 100x the paper's torque noise, 15 s: the state distribution has become
     visibly non-Gaussian.  Against 6x10^4 independent paths (dt = 0.05 s, weak order 2: bias

@@ -141,7 +141,8 @@ def test_initial_split_preserves_moments_and_invariants():
 
 
 # -- adaptive splitting on a nonlinear case -----------------------------------------------------
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_duffing_mixture_splits_and_beats_gaussian_against_monte_carlo():
     """Hardening Duffing at large amplitude: the Gaussian closure's x1 variance is far from an
     independent Monte Carlo (6000 paths; > 6 standard errors), the mixture splits and lands
@@ -242,7 +243,10 @@ def test_bad_spec_and_bad_initial_mixture():
             casmom.propagate(ornstein_uhlenbeck(2), [0, 1], mean0=init, cov0=np.eye(2), closure="mixture")
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_plot_mixture_density(tmp_path):
     import matplotlib.pyplot as plt
 

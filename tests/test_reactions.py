@@ -397,7 +397,10 @@ def test_brusselator_master_equation_matches_momentclosure():
     assert got == pytest.approx(want, rel=1e-11)
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_p53_means_match_momentclosure():
     """test/moment_ODE_tests.jl: central moment equations of order 2 with the non-polynomial
     propensity expanded to order 3, normal closure, Tsit5 at 1e-10; E[x] at t = 10..50 to 1e-6.

@@ -275,7 +275,10 @@ def test_linear_sde_through_a_rule_is_exact(rule):
     np.testing.assert_allclose(sol.cov, cov, rtol=1e-7, atol=1e-9)
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_degree_one_rule_is_not_exact_for_a_linear_sde():
     # Gauss-Hermite order 1 (the mean point only) gives E[f (x - mu)^T] = 0: the covariance
     # equation loses A Sigma, and the report says so.

@@ -39,7 +39,8 @@ def _rb_kw(**over):
 
 
 # -- values ---------------------------------------------------------------------------------
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_sweep_equals_single_propagate_calls(rb):
     # Provenance: each point recomputed by an independent single casmom.propagate call
     # with the same solver and time grid.
@@ -554,7 +555,8 @@ def test_outside_file_paths_are_not_touched(tmp_path, rb):
 
 
 # -- outputs at a few times of a long grid; the checks still cover every time ------------------
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_final_outputs_on_a_fine_grid_equal_propagate(rb):
     # Provenance: single casmom.propagate calls on the same 101-point grid (the sweep integrates
     # over the same grid, so the numbers are the same; only the outputs asked for are copied out).

@@ -98,7 +98,10 @@ def test_coarse_euler_maruyama_is_blamed_not_the_exact_closure():
     assert "smaller dt" in rep["cov[x1,x1]"].note
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_badly_closed_variance_is_flagged_as_the_closure():
     # dx = -x^3 dt + dB: the linearized closure at the mean 0 gives d/dt Var = 1 (unbounded),
     # while the true variance settles near sqrt(2) Gamma(3/4)/Gamma(1/4) = 0.478.

@@ -43,7 +43,10 @@ def test_state_must_be_symbolic_sx():
         casmom.SDE(xm, -xm, ca.MX.eye(2), params=[casmom.Param("k", k, 1.0)])
 
 
-@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")  # a closure this test expects to be inadequate
+# a closure this test expects to be inadequate: its warning is expected
+
+
+@pytest.mark.filterwarnings("ignore:the estimated error of the:casmom.ClosureErrorWarning")
 def test_mx_model_is_expanded_to_sx_and_equals_the_sx_model():
     """The rigid body written in MX gives the moments of the built-in SX model (second
     implementation), to rounding: MX is expanded to SX once, at construction."""

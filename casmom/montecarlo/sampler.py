@@ -460,7 +460,8 @@ def _check_cluster_memory(plan: _Plan, sde: SDE, engine, client, memory_limit) -
             raise MemoryBudgetError(
                 f"monte_carlo: a chunk of {P} paths needs {(work + result) / 2**20:.3g} MiB, and worker {address} "
                 f"runs {threads} at once ({need / 2**20:.3g} MiB) within its memory limit of {limit / 2**20:.3g} MiB; "
-                f"pass a smaller chunk_size (e.g. chunk_size={max(BLOCK_SIZE, P // 4)}), or give the workers more memory"
+                f"pass a smaller chunk_size (e.g. chunk_size={max(BLOCK_SIZE, P // 4)}), or give the workers "
+                "more memory"
             )
     window = max(2, 2 * sum(threads for _, threads, _ in workers))
     nchunks = -(-plan.nblocks // plan.chunk_blocks)
