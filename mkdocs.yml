@@ -41,7 +41,7 @@ nav:
       - casmom.moments: api/moments.md
       - casmom.algebra: api/algebra.md
       - casmom.mixture: api/mixture.md
-      - casmom.invariants: api/invariants.md
+      - casmom.moments.invariants: api/invariants.md
       - casmom.propagate: api/propagate.md
       - casmom.solver: api/solver.md
       - casmom.realizability: api/realizability.md

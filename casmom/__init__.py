@@ -13,8 +13,8 @@ from .closures import Mixture as Mixture
 from .codegen.export import export_c as export_c
 from .design import moment_function as moment_function
 from .generator import generator as generator
-from .invariants import NotInvariantWarning as NotInvariantWarning
-from .invariants import check_invariance as check_invariance
+from .moments.invariants import NotInvariantWarning as NotInvariantWarning
+from .moments.invariants import check_invariance as check_invariance
 from .mixture import GaussianMixture as GaussianMixture
 from .moments import make_system as make_system
 from .moments.system import MomentSystem as MomentSystem

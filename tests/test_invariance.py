@@ -16,7 +16,7 @@ import pytest
 from exact import linear_moments
 
 import casmom
-from casmom.invariants import check_invariance
+from casmom.moments.invariants import check_invariance
 
 W, S_NOISE = 1.3, 0.4
 MEAN0, COV0 = np.array([1.0, -0.5]), np.diag([0.05, 0.02])

@@ -12,7 +12,7 @@ Invariant integrands (``U`` declared in ``SDE.invariants``)::
     L U                     = U_x^T f + 1/2 tr(U_xx D)
     d/dt Var U integrand    = 2 (U - E[U]) L U + U_x^T D U_x
 
-``U_x^T f`` is dropped only when :func:`casmom.invariants.check_invariance` shows it is zero
+``U_x^T f`` is dropped only when :func:`casmom.moments.invariants.check_invariance` shows it is zero
 for every parameter value (a structural zero, or an identity over random states and
 parameters moved away from their defaults); otherwise it stays, so that the moments are right
 for whatever parameters a solve uses.  When ``L U`` is free of ``x`` (the rigid body's
@@ -34,7 +34,7 @@ import numpy as np
 
 from ..closures.base import Exactness
 from ..generator import carre_du_champ, diffusion_part, drift_part
-from ..invariants import InvarianceReport, check_invariance
+from .invariants import InvarianceReport, check_invariance
 from ..sde import SDE
 
 __all__ = [

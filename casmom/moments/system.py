@@ -45,7 +45,7 @@ from ..algebra.polynomial import polynomial_degree
 from ..closures import Closure, MomentSymbols, resolve_closure
 from ..closures.base import ClosedExpectation
 from ..closures.gaussian import gaussian_series
-from ..invariants import InvarianceReport
+from .invariants import InvarianceReport
 from ..sde import SDE
 from .common import (
     Equation,

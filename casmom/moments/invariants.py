@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .algebra.hierarchy import expand
-from .generator import drift_part
-from .sde import SDE
+from ..algebra.hierarchy import expand
+from ..generator import drift_part
+from ..sde import SDE
 
 __all__ = ["InvarianceReport", "NotInvariantWarning", "check_invariance"]
 
