@@ -40,7 +40,8 @@ def check_writable(path: str | os.PathLike, *, what: str = "output file", suffix
     ------
     ValueError
         Naming the problem and the fix: a suffix not in `suffixes`, a directory given for a
-        file, a missing or unwritable parent directory, an existing file that is not writable.
+        file, a missing or unwritable parent directory (or a file where a directory of the path
+        should be), an existing file that is not writable.
     """
     p = Path(path)
     if suffixes and p.suffix.lower() not in suffixes:
@@ -49,6 +50,12 @@ def check_writable(path: str | os.PathLike, *, what: str = "output file", suffix
         raise ValueError(f"{what} {str(p)!r} is a directory; give a file name inside it")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
+        ancestor = parent
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if ancestor.exists() and not ancestor.is_dir():  # 'existing-file/x.json': not a missing directory
+            raise ValueError(f"{what} {str(p)!r}: {str(ancestor)!r} is a file, not a directory; put the output "
+                             f"in a directory (or remove that file)")
         raise ValueError(f"{what} {str(p)!r}: directory {str(parent)!r} does not exist; create it first")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ValueError(f"{what} {str(p)!r}: directory {str(parent)!r} is not writable")

@@ -8,13 +8,14 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_write
+from .files import atomic_write, check_writable
 from .status import Status
 
 __all__ = [
@@ -28,6 +29,168 @@ __all__ = [
     "jsonable",
 ]
 
+
+
+class ResultFields:
+    """The fields of a result read back (from JSON, npz or a dict), each checked where it is
+    read: a missing key, a value that is not an array of numbers, or an array of another shape
+    is a ValueError naming the source (the file), the field and the shape expected."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def mapping(self, d, field: str) -> Mapping:
+        if not isinstance(d, Mapping):
+            where = f"field {field!r}" if field else "the top level"
+            raise ValueError(f"{self.source}: {where} must be an object of named fields (as to_dict() writes), "
+                             f"got {type(d).__name__}")
+        return d
+
+    def take(self, d: Mapping, key: str, field: str):
+        if key not in d:
+            raise ValueError(f"{self.source}: missing field {field!r}; the result files of to_json / to_npz "
+                             f"have it (was the file written by another program, or edited?)")
+        return d[key]
+
+    def array(self, d: Mapping, key: str, field: str, dims: tuple[tuple[str, int | None], ...]) -> np.ndarray:
+        """`d[key]` as a float array whose shape matches `dims` (label, size or None: any size)."""
+        v = self.take(d, key, field)
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self.source}: field {field!r} is not an array of numbers (ragged rows or "
+                             f"non-numeric entries)") from None
+        if a.ndim != len(dims) or any(size not in (None, got) for (_, size), got in zip(dims, a.shape, strict=True)):
+            labels = ", ".join(label for label, _ in dims)
+            sizes = ", ".join("any" if size is None else str(size) for _, size in dims)
+            legend = "; ".join(_DIMS[label] for label in dict(dims) if label in _DIMS)
+            raise ValueError(f"{self.source}: field {field!r} has shape {a.shape}, expected ({labels}) = ({sizes})"
+                             f"{' (' + legend + ')' if legend else ''}")
+        return a
+
+    def number(self, d: Mapping, key: str, field: str, default: float = np.nan) -> float:
+        v = d.get(key, default)
+        try:
+            return float(np.nan if v is None else v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self.source}: field {field!r} must be a number, got {v!r}") from None
+
+    def status(self, d: Mapping) -> Status:
+        v = d.get("status", "success")
+        try:
+            return Status(v)
+        except ValueError:
+            raise ValueError(f"{self.source}: field 'status' is {v!r}, not one of {[s.value for s in Status]}") \
+                from None
+
+    def state_names(self, d: Mapping) -> tuple[str, ...] | None:
+        names = d.get("state_names")
+        if names is None:
+            return None
+        if isinstance(names, str) or not all(isinstance(nm, str) for nm in names):
+            raise ValueError(f"{self.source}: field 'state_names' must be a list of names, got {names!r}")
+        return tuple(names)
+
+    def history(self, d: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...]]:
+        """`t (nt,)`, `mean (nt, n)`, `cov (nt, n, n)` and the state names, checked together."""
+        self.mapping(d, "")
+        t = self.array(d, "t", "t", (("nt", None),))
+        names = self.state_names(d)
+        mean = self.array(d, "mean", "mean", (("nt", t.size), ("n", None if names is None else len(names))))
+        n = mean.shape[1]
+        cov = self.array(d, "cov", "cov", (("nt", t.size), ("n", n), ("n", n)))
+        return t, mean, cov, tuple(f"x{i}" for i in range(n)) if names is None else names
+
+    def invariants(self, d: Mapping, nt: int, fields: tuple[str, ...]) -> dict[str, dict[str, np.ndarray]]:
+        """`{U: {field: (nt, ...)}}` of `d['invariants']`: each of `fields` required, any
+        further series (an extra) of `nt` rows."""
+        out = {}
+        for name, v in self.mapping(d.get("invariants", {}), "invariants").items():
+            self.mapping(v, f"invariants.{name}")
+            series = {q: self.array(v, q, f"invariants.{name}.{q}", (("nt", nt),)) for q in fields}
+            for q, val in v.items():
+                if q not in series:
+                    a = np.asarray(val, dtype=float) if _numeric(val) else None
+                    if a is None or a.ndim == 0 or a.shape[0] != nt:
+                        raise ValueError(f"{self.source}: field 'invariants.{name}.{q}' must be a series of nt = "
+                                         f"{nt} rows (one per time in 't'), got {np.shape(val)}")
+                    series[q] = a
+            out[name] = series
+        return out
+
+
+#: What the dimensions of a result's arrays count, for the messages of `ResultFields.array`.
+_DIMS = {"nt": "nt: the times in 't'", "n": "n: the states", "k": "k: the mixture components in 'weight'"}
+
+
+def _numeric(v) -> bool:
+    try:
+        np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def read_npz(path: str | Path, who: str) -> tuple[dict, str]:
+    """The nested dict of `to_dict()` from an `.npz` file written by a result's `to_npz`
+    (array `a:b:c` is `d['a']['b']['c']`; the JSON text `meta` holds the rest), and the
+    source label for messages.
+
+    Raises
+    ------
+    FileNotFoundError
+        For a file that does not exist (or a directory).
+    ValueError
+        For a file that is not such an `.npz` (naming it).
+    """
+    p = Path(path)
+    source = f"{who}.from_npz({str(p)!r})"
+    if not p.is_file():
+        what = "is a directory, not a file" if p.is_dir() else "does not exist"
+        raise FileNotFoundError(f"{who}.from_npz: {str(p)!r} {what}; pass the path of a file written by "
+                                f"{who}.to_npz")
+    try:
+        data = np.load(p, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{source}: not an .npz file written by {who}.to_npz ({exc}); a truncated file?") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{source}: a single .npy array, not an .npz file written by {who}.to_npz")
+    try:
+        with data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{source}: an array of the file cannot be read ({exc}); a truncated file?") from None
+    if "meta" not in arrays:
+        raise ValueError(f"{source}: missing the array 'meta' (the JSON text to_npz writes); not a casmom result")
+    try:
+        d = json.loads(str(arrays.pop("meta")))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{source}: the array 'meta' is not valid JSON ({exc.msg})") from None
+    for key, a in arrays.items():
+        *parents, leaf = key.split(":")
+        node = d
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"{source}: array {key!r} clashes with the field {part!r}")
+        node[leaf] = a
+    return d, source
+
+
+def npz_arrays(d: Mapping, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays of a `to_dict()`-shaped mapping, named by their path joined with `:`
+    (`invariants:K:mean`): distinct for distinct paths, since no name in a path holds a `:`
+    (invariant names are identifiers)."""
+    out = {}
+    for k, v in d.items():
+        if ":" in str(k):
+            raise ValueError(f"to_npz: the name {k!r} holds ':', which separates the parts of an array's name")
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(npz_arrays(v, key + ":"))
+        else:
+            out[key] = np.asarray(v)
+    return out
 
 
 @dataclass(frozen=True)
@@ -102,17 +265,24 @@ class ErrorEstimate:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> ErrorEstimate:
-        return cls(
-            np.asarray(d["mean"], float),
-            np.asarray(d["cov"], float),
-            {k: InvariantError(np.asarray(v["mean"], float), np.asarray(v["var"], float))
-             for k, v in d.get("invariants", {}).items()},
-            str(d.get("estimator", "refinement")),
-            d.get("refinement"),
-            float(d.get("valid_until", np.nan)),
-            float(d.get("worst_relative_variance", np.nan)),
-        )
+    def from_dict(cls, d: Mapping, *, source: str = "ErrorEstimate.from_dict", nt: int | None = None,
+                  n: int | None = None, field: str = "error") -> ErrorEstimate:
+        """The estimate from `to_dict()`; `nt`, `n` (the solution's times and states), when
+        given, are the shapes its arrays must have (a ValueError naming `source` and the field
+        otherwise)."""
+        f = ResultFields(source)
+        f.mapping(d, field)
+        mean = f.array(d, "mean", f"{field}.mean", (("nt", nt), ("n", n)))
+        nt, n = mean.shape
+        cov = f.array(d, "cov", f"{field}.cov", (("nt", nt), ("n", n), ("n", n)))
+        invariants = {}
+        for k, v in f.mapping(d.get("invariants", {}), f"{field}.invariants").items():
+            f.mapping(v, f"{field}.invariants.{k}")
+            invariants[k] = InvariantError(*(f.array(v, q, f"{field}.invariants.{k}.{q}", (("nt", nt),))
+                                             for q in ("mean", "var")))
+        return cls(mean, cov, invariants, str(d.get("estimator", "refinement")), d.get("refinement"),
+                   f.number(d, "valid_until", f"{field}.valid_until"),
+                   f.number(d, "worst_relative_variance", f"{field}.worst_relative_variance"))
 
 
 @dataclass(frozen=True)
@@ -148,20 +318,73 @@ class MixtureComponents:
             "born": self.born.tolist(), "parent": self.parent.tolist(), "split_times": self.split_times.tolist(),
         }
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays under the npz names ``component_<field>``."""
-        return {f"component_{k}": np.asarray(v) for k, v in self.__dict__.items()}
-
     @classmethod
-    def from_dict(cls, d: Mapping) -> MixtureComponents:
+    def from_dict(cls, d: Mapping, *, source: str = "MixtureComponents.from_dict", nt: int | None = None,
+                  n: int | None = None, field: str = "components") -> MixtureComponents:
+        """The components from `to_dict()`; `nt`, `n`, when given, are the solution's times
+        and states. Every per-component array must have the length of `weight` (a ValueError
+        naming `source` and the field otherwise), and the weights must be finite and >= 0."""
+        f = ResultFields(source)
+        f.mapping(d, field)
+        weight = f.array(d, "weight", f"{field}.weight", (("k", None),))
+        k = weight.size
+        if not np.all(np.isfinite(weight) & (weight >= 0)):
+            raise ValueError(f"{source}: field {field + '.weight'!r} must hold finite weights >= 0, got "
+                             f"{np.array2string(weight, threshold=8)}")
+        mean = f.array(d, "mean", f"{field}.mean", (("k", k), ("nt", nt), ("n", n)))
+        _, nt, n = mean.shape
+        # the components alive at a time (finite mean) carry all the mass: their weights sum to 1
+        total = np.where(np.isfinite(mean[:, :, 0]), weight[:, None], 0.0).sum(axis=0) if n else np.ones(nt)
+        bad = np.flatnonzero((np.abs(total - 1.0) > 1e-6) & (total > 0))
+        if bad.size:
+            raise ValueError(f"{source}: field {field + '.weight'!r}: the weights of the components alive at "
+                             f"output {bad[0]} sum to {total[bad[0]]:.6g}, not 1")
+        parent = f.array(d, "parent", f"{field}.parent", (("k", k),))
+        if not np.all(parent == np.round(parent)):
+            raise ValueError(f"{source}: field {field + '.parent'!r} must hold component indices (integers)")
         return cls(
-            weight=np.asarray(d["weight"], float),
-            mean=np.asarray(d["mean"], float),
-            cov=np.asarray(d["cov"], float),
-            born=np.asarray(d["born"], float),
-            parent=np.asarray(d["parent"], int),
-            split_times=np.asarray(d["split_times"], float),
+            weight=weight,
+            mean=mean,
+            cov=f.array(d, "cov", f"{field}.cov", (("k", k), ("nt", nt), ("n", n), ("n", n))),
+            born=f.array(d, "born", f"{field}.born", (("k", k),)),
+            parent=parent.astype(int),
+            split_times=f.array(d, "split_times", f"{field}.split_times", (("splits", None),)),
         )
+
+
+def _multi_index(alpha, names: tuple[str, ...]) -> tuple[int, ...]:
+    """`alpha` of `raw_moment` (n powers, or state name -> power) as n non-negative ints; a
+    power that is not a whole number is an error, never truncated (`int(1.5)` would be 1)."""
+    n = len(names)
+    example = (f"raw_moment([{', '.join(['2'] + ['0'] * (n - 1))}]) or raw_moment({{{names[0]!r}: 2}})" if n
+               else "raw_moment([])")
+    if isinstance(alpha, Mapping):
+        unknown = sorted(set(alpha) - set(names), key=str)
+        if unknown:
+            raise ValueError(f"raw_moment: unknown state names {unknown}; states: {list(names)}")
+        items = [(nm, alpha.get(nm, 0)) for nm in names]
+    elif isinstance(alpha, (str, bytes)) or not hasattr(alpha, "__len__") or np.ndim(alpha) != 1:
+        raise TypeError(
+            f"raw_moment: alpha must be {n} powers (one per state {list(names)}) or a mapping state name -> "
+            f"power, got {alpha!r} ({type(alpha).__name__}); e.g. {example}"
+        )
+    else:
+        if len(alpha) != n:
+            raise ValueError(
+                f"raw_moment: alpha must have {n} powers (one per state {list(names)}), got {len(alpha)}: "
+                f"{list(alpha)!r}; e.g. {example}"
+            )
+        items = list(zip(names, alpha, strict=True))
+    out = []
+    for nm, a in items:
+        if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, float, np.integer, np.floating)):
+            raise TypeError(f"raw_moment: the power of {nm!r} must be a whole number >= 0, got {a!r} "
+                            f"({type(a).__name__})")
+        if not (math.isfinite(a) and float(a).is_integer() and a >= 0):
+            raise ValueError(f"raw_moment: the power of {nm!r} must be a whole number >= 0, got {a!r}; "
+                             f"E[X^alpha] is a moment of integer order")
+        out.append(int(a))
+    return tuple(out)
 
 
 class MomentHistory:
@@ -190,9 +413,13 @@ class MomentHistory:
 
         Raises
         ------
+        TypeError
+            If `alpha` is neither a sequence nor a mapping (a bare number: write `[2]` for
+            $\mathbb{E}[X^2]$ of a one-state result), or a power is not a number.
         ValueError
-            For unknown state names, a wrong length or negative powers, or a central moment
-            this result does not carry (the message names the closure to propagate with).
+            For unknown state names, a wrong length, negative powers or powers that are not
+            whole numbers (`1.5`, `2.7`: never truncated), or a central moment this result
+            does not carry (the message names the closure to propagate with).
 
         Notes
         -----
@@ -207,14 +434,7 @@ class MomentHistory:
         `meta["higher_moments"]` (a cumulant closure built with `higher_moments=True`).
         """
         names = tuple(self.state_names)
-        if isinstance(alpha, Mapping):
-            unknown = sorted(set(alpha) - set(names))
-            if unknown:
-                raise ValueError(f"raw_moment: unknown state names {unknown}; states: {list(names)}")
-            alpha = tuple(int(alpha.get(nm, 0)) for nm in names)
-        alpha = tuple(int(a) for a in alpha)
-        if len(alpha) != len(names) or any(a < 0 for a in alpha):
-            raise ValueError(f"raw_moment: alpha must be {len(names)} non-negative ints, got {alpha}")
+        alpha = _multi_index(alpha, names)
         higher = dict(self.meta.get("higher_moments", {})) if isinstance(self.meta, Mapping) else {}
         nt = len(self.t)
         total = np.zeros(nt)
@@ -257,15 +477,48 @@ class MomentHistory:
         ------
         FileNotFoundError
             Naming a file that does not exist (or is a directory).
+        ValueError
+            Naming the file and the field: text that is not JSON (a truncated file), a
+            missing field (`t`, `mean`, `cov`, an invariant's `var`, ...) or an array of
+            the wrong shape (a `mean` with fewer rows than `t` has times, mixture weights of
+            another length than the components).
         """
         if isinstance(path_or_text, str) and path_or_text.lstrip().startswith("{"):
-            return cls.from_dict(json.loads(path_or_text))
-        p = Path(path_or_text)
-        if not p.is_file():
-            what = "is a directory, not a file" if p.is_dir() else "does not exist"
-            raise FileNotFoundError(f"{cls.__name__}.from_json: {str(p)!r} {what}; pass the path of a file "
-                                    f"written by {cls.__name__}.to_json, or its JSON text")
-        return cls.from_dict(json.loads(p.read_text()))
+            text, source = path_or_text, f"{cls.__name__}.from_json(<JSON text>)"
+        else:
+            p = Path(path_or_text)
+            if not p.is_file():
+                what = "is a directory, not a file" if p.is_dir() else "does not exist"
+                raise FileNotFoundError(f"{cls.__name__}.from_json: {str(p)!r} {what}; pass the path of a file "
+                                        f"written by {cls.__name__}.to_json, or its JSON text")
+            source = f"{cls.__name__}.from_json({str(p)!r})"
+            try:
+                text = p.read_text(encoding="utf-8")
+            except UnicodeDecodeError:
+                raise ValueError(f"{source}: the file is not UTF-8 text (an .npz file? read it with "
+                                 f"{cls.__name__}.from_npz)") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            cut = "" if text.rstrip().endswith("}") else "; the text ends before the JSON closes: a truncated file?"
+            raise ValueError(f"{source}: not valid JSON ({exc.msg}: line {exc.lineno} column {exc.colno}){cut}; "
+                             f"pass a file written by {cls.__name__}.to_json") from None
+        return cls.from_dict(d, source=source)
+
+    @classmethod
+    def from_npz(cls, path: str | Path):
+        """A result from the `.npz` file that `to_npz` writes (arrays named by their place in
+        `to_dict()`, e.g. `invariants:K:mean`; the rest as JSON text in `meta`).
+
+        Raises
+        ------
+        FileNotFoundError
+            Naming a file that does not exist (or is a directory).
+        ValueError
+            Naming the file and the field, as `from_json`.
+        """
+        d, source = read_npz(path, cls.__name__)
+        return cls.from_dict(d, source=source)
 
     def to_json(self, path: str | Path | None = None, *, indent: int | None = None) -> str:
         """The JSON text of `to_dict()` (the layout of `casmom run` / `casmom mc`).
@@ -281,6 +534,8 @@ class MomentHistory:
         -------
         str
         """
+        if path is not None:
+            path = check_writable(path, what=f"{type(self).__name__}.to_json file")
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=True)
         if path is not None:
             atomic_write(path, text)
@@ -347,54 +602,65 @@ class Solution(MomentHistory):
         return out
 
     def to_npz(self, path: str | Path) -> None:
-        """Write an `.npz` file (atomically): arrays `t`, `mean`, `cov`, `<U>_mean`, `<U>_var`,
-        `<U>_second_moment`, `<U>_<extra>` per invariant $U$; the error estimate as `error_mean`,
-        `error_cov`, `error_<U>_mean`, `error_<U>_var`; mixture components; labels, status and
-        meta as JSON text in `meta`."""
+        """Write an `.npz` file (atomically), read back by `from_npz`: the arrays of `to_dict()`
+        named by their place in it, parts joined by `:` -- `t`, `mean`, `cov`,
+        `invariants:<U>:mean`, `invariants:<U>:var`, `invariants:<U>:second_moment`,
+        `invariants:<U>:<extra>`; the error estimate's `error:mean`, `error:cov`,
+        `error:invariants:<U>:mean`, `error:invariants:<U>:var`; the mixture's
+        `components:weight`, `components:mean`, ... -- and the rest (labels, status, message,
+        meta, the estimate's estimator and scalars) as JSON text in the array `meta`. Since
+        no part holds a `:`, no two fields share a name, whatever the invariants are called
+        (an invariant `error` is `invariants:error:mean`)."""
+        path = check_writable(path, what="Solution.to_npz file")
+        d = self.to_dict()
         arrays = {"t": self.t, "mean": self.mean, "cov": self.cov}
-        for name, inv in self.invariants.items():
-            arrays[f"{name}_mean"] = inv.mean
-            arrays[f"{name}_var"] = inv.var
-            arrays[f"{name}_second_moment"] = inv.second_moment
-            for k, v in inv.extra.items():
-                arrays[f"{name}_{k}"] = np.asarray(v)
+        arrays.update(npz_arrays({"invariants": {k: {"mean": v.mean, "var": v.var, "second_moment": v.second_moment,
+                                                        **v.extra} for k, v in self.invariants.items()}}))
+        meta = {"state_names": d["state_names"], "status": d["status"], "message": d["message"], "meta": d["meta"]}
         if self.error is not None:
-            arrays["error_mean"] = self.error.mean
-            arrays["error_cov"] = self.error.cov
-            for name, e in self.error.invariants.items():
-                arrays[f"error_{name}_mean"] = e.mean
-                arrays[f"error_{name}_var"] = e.var
-        meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message}
-        meta["meta"] = jsonable(dict(self.meta))
+            e = self.error
+            arrays.update(npz_arrays({"error": {"mean": e.mean, "cov": e.cov, "invariants": {
+                k: {"mean": v.mean, "var": v.var} for k, v in e.invariants.items()}}}))
+            meta["error"] = {k: v for k, v in d["error"].items() if k not in ("mean", "cov", "invariants")}
         if self.components is not None:
-            arrays.update(self.components.arrays())
+            arrays.update(npz_arrays({"components": dict(self.components.__dict__)}))
         write_npz(path, arrays, meta)
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> Solution:
-        invariants = {}
-        for name, v in d.get("invariants", {}).items():
-            extra = {k: np.asarray(val, float) for k, val in v.items() if k not in ("mean", "var", "second_moment")}
-            invariants[name] = InvariantMoments(
-                np.asarray(v["mean"], float), np.asarray(v["var"], float), np.asarray(v["second_moment"], float), extra
-            )
+    def from_dict(cls, d: Mapping, *, source: str = "Solution.from_dict") -> Solution:
+        """The solution of `to_dict()` (a JSON object or the fields of an npz file), every
+        array checked against the shapes `t` and `mean` set.
+
+        Raises
+        ------
+        ValueError
+            Naming `source` and the field: a missing one (`t`, `mean`, `cov`, an invariant's
+            `var`, ...), an array of another shape, an unknown status.
+        """
+        f = ResultFields(source)
+        t, mean, cov, names = f.history(d)
+        nt, n = mean.shape
+        invariants = {
+            name: InvariantMoments(v.pop("mean"), v.pop("var"), v.pop("second_moment"), v)
+            for name, v in f.invariants(d, nt, ("mean", "var", "second_moment")).items()
+        }
+        error = d.get("error")
+        components = d.get("components")
         return cls(
-            t=np.asarray(d["t"], float),
-            mean=np.asarray(d["mean"], float),
-            cov=np.asarray(d["cov"], float),
-            invariants=invariants,
-            state_names=tuple(d.get("state_names", ())),
-            status=Status(d.get("status", "success")),
-            message=d.get("message", ""),
-            meta=d.get("meta", {}),
-            error=ErrorEstimate.from_dict(d["error"]) if d.get("error") is not None else None,
-            components=MixtureComponents.from_dict(d["components"]) if d.get("components") else None,
+            t=t, mean=mean, cov=cov, invariants=invariants, state_names=names, status=f.status(d),
+            message=str(d.get("message", "")),
+            meta=f.mapping(d.get("meta", {}), "meta"),
+            error=None if error is None else ErrorEstimate.from_dict(error, source=source, nt=nt, n=n),
+            components=None if not components else MixtureComponents.from_dict(components, source=source, nt=nt,
+                                                                                   n=n),
         )
 
 
 def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping) -> None:
     """``arrays`` and the JSON text of ``meta`` (as the array ``meta``) into the ``.npz`` file
     ``path``, atomically: the one writer of every result's ``to_npz``."""
+
+    path = check_writable(path, what="npz file")
 
     def write(tmp: Path) -> None:  # into an open file, so numpy adds no ".npz" to the temporary name
         with open(tmp, "wb") as fh:

@@ -156,8 +156,8 @@ def test_error_round_trips_through_json_and_npz(tmp_path, rb):
     assert back.error.worst_relative_variance == sol.error.worst_relative_variance
     sol.to_npz(tmp_path / "s.npz")
     z = np.load(tmp_path / "s.npz")
-    np.testing.assert_array_equal(z["error_cov"], sol.error.cov)
-    np.testing.assert_array_equal(z["error_K_var"], sol.error.invariants["K"].var)
+    np.testing.assert_array_equal(z["error:cov"], sol.error.cov)
+    np.testing.assert_array_equal(z["error:invariants:K:var"], sol.error.invariants["K"].var)
 
 
 def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():

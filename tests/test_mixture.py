@@ -189,7 +189,7 @@ def test_json_and_npz_round_trip(tmp_path):
     assert json.loads(sol.to_json())["meta"]["closure"]["name"] == "mixture"
     sol.to_npz(tmp_path / "s.npz")
     z = np.load(tmp_path / "s.npz")
-    assert np.array_equal(z["component_mean"], c.mean, equal_nan=True)
+    assert np.array_equal(z["components:mean"], c.mean, equal_nan=True)
     # the mixture's moments are the law of total covariance over the live components
     k = -1
     alive = c.alive[:, k]

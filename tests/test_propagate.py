@@ -137,7 +137,7 @@ def test_json_and_npz_round_trip(tmp_path, rb):
     np.testing.assert_array_equal(back.invariants["H2"].var, sol.invariants["H2"].var)
     sol.to_npz(tmp_path / "s.npz")
     z = np.load(tmp_path / "s.npz")
-    np.testing.assert_array_equal(z["K_mean"], sol.invariants["K"].mean)
+    np.testing.assert_array_equal(z["invariants:K:mean"], sol.invariants["K"].mean)
     assert json.loads(str(z["meta"]))["status"] == "success"
 
 

@@ -9,12 +9,22 @@ standard errors ``mean_se (nt, n)``, ``cov_se (nt, n, n)``,
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..solution import InvariantMoments, MomentHistory, Solution, jsonable, write_npz
+from ..files import check_writable
+from ..solution import (
+    InvariantMoments,
+    MomentHistory,
+    ResultFields,
+    Solution,
+    jsonable,
+    npz_arrays,
+    read_npz,
+    write_npz,
+)
 from ..status import Status
 
 __all__ = ["InvariantStats", "MonteCarloResult"]
@@ -99,36 +109,68 @@ class MonteCarloResult(MomentHistory):
         }
 
     def to_npz(self, path: str | Path) -> None:
-        """Arrays ``t, mean, cov, mean_se, cov_se, count, <U>_<stat>`` (and ``paths`` if
-        kept); the rest as JSON text under ``meta``."""
+        """Arrays ``t, mean, cov, mean_se, cov_se, count``, ``invariants:<U>:<stat>`` (the
+        fields of ``to_dict()`` named by their place in it, as ``Solution.to_npz``: no two share
+        a name whatever the invariants are called) and ``paths`` if kept; the rest as JSON
+        text under ``meta``. Read back by ``from_npz``."""
+        path = check_writable(path, what="MonteCarloResult.to_npz file")
         arrays = {
             "t": self.t, "mean": self.mean, "cov": self.cov,
             "mean_se": self.mean_se, "cov_se": self.cov_se, "count": self.count,
         }
-        for name, inv in self.invariants.items():
-            for k in _INV_FIELDS:
-                arrays[f"{name}_{k}"] = np.asarray(getattr(inv, k))
+        arrays.update(npz_arrays({"invariants": {name: {k: getattr(inv, k) for k in _INV_FIELDS}
+                                                  for name, inv in self.invariants.items()}}))
         if self.paths is not None:
             arrays["paths"] = self.paths
         meta = {"state_names": list(self.state_names), "status": self.status, "message": self.message,
-                "samples": int(self.samples), "meta": jsonable(dict(self.meta))}
+                "meta": jsonable({**self.meta, "samples": int(self.samples)})}
         write_npz(path, arrays, meta)
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> MonteCarloResult:
-        meta = dict(d.get("meta", {}))
+    def from_npz(cls, path: str | Path) -> MonteCarloResult:
+        """The result `to_npz` wrote (with its ``paths`` when kept).
+
+        Raises
+        ------
+        FileNotFoundError
+            Naming a file that does not exist (or is a directory).
+        ValueError
+            Naming the file and the field (missing, or of another shape).
+        """
+        d, source = read_npz(path, cls.__name__)
+        paths = d.pop("paths", None)
+        out = cls.from_dict(d, source=source)
+        if paths is None:
+            return out
+        if np.shape(paths) != (out.t.size, out.samples, out.mean.shape[1]):
+            raise ValueError(f"{source}: field 'paths' has shape {np.shape(paths)}, expected (nt, samples, n) = "
+                             f"({out.t.size}, {out.samples}, {out.mean.shape[1]})")
+        return replace(out, paths=np.asarray(paths))
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, source: str = "MonteCarloResult.from_dict") -> MonteCarloResult:
+        """The result of ``to_dict()``, every array checked against the shapes ``t`` and
+        ``mean`` set (a ValueError naming ``source`` and the field otherwise)."""
+        f = ResultFields(source)
+        t, mean, cov, names = f.history(d)
+        nt, n = mean.shape
+        meta = dict(f.mapping(d.get("meta", {}), "meta"))
+        samples = f.number(meta, "samples", "meta.samples", 0.0)
+        if not (samples >= 0 and float(samples).is_integer()):
+            raise ValueError(f"{source}: field 'meta.samples' must be a whole number of paths, got {samples!r}")
         return cls(
-            t=np.asarray(d["t"], float),
-            mean=np.asarray(d["mean"], float),
-            cov=np.asarray(d["cov"], float),
-            mean_se=np.asarray(d["mean_se"], float),
-            cov_se=np.asarray(d["cov_se"], float),
-            invariants={k: InvariantStats.from_dict(v) for k, v in d.get("invariants", {}).items()},
-            state_names=tuple(d.get("state_names", ())),
-            samples=int(meta.get("samples", 0)),
-            count=np.asarray(d.get("count", []), float),
-            status=Status(d.get("status", "success")),
-            message=d.get("message", ""),
+            t=t,
+            mean=mean,
+            cov=cov,
+            mean_se=f.array(d, "mean_se", "mean_se", (("nt", nt), ("n", n))),
+            cov_se=f.array(d, "cov_se", "cov_se", (("nt", nt), ("n", n), ("n", n))),
+            invariants={k: InvariantStats(**{q: v[q] for q in _INV_FIELDS})
+                        for k, v in f.invariants(d, nt, _INV_FIELDS).items()},
+            state_names=names,
+            samples=int(samples),
+            count=f.array(d, "count", "count", (("nt", nt),)),
+            status=f.status(d),
+            message=str(d.get("message", "")),
             meta=meta,
         )
 
