@@ -188,7 +188,9 @@ class SDE:
         against $g = S \operatorname{diag}(\sqrt{a(x)})$ -- or when no square root is at hand.
         It must be symmetric and positive semi-definite where the process lives (checked at the
         initial mean by [`propagate`][casmom.propagate.propagate]). With both $g$ and $D$,
-        $g Q g^\top = D$ is checked at a test point where $D$ is positive definite.
+        $g Q g^\top = D$ is checked at test points, for the default parameters and drawn ones
+        (also for parameters without defaults), singular $D$ included: it must hold at one
+        point at least for each parameter value.
     jumps : sequence of (stoichiometry, propensity), optional
         A pure-jump Markov process (a reaction network): each jump $x \to x + s_r$
         (`s_r` of shape (n,), integers) fires at rate $a_r(t, x, p)$ (a scalar `SX`). Its
@@ -435,36 +437,45 @@ class SDE:
         raise KeyError(f"unknown parameter {name!r}; {self.name!r} declares {list(self.param_names)}")
 
     def _check_diffusion_matrix(self, g: ca.SX, Q: ca.SX, D: ca.SX, *, given_g: bool) -> None:
-        """A given `D` is symmetric (at test points) and, with a given `g`, equals
-        `g Q g^T` at one test point at least where both are finite and `D` is positive
-        definite. Only "at least one": a `g` that clips a negative propensity to zero (the
-        chemical Langevin equation) differs from `D` where the propensity is negative,
-        while a wrong formula (a factor 2, a missing column) differs everywhere."""
-        params = self.params
-        if any(p.default is None for p in params):
-            return  # no values to test at
+        """A given `D` is symmetric at test points and, with a given `g`, equals `g Q g^T` at one
+        test point at least for each of several parameter values (the defaults, and values
+        drawn for the parameters: scaled defaults, or `c I` / `c` where a parameter has no
+        default), wherever both are finite -- singular or not (noise on one state gives a
+        singular `D`, the common case). Only "at least one point" per parameter value: a `g`
+        that clips a negative propensity to zero (the chemical Langevin equation) differs from
+        `D` where the propensity is negative, while a wrong formula (a factor 2, noise on the
+        wrong state, a power of a parameter) differs at every point for some parameter value."""
         rng = np.random.default_rng(12345)  # a fixed test set: the check must not flake
-        pvec = np.concatenate([p.flat(p.default) for p in params]) if params else np.zeros(0)
         fun = ca.Function("dcheck", [self.time, self.state, self.param_vector], [D, ca.mtimes([g, Q, g.T])])
         points = [rng.uniform(-1.0, 1.0, self.n) for _ in range(4)] + [rng.uniform(3.0, 30.0, self.n) for _ in range(4)]
-        compared, worst = 0, 0.0
-        for x in points:
-            Dn, Gn = (v.full() for v in fun(0.0, x, pvec))
-            if not np.all(np.isfinite(Dn)):
-                continue
-            scale = max(np.abs(Dn).max(), 1e-300)
-            if np.abs(Dn - Dn.T).max() > 1e-9 * scale:
-                raise ValueError(f"SDE diffusion_matrix D of {self.name!r} is not symmetric (at x = {x.round(3)})")
-            if given_g and np.all(np.isfinite(Gn)) and np.linalg.eigvalsh(0.5 * (Dn + Dn.T))[0] > 1e-9 * scale:
-                err = np.abs(Dn - Gn).max() / scale
+        for values in _test_parameter_values(self.params, rng):
+            pvec = np.concatenate([p.flat(values[p.name]) for p in self.params]) if self.params else np.zeros(0)
+            compared, agreed, worst = 0, False, (0.0, None, None, None)
+            for k, x in enumerate(points):
+                Dn, Gn = (v.full() for v in fun(0.37 * (k % 2), x, pvec))
+                if not np.all(np.isfinite(Dn)):
+                    continue
+                scale = max(np.abs(Dn).max(), 1e-300)
+                if np.abs(Dn - Dn.T).max() > 1e-9 * scale:
+                    raise ValueError(f"SDE diffusion_matrix D of {self.name!r} is not symmetric (at x = {x.round(3)})")
+                if not (given_g and np.all(np.isfinite(Gn))):
+                    continue
+                err = np.abs(Dn - Gn).max() / max(scale, np.abs(Gn).max())
+                compared += 1
                 if err <= 1e-8:
-                    return
-                compared, worst = compared + 1, max(worst, err)
-        if compared:
-            raise ValueError(
-                f"SDE {self.name!r}: diffusion_matrix D differs from g Q g^T at every test point (relative "
-                f"difference up to {worst:.3g}); give one of them, or both consistent"
-            )
+                    agreed = True
+                    break
+                if err > worst[0]:
+                    worst = (err, x, Dn, Gn)
+            if compared and not agreed:
+                err, x, Dn, Gn = worst
+                at = ", ".join(f"{nm} = {_one_line(v)}" for nm, v in values.items())
+                raise ValueError(
+                    f"SDE {self.name!r}: diffusion_matrix D differs from g Q g^T at every test point "
+                    f"{'for the parameters ' + at + ' ' if values else ''}(relative difference up to {err:.3g}; at "
+                    f"x = {_one_line(x)}: D = {_one_line(Dn)}, g Q g^T = {_one_line(Gn)}); give one of them, or "
+                    f"both consistent"
+                )
 
     # -- numeric values ------------------------------------------------------
     def resolve_params(self, values: Mapping[str, object] | None = None) -> dict[str, np.ndarray]:
@@ -584,3 +595,29 @@ def _jumps(jumps, n: int) -> tuple[tuple[np.ndarray, ca.SX], ...]:
             raise ValueError(f"SDE jumps[{k}]: the propensity must be a scalar expression, got shape {a.shape}")
         out.append((s, a))
     return tuple(out)
+
+
+def _test_parameter_values(params: tuple[Param, ...], rng: np.random.Generator, draws: int = 3) -> list[dict]:
+    """Parameter values to test a model at: the defaults (when every parameter has one), then
+    `draws` sets in which each parameter is its default times a factor in [0.5, 2] (which
+    keeps its sign, zeros and symmetry) or, without a default, that factor times the identity
+    (a square matrix) or times ones (a factor is > 0: it respects `positive` and
+    `nonnegative`)."""
+    out = [{p.name: p.default for p in params}] if all(p.default is not None for p in params) else []
+    for _ in range(draws):
+        values = {}
+        for p in params:
+            c = rng.uniform(0.5, 2.0)
+            if p.default is not None:
+                values[p.name] = c * p.default
+            elif len(p.shape) == 2 and p.shape[0] == p.shape[1]:
+                values[p.name] = c * np.eye(p.shape[0])
+            else:
+                values[p.name] = c * np.ones(p.shape)
+        out.append(values)
+    return out
+
+
+def _one_line(a) -> str:
+    """A small array on one line, 4 significant digits (for messages)."""
+    return np.array2string(np.asarray(a, float), precision=4, separator=", ", threshold=12).replace("\n", "")
