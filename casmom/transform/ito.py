@@ -28,7 +28,8 @@ from .coordinates import Coordinates, param_substitution
 
 __all__ = ["Transformed", "transform", "ROUND_TRIP_RTOL"]
 
-#: Relative tolerance of the round-trip check $\phi^{-1}(\phi(x_0)) = x_0$ at the initial mean.
+#: Relative tolerance of the round-trip check $\phi^{-1}(\phi(x)) = x$ at the initial mean and at each
+#: point of the initial cubature rule.
 ROUND_TRIP_RTOL = 1e-9
 
 
@@ -58,6 +59,16 @@ class Transformed:
         inv = ca.substitute([coords.inverse], old, new)[0] if old else coords.inverse
         self._forward = ca.Function("phi", [original.state, original.param_vector], [fwd])
         self._inverse = ca.Function("phi_inv", [coords.y, original.param_vector], [inv])
+        # (phi^-1)_y(phi(x)) phi_x(x): the identity for a true inverse, at every x; a wrong
+        # inverse that happens to agree at one point (2x against y at x = 0) or a singular
+        # phi with a pseudo-inverse is not
+        jac_inv = ca.substitute([ca.jacobian(inv, coords.y)], [coords.y], [fwd])[0]
+        self._chain = ca.Function("chain", [original.state, original.param_vector],
+                                  [ca.mtimes(jac_inv, ca.jacobian(fwd, original.state))])
+        # the SDE of y where the initial cloud lands: a singularity there (sqrt coordinates at 0)
+        # is reported in terms of the user's mean0, not the moments of y
+        self._y_rates = ca.Function("y_rates", [coords.y, sde.time, original.param_vector],
+                                    [ca.vertcat(sde.drift, ca.vec(sde.diffusion))])
         checks = []
         for nm, u in sde.invariants.items():
             if nm in coords.invariants:
@@ -134,7 +145,8 @@ class Transformed:
                 )
         return y0
 
-    def initial(self, mean0, cov0, params: Mapping | None = None, rule: Rule = DEFAULT_BACK_RULE):
+    def initial(self, mean0, cov0, params: Mapping | None = None, rule: Rule = DEFAULT_BACK_RULE, *,
+                rtol: float = ROUND_TRIP_RTOL):
         r"""Moments of $Y_0 = \phi(X_0)$, $X_0 \sim N(\mu_0, \Sigma_0)$, by a cubature rule.
 
         Parameters
@@ -145,6 +157,8 @@ class Transformed:
             Parameter values (default: the SDE's defaults).
         rule : Rule
             The cubature rule; angles are unwrapped to within $\pi$ of $\phi(\mu_0)$.
+        rtol : float
+            Tolerance of the round trip at each point $x_i$, relative to $\max(|x_i|_\infty, 1)$.
 
         Returns
         -------
@@ -156,8 +170,12 @@ class Transformed:
         Raises
         ------
         ValueError
-            If the round-trip check fails ([`check`][casmom.transform.ito.Transformed.check])
-            or $\phi$ is not finite at some cubature point.
+            If the checks at $\mu_0$ fail ([`check`][casmom.transform.ito.Transformed.check]);
+            if at one of the rule's points $x_i$ (the cloud the back-map will see) $\phi$ is not
+            finite, $\phi^{-1}(\phi(x_i)) \ne x_i$, the chain rule
+            $(\phi^{-1})_y(\phi(x_i))\,\phi_x(x_i) = I$ fails (an inverse right at
+            $\mu_0$ only, a singular $\phi$ with a pseudo-inverse), or the SDE of $y$ is not
+            finite at $\phi(x_i)$ (the message names `mean0`, not the moments of $y$).
         """
         mean0, cov0 = self.original.initial_state(mean0, cov0)
         y0 = self.check(mean0, params)
@@ -167,14 +185,59 @@ class Transformed:
         Y = np.asarray(self._forward.map(X.shape[0])(X.T, p)).T
         for i in self.coords.angles:
             Y[:, i] = y0[i] + np.mod(Y[:, i] - y0[i] + np.pi, 2 * np.pi) - np.pi
-        if not np.all(np.isfinite(Y)):
+        label = f"{rule.label(self.original.n)} points of N(mean0, cov0)"
+        bad = np.flatnonzero(~np.all(np.isfinite(Y), axis=1))
+        if bad.size:
             raise ValueError(
-                f"coordinates {self.coords.name!r}: phi is not finite at some of the {rule.label(self.original.n)} "
-                f"points of N(mean0, cov0): the initial cloud reaches where the coordinates are undefined"
+                f"coordinates {self.coords.name!r}: phi is not finite at {bad.size} of the {label} (e.g. x = "
+                f"{X[bad[0]].tolist()}, mean0 = {mean0.tolist()}): the initial cloud reaches where the coordinates "
+                f"are undefined; start farther from there or with a smaller cov0"
             )
+        self._check_points(X, Y, p, mean0, label, rtol)
         m = w @ Y
         d = Y - m
         return m, (w[:, None] * d).T @ d
+
+    def _check_points(self, X: np.ndarray, Y: np.ndarray, p: np.ndarray, mean0: np.ndarray, label: str,
+                      rtol: float) -> None:
+        """The round trip and the chain rule at the points `X` `(N, n)` of the initial rule
+        (`Y = phi(X)`), and the SDE of y finite there (see `initial`)."""
+        N, n = X.shape
+        name = self.coords.name
+        back = np.asarray(self._inverse.map(N)(Y.T, p)).T
+        scale = np.maximum(np.max(np.abs(X), axis=1), 1.0)
+        err = np.where(np.all(np.isfinite(back), axis=1), np.max(np.abs(back - X), axis=1), np.inf) / scale
+        k = int(np.argmax(err))
+        if err[k] > rtol:
+            raise ValueError(
+                f"coordinates {name!r}: phi and phi^-1 are not inverses at {int(np.sum(err > rtol))} of the {label} "
+                f"(mean0 = {mean0.tolist()}): at x = {X[k].tolist()}, phi^-1(phi(x)) = {back[k].tolist()} (relative "
+                f"error {err[k]:.3g} > {rtol:g}); check the two expressions (phi^-1 must undo phi everywhere the "
+                f"cloud goes, not only at mean0)"
+            )
+        # map(N) puts the N matrices side by side, (n, N n): block k is columns k n .. k n + n - 1
+        chain = np.asarray(self._chain.map(N)(X.T, p)).reshape(n, N, n).transpose(1, 0, 2)
+        off = np.max(np.abs(chain - np.eye(n)), axis=(1, 2))
+        off = np.where(np.isfinite(off), off, np.inf)
+        k = int(np.argmax(off))
+        if off[k] > 1e-6:
+            raise ValueError(
+                f"coordinates {name!r}: (phi^-1)_y(phi(x)) phi_x(x) is not the identity at x = {X[k].tolist()} "
+                f"(largest deviation {off[k]:.3g}; one of the {label}, mean0 = {mean0.tolist()}): phi^-1 is not "
+                f"the inverse of phi near there, or phi is singular (a pseudo-inverse is not an inverse); a change "
+                f"of coordinates needs a one-to-one smooth phi"
+            )
+        if ca.depends_on(self.sde.drift, self.sde.time) or ca.depends_on(self.sde.diffusion, self.sde.time):
+            return  # the start time is not known here; propagate checks the rates at t[0]
+        rates = np.asarray(self._y_rates.map(N)(Y.T, 0.0, p)).T
+        bad = np.flatnonzero(~np.all(np.isfinite(rates), axis=1))
+        if bad.size:
+            raise ValueError(
+                f"coordinates {name!r}: the SDE of y is singular (NaN or inf drift or diffusion) at {bad.size} of "
+                f"the {label} mapped by phi, for mean0 = {mean0.tolist()}: at x = {X[bad[0]].tolist()} (y = "
+                f"{Y[bad[0]].tolist()}); Ito's lemma there needs derivatives of phi that do not exist (e.g. "
+                f"sqrt coordinates at 0): start farther from it, or use other coordinates"
+            )
 
     def system(self, closure: Closure | str = "gaussian", *, invariants: bool = False) -> MomentSystem:
         r"""The moment system of `sde` under `closure`, built once per closure.
@@ -253,7 +316,8 @@ def transform(sde: SDE, coords: Coordinates) -> Transformed:
         If `sde` is not an `SDE` or `coords` not a `Coordinates`.
     ValueError
         On a dimension mismatch, declared invariants the SDE lacks, a declared transport with a
-        time-dependent drift, or parameters that do not match the SDE's.
+        time-dependent drift, parameters that do not match the SDE's, or a jump process
+        (`SDE(jumps=...)`: Itô's lemma does not transform its generator).
 
     Notes
     -----
@@ -265,6 +329,13 @@ def transform(sde: SDE, coords: Coordinates) -> Transformed:
         raise TypeError(f"transform needs a casmom.SDE, got {type(sde).__name__}")
     if not isinstance(coords, Coordinates):
         raise TypeError(f"transform needs casmom.coordinates.Coordinates, got {type(coords).__name__}")
+    if sde.jumps:
+        raise ValueError(
+            f"transform: {sde.name!r} is a jump process (SDE(jumps=...), e.g. a reaction network's cme()); Ito's "
+            f"lemma changes the coordinates of a diffusion only, and applying it here would silently drop the "
+            f"jumps. Propagate the jump process in its own coordinates (casmom.propagate(sde, ...)), or transform "
+            f"its Langevin approximation (network.cle())"
+        )
     if coords.n != sde.n:
         raise ValueError(
             f"coordinates {coords.name!r} are for {coords.n} states, the SDE {sde.name!r} has {sde.n} states; "
