@@ -32,6 +32,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..closures import Closure, resolve_closure
+from ..closures.mixture import Mixture
 from ..files import atomic_write, check_writable
 from ..models import MODELS, get_case
 from ..moments import MomentSystem, make_system
@@ -80,6 +82,21 @@ def c_identifier(name: str) -> str:
     if s in C_RESERVED:
         s += "_"
     return s
+
+
+def _check_one_ode(closure: Closure, who: str) -> None:
+    """Refuse a closure that is not solved as one moment ODE: the C code is one ODE, so a
+    Gaussian mixture (components propagated together, tested and split between output times)
+    would be exported as the Gaussian closure of a single component under a mixture title."""
+    if isinstance(closure, Mixture):  # capability: one CVODES solve
+        component = (f"--closure gaussian:{closure.rule}" if who.startswith("casmom ")
+                     else f"closure='gaussian:{closure.rule}'")
+        raise ValueError(
+            f"{who} does not export Gaussian mixtures (closure {closure.name!r}): the C code is one moment ODE, "
+            f"and a mixture splits its components between output times, so it would be the Gaussian closure of "
+            f"one component under a mixture title; export {component} (the component closure) or another "
+            f"closure, or propagate the mixture with casmom.propagate(..., closure='mixture')"
+        )
 
 
 def _check_prefix(prefix: str) -> str:
@@ -288,13 +305,16 @@ def export_c(
     ExportResult : the paths written and the C function names.
 
     The generated functions are those of :func:`exported_functions`; ``README.md`` in
-    the directory documents their arguments and the layout of ``m`` and ``p``.
+    the directory documents their arguments and the layout of ``m`` and ``p``.  A system
+    that is not one moment ODE (a Gaussian mixture's) is a ``ValueError`` naming the
+    closure to export instead.
     """
     if not isinstance(system, MomentSystem):
         raise TypeError(
             f"export_c needs a casmom.MomentSystem, got {type(system).__name__}; build one with "
             f"casmom.make_system(sde, closure)"
         )
+    _check_one_ode(system.closure, "export_c")
     prefix = c_identifier(system.sde.name) if prefix is None else _check_prefix(prefix)
     path = _prepare_directory(directory, overwrite)
     case = _resolve_case(system, mean0, cov0, params, t0, t_final, dt_out)
@@ -354,7 +374,9 @@ def export_model(
     :func:`export_c` it with the registered case in ``main.c``."""
 
     case = get_case(model)
-    system = make_system(case.factory(), closure or case.closure)
+    closure = resolve_closure(closure or case.closure)
+    _check_one_ode(closure, "casmom export")  # before the build: it can take seconds
+    system = make_system(case.factory(), closure)
     return export_c(
         system,
         directory,
