@@ -38,13 +38,36 @@ import numpy as np
 from .montecarlo.result import MonteCarloResult
 from .solution import Solution
 
-__all__ = ["validate", "ValidationReport", "Comparison", "format_table"]
+__all__ = ["validate", "ValidationReport", "Comparison", "format_table", "check_validation_samples",
+           "MIN_VALIDATION_SAMPLES"]
 
 Cause = Literal["sampler", "closure", "sampling"]
 
 #: A rank correlation of |z| with time above this (in absolute value) is a trend: the report
 #: never calls it "no systematic trend".
 TREND_RHO = 0.5
+
+#: The fewest Monte Carlo paths a comparison by z-scores accepts. A z-score divides by a
+#: standard error estimated from the same N paths, so it follows Student's t with N - 1
+#: degrees of freedom rather than N(0, 1): P(|z| > 4) is 1.9x the normal tail at N = 100,
+#: 49x at N = 10 and 900x at N = 3 (a variance's standard error, from the fourth moment,
+#: is worse: with 2 paths it can be ~0 and |z| reach 1e8). Below this, a disagreement would
+#: blame the closure for the sampling.
+MIN_VALIDATION_SAMPLES = 100
+
+
+def check_validation_samples(samples: int, who: str) -> None:
+    """Raise a `ValueError` naming `who` when `samples` Monte Carlo paths are fewer than
+    :data:`MIN_VALIDATION_SAMPLES`: z-scores from so few paths are not comparable to a
+    normal level (see the constant). Called before any work by `validate`, the studies and
+    the command line."""
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < MIN_VALIDATION_SAMPLES:
+        raise ValueError(
+            f"{who}: {samples!r} Monte Carlo paths are too few to validate moments against; use at least "
+            f"{MIN_VALIDATION_SAMPLES} (e.g. 10000): each z-score divides by a standard error estimated from the "
+            f"same paths, and below {MIN_VALIDATION_SAMPLES} that estimate is so uncertain that |z| > 4 is common "
+            f"by chance (a Student t with N - 1 degrees of freedom, not a normal) and would be blamed on the closure"
+        )
 
 
 @dataclass(frozen=True)
@@ -225,7 +248,8 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
     TypeError
         If `solution` or `mc` is of another type.
     ValueError
-        If the grids, the states or `level` do not fit.
+        If the grids, the states or `level` do not fit, or `mc` has fewer than
+        :data:`MIN_VALIDATION_SAMPLES` paths (at some time).
     """
     if not isinstance(solution, Solution):
         raise TypeError(f"validate: solution must be a casmom.Solution (from casmom.propagate), got {type(solution).__name__}")
@@ -233,6 +257,9 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
         raise TypeError(f"validate: mc must be a MonteCarloResult (from casmom.monte_carlo), got {type(mc).__name__}")
     if isinstance(level, bool) or not isinstance(level, (int, float)) or not np.isfinite(level) or level <= 0:
         raise ValueError(f"validate: level must be a positive number of standard errors (e.g. 4.0), got {level!r}")
+    # the paths that reach every output time: those the standard errors come from
+    used = int(np.min(mc.count)) if np.size(mc.count) else mc.samples
+    check_validation_samples(min(int(mc.samples), used), "validate")
     t = np.asarray(solution.t, float)
     if t.shape != mc.t.shape or not np.allclose(t, mc.t, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(t).max()))):
         raise ValueError(

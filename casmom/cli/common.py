@@ -29,10 +29,12 @@ from ..files import atomic_path, check_writable
 from ..models import get_case
 from ..moments import make_system
 from ..montecarlo.schemes import SCHEMES, pick_scheme
+from ..validate import check_validation_samples
 
 __all__ = ["ArgumentParser", "HelpFormatter", "CliError", "finite_float", "positive_float", "count", "closure_spec",
            "rule_names", "closure_help", "check_closure_size", "build_system", "floats", "parse_sets",
-           "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "check_out_dir", "out_file",
+           "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "validation_samples", "check_out_dir",
+           "out_file",
            "closure_label", "print_summary", "case_inputs", "write_result", "save_figure", "progress_wanted",
            "format_dt", "add_case_options", "add_mc_options", "MAX_SAMPLES", "MAX_PATH_STEPS", "MAX_STEPS",
            "MAX_TRACKED_MOMENTS", "OUT_SUFFIXES", "PLOT_SUFFIXES"]
@@ -265,6 +267,15 @@ def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
         )
 
 
+def validation_samples(samples: int, option: str) -> None:
+    """:func:`casmom.validate.check_validation_samples` for a ``--samples`` option of a command
+    that compares moments with Monte Carlo (validate, study, paper), before any work."""
+    try:
+        check_validation_samples(samples, option)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
 def check_out_dir(path: str, option: str = "--out") -> Path:
     """An output folder that exists and takes a new file, or that can be created (a probe
     folder is made and removed in its nearest existing ancestor): permissions alone say yes
@@ -370,6 +381,8 @@ def case_inputs(args):
     if getattr(args, "closure", "absent") != "absent":
         check_closure_size(sde, args.closure or case.closure)
     if getattr(args, "samples", None) is not None:
+        if args.command == "validate":
+            validation_samples(args.samples, "--samples")
         pick_scheme(sde, args.scheme)  # a scheme that does not fit the model fails here, not after the moment ODE
         check_mc_work(args.samples, t_final, args.dt if args.dt is not None else case.mc_dt)
     return case, sde, params, mean0, cov0, t

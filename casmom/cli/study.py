@@ -16,6 +16,7 @@ from .common import (
     count,
     positive_float,
     time_grid,
+    validation_samples,
 )
 
 __all__ = ["add_study_parsers"]
@@ -51,6 +52,7 @@ def add_study_parsers(sub) -> None:
 
 
 def _cmd_study(args) -> int:
+    validation_samples(args.samples, "--samples")  # the study compares with Monte Carlo by z-scores
     case = get_case(args.model)
     sde = case.factory()
     t_final = case.t_final if args.t_final is None else args.t_final
@@ -77,6 +79,8 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_paper(args) -> int:
+    validation_samples(args.rigid_body_samples, "--rigid-body-samples")
+    validation_samples(args.two_body_samples, "--two-body-samples")
     out = str(check_out_dir(args.out))
     tb = get_case("two-body")
     check_mc_work(args.two_body_samples, tb.t_final, _TWO_BODY_DT)

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from ..solution import jsonable
+from ..validate import check_validation_samples
 from .report import paper_report
 from .rigid_body import TABLE_TIMES, accuracy_table, rigid_body_study
 from .two_body import two_body_study
@@ -43,6 +44,8 @@ def paper(
         import scipy  # noqa: F401
     except ImportError:
         raise ImportError("casmom paper needs scipy for the two-body study: pip install 'casmom[study]'") from None
+    check_validation_samples(rigid_body_samples, "paper(rigid_body_samples=...)")
+    check_validation_samples(two_body_samples, "paper(two_body_samples=...)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()

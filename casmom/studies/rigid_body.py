@@ -21,7 +21,7 @@ from ..montecarlo.sampler import monte_carlo
 from ..plot import plot_invariant, plot_states
 from ..propagate import propagate
 from ..solution import jsonable
-from ..validate import validate
+from ..validate import check_validation_samples, validate
 from .report import rigid_body_report
 
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy"]
@@ -128,6 +128,7 @@ def rigid_body_study(
     :data:`TABLE_TIMES` and its own error estimate (:func:`closure_accuracy`).
     """
 
+    check_validation_samples(samples, "rigid_body_study(samples=...)")
     case = get_case("rigid-body")
     sde = case.factory()
     t_final = case.t_final if t_final is None else float(t_final)

@@ -42,6 +42,7 @@ from ..propagate import propagate
 from ..solution import jsonable
 from ..transform import propagate as propagate_in_coordinates
 from ..transform import transform
+from ..validate import check_validation_samples
 from .report import two_body_report
 
 __all__ = ["two_body_study"]
@@ -143,6 +144,7 @@ def two_body_study(
     ``two_body_study.json`` and ``report.html`` into ``out`` and return the report as a dict."""
     if solve_ivp is None:
         raise ImportError("the two-body study needs scipy for its Kepler reference: pip install 'casmom[study]'")
+    check_validation_samples(samples, "two_body_study(samples=...)")
     out = Path(out)
     warnings.filterwarnings("ignore", message="invariant 'E' is not a polynomial")
     case = MODELS["two-body"]
