@@ -18,7 +18,7 @@ dynamics bend ([`casmom.mixture`][casmom.mixture]).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import Literal, get_args, get_type_hints
 
 import casadi as ca
 
@@ -163,7 +163,10 @@ def mixture_from_spec(arg: str | None) -> Mixture:
     ----------
     arg : str or None
         The part after `'mixture:'`: empty or `None` for `Mixture()`, else
-        `'key=value,key=value'` pairs of `Mixture`'s fields.
+        `'key=value,key=value'` pairs of `Mixture`'s fields. Pairs are split at the commas
+        outside parentheses, so a rule with options stays whole
+        (`rule=ut(alpha=1,beta=2)`); `none` is `None` only for the keys whose type admits
+        it (`horizon`, `merge`), and the string `'none'` elsewhere (`test=none`).
 
     Returns
     -------
@@ -172,39 +175,62 @@ def mixture_from_spec(arg: str | None) -> Mixture:
     Raises
     ------
     ValueError
-        On a pair without `=`, an unknown key, or a value of the wrong type.
+        On a pair without `=`, an unknown or repeated key, unbalanced parentheses, or a
+        value of the wrong type.
 
     Examples
     --------
     >>> mixture_from_spec("max_components=200,threshold=0.02,rule=sr3").max_components
     200
+    >>> mixture_from_spec("test=none,rule=ut(alpha=1,beta=2)").test
+    'none'
     """
     if not arg:
         return Mixture()
     known = {f.name: f for f in fields(Mixture) if f.name != "name"}
     kw = {}
-    for item in arg.split(","):
+    for item in _top_level_items(arg):
         key, eq, value = (s.strip() for s in item.partition("="))
         if not eq or key not in known:
             raise ValueError(
                 f"closure 'mixture:{arg}': expected 'key=value' pairs separated by commas with keys "
                 f"{sorted(known)}, got {item!r}"
             )
+        if key in kw:
+            raise ValueError(f"closure 'mixture:{arg}': {key} is given twice; give each option once")
         kw[key] = _parse_value(key, value)
     return Mixture(**kw)
 
 
+def _top_level_items(arg: str) -> list[str]:
+    """`arg` split at the commas outside parentheses: `'rule=ut(alpha=1,beta=2),split=5'` is
+    two items, not three."""
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(arg):
+        depth += (ch == "(") - (ch == ")")
+        if depth < 0:
+            break
+        if ch == "," and depth == 0:
+            items.append(arg[start:i])
+            start = i + 1
+    if depth != 0:
+        raise ValueError(f"closure 'mixture:{arg}': unbalanced parentheses; write e.g. rule=ut(alpha=1,beta=2)")
+    return items + [arg[start:]]
+
+
 def _parse_value(key: str, value: str):
-    if value.lower() == "none":
+    """The value of option `key` from its text, by the type `Mixture` declares for it:
+    `none` is None only where the type admits None; ints and floats parsed as such; the
+    rest (rule, test, direction) kept as text for `Mixture` to check."""
+    hint = get_type_hints(Mixture)[key]
+    kinds = set(get_args(hint)) or {hint}
+    if value.lower() == "none" and type(None) in kinds:
         return None
-    if key in ("max_components", "split", "check_every", "initial_splits"):
-        try:
-            return int(value)
-        except ValueError:
-            raise ValueError(f"closure option {key}={value!r} must be an integer") from None
-    if key in ("threshold", "horizon", "merge"):
-        try:
-            return float(value)
-        except ValueError:
-            raise ValueError(f"closure option {key}={value!r} must be a number") from None
+    for kind, what in ((int, "an integer"), (float, "a number")):
+        if kind in kinds:
+            try:
+                return kind(value)
+            except ValueError:
+                extra = " or none" if type(None) in kinds else ""
+                raise ValueError(f"closure option {key}={value!r} must be {what}{extra}") from None
     return value
