@@ -15,6 +15,7 @@ import textwrap
 import importlib.util
 import math
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -56,11 +57,34 @@ OUT_SUFFIXES = (".json", ".npz")
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
 
+#: A value that starts like a negative number (``-1``, ``-.5``, ``-1,-1``, ``-2e-3,1``): argparse
+#: takes ``--mean0 -1,-1`` for an option followed by another option and says "expected one
+#: argument" (it knows ``-1`` but not ``-1,-1`` as a number).
+_NEGATIVE_VALUE = re.compile(r"-(\d|\.\d)")
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """``argparse`` with its errors on one line (``casmom run: error: ...``), exit status 2."""
+    """``argparse`` with its errors on one line (``casmom run: error: ...``), exit status 2, and
+    a negative value accepted after an option that takes one (``--mean0 -1,-1`` is read as
+    ``--mean0=-1,-1``)."""
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        joined, i = [], 0
+        while i < len(args):
+            tok = args[i]
+            action = self._option_string_actions.get(tok) if tok.startswith("-") else None
+            if (action is not None and action.nargs is None and i + 1 < len(args)
+                    and _NEGATIVE_VALUE.match(args[i + 1])):
+                joined.append(f"{tok}={args[i + 1]}")
+                i += 2
+                continue
+            joined.append(tok)
+            i += 1
+        return super().parse_known_args(joined, namespace)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
