@@ -1,5 +1,6 @@
 """The one version of each input and result check: time grids, covariances (one matrix, a
-stack, a trajectory), positive integers, the memory budget, and the cause of a CVODES failure.
+stack, a trajectory), positive integers, the memory and build-time budgets, and the cause of a
+CVODES failure.
 
 Every entry point (`propagate`, `sweep`, `monte_carlo`, the CLI, the C export) calls these,
 so a check and its message are written once.
@@ -7,6 +8,7 @@ so a check and its message are written once.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 
@@ -25,6 +27,10 @@ __all__ = [
     "positive_int",
     "physical_memory",
     "check_memory",
+    "BuildBudgetError",
+    "DEFAULT_BUILD_BUDGET",
+    "build_budget",
+    "check_build_time",
     "cvodes_failure_cause",
 ]
 
@@ -320,6 +326,65 @@ def check_memory(parts: Mapping[str, int], memory_limit, *, who: str, fix: str) 
         detail = ", ".join(f"{k}: {_size(v)}" for k, v in parts.items())
         raise MemoryBudgetError(
             f"{who} needs about {_size(total)} ({detail}) but memory_limit is {_size(limit)}; {fix}"
+        )
+
+
+class BuildBudgetError(ValueError):
+    """A moment system whose estimated build time exceeds the build budget, raised before
+    building it (a `ValueError`: the closure's order is too high for the model)."""
+
+
+#: Seconds a moment system's build may be estimated to take when neither `build_budget=` nor
+#: the environment variable `CASMOM_BUILD_BUDGET` says otherwise.
+DEFAULT_BUILD_BUDGET = 60.0
+
+
+def build_budget(value=None) -> float:
+    """The build budget in seconds: `value` when given, else the environment variable
+    `CASMOM_BUILD_BUDGET` (a number of seconds, or `inf` for no limit), else
+    `DEFAULT_BUILD_BUDGET`.
+
+    Raises
+    ------
+    ValueError
+        If the value (or the variable) is not a number > 0.
+    """
+    if value is None:
+        text = os.environ.get("CASMOM_BUILD_BUDGET")
+        if text is None or not text.strip():
+            return DEFAULT_BUILD_BUDGET
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not value > 0:
+            raise ValueError(f"the environment variable CASMOM_BUILD_BUDGET={text!r} must be a number of seconds > 0 "
+                             f"(or inf: no limit)")
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0:
+        raise ValueError(f"build_budget must be a number of seconds > 0 (or math.inf: no limit), got {value!r}")
+    return float(value)
+
+
+def check_build_time(seconds: float, budget: float, *, who: str, fix: str) -> None:
+    """Raise a [`BuildBudgetError`][casmom.checks.BuildBudgetError] when a build estimated at
+    `seconds` exceeds `budget` (from [`build_budget`][casmom.checks.build_budget]).
+
+    Parameters
+    ----------
+    seconds : float
+        The estimated build time.
+    budget : float
+        The budget in seconds.
+    who : str
+        The build, for the message.
+    fix : str
+        The fix the message proposes (the largest order that fits).
+    """
+    if seconds > budget:
+        raise BuildBudgetError(
+            f"{who}: building it is estimated to take {seconds:.3g} s, more than the build budget of {budget:.3g} s; "
+            f"{fix}; or raise the budget with make_system(..., build_budget=SECONDS) or the environment variable "
+            f"CASMOM_BUILD_BUDGET=SECONDS (inf: no limit)"
         )
 
 

@@ -28,7 +28,7 @@ from ..closures.sigma_points import _ALIASES as _RULE_ALIASES  # the rule table 
 from ..closures.sigma_points import _RULES as _RULE_CLASSES
 from ..files import atomic_path, check_writable
 from ..models import get_case
-from ..moments import make_system
+from ..moments import check_build_budget, make_system
 from ..montecarlo.schemes import SCHEMES, pick_scheme
 from ..validate import check_validation_samples
 
@@ -175,8 +175,13 @@ def closure_spec(text: str) -> str:
 
 def check_closure_size(sde, spec: str) -> None:
     """Refuse a closure whose moment state exceeds :data:`MAX_TRACKED_MOMENTS`
-    (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments)."""
+    (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments) or whose build
+    is estimated to exceed the build budget (:func:`casmom.moments.check_build_budget`)."""
     closure = resolve_closure(spec)
+    try:
+        check_build_budget(sde, closure)
+    except ValueError as exc:
+        raise CliError(f"--closure {spec}: {exc}") from None
     if isinstance(closure, CumulantClosure):
         n, k = sde.n, closure.order
         tracked = math.comb(n + k, n) - 1

@@ -8,19 +8,25 @@ $K$. [`make_system`][casmom.moments.make_system] picks the one a closure needs.
 
 from __future__ import annotations
 
+import math
+
+from ..checks import build_budget as resolve_build_budget
+from ..checks import check_build_time
 from ..closures import Closure, resolve_closure
 from ..closures.cumulant import CumulantClosure
 from ..sde import SDE
 from .common import Equation as Equation
 from .common import triu_indices as triu_indices
+from .cost import cumulant_build_cost, largest_order_within
 from .cumulant import CumulantSystem as CumulantSystem
 from .system import DerivedInputs as DerivedInputs
 from .system import MomentSystem as MomentSystem
 
-__all__ = ["MomentSystem", "CumulantSystem", "Equation", "DerivedInputs", "make_system", "triu_indices"]
+__all__ = ["MomentSystem", "CumulantSystem", "Equation", "DerivedInputs", "make_system", "check_build_budget",
+           "triu_indices"]
 
 
-def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
+def make_system(sde: SDE, closure: Closure | str = "gaussian", *, build_budget: float | None = None) -> MomentSystem:
     r"""Build the moment system of `sde` under `closure`.
 
     Parameters
@@ -29,6 +35,13 @@ def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
         The Itô SDE.
     closure : Closure or str
         An object or a name such as `'gaussian'`, `'linearized'`, `'cumulant:4'`.
+    build_budget : float, optional
+        Seconds the build of a cumulant system may be estimated to take
+        ([`cumulant_build_cost`][casmom.moments.cost.cumulant_build_cost], counted from the
+        drift and diffusion before building: the equations of the
+        $inom{n + K}{n} - 1$ tracked moments and the cumulant recursion above $K$). Default:
+        the environment variable `CASMOM_BUILD_BUDGET` (seconds, `inf` for no limit), else
+        60 s ([`DEFAULT_BUILD_BUDGET`][casmom.checks.DEFAULT_BUILD_BUDGET]).
 
     Returns
     -------
@@ -36,8 +49,53 @@ def make_system(sde: SDE, closure: Closure | str = "gaussian") -> MomentSystem:
         A [`CumulantSystem`][casmom.moments.CumulantSystem] (every central moment up to $K$)
         for a cumulant closure of order $K$; for every other closure the standard
         $(\mu, \Sigma, \mathbb{E}[U], \operatorname{Var} U)$ system.
+
+    Raises
+    ------
+    BuildBudgetError
+        (a `ValueError`) Before building, when the estimate exceeds the budget: the message
+        gives the estimate, the moment count and the largest order that fits
+        (`cumulant:40` of the rigid body: 12,340 moments).
     """
     closure = resolve_closure(closure)
+    check_build_budget(sde, closure, build_budget)
     if isinstance(closure, CumulantClosure):
         return CumulantSystem(sde, closure)
     return MomentSystem(sde, closure)
+
+
+def check_build_budget(sde: SDE, closure: Closure | str, build_budget: float | None = None) -> None:
+    """The build-time guard of [`make_system`][casmom.moments.make_system], on its own: what
+    the command line checks before any other work.
+
+    Parameters
+    ----------
+    sde : SDE
+        The model.
+    closure : Closure or str
+        The closure; only a cumulant closure's build is estimated (the others' builds grow
+        with the state dimension only, and take seconds at n = 32).
+    build_budget : float, optional
+        Seconds; default `CASMOM_BUILD_BUDGET`, else 60 s (see `make_system`).
+
+    Raises
+    ------
+    BuildBudgetError
+        When the estimated build time exceeds the budget, with the estimate and the largest
+        order that fits.
+    """
+    closure = resolve_closure(closure)
+    if not isinstance(closure, CumulantClosure):
+        return
+    budget = resolve_build_budget(build_budget)
+    if budget == math.inf:
+        return
+    order = closure.order
+    cost = cumulant_build_cost(sde, order)
+    if cost is None or cost.seconds <= budget:
+        return
+    fit = largest_order_within(sde, budget, upto=order)
+    fix = (f"use cumulant:{fit} or lower (estimated {cumulant_build_cost(sde, fit).seconds:.3g} s)" if fit is not None
+           else "no cumulant order fits: use 'gaussian' or 'linearized'")
+    check_build_time(cost.seconds, budget, fix=fix,
+                     who=f"closure 'cumulant:{order}' on {sde.name!r} ({sde.n} states) tracks {cost.moments:,} moments")
