@@ -51,10 +51,10 @@ __all__ = ["BUILD_COST", "BuildCost", "cumulant_build_cost", "largest_order_with
 #: Seconds of a cumulant system's build: `(c0, c_chain, c_eq, c_neglect)`, per build and per
 #: unit of `T_chain`, `T_eq` and `T_neglect` (module docstring), in CPU seconds of one core.
 #: Fitted by `benchmarks/bench_build_cost.py` (non-negative least squares on the relative
-#: error) to 50 builds of 8 models (Ornstein-Uhlenbeck n = 1..3 up to K = 240, the rigid body
-#: up to K = 18, cubic, Duffing, Lorenz-96-type), 0.02 s .. 13 s on the project's 2-core x86_64
-#: machine: every build of a second or more within 0.77 .. 1.24 times its estimate
-#: (`benchmarks/results/build_cost.json`).
+#: error) to 54 builds of 8 models (Ornstein-Uhlenbeck n = 1..3 up to K = 240, the rigid body
+#: up to K = 18, cubic, Duffing, Lorenz-96-type), 0.02 s .. 13 s CPU on the project's 2-core
+#: x86_64 machine; on a second run every build of a second or more was within 0.68 .. 1.27 of
+#: this estimate (`benchmarks/results/build_cost.json`). A loaded machine's wall time is longer.
 BUILD_COST = (0.01, 1.7e-4, 1.2e-5, 2.9e-5)
 
 
