@@ -395,7 +395,7 @@ def _e5():
     ou_solution().raw_moment([2, 0, 0])
 
 
-@case("raw_moment", "raw_moment([-1, 0])", "bad", "non-negative")
+@case("raw_moment", "raw_moment([-1, 0])", "bad", "-1")
 def _e6():
     ou_solution().raw_moment([-1, 0])
 
@@ -507,13 +507,13 @@ def _f13():
     ou_solution().to_npz(".")
 
 
-@case("json/npz", "to_npz('no/such/dir/x.npz')", "bad", "no/such/dir")
+@case("json/npz", "to_npz('no/such/dir/x.npz')", "bad", "'no/such/dir/x.npz'")
 def _f14():
     os.chdir(tempfile.mkdtemp())
     ou_solution().to_npz("no/such/dir/x.npz")
 
 
-@case("json/npz", "to_json('no/such/dir/x.json')", "bad", "no/such/dir")
+@case("json/npz", "to_json('no/such/dir/x.json')", "bad", "'no/such/dir/x.json'")
 def _f15():
     os.chdir(tempfile.mkdtemp())
     ou_solution().to_json("no/such/dir/x.json")

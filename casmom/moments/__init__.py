@@ -41,7 +41,7 @@ def make_system(sde: SDE, closure: Closure | str = "gaussian", *, build_budget: 
         drift and diffusion before building: the equations of the
         $inom{n + K}{n} - 1$ tracked moments and the cumulant recursion above $K$). Default:
         the environment variable `CASMOM_BUILD_BUDGET` (seconds, `inf` for no limit), else
-        60 s ([`DEFAULT_BUILD_BUDGET`][casmom.checks.DEFAULT_BUILD_BUDGET]).
+        60 s (`casmom.checks.DEFAULT_BUILD_BUDGET`).
 
     Returns
     -------

@@ -33,7 +33,7 @@ two kinds of work, both counted here from the drift $f$ and $D = g Q g^\top$ alo
 
 The estimate is $t = c_0 + c_{\text{chain}} T_{\text{chain}} + c_{\text{eq}} T_{\text{eq}}
 + c_{\text{neglect}} T_{\text{neglect}}$ seconds, the coefficients
-[`BUILD_COST`][casmom.moments.cost.BUILD_COST] fitted to measured builds by
+`BUILD_COST` fitted to measured builds by
 `benchmarks/bench_build_cost.py` (results in `benchmarks/results/build_cost.json`).
 """
 
@@ -123,7 +123,7 @@ def cumulant_build_cost(sde, order: int, *, coefficients: tuple[float, ...] = BU
         $K \ge 2$.
     coefficients : tuple of float
         $(c_0, c_{\text{chain}}, c_{\text{eq}}, c_{\text{neglect}})$, default
-        [`BUILD_COST`][casmom.moments.cost.BUILD_COST].
+        `BUILD_COST`.
 
     Returns
     -------
