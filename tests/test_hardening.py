@@ -325,9 +325,16 @@ def test_the_build_cost_counts_the_moments_of_the_system():
     assert cumulant_build_cost(rigid_body(), 40).moments == math.comb(43, 3) - 1 + 4
 
 
-def test_the_cli_refuses_a_build_over_budget_before_any_work(capsys):
-    assert main(["run", "rigid-body", "--closure", "cumulant:30"]) == 2
-    assert "estimated to take" in capsys.readouterr().err
+def test_the_cli_refuses_a_build_over_budget_before_any_work(capsys, monkeypatch):
+    def never(*a, **k):
+        raise AssertionError("the build started")
+
+    monkeypatch.setattr(CumulantSystem, "__init__", never)
+    # 289 moments, under the command line's cap of 1000; the estimate (~1 s) is over this budget
+    monkeypatch.setenv("CASMOM_BUILD_BUDGET", str(cumulant_build_cost(rigid_body(), 10).seconds / 2))
+    assert main(["run", "rigid-body", "--closure", "cumulant:10"]) == 2
+    err = capsys.readouterr().err
+    assert "289 moments: building it is estimated to take" in err and "use cumulant:" in err
 
 
 # -- CLI parsing --------------------------------------------------------------------------------

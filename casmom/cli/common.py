@@ -178,10 +178,6 @@ def check_closure_size(sde, spec: str) -> None:
     (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments) or whose build
     is estimated to exceed the build budget (:func:`casmom.moments.check_build_budget`)."""
     closure = resolve_closure(spec)
-    try:
-        check_build_budget(sde, closure)
-    except ValueError as exc:
-        raise CliError(f"--closure {spec}: {exc}") from None
     if isinstance(closure, CumulantClosure):
         n, k = sde.n, closure.order
         tracked = math.comb(n + k, n) - 1
@@ -191,6 +187,10 @@ def check_closure_size(sde, spec: str) -> None:
                 f"--closure {spec}: tracks {tracked:,} moments of {n} states (C(n+K, n) - 1), more than the "
                 f"{MAX_TRACKED_MOMENTS} the command line builds; use cumulant:K with K <= {fit}"
             )
+    try:
+        check_build_budget(sde, closure)
+    except ValueError as exc:
+        raise CliError(f"--closure {spec}: {exc}") from None
 
 
 def build_system(sde, spec: str):
