@@ -34,7 +34,7 @@ two kinds of work, both counted here from the drift $f$ and $D = g Q g^\top$ alo
 The estimate is $t = c_0 + c_{\text{chain}} T_{\text{chain}} + c_{\text{eq}} T_{\text{eq}}
 + c_{\text{neglect}} T_{\text{neglect}}$ seconds, the coefficients
 `BUILD_COST` fitted to measured builds by
-`benchmarks/bench_build_cost.py` (results in `benchmarks/results/build_cost.json`).
+`benchmarks/calibrate_build_cost.py` (results in `benchmarks/results/build_cost.json`).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ __all__ = ["BUILD_COST", "BuildCost", "cumulant_build_cost", "largest_order_with
 
 #: Seconds of a cumulant system's build: `(c0, c_chain, c_eq, c_neglect)`, per build and per
 #: unit of `T_chain`, `T_eq` and `T_neglect` (module docstring), in CPU seconds of one core.
-#: Fitted by `benchmarks/bench_build_cost.py` (non-negative least squares on the relative
+#: Fitted by `benchmarks/calibrate_build_cost.py` (non-negative least squares on the relative
 #: error) to 54 builds of 8 models (Ornstein-Uhlenbeck n = 1..3 up to K = 240, the rigid body
 #: up to K = 18, cubic, Duffing, Lorenz-96-type), 0.02 s .. 13 s CPU on the project's 2-core
 #: x86_64 machine; on a second run every build of a second or more was within 0.68 .. 1.27 of

@@ -1,7 +1,7 @@
 """Calibration of the build-time guard of ``make_system``: measured cumulant-system builds
 against the counts of ``casmom.moments.cost`` (T_chain, T_eq, T_neglect), and the fitted coefficients.
 
-    python benchmarks/bench_build_cost.py [--stop-after 30] [--quick]
+    python benchmarks/calibrate_build_cost.py [--stop-after 30] [--quick]
 
 For each model below the orders K rise until a build takes more than ``--stop-after`` seconds
 (or the estimate says the next one would take more than twice that). Each build is timed once
@@ -148,7 +148,9 @@ def main(argv=None) -> int:
     }
     print(f"estimate / measured with casmom's coefficients: {summary['ratio_casmom_range_all'][0]:.2f} .. "
           f"{summary['ratio_casmom_range_all'][1]:.2f} (builds >= 1 s: {summary['ratio_casmom_range_over_1s']})")
-    write_result("build_cost", {"command": "python benchmarks/bench_build_cost.py" + (" --quick" if args.quick else ""),
+    command = f"python benchmarks/calibrate_build_cost.py --stop-after {args.stop_after:g}" + (" --quick" if args.quick
+                                                                                            else "")
+    write_result("build_cost", {"command": command,
                                 "stop_after_s": args.stop_after, "rows": rows, **summary})
     return 0
 
