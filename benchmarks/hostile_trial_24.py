@@ -1,7 +1,12 @@
 """The hostile trial of issue 24: bad inputs of the newer surface beside their valid twins.
 
     python benchmarks/hostile_trial_24.py [--timeout 30] [--only CLASS] [--json FILE]
-    PYTHONPATH=/path/to/other/checkout python benchmarks/hostile_trial_24.py   # the same trial on other code
+
+The same trial on other code (e.g. the commit before the fixes), from a directory that holds
+no ``casmom/`` (Python puts the working directory first on the path)::
+
+    git archive BASE | tar -x -C /tmp/base
+    cd /tmp && PYTHONPATH=/tmp/base python /path/to/benchmarks/hostile_trial_24.py
 
 Every case runs in its own Python process (a hang is a case over ``--timeout`` seconds, killed),
 and is judged there:
