@@ -16,10 +16,11 @@ and the ratio estimate / measured is reported per build for the fitted coefficie
 the ones in ``casmom.moments.cost.BUILD_COST`` (what the guard uses; copy the fitted ones
 there, rounded up, when they drift).
 
-Models: Ornstein-Uhlenbeck with n = 1, 2, 3 (linear: the hierarchy closes, T_neglect = 0), the
-paper's rigid body (quadratic drift, invariants of degree 2), a cubic 1-state model
-dx = (-x - x^3) dt + 0.5 dB, a Duffing oscillator (2 states, cubic) and a Lorenz-96-type model
-(quadratic, n = 4 and 6).
+Models: Ornstein-Uhlenbeck with n = 1, 2, 3 (high orders) and 8, 16 (low orders; linear: the
+hierarchy closes, T_neglect = 0), the paper's rigid body (quadratic drift, invariants of degree
+2), a cubic 1-state model dx = (-x - x^3) dt + 0.5 dB, a Duffing oscillator (2 states, cubic)
+and a Lorenz-96-type model (quadratic, n = 4, 6 at high orders, 12, 24 at low ones: the
+regime of bench_scaling.py).
 
 Writes ``benchmarks/results/build_cost.json``.
 """
@@ -70,10 +71,16 @@ def models():
         "duffing": (duffing, (4, 6, 8, 10, 12, 14, 16, 20)),
         "lorenz96-4": (lambda: lorenz96(4), (2, 3, 4, 5, 6, 7)),
         "lorenz96-6": (lambda: lorenz96(6), (2, 3, 4, 5)),
+        # many states, low orders: the regime of benchmarks/bench_scaling.py
+        "ou8": (lambda: ornstein_uhlenbeck(8), (3, 4, 5, 6)),
+        "ou16": (lambda: ornstein_uhlenbeck(16), (2, 3, 4)),
+        "lorenz96-12": (lambda: lorenz96(12), (2, 3, 4)),
+        "lorenz96-24": (lambda: lorenz96(24), (2, 3)),
     }
 
 
-QUICK = {"ou1": 3, "ou2": 3, "ou3": 2, "rigid-body": 4, "cubic": 3, "duffing": 3, "lorenz96-4": 3, "lorenz96-6": 2}
+QUICK = {"ou1": 3, "ou2": 3, "ou3": 2, "rigid-body": 4, "cubic": 3, "duffing": 3, "lorenz96-4": 3, "lorenz96-6": 2,
+         "ou8": 1, "ou16": 1, "lorenz96-12": 1, "lorenz96-24": 1}
 
 
 def measure(stop_after: float, quick: bool) -> list[dict]:

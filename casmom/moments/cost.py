@@ -51,11 +51,14 @@ __all__ = ["BUILD_COST", "BuildCost", "cumulant_build_cost", "largest_order_with
 #: Seconds of a cumulant system's build: `(c0, c_chain, c_eq, c_neglect)`, per build and per
 #: unit of `T_chain`, `T_eq` and `T_neglect` (module docstring), in CPU seconds of one core.
 #: Fitted by `benchmarks/calibrate_build_cost.py` (non-negative least squares on the relative
-#: error) to 54 builds of 8 models (Ornstein-Uhlenbeck n = 1..3 up to K = 240, the rigid body
-#: up to K = 18, cubic, Duffing, Lorenz-96-type), 0.02 s .. 13 s CPU on the project's 2-core
-#: x86_64 machine; on a second run every build of a second or more was within 0.68 .. 1.27 of
-#: this estimate (`benchmarks/results/build_cost.json`). A loaded machine's wall time is longer.
-BUILD_COST = (0.01, 1.7e-4, 1.2e-5, 2.9e-5)
+#: error) to 66 builds of 12 models (Ornstein-Uhlenbeck n = 1, 2, 3 up to K = 240, 48, 20 and
+#: n = 8, 16 at K <= 6; the rigid body up to K = 18; cubic, Duffing; Lorenz-96-type n = 4 .. 24),
+#: 0.02 s .. 26 s CPU on the project's shared 2-core x86_64 machine. In the run recorded in
+#: `benchmarks/results/build_cost.json` every build of a second or more took 0.7 .. 2.4 times
+#: this estimate but one (n = 16 at K = 2: 1.3 s for 0.2 s, the base system's own cost); the
+#: same build's CPU time varies up to 2x between runs there (other jobs share the caches), so
+#: read the estimate as good to a factor 2. A loaded machine's wall time is longer still.
+BUILD_COST = (0.011, 2.8e-4, 7.2e-6, 1.1e-5)
 
 
 @dataclass(frozen=True)
