@@ -14,6 +14,7 @@ import argparse
 import textwrap
 import math
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -26,12 +27,14 @@ from ..closures.sigma_points import _ALIASES as _RULE_ALIASES  # the rule table 
 from ..closures.sigma_points import _RULES as _RULE_CLASSES
 from ..files import atomic_path, check_writable
 from ..models import get_case
-from ..moments import make_system
+from ..moments import check_build_budget, make_system
 from ..montecarlo.schemes import SCHEMES, pick_scheme
+from ..validate import check_validation_samples
 
 __all__ = ["ArgumentParser", "HelpFormatter", "CliError", "finite_float", "positive_float", "count", "closure_spec",
            "rule_names", "closure_help", "check_closure_size", "build_system", "floats", "parse_sets",
-           "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "check_out_dir", "out_file",
+           "cov0_option", "time_grid", "check_grid_size", "check_mc_work", "validation_samples", "check_out_dir",
+           "out_file",
            "closure_label", "print_summary", "case_inputs", "write_result", "save_figure", "progress_wanted",
            "format_dt", "add_case_options", "add_mc_options", "MAX_SAMPLES", "MAX_PATH_STEPS", "MAX_STEPS",
            "MAX_TRACKED_MOMENTS", "OUT_SUFFIXES", "PLOT_SUFFIXES"]
@@ -53,11 +56,34 @@ OUT_SUFFIXES = (".json", ".npz")
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
 
+#: A value that starts like a negative number (``-1``, ``-.5``, ``-1,-1``, ``-2e-3,1``): argparse
+#: takes ``--mean0 -1,-1`` for an option followed by another option and says "expected one
+#: argument" (it knows ``-1`` but not ``-1,-1`` as a number).
+_NEGATIVE_VALUE = re.compile(r"-(\d|\.\d)")
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """``argparse`` with its errors on one line (``casmom run: error: ...``), exit status 2."""
+    """``argparse`` with its errors on one line (``casmom run: error: ...``), exit status 2, and
+    a negative value accepted after an option that takes one (``--mean0 -1,-1`` is read as
+    ``--mean0=-1,-1``)."""
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        joined, i = [], 0
+        while i < len(args):
+            tok = args[i]
+            action = self._option_string_actions.get(tok) if tok.startswith("-") else None
+            if (action is not None and action.nargs is None and i + 1 < len(args)
+                    and _NEGATIVE_VALUE.match(args[i + 1])):
+                joined.append(f"{tok}={args[i + 1]}")
+                i += 2
+                continue
+            joined.append(tok)
+            i += 1
+        return super().parse_known_args(joined, namespace)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -152,7 +178,9 @@ def closure_spec(text: str) -> str:
 
 def check_closure_size(sde, spec: str) -> None:
     """Refuse a closure whose moment state exceeds :data:`MAX_TRACKED_MOMENTS`
-    (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments)."""
+    (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments) or whose build
+    is estimated to exceed the build budget (:func:`casmom.moments.check_build_budget`);
+    ``auto`` is checked per candidate when it builds."""
     if spec == "auto":
         return
     closure = resolve_closure(spec)
@@ -165,6 +193,10 @@ def check_closure_size(sde, spec: str) -> None:
                 f"--closure {spec}: tracks {tracked:,} moments of {n} states (C(n+K, n) - 1), more than the "
                 f"{MAX_TRACKED_MOMENTS} the command line builds; use cumulant:K with K <= {fit}"
             )
+    try:
+        check_build_budget(sde, closure)
+    except ValueError as exc:
+        raise CliError(f"--closure {spec}: {exc}") from None
 
 
 def build_system(sde, spec: str):
@@ -268,6 +300,15 @@ def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
             f"{samples * steps:.2g} path-steps, more than the {MAX_PATH_STEPS:.0e} the command line runs; "
             f"use fewer --samples, a larger --dt or a smaller --t-final"
         )
+
+
+def validation_samples(samples: int, option: str) -> None:
+    """:func:`casmom.validate.check_validation_samples` for a ``--samples`` option of a command
+    that compares moments with Monte Carlo (validate, study, paper), before any work."""
+    try:
+        check_validation_samples(samples, option)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
 
 
 def check_out_dir(path: str, option: str = "--out") -> Path:
@@ -387,6 +428,8 @@ def case_inputs(args):
     if getattr(args, "closure", "absent") != "absent":
         check_closure_size(sde, args.closure or case.closure)
     if getattr(args, "samples", None) is not None:
+        if args.command == "validate":
+            validation_samples(args.samples, "--samples")
         pick_scheme(sde, args.scheme)  # a scheme that does not fit the model fails here, not after the moment ODE
         check_mc_work(args.samples, t_final, args.dt if args.dt is not None else case.mc_dt)
     return case, sde, params, mean0, cov0, t

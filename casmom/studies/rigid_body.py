@@ -23,7 +23,7 @@ from ..plot import plot_invariant, plot_states, state_units, time_label
 from ..progress import Progress
 from ..propagate import propagate
 from ..solution import jsonable
-from ..validate import validate
+from ..validate import check_validation_samples, validate
 from .report import closure_name, rigid_body_report
 
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy",
@@ -197,6 +197,7 @@ def rigid_body_study(
     shows the study's stages, and the Monte Carlo's own bar beneath them.
     """
 
+    check_validation_samples(samples, "rigid_body_study(samples=...)")
     case = get_case("rigid-body")
     sde = case.factory()
     t_final = case.t_final if t_final is None else float(t_final)
