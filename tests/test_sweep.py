@@ -852,3 +852,22 @@ def test_a_small_rhs_runs_in_the_virtual_machine_by_default(rb):
     assert info["compiled"] is False and info["chosen"] == "default"
     assert f"{rb.rhs.n_instructions()} instructions" in info["reason"]
     np.testing.assert_array_equal(res["K_var"], sweep(rb, solver=Cvodes(), **kw)["K_var"])
+
+
+def test_sweep_error_estimate_is_the_refinement_against_single_solves(rb):
+    """sweep(error_estimate=True): per point |refined - closure| of every output. Second
+    implementation: propagate each point with the closure and with its refinement (cumulant:4)
+    and take the difference; 'sampled' is refused before any work, and the default is off."""
+    kw = _rb_kw(grid={"J[1]": [11.0, 13.0]}, outputs=["K.var", "cov"], solver=Cvodes())
+    res = sweep(rb, error_estimate=True, **kw)
+    assert res.meta["error_estimate"]["refinement"] == "cumulant:4" and set(res.error) == set(res.values)
+    ref = make_system(rb.sde, "cumulant:4")
+    for i, j1 in enumerate([11.0, 13.0]):
+        p = {"J": [10.0, j1, 14.0]}
+        a = propagate(rb, [0.0, 100.0], mean0=kw["mean0"], cov0=kw["cov0"], params=p, error_estimate=False)
+        b = propagate(ref, [0.0, 100.0], mean0=kw["mean0"], cov0=kw["cov0"], params=p, error_estimate=False)
+        np.testing.assert_allclose(res.error["K_var"][i], abs(b.invariants["K"].var[-1] - a.invariants["K"].var[-1]),
+                                   rtol=1e-6, atol=1e-14)
+    assert sweep(rb, **kw).error == {}
+    with pytest.raises(ValueError, match="Monte Carlo per point"):
+        sweep(rb, error_estimate="sampled", **kw)

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..checks import check_memory, check_time_grid
 from ..codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_rhs, find_compiler
+from ..estimate import estimator_of, refined_system
 from ..files import check_writable
 from ..moments.system import MomentSystem
 from ..progress import Progress, progress_mode
@@ -112,6 +113,7 @@ def sweep(
     store: str | os.PathLike | None = None,
     progress: bool | str | object = "auto",
     memory_limit: int | None = None,
+    error_estimate: bool | str = False,
 ) -> SweepResult:
     """Moments of ``system`` at every point of a parameter grid.
 
@@ -145,6 +147,12 @@ def sweep(
         (a bar on stderr regardless), ``False``, or a callable ``f(done, total, elapsed_s,
         eta_s)`` (:class:`casmom.progress.Progress`)
     memory_limit : bytes the sweep may hold (default half the physical memory)
+    error_estimate : ``False`` (the default here: a sweep is many solves), or ``True`` /
+        ``'refinement'``: the same sweep again with the closure's refinement
+        (:func:`casmom.estimate.refined_system`), ``SweepResult.meta['error_estimate']`` naming it
+        and ``SweepResult.error[var]`` the entrywise ``|refined - closure|`` of every output
+        (NaN where either point failed).  ``'sampled'`` is refused: its Monte Carlo per point
+        would dwarf the sweep -- propagate the points of interest with ``error_estimate=True``
 
     Notes
     -----
@@ -157,6 +165,12 @@ def sweep(
     progress = progress_mode(progress)
     default_solver = solver is None
     system, solver = system_and_solver(system, closure, solver, "sweep", one_solve=True)
+    if error_estimate is not False:
+        return _with_error_estimate(system, error_estimate, dict(
+            grid=grid, zip=zip, outputs=outputs, t=t, mean0=mean0, cov0=cov0, params=params,
+            solver=None if default_solver else solver, sensitivities=sensitivities, sensitivity_mode=sensitivity_mode,
+            backend=backend, scheduler=scheduler, chunk_size=chunk_size, store=store, progress=progress,
+            memory_limit=memory_limit))
     sde = system.sde
     t = check_time_grid([0.0, float(t)] if np.ndim(t) == 0 else t)
     values = sde.resolve_params(params)
@@ -259,6 +273,25 @@ def sweep(
     if store is not None:
         out.save(store)
     return out
+
+
+def _with_error_estimate(system: MomentSystem, mode, kw: dict) -> SweepResult:
+    """The sweep of ``system`` and the same sweep of its refinement, ``error = |refined - it|``."""
+    if mode not in (True, "refinement"):
+        raise ValueError(
+            f"sweep(error_estimate=...) takes False (default), True or 'refinement', got {mode!r}: a sampled "
+            f"check per point would run a Monte Carlo per point; propagate the points of interest with "
+            f"error_estimate=True (or 'sampled')"
+        )
+    out = sweep(system, **kw)
+    refined = refined_system(system)
+    if isinstance(refined, str):
+        return replace(out, meta={**out.meta, "error_estimate": {"estimator": "none", "note": refined}})
+    ref = sweep(refined, **{**kw, "store": None, "sensitivities": False})
+    error = {var: np.abs(ref.values[var] - v) for var, v in out.values.items() if var in ref.values}
+    info = {"estimator": estimator_of(system), "refinement": refined.closure.spec,
+            "note": "|refined - closure| per point and output (the sweep's estimate has no sampled leg)"}
+    return replace(out, error=error, meta={**out.meta, "error_estimate": info})
 
 
 def _rhs_evaluation(system: MomentSystem, solver: Cvodes, default: bool, sens: bool) -> tuple[Cvodes, dict]:

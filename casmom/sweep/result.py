@@ -41,6 +41,8 @@ class SweepResult:
     sensitivities : output variable -> derivative array; ``wrt`` their quantities
     variables : per variable: ``units``, ``description``, ``t``
     meta : model, closure, solver, backend, chunking, timings
+    error : output variable -> ``|refined - closure|`` per point, with
+        ``sweep(error_estimate=True)`` (else empty)
     """
 
     dims: tuple[str, ...]
@@ -54,6 +56,7 @@ class SweepResult:
     sensitivities: Mapping[str, np.ndarray] = field(default_factory=dict)
     wrt: tuple[str, ...] = ()
     meta: Mapping[str, object] = field(default_factory=dict)
+    error: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, ...]:
