@@ -158,7 +158,7 @@ def _refinement(system, run, inputs, solver, threshold, refinement, solve, budge
 
 
 def refined_system(system: MomentSystem, refinement=None) -> MomentSystem | str:
-    """The system of the closure's refinement (:meth:`Closure.refinement`, or ``refinement``, a
+    """The system of the closure's refinement (`Closure.refinement`, or ``refinement``, a
     closure or a name, when given), built once per system and refinement and kept in
     ``system.cache.refinement``; a string says why there is none."""
     cache = system.cache.refinement
@@ -431,7 +431,7 @@ class _Exact:
 def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.ndarray, per_path: float,
                   seconds: float, method: str = "monte_carlo"):
     """The sampled lower bounds of the closure's errors at the outputs ``idx`` of ``run`` against
-    the Monte Carlo ``mc`` at its outputs ``pos`` (see :func:`sampled_check`)."""
+    the Monte Carlo ``mc`` at its outputs ``pos`` (see `sampled_check`)."""
     t = run.t
     nt, n = len(t), system.n
     exact = {e.name: e.value_exact for e in system.equations}
@@ -482,8 +482,8 @@ def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.n
 
 
 def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, info: dict, threshold: float):
-    """One estimate from the two legs (the refinement's `ErrorEstimate` from :func:`compare`, the
-    sample from :func:`sampled_check`): entrywise the larger, the worst relative variance error
+    """One estimate from the two legs (the refinement's `ErrorEstimate` from `compare`, the
+    sample from `sampled_check`): entrywise the larger, the worst relative variance error
     of either, the leg that decided it, and the warning (in ``info``)."""
     spec = system.closure.spec
     err_ref = ref
@@ -554,7 +554,7 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     """``propagate(sde, t, closure='auto', tol=...)``: the cheapest closure whose certified error
     estimate meets ``tol`` (a relative error of the state variances and of every ``Var U``).
 
-    An exact system is solved once.  Otherwise the closures of :func:`auto_candidates` are
+    An exact system is solved once.  Otherwise the closures of `auto_candidates` are
     solved in turn, each with the full estimate (refinement and sampled check) at
     ``error_threshold=tol``, and the first whose ``Solution.error.worst_relative_variance`` is
     at most ``tol`` is returned.  Trying stops when the time spent exceeds what a Monte Carlo

@@ -4,7 +4,7 @@ One helper, one vocabulary for the ``progress=`` argument of every long-running 
 
 - ``"auto"`` (the default of the library and the command line): a tqdm bar when stderr is a
   terminal, nothing otherwise (a pipe, a log file, pytest's capture, a notebook's stream);
-  the bar appears only once the work has taken :data:`AUTO_DELAY` seconds, so short work
+  the bar appears only once the work has taken `AUTO_DELAY` seconds, so short work
   stays silent;
 - ``True``: a bar on stderr, terminal or not, from the start;
 - ``False``: nothing (the command line's ``--quiet``);

@@ -151,7 +151,7 @@ class _Plan:
         return outs
 
     def _compiled_tests(self, system: MomentSystem, M: ca.MX, solver: Cvodes) -> list:
-        """The tests of :meth:`_tests` as compiled C (one column written in SX, mapped over the
+        """The tests of `_tests` as compiled C (one column written in SX, mapped over the
         ``nt`` columns inside the generated code; the tolerances are inputs), cached per
         system and grid length."""
         key = ("checks", self.nt, self.real_index is not None, self.has_psd)
@@ -345,7 +345,7 @@ def propagate(
         `True` (default): `Solution.error`, the certified estimate of `casmom.estimate` --
         the closure's refinement (`Closure.refinement`: `cumulant:K` $\to$ `K+1`, ...) and a
         small seeded Monte Carlo on the same grid, entrywise the larger, within a budget of
-        20 times the solve (or 0.25 s); zero, with no second solve, when every moment is
+        20 times the solve (or 0.5 s); zero, with no second solve, when every moment is
         exact. `'refinement'` skips the sample, `'sampled'` always runs it, `False` skips
         both; a closure or a name (`'mixture'`, `'cumulant:6'`) is the refinement to use
         (docs/error_estimate.md).

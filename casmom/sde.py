@@ -524,8 +524,8 @@ class SDE:
 
     @cached_property
     def _noise_cov_function(self) -> ca.Function:
-        # Built once: constructing a casadi.Function costs ~0.2 ms, more than a whole
-        # paper-case CVODES solve's share of propagate's overhead.
+        # Built once: constructing a casadi.Function costs more than propagate's whole
+        # per-solve overhead.
         return ca.Function("Q", [self.time, self.param_vector], [self.noise_cov])
 
     def noise_cov_at(self, values: Mapping[str, np.ndarray], t: float = 0.0) -> np.ndarray:

@@ -236,7 +236,7 @@ class InvariantError:
 @dataclass(frozen=True)
 class ErrorEstimate:
     """An estimate of a closure's error: ``mean (nt, n)``, ``cov (nt, n, n)``, per invariant
-    ``mean``, ``var`` (:class:`InvariantError`), entrywise, the larger of two independent legs
+    ``mean``, ``var`` (`InvariantError`), entrywise, the larger of two independent legs
     (docs/error_estimate.md): ``|refined - closure|`` against the closure's refinement solved on
     the same grid (NaN after ``valid_until`` when it stopped early), and the sampled check's
     lower confidence bound ``max(|closure - sample| - z s.e., 0)`` at its checkpoint times (NaN

@@ -51,11 +51,8 @@ __all__ = [
 JACOBIAN_FREE_MIN_INSTRUCTIONS = 10_000
 
 #: A right-hand side from this many instructions up runs compiled when this process already
-#: holds its library (`compiled_when_it_pays`). Measured (benchmarks/bench_design.py, the paper's
-#: rigid body, 1001 outputs, CPU time of one solve without the Solution): the Gaussian closure's
-#: 230 instructions save 8 % compiled (0.98 -> 0.90 ms), within the noise, and the sweep measured
-#: them slower compiled on a quiet machine; cumulant:3's 461 save 25 % (1.63 -> 1.22 ms) -- the
-#: sweep's threshold (SWEEP_COMPILE_MIN_INSTRUCTIONS), for the same reason.
+#: holds its library (`compiled_when_it_pays`): below, a compiled call saves about nothing (the
+#: measurement: benchmarks/README.md, "Thresholds"; the sweep's threshold, for the same reason).
 REUSE_COMPILED_MIN_INSTRUCTIONS = 400
 
 
@@ -155,19 +152,11 @@ def compiled_when_it_pays(rhs: ca.Function, solver: Cvodes, cache: dict | None) 
     or a `compiled=True` solve of the same system compiled or loaded it in this process -- and
     `rhs` has at least `REUSE_COMPILED_MIN_INSTRUCTIONS` instructions.
 
-    Measured on the paper's rigid body (`benchmarks/bench_design.py`, results/design.json:
-    1001 outputs, CPU time per solve, a loaded 2-core machine), k = one-time cost / saving:
-
-    | closure | VM -> compiled per solve | compiling (cold cache) | k | finding it on disk | k |
-    |---|---|---|---|---|---|
-    | `cumulant:3` | 1.63 -> 1.22 ms | 1.6 s | 3795 | 11 ms | 28 |
-    | `cumulant:4` | 2.39 -> 1.15 ms | 2.8 s | 2236 | 43 ms | 35 |
-    | `cumulant:6` | 5.59 -> 1.75 ms | 46.8 s | 12193 | 284 ms | 74 |
-
-    So never a compilation (it pays after thousands of solves, more than a solve plan of
+    Never a compilation (it pays after thousands of solves, more than a solve plan of
     `propagate` usually serves: that is `compiled=True`'s, or the sweep's, decision), and no
     look-up on disk either: it generates the library's C source from the symbolic Jacobian,
-    which pays after 28 to 74 solves and is lost on every system without a library. A library
+    which pays after tens of solves and is lost on every system without a library (the
+    break-even counts: `benchmarks/bench_design.py`, benchmarks/README.md "Thresholds"). A library
     this process holds costs nothing to choose. The decision is made when a solve plan is built
     (once per system, grid and solver): a plan built before the library was loaded stays in
     the virtual machine."""

@@ -58,7 +58,7 @@ MIN_VALIDATION_SAMPLES = 100
 
 def check_validation_samples(samples: int, who: str) -> None:
     """Raise a `ValueError` naming `who` when `samples` Monte Carlo paths are fewer than
-    :data:`MIN_VALIDATION_SAMPLES`: z-scores from so few paths are not comparable to a
+    `MIN_VALIDATION_SAMPLES`: z-scores from so few paths are not comparable to a
     normal level (see the constant). Called before any work by `validate`, the studies and
     the command line."""
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < MIN_VALIDATION_SAMPLES:
@@ -249,7 +249,7 @@ def validate(solution: Solution, mc: MonteCarloResult, *, level: float = 4.0) ->
         If `solution` or `mc` is of another type.
     ValueError
         If the grids, the states or `level` do not fit, or `mc` has fewer than
-        :data:`MIN_VALIDATION_SAMPLES` paths (at some time).
+        `MIN_VALIDATION_SAMPLES` paths (at some time).
     """
     if not isinstance(solution, Solution):
         raise TypeError(f"validate: solution must be a casmom.Solution (from casmom.propagate), got {type(solution).__name__}")

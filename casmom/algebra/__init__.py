@@ -1,6 +1,6 @@
 """Symbolic algebra under the closures: polynomial degrees of SX expressions, multi-indices,
 moments <-> cumulants, polynomials in a multi-index basis, and the one walker of CasADi's SX
-instruction list they (and the Monte Carlo code generators) read graphs with (:mod:`.sxgraph`).
+instruction list they (and the Monte Carlo code generators) read graphs with (`.sxgraph`).
 """
 
 from __future__ import annotations

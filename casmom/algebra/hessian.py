@@ -1,5 +1,5 @@
 r"""The contraction of a vector's Hessian with a matrix, $\sum_{kl} S_{kl}\,\partial_k \partial_l v$:
-the operator ``T`` of the Gaussian series (:func:`casmom.closures.gaussian.gaussian_series`)."""
+the operator ``T`` of the Gaussian series ([`gaussian_series`][casmom.closures.gaussian.gaussian_series])."""
 
 from __future__ import annotations
 

@@ -184,9 +184,9 @@ def _is_zero(v) -> bool:
     return isinstance(v, ca.SX) and v.is_zero()
 
 
-# Scalar arithmetic on SX from Python: CasADi's overloaded ``*`` and ``+`` cost 12-27 us a call
-# (SWIG's overload dispatch), ``SX.binary`` 2-4 us for the same node (the same simplifications
-# apply: ``SXElem::binary`` either way).  The hierarchy and the polynomial products make one
+# Scalar arithmetic on SX from Python: CasADi's overloaded ``*`` and ``+`` go through SWIG's
+# overload dispatch, several times slower than ``SX.binary`` for the same node (the same
+# simplifications apply: ``SXElem::binary`` either way).  The hierarchy and the polynomial products make one
 # call per term, so every term of every cumulant build goes through these two.
 _OP_MUL, _OP_ADD, _OP_SUB = ca.OP_MUL, ca.OP_ADD, ca.OP_SUB
 

@@ -88,7 +88,7 @@ def ldl_pivots(a, N: int) -> list:
 
 
 def all_positive(pivots, logic_and, start):
-    """The elementwise AND of ``pivot > 0`` over ``pivots`` (:func:`ldl_pivots`), from
+    """The elementwise AND of ``pivot > 0`` over ``pivots`` (`ldl_pivots`), from
     ``start`` (``1``/``True``): ``logic_and`` is ``numpy.logical_and`` or ``casadi.logic_and``."""
     ok = start
     for d in pivots:

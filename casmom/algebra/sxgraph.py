@@ -2,10 +2,10 @@
 
 An SX ``casadi.Function`` is a straight-line program: instruction ``k`` reads work slots
 and writes one (``Function.n_instructions`` / ``instruction_id`` / ``instruction_input`` /
-``instruction_output`` / ``instruction_constant``).  :func:`instructions` yields them as
-:class:`Instruction` records; :func:`evaluate` runs the program over any value type, which
-is all the polynomial degree (:mod:`casmom.algebra.polynomial`), the polynomial expansion
-(:func:`casmom.algebra.hierarchy.expand`) and the code generators of the Monte Carlo
+``instruction_output`` / ``instruction_constant``).  `instructions` yields them as
+`Instruction` records; `evaluate` runs the program over any value type, which
+is all the polynomial degree ([`polynomial`][casmom.algebra.polynomial]), the polynomial expansion
+([`expand`][casmom.algebra.hierarchy.expand]) and the code generators of the Monte Carlo
 kernels need::
 
     kind     fields used

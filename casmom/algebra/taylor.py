@@ -196,7 +196,7 @@ def _powers(d: Poly, zero: MultiIndex, q: int) -> list[Poly]:
 def _unary_series(op: int, series: list[Poly], zero: MultiIndex, q: int, position: int = 0) -> Poly:
     r"""$f(u_0 + \delta u) = \sum_{k \le q} c_k\, \delta u^k$, truncated, for the operand at
     `position` (the other, if any, constant in $x$), with $c_k = f^{(k)}(u_0)/k!$ from
-    :func:`_coefficients`."""
+    `_coefficients`."""
     args = [_split(p, zero)[0] for p in series]
     u0, du = _split(series[position], zero)
     if len(args) == 1:

@@ -3,8 +3,8 @@
 parameters, initial states and time grids, the checks made before any work (output paths,
 grid, Monte Carlo and closure sizes), and the options of a model run.
 
-Every number of every subcommand is checked when it is parsed (:func:`finite_float`,
-:func:`positive_float`, :func:`count`): ``0``, ``inf``, ``nan``, negative values and counts
+Every number of every subcommand is checked when it is parsed (`finite_float`,
+`positive_float`, `count`): ``0``, ``inf``, ``nan``, negative values and counts
 that are not whole numbers are one-line errors with exit status 2, before any work.
 """
 
@@ -49,8 +49,8 @@ MAX_PATH_STEPS = 10**12
 #: typo, not a run; 10^7 is the scale issue 13 names for the automatic step's guard).
 MAX_STEPS = 10**7
 #: Largest moment state a closure may build from the command line: ``cumulant:K`` tracks
-#: ``C(n + K, n) - 1`` moments of n states; building 455 of them (rigid body, K = 12) takes
-#: ~25 s on one core, and the cost grows faster than the count.
+#: ``C(n + K, n) - 1`` moments of n states, and the build's cost grows faster than the count
+#: (benchmarks/calibrate_build_cost.py).
 MAX_TRACKED_MOMENTS = 1000
 OUT_SUFFIXES = (".json", ".npz")
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
@@ -149,7 +149,7 @@ def count(minimum: int = 1, maximum: int | None = None):
 
 # -- closures --------------------------------------------------------------------------------
 def rule_names() -> list[str]:
-    """The rules ``gaussian:RULE`` accepts: the table of :mod:`casmom.closures.sigma_points`
+    """The rules ``gaussian:RULE`` accepts: the table of [`sigma_points`][casmom.closures.sigma_points]
     (``gh`` as ``gh<p>``), its aliases, and ``isserlis`` (no rule: the exact series)."""
     names = [("gh<p>" if r == "gh" else r) for r in sorted(_RULE_CLASSES)]
     return names + sorted(_RULE_ALIASES) + ["isserlis"]
@@ -164,7 +164,7 @@ def closure_help(default: str = "the model's") -> str:
 
 
 def closure_spec(text: str) -> str:
-    """An argparse ``type=``: ``text`` if :func:`casmom.closures.resolve_closure` accepts it
+    """An argparse ``type=``: ``text`` if [`resolve_closure`][casmom.closures.resolve_closure] accepts it
     (any registered name, including ones registered later) or it is ``auto`` (the cheapest
     closure certified to ``--tol``), else the resolver's message."""
     if text == "auto":
@@ -177,9 +177,9 @@ def closure_spec(text: str) -> str:
 
 
 def check_closure_size(sde, spec: str) -> None:
-    """Refuse a closure whose moment state exceeds :data:`MAX_TRACKED_MOMENTS`
+    """Refuse a closure whose moment state exceeds `MAX_TRACKED_MOMENTS`
     (``cumulant:100`` on 3 states would track C(103, 3) - 1 = 176,850 moments) or whose build
-    is estimated to exceed the build budget (:func:`casmom.moments.check_build_budget`);
+    is estimated to exceed the build budget ([`check_build_budget`][casmom.moments.check_build_budget]);
     ``auto`` is checked per candidate when it builds."""
     if spec == "auto":
         return
@@ -200,7 +200,7 @@ def check_closure_size(sde, spec: str) -> None:
 
 
 def build_system(sde, spec: str):
-    """``make_system(sde, spec)`` after :func:`check_closure_size`."""
+    """``make_system(sde, spec)`` after `check_closure_size`."""
     check_closure_size(sde, spec)
     return make_system(sde, spec)
 
@@ -259,7 +259,7 @@ def cov0_option(text: str | None, default: np.ndarray, n: int) -> np.ndarray:
 # -- sizes and paths, checked before any work ------------------------------------------------
 def check_grid_size(sde, nt: int, *, who: str) -> None:
     """A ``CliError`` when ``nt`` output times of ``sde`` would not fit the memory budget of
-    :func:`casmom.checks.check_memory`: the result holds ``t``, ``mean``, ``cov`` and three
+    [`check_memory`][casmom.checks.check_memory]: the result holds ``t``, ``mean``, ``cov`` and three
     series per invariant (8 bytes each), and the integrator and conversions about two copies more."""
     n, m = sde.n, len(sde.invariants)
     per_time = 1 + n + n * n + 3 * m
@@ -284,8 +284,8 @@ def time_grid(t_final: float, dt_out: float, sde=None, *, who: str = "casmom") -
 
 
 def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
-    """Refuse more than :data:`MAX_STEPS` steps ``ceil(t_final / dt)`` per path or more than
-    :data:`MAX_PATH_STEPS` path-steps (when the step is known before the run)."""
+    """Refuse more than `MAX_STEPS` steps ``ceil(t_final / dt)`` per path or more than
+    `MAX_PATH_STEPS` path-steps (when the step is known before the run)."""
     if dt is None:
         return
     steps = math.ceil(t_final / dt * (1 - 1e-12))
@@ -303,7 +303,7 @@ def check_mc_work(samples: int, t_final: float, dt: float | None) -> None:
 
 
 def validation_samples(samples: int, option: str) -> None:
-    """:func:`casmom.validate.check_validation_samples` for a ``--samples`` option of a command
+    """[`check_validation_samples`][casmom.validate.check_validation_samples] for a ``--samples`` option of a command
     that compares moments with Monte Carlo (validate, study, paper), before any work."""
     try:
         check_validation_samples(samples, option)
@@ -333,7 +333,7 @@ def check_out_dir(path: str, option: str = "--out") -> Path:
 
 
 def out_file(path: str | None, option: str, suffixes: tuple[str, ...]) -> Path | None:
-    """:func:`casmom.files.check_writable` for a file option, its message as a ``CliError``."""
+    """[`check_writable`][casmom.files.check_writable] for a file option, its message as a ``CliError``."""
     if path is None:
         return None
     if Path(path).suffix.lower() not in suffixes:
@@ -436,7 +436,7 @@ def case_inputs(args):
 
 
 def write_result(result, out: str | None) -> None:
-    """``result.to_npz`` or ``.to_json`` (both atomic: see :mod:`casmom.files`)."""
+    """``result.to_npz`` or ``.to_json`` (both atomic: see [`files`][casmom.files])."""
     if out:
         path = Path(out)
         if path.suffix == ".npz":
@@ -455,7 +455,7 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
 
 
 def progress_wanted(args) -> bool | str:
-    """The ``progress=`` of the work a subcommand starts (:mod:`casmom.progress`): ``--progress``
+    """The ``progress=`` of the work a subcommand starts ([`progress`][casmom.progress]): ``--progress``
     a bar on stderr (``True``), ``--quiet`` none (``False``), neither ``'auto'`` (a bar only
     when stderr is a terminal)."""
     if args.progress:

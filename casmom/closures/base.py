@@ -121,7 +121,7 @@ class Closure(ABC):
     #: propagators: ``'moment_ode'`` (the default: the closed moment ODE in one CVODES solve
     #: over the grid) or another strategy (the Gaussian mixture's ``'mixture'``: many
     #: components, split and merged between solves).  Whatever needs a single CVODES solve
-    #: (a sweep, the C export, a differentiable moment function) asks :attr:`one_solve`.
+    #: (a sweep, the C export, a differentiable moment function) asks `one_solve`.
     propagator: ClassVar[str] = "moment_ode"
 
     @property
@@ -142,7 +142,7 @@ class Closure(ABC):
         """Whether propagated moments ``mean (nt, n)``, ``cov (nt, n, n)`` at ``t`` lie where
         the closure's assumed law exists (a log-normal or gamma law needs a positive mean):
         a message naming the first time they do not, or ``None``. Called by
-        :func:`casmom.propagate` on every solve (its first failure ends the solution there
+        [`propagate`][casmom.propagate] on every solve (its first failure ends the solution there
         with ``status='not_realizable'``)."""
         return None
 
@@ -150,15 +150,15 @@ class Closure(ABC):
         """A closure expected to be closer to the truth than this one on ``sde`` (an object,
         or a registered name such as ``'linearized'``, resolved by ``resolve_closure``: a
         name keeps closure modules free of import cycles), solved alongside by
-        :func:`casmom.propagate` for its error estimate ``|refined - this|``
+        [`propagate`][casmom.propagate] for its error estimate ``|refined - this|``
         (``Solution.error``); ``None`` (the default): no refinement known, no estimate.
         Overrides: ``cumulant:K -> cumulant:K+1`` (up to order 8); ``gaussian`` and
         ``linearized`` on a polynomial model -> ``cumulant:4``; on a non-polynomial one
-        ``gaussian <-> linearized`` (a heuristic, see :meth:`estimator`)."""
+        ``gaussian <-> linearized`` (a heuristic, see `estimator`)."""
         return None
 
     def estimator(self, sde) -> str:
-        """How the error estimate against :meth:`refinement` should be read on ``sde``:
+        """How the error estimate against `refinement` should be read on ``sde``:
         ``'refinement'`` (a strictly better closure: ``|refined - this|`` estimates the error
         to first order) or ``'heuristic'`` (a different closure of similar order: the
         difference is a scale of the closure's error, not a bound).  Recorded in
@@ -167,8 +167,8 @@ class Closure(ABC):
 
     def realizability(self, system) -> Realizability | None:
         """A realizability test of the moments that ``system`` tracks under this closure,
-        checked by :func:`casmom.propagate` at every output time; its first failure gives
+        checked by [`propagate`][casmom.propagate] at every output time; its first failure gives
         ``status='not_realizable'``.  ``None`` (the default): the closure tracks only
-        ``(mu, Sigma)`` and :func:`casmom.propagate`'s covariance check is the whole test
+        ``(mu, Sigma)`` and [`propagate`][casmom.propagate]'s covariance check is the whole test
         (its failure: ``'covariance_not_psd'``)."""
         return None

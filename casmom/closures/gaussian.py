@@ -177,7 +177,7 @@ class GaussianClosure(Closure):
         Otherwise ``'linearized'``: the difference between the full Gaussian expectation and
         its second-order Taylor truncation is the size of the terms of order > 2 in the
         integrands, a scale of what a Gaussian closure of a strongly nonlinear model gets
-        wrong -- a heuristic (:meth:`estimator`); ``propagate(..., error_estimate='mixture')``
+        wrong -- a heuristic (`estimator`); ``propagate(..., error_estimate='mixture')``
         refines it with the adaptive Gaussian mixture instead, at many times the cost."""
         return CumulantClosure(4) if is_polynomial_model(sde) else "linearized"
 

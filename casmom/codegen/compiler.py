@@ -2,7 +2,7 @@
 
 Used by ``Cvodes(compiled=True)``: the moment right-hand side ``(t, m, p) -> dm/dt`` and
 its full Jacobian are code-generated into one C file, compiled into a shared library
-under the cache directory, and loaded with :func:`casadi.external`.  The library is
+under the cache directory, and loaded with `casadi.external`.  The library is
 named by the SHA-256 of the generated source, the full compiler command line and the
 compiler's version, so the same system reuses it in later processes (and sweep workers)
 without compiling again.  The cache is private (0700, the user's own, refused when
@@ -75,7 +75,7 @@ def find_compiler() -> list[str]:
     ``CC="ccache gcc"`` works, without any shell running it), else the first of
     ``cc``, ``gcc``, ``clang`` found on ``PATH``.
 
-    Raises :class:`CompilerNotFoundError` naming what was tried and the fix.
+    Raises `CompilerNotFoundError` naming what was tried and the fix.
     """
     cc = os.environ.get("CC", "").strip()
     if cc:
@@ -107,7 +107,7 @@ def compile_c(
     compiler: Sequence[str] | None = None,
 ) -> Path:
     """Run ``compiler flags -o output sources libs`` as an argument list (never a shell
-    string) and return ``output``; raise :class:`CompileError` with the diagnostics."""
+    string) and return ``output``; raise `CompileError` with the diagnostics."""
     argv = [*(compiler or find_compiler()), *flags, "-o", os.fspath(output), *map(os.fspath, sources), *libs]
     proc = subprocess.run(argv, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
@@ -158,7 +158,7 @@ def cache_directory(cache_dir: str | os.PathLike | None = None) -> Path:
     ``$XDG_CACHE_HOME/casmom``, else ``~/.cache/casmom``; its ``compiled/`` folder.
 
     Both the base folder and ``compiled/`` are created with mode 0700 and must be owned
-    by the user and not group- or world-writable (:class:`UnsafeCacheError` otherwise).
+    by the user and not group- or world-writable (`UnsafeCacheError` otherwise).
     When the default location cannot be created or written (a read-only home), a private
     directory of this process is used instead (``tempfile.mkdtemp``: an unpredictable
     name, mode 0700), never a fixed shared path."""
@@ -217,7 +217,7 @@ def library_key(
 ) -> str:
     """The cache key of a library: SHA-256 of the source, the full compiler command line
     (the compiler with the words of ``$CC``, the flags and the libraries), the compiler's
-    identity (:func:`compiler_identity`: its version) and the machine."""
+    identity (`compiler_identity`: its version) and the machine."""
     compiler = list(compiler or find_compiler())
     parts = [source, "\0".join(compiler), "\0".join(flags), "\0".join(libs), compiler_identity(compiler),
              platform.machine(), _RECORD_FORMAT]
@@ -266,7 +266,7 @@ def shared_library(
     from the same source by the same compiler command is already there and intact;
     return its path.
 
-    The key is :func:`library_key` (source, full compiler command line incl. ``$CC``,
+    The key is `library_key` (source, full compiler command line incl. ``$CC``,
     compiler version, machine): finding a cached library therefore needs the compiler
     (to ask its version), but never calls it to compile.  When a library is built, the
     SHA-256 of its bytes is recorded beside it (``<lib>.sha256``); before a cached one is
@@ -302,7 +302,7 @@ def shared_library(
 def load_library(
     source: str, load, *, stem: str, cache_dir: str | os.PathLike | None = None, flags: Sequence[str] = SHARED_FLAGS
 ):
-    """``load(path)`` of the cached library of ``source`` (:func:`shared_library`); when
+    """``load(path)`` of the cached library of ``source`` (`shared_library`); when
     loading fails (``OSError``/``RuntimeError``), the library is rebuilt once and loaded
     again, so a damaged cache file never stops a run."""
     lib = shared_library(source, stem=stem, cache_dir=cache_dir, flags=flags)
@@ -314,7 +314,7 @@ def load_library(
 
 
 def compiled_rhs(rhs_function: ca.Function, cache: dict, *, cache_dir: str | os.PathLike | None = None) -> ca.Function:
-    """A moment right-hand side ``(t, m, p) -> dm/dt`` as a compiled :func:`casadi.external`
+    """A moment right-hand side ``(t, m, p) -> dm/dt`` as a compiled `casadi.external`
     Function, with its Jacobian (so CasADi can differentiate it).
 
     Built once and kept in ``cache`` (a system's ``cache.compiled``), keyed by ``cache_dir``.

@@ -1,6 +1,6 @@
 """C export of a moment system: CasADi-generated C99, a fixed-step propagator, a demo.
 
-:func:`export_c` writes, into one directory::
+`export_c` writes, into one directory::
 
     <prefix>.c, <prefix>.h   CasADi CodeGenerator output, five functions:
         <prefix>_rhs       (t, m, p)        -> dm/dt
@@ -114,7 +114,7 @@ def _check_prefix(prefix: str) -> str:
 
 @dataclass(frozen=True)
 class ExportResult:
-    """What :func:`export_c` wrote: the directory, the C prefix, every file's path and
+    """What `export_c` wrote: the directory, the C prefix, every file's path and
     the exported C function names (``<prefix>_rhs`` ...)."""
 
     directory: Path
@@ -134,7 +134,7 @@ class ExportResult:
 
     @property
     def build_command(self) -> str:
-        """The shell command that builds and runs the export (:func:`build_hint`)."""
+        """The shell command that builds and runs the export (`build_hint`)."""
         return build_hint(self.directory)
 
 
@@ -145,7 +145,7 @@ def _sym_call(f: ca.Function) -> tuple[list, list]:
 
 
 def exported_functions(system: MomentSystem, prefix: str, steps_per_output: int = 4) -> dict[str, ca.Function]:
-    """The in-process CasADi Functions that :func:`export_c` code-generates, by role
+    """The in-process CasADi Functions that `export_c` code-generates, by role
     (``'rhs'``, ``'rhs_jac'``, ``'initial'``, ``'outputs'``, ``'step'``), named
     ``<prefix>_<role>`` as in C.
 
@@ -304,7 +304,7 @@ def export_c(
     -------
     ExportResult : the paths written and the C function names.
 
-    The generated functions are those of :func:`exported_functions`; ``README.md`` in
+    The generated functions are those of `exported_functions`; ``README.md`` in
     the directory documents their arguments and the layout of ``m`` and ``p``.  A system
     that is not one moment ODE (a Gaussian mixture's) is a ``ValueError`` naming the
     closure to export instead.
@@ -371,7 +371,7 @@ def export_model(
 ) -> ExportResult:
     """``casmom export MODEL [--closure C] --out DIR``: build the registered model
     ``casmom.models.MODELS[model]`` under ``closure`` (default: the case's closure) and
-    :func:`export_c` it with the registered case in ``main.c``."""
+    `export_c` it with the registered case in ``main.c``."""
 
     case = get_case(model)
     closure = resolve_closure(closure or case.closure)

@@ -1,6 +1,6 @@
 """Text of the hand-written files of a C export: ``<prefix>_layout.h``, ``main.c``,
 ``Makefile`` and ``README.md`` (the CasADi-generated sources come from
-:class:`casadi.CodeGenerator` in :mod:`casmom.codegen`)."""
+`casadi.CodeGenerator` in [`codegen`][casmom.codegen])."""
 
 from __future__ import annotations
 
@@ -109,7 +109,7 @@ def _entries_of_m(system: MomentSystem) -> list[tuple[str, str, str]]:
 
 def _entries_of_p(system: MomentSystem) -> list[tuple[str, str, str, str]]:
     """``(param name, entry label, unit, description)`` for every entry of ``p``, stacked
-    like :meth:`casmom.SDE.flat_params` (declared order, each column-major)."""
+    like [`flat_params`][casmom.SDE.flat_params] (declared order, each column-major)."""
     rows = []
     for prm in system.sde.params:
         r, c = prm.symbol.shape

@@ -215,7 +215,7 @@ def equinoctial(longitude: str = "true") -> Coordinates:
     ``cos K = f + ((1 - f^2 b) X - f g b Y) / (A sqrt(1 - f^2 - g^2))``,
     ``sin K = g + ((1 - g^2 b) Y - f g b X) / (A sqrt(1 - f^2 - g^2))``, and
     ``lambda = K - f sin K + g cos K`` (Kepler's equation, non-singular at ``e = 0``).  Back:
-    ``K`` by :data:`KEPLER_NEWTON_STEPS` Newton steps from ``K = lambda``, then
+    ``K`` by `KEPLER_NEWTON_STEPS` Newton steps from ``K = lambda``, then
     ``X = A ((1 - g^2 b) cos K + f g b sin K - f)``, ``Y = A ((1 - f^2 b) sin K + f g b cos K - g)``
     give ``cos L``, ``sin L``.  Noise-free, ``lambda`` moves at the constant mean motion
     ``n = sqrt(mu (1 - f^2 - g^2)^3 / p^3)``.
@@ -316,7 +316,7 @@ def equinoctial(longitude: str = "true") -> Coordinates:
 #: The model's better coordinates, by name (``casmom.transform.transform(two_body(), COORDINATES[name]())``).
 COORDINATES = {"equinoctial": equinoctial, "equinoctial-mean": lambda: equinoctial("mean")}
 
-#: The coordinates the model recommends (a key of :data:`COORDINATES`): on the default case a
+#: The coordinates the model recommends (a key of `COORDINATES`): on the default case a
 #: single Gaussian in them maps back to every state variance within 1.4 % of a 10^5-path Monte
 #: Carlo at t = 5 and 10 (docs/coordinates.md), against 10.8 % with the true longitude and 63 %
 #: in Cartesian coordinates.

@@ -1,18 +1,18 @@
-"""What every moment system shares: the covariance packing, :class:`Equation`, the open
+"""What every moment system shares: the covariance packing, `Equation`, the open
 (unclosed) integrands of the invariant and derived-quadrature equations, and the transitive
 exactness of the propagated values.
 
 Open equations first, closure second: the integrands below are written once, from the
-generator ``L`` of :mod:`casmom.generator`; a system only decides how ``E[.]`` of each is
-closed (:class:`~casmom.moments.MomentSystem` through its closure,
-:class:`~casmom.moments.CumulantSystem` by cumulant neglect).
+generator ``L`` of [`generator`][casmom.generator]; a system only decides how ``E[.]`` of each is
+closed ([`MomentSystem`][casmom.moments.MomentSystem] through its closure,
+[`CumulantSystem`][casmom.moments.CumulantSystem] by cumulant neglect).
 
 Invariant integrands (``U`` declared in ``SDE.invariants``)::
 
     L U                     = U_x^T f + 1/2 tr(U_xx D)
     d/dt Var U integrand    = 2 (U - E[U]) L U + U_x^T D U_x
 
-``U_x^T f`` is dropped only when :func:`casmom.moments.invariants.check_invariance` shows it is zero
+``U_x^T f`` is dropped only when [`check_invariance`][casmom.moments.invariants.check_invariance] shows it is zero
 for every parameter value (a structural zero, or an identity over random states and
 parameters moved away from their defaults); otherwise it stays, so that the moments are right
 for whatever parameters a solve uses.  When ``L U`` is free of ``x`` (the rigid body's
@@ -21,7 +21,7 @@ closure.
 
 Exactness: the value of equation ``i`` is exact when its own right-hand side was closed
 exactly, its initial value is exact, and so is every equation it depends on (the sparsity of
-``d rhs / d m``), a fixed point computed by :func:`equations_of`.
+``d rhs / d m``), a fixed point computed by `equations_of`.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class Equation:
     initial: str = "exact"
 
     def report(self) -> dict:
-        """The row of :meth:`MomentSystem.exactness`."""
+        """The row of `MomentSystem.exactness`."""
         return {
             "rhs_closure": self.rhs_closure, "degree": self.degree, "value_exact": self.value_exact,
             "rule": self.rule, "initial": self.initial,
@@ -118,12 +118,12 @@ class Equation:
 def equations_of(
     names, own, degrees, rules, rhs: ca.SX, m: ca.SX, initial: list[str] | None = None
 ) -> tuple[Equation, ...]:
-    """:class:`Equation` per entry of ``m``, with the transitive exact flag: exact iff the
+    """`Equation` per entry of ``m``, with the transitive exact flag: exact iff the
     entry's own closure is ``'exact'``, its initial value is ``'exact'``, and every entry it
     depends on (through the sparsity of ``d rhs / d m``) is exact too -- a fixed point."""
     size = m.shape[0]
     initial = ["exact"] * size if initial is None else list(initial)
-    # the sparsity alone (not the symbolic Jacobian: 7 s against 0.8 s on the equinoctial two-body system)
+    # the sparsity alone: the symbolic Jacobian of a large system costs many times the build
     dep = np.array(ca.DM(ca.jacobian_sparsity(rhs, m), 1), dtype=bool).reshape(size, size)
     exact = np.array([o == "exact" and i == "exact" for o, i in zip(own, initial, strict=True)])
     changed = True
@@ -178,7 +178,7 @@ def invariant_integrands(sde: SDE, name: str, u: ca.SX, *, check: bool = True) -
 
 def quadrature_integrands(sde: SDE) -> list[tuple[str, ca.SX, ca.SX]]:
     """``(name, symbol q, phi)`` per derived quadrature ``q = int_{t0}^t E[phi] ds`` of
-    ``sde.derived`` (:mod:`casmom.bounds`), in declared order."""
+    ``sde.derived`` ([`bounds`][casmom.bounds]), in declared order."""
     return [
         (qn, ca.SX.sym(f"q_{qn}"), phi) for item in sde.derived for qn, phi in item.quadratures().items()
     ]

@@ -47,16 +47,16 @@ __all__ = ["CumulantSystem"]
 class CumulantSystem(MomentSystem):
     """The central-moment system of order K of a polynomial SDE (see the module docstring).
 
-    Built by :class:`~casmom.moments.MomentSystem`'s one builder (same open equations for the
+    Built by [`MomentSystem`][casmom.moments.MomentSystem]'s one builder (same open equations for the
     mean, covariance, invariants and quadratures), closed by cumulant neglect instead of the
     closure's ``expectation``, with the central moments of orders 3..K packed after the
     invariants.  Same interface (``rhs``, ``initial``, ``outputs``, ``unpack``,
     ``equations``, ``exactness()``, ``describe()``), and two more maps:
-    :meth:`extra_outputs` (third and fourth central moments, skewness and kurtosis of each
-    invariant) and :meth:`higher_moments`.
+    `extra_outputs` (third and fourth central moments, skewness and kurtosis of each
+    invariant) and `higher_moments`.
     """
 
-    #: The non-Gaussian initial moments given to :meth:`with_initial_moments` (None: Gaussian start).
+    #: The non-Gaussian initial moments given to `with_initial_moments` (None: Gaussian start).
     initial_state_note: dict | None = None
 
     def __init__(self, sde, closure: CumulantClosure, *, check_invariants: bool = True):
@@ -412,7 +412,7 @@ def _monomial(z: ca.SX, alpha: MultiIndex) -> ca.SX:
 
 def _closed(rows) -> ClosedExpectation:
     """Closed rows ``(value, status, degree, rule)`` as one block (rules of
-    :meth:`NeglectCloser.close`: ``'tracked moments'``, ``'cumulant neglect'``,
+    `NeglectCloser.close`: ``'tracked moments'``, ``'cumulant neglect'``,
     ``'taylor<q> + cumulant neglect'``)."""
     vals, status, degs, rules = zip(*rows, strict=True) if rows else ((), (), (), ())
     value = ca.vertcat(*vals) if vals else ca.SX(0, 1)

@@ -43,7 +43,7 @@ class NotInvariantWarning(UserWarning):
 
 @dataclass(frozen=True)
 class InvarianceReport:
-    r"""The outcome of [`check_invariance`][casmom.invariants.check_invariance].
+    r"""The outcome of [`check_invariance`][casmom.moments.invariants.check_invariance].
 
     Parameters
     ----------
@@ -131,7 +131,7 @@ def check_invariance(
     values : mapping, optional
         Nominal parameter values to move around (default: the SDE's defaults, else 1).
     warn : bool
-        Issue a [`NotInvariantWarning`][casmom.invariants.NotInvariantWarning] on failure.
+        Issue a [`NotInvariantWarning`][casmom.moments.invariants.NotInvariantWarning] on failure.
 
     Returns
     -------

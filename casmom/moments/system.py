@@ -62,10 +62,9 @@ __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indi
 
 
 #: Right-hand sides up to this many instructions get their common subexpressions merged at
-#: build: ``ca.cse`` grows faster than the expression (0.07 s at 26k instructions, 1.4 s at
-#: 200k -- 70 % of the Ornstein-Uhlenbeck n = 32 build), while the 10-25 % it saves per
-#: evaluation pays back only over many solves; compiled code (sweeps, ``Cvodes(compiled=True)``)
-#: gets the C compiler's own elimination either way.
+#: build: ``ca.cse``'s cost grows faster than the expression, while what it saves per evaluation
+#: pays back only over many solves (benchmarks/README.md, "Thresholds"); compiled code (sweeps,
+#: ``Cvodes(compiled=True)``) gets the C compiler's own elimination either way.
 CSE_MAX_INSTRUCTIONS = 50_000
 
 @dataclass
@@ -244,12 +243,12 @@ class MomentSystem:
         return ca.SX(0, 1), ()
 
     def _higher_block(self, dmu: ca.SX) -> ClosedExpectation:
-        """The closed right-hand sides of the moments of :meth:`_higher_symbols` (``dmu``:
+        """The closed right-hand sides of the moments of `_higher_symbols` (``dmu``:
         the closed ``d/dt mu``)."""
         raise NotImplementedError(f"{type(self).__name__} tracks no higher moments")
 
     def _higher_initial(self, cov0: ca.SX) -> list:
-        """Initial values of the moments of :meth:`_higher_symbols` for ``X0 ~ N(mean0, cov0)``."""
+        """Initial values of the moments of `_higher_symbols` for ``X0 ~ N(mean0, cov0)``."""
         return []
 
     # -- what a solver needs -------------------------------------------------------
@@ -349,7 +348,7 @@ class MomentSystem:
         return all(e.value_exact for e in self.equations)
 
     def exactness(self) -> dict[str, dict]:
-        """Per equation (see :class:`Equation`): ``rhs_closure`` -- how its own right-hand side
+        """Per equation (see `Equation`): ``rhs_closure`` -- how its own right-hand side
         was closed; ``value_exact`` -- whether the propagated value is exact (own closure,
         initial value and every dependency, transitively); ``degree``, ``rule``, ``initial``."""
         return {e.name: e.report() for e in self.equations}

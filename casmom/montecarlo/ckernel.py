@@ -1,12 +1,12 @@
 """The compiled Monte Carlo kernel: C emitted from the SX instruction list, via ctypes.
 
-Why C.  The numpy lowering (:mod:`casmom._lower`) pays one ufunc call per SX operation
+Why C.  The numpy lowering ([`_lower`][casmom._lower]) pays one ufunc call per SX operation
 on arrays of thousands of paths, plus numpy's normal generator; on the paper's case the
 normal variates alone cost more than the arithmetic.  Here the scheme's step, written
-once as an SX expression (:mod:`casmom._mc_schemes`), is translated instruction by
-instruction into C (:func:`emit_c`): path-independent instructions (parameters, time,
+once as an SX expression ([`_mc_schemes`][casmom._mc_schemes]), is translated instruction by
+instruction into C (`emit_c`): path-independent instructions (parameters, time,
 step size) run once per step, the rest as straight-line code in a loop over paths and
-steps that also draws its own normals (:mod:`casmom.montecarlo.rng`: SeedSequence-seeded
+steps that also draws its own normals (`casmom.montecarlo.rng`: SeedSequence-seeded
 xoshiro256++ bits in 8 vector lanes, ziggurat normals with a vector fast path) and reduces
 each block of paths to its moments.  One ctypes call
 (``mc_interval``) advances a chunk of blocks over one output interval and, block by block
@@ -43,7 +43,7 @@ class CompilerUnavailable(RuntimeError):
 
 
 def compiler() -> list[str] | None:
-    """The C compiler as an argument list (:func:`casmom._compile.find_compiler`), or None."""
+    """The C compiler as an argument list ([`find_compiler`][casmom._compile.find_compiler]), or None."""
     try:
         return find_compiler()
     except CompilerNotFoundError:
@@ -744,7 +744,7 @@ def _source(se, sde) -> str:
 
 def _compile(source: str) -> Path:
     """The kernel as a cached shared library (one compile helper for the whole package:
-    :func:`casmom.codegen.compiler.shared_library`, which also chooses the private cache
+    [`shared_library`][casmom.codegen.compiler.shared_library], which also chooses the private cache
     directory and its fallback, and checks the library's recorded hash)."""
     try:
         return shared_library(source, stem="mc", flags=_FLAGS)
@@ -766,7 +766,7 @@ class CKernel:
 
     Picklable: a kernel travels as its C ``source`` (and the runtime inputs) and is loaded
     again on the other side from the compile cache, compiling it there if that machine has
-    not yet (a Dask worker: :mod:`casmom.montecarlo.cluster`); the library handle never
+    not yet (a Dask worker: [`cluster`][casmom.montecarlo.cluster]); the library handle never
     leaves its process."""
 
     n: int
@@ -796,7 +796,7 @@ class CKernel:
 
     def raw(self, state: np.ndarray, count: int) -> np.ndarray:
         """``count`` raw xoshiro256++ outputs of one request to the block generator ``state``
-        (:data:`casmom.montecarlo.rng.STATE_WORDS` uint64, advanced in place)."""
+        ([`STATE_WORDS`][casmom.montecarlo.rng.STATE_WORDS] uint64, advanced in place)."""
         _state_words(state)
         out = np.empty(count, dtype=np.uint64)
         self.lib.mc_raw(state, count, out)
@@ -808,7 +808,7 @@ class CKernel:
     def normals(self, state: np.ndarray, count: int, out: np.ndarray | None = None, *,
                 flavour: str | None = None) -> np.ndarray | None:
         """``count`` ziggurat normals of one request to ``state`` (advanced in place), into
-        ``out`` if given.  ``flavour`` forces one code path of :data:`FLAVOURS` (for tests;
+        ``out`` if given.  ``flavour`` forces one code path of `FLAVOURS` (for tests;
         None when this CPU has not got it); default: the fastest this CPU has."""
         _state_words(state)
         out = np.empty(count) if out is None else out[:count]
@@ -862,7 +862,7 @@ class CKernel:
 
     def run_grid(self, X, states, alive, pairs, t, steps, count, mean, M, *, portable: bool = False) -> np.ndarray:
         """The whole output grid ``t (nt,)`` (``steps (nt-1,)`` per interval) in one kernel call,
-        block by block: the numbers of ``nt - 1`` :meth:`recorder` calls.  Fills ``count (nt, nb)``,
+        block by block: the numbers of ``nt - 1`` `recorder` calls.  Fills ``count (nt, nb)``,
         ``mean (nt, nb, d)``, ``M (nt, 4, nb, npairs)``; returns the paths newly found
         non-finite at each output time ``(nt,)``.  ``portable`` forces the baseline x86-64
         code (no AVX2 clone; the same numbers, for tests)."""
@@ -935,7 +935,7 @@ def _load_kernel(n: int, draws: int, nu: int, p: np.ndarray, L: np.ndarray, sour
     lib.mc_init.argtypes = [_I64, _I64, _DP, _UP, _DP, _DP]
     lib.mc_step_eval.argtypes = [_I64, _F64, _F64, _DP, _DP, _DP, _DP]
     lib.mc_step_eval.restype = None
-    # The per-interval calls take raw addresses: ndpointer's checks cost ~3 us an argument.
+    # The per-interval calls take raw addresses: ndpointer's checks cost more than the call.
     lib.mc_advance.argtypes = [_I64, _I64, _I64, _F64, _F64, _VP, _VP, _VP, _VP]
     lib.mc_invariants.argtypes = [_I64, _VP, _VP, _VP]
     lib.mc_block_stats.argtypes = [_I64, _I64, _I64, _VP, _VP, _I64, _VP, _VP, _VP, _VP, _VP]

@@ -1,15 +1,15 @@
 """Monte Carlo chunks as tasks of a Dask cluster (``monte_carlo(..., client=...)``).
 
 The sampler's reproducibility design makes the distribution simple: a chunk is a range of
-fixed blocks, each block draws from its own stream (:mod:`casmom.montecarlo.rng`), and the
+fixed blocks, each block draws from its own stream (`casmom.montecarlo.rng`), and the
 per-block statistics are merged in block order on the caller's side
-(:mod:`casmom.montecarlo.stats`).  So a chunk computed on any worker, once or again after its
+(`casmom.montecarlo.stats`).  So a chunk computed on any worker, once or again after its
 worker died, gives the same per-block numbers, and the merged result is bitwise the one of a
 local run with the same seed.
 
 What travels: the run's plan, its random root and its engine, scattered once to every worker
 (a compiled kernel travels as its C source and is loaded, or compiled, once per worker
-process: :class:`casmom.montecarlo.ckernel.CKernel`); per task only the block range; back, per
+process: `casmom.montecarlo.ckernel.CKernel`); per task only the block range; back, per
 block and output time, the count, mean and co-moment sums.
 
 Bounds.  At most ``window`` chunks are submitted and not yet merged (computing, waiting on a
@@ -45,7 +45,7 @@ def connect(client, timeout: float | None = None):
     """``(distributed.Client, owned)`` from a Client (``owned=False``: the caller keeps it) or
     a scheduler address such as ``'tcp://10.0.0.5:8786'`` (a Client opened here, which the
     caller must close).  An address with no scheduler behind it within ``timeout`` seconds
-    (default :data:`SCHEDULER_TIMEOUT`) is a ``ValueError`` naming it."""
+    (default `SCHEDULER_TIMEOUT`) is a ``ValueError`` naming it."""
     distributed = _distributed()
     timeout = SCHEDULER_TIMEOUT if timeout is None else timeout
     if isinstance(client, distributed.Client):

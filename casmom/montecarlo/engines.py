@@ -1,11 +1,11 @@
 """The two ways the sampler advances paths: compiled C (default) or lowered numpy.
 
-Both share the reproducibility design of :mod:`casmom.montecarlo` (fixed blocks, one
+Both share the reproducibility design of [`montecarlo`][casmom.montecarlo] (fixed blocks, one
 random stream per block seeded from its ``SeedSequence.spawn`` child, per block first the
 ``n x L`` initial draws, then per step ``n_draws x L`` draws in row-major order) and the
-statistics of :mod:`casmom.montecarlo.stats`, but not their generator: numpy's PCG64 and
+statistics of `casmom.montecarlo.stats`, but not their generator: numpy's PCG64 and
 ``standard_normal`` (numpy engine), the kernel's own xoshiro256++ lanes and ziggurat
-(C engine, :mod:`casmom.montecarlo.rng`).  So a seed fixes the numbers for a given backend, scheme, step and
+(C engine, `casmom.montecarlo.rng`).  So a seed fixes the numbers for a given backend, scheme, step and
 block size, and the two backends agree statistically, not bitwise.
 """
 
@@ -53,7 +53,7 @@ class Sim:
 
 
 class NumpyEngine:
-    """The SX step lowered to numpy ufuncs (:mod:`casmom._lower`); normals from
+    """The SX step lowered to numpy ufuncs ([`_lower`][casmom._lower]); normals from
     ``numpy.random.Generator(PCG64).standard_normal``.  Handles a time-dependent ``Q``
     (factored at every step)."""
 
@@ -131,7 +131,7 @@ class NumpyEngine:
 
 
 class CEngine:
-    """The SX step compiled to C with its own normals (:mod:`casmom._mc_ckernel`)."""
+    """The SX step compiled to C with its own normals ([`_mc_ckernel`][casmom._mc_ckernel])."""
 
     name = "c"
     fused = True  # steps, checks, invariants and block moments in one kernel call
@@ -163,16 +163,16 @@ class CEngine:
         self.kernel.block_moments_into(V, valid, pairs, count, mean, M)
 
     def run_grid(self, sim: Sim, alive, pairs, t, steps, count, mean, M) -> np.ndarray:
-        """Every output time in one kernel call (:meth:`casmom.montecarlo.ckernel.CKernel.run_grid`):
-        the numbers of :meth:`recorder` at each time in turn; returns the newly non-finite
+        """Every output time in one kernel call ([`run_grid`][casmom.montecarlo.ckernel.CKernel.run_grid]):
+        the numbers of `recorder` at each time in turn; returns the newly non-finite
         paths per output time."""
         return self.kernel.run_grid(sim.X, sim.rng, alive, pairs, t, steps, count, mean, M)
 
     def recorder(self, sim: Sim, alive, pairs, count, mean, M):
         """``run(k, t0, h, nsteps) -> retired``: advance ``nsteps`` (0: none) and reduce every
-        block at output time ``k`` in one kernel call, the same numbers as :meth:`advance`,
-        the finiteness check, :meth:`invariants` and :meth:`block_moments_into` in turn
-        (:meth:`casmom._mc_ckernel.CKernel.recorder`)."""
+        block at output time ``k`` in one kernel call, the same numbers as `advance`,
+        the finiteness check, `invariants` and `block_moments_into` in turn
+        ([`recorder`][casmom._mc_ckernel.CKernel.recorder])."""
         run = self.kernel.recorder(sim.X, sim.rng, alive, pairs, count, mean, M)
         return lambda k, t0, h, nsteps: run(k, nsteps, t0, h)
 

@@ -6,7 +6,7 @@ of microseconds per call plus ~130 ns per element to convert numpy arrays to ``D
 back, far more than the arithmetic itself.  Instead we read the function's instruction
 list once (``Function.n_instructions`` / ``instruction_id`` / ``instruction_input`` /
 ``instruction_output`` / ``instruction_constant``, through the one walker
-:mod:`casmom.algebra.sxgraph`), emit straight-line Python in which every SX operation becomes
+[`sxgraph`][casmom.algebra.sxgraph]), emit straight-line Python in which every SX operation becomes
 one numpy ufunc call on arrays whose trailing axes are the path axes, and ``exec`` it.
 
 Element ``k`` of input ``i`` is ``a{i}[k]``; each may be an array (one value per path)
@@ -152,7 +152,7 @@ def lower(name: str, inputs: Sequence[ca.SX], outputs: Sequence[ca.SX]) -> Lower
 
     Outputs are densified and vectorized column-major, so output ``i`` has
     ``outputs[i].numel()`` entries; structural zeros are written as ``0.0``.
-    Raises :class:`UnsupportedOperation` naming the CasADi operation if one has no
+    Raises `UnsupportedOperation` naming the CasADi operation if one has no
     numpy counterpart.
     """
     if not name.isidentifier():

@@ -1,6 +1,6 @@
-"""The result of :func:`casmom.montecarlo.monte_carlo`: sample moments with standard errors.
+"""The result of [`monte_carlo`][casmom.montecarlo.monte_carlo]: sample moments with standard errors.
 
-The JSON layout is the one of :meth:`casmom.solution.Solution.to_dict` plus the
+The JSON layout is the one of [`to_dict`][casmom.solution.Solution.to_dict] plus the
 standard errors ``mean_se (nt, n)``, ``cov_se (nt, n, n)``,
 ``invariants.<U>.mean_se``, ``.var_se``, ``.third``, ``.fourth``, the per-time
 ``count`` of paths used, and ``meta.samples``.
@@ -69,7 +69,7 @@ class MonteCarloResult(MomentHistory):
 
     ``mean (nt, n)`` and ``cov (nt, n, n)`` (unbiased) with standard errors
     ``mean_se (nt, n)`` and ``cov_se (nt, n, n)``; ``invariants[name]`` an
-    :class:`InvariantStats`; ``count (nt,)`` the finite paths used at each time;
+    `InvariantStats`; ``count (nt,)`` the finite paths used at each time;
     ``samples`` the number of paths simulated; ``paths (nt, samples, n)`` only when
     requested (non-finite entries of blown-up paths included).  ``status`` is
     ``"success"`` or ``"nonfinite_paths"`` (then ``message`` says how many and when).
@@ -175,7 +175,7 @@ class MonteCarloResult(MomentHistory):
         )
 
     def to_solution(self) -> Solution:
-        """The sample moments as a :class:`casmom.Solution` (standard errors and the
+        """The sample moments as a [`Solution`][casmom.Solution] (standard errors and the
         third/fourth moments in each invariant's ``extra``), for plotting and io."""
         invariants = {
             k: InvariantMoments(

@@ -2,8 +2,8 @@
 
 Bits.  Each block of paths has its own generator, seeded from its SeedSequence child
 (``SeedSequence(seed).spawn(...)[b]``, as before): ``seq.generate_state(36, uint64)``
-fills :data:`LANES` = 8 independent xoshiro256++ lanes of 4 words each and one
-fallback lane (:func:`xoshiro_words`).  xoshiro256++ (Blackman & Vigna 2021, ACM TOMS 47(4)) advances
+fills `LANES` = 8 independent xoshiro256++ lanes of 4 words each and one
+fallback lane (`xoshiro_words`).  xoshiro256++ (Blackman & Vigna 2021, ACM TOMS 47(4)) advances
 ``s = (s0, s1, s2, s3)`` by::
 
     out = rotl(s0 + s3, 23) + s0;   t = s1 << 17
@@ -24,8 +24,8 @@ at once when ``rabs < k[i]`` (98.5% of draws: this test runs 4-wide in the kerne
 else, in order of the number, by the wedge or tail test, whose further uniforms and
 any redraw come from the fallback lane.  Every draw is independent uniform bits, so
 each normal is exactly the ziggurat's.  The tables are computed here (not copied from
-anywhere) and written into the C source; :func:`reference_bits` and
-:func:`reference_normals` are pure-Python twins used by the tests.
+anywhere) and written into the C source; `reference_bits` and
+`reference_normals` are pure-Python twins used by the tests.
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ class Xoshiro256pp:
 
 
 def xoshiro_words(seq: np.random.SeedSequence) -> np.ndarray:
-    """The block generator's state for ``seq``: :data:`STATE_WORDS` uint64, word-major
+    """The block generator's state for ``seq``: `STATE_WORDS` uint64, word-major
     (``words[w * LANES + j]`` is word ``w`` of lane ``j``), then the fallback lane's 4 words.
     A lane whose 4 words are all zero (the one state xoshiro cannot leave; probability
     2^-256) gets word 0 = 1."""

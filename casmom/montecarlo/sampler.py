@@ -1,19 +1,19 @@
 """Seeded, streaming Monte Carlo of a casmom SDE: sample moments with standard errors.
 
-:func:`monte_carlo` simulates ``samples`` paths of ``dx = f dt + g dB`` from
-``X(t[0]) ~ N(mean0, cov0)`` with a scheme of :mod:`casmom._mc_schemes`, compiled once
-from the CasADi expressions (lowered to numpy by :mod:`casmom._lower`, or to C by
-:mod:`casmom._mc_ckernel`), and returns per output time the sample mean, covariance,
-invariant moments and their standard errors (:class:`MonteCarloResult`).
+`monte_carlo` simulates ``samples`` paths of ``dx = f dt + g dB`` from
+``X(t[0]) ~ N(mean0, cov0)`` with a scheme of [`_mc_schemes`][casmom._mc_schemes], compiled once
+from the CasADi expressions (lowered to numpy by [`_lower`][casmom._lower], or to C by
+[`_mc_ckernel`][casmom._mc_ckernel]), and returns per output time the sample mean, covariance,
+invariant moments and their standard errors (`MonteCarloResult`).
 
 Reproducibility.  Paths are cut into fixed blocks of ``min(1024, samples)`` paths;
 block ``b`` draws all its variates (initial state, then per step ``n_draws x block``
 standard normals) from its own stream seeded by ``numpy.random.SeedSequence(seed).spawn(...)[b]``
-(numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, :mod:`casmom.montecarlo.rng`).
+(numpy backend: PCG64; C backend: 8 xoshiro256++ lanes, `casmom.montecarlo.rng`).
 ``chunk_size`` only says how many blocks are advanced together, and the
-per-block statistics are merged in block order (:mod:`casmom.montecarlo.stats`), so the same
+per-block statistics are merged in block order (`casmom.montecarlo.stats`), so the same
 seed gives bitwise the same numbers for any ``chunk_size`` or ``workers``, and on a Dask
-cluster (``client=``: the chunks are tasks, :mod:`casmom.montecarlo.cluster`) the numbers of
+cluster (``client=``: the chunks are tasks, [`cluster`][casmom.montecarlo.cluster]) the numbers of
 the local run.
 
 Standard errors (``N`` paths, ``s^2`` the unbiased variance, ``m_k`` central moments)::
@@ -49,7 +49,7 @@ __all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
 #: Paths per random stream; fixed so that results never depend on the chunk size.
 BLOCK_SIZE = 1024
 #: Default number of paths advanced together (a whole number of blocks), at most; smaller
-#: chunks when the run has fewer than :data:`_MIN_CHUNKS` of them, so that its progress shows.
+#: chunks when the run has fewer than `_MIN_CHUNKS` of them, so that its progress shows.
 DEFAULT_CHUNK = 8 * BLOCK_SIZE
 _MIN_CHUNKS = 16
 #: Bytes of standard normal draws buffered per chunk (steps are drawn in groups).
@@ -106,7 +106,7 @@ def monte_carlo(
     keep_paths : also return ``paths (nt, samples, n)`` (not with ``client``)
     progress : ``'auto'`` (a bar on stderr when it is a terminal and the run takes more than
         half a second), ``True``, ``False``, or a callable ``f(done, total, elapsed_s, eta_s)``
-        counting paths (:class:`casmom.progress.Progress`)
+        counting paths ([`Progress`][casmom.progress.Progress])
     workers : threads advancing chunks concurrently; never changes the numbers
     memory_limit : bytes the run may use on this machine (default: half the physical
         memory); a run that would not fit raises ``casmom.checks.MemoryBudgetError`` (a

@@ -56,7 +56,7 @@ class PairSet:
 @dataclass
 class Moments:
     """Counts ``(..., )``, means ``(..., d)`` and co-moment sums ``M (4, ..., npairs)``
-    (orders :data:`ORDERS`) for any leading shape ``...`` (time, or time x block)."""
+    (orders `ORDERS`) for any leading shape ``...`` (time, or time x block)."""
 
     count: np.ndarray
     mean: np.ndarray

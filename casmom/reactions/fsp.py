@@ -50,10 +50,9 @@ FSP_TOL = 1e-6
 MAX_GROWTH = 40
 
 #: How `method="auto"` integrates: `"dense"` (scipy.linalg.expm of A h, one per distinct output
-#: step, then a product per output: exact to rounding; O(N^3), 0.5 s at 250 states, 3.7 s at
-#: 1000 on this machine) up to this many states; above, `"expm_multiply"` (sparse, Al-Mohy &
-#: Higham: exact to rounding, but its cost grows like ||A||_1 (t_end - t_0) matrix-vector
-#: products: 35 s for the Schloegl box of 200 states, ||A||_1 t = 3e5) while
+#: step, then a product per output: exact to rounding; O(N^3)) up to this many states; above,
+#: `"expm_multiply"` (sparse, Al-Mohy & Higham: exact to rounding, but its cost grows like
+#: ||A||_1 (t_end - t_0) matrix-vector products; the timings: benchmarks/README.md, "Thresholds") while
 #: ||A||_1 (t_end - t_0) <= `STIFF_NORM`, else `"bdf"` (scipy's BDF on the sparse generator at
 #: rtol `BDF_RTOL`, atol `BDF_ATOL`: an integration error of about 1e-9 in the 1-norm on the
 #: Schloegl box, not covered by the lost-mass bound).
@@ -61,7 +60,7 @@ DENSE_MAX_STATES = 1000
 STIFF_NORM = 1e5
 BDF_RTOL, BDF_ATOL = 1e-10, 1e-16
 
-#: The integration methods of :func:`fsp` (`method=`).
+#: The integration methods of `fsp` (`method=`).
 METHODS = ("auto", "dense", "expm_multiply", "bdf")
 
 
@@ -161,7 +160,7 @@ def fsp(network, t, *, x0, bounds: Sequence[int] | None = None, params: Mapping[
     method : str
         How $e^{A_B \Delta t} p$ is computed: `'dense'` (`scipy.linalg.expm`), `'expm_multiply'`
         (sparse), `'bdf'` (scipy's BDF on the sparse generator: for large stiff boxes; its
-        integration error adds to the lost mass), or `'auto'` (see :data:`DENSE_MAX_STATES`).
+        integration error adds to the lost mass), or `'auto'` (see `DENSE_MAX_STATES`).
     memory_limit : float, optional
         Bytes the generator and the probabilities may take (default: half the physical memory).
 
@@ -316,7 +315,7 @@ def _generator(network, prop, pvec, box, x0, sp):
 
 def _propagate(A, index0: int, t: np.ndarray, n: int, method: str, scipy, dense_fits: bool):
     """`p_B` at the output times `(nt, N)`, the lost mass `(nt,)`, the mass in each sink
-    `[(nt,)] * n` and the method used (see :data:`METHODS`)."""
+    `[(nt,)] * n` and the method used (see `METHODS`)."""
     N = A.shape[0] - n
     v = np.zeros(N + n)
     v[index0] = 1.0

@@ -39,10 +39,10 @@ def paper(
     echo: bool = True,
     progress="auto",
 ) -> dict:
-    """Run the rigid-body study (:func:`casmom.studies.rigid_body_study`) and the two-body
-    study (:func:`casmom.studies.two_body_study`, without its second Monte Carlo at 2 dt),
+    """Run the rigid-body study ([`rigid_body_study`][casmom.studies.rigid_body_study]) and the two-body
+    study ([`two_body_study`][casmom.studies.two_body_study], without its second Monte Carlo at 2 dt),
     and write a joint ``summary.md`` / ``summary.json``.  Returns the summary dict.
-    ``progress`` (:mod:`casmom.progress`) shows the two studies and their Monte Carlo runs."""
+    ``progress`` ([`progress`][casmom.progress]) shows the two studies and their Monte Carlo runs."""
     try:  # fail before the first study, not after it
         import scipy  # noqa: F401
     except ImportError:

@@ -4,9 +4,9 @@ closure, the Monte Carlo settings and the versions, readable from disk with no n
 Figures are embedded as base64 PNG; the math is typeset by the KaTeX that casmom ships
 (``casmom/studies/katex/``), inlined with its fonts as ``data:`` URIs, so the page needs no
 CDN and no file beside it. ``casmom study rigid-body``, ``casmom study two-body`` and
-``casmom paper`` write theirs through :class:`Report`.
+``casmom paper`` write theirs through `Report`.
 
-Text passed to :meth:`Report.text` (and table cells) uses a small markup: ``$...$`` is inline
+Text passed to `Report.text` (and table cells) uses a small markup: ``$...$`` is inline
 LaTeX, `` `...` `` is code, ``**...**`` is bold; everything else is escaped.
 
 >>> rep = Report("Example")
@@ -129,7 +129,7 @@ class Report:
     title : str
         The page's title and first heading.
     subtitle : str, optional
-        One line under the title (markup as in :meth:`text`).
+        One line under the title (markup as in `text`).
     """
 
     def __init__(self, title: str, subtitle: str = ""):
@@ -140,7 +140,7 @@ class Report:
             self._parts.append(f'<p class="subtitle">{_markup(subtitle)}</p>')
 
     def section(self, title: str) -> None:
-        """Start a section (an ``<h2>``, or an ``<h3>`` inside a :meth:`part`)."""
+        """Start a section (an ``<h2>``, or an ``<h3>`` inside a `part`)."""
         level = 2 + self._depth
         self._parts.append(f"<h{level}>{_markup(title)}</h{level}>")
 
@@ -186,7 +186,7 @@ class Report:
         kind: str = "",
     ) -> None:
         """A table; cells are formatted (floats to 6 significant digits, booleans as yes/no,
-        strings with the :meth:`text` markup). ``bad`` lists ``(row, column)`` cells to
+        strings with the `text` markup). ``bad`` lists ``(row, column)`` cells to
         flag (a failed comparison)."""
         flagged = set(bad)
         lines = [f'<p class="caption">{_markup(caption)}</p>'] if caption else []
@@ -206,7 +206,7 @@ class Report:
                 kinds: Sequence[str], notes: Sequence[str] = ()) -> None:
         """A framed box of conclusions, meant to come first on the page: a table whose first
         column holds each row's kind (``'agree'`` green, ``'disagree'`` red, in capitals),
-        then notes (markup as in :meth:`text`)."""
+        then notes (markup as in `text`)."""
         lines = ['<div class="verdict">', f"<h2>{_markup(title)}</h2>", "<table>",
                  "<tr>" + "".join(f"<th>{_markup(h)}</th>" for h in header) + "</tr>"]
         for kind, row in zip(kinds, rows, strict=True):
@@ -325,7 +325,7 @@ class Report:
 
 
 def validation_table(rep: Report, report, times: Sequence[float]) -> None:
-    """The z-scores of a :class:`casmom.validate.ValidationReport` at ``times`` as a table,
+    """The z-scores of a [`ValidationReport`][casmom.validate.ValidationReport] at ``times`` as a table,
     the failed comparisons flagged."""
     t = np.asarray(report.t)
     idx = [int(np.argmin(np.abs(t - tt))) for tt in times]
@@ -540,7 +540,7 @@ def _closure_spec(meta: Mapping) -> str:
 
 
 def rigid_body_report(result, path: str | Path, *, times: Sequence[float], figures: Mapping[str, str | Path]) -> Path:
-    """``report.html`` of ``casmom study rigid-body`` from its :class:`StudyResult`: the verdict
+    """``report.html`` of ``casmom study rigid-body`` from its `StudyResult`: the verdict
     per closure first, then the model, the results, the agreement tables and the settings."""
     sol, mc = result.solution, result.monte_carlo
     rep = Report(

@@ -49,9 +49,9 @@ class StudyResult:
     #: (None when the study ran with ``recommended=None`` or it equals ``closure``).
     recommended: object = None
     recommended_report: object = None
-    #: Per closure (the study's, then the recommended): :func:`closure_accuracy` at the table times.
+    #: Per closure (the study's, then the recommended): `closure_accuracy` at the table times.
     accuracy: tuple = ()
-    #: Per closure, in the same order: :func:`closure_verdicts` (what the report shows first).
+    #: Per closure, in the same order: `closure_verdicts` (what the report shows first).
     verdicts: tuple = ()
 
 
@@ -111,8 +111,8 @@ def estimate_info(sol) -> dict:
 
 
 def closure_verdicts(reports, accuracy) -> list[dict]:
-    """Per closure (``reports[i]`` its :class:`casmom.validate.ValidationReport`,
-    ``accuracy[i]`` its :func:`closure_accuracy`): the verdict against the Monte Carlo, the
+    """Per closure (``reports[i]`` its [`ValidationReport`][casmom.validate.ValidationReport],
+    ``accuracy[i]`` its `closure_accuracy`): the verdict against the Monte Carlo, the
     worst ``|z|`` and where, the worst relative variance error at the table times (state or
     invariant, with the Monte Carlo's relative standard error there) and the closure's own
     estimated error.  What the report's verdict box and the study's last lines show."""
@@ -134,7 +134,7 @@ def closure_verdicts(reports, accuracy) -> list[dict]:
 
 
 def verdict_lines(verdicts, samples: int) -> str:
-    """:func:`closure_verdicts` as the plain-text lines the study prints last."""
+    """`closure_verdicts` as the plain-text lines the study prints last."""
     lines = [f"verdict per closure, against the same {samples}-path Monte Carlo:"]
     for v in verdicts:
         w, e = v["worst_error"], v["estimate"]
@@ -184,16 +184,16 @@ def rigid_body_study(
     """Run the paper's rigid-body study and (if ``out``) write into that folder:
     ``kinetic_energy.png`` (paper fig. 1), ``angular_velocity.png`` (fig. 2),
     ``agreement.md`` / ``summary.json`` (moment value, Monte Carlo value, its standard
-    error and the z-score at :data:`TABLE_TIMES`), ``moments.json``, ``monte_carlo.json``
+    error and the z-score at `TABLE_TIMES`), ``moments.json``, ``monte_carlo.json``
     and ``report.html`` (all of it on one self-contained page).
 
-    ``recommended`` (default :data:`RECOMMENDED_CLOSURE`; ``None`` or the same as ``closure``
+    ``recommended`` (default `RECOMMENDED_CLOSURE`; ``None`` or the same as ``closure``
     skips it) is solved too and shown beside ``closure`` against the same Monte Carlo in
     the figures (``variances.png``: the state variances over time), in ``agreement.md``,
     ``summary.json`` and the report: per closure the worst relative variance error at
-    :data:`TABLE_TIMES` and its own error estimate (:func:`closure_accuracy`).
+    `TABLE_TIMES` and its own error estimate (`closure_accuracy`).
 
-    ``progress`` (:mod:`casmom.progress`; default ``'auto'``: on stderr when it is a terminal)
+    ``progress`` ([`progress`][casmom.progress]; default ``'auto'``: on stderr when it is a terminal)
     shows the study's stages, and the Monte Carlo's own bar beneath them.
     """
 

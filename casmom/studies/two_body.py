@@ -145,7 +145,7 @@ def two_body_study(
 ) -> dict:
     """Run the two-body study (see the module docstring); write ``two_body_study.png``,
     ``two_body_study.json`` and ``report.html`` into ``out`` and return the report as a dict.
-    ``progress`` is that of its Monte Carlo runs (:mod:`casmom.progress`)."""
+    ``progress`` is that of its Monte Carlo runs ([`progress`][casmom.progress])."""
     if solve_ivp is None:
         raise ImportError("the two-body study needs scipy for its Kepler reference: pip install 'casmom[study]'")
     check_validation_samples(samples, "two_body_study(samples=...)")

@@ -12,7 +12,7 @@ each result to disk at once and show progress::
 ``shared`` is the large, read-only part of the work (the serialized model, the grid): a
 backend ships it to each worker once, not once per chunk (Dask: ``Client.scatter(...,
 broadcast=True)``; local: passed by reference).  ``fn`` and every ``spec`` must be
-picklable for :class:`DaskBackend` (a module-level function, small tuples or
+picklable for `DaskBackend` (a module-level function, small tuples or
 dataclasses of numbers); results too (numpy arrays, dicts).  ``threads_per_task`` says
 how many threads one ``fn`` call may use itself (CasADi's ``map(N, 'thread', k)``), so
 that a chunk function never oversubscribes the cores a backend gives it.
@@ -88,7 +88,7 @@ class LocalBackend(Backend):
 
     ``processes=True`` runs the ``workers`` chunk functions in a pool of worker
     processes (``spawn``: nothing inherited but what is pickled), created at the first
-    :meth:`map` and kept until :meth:`close` -- reuse one backend for several sweeps.
+    `map` and kept until `close` -- reuse one backend for several sweeps.
     CasADi's threaded map scales poorly (measured in ``benchmarks/bench_sweep.py``:
     1.04-1.2x on 2 threads): its CVODES interface reads the process CPU clock twice per
     right-hand-side call, and each read sums the CPU time of all the process's threads,
@@ -265,7 +265,7 @@ class DaskBackend(Backend):
 
 def resolve_backend(backend="local", *, scheduler: str | None = None) -> tuple[Backend, bool]:
     """``(backend object, owned)`` from ``'local'``, ``'dask'`` (with ``scheduler=``
-    ADDRESS), a :class:`Backend`, or a ``distributed.Client``; ``owned`` says whether the
+    ADDRESS), a `Backend`, or a ``distributed.Client``; ``owned`` says whether the
     caller must close it."""
     if isinstance(backend, Backend):
         if scheduler is not None:

@@ -3,13 +3,13 @@ initial moments, in chunks, on local threads or a Dask cluster; failures isolate
 checkpoints resumable, sensitivities from CVODES.
 
 A sweep evaluates, for every point ``z`` of the grid, the moments a single
-:func:`casmom.propagate` call would give,
+[`propagate`][casmom.propagate] call would give,
 
     m(t) solves dm/dt = r(t, m, p),  m(t0) = initial(mean0, cov0, p),
 
 and keeps the outputs asked for (``'K.var'`` at the final time, ``'mean@t'`` over the
 grid, ...), and optionally their derivatives ``d out / d theta`` with respect to named
-quantities (see :mod:`casmom.sensitivity`).
+quantities (see [`sensitivity`][casmom.sensitivity]).
 
 Names of swept quantities are written as in Python: a declared parameter ``'Q'``, a
 component ``'J[1]'`` (a matrix parameter ``'A[0,1]'``, column-major inside), the initial
@@ -62,11 +62,8 @@ __all__ = [
 
 _CHUNK_BYTES = 32 * 2**20  # working memory a chunk aims at (its packed moments over time)
 
-#: The default sweep compiles its right-hand side from this many instructions up. Measured
-#: (10^4-point and 4000-point rigid-body sweeps, quiet machine, interleaved best of 3): the
-#: Gaussian closure's 230 instructions ran 1.84 s in the VM against 2.19 s compiled (calling
-#: the compiled library costs more than it saves); cumulant:3's 461 ran 9 % and cumulant:4's
-#: 970 20 % faster compiled.
+#: The default sweep compiles its right-hand side from this many instructions up: below, calling
+#: the compiled library costs more than it saves (benchmarks/README.md, "Thresholds").
 SWEEP_COMPILE_MIN_INSTRUCTIONS = 400
 
 
@@ -124,20 +121,20 @@ def sweep(
     zip : name -> values, all the same length: one more dimension ``'zip'``, last
     outputs : e.g. ``['K.mean', 'K.var']`` (final time), ``['mean@t']`` (series),
         ``['cov@50']`` (a grid time); default: mean, cov and every invariant's mean and
-        variance at the final time (see :func:`parse_output`)
+        variance at the final time (see `parse_output`)
     t : time grid (``t[0]`` initial), or a final time ``T`` meaning ``[0, T]``
-    mean0, cov0 : initial state as for :func:`casmom.propagate` (swept names override)
+    mean0, cov0 : initial state as for [`propagate`][casmom.propagate] (swept names override)
     params : fixed parameter values (defaults fill the rest; swept names override)
-    solver : :class:`casmom.Cvodes` options (the same as propagate's).  Default: ``Cvodes()``
+    solver : [`Cvodes`][casmom.Cvodes] options (the same as propagate's).  Default: ``Cvodes()``
         with the right-hand side compiled to C (``compiled=True``) when a C compiler is found,
         else in CasADi's virtual machine (same tolerances and numbers either way;
         ``meta['rhs_evaluation']`` says which and why).  Pass ``solver=Cvodes()`` for the
         virtual machine regardless
     sensitivities : ``True`` (w.r.t. every swept scalar name) or names (any scalar
         quantity, swept or not): adds ``d out / d name`` from CVODES' sensitivities
-    sensitivity_mode : ``'forward'``, ``'adjoint'`` or ``'auto'`` (see :mod:`casmom.sensitivity`)
+    sensitivity_mode : ``'forward'``, ``'adjoint'`` or ``'auto'`` (see [`sensitivity`][casmom.sensitivity])
     backend : ``'local'`` (all cores, CasADi threads), ``'dask'`` with ``scheduler=``
-        address, a ``distributed.Client``, or a :class:`Backend`
+        address, a ``distributed.Client``, or a `Backend`
     chunk_size : points per chunk, and per checkpoint file (default: about four chunks
         per concurrent task, at most 4096 and what fits ``_CHUNK_BYTES``; a resumed run
         reuses its checkpoint's)
@@ -145,11 +142,11 @@ def sweep(
         ``<store>.parts/`` as they finish, and the same call resumes from them
     progress : ``'auto'`` (a bar with the time left when stderr is a terminal), ``True``
         (a bar on stderr regardless), ``False``, or a callable ``f(done, total, elapsed_s,
-        eta_s)`` (:class:`casmom.progress.Progress`)
+        eta_s)`` ([`Progress`][casmom.progress.Progress])
     memory_limit : bytes the sweep may hold (default half the physical memory)
     error_estimate : ``False`` (the default here: a sweep is many solves), or ``True`` /
         ``'refinement'``: the same sweep again with the closure's refinement
-        (:func:`casmom.estimate.refined_system`), ``SweepResult.meta['error_estimate']`` naming it
+        ([`refined_system`][casmom.estimate.refined_system]), ``SweepResult.meta['error_estimate']`` naming it
         and ``SweepResult.error[var]`` the entrywise ``|refined - closure|`` of every output
         (NaN where either point failed).  ``'sampled'`` is refused: its Monte Carlo per point
         would dwarf the sweep -- propagate the points of interest with ``error_estimate=True``
@@ -299,7 +296,7 @@ def _rhs_evaluation(system: MomentSystem, solver: Cvodes, default: bool, sens: b
 
     Asked for (``solver=`` given): as given.  Default (``solver=None``): ``Cvodes()`` with
     ``compiled=True`` when the right-hand side has at least
-    :data:`SWEEP_COMPILE_MIN_INSTRUCTIONS` instructions and a C compiler is found -- the
+    `SWEEP_COMPILE_MIN_INSTRUCTIONS` instructions and a C compiler is found -- the
     right-hand side and its Jacobian as
     C, compiled once into the on-disk cache (``casmom.codegen.compiler``; a later sweep of the
     same system, in any process, only loads the library) and evaluated at a fraction of the

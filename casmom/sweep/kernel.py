@@ -1,6 +1,6 @@
 """The work of one sweep chunk, as a picklable plan and a module-level chunk function.
 
-:class:`SweepPlan` carries everything a worker needs and nothing it cannot rebuild:
+`SweepPlan` carries everything a worker needs and nothing it cannot rebuild:
 the moment system's CasADi Functions as ``Function.serialize()`` strings (right-hand
 side, initial map, output map, noise covariance), the solver options, the time grid,
 the grid axes and the base point.  On first use in a process (a Dask worker, or the
@@ -9,7 +9,7 @@ local process) it deserializes them once and builds, once, the point function
     z = (p, mean0, vec cov0)  ->  M(z) = [m0, m(t_1), ..., m(t_K)]   (size x nt)
                                   [, (dy/dz) S  (ny x k)]               (sensitivities)
 
-with ``m0 = initial(mean0, cov0, p)`` and ``m(t_j)`` from CVODES; :func:`run_chunk`
+with ``m0 = initial(mean0, cov0, p)`` and ``m(t_j)`` from CVODES; `run_chunk`
 maps it over the chunk's points with ``Function.map(N, 'thread', threads)``: one call
 per chunk, no Python loop per point.  A failure in one point fails the whole mapped
 call, so only then the chunk is re-run point by point, and each failing point gets its
@@ -176,7 +176,7 @@ class SweepPlan:
     # -- per-point validation -----------------------------------------------------------
     def validate(self, Z: np.ndarray) -> dict[int, str]:
         """Messages of the points (column indices of ``Z``) whose values a single
-        :func:`~casmom.propagate` call would reject: a sign constraint of a declared
+        [`propagate`][casmom.propagate] call would reject: a sign constraint of a declared
         parameter, a noise covariance ``Q(t0, p)`` or an initial covariance that is not
         symmetric positive semi-definite."""
         bad: dict[int, str] = {}
@@ -309,9 +309,9 @@ class SweepPlan:
     def _integrate(self, Z, ok, Y, D, status, messages) -> None:
         """Requested outputs ``Y[ok]`` (and derivatives ``D[ok]``) of the points ``ok``: one
         mapped call, written by CasADi straight into numpy memory, which also makes the
-        checks :func:`casmom.propagate` makes at every time of the grid: finite moments,
+        checks [`propagate`][casmom.propagate] makes at every time of the grid: finite moments,
         and the covariance PSD (the fast test inside the call; the exact one,
-        :func:`_psd_failures`, on the trajectories of the points that fail it)."""
+        `_psd_failures`, on the trajectories of the points that fail it)."""
         N = len(Z[0])
         sums = np.full(N, np.nan)
         has_psd = self._functions()["trajectory"] is not None
@@ -469,11 +469,11 @@ def _cov_trajectory(outputs: ca.Function, size: int, nt: int) -> ca.Function | N
 
 def _psd_pass(outputs: ca.Function, size: int, nt: int, atol: float, rtol: float) -> ca.Function | None:
     r"""``M (size x nt) -> 1`` if the covariance ``S`` of every column of ``M`` passes the fast
-    test of :func:`casmom.realizability.first_not_psd` -- ``S + \tau/2 I`` positive definite, with
-    :math:`\tau` = :func:`casmom.realizability.psd_tolerance` of ``|tr S|`` -- else 0 (also for NaN).
+    test of [`first_not_psd`][casmom.realizability.first_not_psd] -- ``S + \tau/2 I`` positive definite, with
+    :math:`\tau` = [`psd_tolerance`][casmom.realizability.psd_tolerance] of ``|tr S|`` -- else 0 (also for NaN).
 
-    The LDL^T pivot test of :func:`casmom.algebra.linalg.ldl_pivots` (the one behind
-    :func:`casmom.realizability.all_positive_definite` and propagate's per-output test), symbolic
+    The LDL^T pivot test of [`ldl_pivots`][casmom.algebra.linalg.ldl_pivots] (the one behind
+    [`all_positive_definite`][casmom.realizability.all_positive_definite] and propagate's per-output test), symbolic
     (``n^3/6`` operations a time), evaluated inside the mapped sweep call.  It only sorts
     out the points whose trajectories need the exact test: rounding can only flip it where
     ``S + tau/2 I`` is within rounding of singular, i.e. where the smallest eigenvalue is
@@ -517,7 +517,7 @@ def _failure_message(casadi_msg: str, solver) -> str:
 def _held_back():
     """CasADi prints the inputs of every mapped point when one of them fails: thousands of
     lines for a failed chunk whose points are then re-run and recorded one by one.  Hold that
-    text back (:func:`_replay` writes it out when the call succeeded); only in the main
+    text back (`_replay` writes it out when the call succeeded); only in the main
     thread, a sweep's worker threads let it through (`casmom.solver.captured_printout`)."""
     return captured_printout(block=False)
 

@@ -33,7 +33,7 @@ class SweepResult:
     coords : per name (dimension or zipped quantity), its values along its dimension
     values : output variable -> array (see the module docstring)
     status : ``(*shape)`` strings: ``'success'``, ``'integrator_failed'``,
-        ``'covariance_not_psd'`` (values kept, as :func:`casmom.propagate`),
+        ``'covariance_not_psd'`` (values kept, as [`propagate`][casmom.propagate]),
         ``'invalid_input'`` (never integrated; the message says which check failed)
     message : ``(*shape)`` strings, ``''`` for a clean point
     t : the time grid of the integration; ``variables[var]['t']`` is the output time
@@ -74,7 +74,7 @@ class SweepResult:
 
     def point(self, index: tuple[int, ...]) -> dict[str, float | list]:
         """The swept values at grid ``index``, by name (what to pass back to a single
-        :func:`casmom.propagate` call to reproduce that point)."""
+        [`propagate`][casmom.propagate] call to reproduce that point)."""
         index = tuple(index)
         out = {}
         for name, dim in self.coord_dims.items():
@@ -90,7 +90,7 @@ class SweepResult:
     # -- conversions -----------------------------------------------------------------
     def to_xarray(self):
         """An ``xarray.Dataset``: dimensions ``dims`` (+ ``t``, ``state``, ``state2``,
-        ``wrt``), variables as in :attr:`values` with ``units``/``description``/``t``
+        ``wrt``), variables as in `values` with ``units``/``description``/``t``
         attributes, ``<var>_sensitivity`` for derivatives, ``status`` and ``message``."""
         try:
             import xarray as xr
@@ -160,7 +160,7 @@ class SweepResult:
         return attrs
 
     def to_netcdf(self, path: str | Path) -> Path:
-        """Write :meth:`to_xarray` as NetCDF (needs xarray and netCDF4 or h5netcdf)."""
+        """Write `to_xarray` as NetCDF (needs xarray and netCDF4 or h5netcdf)."""
         ds = self.to_xarray()
         path = check_writable(path, what="sweep result", suffixes=(".nc",))
         try:
@@ -197,7 +197,7 @@ class SweepResult:
 
     @classmethod
     def from_npz(cls, path: str | Path) -> SweepResult:
-        """Read back what :meth:`to_npz` wrote."""
+        """Read back what `to_npz` wrote."""
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             variables = meta["variables"]
@@ -219,7 +219,7 @@ class SweepResult:
             )
 
     def save(self, path: str | Path) -> Path:
-        """``.nc`` -> :meth:`to_netcdf`, ``.npz`` -> :meth:`to_npz`."""
+        """``.nc`` -> `to_netcdf`, ``.npz`` -> `to_npz`."""
         suffix = Path(path).suffix
         if suffix == ".nc":
             return self.to_netcdf(path)

@@ -7,7 +7,7 @@ For a result file ``FILE`` (``study.nc``) the chunks live in the directory
     chunk_000000.npz     status, messages and values of the points of chunk 0
     ...
 
-Every file is written with :func:`casmom.files.atomic_write` / ``atomic_path`` (a
+Every file is written with [`atomic_write`][casmom.files.atomic_write] / ``atomic_path`` (a
 unique temporary name in the directory, renamed into place), so a run killed at any
 moment leaves only whole files: the same call resumes, loads them and computes the
 others.  The manifest records a SHA-256 per part of the definition (model, grid,
@@ -22,9 +22,9 @@ swapped with another chunk, codes out of range) is recomputed, with a warning na
 the file.  So leftover chunks of another sweep beside a missing manifest are never
 loaded into a new one.
 
-One sweep at a time writes a store: :class:`ChunkStore` holds an exclusive
+One sweep at a time writes a store: `ChunkStore` holds an exclusive
 ``flock`` on the checkpoint directory while it is open; a second sweep on the same
-store stops at once with :class:`StoreInUseError` ("store in use").  (Where the file
+store stops at once with `StoreInUseError` ("store in use").  (Where the file
 system has no ``flock``, an exclusive-create lock file ``.lock`` does the same and is
 removed on close.)
 """
@@ -77,7 +77,7 @@ def sweep_id(fingerprint: dict[str, str]) -> str:
 class ChunkStore:
     """Open (or create) the checkpoint directory of result file ``path`` for the sweep
     whose definition hashes are ``fingerprint`` (name -> hex digest); holds the store's
-    lock until :meth:`close` (also a context manager)."""
+    lock until `close` (also a context manager)."""
 
     def __init__(self, path: str | os.PathLike, fingerprint: dict[str, str], *, nchunks: int, chunk_size: int):
         self.path = Path(path)
@@ -198,7 +198,7 @@ class ChunkStore:
     # -- chunks ----------------------------------------------------------------------------------
     def finished(self) -> set[int]:
         """Indices of the chunk files on disk (whole files only: partial ones never get a
-        final name); whether they hold what they should is checked by :meth:`load`."""
+        final name); whether they hold what they should is checked by `load`."""
         out = set()
         for entry in os.scandir(self.directory):
             m = _CHUNK.match(entry.name)
@@ -211,7 +211,7 @@ class ChunkStore:
 
     def save(self, k: int, start: int, stop: int, arrays: dict[str, np.ndarray], messages: dict[int, str]) -> Path:
         """Write chunk ``k`` (points ``start <= i < stop``) atomically: ``arrays``, the
-        messages as JSON, and the record :meth:`load` checks."""
+        messages as JSON, and the record `load` checks."""
         record = {
             "format": _FORMAT,
             "sweep": self.sweep,
@@ -235,7 +235,7 @@ class ChunkStore:
     ) -> tuple[dict[str, np.ndarray], dict[int, str]] | None:
         """Arrays and messages of chunk ``k`` if the file holds chunk ``k`` of this sweep
         (points ``start .. stop``, arrays of exactly ``shapes``, status codes of
-        :data:`casmom.status.SWEEP_CODES`); otherwise ``None``, with a ``RuntimeWarning``
+        [`SWEEP_CODES`][casmom.status.SWEEP_CODES]); otherwise ``None``, with a ``RuntimeWarning``
         naming the file and why (the caller recomputes the chunk)."""
         path = self.chunk_path(k)
         try:
@@ -300,7 +300,7 @@ class ChunkStore:
 
 
 class _BadChunk(Exception):
-    """Why a chunk file is not used (internal: :meth:`ChunkStore.load` turns it into a warning)."""
+    """Why a chunk file is not used (internal: `ChunkStore.load` turns it into a warning)."""
 
 
 def stored_chunk_size(path: str | os.PathLike) -> int | None:

@@ -56,14 +56,14 @@ def propagate(
     1. ``Y0 = phi(X0)``: its mean and covariance by ``back_rule`` (after the round-trip
        check ``phi^-1(phi(x)) = x``, a ValueError otherwise).
     2. The moment ODE of ``y`` under ``closure`` (default: the coordinates' recommended
-       ``coords.closure``; :meth:`Transformed.system`), integrated by :func:`casmom.propagate`
+       ``coords.closure``; `Transformed.system`), integrated by [`propagate`][casmom.propagate]
        with ``solver`` (any closure, the mixture included).
     3. ``E[x]``, ``Cov x`` at every output time by ``back_rule``: every component of the
        solution in ``y`` (one Gaussian ``N(mean_y, cov_y)`` for a single closure) mapped back,
-       then combined by the laws of total expectation and covariance (:meth:`BackMap.mixture`'s
+       then combined by the laws of total expectation and covariance (`BackMap.mixture`'s
        formulas).
 
-    Returns a :class:`casmom.Solution` in ``x`` (``state_names`` of the original SDE).
+    Returns a [`Solution`][casmom.Solution] in ``x`` (``state_names`` of the original SDE).
     ``invariants[U]``: with ``invariants=False`` (default) the back-mapped ``E[U(X)]``,
     ``Var U(X)`` (``second_moment = var + mean^2``); with ``invariants=True`` the moments the
     ODE in ``y`` propagates (``d/dt E[U] = E[L_y U]``), the back-mapped values then in
@@ -71,7 +71,7 @@ def propagate(
     names the coordinates and the rules, and holds the moments of ``y`` (``mean``, ``cov``;
     a mixture's components in ``y`` under ``'components'``; the solution's ``components``
     are then each component's back-mapped moments in ``x``).  ``status`` and ``message`` are
-    those of the solve in ``y``; a CVODES failure raises :class:`casmom.IntegrationError`
+    those of the solve in ``y``; a CVODES failure raises [`IntegrationError`][casmom.IntegrationError]
     holding the partial solution mapped back to ``x`` (or, with ``raise_on_failure=False``,
     returns it).
     """
@@ -131,7 +131,7 @@ class _InX:
 
 def _estimate_in_x(transformed, system, bm, sol, my0, Sy0, mean0, cov0, params, solver, invariants, back_rule,
                    threshold, seconds, mode):
-    """The certified estimate of the solution ``sol`` in ``x`` (see :func:`propagate`)."""
+    """The certified estimate of the solution ``sol`` in ``x`` (see `propagate`)."""
     view = _InX(transformed, system)
     run = Run(sol.t, sol.mean, sol.cov, dict(sol.invariants), sol.status)
     info = {"threshold": float(threshold), "coordinates": transformed.coords.name}

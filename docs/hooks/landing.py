@@ -1,8 +1,8 @@
 """MkDocs hook: the landing page's figure is the one its example writes.
 
 When the site is built, the first ``python`` block of ``docs/index.md`` runs (in a temporary
-folder, matplotlib's Agg backend) and the PNG it saves, :data:`SAVES`, is added to the site as
-:data:`URI`, where the page shows it: the figure cannot drift from the code above it.
+folder, matplotlib's Agg backend) and the PNG it saves, `SAVES`, is added to the site as
+`URI`, where the page shows it: the figure cannot drift from the code above it.
 (tests/test_docs.py runs the same block and compares what it prints with the page.)
 """
 

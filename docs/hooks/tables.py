@@ -2,8 +2,8 @@
 would take (``hide: [toc]``), and tables of many columns a smaller type, so that they fit
 a 1280 px window without scrolling (tests/test_browser.py checks it).
 
-A page is table-heavy when one of its Markdown tables has :data:`TOC_COLUMNS` columns or
-more; a table is wide from :data:`SMALL_COLUMNS` columns (it is then wrapped in
+A page is table-heavy when one of its Markdown tables has `TOC_COLUMNS` columns or
+more; a table is wide from `SMALL_COLUMNS` columns (it is then wrapped in
 ``<div class="wide-table">``, which docs/stylesheets/extra.css sets smaller).
 """
 
