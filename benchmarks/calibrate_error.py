@@ -132,10 +132,11 @@ def solve(model, t, mean0, cov0, closure, **kw):
     return sol, seconds, flagged
 
 
-def calibrate(samples: int, only, md) -> dict:
+def calibrate(samples: int, only, md, skip=()) -> dict:
     rows = []
     for name, (model, t, mean0, cov0, how, closures) in cases().items():
-        if only and name not in only:
+        closures = [c for c in closures if c not in skip]
+        if (only and name not in only) or not closures:
             continue
         ref, rinfo = reference(model, t, mean0, cov0, how, samples)
         print(f"# {name}: reference {rinfo}", flush=True)
@@ -224,8 +225,9 @@ if __name__ == "__main__":
     ap.add_argument("--only", nargs="*", default=None, help="case names")
     ap.add_argument("--md", default=None, help="also write the table as markdown to this file")
     ap.add_argument("--auto", action="store_true", help="the closure='auto' table instead")
+    ap.add_argument("--skip", nargs="*", default=(), help="closures not to run (e.g. mixture)")
     a = ap.parse_args()
     if a.auto:
         auto_table(a.samples, a.only)
     else:
-        calibrate(a.samples, a.only, a.md)
+        calibrate(a.samples, a.only, a.md, a.skip)

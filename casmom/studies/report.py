@@ -399,12 +399,19 @@ def _estimate_cell(est: Mapping) -> str:
     if worst is None:
         return "none" + (f" ({est['note']})" if est.get("note") else "")
     how = []
+    if est.get("decided_by"):
+        how.append(f"decided by the {est['decided_by']}")
     if est.get("refinement"):
-        how.append(f"{est.get('estimator') or 'refinement'} against `{est['refinement']}`")
+        ref = est.get("refinement_worst")
+        how.append(f"{est.get('estimator') or 'refinement'} against `{est['refinement']}`"
+                   + ("" if ref is None else f": {100 * ref:.1f} %"))
+    s = est.get("sampled") or {}
+    if s.get("paths") is not None:
+        what = "the exact master equation" if s.get("method") == "fsp" else f"a {s['paths']}-path sampled check"
+        how.append(f"{what}: at least {100 * s['worst_relative_variance']:.1f} %"
+                   + (f", detecting errors above {100 * s['detectable']:.1f} %" if s.get("method") != "fsp" else ""))
     if est.get("where"):
         how.append(f"in {est['where']}")
-    if est.get("sampled"):
-        how.append("sampled cross-check: " + _short(est["sampled"]))
     return f"**{100 * worst:.1f} %**" + (f" ({'; '.join(how)})" if how else "")
 
 

@@ -99,15 +99,37 @@ def estimate_info(sol) -> dict:
     meta = dict(meta) if isinstance(meta, Mapping) else {}
     err = getattr(sol, "error", None)
     worst = err.worst_relative_variance if err is not None else meta.get("worst_relative_variance")
+    sampled = getattr(err, "sampled", None) or {}
     return {
         "worst_relative_variance": None if worst is None else float(worst),
         "estimator": meta.get("estimator", getattr(err, "estimator", None)),
         "refinement": meta.get("refinement", getattr(err, "refinement", None)),
+        "decided_by": getattr(err, "decided_by", None),
+        "refinement_worst": meta.get("refinement_worst"),
         "where": meta.get("where"),
         "warning": meta.get("warning"),
         "note": meta.get("note"),
-        "sampled": {k: v for k, v in meta.items() if any(w in k.lower() for w in ("sampl", "cross", "monte"))},
+        "sampled": {k: sampled[k] for k in ("method", "paths", "worst_relative_variance", "detectable")
+                    if k in sampled},
     }
+
+
+def estimate_words(e: Mapping) -> str:
+    """An estimate of `estimate_info` in words: its value, the leg that decided it, both legs."""
+    est = e.get("worst_relative_variance")
+    if est is None:
+        return "none" + (f" ({e['note']})" if e.get("note") else "")
+    legs = []
+    if e.get("refinement"):
+        ref = e.get("refinement_worst")
+        legs.append(f"refinement against {e['refinement']}" + ("" if ref is None else f" {100 * ref:.1f} %"))
+    s = e.get("sampled") or {}
+    if s.get("paths") is not None:
+        what = "the exact master equation" if s.get("method") == "fsp" else f"a {s['paths']}-path sample"
+        legs.append(f"{what} >= {100 * s['worst_relative_variance']:.1f} %"
+                    + (f", detects above {100 * s['detectable']:.1f} %" if s.get("method") != "fsp" else ""))
+    decided = f"decided by the {e['decided_by']}; " if e.get("decided_by") else ""
+    return f"{100 * est:.1f} % ({decided}{'; '.join(legs)})"
 
 
 def closure_verdicts(reports, accuracy) -> list[dict]:
@@ -140,8 +162,7 @@ def verdict_lines(verdicts, samples: int) -> str:
         w, e = v["worst_error"], v["estimate"]
         worst = "—" if w is None else (f"{100 * w['error']:.1f} % ({w['of']} at t = {w['t']:g}; MC s.e. "
                                        f"{100 * w['mc_rel_se']:.1f} %)")
-        est = e.get("worst_relative_variance")
-        est = "none" if est is None else f"{100 * est:.1f} % (against {e.get('refinement')})"
+        est = estimate_words(e)
         lines.append(f"  {v['closure']:<12} {v['verdict'].upper():<8}  worst |z| {v['worst_z']:.2f} "
                      f"({v['worst_z_of']} at t = {v['worst_z_t']:g});  worst variance error {worst};  "
                      f"estimated error {est}")
