@@ -521,10 +521,12 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
         how = (f"a {sample['summary']['paths']}-path sampled check: at least this much with {1 - SAMPLED_ALPHA:.0%} "
                f"confidence" if decided == "sampled" else f"|{err.refinement} - {spec}|"
                + (", a heuristic" if estimator == "heuristic" else ""))
+        nxt = (f"its refinement {err.refinement!r} is the next candidate, and " if err.refinement
+               and estimator != "heuristic" else "")
         parts.append(
             f"the estimated error of the {spec!r} closure reaches {worst:.1%} in {where} ({how}), above "
-            f"error_threshold = {threshold:g}: the closure is likely inadequate here; closure='auto' (with tol=...) "
-            f"returns the cheapest method certified to a tolerance"
+            f"error_threshold = {threshold:g}: the closure is likely inadequate here; {nxt}closure='auto' "
+            f"(with tol=...) returns the cheapest method certified to a tolerance"
         )
     if info.get("refinement_stopped"):
         parts.append(info["refinement_stopped"])
