@@ -191,6 +191,10 @@ class SDE:
         $g Q g^\top = D$ is checked at test points, for the default parameters and drawn ones
         (also for parameters without defaults), singular $D$ included: it must hold at one
         point at least for each parameter value.
+    sampling_only : str
+        Non-empty for a model meant for sampling only, saying why its moments cannot be closed
+        (e.g. the Langevin equation's counter of clipped propensities,
+        `ReactionNetwork.cle(count_clipped=True)`): `make_system` refuses it with that reason.
     jumps : sequence of (stoichiometry, propensity), optional
         A pure-jump Markov process (a reaction network): each jump $x \to x + s_r$
         (`s_r` of shape (n,), integers) fires at rate $a_r(t, x, p)$ (a scalar `SX`). Its
@@ -229,10 +233,14 @@ class SDE:
     derived: tuple = ()
     diffusion_matrix: ca.SX | None = None
     jumps: tuple = ()
+    sampling_only: str = ""
     #: How the Monte Carlo gets its noise factor: 'g' (given) or 'cholesky(D)' (per path).
     diffusion_source: str = field(default="g", init=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.sampling_only, str):
+            raise TypeError(f"SDE(sampling_only=...) must be a string (why the model is for sampling only), "
+                            f"got {self.sampling_only!r}")
         if isinstance(self.state, ca.MX):
             self._expand_mx()
         x = self.state

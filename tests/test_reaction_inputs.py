@@ -177,3 +177,23 @@ def test_ssa_checks_its_propensities_seed_and_memory_before_any_work():
     b = bd.ssa(t, x0=[0], samples=50, seed=np.random.SeedSequence(11))
     np.testing.assert_array_equal(a.paths, b.paths)
     assert a.meta["seed"] == 11 and b.meta["seed"]["entropy"] == 11
+
+
+def test_cle_with_the_clipped_counter_is_for_sampling_only():
+    """cle(count_clipped=True) adds a counter of negative propensities, a step function: every
+    closure is refused at build, naming the counter and the fix (it used to build, and end in a
+    CVODES pivot failure or a 'not smooth' message naming no counter); the valid twin (without
+    the counter) builds, and the Monte Carlo still samples the counter."""
+    import numpy as np
+
+    import casmom
+    from casmom.reactions import ReactionNetwork
+
+    net = ReactionNetwork.from_text("0 -> A, k1\nA -> 0, k2", params={"k1": 2.0, "k2": 1.0})
+    for closure in ("gaussian", "cumulant:3", "gamma"):
+        with pytest.raises(ValueError, match="for sampling only.*'clipped' counter.*count_clipped=True"):
+            casmom.make_system(net.cle(count_clipped=True), closure)
+        casmom.make_system(net.cle(), closure)
+    mc = casmom.monte_carlo(net.cle(count_clipped=True), np.linspace(0, 1, 3), mean0=[2.0, 0.0], cov0=0.0,
+                            samples=200, seed=1)
+    assert mc.mean.shape == (3, 2)

@@ -139,6 +139,8 @@ class MomentSystem:
     def __init__(self, sde: SDE, closure: Closure | str = "gaussian", *, check_invariants: bool = True):
         if not isinstance(sde, SDE):
             raise TypeError(f"{type(self).__name__} needs a casmom.SDE, got {type(sde).__name__}")
+        if sde.sampling_only:
+            raise ValueError(f"{sde.name!r} is for sampling only (casmom.monte_carlo): {sde.sampling_only}")
         self.sde = sde
         self.closure = self._accept_closure(closure)
         n = sde.n

@@ -442,8 +442,11 @@ class ReactionNetwork:
             f = ca.vertcat(f, sum((ca.if_else(a[r] < 0, 1, 0) for r in range(a.numel())), ca.SX(0)))
             g = ca.vertcat(g, ca.SX.zeros(1, g.shape[1]))
             D = ca.diagcat(D, ca.SX(0))
+        why = ("its 'clipped' counter counts the propensities below zero, a step function no closure can take "
+               "the expectation of: propagate cle() without count_clipped=True (or cme()), and sample this one "
+               "with casmom.monte_carlo") if count_clipped else ""
         return SDE(x, f, g, params=self.params, diffusion_matrix=D, state_names=names,
-                   name=f"{self.name} (CLE)", invariants=dict(invariants or {}))
+                   name=f"{self.name} (CLE)", invariants=dict(invariants or {}), sampling_only=why)
 
     def ssa(self, t, *, x0, samples: int, seed: int, params: Mapping[str, object] | None = None,
             max_events: int = 10**8, memory_limit: float | None = None):
