@@ -165,7 +165,7 @@ def test_ssa_checks_its_propensities_seed_and_memory_before_any_work():
                                          r"\(t = .*\), at the state \{'A': 1\}"):
         pole.ssa(t, x0=[3], samples=10, seed=0)
     bd = ReactionNetwork(["A"], [Reaction({}, {"A": 1}, 5.0), decay])
-    for seed, err in ((None, TypeError), (1.5, TypeError), (-1, TypeError), ("7", TypeError)):
+    for seed, err in ((None, TypeError), (1.5, TypeError), (-1, ValueError), ("7", TypeError)):
         with pytest.raises(err, match=rf"seed must be a non-negative integer .*got {seed!r}"):
             bd.ssa(t, x0=[0], samples=10, seed=seed)
     with pytest.raises(MemoryBudgetError, match=r"ssa needs about .* \(paths at 3 output times \(3 x 1000000000 x 1\)"):

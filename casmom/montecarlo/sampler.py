@@ -240,10 +240,15 @@ def _positive_int(name: str, value, *, minimum: int = 1, fix: str) -> int:
 def _seed_sequence(seed) -> np.random.SeedSequence:
     if isinstance(seed, np.random.SeedSequence):
         return seed
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise TypeError(
-            f"seed must be a non-negative integer or numpy.random.SeedSequence, got {seed!r}; "
-            f"pass e.g. seed=0 (every run is reproducible from its seed)"
+            f"seed must be a non-negative integer or numpy.random.SeedSequence, got {seed!r} "
+            f"({type(seed).__name__}); pass e.g. seed=0 (every run is reproducible from its seed)"
+        )
+    if seed < 0:  # the right type, a bad value
+        raise ValueError(
+            f"seed must be a non-negative integer, got {seed}; pass e.g. seed=0 (every run is reproducible "
+            f"from its seed)"
         )
     return np.random.SeedSequence(int(seed))
 
