@@ -247,8 +247,8 @@ def _seed_sequence(seed) -> np.random.SeedSequence:
         )
     if seed < 0:  # the right type, a bad value
         raise ValueError(
-            f"seed must be a non-negative integer, got {seed}; pass e.g. seed=0 (every run is reproducible "
-            f"from its seed)"
+            f"seed must be a non-negative integer or numpy.random.SeedSequence, got {seed}; pass e.g. seed=0 (every "
+            f"run is reproducible from its seed)"
         )
     return np.random.SeedSequence(int(seed))
 
