@@ -71,7 +71,7 @@ SAMPLED_SSA_PATHS = 200
 SAMPLED_SSA_EVENTS = 2e4
 #: The sampled check's size: this many path-steps (its paths are this divided by the steps of
 #: one path), 0.3-0.7 s at the 15-35 ns per path-step of the compiled sampler on small models
-#: (benchmarks/bench_estimate_cost.py).
+#: (benchmarks/estimate_cost.py).
 SAMPLED_PATH_STEPS = 2e7
 #: Output times the sample is compared at (evenly spread over the grid reached).
 SAMPLED_CHECKPOINTS = 20
@@ -326,7 +326,7 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     if sde.jumps:
         return _jump_check(system, run, inputs, budget, idx, force)
     lo, hi = SAMPLED_PATHS
-    kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED)
+    kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED, progress=False)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta

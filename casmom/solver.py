@@ -156,7 +156,7 @@ def compiled_when_it_pays(rhs: ca.Function, solver: Cvodes, cache: dict | None) 
     `propagate` usually serves: that is `compiled=True`'s, or the sweep's, decision), and no
     look-up on disk either: it generates the library's C source from the symbolic Jacobian,
     which pays after tens of solves and is lost on every system without a library (the
-    break-even counts: `benchmarks/bench_design.py`, benchmarks/README.md "Thresholds"). A library
+    break-even counts: `benchmarks/design_speed.py`, benchmarks/README.md "Thresholds"). A library
     this process holds costs nothing to choose. The decision is made when a solve plan is built
     (once per system, grid and solver): a plan built before the library was loaded stays in
     the virtual machine."""

@@ -40,10 +40,7 @@ OUTPUT_INFO = re.compile(r'^text\s+title="Output"\s*$')
 
 #: pages whose printing blocks need not show their output yet, and why (their blocks still
 #: run, and an output they do show is still compared)
-OUTPUT_NOT_REQUIRED: dict[str, str] = {
-    "reactions.md": "being rewritten against the exact finite-state projection of the master equation",
-    "error_estimate.md": "its owner adds the sampled cross-check to the estimate; its output changes then",
-}
+OUTPUT_NOT_REQUIRED: dict[str, str] = {}
 
 #: pages whose example is a closure casmom warns about (its estimate above the threshold): the
 #: warning is part of what the page shows, so it must come, and nothing else is silenced

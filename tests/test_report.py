@@ -69,7 +69,9 @@ def _verdicts():
         {"closure": "gaussian", "verdict": "disagree", "level": 4.0, "worst_z": 12.5, "worst_z_of": "cov[w2,w2]",
          "worst_z_t": 99.9, "worst_error": {"error": 0.186, "of": "Var w2", "t": 100.0, "mc_rel_se": 0.015},
          "estimate": {"worst_relative_variance": 0.142, "estimator": "refinement", "refinement": "cumulant:4",
-                      "where": "Var w2 at t = 100", "sampled": {"sampled_bound": 0.12, "sampled_paths": 2000}}},
+                      "decided_by": "refinement", "refinement_worst": 0.142, "where": "Var w2 at t = 100",
+                      "sampled": {"method": "monte_carlo", "paths": 2000, "worst_relative_variance": 0.12,
+                                  "detectable": 0.08}}},
         {"closure": "cumulant:6", "verdict": "agree", "level": 4.0, "worst_z": 2.61, "worst_z_of": "cov[w2,w3]",
          "worst_z_t": 7.1, "worst_error": None, "estimate": {"worst_relative_variance": None, "note": "no refinement"}},
     )
@@ -90,9 +92,10 @@ def test_verdict_box_shows_each_closure_and_what_its_estimate_carries():
     assert '<tr class="disagree"><td><code>gaussian</code></td><td class="kind">DISAGREE</td>' in box
     assert '<tr class="agree"><td><code>cumulant:6</code></td><td class="kind">AGREE</td>' in box
     assert "<strong>18.6 %</strong> (Var w2 at" in box and "<strong>14.2 %</strong>" in box
-    # how the estimate was made, where, and the fields of a sampled cross-check, read as given
-    assert "refinement against <code>cumulant:4</code>" in box and "in Var w2 at t = 100" in box
-    assert "sampled cross-check: sampled_bound 0.12, sampled_paths 2000" in box
+    # how the estimate was made: the leg that decided, each leg's value, where
+    assert "decided by the refinement" in box and "refinement against <code>cumulant:4</code>: 14.2 %" in box
+    assert "a 2000-path sampled check: at least 12.0 %, detecting errors above 8.0 %" in box
+    assert "in Var w2 at t = 100" in box
     assert "none (no refinement)" in box and "10, 100 s" in box
 
 
@@ -101,12 +104,16 @@ def test_estimate_info_reads_what_the_solve_wrote():
 
     from casmom.studies.rigid_body import estimate_info
 
-    err = SimpleNamespace(worst_relative_variance=0.05, estimator="refinement", refinement="cumulant:4")
+    sampled = {"method": "monte_carlo", "paths": 500, "worst_relative_variance": 0.04, "detectable": 0.1, "seed": 1}
+    err = SimpleNamespace(worst_relative_variance=0.05, estimator="refinement", refinement="cumulant:4",
+                          decided_by="refinement", sampled=sampled)
     meta = {"error_estimate": {"estimator": "refinement", "refinement": "cumulant:4", "worst_relative_variance": 0.05,
-                               "where": "Var w2 at t = 100", "cross_check": {"paths": 500, "bound": 0.04}}}
+                               "where": "Var w2 at t = 100", "refinement_worst": 0.05}}
     got = estimate_info(SimpleNamespace(error=err, meta=meta))
     assert got["worst_relative_variance"] == 0.05 and got["where"] == "Var w2 at t = 100"
-    assert got["sampled"] == {"cross_check": {"paths": 500, "bound": 0.04}}
+    assert got["decided_by"] == "refinement" and got["refinement_worst"] == 0.05
+    assert got["sampled"] == {"method": "monte_carlo", "paths": 500, "worst_relative_variance": 0.04,
+                              "detectable": 0.1}
     # a solve with no estimate at all (error_estimate=False): every field None, nothing raised
     none = estimate_info(SimpleNamespace(error=None, meta={}))
     assert none["worst_relative_variance"] is None and none["sampled"] == {} and none["refinement"] is None

@@ -39,7 +39,7 @@ def make_system(sde: SDE, closure: Closure | str = "gaussian", *, build_budget: 
         Seconds the build of a cumulant system may be estimated to take
         ([`cumulant_build_cost`][casmom.moments.cost.cumulant_build_cost], counted from the
         drift and diffusion before building: the equations of the
-        $inom{n + K}{n} - 1$ tracked moments and the cumulant recursion above $K$). Default:
+        $\binom{n + K}{n} - 1$ tracked moments and the cumulant recursion above $K$). Default:
         the environment variable `CASMOM_BUILD_BUDGET` (seconds, `inf` for no limit), else
         60 s (`casmom.checks.DEFAULT_BUILD_BUDGET`).
 

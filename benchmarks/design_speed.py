@@ -23,8 +23,8 @@ Ratios are baseline / moment function in the same run, interleaved best of ``--r
    (its C source generated from the symbolic Jacobian, hashed, loaded); and the break-even
    solve counts, cost / saving per solve.
 
-    python benchmarks/bench_design.py [--repeat 7]   # writes results/design.json
-    python benchmarks/bench_design.py --quick        # gaussian only: results/quick/design.json
+    python benchmarks/design_speed.py [--repeat 7]   # writes results/design.json
+    python benchmarks/design_speed.py --quick        # gaussian only: results/quick/design.json
 """
 
 from __future__ import annotations
@@ -202,7 +202,7 @@ def main() -> None:
     print(f"\nload average (1 min): {load0:.2f} at the start, {load1:.2f} at the end")
     path = write_result("design" if not args.quick else "quick/design", {
         "benchmark": "design",
-        "command": "python benchmarks/bench_design.py" + (" --quick" if args.quick else "")
+        "command": "python benchmarks/design_speed.py" + (" --quick" if args.quick else "")
         + f" --repeat {args.repeat}",
         "objective": "Var K(100 s), paper's rigid body",
         "moment_function": rows,

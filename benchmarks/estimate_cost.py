@@ -15,7 +15,7 @@ refinement system and the Monte Carlo kernel; the first call's time is reported 
 For the J2 case also the table of issue 27: ``make_system``, the solve, the default, the
 linearized closure alone (its escape), and ``monte_carlo`` with 20,000 paths at dt = 0.002.
 
-    python benchmarks/bench_estimate_cost.py [--repeat 3] [--only rigid-body two-body-j2]
+    python benchmarks/estimate_cost.py [--repeat 3] [--only rigid-body two-body-j2]
 """
 
 from __future__ import annotations
