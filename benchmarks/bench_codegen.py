@@ -40,8 +40,8 @@ import numpy as np
 from _common import timeit_best, write_result
 
 import casmom
-from casmom.codegen.compiler import compile_c, compiled_rhs
 from casmom.codegen import export_c
+from casmom.codegen.compiler import compile_c, compiled_rhs
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 
 N_C = 1_000_000  # evaluations in the C loop

@@ -102,9 +102,10 @@ def main() -> None:
         t0 = time.perf_counter()
         first = casmom.propagate(system, t, **kw)  # builds the refinement system and the Monte Carlo kernel
         first_default = time.perf_counter() - t0
-        solve, _ = timed(lambda s=system: casmom.propagate(s, t, **kw, error_estimate=False), a.repeat)
-        refine, _ = timed(lambda s=system: casmom.propagate(s, t, **kw, error_estimate="refinement"), a.repeat)
-        default, sol = timed(lambda s=system: casmom.propagate(s, t, **kw), a.repeat)
+        solve, _ = timed(lambda s=system, t=t, kw=kw: casmom.propagate(s, t, **kw, error_estimate=False), a.repeat)
+        refine, _ = timed(lambda s=system, t=t, kw=kw: casmom.propagate(s, t, **kw, error_estimate="refinement"),
+                          a.repeat)
+        default, sol = timed(lambda s=system, t=t, kw=kw: casmom.propagate(s, t, **kw), a.repeat)
         info = sol.meta.get("error_estimate", {})
         row = {"closure": closure, "outputs": len(t), "build_s": build, "first_default_s": first_default,
                "solve_s": solve, "refinement_s": refine, "default_s": default,

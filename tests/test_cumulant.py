@@ -14,9 +14,6 @@ import pytest
 from exact import linear_moments
 
 import casmom
-from casmom.closures import resolve_closure
-from casmom.closures.cumulant import CumulantClosure
-from casmom.moments import CumulantSystem
 from casmom.algebra.hierarchy import (
     CumulantNeglect,
     cumulants_from_moments,
@@ -28,8 +25,10 @@ from casmom.algebra.hierarchy import (
     set_partitions,
     split_terms,
 )
+from casmom.closures import resolve_closure
+from casmom.closures.cumulant import CumulantClosure
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
-from casmom.moments import make_system
+from casmom.moments import CumulantSystem, make_system
 
 RB = MODELS["rigid-body"]
 

@@ -238,7 +238,8 @@ def test_transformed_coordinates_get_an_estimate_in_x():
     elements: one Gaussian there is within 1.4 % of a 10^5-path Monte Carlo on every variance
     (docs/coordinates.md), so the estimate is finite, small and not above 5 %."""
     from casmom.models import MODELS
-    from casmom.transform import propagate as propagate_in, transform
+    from casmom.transform import propagate as propagate_in
+    from casmom.transform import transform
 
     case = MODELS["two-body"]
     sde = case.factory()

@@ -20,12 +20,12 @@ from scipy.linalg import expm
 
 import casmom
 from casmom import SDE, Param
-from casmom.montecarlo.lower import UnsupportedOperation, lower
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
+from casmom.montecarlo import MonteCarloResult, monte_carlo
 from casmom.montecarlo.ckernel import compiler
 from casmom.montecarlo.engines import CEngine, NumpyEngine, block_sequence
+from casmom.montecarlo.lower import UnsupportedOperation, lower
 from casmom.montecarlo.rng import Xoshiro256pp, reference_bits, reference_normals, xoshiro_words
-from casmom.montecarlo import MonteCarloResult, monte_carlo
 
 needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler: the C backend is not built")
 BACKENDS = ["numpy", pytest.param("c", marks=needs_cc)]

@@ -17,10 +17,10 @@ import pytest
 from exact import linear_moments
 
 from casmom import Cvodes, propagate
-from casmom.realizability import first_not_psd
 from casmom.closures import LinearizedClosure
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
 from casmom.moments import make_system
+from casmom.realizability import first_not_psd
 from casmom.sweep import Backend, LocalBackend, SweepResult, plot_heatmap, plot_line, sweep
 from casmom.sweep.driver import parts_directory
 

@@ -11,12 +11,12 @@ that are not whole numbers are one-line errors with exit status 2, before any wo
 from __future__ import annotations
 
 import argparse
-import textwrap
 import math
 import os
 import re
 import sys
 import tempfile
+import textwrap
 from pathlib import Path
 
 import numpy as np

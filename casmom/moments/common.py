@@ -34,8 +34,8 @@ import numpy as np
 
 from ..closures.base import Exactness
 from ..generator import carre_du_champ, diffusion_part, drift_part
-from .invariants import InvarianceReport, check_invariance
 from ..sde import SDE
+from .invariants import InvarianceReport, check_invariance
 
 __all__ = [
     "Equation",

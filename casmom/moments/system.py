@@ -45,7 +45,6 @@ from ..algebra.polynomial import polynomial_degree
 from ..closures import Closure, MomentSymbols, resolve_closure
 from ..closures.base import ClosedExpectation
 from ..closures.gaussian import gaussian_series
-from .invariants import InvarianceReport
 from ..sde import SDE
 from .common import (
     Equation,
@@ -57,6 +56,7 @@ from .common import (
     triu_of,
     unpack_triu,
 )
+from .invariants import InvarianceReport
 
 __all__ = ["MomentSystem", "Equation", "DerivedInputs", "SolveCache", "triu_indices"]
 
