@@ -62,7 +62,7 @@ def guard_weights(system, mean0, cov0, m0, bound):
     `MomentSystem.entry_degrees`) has the scale $S = \max(|m_0|, a^d)$, an invariant's
     $\mathbb{E}[U]$ the scale $\max(|\mathbb{E}U_0|, \sqrt{\operatorname{Var}U_0})$ and its
     $\operatorname{Var} U$ the square of that; a quadrature, a zero scale or ``bound = 0`` is
-    unguarded.  The solve stops as soon as $\max_i |m_i| g_i > 1$: a moment beyond ``bound``
+    unguarded.  The solve stops as soon as $\sum_i |m_i| g_i > 1$: a moment beyond ``bound``
     times its scale (`Cvodes.max_growth`), the signature of a finite escape."""
     d = system.entry_degrees()
     a = ca.fmax(ca.mmax(ca.fabs(mean0)), ca.mmax(ca.sqrt(ca.fmax(ca.diag(cov0), 0))))

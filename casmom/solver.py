@@ -248,8 +248,9 @@ def integrator(
     guard : bool
         The growth guard: a parameter block `g` (one weight per state entry) follows `p`
         (before `t0, h` when `scaled`), and the right-hand side is NaN wherever
-        $\max_i |m_i| g_i > 1$, which stops CVODES at once (its regularity check): the caller
-        sets $g_i = 1/(\text{bound}_i)$, 0 for an unguarded entry.
+        $\sum_i |m_i| g_i > 1$ (so as soon as any $|m_i| > 1/g_i$), which stops CVODES at once
+        (its regularity check): the caller sets $g_i = 1/\text{bound}_i$, 0 for an unguarded
+        entry.
     options : dict, optional
         Further CasADi integrator options (e.g. sensitivity settings), over `solver.options()`.
 
@@ -275,7 +276,10 @@ def integrator(
             ode = ca.vec(f.map(columns)(t, X, ca.repmat(p, 1, columns)))
     if guard:
         g = sym.sym("g", m.shape[0])
-        ode = ode * ca.if_else(ca.mmax(ca.fabs(m) * g) > 1, float("nan"), 1)
+        # one NaN entry stops CVODES (its regularity check): the test is one dot product, added
+        # to the first entry only (sum_i |m_i| g_i >= max_i: it trips no later than the bound)
+        trip = ca.if_else(ca.dot(ca.fabs(m), g) > 1, float("nan"), 0)
+        ode = ca.vertcat(ode[0] + trip, ode[1:]) if ode.shape[0] > 1 else ode + trip
         p = ca.vertcat(p, g)
     if scaled:
         tau, t0s, h = sym.sym("tau"), sym.sym("t0"), sym.sym("h")
