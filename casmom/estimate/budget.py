@@ -1,0 +1,114 @@
+"""The estimate's constants, its time budget, and how its two legs combine into one estimate."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..solution import ErrorEstimate, InvariantError, Run
+
+__all__ = [
+    "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS",
+    "SAMPLED_ALPHA", "SAMPLED_SEED", "JUMP_FSP_MEMORY", "SAMPLED_SSA_PATHS", "SAMPLED_SSA_EVENTS", "MODES", "Budget",
+    "combine",
+]
+
+#: The estimate's budget: its two legs together cost at most this many times the solve ...
+ESTIMATE_BUDGET_FACTOR = 20.0
+#: ... or this many seconds, whichever is larger (what a small sample of a fast model needs).
+ESTIMATE_BUDGET_FLOOR = 0.5
+#: The sampled check's paths: at least (else it is skipped, unless forced), at most.
+SAMPLED_PATHS = (256, 20_000)
+#: A jump process's independent leg: the FSP when its box fits this many bytes (a few thousand
+#: states), else an SSA of this many paths when a path fires at most this many reactions.
+JUMP_FSP_MEMORY = 64 * 2**20
+SAMPLED_SSA_PATHS = 200
+SAMPLED_SSA_EVENTS = 2e4
+#: The sampled check's size: this many path-steps (its paths are this divided by the steps of
+#: one path), 0.3-0.7 s at the 15-35 ns per path-step of the compiled sampler on small models
+#: (benchmarks/estimate_cost.py).
+SAMPLED_PATH_STEPS = 2e7
+#: Output times the sample is compared at (evenly spread over the grid reached).
+SAMPLED_CHECKPOINTS = 20
+#: The family-wise probability that an exact closure gets a positive sampled lower bound.
+SAMPLED_ALPHA = 0.01
+#: The sampled check's seed: the estimate is reproducible.
+SAMPLED_SEED = 20_261_222
+
+#: The modes of ``propagate(error_estimate=...)``.
+MODES = ("both", "refinement", "sampled")
+
+
+class Budget:
+    """The estimate's time budget: what its legs' solves have spent (the one-time builds -- the
+    refined system, the Monte Carlo's compiled kernel -- are not charged: a system builds them
+    once) and what is left."""
+
+    def __init__(self, seconds: float):
+        self.seconds, self.spent = float(seconds), 0.0
+
+    @property
+    def left(self) -> float:
+        return self.seconds - self.spent
+
+    def deadline(self) -> float:
+        """The ``time.perf_counter()`` at which what is left runs out, from now."""
+        return time.perf_counter() + self.left
+
+    def charge(self, started: float) -> None:
+        self.spent += time.perf_counter() - started
+
+
+def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, info: dict, threshold: float):
+    """One estimate from the two legs (the refinement's `ErrorEstimate` from `compare`, the
+    sample from `sampled_check`): entrywise the larger, the worst relative variance error
+    of either, the leg that decided it, and the warning (in ``info``)."""
+    spec = system.closure.spec
+    err_ref = ref
+    info.pop("warning", None)
+    if err_ref is None and sample is None:
+        notes = "; ".join(x for x in (info.get("note"), (info.get("sampled") or {}).get("note")) if x)
+        info["estimator"] = "none"
+        info["warning"] = f"the error of the {spec!r} closure could not be estimated: {notes}"
+        return None, info
+    if err_ref is None:
+        mean, cov = sample["mean"], sample["cov"]
+        inv = sample["invariants"]
+    else:
+        mean, cov = err_ref.mean, err_ref.cov
+        inv = dict(err_ref.invariants)
+        if sample is not None:
+            mean, cov = np.fmax(mean, sample["mean"]), np.fmax(cov, sample["cov"])
+            inv = {u: InvariantError(np.fmax(e.mean, sample["invariants"][u].mean),
+                                     np.fmax(e.var, sample["invariants"][u].var))
+                   if u in sample["invariants"] else e for u, e in inv.items()}
+    w_ref = err_ref.worst_relative_variance if err_ref is not None else -1.0
+    w_s = sample["worst"] if sample is not None else -1.0
+    decided = "sampled" if w_s > w_ref else "refinement"
+    worst = max(w_ref, w_s, 0.0)
+    where = sample["where"] if decided == "sampled" else info.get("where", "")
+    estimator = err_ref.estimator if err_ref is not None else "sampled"
+    err = ErrorEstimate(mean, cov, inv, estimator, err_ref.refinement if err_ref is not None else None,
+                        err_ref.valid_until if err_ref is not None else float(run.t[-1]), worst, decided,
+                        sample["summary"] if sample is not None else None)
+    info.update(estimator=estimator, worst_relative_variance=worst, decided_by=decided, where=where,
+                refinement_worst=w_ref if err_ref is not None else None,
+                sampled_worst=w_s if sample is not None else None)
+    parts = []
+    if worst > threshold:
+        how = (f"a {sample['summary']['paths']}-path sampled check: at least this much with {1 - SAMPLED_ALPHA:.0%} "
+               f"confidence" if decided == "sampled" else f"|{err.refinement} - {spec}|"
+               + (", a heuristic" if estimator == "heuristic" else ""))
+        nxt = (f"its refinement {err.refinement!r} is the next candidate, and " if err.refinement
+               and estimator != "heuristic" else "")
+        parts.append(
+            f"the estimated error of the {spec!r} closure reaches {worst:.1%} in {where} ({how}), above "
+            f"error_threshold = {threshold:g}: the closure is likely inadequate here; {nxt}closure='auto' "
+            f"(with tol=...) returns the cheapest method certified to a tolerance"
+        )
+    if info.get("refinement_stopped"):
+        parts.append(info["refinement_stopped"])
+    if parts:
+        info["warning"] = "; ".join(parts)
+    return err, info
