@@ -80,7 +80,7 @@ def _verdicts():
 def test_verdict_box_shows_each_closure_and_what_its_estimate_carries():
     from types import SimpleNamespace
 
-    from casmom.studies.report import _rigid_body_verdict
+    from casmom.studies.pages import _rigid_body_verdict
 
     result = SimpleNamespace(verdicts=_verdicts(), monte_carlo=SimpleNamespace(samples=10_000),
                              report=SimpleNamespace(level=4.0, n_tests=13_000),

@@ -20,7 +20,7 @@ from pathlib import Path
 from ..progress import Progress
 from ..solution import jsonable
 from ..validate import check_validation_samples
-from .report import paper_report
+from .pages import paper_report
 from .rigid_body import TABLE_TIMES, accuracy_table, rigid_body_study
 from .two_body import two_body_study
 

@@ -24,7 +24,7 @@ from ..progress import Progress
 from ..propagate import propagate
 from ..solution import jsonable
 from ..validate import check_validation_samples, validate
-from .report import closure_name, rigid_body_report
+from .pages import closure_name, rigid_body_report
 
 __all__ = ["rigid_body_study", "StudyResult", "TABLE_TIMES", "RECOMMENDED_CLOSURE", "closure_accuracy",
            "estimate_info", "closure_verdicts", "verdict_lines"]

@@ -43,7 +43,7 @@ from ..solution import jsonable
 from ..transform import propagate as propagate_in_coordinates
 from ..transform import transform
 from ..validate import check_validation_samples
-from .report import two_body_report
+from .pages import two_body_report
 
 __all__ = ["two_body_study"]
 
