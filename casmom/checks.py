@@ -14,6 +14,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
+import casadi as ca
 import numpy as np
 
 from .mixture.state import GaussianMixture
@@ -23,6 +24,7 @@ __all__ = [
     "MemoryBudgetError",
     "check_time_grid",
     "check_covariance",
+    "check_diffusion_matrix",
     "state_shapes",
     "Inputs",
     "parse_inputs",
@@ -171,6 +173,75 @@ def parse_inputs(system, t, mean0, cov0, params) -> Inputs:
     if state is None:  # the exact check raises the message (or takes a shape the fast one does not)
         state = sde.initial_state(mean0, cov0)
     return Inputs(ta, state[0], state[1], None, values, pvec)
+
+
+# -- a model's diffusion matrix ---------------------------------------------------------------
+def check_diffusion_matrix(sde, g: ca.SX, Q: ca.SX, D: ca.SX, *, given_g: bool) -> None:
+    """Of an SDE being built (`sde`, its state, time and parameters set): a given `D` is symmetric at test points and, with a given `g`, equals `g Q g^T` at one
+    test point at least for each of several parameter values (the defaults, and values
+    drawn for the parameters: scaled defaults, or `c I` / `c` where a parameter has no
+    default), wherever both are finite -- singular or not (noise on one state gives a
+    singular `D`, the common case). Only "at least one point" per parameter value: a `g`
+    that clips a negative propensity to zero (the chemical Langevin equation) differs from
+    `D` where the propensity is negative, while a wrong formula (a factor 2, noise on the
+    wrong state, a power of a parameter) differs at every point for some parameter value."""
+    rng = np.random.default_rng(12345)  # a fixed test set: the check must not flake
+    fun = ca.Function("dcheck", [sde.time, sde.state, sde.param_vector], [D, ca.mtimes([g, Q, g.T])])
+    points = [rng.uniform(-1.0, 1.0, sde.n) for _ in range(4)] + [rng.uniform(3.0, 30.0, sde.n) for _ in range(4)]
+    for values in _test_parameter_values(sde.params, rng):
+        pvec = np.concatenate([p.flat(values[p.name]) for p in sde.params]) if sde.params else np.zeros(0)
+        compared, agreed, worst = 0, False, (0.0, None, None, None)
+        for k, x in enumerate(points):
+            Dn, Gn = (v.full() for v in fun(0.37 * (k % 2), x, pvec))
+            if not np.all(np.isfinite(Dn)):
+                continue
+            scale = max(np.abs(Dn).max(), 1e-300)
+            if np.abs(Dn - Dn.T).max() > 1e-9 * scale:
+                raise ValueError(f"SDE diffusion_matrix D of {sde.name!r} is not symmetric (at x = {x.round(3)})")
+            if not (given_g and np.all(np.isfinite(Gn))):
+                continue
+            err = np.abs(Dn - Gn).max() / max(scale, np.abs(Gn).max())
+            compared += 1
+            if err <= 1e-8:
+                agreed = True
+                break
+            if err > worst[0]:
+                worst = (err, x, Dn, Gn)
+        if compared and not agreed:
+            err, x, Dn, Gn = worst
+            at = ", ".join(f"{nm} = {_one_line(v)}" for nm, v in values.items())
+            raise ValueError(
+                f"SDE {sde.name!r}: diffusion_matrix D differs from g Q g^T at every test point "
+                f"{'for the parameters ' + at + ' ' if values else ''}(relative difference up to {err:.3g}; at "
+                f"x = {_one_line(x)}: D = {_one_line(Dn)}, g Q g^T = {_one_line(Gn)}); give one of them, or "
+                f"both consistent"
+            )
+
+
+def _test_parameter_values(params: tuple, rng: np.random.Generator, draws: int = 3) -> list[dict]:
+    """Parameter values to test a model at: the defaults (when every parameter has one), then
+    `draws` sets in which each parameter is its default times a factor in [0.5, 2] (which
+    keeps its sign, zeros and symmetry) or, without a default, that factor times the identity
+    (a square matrix) or times ones (a factor is > 0: it respects `positive` and
+    `nonnegative`)."""
+    out = [{p.name: p.default for p in params}] if all(p.default is not None for p in params) else []
+    for _ in range(draws):
+        values = {}
+        for p in params:
+            c = rng.uniform(0.5, 2.0)
+            if p.default is not None:
+                values[p.name] = c * p.default
+            elif len(p.shape) == 2 and p.shape[0] == p.shape[1]:
+                values[p.name] = c * np.eye(p.shape[0])
+            else:
+                values[p.name] = c * np.ones(p.shape)
+        out.append(values)
+    return out
+
+
+def _one_line(a) -> str:
+    """A small array on one line, 4 significant digits (for messages)."""
+    return np.array2string(np.asarray(a, float), precision=4, separator=", ", threshold=12).replace("\n", "")
 
 
 # -- covariances -----------------------------------------------------------------------------

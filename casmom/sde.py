@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from .algebra.linalg import cholesky_sx
-from .checks import check_covariance
+from .checks import check_covariance, check_diffusion_matrix
 
 __all__ = ["Param", "SDE"]
 
@@ -369,7 +369,7 @@ class SDE:
         set_(self, "jumps", jumps)
         set_(self, "diffusion_source", source)
         if D_given is not None:
-            self._check_diffusion_matrix(g, Q, D_given, given_g=self.diffusion is not None)
+            check_diffusion_matrix(self, g, Q, D_given, given_g=self.diffusion is not None)
 
     def _expand_mx(self) -> None:
         """An SDE written in casadi.MX: re-express every field in SX (the closures work
@@ -443,47 +443,6 @@ class SDE:
             if p.name == name:
                 return p
         raise KeyError(f"unknown parameter {name!r}; {self.name!r} declares {list(self.param_names)}")
-
-    def _check_diffusion_matrix(self, g: ca.SX, Q: ca.SX, D: ca.SX, *, given_g: bool) -> None:
-        """A given `D` is symmetric at test points and, with a given `g`, equals `g Q g^T` at one
-        test point at least for each of several parameter values (the defaults, and values
-        drawn for the parameters: scaled defaults, or `c I` / `c` where a parameter has no
-        default), wherever both are finite -- singular or not (noise on one state gives a
-        singular `D`, the common case). Only "at least one point" per parameter value: a `g`
-        that clips a negative propensity to zero (the chemical Langevin equation) differs from
-        `D` where the propensity is negative, while a wrong formula (a factor 2, noise on the
-        wrong state, a power of a parameter) differs at every point for some parameter value."""
-        rng = np.random.default_rng(12345)  # a fixed test set: the check must not flake
-        fun = ca.Function("dcheck", [self.time, self.state, self.param_vector], [D, ca.mtimes([g, Q, g.T])])
-        points = [rng.uniform(-1.0, 1.0, self.n) for _ in range(4)] + [rng.uniform(3.0, 30.0, self.n) for _ in range(4)]
-        for values in _test_parameter_values(self.params, rng):
-            pvec = np.concatenate([p.flat(values[p.name]) for p in self.params]) if self.params else np.zeros(0)
-            compared, agreed, worst = 0, False, (0.0, None, None, None)
-            for k, x in enumerate(points):
-                Dn, Gn = (v.full() for v in fun(0.37 * (k % 2), x, pvec))
-                if not np.all(np.isfinite(Dn)):
-                    continue
-                scale = max(np.abs(Dn).max(), 1e-300)
-                if np.abs(Dn - Dn.T).max() > 1e-9 * scale:
-                    raise ValueError(f"SDE diffusion_matrix D of {self.name!r} is not symmetric (at x = {x.round(3)})")
-                if not (given_g and np.all(np.isfinite(Gn))):
-                    continue
-                err = np.abs(Dn - Gn).max() / max(scale, np.abs(Gn).max())
-                compared += 1
-                if err <= 1e-8:
-                    agreed = True
-                    break
-                if err > worst[0]:
-                    worst = (err, x, Dn, Gn)
-            if compared and not agreed:
-                err, x, Dn, Gn = worst
-                at = ", ".join(f"{nm} = {_one_line(v)}" for nm, v in values.items())
-                raise ValueError(
-                    f"SDE {self.name!r}: diffusion_matrix D differs from g Q g^T at every test point "
-                    f"{'for the parameters ' + at + ' ' if values else ''}(relative difference up to {err:.3g}; at "
-                    f"x = {_one_line(x)}: D = {_one_line(Dn)}, g Q g^T = {_one_line(Gn)}); give one of them, or "
-                    f"both consistent"
-                )
 
     # -- numeric values ------------------------------------------------------
     def resolve_params(self, values: Mapping[str, object] | None = None) -> dict[str, np.ndarray]:
@@ -603,29 +562,3 @@ def _jumps(jumps, n: int) -> tuple[tuple[np.ndarray, ca.SX], ...]:
             raise ValueError(f"SDE jumps[{k}]: the propensity must be a scalar expression, got shape {a.shape}")
         out.append((s, a))
     return tuple(out)
-
-
-def _test_parameter_values(params: tuple[Param, ...], rng: np.random.Generator, draws: int = 3) -> list[dict]:
-    """Parameter values to test a model at: the defaults (when every parameter has one), then
-    `draws` sets in which each parameter is its default times a factor in [0.5, 2] (which
-    keeps its sign, zeros and symmetry) or, without a default, that factor times the identity
-    (a square matrix) or times ones (a factor is > 0: it respects `positive` and
-    `nonnegative`)."""
-    out = [{p.name: p.default for p in params}] if all(p.default is not None for p in params) else []
-    for _ in range(draws):
-        values = {}
-        for p in params:
-            c = rng.uniform(0.5, 2.0)
-            if p.default is not None:
-                values[p.name] = c * p.default
-            elif len(p.shape) == 2 and p.shape[0] == p.shape[1]:
-                values[p.name] = c * np.eye(p.shape[0])
-            else:
-                values[p.name] = c * np.ones(p.shape)
-        out.append(values)
-    return out
-
-
-def _one_line(a) -> str:
-    """A small array on one line, 4 significant digits (for messages)."""
-    return np.array2string(np.asarray(a, float), precision=4, separator=", ", threshold=12).replace("\n", "")
