@@ -142,12 +142,12 @@ def two_body_j2(mu: float = DEFAULT_CASE["mu"], J2: float = J2_CASE["J2"], R: fl
     white-noise accelerations $Q\,I_3$:
 
     $$
-    \dot v = -\murac{r}{|r|^3} - rac{3}{2} J_2 \mu rac{R^2}{|r|^5}
-    egin{pmatrix} x (1 - 5 z^2/|r|^2) \ y (1 - 5 z^2/|r|^2) \ z (3 - 5 z^2/|r|^2) \end{pmatrix} .
+    \dot v = -\mu\frac{r}{|r|^3} - \frac{3}{2} J_2 \mu \frac{R^2}{|r|^5}
+    \begin{pmatrix} x (1 - 5 z^2/|r|^2) \\ y (1 - 5 z^2/|r|^2) \\ z (3 - 5 z^2/|r|^2) \end{pmatrix} .
     $$
 
-    The perturbation is axisymmetric, so $h_z = (r 	imes v)_z$ is an invariant of the
-    noise-free flow; $h^2 = |r 	imes v|^2$ is not (its moments are still propagated, with the
+    The perturbation is axisymmetric, so $h_z = (r \times v)_z$ is an invariant of the
+    noise-free flow; $h^2 = |r \times v|^2$ is not (its moments are still propagated, with the
     transport term kept). Parameters `mu`, `J2` (both `Param`s, default 1 and 1e-3), `R` (the
     body's radius, a constant) and `Q` (the noise intensity, a `Param`).
 

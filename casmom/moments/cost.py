@@ -10,13 +10,8 @@ two kinds of work, both counted here from the drift $f$ and $D = g Q g^\top$ alo
    With $S(p) = \sum_{x^\beta \in p} \prod_k (\beta_k + 1)$ the monomials of $p(\mu + z)$ in
    $z$ and $N_k = \binom{n + k - 1}{n - 1}$ the multi-indices of order $k$ (those with
    $\alpha_i \ge 1$ number $N_{k-1}$; with $\alpha - e_i - e_j \ge 0$, $N_{k-2}$):
-
-   $$
-   T_{\text{eq}} = \sum_i S(f_i) + \sum_{k=2}^{K} k \Big( N_{k-1} \sum_i S(f_i)
-       + N_{k-2} \sum_{i,j} S(D_{ij}) \Big),
-   $$
-
-   and, whatever the model, the generator's derivatives of the chain itself, one per factor
+   $T_{\text{eq}} = \sum_i S(f_i) + \sum_{k=2}^{K} k \big( N_{k-1} \sum_i S(f_i) + N_{k-2} \sum_{i,j}
+   S(D_{ij}) \big)$, and, whatever the model, the generator's derivatives of the chain itself, one per factor
    and equation: $T_{\text{chain}} = \sum_{k=1}^{K} k N_k$.
 
 2. Where the hierarchy does not close by itself (a drift of degree $d_f \ge 2$ or a $D$ of
@@ -24,12 +19,8 @@ two kinds of work, both counted here from the drift $f$ and $D = g Q g^\top$ alo
    equations need, written in the tracked ones by the cumulant recursion, which for an index
    $\beta$ sums over the $\prod_k (\beta_k + 1)$ indices below it; over every $|\beta| \le K'$
    that is the number of pairs $\gamma + \delta = \beta$, i.e. of multi-indices of length
-   $2n$ and order $\le K'$:
-
-   $$
-   T_{\text{neglect}} = \binom{2n + K'}{2n}, \qquad
-   K' = \max\big(K + \max(d_f - 1, d_D - 2),\ 4 \deg U\big).
-   $$
+   $2n$ and order $\le K'$: $T_{\text{neglect}} = \binom{2n + K'}{2n}$ with
+   $K' = \max\big(K + \max(d_f - 1, d_D - 2),\ 4 \deg U\big)$.
 
 The estimate is $t = c_0 + c_{\text{chain}} T_{\text{chain}} + c_{\text{eq}} T_{\text{eq}}
 + c_{\text{neglect}} T_{\text{neglect}}$ seconds, the coefficients
