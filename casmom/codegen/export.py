@@ -33,7 +33,6 @@ import casadi as ca
 import numpy as np
 
 from ..closures import Closure, resolve_closure
-from ..closures.mixture import Mixture
 from ..files import atomic_write, check_writable
 from ..models import MODELS, get_case
 from ..moments import MomentSystem, make_system
@@ -88,14 +87,16 @@ def _check_one_ode(closure: Closure, who: str) -> None:
     """Refuse a closure that is not solved as one moment ODE: the C code is one ODE, so a
     Gaussian mixture (components propagated together, tested and split between output times)
     would be exported as the Gaussian closure of a single component under a mixture title."""
-    if isinstance(closure, Mixture):  # capability: one CVODES solve
-        component = (f"--closure gaussian:{closure.rule}" if who.startswith("casmom ")
-                     else f"closure='gaussian:{closure.rule}'")
+    if not closure.one_solve:  # the capability, declared by the closure (Closure.one_solve)
+        rule = getattr(closure, "rule", None)
+        suggestion = f"gaussian:{rule}" if isinstance(rule, str) else "gaussian"
+        component = f"--closure {suggestion}" if who.startswith("casmom ") else f"closure='{suggestion}'"
         raise ValueError(
-            f"{who} does not export Gaussian mixtures (closure {closure.name!r}): the C code is one moment ODE, "
-            f"and a mixture splits its components between output times, so it would be the Gaussian closure of "
-            f"one component under a mixture title; export {component} (the component closure) or another "
-            f"closure, or propagate the mixture with casmom.propagate(..., closure='mixture')"
+            f"{who} exports closures solved as one moment ODE; the {closure.spec!r} closure is propagated by its "
+            f"own {closure.propagator!r} propagator (a mixture splits its components between output times), so "
+            f"the C code would be the Gaussian closure of one component under its name; export {component} (the "
+            f"component closure) or another closure, or propagate with casmom.propagate(..., closure="
+            f"{closure.spec!r})"
         )
 
 
