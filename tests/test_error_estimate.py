@@ -298,3 +298,28 @@ def test_auto_returns_the_cheapest_certified_closure(rb):
         casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], closure="auto", tol=2)
     with pytest.raises(ValueError, match="closure='auto'"):
         casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], tol=0.01)
+
+
+def test_jump_process_exact_leg_sees_every_output_time():
+    """The autorepressor (a Hill propensity a/(1 + (P/Kd)^2), a = 6, Kd = 1, decay 0.1 P) from
+    P = 0, outputs every 0.5 on t = 0..20: cumulant:3's Var P is +44 % off at t = 0.5 against an
+    independent FSP solve (tol 1e-10; docs/reactions.md, Tutorial 2), 18 % at t = 1. The
+    estimate's exact leg (its own FSP) compares at every output, so it is at least the true
+    (symmetric) relative error at every output, exact to the FSP's tolerance, and says so."""
+    from casmom import Param
+    from casmom.reactions import Reaction, ReactionNetwork
+
+    hill = ReactionNetwork(
+        ["P"], [Reaction({}, {"P": 1}, None, propensity=lambda s, p: p["a"] / (1 + (s["P"] / p["Kd"]) ** 2)),
+                Reaction({"P": 1}, {}, "g")],
+        params=[Param("a", ca.SX.sym("a"), 6.0), Param("Kd", ca.SX.sym("Kd"), 1.0), Param("g", ca.SX.sym("g"), 0.1)])
+    t = np.linspace(0.0, 20.0, 41)
+    exact = hill.fsp(t, x0=[0], tol=1e-10).cov[1:, 0, 0]
+    with pytest.warns(ClosureErrorWarning, match="exact finite-state-projection"):
+        sol = casmom.propagate(hill.cme(), t, mean0=[0], cov0=0.0, closure="cumulant:3")
+    c = sol.cov[1:, 0, 0]
+    true = np.abs(c - exact) / np.maximum(c, exact)
+    assert true[0] > 0.25  # the early transient the checkpoints used to miss
+    assert sol.error.sampled["method"] == "fsp" and len(sol.error.sampled["checkpoints"]) == 40
+    assert sol.error.worst_relative_variance == pytest.approx(true.max(), rel=1e-4)
+    assert sol.error.valid_until == 20.0

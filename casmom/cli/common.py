@@ -399,8 +399,11 @@ def error_line(sol) -> str:
         legs.append(f"against {err.refinement}")
     s = err.sampled
     if s:
-        legs.append(f"{s['paths']}-path sampled check: at least {100 * s['worst_relative_variance']:.3g} %, "
-                    f"detects errors above {100 * s['detectable']:.3g} %")
+        if s.get("method") == "fsp":
+            legs.append(f"exact master-equation reference (FSP): {100 * s['worst_relative_variance']:.3g} %")
+        else:
+            legs.append(f"{s['paths']}-path sampled check: at least {100 * s['worst_relative_variance']:.3g} %, "
+                        f"detects errors above {100 * s['detectable']:.3g} %")
     elif (info.get("sampled") or {}).get("note"):
         legs.append(info["sampled"]["note"])
     return (f"estimated closure error: worst relative variance error {100 * err.worst_relative_variance:.3g} % "

@@ -51,6 +51,7 @@ from .budget import SAMPLED_PATHS as SAMPLED_PATHS
 from .budget import SAMPLED_SEED as SAMPLED_SEED
 from .budget import Budget as Budget
 from .budget import combine as combine
+from .budget import sampled_leg as sampled_leg
 from .refinement import compare as compare
 from .refinement import estimator_of as estimator_of
 from .refinement import exact_estimate as exact_estimate
@@ -62,7 +63,7 @@ __all__ = [
     "error_estimate", "sampled_check", "refined_system", "compare", "combine", "exact_estimate", "estimator_of",
     "worst_relative_variance", "auto", "auto_candidates", "Budget", "MODES", "ESTIMATE_BUDGET_FACTOR",
     "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
-    "SAMPLED_SEED", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS",
+    "SAMPLED_SEED", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "sampled_leg",
 ]
 
 

@@ -89,16 +89,18 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
     worst = max(w_ref, w_s, 0.0)
     where = sample["where"] if decided == "sampled" else info.get("where", "")
     estimator = err_ref.estimator if err_ref is not None else "sampled"
+    # an exact reference at every output (the FSP) estimates the error to the end whatever the refinement did
+    exact_everywhere = sample is not None and sample["summary"].get("method") == "fsp"
+    until = err_ref.valid_until if err_ref is not None and not exact_everywhere else float(run.t[-1])
     err = ErrorEstimate(mean, cov, inv, estimator, err_ref.refinement if err_ref is not None else None,
-                        err_ref.valid_until if err_ref is not None else float(run.t[-1]), worst, decided,
+                        until, worst, decided,
                         sample["summary"] if sample is not None else None)
     info.update(estimator=estimator, worst_relative_variance=worst, decided_by=decided, where=where,
                 refinement_worst=w_ref if err_ref is not None else None,
                 sampled_worst=w_s if sample is not None else None)
     parts = []
     if worst > threshold:
-        how = (f"a {sample['summary']['paths']}-path sampled check: at least this much with {1 - SAMPLED_ALPHA:.0%} "
-               f"confidence" if decided == "sampled" else f"|{err.refinement} - {spec}|"
+        how = (sampled_leg(sample["summary"]) if decided == "sampled" else f"|{err.refinement} - {spec}|"
                + (", a heuristic" if estimator == "heuristic" else ""))
         nxt = (f"its refinement {err.refinement!r} is the next candidate, and " if err.refinement
                and estimator != "heuristic" else "")
@@ -107,8 +109,17 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
             f"error_threshold = {threshold:g}: the closure is likely inadequate here; {nxt}closure='auto' "
             f"(with tol=...) returns the cheapest method certified to a tolerance"
         )
-    if info.get("refinement_stopped"):
+    if info.get("refinement_stopped") and not exact_everywhere:
         parts.append(info["refinement_stopped"])
     if parts:
         info["warning"] = "; ".join(parts)
     return err, info
+
+
+def sampled_leg(summary: dict) -> str:
+    """What the independent leg was, in words: the exact master-equation reference (its error
+    is the difference itself), or a sample whose bound holds with confidence ``1 - SAMPLED_ALPHA``."""
+    if summary.get("method") == "fsp":
+        return "against the exact finite-state-projection solution of the master equation"
+    return (f"a {summary['paths']}-path sampled check: at least this much with {1 - SAMPLED_ALPHA:.0%} "
+            f"confidence")

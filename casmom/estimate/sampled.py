@@ -112,10 +112,10 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
 
 
 def _jump_check(system: MomentSystem, run: Run, inputs, budget, idx: np.ndarray, force: bool):
-    """The independent leg of a jump process, from the deterministic integer start, on the
-    checkpoints: the master equation solved exactly on a truncated box (`casmom.reactions.fsp`,
-    lost mass at most `FSP_TOL`) when the box fits `JUMP_FSP_MEMORY`, its error then the
-    difference itself; else Gillespie's SSA (`casmom.reactions.ssa`, exact in distribution) of
+    """The independent leg of a jump process, from the deterministic integer start: the master
+    equation solved exactly on a truncated box (`casmom.reactions.fsp`, lost mass at most
+    `FSP_TOL`) at every output time when the box fits `JUMP_FSP_MEMORY`, its error then the
+    difference itself; else, on the checkpoints, Gillespie's SSA (`casmom.reactions.ssa`, exact in distribution) of
     `SAMPLED_SSA_PATHS` paths when a path fires at most `SAMPLED_SSA_EVENTS` reactions (predicted
     from the closure's mean propensity), its error the lower confidence bound."""
     mean0, cov0 = inputs.mean0, inputs.cov0
@@ -123,13 +123,14 @@ def _jump_check(system: MomentSystem, run: Run, inputs, budget, idx: np.ndarray,
         return None, {"note": "sampled check skipped: the master equation's reference starts from a deterministic "
                               "state of whole molecule numbers (cov0 = 0, integer mean0)"}
     process = JumpProcess(system.sde)
-    grid = run.t[np.r_[0, idx]]
-    pos = np.arange(1, len(idx) + 1)
+    # the exact reference costs one linear ODE solve whatever the outputs: compare at every one
+    # (a checkpoint grid missed the Hill network's early transient, 44 % true against 18 % seen)
+    every = np.arange(1, len(run.t))
     started = time.perf_counter()
     try:
-        ref = fsp(process, grid, x0=mean0, params=inputs.values, memory_limit=JUMP_FSP_MEMORY)
+        ref = fsp(process, run.t, x0=mean0, params=inputs.values, memory_limit=JUMP_FSP_MEMORY)
         budget.charge(started)
-        return _lower_bounds(system, run, _Exact(ref), idx, pos, 0.0, budget.spent, method="fsp")
+        return _lower_bounds(system, run, _Exact(ref), every, every, 0.0, budget.spent, method="fsp")
     except MemoryBudgetError:
         budget.charge(started)
     except (ValueError, RuntimeError, ImportError) as exc:
@@ -144,6 +145,7 @@ def _jump_check(system: MomentSystem, run: Run, inputs, budget, idx: np.ndarray,
     if not (events <= SAMPLED_SSA_EVENTS) and not force:
         return None, {"note": f"sampled check skipped: a path would fire about {events:.3g} reactions, more than "
                               f"the SSA's budget of {SAMPLED_SSA_EVENTS:.3g} (error_estimate='sampled' forces it)"}
+    grid, pos = run.t[np.r_[0, idx]], np.arange(1, len(idx) + 1)
     started = time.perf_counter()
     try:
         mc = ssa(process, grid, x0=mean0, params=inputs.values, seed=SAMPLED_SEED, samples=SAMPLED_SSA_PATHS)
