@@ -1,18 +1,23 @@
 """Gaussian-mixture propagation (closure='mixture'): split library, exactness on linear SDEs,
 adaptive splitting against Monte Carlo, serialization, option errors."""
 
+import dataclasses
 import json
+import time
 import warnings
 
 import casadi as ca
 import numpy as np
 import pytest
+import scipy.linalg as sl
 from exact import linear_moments
 
 import casmom
+from casmom.checks import MemoryBudgetError
 from casmom.closures import resolve_closure
 from casmom.mixture import SPLITS, GaussianMixture, split_gaussian
-from casmom.mixture.nonlinearity import EntropyProbe
+from casmom.mixture.merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
+from casmom.mixture.nonlinearity import EntropyProbe, LinearProbe, expm, spectral_radius
 from casmom.models import ornstein_uhlenbeck, rigid_body
 from casmom.models.rigid_body import PAPER_CASE
 from casmom.solution import Solution
@@ -74,32 +79,115 @@ def test_split_preserves_mean_and_covariance(pieces):
         assert np.all(np.linalg.eigvalsh(covs[0]) > 0)
 
 
+# -- merges -----------------------------------------------------------------------------------
+def test_merge_preserves_moments_and_runnalls_cost_is_its_kl_bound_in_one_dimension():
+    """The merged Gaussian has the pair's mean and covariance (law of total covariance, to
+    1e-12); Runnalls' cost is zero for identical components, positive otherwise, and bounds
+    KL(mixture || merged Gaussian) -- checked by quadrature on a 1-D pair."""
+    rng = np.random.default_rng(3)
+    C = rng.normal(size=(2, 3, 3))
+    P = C @ np.swapaxes(C, 1, 2) + 0.1 * np.eye(3)
+    m = rng.normal(size=(2, 3))
+    w = np.array([0.3, 0.5])
+    wm, mm, Pm = merged(w[:1], m[:1], P[:1], w[1:], m[1:], P[1:])
+    mean = (w[0] * m[0] + w[1] * m[1]) / w.sum()
+    cov = sum(wk * (Pk + np.outer(mk - mean, mk - mean)) for wk, mk, Pk in zip(w, m, P, strict=True)) / w.sum()
+    assert np.allclose(mm[0], mean, atol=1e-12) and np.allclose(Pm[0], cov, atol=1e-12)
+    assert runnalls_cost(w[:1], m[:1], P[:1], w[:1], m[:1], P[:1])[0] == 0.0
+    # 1-D: B/(wi+wj) >= KL(p || q) with p the normalized pair and q the merged Gaussian
+    a, mu, var = np.array([0.4]), np.array([[-0.7]]), np.array([[[0.5]]])
+    c, nu, vb = np.array([0.6]), np.array([[0.9]]), np.array([[[1.3]]])
+    b = runnalls_cost(a, mu, var, c, nu, vb)[0]
+    _, mq, vq = merged(a, mu, var, c, nu, vb)
+    x = np.linspace(-12, 12, 200001)
+
+    def g(x, m, v):
+        return np.exp(-0.5 * (x - m) ** 2 / v) / np.sqrt(2 * np.pi * v)
+
+    p = 0.4 * g(x, -0.7, 0.5) + 0.6 * g(x, 0.9, 1.3)
+    kl = np.trapezoid(p * np.log(p / g(x, mq[0, 0], vq[0, 0, 0])), x)
+    assert 0 < kl <= b
+
+
+def test_sibling_cost_and_disjoint_cheapest_pairs():
+    """Two neighbours of a 3-piece split cost 0.22 per unit weight (the number quoted in
+    casmom.mixture.merges: room_cost = 0.2 never merges fresh siblings back); the matching is
+    the greedy cheapest-first one."""
+    a, means, covs = split_gaussian(np.zeros(1), np.eye(1), np.ones(1), 3)
+    b = runnalls_cost(a[:1], means[:1], covs[:1], a[1:2], means[1:2], covs[1:2])[0]
+    assert 0.2 < b < 0.23
+    i, j = np.array([0, 0, 1, 2]), np.array([1, 2, 2, 3])
+    # greedy: (2, 3) at 0.05 first, which blocks (0, 2) and (1, 2); then (0, 1) at 0.3
+    pick = disjoint_cheapest(i, j, np.array([0.3, 0.1, 0.2, 0.05]), 10)
+    assert pick.tolist() == [3, 0]
+    assert disjoint_cheapest(i, j, np.array([0.3, 0.1, 0.2, 0.05]), 1).tolist() == [3]
+    mean = np.array([[0.0, 0.0], [0.1, 0.0], [5.0, 5.0]])
+    ci, cj = candidate_pairs(mean, np.tile(np.eye(2), (3, 1, 1)), neighbours=1)
+    assert (0, 1) in set(zip(ci.tolist(), cj.tolist(), strict=True))
+
+
+# -- the linear algebra of the probes ---------------------------------------------------------
+def test_expm_spectral_radius_and_pulled_back_noise_against_scipy():
+    """The batched exponential against scipy.linalg.expm; the spectral radius against
+    eigvals; W = int_0^h e^{-As} D e^{-A^T s} ds against a quadrature of scipy's expm, and
+    e^{Ah}(P + W)e^{A^T h} is the linear covariance at h (tests/exact.py)."""
+    rng = np.random.default_rng(5)
+    M = rng.normal(size=(20, 4, 4)) * rng.uniform(0.01, 20, size=(20, 1, 1))
+    R = np.array([sl.expm(x) for x in M])
+    assert np.max(np.abs(expm(M) - R) / np.abs(R).max(axis=(1, 2), keepdims=True)) < 1e-10
+    A2 = rng.normal(size=(50, 2, 2))
+    assert np.allclose(spectral_radius(A2), np.abs(np.linalg.eigvals(A2)).max(axis=1), rtol=1e-12)
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    D = np.diag([0.0, 0.05])
+    h = 0.8
+    W = LinearProbe.noise(A[None], D[None], h)[0]
+    s = np.linspace(0, h, 4001)
+    vals = np.array([sl.expm(-A * x) @ D @ sl.expm(-A * x).T for x in s])
+    assert np.allclose(W, np.trapezoid(vals, s, axis=0), atol=1e-9)
+    P0 = np.array([[0.2, 0.05], [0.05, 0.1]])
+    _, exact = linear_moments(A, np.eye(2), D, np.zeros(2), P0, [h])
+    E = sl.expm(A * h)
+    assert np.allclose(E @ (P0 + W) @ E.T, exact[0], atol=1e-12)
+
+
 # -- exactness on a linear SDE --------------------------------------------------------------
-def test_linear_sde_mixture_is_exact_for_any_splits():
+def _forced(monkeypatch, **kw):
+    """Mixture settings that split whatever the index (a threshold of 0) and merge freely: the
+    machinery at values other than its defaults."""
+    base = casmom.Mixture.settings
+
+    def settings(self, n=None):
+        return dataclasses.replace(base(self, n), threshold=0.0, own_share=0.0, **kw)
+
+    monkeypatch.setattr(casmom.Mixture, "settings", settings)
+
+
+def test_linear_sde_mixture_is_exact_for_any_splits_and_merges(monkeypatch):
     """OU: every component's moments are exact, so the mixture's are the exact moments of its
-    initial mean and covariance whatever the splits (threshold 1e-300 forces them).  Expected
-    values: tests/exact.py (matrix exponential and Lyapunov equation)."""
+    initial mean and covariance whatever the splits and merges (forced: threshold 0, every pair
+    below a merge cost of 10 merges).  Expected values: tests/exact.py (matrix exponential and
+    Lyapunov equation)."""
+    _forced(monkeypatch, merge_cost=10.0)
     sde = ornstein_uhlenbeck(2, A=A_OU)
     t = np.linspace(0, 3, 16)
     m0, S0 = np.array([1.0, 0.5]), np.array([[0.5, 0.1], [0.1, 0.3]])
-    sol = casmom.propagate(sde, t, mean0=m0, cov0=S0, closure=casmom.Mixture(threshold=1e-300, max_components=9))
-    assert sol.components.count.max() > 3  # splits did happen
+    sol = casmom.propagate(sde, t, mean0=m0, cov0=S0, closure=casmom.Mixture(max_components=9))
+    assert sol.components.count.max() > 3 and sol.meta["mixture"]["splits"] > 1  # splits did happen
+    assert sol.meta["mixture"]["merges"] > 0 and (sol.components.parent == -2).any()  # and merges
     mean, cov = linear_moments(A_OU, np.eye(2), np.eye(2), m0, S0, t)
     assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
 
 
-def test_merging_preserves_moments_on_linear_sde():
-    """Merges are moment-preserving (law of total covariance), so on OU the mixture stays
-    exact while components are split and merged again (merge=5: almost any pair merges)."""
+def test_linear_sde_with_default_options_never_splits():
+    """The curvature index of a linear flow is zero (to the probe's tolerance): one component,
+    exact moments (tests/exact.py)."""
     sde = ornstein_uhlenbeck(2, A=A_OU)
-    t = np.linspace(0, 3, 16)
+    t = np.linspace(0, 3, 7)
     m0, S0 = np.array([1.0, 0.5]), np.array([[0.5, 0.1], [0.1, 0.3]])
-    sol = casmom.propagate(
-        sde, t, mean0=m0, cov0=S0, closure=casmom.Mixture(threshold=1e-300, max_components=9, merge=5.0)
-    )
-    assert (sol.components.parent == -2).any()  # merges did happen
+    sol = casmom.propagate(sde, t, mean0=m0, cov0=S0, closure="mixture")
+    assert sol.components.count.max() == 1 and sol.meta["mixture"]["largest_index"] < 1e-4
     mean, cov = linear_moments(A_OU, np.eye(2), np.eye(2), m0, S0, t)
-    assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
+    assert np.allclose(sol.mean, mean, atol=1e-8) and np.allclose(sol.cov, cov, atol=1e-8)
 
 
 def test_user_mixture_initial_state_on_linear_sde():
@@ -108,7 +196,7 @@ def test_user_mixture_initial_state_on_linear_sde():
     sde = ornstein_uhlenbeck(2, A=A_OU)
     t = np.linspace(0, 2, 11)
     init = GaussianMixture([0.3, 0.7], [[1.0, 0.0], [-0.5, 1.0]], [0.1 * np.eye(2), np.diag([0.2, 0.05])])
-    sol = casmom.propagate(sde, t, mean0=init, cov0=None, closure="mixture")
+    sol = casmom.propagate(sde, t, mean0=init, cov0=None, closure=casmom.Mixture(test="none"))
     m0, S0 = init.moments()
     mean, cov = linear_moments(A_OU, np.eye(2), np.eye(2), m0, S0, t)
     assert np.allclose(sol.mean, mean, atol=1e-7) and np.allclose(sol.cov, cov, atol=1e-7)
@@ -118,38 +206,37 @@ def test_user_mixture_initial_state_on_linear_sde():
     assert np.allclose(sol.components.mean[1], cm, atol=1e-7)
 
 
-def test_initial_split_preserves_moments_and_invariants():
+def test_initial_split_preserves_moments_and_invariants(monkeypatch):
     """Splitting N(mean0, cov0) at t0 changes neither the mean, the covariance nor E[U], Var U
     (the pieces' invariant moments are shifted to the parent's): compared with the Gaussian
     initial moments, exact for the rigid body's quadratic invariants."""
+    _forced(monkeypatch, passes=2)
     sde = rigid_body()
     t = np.linspace(0, 0.2, 3)
     cov0 = np.diag([4e-4, 1e-4, 2e-4])
     g = casmom.propagate(sde, t, mean0=PAPER_CASE["mean0"], cov0=cov0)
-    m = casmom.propagate(
-        sde,
-        t,
-        mean0=PAPER_CASE["mean0"],
-        cov0=cov0,
-        closure=casmom.Mixture(threshold=1e-300, max_components=9, initial_splits=2),
-    )
-    assert m.components.count[0] == 9
+    m = casmom.propagate(sde, t, mean0=PAPER_CASE["mean0"], cov0=cov0, closure=casmom.Mixture(max_components=9))
+    assert m.components.count[0] == 1 and m.meta["mixture"]["splits"] >= 2  # recorded before the split
     assert np.allclose(m.mean[0], g.mean[0], rtol=1e-12) and np.allclose(m.cov[0], g.cov[0], rtol=1e-10, atol=1e-18)
+    assert np.allclose(m.mean[1], g.mean[1], rtol=1e-6)  # the pieces' mixture at the next output
     for u in ("K", "H2"):
         assert np.isclose(m.invariants[u].mean[0], g.invariants[u].mean[0], rtol=1e-12)
         assert np.isclose(m.invariants[u].var[0], g.invariants[u].var[0], rtol=1e-9)
+        # d/dt E[K] = tr(J^-1 Q)/2 and d/dt E[H2] = tr(Q) need no closure: the splits change nothing
+        assert np.isclose(m.invariants[u].mean[-1], g.invariants[u].mean[-1], rtol=1e-8)
 
 
 # -- adaptive splitting on a nonlinear case -----------------------------------------------------
-def test_duffing_mixture_splits_and_beats_gaussian_against_monte_carlo():
+def test_duffing_mixture_beats_gaussian_against_monte_carlo():
     """Hardening Duffing at large amplitude: the Gaussian closure's x1 variance is far from an
-    independent Monte Carlo (6000 paths; > 6 standard errors), the mixture splits and lands
-    within 4 standard errors (plus 2 % for the closure and the Monte Carlo step)."""
+    independent Monte Carlo (6000 paths; > 6 standard errors), the mixture (a budget of 32, its
+    refinement's 64 being the error estimate) splits and lands within 4 standard errors (plus
+    2 % for the closure and the Monte Carlo step)."""
     sde = duffing()
     t = np.linspace(0, 4, 21)
     mean0, cov0 = [2.0, 0.0], 0.1 * np.eye(2)
     g = casmom.propagate(sde, t, mean0=mean0, cov0=cov0)
-    m = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, closure=casmom.Mixture(max_components=40, threshold=0.05))
+    m = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, closure=casmom.Mixture(max_components=32))
     mc = casmom.monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=6000, seed=11, dt=0.01)
     assert m.meta["mixture"]["splits"] >= 1 and m.components.count[-1] > 1
     k = -1
@@ -157,6 +244,67 @@ def test_duffing_mixture_splits_and_beats_gaussian_against_monte_carlo():
     assert abs(g.cov[k][0, 0] - v_mc[0]) > 6 * se[0]
     assert np.all(np.abs(np.diag(m.cov[k]) - v_mc) < 4 * se + 0.02 * v_mc)
     assert np.all(np.abs(m.mean[k] - mc.mean[k]) < 4 * mc.mean_se[k] + 0.02 * np.sqrt(v_mc))
+    assert m.error is not None and m.error.refinement == "mixture:max_components=64"
+
+
+def test_answer_does_not_depend_on_output_grid_mixture_runs():
+    """Test times come from the model: output grids of 0.05, 0.1 and 1.0 give the same splits,
+    merges and tests, and the same moments at the common times to the integration tolerance
+    (default Cvodes, rtol 1e-10: agreement to 1e-7 relative; the integrator restarts at each
+    output time, the only effect of the grid)."""
+    sde = duffing()
+    runs = {}
+    for dt in (0.05, 0.1, 1.0):
+        t = np.round(np.arange(0.0, 3.0 + dt / 2, dt), 12)
+        sol = casmom.propagate(sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2),
+                               closure=casmom.Mixture(max_components=32), error_estimate=False)
+        keep = [int(np.argmin(np.abs(t - x))) for x in (1.0, 2.0, 3.0)]
+        mx = sol.meta["mixture"]
+        runs[dt] = (sol.mean[keep], sol.cov[keep], (mx["splits"], mx["merges"], mx["tests"]))
+    ref = runs[0.1]
+    assert ref[2][0] > 0 and ref[2][2] > 3
+    for dt in (0.05, 1.0):
+        assert runs[dt][2] == ref[2]
+        assert np.allclose(runs[dt][1], ref[1], rtol=1e-7, atol=1e-12)
+        assert np.allclose(runs[dt][0], ref[0], rtol=1e-7, atol=1e-10)
+
+
+def test_refinement_is_twice_the_budget_and_gives_the_error_estimate():
+    """Mixture.refinement doubles the one knob; propagate's estimate is |refined - mixture|,
+    checked against a second, separate solve of the refinement."""
+    assert casmom.Mixture().refinement(None) == casmom.Mixture(max_components=512)
+    assert casmom.Mixture(max_components=5, rule="sr3").refinement(None) == casmom.Mixture(max_components=10,
+                                                                                           rule="sr3")
+    sde = duffing()
+    t = np.linspace(0, 2, 5)
+    kw = dict(mean0=[2.0, 0.0], cov0=0.1 * np.eye(2))
+    sol = casmom.propagate(sde, t, closure=casmom.Mixture(max_components=8), error_threshold=10.0, **kw)
+    ref = casmom.propagate(sde, t, closure=casmom.Mixture(max_components=16), error_estimate=False, **kw)
+    assert sol.error.estimator == "refinement" and sol.error.refinement == "mixture:max_components=16"
+    assert np.allclose(sol.error.cov, np.abs(ref.cov - sol.cov), rtol=1e-6, atol=1e-12)
+    assert sol.error.worst_relative_variance > 0
+
+
+def test_budget_that_does_not_fit_is_refused_before_any_work():
+    """A cap of 10^8 components: MemoryBudgetError (a ValueError) naming the budget and the
+    fix, in well under a second (the check runs before the first integrator is built)."""
+    t0 = time.perf_counter()
+    with pytest.raises(MemoryBudgetError, match=r"max_components"):
+        casmom.propagate(duffing(), np.linspace(0, 1, 11), mean0=[2.0, 0.0], cov0=0.1 * np.eye(2),
+                         closure=casmom.Mixture(max_components=10**8))
+    assert time.perf_counter() - t0 < 5.0  # not minutes: refused before any integration
+
+
+def test_probe_failure_is_a_status_not_a_runtime_error():
+    """A CVODES failure inside the mixture's own probes (here: 3 internal steps allowed, the
+    flow probe runs first, at t0) returns status='integrator_failed' with raise_on_failure=False
+    and raises IntegrationError otherwise, both naming the probe."""
+    kw = dict(mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure="mixture", solver=casmom.Cvodes(max_num_steps=3))
+    with pytest.warns(RuntimeWarning, match="probe"):
+        sol = casmom.propagate(duffing(), np.linspace(0, 1, 3), raise_on_failure=False, **kw)
+    assert sol.status == "integrator_failed" and "probe" in sol.message and len(sol.t) == 1
+    with pytest.raises(casmom.IntegrationError, match="probe"):
+        casmom.propagate(duffing(), np.linspace(0, 1, 3), **kw)
 
 
 def test_entropy_test_blind_to_constant_divergence_but_not_van_der_pol():
@@ -176,7 +324,7 @@ def test_json_and_npz_round_trip(tmp_path):
     sde = duffing()
     t = np.linspace(0, 2, 6)
     sol = casmom.propagate(
-        sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure="mixture:max_components=7,threshold=0.01"
+        sde, t, mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure="mixture:max_components=7"
     )
     c = sol.components
     assert c.mean.shape[:2] == (c.weight.size, t.size) and c.weight.size > 1
@@ -200,22 +348,30 @@ def test_json_and_npz_round_trip(tmp_path):
 
 # -- options and errors --------------------------------------------------------------------
 def test_resolve_closure_by_name():
-    m = resolve_closure("mixture:max_components=12,threshold=0.1,rule=sr3,split=5")
-    assert isinstance(m, casmom.Mixture)
-    assert (m.max_components, m.threshold, m.rule, m.split) == (12, 0.1, "sr3", 5)
+    m = resolve_closure("mixture:rule=sr3")
+    assert isinstance(m, casmom.Mixture) and m.rule == "sr3"
     assert resolve_closure("mixture") == casmom.Mixture()
+    assert resolve_closure(casmom.Mixture(max_components=12).spec) == casmom.Mixture(max_components=12)
+
+
+def test_settings_derive_from_the_budget():
+    """One knob: the threshold falls as N^-1/2 (0.01 at the default 256); nothing else moves."""
+    a, b = casmom.Mixture().settings(2), casmom.Mixture(max_components=1024).settings(2)
+    assert a.max_components == 256 and np.isclose(a.threshold, 0.01)
+    assert np.isclose(b.threshold, a.threshold / 2)
+    same = {f.name for f in dataclasses.fields(a)} - {"max_components", "threshold"}
+    assert all(getattr(a, f) == getattr(b, f) for f in same)
 
 
 @pytest.mark.parametrize(
     "kwargs, words",
     [
-        (dict(split=4), "split"),
-        (dict(threshold=-1.0), "threshold"),
         (dict(max_components=0), "max_components"),
+        (dict(max_components=2.5), "max_components"),
+        (dict(max_components=True), "max_components"),
+        (dict(max_components=float("nan")), "max_components"),
         (dict(rule="nosuchrule"), "rule"),
         (dict(test="kl"), "test"),
-        (dict(direction="random"), "direction"),
-        (dict(merge=0.0), "merge"),
     ],
 )
 def test_bad_options_name_the_argument(kwargs, words):
@@ -225,7 +381,7 @@ def test_bad_options_name_the_argument(kwargs, words):
 
 def test_bad_spec_and_bad_initial_mixture():
     with pytest.raises(ValueError, match="max_components"):
-        resolve_closure("mixture:max_components=x")
+        resolve_closure("mixture:max_components=0")
     with pytest.raises(ValueError, match="key=value"):
         resolve_closure("mixture:foo=1")
     with pytest.raises(ValueError, match="sum to 1"):

@@ -21,67 +21,107 @@ from dataclasses import dataclass, fields
 from typing import ClassVar, Literal
 
 import casadi as ca
+import numpy as np
 
 from .base import ClosedExpectation, Closure, MomentSymbols
 from .gaussian import GaussianClosure
 
-__all__ = ["Mixture", "mixture_from_spec"]
+__all__ = ["Mixture", "MixtureSettings", "mixture_from_spec"]
 
 _TESTS = ("curvature", "entropy", "none")
-_DIRECTIONS = ("curvature", "eigen")
+
+@dataclass(frozen=True)
+class MixtureSettings:
+    r"""Every decision of the mixture propagation, derived from the one knob
+    `Mixture.max_components` ([`Mixture.settings`][casmom.closures.mixture.Mixture.settings]);
+    recorded in `Solution.meta['mixture']['settings']`.
+
+    Attributes
+    ----------
+    max_components : int
+        The cap $N$ (the budget).
+    threshold : float
+        A component is split when its curvature index exceeds this: $0.16 / \sqrt{N}$ (0.01 for
+        the default budget). Splitting along a direction scales a component's index by
+        $s$ to $s^2$ and $N$ components tile a two-dimensional spread with pieces
+        $\propto N^{-1/2}$ of its size, so a budget four times larger resolves indices twice
+        smaller.
+    lookahead : float
+        The look-ahead $H = \beta/\rho$ in units of the fastest local time scale $1/\rho$ of the
+        components' flow: $\beta = 1/2$ (half a radian of the fastest rotation or an $e$-fold
+        of $\sqrt e$ of the fastest stretching).
+    tests_per_lookahead : int
+        The test interval is at most $H/4$: a component that passed is tested three more
+        times before the time it was cleared for.
+    growth : float
+        ...and at most $0.1 / \bar r$, $\bar r$ the components' mean relative growth rate
+        ($\|P^{-1/2}\dot P P^{-1/2}\|$): a test before the noise or the flow has grown a
+        component by a tenth.
+    pieces : int
+        Pieces per split: 3 (`casmom.mixture.splits.SPLITS`).
+    passes : int
+        Split passes at the initial time (the children of a split are tested again): 4.
+        Later tests split once; the next test comes soon.
+    own_share : float
+        A component is split only where its own covariance holds at least a quarter of the
+        spread tested along the split direction (the rest is the noise of the look-ahead,
+        which a split does not remove): 1/4.
+    merge_cost : float
+        Pairs whose Runnalls cost per unit weight is below this always merge: 0.01 (the
+        mixture's Kullback-Leibler divergence from its merged self is at most the cost times
+        the weight merged, and no Fokker-Planck evolution increases it).
+    room_cost : float
+        While splits wait for room, pairs below this cost may merge to pay for them: 0.2 (less
+        than the 0.22 of two fresh siblings of a 3-piece split: what was just split is not
+        merged back).
+    neighbours : int
+        Merge candidates per component (its nearest others): 8.
+    """
+
+    max_components: int
+    threshold: float
+    lookahead: float
+    tests_per_lookahead: int
+    growth: float
+    pieces: int
+    passes: int
+    own_share: float
+    merge_cost: float
+    room_cost: float
+    neighbours: int
 
 
 @dataclass(frozen=True)
 class Mixture(Closure):
     r"""Options of the adaptive Gaussian-mixture propagation (`closure='mixture'`).
 
+    One accuracy knob, the component budget: every other decision of the propagation (the
+    split threshold, the look-ahead and test times, merging) is derived from it and from the
+    model ([`settings`][casmom.closures.mixture.Mixture.settings], docs/mixture.md).
+
     Parameters
     ----------
+    max_components : int
+        The component budget $N$ ($\ge 1$; 1 is the Gaussian closure): more components, a
+        finer mixture where the flow bends it; the cost grows about linearly with $N$. Its
+        refinement (the error estimate) is the same mixture with $2N$.
     rule : str
         The cubature rule of each component's Gaussian closure (a name of
         [`parse_rule`][casmom.closures.sigma_points.parse_rule]: `'fifth'` (default), `'sr3'`,
-        `'ut'`, `'gh3'`, ... or `'isserlis'` for polynomial models only). Smaller components
-        make a low-degree rule more accurate: `'sr3'` is 6x cheaper than `'fifth'` for
-        $n = 6$.
-    max_components : int
-        Cap on the number of components ($\ge 1$; 1 is the Gaussian closure).
-    threshold : float
-        A component is split when its nonlinearity measure $\nu$ exceeds this
-        ([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]; $\nu$ is the curvature
-        displacement of the component's mean over the test horizon in units of its linearly
-        propagated standard deviation for `test='curvature'`, or the entropy-rate mismatch
-        times the horizon for `test='entropy'`). Lower: more components, more accurate.
-    split : int
-        Pieces per split, 3 or 5 ([`casmom.mixture.splits`][casmom.mixture.splits]). 5 shrinks
-        the split direction's variance more per split: to $s^2 = 0.196$ of the parent's,
-        against 0.451 for 3.
+        `'ut'`, `'gh3'`, ... or `'isserlis'` for polynomial models only).
     test : {'curvature', 'entropy', 'none'}
-        `'curvature'` (flow curvature along the covariance's principal directions, Kulik &
-        LeGrand 2024-style, default), `'entropy'` (DeMars, Bishop & Jah 2013: closure vs
-        linearized entropy rate; blind to divergence-free and constant-divergence drifts,
-        see docs/mixture.md) or `'none'` (no adaptive splitting: propagate the initial
-        mixture as given).
-    direction : {'curvature', 'eigen'}
-        `'curvature'` (the principal direction of the covariance along which the flow bends
-        most, default) or `'eigen'` (the largest eigenvector, DeMars 2013).
-    horizon : float or None
-        Look-ahead time of the curvature test (default `None`: the test interval).
-    check_every : int
-        Output intervals between tests (default 1); the moments of all components are
-        integrated in one CVODES call per test interval.
-    merge : float or None
-        Merge two components when the symmetric Mahalanobis distance of their means and the
-        relative difference of their covariances are both below this (a moment-preserving
-        merge; default `None`: never merge).
-    initial_splits : int
-        Split the initial Gaussian $N(\mu_0, \Sigma_0)$ at $t_0$ while the test fails, up to
-        this many passes (default 4).
+        `'curvature'` (the flow's curvature over the look-ahead along the principal
+        directions of the spread each component will have, default), `'entropy'` (DeMars,
+        Bishop & Jah 2013: closure vs linearized entropy rate; blind to divergence-free and
+        constant-divergence drifts, see docs/mixture.md) or `'none'` (no splitting or merging:
+        propagate the initial mixture as given).
 
     Raises
     ------
     ValueError
-        On an unknown rule, test or direction, or an option out of its range (the message
-        names the option and what it accepts).
+        On an unknown rule or test, or a budget that is not an int $\ge 1$ (the message names
+        the option and what it accepts). A budget that does not fit in memory is refused by
+        [`casmom.propagate`][casmom.propagate.propagate] before any work (`MemoryBudgetError`).
     TypeError
         If `rule` is not a string.
 
@@ -92,24 +132,19 @@ class Mixture(Closure):
 
     Examples
     --------
-    >>> Mixture(max_components=16, split=5).component.name
-    'gaussian'
+    >>> Mixture(max_components=16).settings(2).max_components
+    16
+    >>> Mixture().refinement(None).max_components
+    512
     """
 
     #: Its own propagator (`casmom.mixture.propagate_mixture`): components split between solves.
     propagator: ClassVar[str] = "mixture"
 
     name: str = "mixture"
+    max_components: int = 256
     rule: str = "fifth"
-    max_components: int = 64
-    threshold: float = 0.05
-    split: int = 3
     test: Literal["curvature", "entropy", "none"] = "curvature"
-    direction: Literal["curvature", "eigen"] = "curvature"
-    horizon: float | None = None
-    check_every: int = 1
-    merge: float | None = None
-    initial_splits: int = 4
 
     def __post_init__(self) -> None:
         if not isinstance(self.rule, str):
@@ -118,26 +153,39 @@ class Mixture(Closure):
             GaussianClosure.from_name(self.rule)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"Mixture(rule={self.rule!r}): {exc}") from None
-        for name, lo in (("max_components", 1), ("check_every", 1), ("initial_splits", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ValueError(f"Mixture({name}=...) must be an int >= {lo}, got {v!r}")
-        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float)) or not self.threshold > 0:
+        v = self.max_components
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not v >= 1:
             raise ValueError(
-                f"Mixture(threshold=...) must be a number > 0 (a smaller one splits more), got {self.threshold!r}"
+                f"Mixture(max_components=...) must be an int >= 1 (the component budget; 1 is the Gaussian "
+                f"closure, the default 256), got {v!r}"
             )
-        if self.split not in (3, 5) or isinstance(self.split, bool):
-            raise ValueError(f"Mixture(split=...) must be 3 or 5 (pieces per split), got {self.split!r}")
+        object.__setattr__(self, "max_components", int(v))
         if self.test not in _TESTS:
             raise ValueError(f"Mixture(test=...) must be one of {_TESTS}, got {self.test!r}")
-        if self.direction not in _DIRECTIONS:
-            raise ValueError(f"Mixture(direction=...) must be one of {_DIRECTIONS}, got {self.direction!r}")
-        if self.horizon is not None and not (isinstance(self.horizon, (int, float)) and self.horizon > 0):
-            raise ValueError(
-                f"Mixture(horizon=...) must be a time > 0 or None (the test interval), got {self.horizon!r}"
-            )
-        if self.merge is not None and not (isinstance(self.merge, (int, float)) and self.merge > 0):
-            raise ValueError(f"Mixture(merge=...) must be a number > 0 or None (never merge), got {self.merge!r}")
+
+    def settings(self, n: int | None = None) -> MixtureSettings:
+        r"""The propagation's decisions, derived from the budget (the attributes of
+        [`MixtureSettings`][casmom.closures.mixture.MixtureSettings] say how and why; `n`, the
+        state dimension, is accepted for symmetry and changes nothing)."""
+        N = self.max_components
+        return MixtureSettings(
+            max_components=N,
+            threshold=0.16 / N**0.5,
+            lookahead=0.5,
+            tests_per_lookahead=4,
+            growth=0.1,
+            pieces=3,
+            passes=4,
+            own_share=0.25,
+            merge_cost=0.01,
+            room_cost=0.2,
+            neighbours=8,
+        )
+
+    def refinement(self, sde) -> Mixture:
+        """The same mixture with twice the budget: the error estimate |refined - this|, the
+        standard check of an adaptive method (`casmom.estimate`)."""
+        return Mixture(max_components=2 * self.max_components, rule=self.rule, test=self.test)
 
     @property
     def component(self) -> GaussianClosure:

@@ -1,10 +1,31 @@
-r"""Per-component nonlinearity tests: when does one Gaussian stop describing a component?
+r"""Per-component tests: when does one Gaussian stop describing a component, and over what time?
+
+**Time scale.** A component's own time scale is the inverse of the fastest local rate of the
+flow it sits in: $\rho_i = \max |\lambda(A)|$, $A = \partial f / \partial x$, over its mean
+and its $2n$ points $m_i \pm s_k$ ([`LinearProbe.linearize`][casmom.mixture.nonlinearity.LinearProbe.linearize]).
+The propagator looks ahead over $H = \beta / \rho$ ($\rho = \max_i \rho_i$) and tests every
+$H / m$: times chosen from the model and the state, never from the output grid.
+
+**Noise over the look-ahead.** Over $[t, t + H]$ the noise adds to a component's covariance
+the Lyapunov integral of its linearization $\dot x = A x$ (frozen at the mean). Pulled back to
+$t$ through $e^{-As}$ it is
+
+$$
+W = \int_0^H e^{-As} D\, e^{-A^\top s}\, ds, \qquad
+e^{AH} (P + W) e^{A^\top H} = e^{AH} P e^{A^\top H} + \int_0^H e^{A(H-s)} D\, e^{A^\top (H-s)} ds,
+$$
+
+the linearly propagated covariance at $t + H$, expressed at $t$
+([`LinearProbe.noise`][casmom.mixture.nonlinearity.LinearProbe.noise], Van Loan's block
+exponential, all components at once). The curvature test runs on $P_{\text{eff}} = P + W$:
+the spread the component will have, so that a narrow component in a strongly diffusing
+region is seen before the noise makes it wide.
 
 **Curvature test** (`test='curvature'`; in the spirit of Kulik & LeGrand 2024, whose
 nonlinearity index measures the flow's departure from its linearization along
-directions of the covariance). For a component $N(m, P)$ with $P = \sum_k s_k s_k^\top$,
-$s_k = \sqrt{\lambda_k}\,u_k$ (eigenpairs of $P$), propagate the $2n + 1$ points $m$ and
-$m \pm s_k$ through the noise-free flow $\phi$ over the horizon $H$ and form
+directions of the covariance). For $N(m, P_{\text{eff}})$ with
+$P_{\text{eff}} = \sum_k s_k s_k^\top$, $s_k = \sqrt{\lambda_k}\,u_k$ (eigenpairs), propagate the
+$2n + 1$ points $m$ and $m \pm s_k$ through the noise-free flow $\phi$ over $H$ and form
 
 $$
 \begin{aligned}
@@ -17,17 +38,17 @@ $$
 ($l_k$ is the linear push of $s_k$) and $\nu_k = \|L^+ d_k\|$ with $L = [l_1 \cdots l_n]$: the
 shift of the mean that the curvature along $s_k$ causes over $H$, in units of the
 component's linearly propagated standard deviations. A Gaussian fit is good while every
-$\nu_k$ is small; the test fails when $\max_k \nu_k$ exceeds the threshold, and the split
-direction is the $s_k$ of the largest $\nu_k$ (`direction='curvature'`) or of the largest
-eigenvalue (`direction='eigen'`). Splitting along $s_k$ with a split of spread $s$ scales
-$\nu_k$ of the pieces by about $s^2$ (0.45 for 3 pieces, 0.20 for 5).
+$\nu_k$ is small; the split direction is the $s_k$ of the largest $\nu_k$. In one dimension,
+$\phi(x) = a x + b x^2$ gives $\nu = (b/a)\,\sigma$: the index is linear in the spread along
+its own direction and quadratic where the bend is across it, so a split that leaves the
+fraction $s^2$ of the variance along $s_k$ scales $\nu_k$ by $s$ to $s^2$.
 
 **Entropy test** (`test='entropy'`, DeMars, Bishop & Jah, J. Guid. Control Dyn. 36(4),
 2013). The entropy of $N(m, P)$ is $\frac12 \log\det(2\pi e P)$; its rate under the
 closed covariance ODE is $\frac12 \operatorname{tr}(P^{-1} \dot P)$, under the linearized one
-$\operatorname{tr} A(m) + \frac12 \operatorname{tr}(P^{-1} D(m))$ with $A = \partial f/\partial x$.
-By Stein's lemma the closed rate is
-$\operatorname{tr} \mathbb{E}[A] + \frac12 \operatorname{tr}(P^{-1} \mathbb{E}[D])$, so the mismatch is
+$\operatorname{tr} A(m) + \frac12 \operatorname{tr}(P^{-1} D(m))$. By Stein's lemma the closed
+rate is $\operatorname{tr} \mathbb{E}[A] + \frac12 \operatorname{tr}(P^{-1} \mathbb{E}[D])$, so the
+mismatch is
 
 $$
 \nu = H\,\Big|\operatorname{tr}\big(\mathbb{E}[A] - A(m)\big)
@@ -38,6 +59,10 @@ It vanishes whenever $\operatorname{tr} A$ is constant and $D$ is additive -- di
 (Hamiltonian: the two-body problem, the rigid body) and linearly damped oscillators
 (Duffing, the pendulum) -- however bent the flow: the instantaneous entropy test is
 blind there, and the curvature test is the default.
+
+Every probe integrates all its points in one CVODES call whose column count is rounded up
+to a bucket ([`bucket`][casmom.mixture.nonlinearity.bucket]; the extra columns repeat the
+first), so that a handful of integrators serves every component count.
 """
 
 from __future__ import annotations
@@ -47,9 +72,40 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 
+from ..codegen.compiler import compiled_function
 from ..solver import integrator
 
-__all__ = ["principal_directions", "curvature_index", "entropy_index", "FlowProbe", "EntropyProbe"]
+__all__ = [
+    "principal_directions", "curvature_index", "entropy_index", "bucket", "expm", "spectral_radius",
+    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL",
+]
+
+#: The probes' relative tolerance at the loosest: an index is compared with a threshold, and
+#: a few significant digits decide as well as ten.
+PROBE_RTOL = 1e-6
+
+
+def bucket(k: int) -> int:
+    r"""The column count an integrator is built for when `k` columns are needed: `k` rounded
+    up to a multiple of $\max(4, 2^{\lfloor \log_2 k \rfloor} / 8)$ (at most 12.5 % more
+    columns, a few dozen distinct counts up to $10^4$).
+
+    Examples
+    --------
+    >>> [bucket(k) for k in (1, 5, 9, 100, 300, 1000)]
+    [4, 8, 12, 104, 320, 1024]
+    """
+    k = max(int(k), 1)
+    step = max(4, (1 << (k.bit_length() - 1)) // 8)
+    return -(-k // step) * step
+
+
+def _padded(cols: np.ndarray, k: int) -> np.ndarray:
+    """`cols (size, c)` with columns repeated from the first up to `k` columns."""
+    c = cols.shape[1]
+    if c == k:
+        return cols
+    return np.hstack([cols, np.repeat(cols[:, :1], k - c, axis=1)])
 
 
 def principal_directions(cov: np.ndarray) -> np.ndarray:
@@ -116,48 +172,188 @@ def entropy_index(rate_closed: np.ndarray, rate_linear: np.ndarray, horizon: flo
     return horizon * np.abs(rate_closed - rate_linear)
 
 
+def _sigma_points(mean: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """`(N, 2n+1, n)`: each mean, then mean + s_k, then mean - s_k (columns of `S (N, n, n)`)."""
+    St = np.swapaxes(S, 1, 2)
+    return np.concatenate([mean[:, None, :], mean[:, None, :] + St, mean[:, None, :] - St], axis=1)
+
+
+def spectral_radius(A: np.ndarray) -> np.ndarray:
+    r"""$\max |\lambda|$ of each matrix of a stack `(K, n, n)`, `(K,)`: for $n = 2$ from the
+    trace and determinant, $\lambda = \tau/2 \pm \sqrt{\tau^2/4 - \delta}$, else by `eigvals`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> float(spectral_radius(np.array([[[0.0, 1.0], [-4.0, 0.0]]]))[0])
+    2.0
+    """
+    if A.shape[-1] == 2:
+        tr = A[:, 0, 0] + A[:, 1, 1]
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        disc = 0.25 * tr**2 - det
+        root = np.sqrt(np.abs(disc))
+        real = np.maximum(np.abs(0.5 * tr + root), np.abs(0.5 * tr - root))
+        return np.where(disc >= 0, real, np.sqrt(np.maximum(det, 0.0)))
+    return np.abs(np.linalg.eigvals(A)).max(axis=-1)
+
+
+def expm(M: np.ndarray) -> np.ndarray:
+    r"""The matrix exponential of each of a stack of matrices `(..., k, k)`: scaling and squaring
+    of the Taylor series (degree 12 after scaling to $\|M\|_1 \le 1/2$: the truncation error is
+    below $2^{-13}/13! \approx 2 \cdot 10^{-14}$ relative), all matrices at once.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> bool(np.allclose(expm(np.array([[0.0, 1.0], [-1.0, 0.0]])), [[np.cos(1), np.sin(1)], [-np.sin(1), np.cos(1)]]))
+    True
+    """
+    M = np.asarray(M, float)
+    norm = np.abs(M).sum(axis=-2).max(axis=-1)
+    finite = np.isfinite(norm)
+    s = np.where(finite & (norm > 0.5), np.ceil(np.log2(np.where(norm > 0.5, norm, 1.0) / 0.5)), 0).astype(int)
+    smax = int(s.max()) if s.size else 0
+    X = M / (2.0 ** s)[..., None, None]
+    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    E, term = eye.copy(), eye.copy()
+    for k in range(1, 13):
+        term = term @ X / k
+        E = E + term
+    for r in range(smax):
+        sq = E @ E
+        E = np.where((s > r)[..., None, None], sq, E)
+    return np.where(finite[..., None, None], E, np.nan)
+
+
+class LinearProbe:
+    r"""The local rates $\rho$ and the noise $W$ a component gathers over a look-ahead (module
+    docstring), from the drift's Jacobian and the diffusion at the components' points.
+
+    The Jacobian and $D$ of `CHUNK` points at a time are one expanded SX function (compiled C
+    when `compiled`: no virtual-machine dispatch per point), called on chunks of points.
+
+    Parameters
+    ----------
+    system : MomentSystem
+        The component moment system; its SDE gives $A = \partial f/\partial x$ and $D$.
+    compiled : bool
+        Compile the chunk function (the solver's `compiled`); the virtual machine where it
+        cannot be compiled.
+    """
+
+    CHUNK = 64
+
+    def __init__(self, system, compiled: bool = False):
+        sde = system.sde
+        self.n = n = system.n
+        t, x, p = sde.time, sde.state, sde.param_vector
+        point = ca.Function("jacobian", [t, x, p], [ca.jacobian(sde.drift, x), sde.diffusion_matrix])
+        X = ca.SX.sym("X", n, self.CHUNK)
+        ts, ps = ca.SX.sym("t"), ca.SX.sym("p", p.shape[0])
+        J, D = point.map(self.CHUNK)(ts, X, ca.repmat(ps, 1, self.CHUNK))
+        chunk = ca.Function("mixture_jacobians", [ts, X, ps], [J, D]).expand()
+        self.chunk = compiled_function(chunk, "casmom_mixture_jacobians") if compiled else chunk
+        self._mapped: dict = {}
+
+    def at(self, t: float, points: np.ndarray, pvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r"""$A$ and $D$ at `points (K, n)`, shape `(K, n, n)` each: one call of the chunk
+        function mapped over a bucket of chunks."""
+        K, n = points.shape
+        c = self.CHUNK
+        chunks = bucket(-(-K // c))
+        if chunks not in self._mapped:
+            self._mapped[chunks] = self.chunk.map(chunks)
+        X = _padded(points.T, chunks * c)
+        J, G = self._mapped[chunks](t, X, pvec)
+        # J = [A_1 ... A_K] (n x nK): point k's block in columns k n .. k n + n
+        A = np.asarray(J, float).reshape(n, -1, n).transpose(1, 0, 2)[:K]
+        D = np.asarray(G, float).reshape(n, -1, n).transpose(1, 0, 2)[:K]
+        return A, D
+
+    def linearize(self, t: float, mean: np.ndarray, cov: np.ndarray, pvec: np.ndarray):
+        r"""At each component: $\rho_i = \max |\lambda(A)|$ over its mean and points $m_i \pm s_k$
+        of `cov` `(N,)`, and $A$, $D$ at its mean `(N, n, n)` each."""
+        N, n = mean.shape
+        A, D = self.at(t, _sigma_points(mean, principal_directions(cov)).reshape(-1, n), pvec)
+        rho = spectral_radius(A).reshape(N, 2 * n + 1).max(axis=1)
+        at_mean = np.arange(N) * (2 * n + 1)
+        return rho, A[at_mean], D[at_mean]
+
+    @staticmethod
+    def noise(A: np.ndarray, D: np.ndarray, h: float) -> np.ndarray:
+        r"""$W = \int_0^h e^{-As} D e^{-A^\top s} ds$, `(N, n, n)`: the noise gathered over $h$ at
+        the linearization frozen at the mean, pulled back to the start (module docstring).
+        Van Loan's block exponential: $\exp\big(h \begin{bmatrix} A & D \\ 0 & -A^\top
+        \end{bmatrix}\big) = \begin{bmatrix} \cdot & F_{12} \\ 0 & F_{22} \end{bmatrix}$,
+        $W = F_{22}^\top F_{12}$."""
+        N, n, _ = A.shape
+        C = np.zeros((N, 2 * n, 2 * n))
+        C[:, :n, :n] = A
+        C[:, :n, n:] = D
+        C[:, n:, n:] = -np.swapaxes(A, 1, 2)
+        F = expm(h * C)
+        W = np.swapaxes(F[:, n:, n:], 1, 2) @ F[:, :n, n:]
+        return 0.5 * (W + np.swapaxes(W, 1, 2))
+
+
 class FlowProbe:
     r"""The noise-free flow $\dot x = f(t, x, p)$ of many points at once over $[t_0, t_0 + H]$.
 
-    One CVODES call for all points (the drift mapped over them), cached per point count in
-    `system.cache` (so it is built once per system and count).
+    One CVODES call for all points: the drift of `CHUNK` points is one expanded SX function
+    (compiled with the solver's `compiled`), mapped over the chunks; the chunk count is
+    rounded up to a [`bucket`][casmom.mixture.nonlinearity.bucket] (the extra points repeat the
+    first) so that a handful of integrators serves every component count, kept in one entry
+    of `system.cache`.
 
     Parameters
     ----------
     system : MomentSystem
         The component moment system; its SDE gives the drift $f$.
     solver : Cvodes
-        The CVODES settings (the right-hand side in CasADi's virtual machine: the drift is small).
+        The CVODES settings (the relative tolerance at most `PROBE_RTOL`).
     """
 
-    def __init__(self, system, solver):
-        self.system = system
-        self.solver = replace(solver, compiled=False)
-        sde = system.sde
-        self.f = ca.Function("drift", [sde.time, sde.state, sde.param_vector], [sde.drift])
+    CHUNK = 32
 
-    def _integrator(self, npts: int) -> ca.Function:
-        return self.system.cache.integrator(
-            ("mixture_flow", npts, self.solver),
-            lambda: integrator("mixture_flow", self.f, self.solver, [1.0], t0=0.0, scaled=True, columns=npts),
-        )
+    def __init__(self, system, solver):
+        sde = system.sde
+        self.n = n = system.n
+        self.solver = replace(solver, rtol=max(solver.rtol, PROBE_RTOL))
+        f = ca.Function("drift", [sde.time, sde.state, sde.param_vector], [sde.drift])
+        t, p = ca.SX.sym("t"), ca.SX.sym("p", sde.param_vector.shape[0])
+        x = ca.SX.sym("x", n * self.CHUNK)
+        X = ca.reshape(x, n, self.CHUNK)
+        out = ca.vec(f.map(self.CHUNK)(t, X, ca.repmat(p, 1, self.CHUNK)))
+        self.rhs = ca.Function("mixture_flow", [t, x, p], [out]).expand()
+        self._built = system.cache.integrator(("mixture_flow", self.solver), dict)
+
+    def _integrator(self, columns: int) -> ca.Function:
+        if columns not in self._built:
+            compiled = self._built.setdefault("compiled", {})
+            self._built[columns] = integrator("mixture_flow", self.rhs, self.solver, [1.0], t0=0.0, scaled=True,
+                                              columns=columns, cache=compiled, fallback=True)
+        return self._built[columns]
 
     def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
         r"""The flow map $\phi_{t_0 \to t_0 + h}$ at `points`, shape `(npts, n)`; same shape out."""
-        npts, n = points.shape
-        F = self._integrator(npts)
-        x = F(x0=points.reshape(-1), p=np.concatenate([pvec, [t0, h]]))["xf"]
-        return np.asarray(x, float).reshape(npts, n)
+        K, n = points.shape
+        columns = bucket(-(-K // self.CHUNK))
+        cols = _padded(points.T, columns * self.CHUNK)
+        F = self._integrator(columns)
+        x = F(x0=cols.ravel(order="F"), p=np.concatenate([pvec, [t0, h]]))["xf"]
+        return np.asarray(x, float).reshape(n, -1, order="F")[:, :K].T
 
-    def curvature(self, mean: np.ndarray, cov: np.ndarray, t0: float, h: float, pvec: np.ndarray):
-        r"""The curvature index of each component along each principal direction over $[t_0, t_0 + h]$.
+    def curvature(self, mean: np.ndarray, S: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
+        r"""The curvature index of each component along each of its directions over $[t_0, t_0 + h]$.
 
         Parameters
         ----------
         mean : numpy.ndarray
             Component means, shape `(N, n)`.
-        cov : numpy.ndarray
-            Component covariances, shape `(N, n, n)`.
+        S : numpy.ndarray
+            Shape `(N, n, n)`: the directions `S[:, :, k]` (the scaled principal directions of
+            the covariance tested, [`principal_directions`][casmom.mixture.nonlinearity.principal_directions]).
         t0, h : float
             Start and length of the horizon.
         pvec : numpy.ndarray
@@ -165,23 +361,15 @@ class FlowProbe:
 
         Returns
         -------
-        nu : numpy.ndarray
-            Shape `(N, n)` ([`curvature_index`][casmom.mixture.nonlinearity.curvature_index]).
-        S : numpy.ndarray
-            Shape `(N, n, n)`: the directions `S[:, :, k]`
-            ([`principal_directions`][casmom.mixture.nonlinearity.principal_directions]).
+        numpy.ndarray
+            $\nu$, shape `(N, n)` ([`curvature_index`][casmom.mixture.nonlinearity.curvature_index]).
         """
         N, n = mean.shape
-        S = principal_directions(cov)
-        pts = np.concatenate(
-            [mean[:, None, :], mean[:, None, :] + np.swapaxes(S, 1, 2), mean[:, None, :] - np.swapaxes(S, 1, 2)],
-            axis=1,
-        )  # (N, 2n+1, n)
+        pts = _sigma_points(mean, S)
         img = self.images(pts.reshape(-1, n), t0, h, pvec).reshape(N, 2 * n + 1, n)
-        phi0 = img[:, 0]
         plus = np.swapaxes(img[:, 1 : n + 1], 1, 2)
         minus = np.swapaxes(img[:, n + 1 :], 1, 2)
-        return curvature_index(phi0, plus, minus), S
+        return curvature_index(img[:, 0], plus, minus)
 
 
 class EntropyProbe:

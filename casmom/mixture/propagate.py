@@ -1,4 +1,4 @@
-r"""Adaptive Gaussian-mixture propagation: all components in one CVODES call per test interval.
+r"""Adaptive Gaussian-mixture propagation: all components in one CVODES call per interval.
 
 The density is approximated by
 
@@ -9,19 +9,51 @@ $$
 Each component follows the Gaussian-closure moment ODE of the one shared
 [`MomentSystem`][casmom.moments.system.MomentSystem] (mean, covariance, per invariant
 $\mathbb{E}_i[U]$ and $\operatorname{Var}_i U$); the $N$ components are stacked into one state
-of shape `(size, N)` whose right-hand side is the system's `rhs` mapped over the columns
-(`rhs.map(N)`), integrated by CVODES from one test time to the next with outputs at the
-output times between. At every test time each component's nonlinearity index $\nu$
-([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]) is computed for all components
-at once; the components above the threshold are split, worst first (largest $w_i \nu_i$),
-while the count stays within `max_components`
-([`casmom.mixture.splits`][casmom.mixture.splits]: the mean and covariance of a split
-component are preserved exactly, and so are its tracked $\mathbb{E}[U]$, $\operatorname{Var} U$).
+of shape `(size, N)` whose right-hand side is the system's `rhs` mapped over the columns,
+integrated by CVODES from one test time to the next (stopping at the output times between).
 
-Weights are constant between splits: the component ODEs transport each Gaussian with
-its own closed dynamics and the weights are not re-fitted to the Fokker-Planck equation
-(the usual choice of DeMars 2013 and of Kulik & LeGrand 2024). For a linear SDE each
-component's moments are exact, so the mixture's are exact for any splits.
+**Test times come from the model, not from the output grid.** At a test time $t$ the
+fastest local rate $\rho$ of the flow at the components' points sets the look-ahead
+$H = \beta/\rho$, and the next test comes after $\min(H/m,\ c/\bar r)$, $\bar r$ the
+components' mean relative growth rate
+([`MixtureSettings`][casmom.closures.mixture.MixtureSettings]). The output times only say
+where the moments are recorded: the same components, splits and merges, hence the same
+answer (to the integration tolerance), whatever grid the user asks for. Between two test
+times CVODES stops at each output time in between; that restart is the only effect of the
+grid.
+
+At every test time, for all components at once (one flow probe for the components and the
+candidate merges):
+
+1. the noise each component will gather over $H$ is added to its covariance (the
+   Lyapunov integral $W$ of its linearization) and the curvature index $\nu$ of the flow
+   over $H$ is measured on that spread
+   ([`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]);
+2. a component's share of the closure error is $e_i = w_i L_i \nu_i^2$: the closure's
+   error is second order in the index, and moves the mixture's covariance in proportion to
+   the component's leverage $L_i$ on it (its share of the second moments per unit weight:
+   a light component far out weighs on the variances);
+3. **merge** ([`casmom.mixture.merges`][casmom.mixture.merges]): neighbours whose Runnalls
+   cost per unit weight is below `merge_cost` merge, moment-preserving: the noise has made
+   them redundant (the mixture's Kullback-Leibler divergence from its merged self is at most
+   that cost times the weight merged, and the Fokker-Planck evolution never increases it);
+4. **split** ([`casmom.mixture.splits`][casmom.mixture.splits]): components with
+   $\nu > $ `threshold` whose own covariance holds at least `own_share` of the spread along
+   the split direction, largest $e_i$ first (at most a quarter of the budget per test), along
+   their most bent direction. Free room is used first; then the cheapest merges of the
+   other components (Runnalls cost below `room_cost`) pay for the most valuable splits,
+   while each pair of merges costs less error (the growth of $\sum e$ it causes) than the
+   split it makes room for gains ($e_i (1 - s^2)$): the budget is recycled from where the
+   noise has blurred the structure to where the flow bends it. At the initial time split
+   children are tested again, up to `passes`.
+
+Weights are constant between splits and merges: the component ODEs transport each
+Gaussian with its own closed dynamics and the weights are not re-fitted to the
+Fokker-Planck equation (the usual choice of DeMars 2013 and of Kulik & LeGrand 2024; an
+after-the-fact re-fit of the weights was measured not to help, issue 22). Splits and merges
+preserve the mixture's mean and covariance (and its tracked $\mathbb{E}[U]$,
+$\operatorname{Var} U$) exactly; for a linear SDE each component's moments are exact, so the
+mixture's are exact for any splits and merges.
 """
 
 from __future__ import annotations
@@ -30,23 +62,29 @@ import time as _time
 
 import numpy as np
 
+from ..checks import check_memory
 from ..closures.mixture import Mixture
 from ..moments.system import triu_indices
 from ..realizability import first_not_psd
 from ..solution import InvariantMoments, MixtureComponents, Run
 from ..solver import integrator
 from ..status import CovarianceNotPSDWarning, Status
-from .nonlinearity import EntropyProbe, FlowProbe, principal_directions
-from .splits import split_gaussian
+from .merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
+from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket, principal_directions
+from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov, total_mean_var
 
 __all__ = ["propagate_mixture"]
 
+#: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
+#: side keep per integrator: the memory check's per-component cost.
+_CVODES_VECTORS = 32
+
 
 def propagate_mixture(system, inputs, solver) -> Run:
     """The propagator of the mixture closure (`Closure.propagator == 'mixture'`): the
-    components of the initial state, tested and split between output times, merged where
-    they coincide (module docstring); called by [`casmom.propagate`][casmom.propagate.propagate].
+    components of the initial state, tested, split and merged at times the model sets
+    (module docstring); called by [`casmom.propagate`][casmom.propagate.propagate].
 
     Parameters
     ----------
@@ -62,9 +100,14 @@ def propagate_mixture(system, inputs, solver) -> Run:
     Returns
     -------
     Run
-        The mixture's moments and its `components`; a CVODES failure returns the moments up
-        to the last output time reached with `status='integrator_failed'` (the caller raises
-        or warns).
+        The mixture's moments and its `components`; a CVODES failure (of the components or
+        of the probes) returns the moments up to the last output time reached with
+        `status='integrator_failed'` (the caller raises or warns).
+
+    Raises
+    ------
+    MemoryBudgetError
+        Before any work, when the budget's components do not fit in memory.
     """
     opts = system.closure
     if not isinstance(opts, Mixture):
@@ -75,9 +118,26 @@ def propagate_mixture(system, inputs, solver) -> Run:
     sde.check_noise_cov(inputs.values, float(t[0]))
     init = inputs.mixture(sde)
     run = _Mixture(system, opts, solver, inputs.pvec, t)
-    run.start(init)
-    status, message = run.go()
+    run.check_budget(len(init.weights))
+    try:
+        run.start(init)
+        status, message = run.go()
+    except _ProbeFailed as exc:
+        status, message = Status.INTEGRATOR_FAILED, str(exc)
     return run.result(status, message, _time.perf_counter() - started)
+
+
+def _inverse_form(P: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """$u_k^\top P_k^+ u_k$ for stacks `P (k, n, n)`, `u (k, n)` (the pseudo-inverse on the range of P)."""
+    lam, U = np.linalg.eigh(P)
+    big = lam > lam.max(axis=1, keepdims=True) * 1e-12 + 1e-300
+    inv = np.where(big, 1.0 / np.where(big, lam, 1.0), 0.0)
+    c = np.einsum("kji,kj->ki", U, u)
+    return np.einsum("ki,ki->k", c * inv, c)
+
+
+class _ProbeFailed(RuntimeError):
+    """A CVODES failure inside the mixture's own probes (flow, noise), as a message."""
 
 
 class _Mixture:
@@ -86,24 +146,58 @@ class _Mixture:
     def __init__(self, system, opts: Mixture, solver, pvec, t):
         self.system, self.opts, self.solver, self.pvec, self.t = system, opts, solver, pvec, t
         self.n = system.n
+        self.cfg = opts.settings(self.n)
         self.base = self.n + self.n * (self.n + 1) // 2
         self.n_inv = len(system.invariant_names)
-        needs_flow = opts.test == "curvature" or opts.direction == "curvature"
-        self.flow = FlowProbe(system, solver) if needs_flow else None
+        self.testing = opts.test != "none"
+        cache = system.cache
+        linear = ("mixture_linear", solver.compiled)
+        self.linear = cache.integrator(linear, lambda: LinearProbe(system, solver.compiled)) if self.testing else None
+        self.flow = FlowProbe(system, solver) if self.testing else None
+        self.H = None  # the look-ahead of the last test
         self.entropy = EntropyProbe(system) if opts.test == "entropy" else None
-        self.weight: list[float] = []
-        self.born: list[float] = []
-        self.parent: list[int] = []
+        self._stack = system.cache.integrator(("mixture_stacked", solver), dict)
+        self.weight = np.zeros(0)
+        self.born = np.zeros(0)
+        self.parent = np.zeros(0, int)
         self.split_times: list[float] = []
+        self.merge_times: list[float] = []
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
         self.max_index = 0.0
+        self.tests = 0
+        self.merges = 0
+        self.now = float(t[0])
+        #: Called with the time reached after each output time is recorded (a progress bar's
+        #: update: `progress(t_reached)`); None: nothing is reported.
+        self.progress = None
 
-    # -- components ----------------------------------------------------------------
-    def _new(self, w, born, parent) -> int:
-        self.weight.append(float(w))
-        self.born.append(float(born))
-        self.parent.append(int(parent))
-        return len(self.weight) - 1
+    # -- the budget ------------------------------------------------------------------------
+    def check_budget(self, initial: int) -> None:
+        """Refuse, before any work, a budget whose components do not fit in memory: the
+        stacked state and CVODES' vectors, the probes' points and the recorded history of the
+        cap's components at every output time."""
+        N = max(self.cfg.max_components, initial)
+        size, nt, n = self.system.size, len(self.t), self.n
+        check_memory(
+            {
+                "CVODES state of the components": 8 * _CVODES_VECTORS * size * bucket(N),
+                "probes": 8 * _CVODES_VECTORS * (2 * n + 1) * n * bucket(N) if self.testing else 0,
+                "history at the output times": 8 * nt * N * (size + n + n * n),
+            },
+            None,
+            who=f"the Gaussian mixture of {N} components of {self.system.sde.name!r} over {nt} output times",
+            fix="pass a smaller Mixture(max_components=...) or fewer output times",
+        )
+
+    # -- components --------------------------------------------------------------------
+    def _new(self, w, born: float, parent) -> np.ndarray:
+        """Ids of new components of weights `w (k,)` born at `born` from `parent` (`(k,)` or a scalar)."""
+        w = np.atleast_1d(np.asarray(w, float))
+        first = self.weight.size
+        self.weight = np.concatenate([self.weight, w])
+        self.born = np.concatenate([self.born, np.full(w.size, float(born))])
+        self.parent = np.concatenate([self.parent, np.broadcast_to(np.asarray(parent, int), w.shape)])
+        return np.arange(first, first + w.size)
 
     def _initial_moments(self, means, covs) -> np.ndarray:
         k = means.shape[0]
@@ -118,195 +212,330 @@ class _Mixture:
                 f"the initial moments of {self.system.sde.name!r} are NaN or inf for the initial state: the model "
                 f"is singular at a component's mean or at its sigma points; start away from it"
             )
-        self.ids = np.array([self._new(w, t0, -1) for w in init.weights])
-        if self.opts.test != "none":
-            h = self._horizon(0, min(self.opts.check_every, len(self.t) - 1))
-            for _ in range(self.opts.initial_splits):
-                if not self._test_and_split(t0, h):
-                    break
+        self.ids = self._new(init.weights, t0, -1)
         self.history.append((self.ids.copy(), self.M.copy()))
+        self.step = self._test(t0, self.cfg.passes) if self.testing else float(self.t[-1] - t0)
 
-    # -- the loop --------------------------------------------------------------------
+    # -- the loop ------------------------------------------------------------------------
     def go(self):
-        t, k, nt = self.t, 0, len(self.t)
-        while k < nt - 1:
-            K = self._segment(k)
-            if k > 0 and self.opts.test != "none":
-                self._test_and_split(float(t[k]), self._horizon(k, K))
-            h = (t[k + K] - t[k]) / K
-            try:
-                X = self._integrate(float(t[k]), h, K)
-            except RuntimeError as exc:
-                last = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-                return Status.INTEGRATOR_FAILED, (
-                    f"CVODES failed between t = {t[k]:g} and t = {t[k + K]:g} propagating {len(self.ids)} mixture "
-                    f"components (last output time reached: t = {t[k]:g}); likely cause: a component's sigma "
-                    f"points reached a singularity of the model or its covariance lost definiteness (try a "
-                    f"smaller threshold or a larger max_components). CasADi said: {last}"
-                )
-            for j in range(K):
-                Mj = X[:, j].reshape(self.M.shape, order="F")
-                self.history.append((self.ids.copy(), Mj))
-            self.M = self.history[-1][1].copy()
-            if not np.all(np.isfinite(self.M)):
-                self.history.pop()
-                return Status.INTEGRATOR_FAILED, f"the component moments became non-finite before t = {t[k + K]:g}"
-            if self.opts.merge is not None:
-                self._merge(float(t[k + K]))
-            k += K
+        t = self.t
+        t_end = float(t[-1])
+        k = 1  # the next output time
+        while k < len(t):
+            t_test = min(self.now + self.step, t_end)
+            if t_end - t_test < 1e-9 * max(abs(t_end), self.step):
+                t_test = t_end
+            # to each output time before the next test, then to the test time
+            while k < len(t) and t[k] <= t_test * (1 + 1e-14) + 1e-300:
+                failed = self._advance(float(t[k]))
+                if failed:
+                    return Status.INTEGRATOR_FAILED, failed
+                self.history.append((self.ids.copy(), self.M.copy()))
+                if self.progress is not None:
+                    self.progress(float(t[k]))
+                k += 1
+            if self.now < t_test:
+                failed = self._advance(t_test)
+                if failed:
+                    return Status.INTEGRATOR_FAILED, failed
+            if k < len(t) and self.testing:
+                self.step = self._test(self.now)
         return Status.SUCCESS, ""
 
-    def _segment(self, k: int) -> int:
-        """Output intervals integrated in one call from `t[k]`: `check_every`, fewer at the
-        end of the grid or where the spacing is not uniform."""
-        t = self.t
-        K = min(self.opts.check_every, len(t) - 1 - k)
-        dt = np.diff(t[k : k + K + 1])
-        if K > 1 and np.ptp(dt) > 1e-9 * abs(dt).max():
-            K = 1
-        return K
-
-    def _horizon(self, k: int, K: int) -> float:
-        return float(self.opts.horizon) if self.opts.horizon is not None else float(self.t[k + K] - self.t[k])
-
-    def _integrate(self, t0: float, h: float, K: int) -> np.ndarray:
+    def _advance(self, t1: float) -> str | None:
+        """Integrate every component from `self.now` to `t1` in one CVODES call; a message on failure."""
+        t0 = self.now
         N = len(self.ids)
-        F = self._stacked(N, K)
-        out = F(x0=self.M.ravel(order="F"), p=np.concatenate([self.pvec, [t0, h]]))["xf"]
-        return np.asarray(out, float).reshape(-1, K)
+        K = bucket(N)
+        F = self._stacked(K)
+        try:
+            out = F(x0=_padded(self.M, K).ravel(order="F"), p=np.concatenate([self.pvec, [t0, t1 - t0]]))["xf"]
+        except RuntimeError as exc:
+            last = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+            return (
+                f"CVODES failed between t = {t0:g} and t = {t1:g} propagating {N} mixture components (last "
+                f"output time reached: t = {self.t[len(self.history) - 1]:g}); likely cause: a component's sigma "
+                f"points reached a singularity of the model or its covariance lost definiteness (try a larger "
+                f"Mixture(max_components=...)). CasADi said: {last}"
+            )
+        M = np.asarray(out, float).reshape(-1, K, order="F")[:, :N]
+        if not np.all(np.isfinite(M)):
+            return f"the component moments became non-finite between t = {t0:g} and t = {t1:g}"
+        self.M, self.now = M, t1
+        return None
 
-    def _stacked(self, N: int, K: int):
-        r"""CVODES over $\tau \in [0, K]$ ($t = t_0 + h\tau$) for `N` stacked components,
-        outputs at $\tau = 1, \dots, K$; cached in `system.cache` per `(N, K, solver)`."""
-        system = self.system
-        return system.cache.integrator(
-            ("mixture", N, K, self.solver),
-            lambda: integrator("mixture", system.rhs, self.solver, [float(j) for j in range(1, K + 1)], t0=0.0,
-                               scaled=True, columns=N, cache=system.cache.compiled),
-        )
+    def _stacked(self, K: int):
+        r"""CVODES over $\tau \in [0, 1]$ ($t = t_0 + h\tau$) for `K` stacked components, kept
+        per bucket of component counts."""
+        if K not in self._stack:
+            self._stack[K] = integrator("mixture", self.system.rhs, self.solver, [1.0], t0=0.0, scaled=True,
+                                        columns=K, cache=self.system.cache.compiled)
+        return self._stack[K]
 
-    # -- test and split --------------------------------------------------------------
-    def _measure(self, t0: float, horizon: float):
-        r"""Per active component: the nonlinearity index $\nu$ `(N,)` and split direction `(N, n)`."""
-        mean, cov, _ = self.system.unpack(self.M)
-        S = nu_dir = None
-        if self.flow is not None:
-            nu_dir, S = self.flow.curvature(mean, cov, t0, horizon, self.pvec)
-        if self.opts.test == "entropy":
-            nu = self.entropy.index(t0, self.M, self.pvec, horizon)
+    # -- the probes ----------------------------------------------------------------------
+    def _probe(self, what: str, fn, *args):
+        try:
+            return fn(*args)
+        except RuntimeError as exc:
+            last = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+            raise _ProbeFailed(
+                f"CVODES failed in the mixture's {what} probe at t = {self.now:g} ({len(self.ids)} components; "
+                f"last output time reached: t = {self.t[len(self.history) - 1]:g}); likely cause: the noise-free "
+                f"flow of a component's points leaves the model's domain within the look-ahead. CasADi said: {last}"
+            ) from None
+
+    def _horizon(self, t0: float, mean, cov, w):
+        r"""The look-ahead $H = \beta / \rho$, the interval to the next test and $A$, $D$ at the
+        means.
+
+        $\rho = \max_i \rho_i$ over the components' local rates $\rho_i$, taken at the points
+        of the spread they will have over the look-ahead, $P + W(H)$ ($H$ of the
+        previous test; at the first, the fixed point $H = \beta/\rho(P + W(H))$ by damped
+        steps from $\beta/\rho(P)$: a spread the noise will make wide sees the faster rates out
+        there). The interval is $\min(H / m,\ c / \bar r)$, $\bar r = \sum_i w_i r_i$ with the
+        components' own rates $r_i = \|P_i^{-1/2} \dot P_i P_i^{-1/2}\|_2$ (linearized:
+        $\dot P = AP + PA^\top + D$): a component that the noise grows fast relative to its size
+        is tested again soon. The rest of the grid when nothing moves at all."""
+        cfg = self.cfg
+        rest = max(float(self.t[-1]) - t0, 1e-12)
+        wn = w / w.sum()
+        A, D = self.linear.at(t0, mean, self.pvec)
+
+        def rate(H):
+            P = cov if H is None else cov + self.linear.noise(A, D, H)
+            rho, _, _ = self.linear.linearize(t0, mean, P, self.pvec)
+            if not np.all(np.isfinite(rho)):
+                raise _ProbeFailed(f"the drift's Jacobian is not finite at a component's points at t = {t0:g}")
+            r = float(rho.max())
+            return cfg.lookahead / r if r > 0 else rest
+
+        if self.H is None:
+            H = rate(None)
+            for _ in range(6):
+                H_new = np.sqrt(H * rate(H))
+                done = abs(H_new - H) <= 0.05 * H
+                H = H_new
+                if done:
+                    break
         else:
-            nu = nu_dir.max(axis=1)
-        if S is None:
-            S = principal_directions(cov)
-        pick = np.argmax(nu_dir, axis=1) if self.opts.direction == "curvature" else np.zeros(len(nu), int)
-        return nu, S[np.arange(len(nu)), :, pick]
+            H = rate(self.H)
+        self.H = H
+        Pdot = A @ cov + cov @ np.swapaxes(A, 1, 2) + D
+        lam, U = np.linalg.eigh(cov)
+        big = lam > lam.max(axis=1, keepdims=True) * 1e-12 + 1e-300
+        root = np.where(big, 1.0 / np.sqrt(np.where(big, lam, 1.0)), 0.0)
+        Ph = (U * root[:, None, :]) @ np.swapaxes(U, 1, 2)  # P^(-1/2) on P's range
+        r = np.abs(np.linalg.eigvalsh(Ph @ Pdot @ Ph)).max(axis=1)
+        own = float(wn @ r) if np.all(np.isfinite(r)) else 0.0
+        step = H / cfg.tests_per_lookahead
+        if own > 0:
+            step = min(step, cfg.growth / own)
+        return H, step, A, D
 
-    def _test_and_split(self, t0: float, horizon: float) -> bool:
-        """Split the components whose index exceeds the threshold, worst first, within the cap;
-        True if any was split."""
-        room = self.opts.max_components - len(self.ids)
-        pieces = self.opts.split
-        if room < pieces - 1:
-            return False
-        nu, dirs = self._measure(t0, horizon)
+    def _measure(self, t0: float, H: float, mean, cov, A=None, D=None):
+        r"""For Gaussians `mean (k, n)`, `cov (k, n, n)`: the index $\nu$ `(k,)` on the spread
+        each will have over the look-ahead ($P + W(H)$), the split direction `(k, n)` scaled to
+        each own covariance ($v^\top P^{-1} v = 1$), and the share of the tested spread along it
+        that the own covariance holds (a split removes nothing of the noise to come),
+        $u^\top (P + W)^{-1} u \,/\, u^\top P^{-1} u$ `(k,)`; one flow call."""
+        if len(mean) == 0:
+            return np.zeros(0), np.zeros((0, self.n)), np.zeros(0)
+        if A is None:
+            A, D = self.linear.at(t0, mean, self.pvec)
+        W = self.linear.noise(A, D, H)
+        S = principal_directions(cov + W)
+        if self.opts.test == "entropy":
+            nu = self.entropy.index(t0, self._initial_moments(mean, cov), self.pvec, H)
+            pick = np.zeros(len(nu), int)
+        else:
+            nu_k = self._probe("flow", self.flow.curvature, mean, S, t0, H, self.pvec)
+            pick = np.argmax(nu_k, axis=1)
+            nu = nu_k[np.arange(len(nu_k)), pick]
+        u = S[np.arange(len(nu)), :, pick]  # (k, n), scaled to P + W(H)
+        q_own = _inverse_form(cov, u)  # u^T P^+ u
+        q_next = _inverse_form(cov + W, u)
+        share = np.where(q_own > 0, q_next / np.where(q_own > 0, q_own, 1.0), 0.0)
+        v = u / np.sqrt(np.where(q_own > 0, q_own, 1.0))[:, None]
+        return nu, v, share
+
+    # -- test, merge, split ----------------------------------------------------------------
+    def _test(self, t0: float, passes: int = 1) -> float:
+        r"""Merge and split at `t0` (steps 1-4 of the module docstring), `passes` split
+        passes; the time to the next test."""
+        cfg = self.cfg
+        self.tests += 1
+        mean, cov, _ = self.system.unpack(self.M)
+        N = len(self.ids)
+        w = self.weight[self.ids]
+        H, step, A, D = self._horizon(t0, mean, cov, w)
+        i, j, b = self._pairs(mean, cov)
+        full = N + cfg.pieces - 1 > cfg.max_components
+        cand = disjoint_cheapest(i, j, np.where(b < (cfg.room_cost if full else cfg.merge_cost), b, np.inf), N)
+        a, c = i[cand], j[cand]
+        wm, mm, Pm = merged(w[a], mean[a], cov[a], w[c], mean[c], cov[c])
+        Am, Dm = self.linear.at(t0, mm, self.pvec)
+        both = self._measure(t0, H, np.concatenate([mean, mm]), np.concatenate([cov, Pm]),
+                             np.concatenate([A, Am]), np.concatenate([D, Dm]))
+        m, m_new = tuple(x[:N] for x in both), tuple(x[N:] for x in both)
+        nu = m[0]
         if nu.size:
             self.max_index = max(self.max_index, float(np.max(nu)))
-        # worst first by weight x index: a component's share of the mixture's error
-        w = np.asarray(self.weight)[self.ids]
-        order = [int(i) for i in np.argsort(-(w * nu)) if nu[i] > self.opts.threshold]
-        chosen = order[: room // (pieces - 1)]
-        if not chosen:
-            return False
-        keep = np.setdiff1d(np.arange(len(self.ids)), chosen)
-        new_ids, new_cols = [self.ids[keep]], [self.M[:, keep]]
-        mean, cov, _ = self.system.unpack(self.M)
-        for i in chosen:
-            a, means, covs = split_gaussian(mean[i], cov[i], dirs[i], pieces)
-            cols = self._children(self.M[:, i], a, means, covs)
-            w = self.weight[self.ids[i]]
-            new_ids.append(np.array([self._new(w * aj, t0, self.ids[i]) for aj in a]))
-            new_cols.append(cols)
-        self.ids = np.concatenate(new_ids)
-        self.M = np.hstack(new_cols)
-        self.split_times.append(t0)
-        return True
+        lev = self._leverage(mean, cov, w, np.concatenate([mean, mm]), np.concatenate([cov, Pm]))
+        err = w * lev[:N] * nu**2  # each component's share of the closure error
+        want = np.flatnonzero((nu > cfg.threshold) & (m[2] >= cfg.own_share))
+        want = want[np.argsort(-err[want], kind="stable")]
+        # the components this test may split (a quarter of the budget at most) are not merged
+        waiting = np.zeros(N, bool)
+        waiting[want[: max(cfg.max_components // 4, 1)]] = True
+        want = want[waiting[want]]
+        ok = ~waiting[a] & ~waiting[c] & np.isfinite(m_new[0])
+        free = ok & (b[cand] < cfg.merge_cost)
+        slots = cfg.pieces - 1
+        room = cfg.max_components - N + int(free.sum())
+        # the merges that pay for splits: each merge's loss (the growth of the error share it
+        # causes) against the gain of the split it makes room for, cheapest merges for the most
+        # valuable splits, while the loss is the smaller
+        loss = np.maximum(wm * lev[N:] * m_new[0] ** 2 - err[a] - err[c], 0.0)
+        paying = np.flatnonzero(ok & ~free)
+        paying = paying[np.argsort(loss[paying], kind="stable")]
+        gain = err[want] * (1.0 - SPLITS[cfg.pieces].spread ** 2)
+        cost = np.concatenate([np.zeros(max(room, 0)), loss[paying]])
+        k = min(want.size, cost.size // slots)
+        worth = cost[: k * slots].reshape(k, slots).sum(axis=1) < gain[:k]
+        k = k if worth.all() else int(np.argmin(worth))
+        extra = max(k * slots - max(room, 0), 0)
+        used = np.concatenate([np.flatnonzero(free), paying[:extra]])
+        m = self._merge(t0, a[used], c[used], tuple(x[used] for x in m_new), m)
+        gone = np.zeros(N, bool)
+        gone[a[used]] = gone[c[used]] = True
+        position = np.cumsum(~gone) - 1  # positions after the merges (merged ones at the end)
+        chosen = position[want[:k]]
+        for p in range(passes):
+            born = self._split(t0, chosen, m[1])
+            if born is None or p == passes - 1:
+                break
+            keep, children = born
+            mean, cov, _ = self.system.unpack(self.M[:, -children:])
+            mc = self._measure(t0, H, mean, cov)
+            m = tuple(np.concatenate([x[keep], y]) for x, y in zip(m, mc, strict=True))
+            nu = m[0]
+            w = self.weight[self.ids]
+            mean, cov, _ = self.system.unpack(self.M)
+            lev = self._leverage(mean, cov, w, mean, cov)
+            want = np.flatnonzero((nu > cfg.threshold) & (m[2] >= cfg.own_share))
+            room = cfg.max_components - len(self.ids)
+            chosen = want[np.argsort(-(w * lev * nu**2)[want], kind="stable")][: room // slots]
+        return step
 
-    def _children(self, parent: np.ndarray, a, means, covs) -> np.ndarray:
-        r"""Packed moments of the pieces of a split: the Gaussian initial maps at the pieces'
-        means and covariances, then each invariant's $\mathbb{E}[U]$ shifted and
-        $\operatorname{Var} U$ offset by the parent's departure from those Gaussian values, so
-        that the pieces' mixture keeps the parent's tracked $\mathbb{E}[U]$ and
+    @staticmethod
+    def _leverage(mean, cov, w, means, covs):
+        r"""$L_k = \frac1n\big(\operatorname{tr}(\Sigma^{-1} P_k) + d_k^\top \Sigma^{-1} d_k\big)$,
+        $d_k = \mu_k - \mathbb{E}X$, of Gaussians `means`, `covs` in the mixture `(w, mean,
+        cov)` of covariance $\Sigma$: a component's share of the mixture's second moments per
+        unit weight ($\sum_i w_i L_i = 1$ over the mixture's own components)."""
+        n = mean.shape[1]
+        m, S = total_mean_cov(w, mean[None], cov[None])
+        lam, U = np.linalg.eigh(S[0])
+        lam = np.maximum(lam, lam.max() * 1e-12 + 1e-300)
+        Si = (U / lam) @ U.T
+        def lev(mu, P):
+            d = mu - m[0]
+            return (np.einsum("ij,kji->k", Si, P) + np.einsum("ki,ij,kj->k", d, Si, d)) / n
+        return lev(means, covs)
+
+    def _pairs(self, mean, cov):
+        """Candidate merge pairs `(i, j)` (neighbours) and their Runnalls costs per unit weight."""
+        i, j = candidate_pairs(mean, cov, self.cfg.neighbours)
+        if i.size == 0:
+            return i, j, np.zeros(0)
+        w = self.weight[self.ids]
+        logdet = np.linalg.slogdet(cov)[1]
+        return i, j, runnalls_cost(w[i], mean[i], cov[i], w[j], mean[j], cov[j], logdet[i], logdet[j])
+
+    def _merge(self, t0, a, c, m_new, m):
+        r"""Merge the pairs `(a, c)` (positions; `m_new` the merged Gaussians' measurement),
+        moment-preserving. Returns the measurement `m` of the components after the merges
+        (the kept ones in order, then the merged ones)."""
+        if a.size == 0:
+            return m
+        w = self.weight[self.ids]
+        wa, wc = w[a], w[c]
+        cols = self._combine(wa / (wa + wc), wc / (wa + wc), self.M[:, a], self.M[:, c])
+        used = np.zeros(len(self.ids), bool)
+        used[a] = used[c] = True
+        keep = np.flatnonzero(~used)
+        self.ids = np.concatenate([self.ids[keep], self._new(wa + wc, t0, -2)])
+        self.M = np.hstack([self.M[:, keep], cols])
+        self.merges += a.size
+        self.merge_times.append(t0)
+        return tuple(np.concatenate([x[keep], y]) for x, y in zip(m, m_new, strict=True))
+
+    def _split(self, t0, chosen, v):
+        """Split the components at positions `chosen` along their directions `v (N, n)`: the
+        positions of the components kept and the number of children (appended), or None."""
+        if chosen.size == 0:
+            return None
+        pieces = self.cfg.pieces
+        keep = np.setdiff1d(np.arange(len(self.ids)), chosen)
+        mean, cov, _ = self.system.unpack(self.M[:, chosen])
+        a, means, covs = split_gaussian(mean, cov, v[chosen], pieces)
+        cols = self._children(self.M[:, chosen], a, means, covs)
+        ids = self.ids[chosen]
+        new = self._new((self.weight[ids][:, None] * a).ravel(), t0, np.repeat(ids, pieces))
+        self.ids = np.concatenate([self.ids[keep], new])
+        self.M = np.hstack([self.M[:, keep], cols])
+        self.split_times.append(t0)
+        return keep, chosen.size * pieces
+
+    def _children(self, parents: np.ndarray, a, means, covs) -> np.ndarray:
+        r"""Packed moments of the pieces of splits, `(size, k * pieces)`: the Gaussian initial
+        maps at the pieces' means and covariances, then each invariant's $\mathbb{E}[U]$ shifted
+        and $\operatorname{Var} U$ offset by the parent's departure from those Gaussian values,
+        so that the pieces' mixture keeps the parent's tracked $\mathbb{E}[U]$ and
         $\operatorname{Var} U$ exactly; integrals (quadratures) are inherited."""
-        C = self._initial_moments(means, covs)
+        k, pieces, n = means.shape
+        C = self._initial_moments(means.reshape(-1, n), covs.reshape(-1, n, n)).reshape(-1, k, pieces)
         for u in range(self.n_inv):
             ie, iv = self.base + 2 * u, self.base + 2 * u + 1
-            e_p, v_p = parent[ie], parent[iv]
-            e = C[ie] + (e_p - a @ C[ie])
-            dv = v_p - a @ (C[iv] + (e - e_p) ** 2)
+            e_p, v_p = parents[ie][:, None], parents[iv][:, None]
+            e = C[ie] + (e_p - C[ie] @ a[:, None])
+            dv = v_p - (C[iv] + (e - e_p) ** 2) @ a[:, None]
             C[ie], C[iv] = e, np.maximum(C[iv] + dv, 0.0)
         q = self.base + 2 * self.n_inv
-        C[q:] = parent[q:, None]
-        return C
+        C[q:] = parents[q:, :, None]
+        return C.reshape(C.shape[0], k * pieces)
 
-    def _merge(self, t0: float) -> None:
-        r"""Merge near-duplicate pairs, moment-preserving: components $i, j$ whose means are
-        closer than `merge` in the metric $(P_i + P_j)^{-1}$ and whose covariances differ by
-        less than `merge` relative to $\|P_i + P_j\|_F$, closest pairs first, each
-        component in at most one merge per test time."""
-        tol = float(self.opts.merge)
-        N = len(self.ids)
-        if N < 2:
-            return
-        mean, cov, _ = self.system.unpack(self.M)
-        iu, ju = np.triu_indices(N, 1)
-        S = cov[iu] + cov[ju]
-        d = mean[iu] - mean[ju]
-        scale = np.einsum("kii->k", S)[:, None, None]
-        Sn = S / scale + 1e-12 * np.eye(self.n)
-        quad = np.einsum("ki,ki->k", d, np.linalg.solve(Sn, d[..., None])[..., 0]) / scale[:, 0, 0]
-        dist = np.sqrt(np.maximum(quad, 0.0))
-        diff = np.linalg.norm((cov[iu] - cov[ju]).reshape(len(iu), -1), axis=1)
-        rel = diff / np.linalg.norm(S.reshape(len(iu), -1), axis=1)
-        close = np.flatnonzero((dist < tol) & (rel < tol))
-        if close.size == 0:
-            return
-        used = np.zeros(N, bool)
-        new_ids, cols = [], []
-        for c in close[np.argsort(dist[close])]:
-            i, j = iu[c], ju[c]
-            if used[i] or used[j]:
-                continue
-            used[i] = used[j] = True
-            wi, wj = self.weight[self.ids[i]], self.weight[self.ids[j]]
-            cols.append(self._combine(np.array([wi, wj]) / (wi + wj), self.M[:, [i, j]]))
-            new_ids.append(self._new(wi + wj, t0, -2))
-        keep = np.flatnonzero(~used)
-        self.ids = np.concatenate([self.ids[keep], np.array(new_ids)])
-        self.M = np.hstack([self.M[:, keep], np.column_stack(cols)])
-
-    def _combine(self, a: np.ndarray, M: np.ndarray) -> np.ndarray:
-        r"""Packed moments of one Gaussian with the mean, covariance, $\mathbb{E}[U]$,
-        $\operatorname{Var} U$ and integrals of the mixture with weights $a_j$ of the columns of `M`."""
-        mean, cov, inv = self.system.unpack(M)
-        m, P = total_mean_cov(a, mean[None], cov[None])
-        out = (M @ a).copy()
-        out[: self.n] = m[0]
+    def _combine(self, a, c, Ma, Mc) -> np.ndarray:
+        r"""Packed moments of the Gaussians with the mean, covariance, $\mathbb{E}[U]$,
+        $\operatorname{Var} U$ and integrals of the pairs of columns `Ma`, `Mc` with relative
+        weights `a`, `c` (`(k,)` each)."""
+        ma, Pa, inv_a = self.system.unpack(Ma)
+        mc, Pc, inv_c = self.system.unpack(Mc)
+        _, m, P = merged(a, ma, Pa, c, mc, Pc)
+        out = Ma * a + Mc * c
+        out[: self.n] = m.T
         for k, (i, j) in enumerate(triu_indices(self.n)):
-            out[self.n + k] = P[0, i, j]
-        for u, (e, v) in enumerate(inv.values()):
-            em, vm = total_mean_var(a, e[None], v[None])
-            out[self.base + 2 * u], out[self.base + 2 * u + 1] = em[0], vm[0]
+            out[self.n + k] = P[:, i, j]
+        for u, name in enumerate(self.system.invariant_names):
+            (ea, va), (ec, vc) = inv_a[name], inv_c[name]
+            e = a * ea + c * ec
+            out[self.base + 2 * u] = e
+            out[self.base + 2 * u + 1] = a * (va + (ea - e) ** 2) + c * (vc + (ec - e) ** 2)
         return out
 
-    # -- the result --------------------------------------------------------------------
+    # -- the result ----------------------------------------------------------------------
     def result(self, status, message, seconds) -> Run:
         """The mixture's moments at the output times reached (laws of total expectation and
-        covariance over the live components), its components and its metadata."""
+        covariance over the live components), its components (those alive at an output time)
+        and its metadata."""
         system, n = self.system, self.n
         nt = len(self.history)
         t = self.t[:nt]
-        K = len(self.weight)
-        w_all = np.asarray(self.weight)
+        seen = np.unique(np.concatenate([ids for ids, _ in self.history]))
+        slot = np.full(len(self.weight), -1)
+        slot[seen] = np.arange(seen.size)
+        w_all = self.weight
+        K = seen.size
         cmean = np.full((K, nt, n), np.nan)
         ccov = np.full((K, nt, n, n), np.nan)
         mean = np.empty((nt, n))
@@ -317,8 +546,8 @@ class _Mixture:
         counts = np.empty(nt, int)
         for k, (ids, M) in enumerate(self.history):
             mu, P, inv = system.unpack(M)
-            cmean[ids, k] = mu
-            ccov[ids, k] = P
+            cmean[slot[ids], k] = mu
+            ccov[slot[ids], k] = P
             w = w_all[ids]
             m1, P1 = total_mean_cov(w, mu[None], P[None])
             mean[k], cov[k] = m1[0], P1[0]
@@ -327,17 +556,30 @@ class _Mixture:
                 e_inv[u][k], v_inv[u][k] = e[0], v[0]
             counts[k] = len(ids)
         invariants = {u: InvariantMoments(e_inv[u], v_inv[u], v_inv[u] + e_inv[u] ** 2) for u in names}
+        # a parent that lived only between two output times is not in the result: its
+        # nearest ancestor that is stands in (or its origin, -1 initial / -2 a merge)
+        parent = self.parent.copy()
+        while True:
+            hidden = (parent >= 0) & (slot[np.maximum(parent, 0)] < 0)
+            if not hidden.any():
+                break
+            parent[hidden] = self.parent[parent[hidden]]
+        parent = np.where(parent >= 0, slot[np.maximum(parent, 0)], parent)[seen]
         comps = MixtureComponents(
-            weight=w_all, mean=cmean, cov=ccov, born=np.asarray(self.born), parent=np.asarray(self.parent, int),
+            weight=w_all[seen], mean=cmean, cov=ccov, born=self.born[seen], parent=parent,
             split_times=np.asarray(sorted(set(self.split_times)), float),
         )
+        cfg = self.cfg
         meta = {
             "mixture": {
                 "components": int(counts[-1]),
                 "max_components_reached": int(counts.max()),
                 "splits": len(self.split_times),
+                "merges": self.merges,
+                "tests": self.tests,
                 "largest_index": self.max_index,
                 "weights_constant": True,
+                "settings": {f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
                 "derived_outputs": "not computed for a mixture" if system.sde.derived else "none",
                 "seconds": seconds,
             },
@@ -349,6 +591,6 @@ class _Mixture:
                 run.status, run.warning = Status.COVARIANCE_NOT_PSD, CovarianceNotPSDWarning
                 run.message = (
                     f"the mixture covariance lost positive semi-definiteness at t = {t[bad[0]]:g} (smallest "
-                    f"eigenvalue {bad[1]:.3g}): a component's closure failed; try a smaller threshold"
+                    f"eigenvalue {bad[1]:.3g}): a component's closure failed; try a larger Mixture(max_components=...)"
                 )
         return run

@@ -98,17 +98,18 @@ SPLITS: dict[int, UnivariateSplit] = {
 
 
 def split_gaussian(mean: np.ndarray, cov: np.ndarray, v: np.ndarray, pieces: int = 3):
-    r"""Split $N(\mu, P)$ along $v$ into `pieces` Gaussians (module docstring).
+    r"""Split $N(\mu, P)$ along $v$ into `pieces` Gaussians (module docstring); vectorised over
+    leading dimensions (many components at once).
 
     Parameters
     ----------
     mean : numpy.ndarray
-        The component's mean $\mu$, shape `(n,)`.
+        The component's mean $\mu$, shape `(..., n)`.
     cov : numpy.ndarray
-        Its covariance $P$, shape `(n, n)`.
+        Its covariance $P$, shape `(..., n, n)`.
     v : numpy.ndarray
-        The split direction, scaled so that $v^\top P^{-1} v = 1$: the caller passes
-        $\sqrt{\lambda}\,u$ for an eigenpair of $P$ or $L a$ for a factor $P = L L^\top$.
+        The split direction, shape `(..., n)`, scaled so that $v^\top P^{-1} v = 1$: the caller
+        passes $\sqrt{\lambda}\,u$ for an eigenpair of $P$ or $L a$ for a factor $P = L L^\top$.
     pieces : int
         3 or 5 (a key of `SPLITS`).
 
@@ -117,10 +118,10 @@ def split_gaussian(mean: np.ndarray, cov: np.ndarray, v: np.ndarray, pieces: int
     a : numpy.ndarray
         The relative weights $a_j$, shape `(k,)`, $\sum_j a_j = 1$.
     means : numpy.ndarray
-        $\mu_j = \mu + m_j v$, shape `(k, n)`.
+        $\mu_j = \mu + m_j v$, shape `(..., k, n)`.
     covs : numpy.ndarray
-        $P_j = P - (1 - s^2)\,v v^\top$, shape `(k, n, n)`: the mixture's mean and covariance
-        are `mean` and `cov`.
+        $P_j = P - (1 - s^2)\,v v^\top$, shape `(..., k, n, n)`: the mixture's mean and
+        covariance are `mean` and `cov`.
 
     Raises
     ------
@@ -140,8 +141,8 @@ def split_gaussian(mean: np.ndarray, cov: np.ndarray, v: np.ndarray, pieces: int
     mean = np.asarray(mean, float)
     cov = np.asarray(cov, float)
     v = np.asarray(v, float)
-    means = mean[None, :] + s.means[:, None] * v[None, :]
-    child = cov - (1.0 - s.spread**2) * np.outer(v, v)
-    child = 0.5 * (child + child.T)
-    covs = np.repeat(child[None], pieces, axis=0)
+    means = mean[..., None, :] + s.means[:, None] * v[..., None, :]
+    child = cov - (1.0 - s.spread**2) * v[..., :, None] * v[..., None, :]
+    child = 0.5 * (child + np.swapaxes(child, -1, -2))
+    covs = np.repeat(child[..., None, :, :], pieces, axis=-3)
     return s.weights.copy(), means, covs
