@@ -1,6 +1,8 @@
-"""Gaussian mixture (closure='mixture') against the Gaussian closure and a Monte Carlo reference.
+"""The Gaussian mixture with its default options against the Gaussian closure and a Monte Carlo.
 
-Cases (parameters below, so each can be rerun):
+Every case runs ``closure=casmom.Mixture()`` -- no per-case options (``--max-components N``
+runs the one knob at another value for a convergence study). Cases (parameters below, so
+each can be rerun):
 
 * ``duffing``   dx1 = x2, dx2 = -x1 - eps x1^3 - c x2 + dB,  eps = 1, c = 0.1, Q = 0.05,
                 X0 ~ N((2, 0), 0.1 I), t = 0..20
@@ -10,24 +12,20 @@ Cases (parameters below, so each can be rerun):
 * ``vanderpol-lownoise`` Van der Pol with mu = 0.5, Q = 0.002, X0 ~ N((1, 0), 0.02 I), t = 0..20
 * ``duffing-softening``  the Duffing form with eps = -0.1 (softening; barrier at |x1| = sqrt(10)),
                 c = 0.1, Q = 0.002, X0 ~ N((2, 0), 0.02 I), t = 0..20
-
-  The three low-noise cases share ``Mixture(max_components=300, threshold=0.02, horizon=2)``:
-  there the dynamics (amplitude-dependent frequency, the limit cycle), not the noise, make the
-  distribution non-Gaussian, and components stay small once split.
 * ``doublewell`` dx1 = x2, dx2 = x1 - x1^3 - c x2 + dB,  c = 0.1, Q = 0.005, X0 ~ N((1.5, 0), 0.02 I),
-                t = 0..20, ``Mixture(max_components=1000, threshold=0.01, horizon=2)``: a miss
-                (energy above the barrier: paths cross the separatrix and settle in either well)
+                t = 0..20 (energy above the barrier: paths cross the separatrix, settle in either well)
 * ``rigid-body-q10``  casmom.models.rigid_body with Q = 10x the paper's, the paper's X0, t = 0..100
 * ``two-body``  casmom.models.two_body defaults, the default case, t = 0..10
 
-For each: the Gaussian closure, the mixture (options in CASES), and a Monte Carlo of
-``--samples`` paths (default 10^5) at the step ``dt`` and at ``dt/2`` (the step-halving
-check: the change between the two is printed in Monte Carlo standard errors).  Reported at
-the listed output times: the largest relative error of a state variance and of an
-invariant variance, the largest mean error in standard deviations, the number of
-components, and solve times (mixture, Monte Carlo in the same run).
+For each: the Gaussian closure, the mixture, and a Monte Carlo of ``--samples`` paths
+(default 10^5) at the step ``dt`` and at ``dt/2`` (the step-halving check: the change between
+the two in Monte Carlo standard errors). Reported at the listed times: the largest relative
+error of a state variance and of an invariant variance, the largest mean error in standard
+deviations, the number of components, and the solve times of the mixture and of the
+``dt`` Monte Carlo in the same run (the mixture's one-off compilation is a warm-up, not
+timed). Machine load (1-minute average) is recorded before and after each case.
 
-    python benchmarks/mixture_accuracy.py duffing pendulum vanderpol [--samples 100000]
+    python benchmarks/mixture_accuracy.py duffing pendulum vanderpol
     python benchmarks/mixture_accuracy.py pendulum-lownoise vanderpol-lownoise duffing-softening
     python benchmarks/mixture_accuracy.py rigid-body-q10 two-body
 """
@@ -35,6 +33,7 @@ components, and solve times (mixture, Monte Carlo in the same run).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -85,65 +84,32 @@ def oscillator(kind: str, q0: float = 0.05, c0: float = 0.1, eps0: float = 1.0, 
 
 
 def cases():
-    osc = dict(
-        t=np.linspace(0, 20, 201),
-        report=[5, 10, 15, 20],
-        dt=0.01,
-        mixture=casmom.Mixture(max_components=64, threshold=0.05, horizon=2.0),
-    )
-    # diffusion-dominated: a large budget, recycled by merging near-duplicates
-    wide = dict(osc, mixture=casmom.Mixture(max_components=1000, threshold=0.01, split=5, merge=0.3))
-    out = {"duffing": dict(sde=lambda: oscillator("duffing"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc)}
-    out["pendulum"] = dict(
-        sde=lambda: oscillator("pendulum"),
-        mean0=np.array([2.0, 0.0]),
-        cov0=0.1 * np.eye(2),
-        **dict(wide, mixture=casmom.Mixture(max_components=1000, threshold=0.005, split=5, merge=0.3)),
-    )
-    out["vanderpol"] = dict(
-        sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2), **wide
-    )
-    # the dynamics, not the noise, bend the distribution: Q = 0.002, a narrower X0
-    low = dict(osc, mixture=casmom.Mixture(max_components=300, threshold=0.02, horizon=2.0))
-    out["pendulum-lownoise"] = dict(
-        sde=lambda: oscillator("pendulum", q0=0.002), mean0=np.array([1.5, 0.0]), cov0=0.02 * np.eye(2), **low
-    )
-    out["vanderpol-lownoise"] = dict(
-        sde=lambda: oscillator("vanderpol", q0=0.002), mean0=np.array([1.0, 0.0]), cov0=0.02 * np.eye(2), **low
-    )
-    out["duffing-softening"] = dict(
-        sde=lambda: oscillator("duffing", q0=0.002, eps0=-0.1),
-        mean0=np.array([2.0, 0.0]),
-        cov0=0.02 * np.eye(2),
-        **low,
-    )
-    # a miss, kept to rerun: the initial energy is just above the barrier, paths cross the
-    # separatrix and damping traps them in either well (a bimodal, x1-symmetric-ish state)
-    out["doublewell"] = dict(
-        sde=lambda: oscillator("doublewell", q0=0.005),
-        mean0=np.array([1.5, 0.0]),
-        cov0=0.02 * np.eye(2),
-        **dict(osc, mixture=casmom.Mixture(max_components=1000, threshold=0.01, horizon=2.0)),
-    )
-    out["rigid-body-q10"] = dict(
-        sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]),
-        mean0=PAPER_CASE["mean0"],
-        cov0=PAPER_CASE["cov0"],
-        t=np.linspace(0, 100, 1001),
-        report=[25, 50, 100],
-        dt=0.05,
-        mixture=casmom.Mixture(max_components=100, threshold=0.01, check_every=10),
-    )
+    """The cases by name: SDE factory, initial state, grid, reported times and Monte Carlo step.
+    No mixture options: every case runs ``casmom.Mixture()`` (or ``--max-components``)."""
+    osc = dict(t=np.linspace(0, 20, 201), report=[5, 10, 15, 20], dt=0.01)
+    out = {
+        "duffing": dict(sde=lambda: oscillator("duffing"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc),
+        "pendulum": dict(sde=lambda: oscillator("pendulum"), mean0=np.array([2.0, 0.0]), cov0=0.1 * np.eye(2), **osc),
+        "vanderpol": dict(sde=lambda: oscillator("vanderpol"), mean0=np.array([1.0, 0.0]), cov0=0.1 * np.eye(2),
+                          **osc),
+        # the dynamics, not the noise, bend the distribution: Q = 0.002, a narrower X0
+        "pendulum-lownoise": dict(sde=lambda: oscillator("pendulum", q0=0.002), mean0=np.array([1.5, 0.0]),
+                                  cov0=0.02 * np.eye(2), **osc),
+        "vanderpol-lownoise": dict(sde=lambda: oscillator("vanderpol", q0=0.002), mean0=np.array([1.0, 0.0]),
+                                   cov0=0.02 * np.eye(2), **osc),
+        "duffing-softening": dict(sde=lambda: oscillator("duffing", q0=0.002, eps0=-0.1), mean0=np.array([2.0, 0.0]),
+                                  cov0=0.02 * np.eye(2), **osc),
+        # a miss, kept to rerun: the initial energy is just above the barrier, paths cross the
+        # separatrix and damping traps them in either well (a bimodal, x1-symmetric-ish state)
+        "doublewell": dict(sde=lambda: oscillator("doublewell", q0=0.005), mean0=np.array([1.5, 0.0]),
+                           cov0=0.02 * np.eye(2), **osc),
+        "rigid-body-q10": dict(sde=lambda: rigid_body(Q=10 * PAPER_CASE["Q"]), mean0=PAPER_CASE["mean0"],
+                               cov0=PAPER_CASE["cov0"], t=np.linspace(0, 100, 1001), report=[25, 50, 75, 100],
+                               dt=0.05),
+    }
     tb = get_case("two-body")
-    out["two-body"] = dict(
-        sde=two_body,
-        mean0=tb.mean0,
-        cov0=tb.cov0,
-        t=np.arange(0, 201) * 0.05,
-        report=[5, 10],
-        dt=tb.mc_dt,
-        mixture=casmom.Mixture(max_components=1000, threshold=0.01, split=5, check_every=4, rule="sr3"),
-    )
+    out["two-body"] = dict(sde=two_body, mean0=tb.mean0, cov0=tb.cov0, t=np.arange(0, 201) * 0.05, report=[5, 10],
+                           dt=tb.mc_dt)
     return out
 
 
@@ -154,28 +120,27 @@ def errors(sol, mc, k):
     return float(var_err), float(mean_sd), inv
 
 
-def run_case(name, spec, samples, seed):
+def load() -> float:
+    """The 1-minute load average (the machine is shared: timings are read with it)."""
+    return float(os.getloadavg()[0])
+
+
+def run_case(name, spec, samples, seed, mixture):
     sde = spec["sde"]()
     t = spec["t"]
-    mix_opts = spec["mixture"]
+    kw = dict(mean0=spec["mean0"], cov0=spec["cov0"])
+    load0 = load()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        gsys = casmom.make_system(sde, "gaussian")
-        msys = casmom.make_system(sde, mix_opts)
-        g = casmom.propagate(gsys, t, mean0=spec["mean0"], cov0=spec["cov0"])
-        solver = spec.get("solver", SOLVER)
-        casmom.propagate(msys, t[:2], mean0=spec["mean0"], cov0=spec["cov0"], solver=solver)  # compile (cached on disk)
+        g = casmom.propagate(sde, t, **kw, error_estimate=False)
+        casmom.propagate(sde, t[:2], **kw, closure=mixture, solver=SOLVER, error_estimate=False)  # compile
         t0 = time.perf_counter()
-        m = casmom.propagate(msys, t, mean0=spec["mean0"], cov0=spec["cov0"], solver=solver)
+        m = casmom.propagate(sde, t, **kw, closure=mixture, solver=SOLVER, error_estimate=False)
         t_mix = time.perf_counter() - t0
         t0 = time.perf_counter()
-        mc = casmom.monte_carlo(
-            sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed, dt=spec["dt"]
-        )
+        mc = casmom.monte_carlo(sde, t, **kw, samples=samples, seed=seed, dt=spec["dt"])
         t_mc = time.perf_counter() - t0
-        mc2 = casmom.monte_carlo(
-            sde, t, mean0=spec["mean0"], cov0=spec["cov0"], samples=samples, seed=seed + 1, dt=spec["dt"] / 2
-        )
+        mc2 = casmom.monte_carlo(sde, t, **kw, samples=samples, seed=seed + 1, dt=spec["dt"] / 2)
     rows = []
     for tr in spec["report"]:
         k = int(np.argmin(np.abs(t - tr)))
@@ -185,30 +150,14 @@ def run_case(name, spec, samples, seed):
         halving = np.max(
             np.abs(np.diag(mc2.cov[k]) - np.diag(mc.cov[k])) / np.hypot(np.diag(mc.cov_se[k]), np.diag(mc2.cov_se[k]))
         )
-        rows.append(
-            dict(
-                t=float(t[k]),
-                gauss_var=gv,
-                gauss_mean_sd=gm,
-                mix_var=mv,
-                mix_mean_sd=mm,
-                gauss_inv=gi,
-                mix_inv=mi,
-                mc_var_rel_se=float(se),
-                halving_z=float(halving),
-                components=int(m.components.count[k]),
-            )
-        )
-    return dict(
-        case=name,
-        samples=samples,
-        mixture=mix_opts.describe(),
-        solver=str(solver),
-        mixture_seconds=t_mix,
-        mc_seconds=t_mc,
-        splits=m.meta["mixture"]["splits"],
-        rows=rows,
-    )
+        rows.append(dict(t=float(t[k]), gauss_var=gv, gauss_mean_sd=gm, mix_var=mv, mix_mean_sd=mm, gauss_inv=gi,
+                         mix_inv=mi, mc_var_rel_se=float(se), halving_z=float(halving),
+                         components=int(m.components.count[k])))
+    mx = m.meta["mixture"]
+    return dict(case=name, samples=samples, mixture=mixture.describe(), settings=mx.get("settings"),
+                solver=str(SOLVER), status=str(m.status), mixture_seconds=t_mix, mc_seconds=t_mc,
+                splits=mx["splits"], merges=mx.get("merges"), tests=mx.get("tests"),
+                components_recorded=int(m.components.weight.size), load=[load0, load()], rows=rows)
 
 
 def main(argv=None):
@@ -216,15 +165,21 @@ def main(argv=None):
     ap.add_argument("cases", nargs="*", default=["duffing", "pendulum", "vanderpol"])
     ap.add_argument("--samples", type=int, default=100_000)
     ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--max-components", type=int, default=None,
+                    help="the one knob at another value (default: casmom.Mixture()'s)")
+    ap.add_argument("--tag", default="", help="appended to the result file's name")
     a = ap.parse_args(argv)
+    mixture = casmom.Mixture() if a.max_components is None else casmom.Mixture(max_components=a.max_components)
     specs = cases()
     results = []
     for name in a.cases:
-        r = run_case(name, specs[name], a.samples, a.seed)
+        r = run_case(name, specs[name], a.samples, a.seed, mixture)
         results.append(r)
         print(
-            f"\n{name}: mixture {r['mixture_seconds']:.2f} s ({r['splits']} split times), Monte Carlo "
-            f"{a.samples} paths {r['mc_seconds']:.2f} s (ratio {r['mc_seconds'] / r['mixture_seconds']:.1f}x)"
+            f"\n{name}: {mixture.spec} {r['mixture_seconds']:.2f} s ({r['tests']} tests, {r['splits']} split times, "
+            f"{r['merges']} merges), Monte Carlo {a.samples} paths {r['mc_seconds']:.2f} s "
+            f"(mixture / Monte Carlo {r['mixture_seconds'] / r['mc_seconds']:.1f}x), load {r['load'][0]:.2f} -> "
+            f"{r['load'][1]:.2f}"
         )
         print(
             "   t   comps  gauss var%  mix var%  gauss mean/sd  mix mean/sd  MC var se%  dt-halving z  "
@@ -239,7 +194,8 @@ def main(argv=None):
                 f"{row['gauss_mean_sd']:13.3f} {row['mix_mean_sd']:12.3f} {100 * row['mc_var_rel_se']:10.2f} "
                 f"{row['halving_z']:12.2f}  {inv}"
             )
-    write_result("mixture_" + "_".join(a.cases), {"results": results, "machine": machine_info()})
+    write_result("mixture_" + "_".join(a.cases) + (f"_{a.tag}" if a.tag else ""),
+                 {"results": results, "machine": machine_info()})
 
 
 if __name__ == "__main__":

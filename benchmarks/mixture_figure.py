@@ -2,7 +2,7 @@
 
     python benchmarks/mixture_figure.py   # writes docs/figures/two_body_mixture.png
 
-The mixture options and solver are those of ``mixture_accuracy.py`` (case ``two-body``).
+The mixture is ``casmom.Mixture()`` (its defaults) and the solver that of ``mixture_accuracy.py``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from mixture_accuracy import SOLVER, cases  # noqa: E402
@@ -31,7 +30,7 @@ def main():
     sde = spec["sde"]()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sol = casmom.propagate(sde, spec["t"], mean0=spec["mean0"], cov0=spec["cov0"], closure=spec["mixture"],
+        sol = casmom.propagate(sde, spec["t"], mean0=spec["mean0"], cov0=spec["cov0"], closure=casmom.Mixture(),
                                solver=SOLVER)
         mc = casmom.monte_carlo(sde, [0.0, 5.0, 10.0], mean0=spec["mean0"], cov0=spec["cov0"], samples=20_000,
                                 seed=7, dt=spec["dt"], keep_paths=True)

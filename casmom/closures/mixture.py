@@ -48,11 +48,16 @@ class MixtureSettings:
         smaller.
     lookahead : float
         The look-ahead $H = \beta/\rho$ in units of the fastest local time scale $1/\rho$ of the
-        components' flow: $\beta = 1/2$ (half a radian of the fastest rotation or an $e$-fold
-        of $\sqrt e$ of the fastest stretching).
+        components' flow ($\rho$ the largest $|\lambda(\partial f/\partial x)|$ at their points):
+        $\beta = 1/2$, half a radian of the fastest rotation. A longer look-ahead sees slow
+        bends earlier (Van der Pol at low noise: 2.4 % at t = 5 with $\beta = 1$, 4.6 % with
+        1/2) but lets the noise of the look-ahead block the splits a noisy case needs (the
+        pendulum at Q = 0.05: 13 % against 7 %).
     tests_per_lookahead : int
-        The test interval is at most $H/4$: a component that passed is tested three more
-        times before the time it was cleared for.
+        The test interval is at most $H/8$: under noise the components are re-meshed (merged
+        where the noise blurred them, split where the flow bends them) more often than they
+        are cleared for. Measured: on the rigid body at ten times the paper's noise, tests every
+        $H/4$ leave 3.6 % in a variance at t = 100, every $H/8$ 2.1 %.
     growth : float
         ...and at most $0.1 / \bar r$, $\bar r$ the components' mean relative growth rate
         ($\|P^{-1/2}\dot P P^{-1/2}\|$): a test before the noise or the flow has grown a
@@ -172,7 +177,7 @@ class Mixture(Closure):
             max_components=N,
             threshold=0.16 / N**0.5,
             lookahead=0.5,
-            tests_per_lookahead=4,
+            tests_per_lookahead=8,
             growth=0.1,
             pieces=3,
             passes=4,

@@ -2,7 +2,10 @@
 [`Mixture`][casmom.closures.mixture.Mixture]).
 
 - [`casmom.mixture.splits`][casmom.mixture.splits]: the moment-preserving split library;
-- [`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]: the per-component tests;
+- [`casmom.mixture.nonlinearity`][casmom.mixture.nonlinearity]: the per-component tests, the
+  time scales and the noise over a look-ahead;
+- [`casmom.mixture.merges`][casmom.mixture.merges]: moment-preserving merges ranked by
+  Runnalls' cost;
 - [`casmom.mixture.state`][casmom.mixture.state]: a user's mixture and the laws of total
   (co)variance;
 - [`casmom.mixture.propagate`][casmom.mixture.propagate]: the batched propagation that

@@ -319,7 +319,6 @@ class _Mixture:
                     break
         else:
             H = rate(self.H)
-        self.H = H
         Pdot = A @ cov + cov @ np.swapaxes(A, 1, 2) + D
         lam, U = np.linalg.eigh(cov)
         big = lam > lam.max(axis=1, keepdims=True) * 1e-12 + 1e-300
@@ -327,6 +326,7 @@ class _Mixture:
         Ph = (U * root[:, None, :]) @ np.swapaxes(U, 1, 2)  # P^(-1/2) on P's range
         r = np.abs(np.linalg.eigvalsh(Ph @ Pdot @ Ph)).max(axis=1)
         own = float(wn @ r) if np.all(np.isfinite(r)) else 0.0
+        self.H = H
         step = H / cfg.tests_per_lookahead
         if own > 0:
             step = min(step, cfg.growth / own)
