@@ -180,7 +180,8 @@ def _sigma_points(mean: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 def spectral_radius(A: np.ndarray) -> np.ndarray:
     r"""$\max |\lambda|$ of each matrix of a stack `(K, n, n)`, `(K,)`: for $n = 2$ from the
-    trace and determinant, $\lambda = \tau/2 \pm \sqrt{\tau^2/4 - \delta}$, else by `eigvals`.
+    trace and determinant, $\lambda = \tau/2 \pm \sqrt{\tau^2/4 - \delta}$, else by `eigvals`;
+    `inf` for a matrix with a NaN or inf entry.
 
     Examples
     --------
@@ -188,6 +189,11 @@ def spectral_radius(A: np.ndarray) -> np.ndarray:
     >>> float(spectral_radius(np.array([[[0.0, 1.0], [-4.0, 0.0]]]))[0])
     2.0
     """
+    finite = np.isfinite(A).all(axis=(-2, -1))
+    if not finite.all():  # a point outside the model's domain: no rate there (inf)
+        out = np.full(A.shape[0], np.inf)
+        out[finite] = spectral_radius(A[finite])
+        return out
     if A.shape[-1] == 2:
         tr = A[:, 0, 0] + A[:, 1, 1]
         det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]

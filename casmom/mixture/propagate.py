@@ -305,7 +305,10 @@ class _Mixture:
             P = cov if H is None else cov + self.linear.noise(A, D, H)
             rho, _, _ = self.linear.linearize(t0, mean, P, self.pvec)
             if not np.all(np.isfinite(rho)):
-                raise _ProbeFailed(f"the drift's Jacobian is not finite at a component's points at t = {t0:g}")
+                if H is None:
+                    raise _ProbeFailed(f"the drift's Jacobian is not finite at a component's points at t = {t0:g}: "
+                                       f"a component reaches outside the model's domain")
+                return H / 4  # the spread of this look-ahead leaves the model's domain: look less far
             r = float(rho.max())
             return cfg.lookahead / r if r > 0 else rest
 
