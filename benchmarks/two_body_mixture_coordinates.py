@@ -9,7 +9,7 @@ what ``casmom mc two-body --samples 100000`` runs).  Printed at t = 5 and 10: th
 mean error in Monte Carlo standard deviations, every state variance's relative error, the z
 of E[h] and Var h, the number of components, and the wall times.
 
-    PYTHONPATH=$PWD python benchmarks/two_body_mixture_coordinates.py [--samples 100000] [--threshold 0.05]
+    PYTHONPATH=$PWD python benchmarks/two_body_mixture_coordinates.py [--samples 100000] [--max-components 256]
 """
 
 from __future__ import annotations
@@ -27,22 +27,21 @@ from casmom.transform import propagate, transform
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=100_000)
-    ap.add_argument("--threshold", type=float, default=0.05)
-    ap.add_argument("--max-components", type=int, default=64)
+    ap.add_argument("--max-components", type=int, default=256)
     a = ap.parse_args()
     case = MODELS["two-body"]
     sde = case.factory()
     t = np.linspace(0.0, case.t_final, int(round(case.t_final / case.dt_out)) + 1)
     s0 = time.perf_counter()
     mix = propagate(transform(sde, case.coordinates()), t, mean0=case.mean0, cov0=case.cov0, closure=casmom.Mixture(
-        rule="sr3", threshold=a.threshold, max_components=a.max_components), raise_on_failure=False)
+        rule="sr3", max_components=a.max_components), raise_on_failure=False)
     t_mix = time.perf_counter() - s0
     s0 = time.perf_counter()
     tr = transform(sde, case.coordinates())
     t_tr = time.perf_counter() - s0
     s0 = time.perf_counter()
     mix2 = propagate(tr, t, mean0=case.mean0, cov0=case.cov0, closure=casmom.Mixture(
-        rule=mix.meta["closure"]["rule"], threshold=a.threshold, max_components=a.max_components))
+        rule=mix.meta["closure"]["rule"], max_components=a.max_components))
     t_mix2 = time.perf_counter() - s0
     assert np.allclose(mix2.cov, mix.cov, rtol=1e-8, atol=0)
     s0 = time.perf_counter()
@@ -51,8 +50,8 @@ def main() -> None:
     s0 = time.perf_counter()
     mc = casmom.monte_carlo(sde, t, mean0=case.mean0, cov0=case.cov0, samples=a.samples, seed=1, dt=case.mc_dt)
     t_mc = time.perf_counter() - s0
-    print(f"mixture in {mix.meta['coordinates']['name']} (rule {mix.meta['closure']['rule']}, threshold "
-          f"{a.threshold}): {mix.meta['mixture']['components']} components at the end (max "
+    print(f"mixture in {mix.meta['coordinates']['name']} (rule {mix.meta['closure']['rule']}, budget "
+          f"{a.max_components}): {mix.meta['mixture']['components']} components at the end (max "
           f"{mix.meta['mixture']['max_components_reached']}, "
           f"largest index {mix.meta['mixture']['largest_index']:.3g}); "
           f"status {mix.status}")

@@ -28,7 +28,7 @@ VARIANTS = {
     "gaussian": ["gaussian", "gaussian:sr3", "gaussian:ut", "gaussian:isserlis"],
     "linearized": ["linearized", "linearized:4"],
     "lognormal": ["lognormal"],
-    "mixture": ["mixture", "mixture:max_components=5,threshold=0.001"],
+    "mixture": ["mixture", "mixture:max_components=5,test=entropy"],
 }
 SPECS = [s for name in sorted(VARIANTS) for s in VARIANTS[name]]
 

@@ -44,7 +44,7 @@ def register_closure(name: str, factory) -> None:
 
 
 register_closure("cumulant", cumulant_from_spec)
-register_closure("mixture", mixture_from_spec)  # 'mixture', 'mixture:max_components=200,threshold=0.02'
+register_closure("mixture", mixture_from_spec)  # 'mixture', 'mixture:max_components=1024,rule=sr3'
 
 
 def closure_names() -> list[str]:
