@@ -319,7 +319,7 @@ def plot_states(sol, *, axes=None, mc=None, band: float = 3.0):
 def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, grid: int = 120, levels: int = 8,
                          max_points: int = 4000):
     """The marginal density of states ``(i, j)`` of a mixture solution at the output time nearest
-    ``t``: ``p(x_i, x_j) = sum_k w_k N((x_i, x_j); (mu_k)_{ij}, (P_k)_{ij,ij})`` (the marginal of a
+    ``t`` among those the components are kept at: ``p(x_i, x_j) = sum_k w_k N((x_i, x_j); (mu_k)_{ij}, (P_k)_{ij,ij})`` (the marginal of a
     Gaussian mixture is the mixture of the marginals), as filled contours, with the component
     means as dots and, with ``mc`` (a Monte Carlo result with ``keep_paths=True``), up to
     ``max_points`` sampled states as a scatter beneath; ``levels`` contours equally spaced
@@ -332,7 +332,8 @@ def plot_mixture_density(sol, i: int, j: int, t: float, *, ax=None, mc=None, gri
         if not (isinstance(v, (int, np.integer)) and 0 <= v < n):
             raise ValueError(f"plot_mixture_density: {name} must be a state index in [0, {n}), got {v!r}")
     ax = _axes(ax)
-    k = int(np.argmin(np.abs(sol.t - t)))
+    kept = np.flatnonzero(comps.alive.any(axis=0))  # a long history keeps every 2^j-th output time
+    k = int(kept[np.argmin(np.abs(sol.t[kept] - t))])
     alive = comps.alive[:, k]
     w = comps.weight[alive]
     mu = comps.mean[alive, k][:, [i, j]]

@@ -427,3 +427,29 @@ def test_plot_mixture_density(tmp_path):
 def test_sweep_refuses_a_mixture_instead_of_answering_gaussian():
     with pytest.raises(ValueError, match="needs a closure whose solve is one CVODES integration"):
         casmom.sweep(ornstein_uhlenbeck(2), t=[0, 1], mean0=[1, 1], cov0=0.1, closure="mixture")
+
+
+def test_long_component_history_is_thinned_not_the_moments(monkeypatch):
+    """Merges recycle the budget, so the components alive at some output time are far more than
+    the cap and the dense history (k, nt, n, n) grows with both (the rigid body at 10x Q over
+    1001 outputs: 2 GB). Beyond COMPONENT_HISTORY_BYTES the components are kept at every 2^j-th
+    output time and the last; the mixture's moments do not change (they are summed at every
+    output time from the live components), the meta says where they were kept, and the density
+    plot uses the nearest kept time."""
+    import casmom.mixture.propagate as mp
+
+    sde = duffing()
+    t = np.linspace(0, 2, 101)
+    kw = dict(mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure=casmom.Mixture(max_components=32),
+              error_estimate=False)
+    full = casmom.propagate(sde, t, **kw)
+    monkeypatch.setattr(mp, "COMPONENT_HISTORY_BYTES", full.components.mean.nbytes // 4)
+    thin = casmom.propagate(sde, t, **kw)
+    assert np.array_equal(thin.cov, full.cov) and np.array_equal(thin.mean, full.mean)
+    assert full.meta["mixture"]["components_kept_at"] == "every output time"
+    assert "th output time and the last" in thin.meta["mixture"]["components_kept_at"]
+    kept = thin.components.alive.any(axis=0)
+    assert kept[-1] and kept[0] and not kept.all()
+    a, b = thin.components, full.components
+    assert np.allclose(np.sort(a.mean[a.alive[:, -1], -1, 0]), np.sort(b.mean[b.alive[:, -1], -1, 0]))
+    assert a.mean.nbytes < b.mean.nbytes

@@ -75,7 +75,11 @@ from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket,
 from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov, total_mean_var
 
-__all__ = ["propagate_mixture"]
+__all__ = ["propagate_mixture", "COMPONENT_HISTORY_BYTES"]
+
+#: The largest dense component history ``sol.components`` keeps (its mean and covariance at
+#: every output time for every component alive at one): beyond it, every 2^j-th output time.
+COMPONENT_HISTORY_BYTES = 512 * 2**20
 
 #: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
 #: side keep per integrator: the memory check's per-component cost.
@@ -119,6 +123,9 @@ def propagate_mixture(system, inputs, solver) -> Run:
     sde.check_noise_cov(inputs.values, float(t[0]))
     init = inputs.mixture(sde)
     run = _Mixture(system, opts, solver, inputs.pvec, t)
+    # a budgeted solve (the error estimate's refinement) stops at its deadline and needs only
+    # the moments, not the component history
+    run.deadline, run.keep_components = inputs.deadline, inputs.deadline is None
     run.check_budget(len(init.weights))
     # a mixture can take minutes: a bar on a terminal once it has run half a second (casmom.progress)
     with Progress(float(t[-1] - t[0]), desc=f"mixture ({opts.max_components})", unit="s") as bar:
@@ -173,6 +180,8 @@ class _Mixture:
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
         self.max_index = 0.0
         self.tests = 0
+        self.deadline: float | None = None
+        self.keep_components = True
         self.merges = 0
         self.now = float(t[0])
         #: Called with the time reached after each output time is recorded (a progress bar's
@@ -241,6 +250,8 @@ class _Mixture:
                 self.history.append((self.ids.copy(), self.M.copy()))
                 if self.progress is not None:
                     self.progress(float(t[k]))
+                if self.deadline is not None and _time.perf_counter() > self.deadline and k < len(t) - 1:
+                    return Status.INTEGRATOR_FAILED, f"the mixture stopped at t = {t[k]:g}: budget"
                 k += 1
             if self.now < t_test:
                 failed = self._advance(t_test)
@@ -542,13 +553,29 @@ class _Mixture:
         system, n = self.system, self.n
         nt = len(self.history)
         t = self.t[:nt]
-        seen = np.unique(np.concatenate([ids for ids, _ in self.history]))
+        # the components at the output times where the dense history (k, nt, n, n) fits
+        # COMPONENT_HISTORY_BYTES (merges recycle the budget: k is far above the cap), every
+        # stride-th output time and the last otherwise; none for a budgeted solve
+        keep = np.zeros(nt, bool)
+        if self.keep_components:
+            stride = 1
+            while True:
+                keep[:] = False
+                keep[::stride], keep[-1] = True, True
+                alive = np.unique(np.concatenate([ids for (ids, _), kp in zip(self.history, keep) if kp]))
+                if alive.size * nt * (n + n * n) * 8 <= COMPONENT_HISTORY_BYTES or keep.sum() <= 2:
+                    break
+                stride *= 2
+            self.component_stride = stride
+        seen = (np.unique(np.concatenate([ids for (ids, _), kp in zip(self.history, keep) if kp]))
+                if keep.any() else np.zeros(0, int))
         slot = np.full(len(self.weight), -1)
         slot[seen] = np.arange(seen.size)
         w_all = self.weight
         K = seen.size
-        cmean = np.full((K, nt, n), np.nan)
-        ccov = np.full((K, nt, n, n), np.nan)
+        kept = np.flatnonzero(keep)
+        cmean = np.full((K, nt, n), np.nan) if K else None
+        ccov = np.full((K, nt, n, n), np.nan) if K else None
         mean = np.empty((nt, n))
         cov = np.empty((nt, n, n))
         names = system.invariant_names
@@ -557,8 +584,9 @@ class _Mixture:
         counts = np.empty(nt, int)
         for k, (ids, M) in enumerate(self.history):
             mu, P, inv = system.unpack(M)
-            cmean[slot[ids], k] = mu
-            ccov[slot[ids], k] = P
+            if keep[k]:
+                cmean[slot[ids], k] = mu
+                ccov[slot[ids], k] = P
             w = w_all[ids]
             m1, P1 = total_mean_cov(w, mu[None], P[None])
             mean[k], cov[k] = m1[0], P1[0]
@@ -579,7 +607,7 @@ class _Mixture:
         comps = MixtureComponents(
             weight=w_all[seen], mean=cmean, cov=ccov, born=self.born[seen], parent=parent,
             split_times=np.asarray(sorted(set(self.split_times)), float),
-        )
+        ) if K else None
         cfg = self.cfg
         meta = {
             "mixture": {
@@ -589,6 +617,11 @@ class _Mixture:
                 "merges": self.merges,
                 "tests": self.tests,
                 "largest_index": self.max_index,
+                "components_kept_at": ("none (a budgeted solve: the error estimate's)" if not K else
+                                       "every output time" if kept.size == nt else
+                                       f"every {self.component_stride}th output time and the last "
+                                       f"({kept.size} of {nt}: the dense history would exceed "
+                                       f"{COMPONENT_HISTORY_BYTES / 2**20:.0f} MiB)"),
                 "weights_constant": True,
                 "settings": {f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
                 "derived_outputs": "not computed for a mixture" if system.sde.derived else "none",
