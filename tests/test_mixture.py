@@ -436,7 +436,7 @@ def test_long_component_history_is_thinned_not_the_moments(monkeypatch):
     output time and the last; the mixture's moments do not change (they are summed at every
     output time from the live components), the meta says where they were kept, and the density
     plot uses the nearest kept time."""
-    import casmom.mixture.propagate as mp
+    import casmom.mixture.history as mp
 
     sde = duffing()
     t = np.linspace(0, 2, 101)

@@ -10,6 +10,8 @@
   (co)variance;
 - [`casmom.mixture.propagate`][casmom.mixture.propagate]: the batched propagation that
   [`casmom.propagate`][casmom.propagate.propagate] calls (the mixture closure's propagator).
+- [`casmom.mixture.history`][casmom.mixture.history]: the component history turned into the
+  result (the mixture's moments, the components kept within a memory bound).
 """
 
 from __future__ import annotations

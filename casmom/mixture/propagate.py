@@ -64,22 +64,18 @@ import numpy as np
 
 from ..checks import check_memory
 from ..closures.mixture import Mixture
-from ..progress import Progress
 from ..moments.system import triu_indices
-from ..realizability import first_not_psd
-from ..solution import InvariantMoments, MixtureComponents, Run
+from ..progress import Progress
+from ..solution import Run
 from ..solver import integrator
-from ..status import CovarianceNotPSDWarning, Status
+from ..status import Status
+from .history import mixture_run
 from .merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
 from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket, principal_directions
 from .splits import SPLITS, split_gaussian
-from .state import total_mean_cov, total_mean_var
+from .state import total_mean_cov
 
-__all__ = ["propagate_mixture", "COMPONENT_HISTORY_BYTES"]
-
-#: The largest dense component history ``sol.components`` keeps (its mean and covariance at
-#: every output time for every component alive at one): beyond it, every 2^j-th output time.
-COMPONENT_HISTORY_BYTES = 512 * 2**20
+__all__ = ["propagate_mixture"]
 
 #: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
 #: side keep per integrator: the memory check's per-component cost.
@@ -547,94 +543,5 @@ class _Mixture:
 
     # -- the result ----------------------------------------------------------------------
     def result(self, status, message, seconds) -> Run:
-        """The mixture's moments at the output times reached (laws of total expectation and
-        covariance over the live components), its components (those alive at an output time)
-        and its metadata."""
-        system, n = self.system, self.n
-        nt = len(self.history)
-        t = self.t[:nt]
-        # the components at the output times where the dense history (k, nt, n, n) fits
-        # COMPONENT_HISTORY_BYTES (merges recycle the budget: k is far above the cap), every
-        # stride-th output time and the last otherwise; none for a budgeted solve
-        keep = np.zeros(nt, bool)
-        if self.keep_components:
-            stride = 1
-            while True:
-                keep[:] = False
-                keep[::stride], keep[-1] = True, True
-                alive = np.unique(np.concatenate([ids for (ids, _), kp in zip(self.history, keep) if kp]))
-                if alive.size * nt * (n + n * n) * 8 <= COMPONENT_HISTORY_BYTES or keep.sum() <= 2:
-                    break
-                stride *= 2
-            self.component_stride = stride
-        seen = (np.unique(np.concatenate([ids for (ids, _), kp in zip(self.history, keep) if kp]))
-                if keep.any() else np.zeros(0, int))
-        slot = np.full(len(self.weight), -1)
-        slot[seen] = np.arange(seen.size)
-        w_all = self.weight
-        K = seen.size
-        kept = np.flatnonzero(keep)
-        cmean = np.full((K, nt, n), np.nan) if K else None
-        ccov = np.full((K, nt, n, n), np.nan) if K else None
-        mean = np.empty((nt, n))
-        cov = np.empty((nt, n, n))
-        names = system.invariant_names
-        e_inv = {u: np.empty(nt) for u in names}
-        v_inv = {u: np.empty(nt) for u in names}
-        counts = np.empty(nt, int)
-        for k, (ids, M) in enumerate(self.history):
-            mu, P, inv = system.unpack(M)
-            if keep[k]:
-                cmean[slot[ids], k] = mu
-                ccov[slot[ids], k] = P
-            w = w_all[ids]
-            m1, P1 = total_mean_cov(w, mu[None], P[None])
-            mean[k], cov[k] = m1[0], P1[0]
-            for u in names:
-                e, v = total_mean_var(w, inv[u][0][None], inv[u][1][None])
-                e_inv[u][k], v_inv[u][k] = e[0], v[0]
-            counts[k] = len(ids)
-        invariants = {u: InvariantMoments(e_inv[u], v_inv[u], v_inv[u] + e_inv[u] ** 2) for u in names}
-        # a parent that lived only between two output times is not in the result: its
-        # nearest ancestor that is stands in (or its origin, -1 initial / -2 a merge)
-        parent = self.parent.copy()
-        while True:
-            hidden = (parent >= 0) & (slot[np.maximum(parent, 0)] < 0)
-            if not hidden.any():
-                break
-            parent[hidden] = self.parent[parent[hidden]]
-        parent = np.where(parent >= 0, slot[np.maximum(parent, 0)], parent)[seen]
-        comps = MixtureComponents(
-            weight=w_all[seen], mean=cmean, cov=ccov, born=self.born[seen], parent=parent,
-            split_times=np.asarray(sorted(set(self.split_times)), float),
-        ) if K else None
-        cfg = self.cfg
-        meta = {
-            "mixture": {
-                "components": int(counts[-1]),
-                "max_components_reached": int(counts.max()),
-                "splits": len(self.split_times),
-                "merges": self.merges,
-                "tests": self.tests,
-                "largest_index": self.max_index,
-                "components_kept_at": ("none (a budgeted solve: the error estimate's)" if not K else
-                                       "every output time" if kept.size == nt else
-                                       f"every {self.component_stride}th output time and the last "
-                                       f"({kept.size} of {nt}: the dense history would exceed "
-                                       f"{COMPONENT_HISTORY_BYTES / 2**20:.0f} MiB)"),
-                "weights_constant": True,
-                "settings": {f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
-                "derived_outputs": "not computed for a mixture" if system.sde.derived else "none",
-                "seconds": seconds,
-            },
-        }
-        run = Run(t, mean, cov, invariants, status, message, components=comps, meta=meta)
-        if status == Status.SUCCESS:
-            bad = first_not_psd(cov, self.solver.atol, self.solver.rtol)
-            if bad is not None:
-                run.status, run.warning = Status.COVARIANCE_NOT_PSD, CovarianceNotPSDWarning
-                run.message = (
-                    f"the mixture covariance lost positive semi-definiteness at t = {t[bad[0]]:g} (smallest "
-                    f"eigenvalue {bad[1]:.3g}): a component's closure failed; try a larger Mixture(max_components=...)"
-                )
-        return run
+        """The mixture's moments, components and metadata (`casmom.mixture.history.mixture_run`)."""
+        return mixture_run(self, status, message, seconds)
