@@ -323,3 +323,34 @@ def test_jump_process_exact_leg_sees_every_output_time():
     assert sol.error.sampled["method"] == "fsp" and len(sol.error.sampled["checkpoints"]) == 40
     assert sol.error.worst_relative_variance == pytest.approx(true.max(), rel=1e-4)
     assert sol.error.valid_until == 20.0
+
+
+def test_auto_certifies_the_mixture_only_when_the_sample_could_see_tol():
+    """The mixture's refinement (twice the budget) shares its error on the noisy oscillators
+    (calibration: Duffing estimated 2.3 %, 13.3 % off; docs/error_estimate.md), so
+    closure='auto' accepts a mixture only when the sampled check's detection floor is at most
+    tol as well. The solves are stubbed (the real ones take minutes): a Gaussian estimated
+    at 50 %, a mixture at 1 % whose sample detects errors above 20 % (not certified), then
+    the same with a floor of 0.5 % (certified)."""
+    from dataclasses import replace as dc_replace
+
+    from casmom.estimate import auto
+
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -ca.sin(x), 0.3, name="scalar pendulum")  # non-polynomial: gaussian, then mixture
+    t = np.linspace(0.0, 1.0, 3)
+    base = casmom.propagate(sde, t, mean0=[1.0], cov0=0.1, error_estimate="refinement")
+
+    def stub(floor):
+        def propagate(system, t, **kw):
+            w = 0.5 if system.closure.spec == "gaussian" else 0.01
+            meta = {**base.meta, "error_estimate": {"sampled": {"detectable": floor, "seconds_per_path": 1e-6}}}
+            return dc_replace(base, error=dc_replace(base.error, worst_relative_variance=w), meta=meta)
+        return propagate
+
+    with pytest.warns(ClosureErrorWarning, match="certified no method"):
+        sol = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.2))
+    assert sol.status == "not_certified" and sol.meta["auto"]["best"].startswith("mixture")
+    assert "detects only errors above 20.0%" in sol.meta["auto"]["tried"][-1]["note"]
+    ok = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.005))
+    assert ok.meta["auto"]["chosen"].startswith("mixture") and ok.status == "success"

@@ -124,6 +124,13 @@ class Closure(ABC):
     #: (a sweep, the C export, a differentiable moment function) asks `one_solve`.
     propagator: ClassVar[str] = "moment_ode"
 
+    #: Whether `closure='auto'` may certify this closure on its refinement alone (the estimate
+    #: at most ``tol``).  False where calibration showed the refinement sharing the closure's
+    #: error (the mixture: every budget 12.9-13.8 % off on Duffing where it estimates 2.3 %,
+    #: benchmarks/calibrate_error.py): such a closure is certified only when the sampled leg
+    #: could also have seen an error of ``tol`` (its detection floor at most ``tol``).
+    certified_by_refinement: ClassVar[bool] = True
+
     @property
     def one_solve(self) -> bool:
         """Whether a solve under this closure is one CVODES integration of a fixed moment ODE

@@ -145,6 +145,8 @@ class Mixture(Closure):
 
     #: Its own propagator (`casmom.mixture.propagate_mixture`): components split between solves.
     propagator: ClassVar[str] = "mixture"
+    #: Its refinement (twice the budget) shares its error on the noisy oscillators (Closure).
+    certified_by_refinement: ClassVar[bool] = False
 
     name: str = "mixture"
     max_components: int = 256
