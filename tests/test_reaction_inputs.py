@@ -67,6 +67,7 @@ def test_text_form_is_the_network_built_by_hand():
     ("A -> B, 1, 2", {}, r"line 1 .*'->' takes 1 rate, got 2"),
     ("A + 0.5 B -> C, 1", {}, r"line 1 .*cannot read the term '0.5 B'"),
     ("0 A -> B, 1", {}, r"line 1 .*count 0"),
+    ("2 A -> , k1", {"k1": 1.0}, r"line 1 .*a side of the arrow is empty: write '0'"),  # the trial's case 10b
     ("A -> B, k1 k2", {}, r"line 1 .*the rate 'k1 k2' is neither a parameter name nor a number"),
     ("A -> B, -1", {}, r"line 1 .*rate -1.0 must be a finite number >= 0"),
     ("\nA -> B, k", {}, r"line 2 \('A -> B, k'\) names the parameter 'k', which params= does not give"),

@@ -105,7 +105,9 @@ def parse_reactions(text: str) -> list[ParsedReaction]:
 
 def _side(text: str, fail) -> dict[str, int]:
     text = text.strip()
-    if text in ("0", "", "\u2205"):
+    if not text:  # '2 A -> , k1' is far more often a species left out than a wish for none
+        raise fail("a side of the arrow is empty: write '0' (or \u2205) for no species")
+    if text in ("0", "\u2205"):
         return {}
     counts: dict[str, int] = {}
     for term in text.split("+"):
