@@ -340,14 +340,13 @@ def test_the_cli_refuses_a_build_over_budget_before_any_work(capsys, monkeypatch
 # -- CLI parsing --------------------------------------------------------------------------------
 def test_mixture_options_take_none_only_where_the_type_does():
     assert mixture_from_spec("test=none").test == "none"  # a documented value, not None
-    assert mixture_from_spec("merge=none,horizon=none").merge is None
     with pytest.raises(ValueError, match="max_components='none' must be an integer"):
         mixture_from_spec("max_components=none")
 
 
 def test_mixture_options_split_at_top_level_commas_only():
-    m = mixture_from_spec("rule=ut(alpha=1,beta=2),split=5")
-    assert m.rule == "ut(alpha=1,beta=2)" and m.split == 5
+    m = mixture_from_spec("rule=ut(alpha=1,beta=2),max_components=5")
+    assert m.rule == "ut(alpha=1,beta=2)" and m.max_components == 5
     with pytest.raises(ValueError, match="unbalanced parentheses"):
         mixture_from_spec("rule=ut(alpha=1,beta=2")
 
@@ -359,3 +358,27 @@ def test_a_negative_mean0_is_read_as_a_value(tmp_path):
     np.testing.assert_allclose(Solution.from_json(out).mean[-1], [-np.exp(-1.0)] * 2, rtol=1e-9)
     assert main(["run", "ornstein-uhlenbeck", "--mean0=-1,-1", "--t-final", "1", "--out", str(out)]) == 0
 
+
+def test_cumulant_orders_beyond_double_precision_are_refused_at_once(monkeypatch):
+    """On the linear OU process every cumulant order is exact in theory: cumulant:24 matches the
+    exact variance to ~1e-9 (the valid twin), while cumulant:28 and above ended in a CVODES
+    failure after about a minute and cumulant:200 after 70 s (the trial's hangs,
+    benchmarks/hostile_trial_24.py). Above MAX_CUMULANT_ORDER they are refused before any work,
+    naming the largest order and the override."""
+    import time
+
+    from casmom.moments import MAX_CUMULANT_ORDER
+
+    t = np.linspace(0.0, 5.0, 51)
+    ok = casmom.propagate(ornstein_uhlenbeck(1), t, mean0=[1.0], cov0=[[0.1]], closure=f"cumulant:{MAX_CUMULANT_ORDER}",
+                          error_estimate=False)
+    exact = 0.5 + (0.1 - 0.5) * np.exp(-2 * t)  # Var of dx = -x dt + dB from Var 0.1
+    assert np.allclose(ok.cov[:, 0, 0], exact, rtol=1e-8)
+    for K in (MAX_CUMULANT_ORDER + 1, 40, 200):
+        started = time.perf_counter()
+        with pytest.raises(BuildBudgetError, match=f"cumulant:{K}'.*use cumulant:{MAX_CUMULANT_ORDER} or lower.*"
+                                                   "CASMOM_MAX_CUMULANT_ORDER"):
+            casmom.propagate(ornstein_uhlenbeck(1), t, mean0=[1.0], cov0=[[0.1]], closure=f"cumulant:{K}")
+        assert time.perf_counter() - started < 5.0
+    monkeypatch.setenv("CASMOM_MAX_CUMULANT_ORDER", "26")
+    casmom.make_system(ornstein_uhlenbeck(1), "cumulant:25")  # the override lets it build

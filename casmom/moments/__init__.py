@@ -9,9 +9,10 @@ $K$. [`make_system`][casmom.moments.make_system] picks the one a closure needs.
 from __future__ import annotations
 
 import math
+import os
 
+from ..checks import BuildBudgetError, check_build_time
 from ..checks import build_budget as resolve_build_budget
-from ..checks import check_build_time
 from ..closures import Closure, resolve_closure
 from ..closures.cumulant import CumulantClosure
 from ..sde import SDE
@@ -23,6 +24,7 @@ from .system import DerivedInputs as DerivedInputs
 from .system import MomentSystem as MomentSystem
 
 __all__ = ["MomentSystem", "CumulantSystem", "Equation", "DerivedInputs", "make_system", "check_build_budget",
+           "check_cumulant_precision", "MAX_CUMULANT_ORDER",
            "triu_indices"]
 
 
@@ -64,6 +66,30 @@ def make_system(sde: SDE, closure: Closure | str = "gaussian", *, build_budget: 
     return MomentSystem(sde, closure)
 
 
+#: The highest cumulant order whose moment equations double precision resolves: on the linear
+#: Ornstein-Uhlenbeck process, where every order is exact in theory, cumulant:20, 24, 26 solve to
+#: 8e-11, 8e-10, 6e-9 of the exact variance and cumulant:28 ends in a CVODES failure after a
+#: minute (the raw moments of order K span K decades and their cancellations lose the rest).
+MAX_CUMULANT_ORDER = 24
+
+
+def check_cumulant_precision(order: int) -> None:
+    """Refuse ``cumulant:K`` above `MAX_CUMULANT_ORDER` (or the environment variable
+    ``CASMOM_MAX_CUMULANT_ORDER``) before any work, as a `BuildBudgetError`."""
+    text = os.environ.get("CASMOM_MAX_CUMULANT_ORDER", "").strip()
+    try:
+        limit = int(text) if text else MAX_CUMULANT_ORDER
+    except ValueError:
+        raise ValueError(f"the environment variable CASMOM_MAX_CUMULANT_ORDER={text!r} must be an integer") from None
+    if order > limit:
+        raise BuildBudgetError(
+            f"closure 'cumulant:{order}': orders above {limit} lose their digits in double precision (on the "
+            f"linear Ornstein-Uhlenbeck process, exact at every order, cumulant:26 is off by 6e-9 and cumulant:28 "
+            f"fails after a minute of CVODES steps); use cumulant:{limit} or lower, or set "
+            f"CASMOM_MAX_CUMULANT_ORDER to try anyway"
+        )
+
+
 def check_build_budget(sde: SDE, closure: Closure | str, build_budget: float | None = None) -> None:
     """The build-time guard of [`make_system`][casmom.moments.make_system], on its own: what
     the command line checks before any other work.
@@ -87,10 +113,14 @@ def check_build_budget(sde: SDE, closure: Closure | str, build_budget: float | N
     closure = resolve_closure(closure)
     if not isinstance(closure, CumulantClosure):
         return
+    _check_build_cost(sde, closure.order, build_budget)
+    check_cumulant_precision(closure.order)
+
+
+def _check_build_cost(sde: SDE, order: int, build_budget: float | None) -> None:
     budget = resolve_build_budget(build_budget)
     if budget == math.inf:
         return
-    order = closure.order
     cost = cumulant_build_cost(sde, order)
     if cost is None or cost.seconds <= budget:
         return
