@@ -636,12 +636,12 @@ def _i3():
     return cli(["run", "rigid-body", "--closure", "cumulant:30"])
 
 
-@case("size guards", "casmom run ornstein-uhlenbeck --closure cumulant:40 (860 moments)", "bad", "cumulant")
+@case("size guards", "casmom run ornstein-uhlenbeck --closure cumulant:40 (860 moments)", "bad", "cumulant", "or lower")
 def _i4():
     return cli(["run", "ornstein-uhlenbeck", "--closure", "cumulant:40"])
 
 
-@case("size guards", "propagate(1-state OU, closure='cumulant:200')", "bad", "cumulant")
+@case("size guards", "propagate(1-state OU, closure='cumulant:200')", "bad", "cumulant", "or lower")
 def _i5():
     import numpy as np
 
@@ -651,7 +651,18 @@ def _i5():
     return False
 
 
-@case("size guards", "propagate(dx = (-x - x^3) dt + 0.5 dB, closure='cumulant:200')", "bad", "cumulant")
+@case("size guards", "propagate(1-state OU, closure='cumulant:24') (twin: exact)", "twin")
+def _i5_twin():
+    import numpy as np
+
+    import casmom
+    from casmom.models import ornstein_uhlenbeck
+    t = np.linspace(0, 1, 11)
+    sol = casmom.propagate(ornstein_uhlenbeck(1), t, mean0=[1.0], cov0=0.1, closure="cumulant:24", error_estimate=False)
+    return bool(np.allclose(sol.cov[:, 0, 0], 0.5 - 0.4 * np.exp(-2 * t), rtol=1e-8))
+
+
+@case("size guards", "propagate(dx = (-x - x^3) dt + 0.5 dB, closure='cumulant:200')", "bad", "cumulant", "or lower")
 def _i6():
     import casadi as ca
     import numpy as np
@@ -719,9 +730,9 @@ def _j5():
     return cli(["run", "ornstein-uhlenbeck", "--closure", "mixture:max_components=none", "--t-final", "0.2"])
 
 
-@case("cli parsing", "--closure mixture:split=3,split=5 (given twice)", "bad", "split")
+@case("cli parsing", "--closure mixture:max_components=3,max_components=5 (given twice)", "bad", "twice")
 def _j6():
-    return cli(["run", "ornstein-uhlenbeck", "--closure", "mixture:split=3,split=5", "--t-final", "0.2"])
+    return cli(["run", "ornstein-uhlenbeck", "--closure", "mixture:max_components=3,max_components=5", "--t-final", "0.2"])
 
 
 @case("cli parsing", "--t-final -1", "bad", "> 0")
