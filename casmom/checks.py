@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping
+from contextvars import ContextVar
 from dataclasses import dataclass, replace
 
 import casadi as ca
@@ -101,6 +102,13 @@ def state_shapes(n: int, mean0, cov0) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 # -- a solve's inputs, parsed once -----------------------------------------------------------------
+#: A wall-clock deadline (``time.perf_counter()``) for every solve started while it is set: what
+#: ``closure='auto'`` gives each method it tries, so that one expensive try (a mixture of a large
+#: model) cannot exceed the whole search's budget. A solve that reaches it stops there, as an
+#: estimate's budgeted refinement does.
+SOLVE_DEADLINE: ContextVar[float | None] = ContextVar("casmom_solve_deadline", default=None)
+
+
 @dataclass(frozen=True)
 class Inputs:
     """A solve's inputs, parsed once at the entry and passed down (to the propagator, the
@@ -121,10 +129,14 @@ class Inputs:
     #: between output times when ``stepped`` (else only in the failure search).
     deadline: float | None = None
     stepped: bool = False
+    #: Whether a propagator keeps what only the user reads (the mixture's component history):
+    #: not for the error estimate's refinement, which is compared and dropped.
+    history: bool = True
 
     def on(self, t: np.ndarray, *, deadline: float | None = None, stepped: bool = False) -> Inputs:
-        """The same inputs on the grid ``t`` (a prefix of this one, already checked), with a budget."""
-        return replace(self, t=t, deadline=deadline, stepped=stepped)
+        """The same inputs on the grid ``t`` (a prefix of this one, already checked), with a
+        budget: the error estimate's refinement (no history kept)."""
+        return replace(self, t=t, deadline=deadline, stepped=stepped, history=False)
 
     @property
     def mean_start(self) -> np.ndarray:
@@ -168,11 +180,11 @@ def parse_inputs(system, t, mean0, cov0, params) -> Inputs:
                              "covariances)")
         if mean0.n != system.n:
             raise ValueError(f"GaussianMixture has n = {mean0.n} states; {sde.name!r} has {system.n}")
-        return Inputs(ta, None, None, mean0, values, pvec)
+        return Inputs(ta, None, None, mean0, values, pvec, deadline=SOLVE_DEADLINE.get())
     state = state_shapes(system.n, mean0, cov0)
     if state is None:  # the exact check raises the message (or takes a shape the fast one does not)
         state = sde.initial_state(mean0, cov0)
-    return Inputs(ta, state[0], state[1], None, values, pvec)
+    return Inputs(ta, state[0], state[1], None, values, pvec, deadline=SOLVE_DEADLINE.get())
 
 
 # -- a model's diffusion matrix ---------------------------------------------------------------

@@ -354,3 +354,51 @@ def test_auto_certifies_the_mixture_only_when_the_sample_could_see_tol():
     assert "detects only errors above 20.0%" in sol.meta["auto"]["tried"][-1]["note"]
     ok = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.005))
     assert ok.meta["auto"]["chosen"].startswith("mixture") and ok.status == "success"
+
+
+def test_auto_gives_every_try_after_the_first_the_search_deadline():
+    """A mixture of a large model can take many minutes: closure='auto' sets the search's limit
+    (at most AUTO_MAX_SECONDS from its start) as the deadline of every try after the first
+    (casmom.checks.SOLVE_DEADLINE), which the mixture and the estimate's budget honour; the
+    first try (the Gaussian closure) runs without one, and the deadline is reset afterwards."""
+    import time as _time
+    from dataclasses import replace as dc_replace
+
+    from casmom.checks import SOLVE_DEADLINE
+    from casmom.estimate import AUTO_MAX_SECONDS, auto
+
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -ca.sin(x), 0.3, name="scalar pendulum")
+    t = np.linspace(0.0, 1.0, 3)
+    base = casmom.propagate(sde, t, mean0=[1.0], cov0=0.1, error_estimate="refinement")
+    seen = {}
+
+    def propagate(system, t, **kw):
+        seen[system.closure.spec.split(":")[0]] = SOLVE_DEADLINE.get()
+        return dc_replace(base, error=dc_replace(base.error, worst_relative_variance=0.5))
+
+    started = _time.perf_counter()
+    with pytest.warns(ClosureErrorWarning):
+        auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=propagate)
+    assert seen["gaussian"] is None
+    assert started < seen["mixture"] <= _time.perf_counter() + AUTO_MAX_SECONDS
+    assert SOLVE_DEADLINE.get() is None
+
+
+def test_a_mixture_stops_at_the_solve_deadline():
+    """The deadline a solve is given (here one already past) stops the mixture after its first
+    output time with status integrator_failed and a message ending in ': budget', the moments up
+    to there (what closure='auto' and the estimate's refinement rely on)."""
+    import time as _time
+
+    from casmom.checks import SOLVE_DEADLINE
+    from casmom.models import ornstein_uhlenbeck
+
+    token = SOLVE_DEADLINE.set(_time.perf_counter() - 1.0)
+    try:
+        with pytest.warns(RuntimeWarning, match="budget"):
+            sol = casmom.propagate(ornstein_uhlenbeck(2), np.linspace(0, 1, 11), mean0=[1.0, 0.0], cov0=0.1,
+                                   closure="mixture", raise_on_failure=False, error_estimate=False)
+    finally:
+        SOLVE_DEADLINE.reset(token)
+    assert sol.status == "integrator_failed" and sol.message.endswith(": budget") and len(sol.t) == 2

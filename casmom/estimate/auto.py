@@ -7,6 +7,7 @@ import time
 import warnings
 from dataclasses import replace
 
+from ..checks import SOLVE_DEADLINE
 from ..closures.base import is_polynomial_model
 from ..moments import MomentSystem, make_system
 from ..status import ClosureErrorWarning, Status
@@ -42,7 +43,8 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     detection floor is at most ``tol`` too).  Trying stops when the time spent exceeds what a Monte Carlo
     meeting ``tol`` would cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
     at the cost per path the sampled checks measured), and at least `AUTO_MIN_SECONDS`, at most
-    `AUTO_MAX_SECONDS`.
+    `AUTO_MAX_SECONDS`; a try after the first is stopped at that limit
+    (`casmom.checks.SOLVE_DEADLINE`: the mixture honours it, as its estimate's refinement does).
     When none is certified, the one with the smallest estimate is returned with
     ``status='not_certified'`` and a message naming what was tried and what meeting ``tol``
     would cost.  ``meta['auto']`` records every try: closure, status, estimate, the leg that
@@ -67,6 +69,9 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
             tried.append({"closure": spec, "status": "not tried", "note": f"budget: {spent:.3g} s spent > {limit:.3g} s"})
             continue
         s0 = time.perf_counter()
+        # a try after the first stops at the search's limit (a mixture of a large model would
+        # otherwise run for many minutes): it is then not certified, with the note "budget"
+        token = SOLVE_DEADLINE.set(started + limit) if tried else None
         try:
             system = make_system(sde, spec)
             with warnings.catch_warnings():
@@ -76,6 +81,9 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
             tried.append({"closure": spec, "status": "does not fit", "note": str(exc)[:300],
                           "seconds": time.perf_counter() - s0})
             continue
+        finally:
+            if token is not None:
+                SOLVE_DEADLINE.reset(token)
         err = sol.error
         sampled = (sol.meta.get("error_estimate") or {}).get("sampled") or {}
         per_path = sampled.get("seconds_per_path", per_path)

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from ..checks import SOLVE_DEADLINE
 from ..solution import ErrorEstimate, InvariantError, Run
 
 __all__ = [
@@ -53,8 +54,11 @@ class Budget:
         return self.seconds - self.spent
 
     def deadline(self) -> float:
-        """The ``time.perf_counter()`` at which what is left runs out, from now."""
-        return time.perf_counter() + self.left
+        """The ``time.perf_counter()`` at which what is left runs out, from now (or the
+        enclosing solve's deadline, `casmom.checks.SOLVE_DEADLINE`, if that comes first)."""
+        outer = SOLVE_DEADLINE.get()
+        mine = time.perf_counter() + self.left
+        return mine if outer is None else min(mine, outer)
 
     def charge(self, started: float) -> None:
         self.spent += time.perf_counter() - started

@@ -119,9 +119,9 @@ def propagate_mixture(system, inputs, solver) -> Run:
     sde.check_noise_cov(inputs.values, float(t[0]))
     init = inputs.mixture(sde)
     run = _Mixture(system, opts, solver, inputs.pvec, t)
-    # a budgeted solve (the error estimate's refinement) stops at its deadline and needs only
-    # the moments, not the component history
-    run.deadline, run.keep_components = inputs.deadline, inputs.deadline is None
+    # a budgeted solve (the error estimate's refinement, a try of closure='auto') stops at its
+    # deadline; the refinement needs only the moments, not the component history
+    run.deadline, run.keep_components = inputs.deadline, inputs.history
     run.check_budget(len(init.weights))
     # a mixture can take minutes: a bar on a terminal once it has run half a second (casmom.progress)
     with Progress(float(t[-1] - t[0]), desc=f"mixture ({opts.max_components})", unit="s") as bar:
