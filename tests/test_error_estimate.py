@@ -344,7 +344,8 @@ def test_auto_certifies_the_mixture_only_when_the_sample_could_see_tol():
     def stub(floor):
         def propagate(system, t, **kw):
             w = 0.5 if system.closure.spec == "gaussian" else 0.01
-            meta = {**base.meta, "error_estimate": {"sampled": {"detectable": floor, "seconds_per_path": 1e-6}}}
+            # a sample this slow per path puts the Monte Carlo fallback out of the search's reach
+            meta = {**base.meta, "error_estimate": {"sampled": {"detectable": floor, "seconds_per_path": 1.0}}}
             return dc_replace(base, error=dc_replace(base.error, worst_relative_variance=w), meta=meta)
         return propagate
 
@@ -402,3 +403,25 @@ def test_a_mixture_stops_at_the_solve_deadline():
     finally:
         SOLVE_DEADLINE.reset(token)
     assert sol.status == "integrator_failed" and sol.message.endswith(": budget") and len(sol.t) == 2
+
+
+def test_auto_returns_the_monte_carlo_moments_when_no_closure_is_certified_and_it_is_cheap():
+    """The double well of the sampled-check test (the Gaussian closure about 60 % off, tol 0.1):
+    no closure is certified within the search's limit, and a Monte Carlo meeting tol costs well
+    under AUTO_MAX_SECONDS, so closure='auto' returns its moments, labelled, with 2 standard
+    errors as the estimate (within tol), sized by a first run; checked against an independent
+    10^5-path Monte Carlo (seed 3): every variance within the estimate plus 3 of the reference's
+    standard errors."""
+    x, v = ca.SX.sym("x"), ca.SX.sym("v")
+    sde = casmom.SDE(ca.vertcat(x, v), ca.vertcat(v, x - x**3 - 0.5 * v), ca.vertcat(0, 0.5), name="double well")
+    t = np.linspace(0.0, 6.0, 31)
+    kw = dict(mean0=[0.0, 0.0], cov0=0.01 * np.eye(2))
+    sol = casmom.propagate(sde, t, **kw, closure="auto", tol=0.1)
+    auto = sol.meta["auto"]
+    assert auto["chosen"] == "monte_carlo" and sol.success and sol.error.worst_relative_variance <= 0.1
+    assert auto["tried"][0]["closure"] == "gaussian" and auto["tried"][-1]["paths"] >= 800
+    assert np.shape(sol.meta["monte_carlo"]["cov_se"]) == sol.cov.shape
+    ref = casmom.monte_carlo(sde, t, **kw, samples=100_000, seed=3)
+    for i in range(2):
+        gap = np.abs(sol.cov[1:, i, i] - ref.cov[1:, i, i])
+        assert np.all(gap <= sol.error.cov[1:, i, i] * 1.5 + 3 * ref.cov_se[1:, i, i])

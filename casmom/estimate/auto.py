@@ -7,10 +7,15 @@ import time
 import warnings
 from dataclasses import replace
 
+import numpy as np
+
 from ..checks import SOLVE_DEADLINE
 from ..closures.base import is_polynomial_model
 from ..moments import MomentSystem, make_system
+from ..montecarlo import monte_carlo
+from ..solution import ErrorEstimate, InvariantError, InvariantMoments
 from ..status import ClosureErrorWarning, Status
+from .budget import SAMPLED_SEED
 
 __all__ = ["auto", "auto_candidates", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS"]
 
@@ -45,7 +50,10 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     at the cost per path the sampled checks measured), and at least `AUTO_MIN_SECONDS`, at most
     `AUTO_MAX_SECONDS`; a try after the first is stopped at that limit
     (`casmom.checks.SOLVE_DEADLINE`: the mixture honours it, as its estimate's refinement does).
-    When none is certified, the one with the smallest estimate is returned with
+    When none is certified and the Monte Carlo meeting ``tol`` costs at most
+    `AUTO_MAX_SECONDS` (a diffusion), its moments are returned, labelled
+    ``meta['auto']['chosen'] = 'monte_carlo'`` with their standard errors (`_monte_carlo_answer`);
+    otherwise the closure with the smallest estimate is returned with
     ``status='not_certified'`` and a message naming what was tried and what meeting ``tol``
     would cost.  ``meta['auto']`` records every try: closure, status, estimate, the leg that
     decided it, seconds.
@@ -105,6 +113,9 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     if best is None:
         raise ValueError(f"closure='auto' found no closure that solves this problem; tried: {tried}")
     sol, worst, chosen = best
+    if per_path is not None and not sde.jumps and mc_paths * per_path <= AUTO_MAX_SECONDS:
+        # no closure certified, and the Monte Carlo meeting tol is affordable: that is the answer
+        return _monte_carlo_answer(sde, t, kw, mc_paths, tol, sol, tried)
     cost = f"~{mc_paths * per_path:.3g} s" if per_path else "its cost unknown (no sampled check ran)"
     summary = ", ".join(f"{r['closure']} ({r['status']}" + (f", {r['estimate']:.1%}" if "estimate" in r else "") + ")"
                         for r in tried)
@@ -114,3 +125,73 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     warnings.warn(message, ClosureErrorWarning, stacklevel=3)
     return replace(sol, status=Status.NOT_CERTIFIED, message=message,
                    meta={**sol.meta, "auto": {"tol": tol, "chosen": None, "best": chosen, "tried": tried}})
+
+
+#: The confidence multiple of the Monte Carlo answer's standard errors in its error estimate.
+AUTO_MC_Z = 2.0
+
+
+def _monte_carlo_answer(sde, t, kw, paths: int, tol: float, template, tried):
+    """``closure='auto'``'s answer when no closure is certified and a Monte Carlo of ``paths =
+    8/tol^2`` paths (the s.e. of a variance, ``sqrt(2/N)``, times ``AUTO_MC_Z`` within ``tol``)
+    costs at most `AUTO_MAX_SECONDS`: that run sizes a second one (the paths its worst relative
+    s.e. says ``tol`` needs, when affordable; heavy tails and the troughs of an oscillating
+    variance need more than ``8/tol^2``), whose moments are returned, labelled ``meta['auto']['chosen'] =
+    'monte_carlo'``, with ``AUTO_MC_Z`` standard errors as the error estimate (``estimator
+    'sampled'``) and the standard errors themselves in ``meta['monte_carlo']`` and each
+    invariant's ``extra``.  ``status='success'`` when that estimate is within ``tol``, else
+    ``'not_certified'`` (heavy tails make a variance's s.e. larger than ``sqrt(2/N)``)."""
+    started = time.perf_counter()
+    names = template.state_names
+    for _ in range(2):  # the first run sizes the second: its worst s.e. sets the paths tol needs
+        run_started = time.perf_counter()
+        mc = monte_carlo(sde, t, mean0=kw["mean0"], cov0=kw["cov0"], params=kw["params"], samples=paths,
+                         seed=SAMPLED_SEED, progress=False)
+        worst = _worst_relative_se(mc, names, t)[0]
+        need = int(math.ceil(paths * (worst / tol) ** 2 * 1.1))
+        per_path = (time.perf_counter() - run_started) / paths
+        if worst <= tol or need * per_path > AUTO_MAX_SECONDS:
+            break
+        paths = need
+    seconds = time.perf_counter() - started
+    inv = {u: InvariantMoments(s.mean, s.var, s.second_moment, {"mean_se": s.mean_se, "var_se": s.var_se})
+           for u, s in mc.invariants.items()}
+    worst, where = _worst_relative_se(mc, names, t)
+    err = ErrorEstimate(
+        AUTO_MC_Z * mc.mean_se, AUTO_MC_Z * mc.cov_se,
+        {u: InvariantError(AUTO_MC_Z * s.mean_se, AUTO_MC_Z * s.var_se) for u, s in mc.invariants.items()},
+        "sampled", None, float(t[-1]), worst, "sampled",
+        {"method": "monte_carlo", "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": AUTO_MC_Z,
+         "worst_relative_variance": worst, "where": where, "detectable": worst},
+    )
+    tried.append({"closure": "monte_carlo", "status": "success", "estimate": worst, "decided_by": "sampled",
+                  "seconds": seconds, "paths": int(mc.samples)})
+    certified = worst <= tol
+    message = (f"closure='auto' certified no closure to tol = {tol:g} and returned the Monte Carlo moments of "
+               f"{mc.samples} paths (seed {SAMPLED_SEED}, {seconds:.3g} s): {AUTO_MC_Z:g} standard errors are at most "
+               f"{worst:.2%} of a variance ({where})" + ("" if certified else f", above tol: more paths needed"))
+    if not certified:
+        warnings.warn(message, ClosureErrorWarning, stacklevel=3)
+    meta = {**template.meta, "closure": {"name": "monte_carlo"},
+            "monte_carlo": {"samples": int(mc.samples), "seed": SAMPLED_SEED, "dt": mc.meta.get("dt"),
+                            "scheme": mc.meta.get("scheme"), "mean_se": mc.mean_se.tolist(),
+                            "cov_se": mc.cov_se.tolist()},
+            "auto": {"tol": tol, "chosen": "monte_carlo", "tried": tried}}
+    meta.pop("equations", None)  # the closure's exactness report does not describe a sample
+    return replace(template, t=np.asarray(t, float), mean=mc.mean, cov=mc.cov, invariants=inv, components=None,
+                   error=err, status=Status.SUCCESS if certified else Status.NOT_CERTIFIED, message=message,
+                   meta=meta)
+
+
+def _worst_relative_se(mc, names, t) -> tuple[float, str]:
+    """``AUTO_MC_Z`` standard errors of the sample's variances relative to them, the worst over
+    the states' and the invariants' variances and the times after the first, and where."""
+    series = {f"Var {nm}": (mc.cov[:, i, i], mc.cov_se[:, i, i]) for i, nm in enumerate(names)}
+    series.update({f"Var {u}": (s.var, s.var_se) for u, s in mc.invariants.items()})
+    worst, where = 0.0, ""
+    for label, (v, se) in series.items():
+        rel = AUTO_MC_Z * se[1:] / np.maximum(np.abs(v[1:]), 1e-300)
+        if rel.size and float(np.nanmax(rel)) > worst:
+            k = int(np.nanargmax(rel)) + 1
+            worst, where = float(rel[k - 1]), f"{label} at t = {t[k]:g}"
+    return worst, where
