@@ -213,8 +213,7 @@ def _two_body_best(rep: Report, study: Mapping, figure: str | Path | None) -> No
     rep.text(
         "The paper's Gaussian closure in Cartesian coordinates loses the state covariance after half an orbit. "
         "casmom propagates the moments in the coordinates the model declares (equinoctial elements with the mean "
-        "longitude, `casmom.transform`) and maps them back to the states; the adaptive mixture runs in the same "
-        "elements (`casmom run two-body --closure mixture`)."
+        "longitude, `casmom.transform`) and maps them back to the states."
     )
     rows = []
     for name, a in b["answers"].items():

@@ -16,8 +16,11 @@ the distribution is from Gaussian (the cloud bends along the orbit).
 
 casmom's best answer beside the paper's: the Gaussian closure (``gaussian:sr3``) in the
 model's coordinates (``Case.coordinates``: equinoctial elements with the mean longitude)
-mapped back, and the adaptive mixture in the same elements, against the same Monte Carlo
-along the orbit (``report['best']``, ``two_body_best.png``).
+mapped back, against the same Monte Carlo along the orbit (``report['best']``,
+``two_body_best.png``). The adaptive mixture is not run here: in these elements it kept one
+component (it adds nothing measurable, docs/two_body.md), and with today's defaults its tests
+on the elements' heavy right-hand side take about 2.4 s each in the virtual machine (37 in the
+first 0.2 time units), minutes for the case (docs/mixture.md, Limits).
 
 Writes ``two_body_study.png``, ``two_body_best.png``, ``two_body_study.json`` and
 ``report.html`` (one self-contained page) into ``--out``.
@@ -35,7 +38,6 @@ import casadi as ca
 import numpy as np
 
 from ..bounds import h_rate_coefficients
-from ..closures import Mixture
 from ..models import MODELS, two_body
 from ..montecarlo.sampler import monte_carlo
 from ..propagate import propagate
@@ -292,24 +294,17 @@ def two_body_study(
     return report
 
 
-#: Labels of casmom's best two-body answers (in the model's coordinates), in the order shown.
+#: Label of casmom's best two-body answer (in the model's coordinates).
 BEST_GAUSSIAN = "gaussian:sr3 in equinoctial-mean"
-BEST_MIXTURE = "mixture (sr3) in equinoctial-mean"
 
 
 def _best_answers(case, sde, t):
-    """casmom's best answers on the case: one Gaussian (``sr3``) in the coordinates the case
-    declares, and the adaptive mixture there (default options, component rule ``sr3``), both
-    mapped back to the states; with their wall times (the transform's build counted once, in
-    the first)."""
+    """casmom's best answer on the case: one Gaussian (``sr3``) in the coordinates the case
+    declares, mapped back to the states; with its wall time (the transform's build counted)."""
     tic = time.perf_counter()
     tr = transform(sde, case.coordinates())
     one = propagate_in_coordinates(tr, t, mean0=case.mean0, cov0=case.cov0, closure="gaussian:sr3")
-    t1 = time.perf_counter() - tic
-    tic = time.perf_counter()
-    mix = propagate_in_coordinates(tr, t, mean0=case.mean0, cov0=case.cov0, closure=Mixture(rule="sr3"))
-    t2 = time.perf_counter() - tic
-    return {BEST_GAUSSIAN: one, BEST_MIXTURE: mix}, {BEST_GAUSSIAN: t1, BEST_MIXTURE: t2}
+    return {BEST_GAUSSIAN: one}, {BEST_GAUSSIAN: time.perf_counter() - tic}
 
 
 def _best_report(best, seconds, sol, mc, picks) -> dict:
