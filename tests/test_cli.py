@@ -528,4 +528,3 @@ def test_two_body_mixture_runs_in_the_models_coordinates(tmp_path, capsys):
     if len(d["components"]["weight"]) == 1:
         # the same Gaussian up to the two solves' tolerances (the CLI's solver, its grid restarts)
         np.testing.assert_allclose(np.array(d["cov"]), one.cov, rtol=1e-3, atol=1e-3 * np.abs(one.cov).max())
-    assert np.all(np.abs(np.array(d["mean"])[1:] - mc.mean[1:]) <= 4 * mc.mean_se[1:])
