@@ -287,14 +287,22 @@ def test_fifth_degree_back_rule_reports_its_negative_weight():
     assert BackMap(two_body(), equinoctial()).describe()["negative_weights"] is False
 
 
-def test_mixture_in_coordinates_maps_back_by_the_mixture_back_map():
+def test_mixture_in_coordinates_maps_back_by_the_mixture_back_map(monkeypatch):
     # casmom.transform.propagate(closure=Mixture) combines its batched per-component back-map
     # by the laws of total expectation and covariance; the second implementation is
     # BackMap.mixture on the same components in y (meta['coordinates']['components']).
-    case_t = np.linspace(0.0, 1.0, 3)
+    # Splits are forced (a threshold of 0, no own-share condition); a short arc, because a test
+    # on the elements' right-hand side takes seconds in the virtual machine (docs/mixture.md).
+    import dataclasses
+
+    base = casmom.Mixture.settings
+    monkeypatch.setattr(casmom.Mixture, "settings",
+                        lambda self, n=None: dataclasses.replace(base(self, n), threshold=0.0, own_share=0.0))
+    case_t = np.linspace(0.0, 0.02, 3)
     tr = transform(two_body(), equinoctial("mean"))
-    mix = casmom.Mixture(rule="sr3", threshold=1e-9, max_components=5, initial_splits=1)  # forces splits
-    sol = propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix)
+    mix = casmom.Mixture(rule="sr3", max_components=5)
+    sol = propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix,
+                    error_estimate=False)
     assert sol.success and sol.components is not None and sol.components.count[-1] > 1
     comp = sol.meta["coordinates"]["components"]
     bm = tr.backmap()
@@ -312,6 +320,6 @@ def test_mixture_in_coordinates_maps_back_by_the_mixture_back_map():
     # single closure's
     with pytest.warns(casmom.NotInvariantWarning):
         own = propagate(tr, case_t, mean0=DEFAULT_CASE["mean0"], cov0=DEFAULT_CASE["cov0"], closure=mix,
-                        invariants=True)
+                        invariants=True, error_estimate=False)
     np.testing.assert_allclose(own.invariants["E"].extra["backmap_var"], sol.invariants["E"].var, rtol=1e-8)
     assert own.invariants["E"].var[-1] != sol.invariants["E"].var[-1]  # propagated, not back-mapped
