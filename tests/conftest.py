@@ -42,6 +42,7 @@ SLOW_MODULES = {
 SLOW_WORDS = (
     "monte_carlo", "montecarlo", "dask", "process", "compiled", "compile", "paper_runs", "ssa", "cle_", "killed",
     "subprocess", "scheduler", "study", "against_mc", "sampled", "mixture_runs", "validate_prints",
+    "mixture_in_coordinates",  # a mixture test on the two-body elements: seconds per test (docs/mixture.md)
 )
 
 
