@@ -275,6 +275,13 @@ def test_the_sampled_check_is_a_lower_bound_of_the_true_error_and_decides():
     i, k = sol.state_names.index(label.split()[-1]), int(np.argmin(np.abs(t - float(when))))
     true = abs(sol.cov[k, i, i] - ref.cov[k, i, i]) / max(sol.cov[k, i, i], ref.cov[k, i, i])
     assert s["worst_relative_variance"] <= true + 3 * ref.cov_se[k, i, i] / ref.cov[k, i, i]
+    # it compares at every output, and its upper bound |closure - sample| + z s.e. bounds the
+    # true error at every output (within 3 of the reference's standard errors)
+    assert s["checkpoints"] == t[1:].tolist() and s["upper"] >= s["worst_relative_variance"]
+    v, vr = np.diagonal(sol.cov, axis1=1, axis2=2)[1:], np.diagonal(ref.cov, axis1=1, axis2=2)[1:]
+    den = np.maximum(v, vr)
+    rel_true = np.abs(v - vr) / den - 3 * np.diagonal(ref.cov_se, axis1=1, axis2=2)[1:] / den
+    assert rel_true.max() <= s["upper"]
 
 
 def test_auto_returns_the_cheapest_certified_closure(rb):
@@ -325,13 +332,14 @@ def test_jump_process_exact_leg_sees_every_output_time():
     assert sol.error.valid_until == 20.0
 
 
-def test_auto_certifies_the_mixture_only_when_the_sample_could_see_tol():
+def test_auto_certifies_the_mixture_only_when_the_sample_bounds_its_error_by_tol():
     """The mixture's refinement (twice the budget) shares its error on the noisy oscillators
-    (calibration: Duffing estimated 2.3 %, 13.3 % off; docs/error_estimate.md), so
-    closure='auto' accepts a mixture only when the sampled check's detection floor is at most
-    tol as well. The solves are stubbed (the real ones take minutes): a Gaussian estimated
-    at 50 %, a mixture at 1 % whose sample detects errors above 20 % (not certified), then
-    the same with a floor of 0.5 % (certified)."""
+    (calibration: Duffing's refinement says 2.3 % where the mixture is 13.3 % off;
+    docs/error_estimate.md), so closure='auto' accepts a mixture only when the sampled check's
+    upper confidence bound |closure - sample| + z s.e. is at most tol as well. The solves are
+    stubbed (the real ones take minutes): a Gaussian estimated at 50 %, a mixture estimated at
+    1 % whose sample bounds its error by 20 % only (not certified), then the same bounded by
+    4 % (certified)."""
     from dataclasses import replace as dc_replace
 
     from casmom.estimate import auto
@@ -341,19 +349,20 @@ def test_auto_certifies_the_mixture_only_when_the_sample_could_see_tol():
     t = np.linspace(0.0, 1.0, 3)
     base = casmom.propagate(sde, t, mean0=[1.0], cov0=0.1, error_estimate="refinement")
 
-    def stub(floor):
+    def stub(upper):
         def propagate(system, t, **kw):
             w = 0.5 if system.closure.spec == "gaussian" else 0.01
             # a sample this slow per path puts the Monte Carlo fallback out of the search's reach
-            meta = {**base.meta, "error_estimate": {"sampled": {"detectable": floor, "seconds_per_path": 1.0}}}
+            sampled = {"detectable": 0.001, "upper": upper, "upper_where": "Var x at t = 1", "seconds_per_path": 1.0}
+            meta = {**base.meta, "error_estimate": {"sampled": sampled}}
             return dc_replace(base, error=dc_replace(base.error, worst_relative_variance=w), meta=meta)
         return propagate
 
     with pytest.warns(ClosureErrorWarning, match="certified no method"):
         sol = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.2))
     assert sol.status == "not_certified" and sol.meta["auto"]["best"].startswith("mixture")
-    assert "detects only errors above 20.0%" in sol.meta["auto"]["tried"][-1]["note"]
-    ok = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.005))
+    assert "bounds its error only by 20.0%" in sol.meta["auto"]["tried"][-1]["note"]
+    ok = auto(sde, t, mean0=[1.0], cov0=0.1, tol=0.05, propagate=stub(0.04))
     assert ok.meta["auto"]["chosen"].startswith("mixture") and ok.status == "success"
 
 

@@ -21,7 +21,7 @@ from scipy.linalg import expm
 import casmom
 from casmom import SDE, Param
 from casmom.models import MODELS, ornstein_uhlenbeck, rigid_body
-from casmom.montecarlo import MonteCarloResult, monte_carlo
+from casmom.montecarlo import MonteCarloResult, automatic_steps, monte_carlo
 from casmom.montecarlo.ckernel import compiler
 from casmom.montecarlo.engines import CEngine, NumpyEngine, block_sequence
 from casmom.montecarlo.lower import UnsupportedOperation, lower
@@ -326,6 +326,23 @@ def _oscillator_exact(A, D, m0, S0, t):
     E = expm(Mb * t)
     eA = expm(A * t)
     return eA @ m0, eA @ S0 @ eA.T + E[n:, n:].T @ E[:n, n:]
+
+
+def test_automatic_steps_are_the_default_and_scale_with_the_phase_target():
+    """automatic_steps(...) is the step monte_carlo takes with dt=None; the oscillation rule's
+    dt is proportional to phase^(1/p), so a 50-fold coarser target (what the error estimate's
+    sample uses) gives sqrt(50) = 7.07 times the step for Heun (p = 2) on the undamped
+    oscillator below (omega = 1, T = 40 pi: dt = 2.5e-3 by default, from the rule's formula)."""
+    A, Q = np.array([[0.0, 1.0], [-1.0, 0.0]]), np.diag([0.0, 1e-4])
+    sde = ornstein_uhlenbeck(2, A, np.eye(2), Q)
+    t = np.linspace(0.0, 40 * np.pi, 41)
+    steps, rule = automatic_steps(sde, t, [1.0, 0.0])
+    mc = monte_carlo(sde, t, mean0=[1.0, 0.0], cov0=1e-4, samples=2, seed=1)
+    assert rule == mc.meta["dt_rule"] and np.all(steps == mc.meta["steps_per_output"])
+    coarse, _ = automatic_steps(sde, t, [1.0, 0.0], phase=0.05)
+    dt, dt_coarse = np.pi / steps[0], np.pi / coarse[0]
+    assert dt == pytest.approx((1e-3 / (40 * np.pi)) ** 0.5, rel=0.01)
+    assert dt_coarse / dt == pytest.approx(50**0.5, rel=0.02)
 
 
 def test_default_step_resolves_an_undamped_oscillation():

@@ -127,8 +127,8 @@ class Closure(ABC):
     #: Whether `closure='auto'` may certify this closure on its refinement alone (the estimate
     #: at most ``tol``).  False where calibration showed the refinement sharing the closure's
     #: error (the mixture: every budget 12.9-13.8 % off on Duffing where it estimates 2.3 %,
-    #: benchmarks/calibrate_error.py): such a closure is certified only when the sampled leg
-    #: could also have seen an error of ``tol`` (its detection floor at most ``tol``).
+    #: benchmarks/calibrate_error.py): its sampled check is sized up (`SAMPLED_SOLE_SCALE`), and
+    #: it is certified only when that check's upper confidence bound is at most ``tol``.
     certified_by_refinement: ClassVar[bool] = True
 
     @property

@@ -45,7 +45,8 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     ``error_threshold=tol``, and the first whose ``Solution.error.worst_relative_variance`` is
     at most ``tol`` is returned (for a closure whose refinement shares its error,
     ``Closure.certified_by_refinement`` False -- the mixture --, only when the sampled check's
-    detection floor is at most ``tol`` too).  Trying stops when the time spent exceeds what a Monte Carlo
+    upper confidence bound ``|closure - sample| + z s.e.`` relative to the variance is at most
+    ``tol`` at every checkpoint too: with the refinement blind, the lower bound is no certificate).  Trying stops when the time spent exceeds what a Monte Carlo
     meeting ``tol`` would cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
     at the cost per path the sampled checks measured), and at least `AUTO_MIN_SECONDS`, at most
     `AUTO_MAX_SECONDS`; a try after the first is stopped at that limit
@@ -100,12 +101,14 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
                       "decided_by": err.decided_by if err is not None else None, "seconds": time.perf_counter() - s0})
         ok = sol.success and err is not None and worst <= tol
         if ok and not system.closure.certified_by_refinement and not system.exact:
-            floor = sampled.get("detectable")  # could the independent leg have seen an error of tol?
-            if not (isinstance(floor, (int, float)) and floor <= tol):
+            # the sample is the only independent check: its upper confidence bound must meet tol
+            up = sampled.get("upper")
+            if not (isinstance(up, (int, float)) and up <= tol):
                 ok = False
                 tried[-1]["note"] = (f"not certified: its refinement shares its error (Closure.certified_by_refinement) "
-                                     f"and the sampled check detects only errors above "
-                                     f"{'?' if floor is None else f'{floor:.1%}'}")
+                                     f"and the sampled check bounds its error only by "
+                                     f"{'?' if up is None else f'{up:.1%}'} (|closure - sample| + z s.e., "
+                                     f"{sampled.get('upper_where', '')})")
         if sol.success and err is not None and (best is None or worst < best[1]):
             best = (sol, worst, system.closure.spec)
         if ok or system.exact:

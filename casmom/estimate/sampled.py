@@ -12,7 +12,7 @@ import numpy as np
 
 from ..checks import MemoryBudgetError
 from ..moments import MomentSystem
-from ..montecarlo import monte_carlo
+from ..montecarlo import automatic_steps, monte_carlo
 from ..montecarlo.lower import lower
 from ..reactions.fsp import fsp
 from ..reactions.ssa import JumpProcess, ssa
@@ -24,7 +24,9 @@ from .budget import (
     SAMPLED_CHECKPOINTS,
     SAMPLED_PATH_STEPS,
     SAMPLED_PATHS,
+    SAMPLED_PHASE,
     SAMPLED_SEED,
+    SAMPLED_SOLE_SCALE,
     SAMPLED_SSA_EVENTS,
     SAMPLED_SSA_PATHS,
 )
@@ -63,31 +65,37 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     if sde.jumps:
         return _jump_check(system, run, inputs, budget, idx, force)
     lo, hi = SAMPLED_PATHS
+    path_steps = SAMPLED_PATH_STEPS
+    if not system.closure.certified_by_refinement:
+        # the sample is the only independent check of such a closure (the mixture), whose solve
+        # costs seconds: more path-steps, and the paths bounded by them alone
+        hi, path_steps = np.inf, SAMPLED_PATH_STEPS * SAMPLED_SOLE_SCALE
     kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED, progress=False)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta
-            # two paths on the whole grid: build (or load) the compiled kernel and learn the step
-            # rule's dt (not charged: once per model)
-            mc = monte_carlo(sde, run.t, samples=2, **kw)
-            dt, grid = mc.meta.get("dt"), run.t[np.r_[0, idx]]
-            if isinstance(dt, (int, float)) and dt > 0:
-                steps_per_path = float((run.t[-1] - run.t[0]) / dt)
-                k = np.diff(grid) / dt
-                # the same step on the checkpoints only: the statistics at the other outputs are not needed
-                on_checkpoints = bool(np.all(np.abs(k - np.round(k)) <= 1e-9 * np.maximum(k, 1)))
-            else:  # a step per output interval
-                steps_per_path = float(np.sum(np.diff(run.t) / np.asarray(dt, float)))
-                on_checkpoints = False
-            if on_checkpoints:
-                kw["dt"] = float(dt)
-            else:
+            # the default step rule at the sample's own phase target (its bias need only stay well
+            # below what the sample can resolve); a uniform step is passed on, else one per interval
+            steps, _ = automatic_steps(sde, run.t, inputs.mean0, inputs.values, phase=SAMPLED_PHASE)
+            h = np.diff(run.t) / steps
+            if np.all(np.abs(h - h[0]) <= 1e-9 * h[0]):
+                kw["dt"] = float(h[0])
+            else:  # monte_carlo's own steps, one per interval
+                steps, _ = automatic_steps(sde, run.t, inputs.mean0, inputs.values)
+            steps_per_path = float(np.sum(steps))
+            grid = run.t[np.r_[0, idx]]
+            k = np.diff(grid) / kw["dt"] if "dt" in kw else np.zeros(0)
+            # the same step on the checkpoints only: the statistics at the other outputs are not needed
+            on_checkpoints = "dt" in kw and bool(np.all(np.abs(k - np.round(k)) <= 1e-9 * np.maximum(k, 1)))
+            if not on_checkpoints:
                 grid = run.t
             pos = np.arange(1, len(idx) + 1) if on_checkpoints else idx
-            paths = int(min(hi, SAMPLED_PATH_STEPS / max(steps_per_path, 1.0)))
+            # two paths: build (or load) the compiled kernel (not charged: once per model)
+            monte_carlo(sde, grid, samples=2, **kw)
+            paths = int(min(hi, path_steps / max(steps_per_path, 1.0)))
             if paths < lo and not force:
                 return None, {"note": f"sampled check skipped: a path takes {steps_per_path:.3g} steps, so "
-                                      f"{lo} paths exceed its budget of {SAMPLED_PATH_STEPS:.3g} path-steps "
+                                      f"{lo} paths exceed its budget of {path_steps:.3g} path-steps "
                                       f"(error_estimate='sampled' forces it)"}
             paths = max(paths, lo)
             started = time.perf_counter()
@@ -189,15 +197,23 @@ def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.n
         out[idx] = s[pos]
         return out
 
+    def upper(c, s, se, is_exact):  # the upper confidence bound |closure - sample| + z s.e.
+        out = np.full(nt, np.nan)
+        out[idx] = 0.0 if is_exact else np.abs(c[idx] - s[pos]) + z * se[pos]
+        return out
+
     e_mean = np.full((nt, n), np.nan)
     e_cov = np.full((nt, n, n), np.nan)
-    series, floors = {}, []
+    series, uppers, floors = {}, {}, []
     for i in range(n):
         e_mean[:, i] = bound(run.mean[:, i], mc.mean[:, i], mc.mean_se[:, i], exact.get(f"mean[{names[i]}]"))
         for j in range(i, n):
             e = bound(run.cov[:, i, j], mc.cov[:, i, j], mc.cov_se[:, i, j], exact.get(f"cov[{names[i]},{names[j]}]"))
             e_cov[:, i, j] = e_cov[:, j, i] = e
         series[f"Var {names[i]}"] = (run.cov[:, i, i], at(mc.cov[:, i, i]), e_cov[:, i, i])
+        uppers[f"Var {names[i]}"] = (run.cov[:, i, i], at(mc.cov[:, i, i]),
+                                     upper(run.cov[:, i, i], mc.cov[:, i, i], mc.cov_se[:, i, i],
+                                           exact.get(f"cov[{names[i]},{names[i]}]")))
         floors.append(z * mc.cov_se[pos[-1], i, i] / max(abs(mc.cov[pos[-1], i, i]), abs(run.cov[idx[-1], i, i]),
                                                          1e-300))
     inv = {}
@@ -207,12 +223,15 @@ def _lower_bounds(system: MomentSystem, run: Run, mc, idx: np.ndarray, pos: np.n
         ev = bound(a.var, b.var, b.var_se, exact.get(f"{u}.var"))
         inv[u] = InvariantError(em, ev)
         series[f"Var {u}"] = (a.var, at(b.var), ev)
+        uppers[f"Var {u}"] = (a.var, at(b.var), upper(a.var, b.var, b.var_se, exact.get(f"{u}.var")))
         if not exact.get(f"{u}.var"):
             floors.append(z * b.var_se[pos[-1]] / max(abs(b.var[pos[-1]]), abs(a.var[idx[-1]]), 1e-300))
     worst, where = worst_relative_variance(t, series)
+    up, up_where = worst_relative_variance(t, uppers)
     summary = {
         "method": method, "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": z, "checkpoints": t[idx].tolist(),
         "worst_relative_variance": worst, "where": where, "detectable": float(max(floors)) if floors else 0.0,
+        "upper": up, "upper_where": up_where,
         "dt": mc.meta.get("dt"), "scheme": mc.meta.get("scheme"), "status": str(mc.status),
         "seconds": seconds, "seconds_per_path": per_path,
     }

@@ -10,6 +10,7 @@ from __future__ import annotations
 from .result import InvariantStats as InvariantStats
 from .result import MonteCarloResult as MonteCarloResult
 from .sampler import BLOCK_SIZE as BLOCK_SIZE
+from .sampler import automatic_steps as automatic_steps
 from .sampler import monte_carlo as monte_carlo
 
-__all__ = ['monte_carlo', 'BLOCK_SIZE', 'MonteCarloResult', 'InvariantStats']
+__all__ = ['monte_carlo', 'automatic_steps', 'BLOCK_SIZE', 'MonteCarloResult', 'InvariantStats']

@@ -44,7 +44,7 @@ from .engines import factor, make_engine
 from .result import InvariantStats, MonteCarloResult
 from .schemes import SCHEMES, pick_scheme
 
-__all__ = ["monte_carlo", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
+__all__ = ["monte_carlo", "automatic_steps", "MonteCarloResult", "InvariantStats", "BLOCK_SIZE"]
 
 #: Paths per random stream; fixed so that results never depend on the chunk size.
 BLOCK_SIZE = 1024
@@ -261,7 +261,19 @@ MAX_PATH_STEPS = 10**11
 _STIFF, _PHASE = 0.05, 1e-3
 
 
-def _steps(sde: SDE, t: np.ndarray, dt, values, mean0, scheme: str) -> tuple[np.ndarray, str]:
+def automatic_steps(sde: SDE, t, mean0, params=None, scheme: str = "auto", *,
+                    phase: float = _PHASE) -> tuple[np.ndarray, str]:
+    """The steps per output interval ``(nt-1,)`` that `monte_carlo` takes with ``dt=None`` (its
+    docstring gives the rules), and the rule that set them; ``phase`` is the oscillation rule's
+    error target ``omega T (omega dt)^p`` (`monte_carlo` uses 1e-3; a caller that only needs the
+    sample's bias well below a coarser resolution passes a larger one)."""
+    t = check_time_grid(t)
+    values = sde.resolve_params(params)
+    mean0, _ = sde.initial_state(mean0, 0.0)
+    return _steps(sde, t, None, values, mean0, pick_scheme(sde, scheme), phase=phase)
+
+
+def _steps(sde: SDE, t: np.ndarray, dt, values, mean0, scheme: str, phase: float = _PHASE) -> tuple[np.ndarray, str]:
     """Steps per output interval (int array, ``(nt-1,)``) and the rule that set them."""
     gaps = np.diff(t)
     if dt is None:
@@ -275,9 +287,9 @@ def _steps(sde: SDE, t: np.ndarray, dt, values, mean0, scheme: str) -> tuple[np.
             cands[f"the stiffness rule dt <= {_STIFF:g} / rho (rho = {rho:.4g}, the spectral radius of df/dx "
                   f"at mean0)"] = _STIFF / rho
         if omega > 0.0:
-            cands[f"the oscillation rule dt <= ({_PHASE:g} / (omega T))^(1/{p}) / omega (omega = {omega:.4g}, the "
+            cands[f"the oscillation rule dt <= ({phase:g} / (omega T))^(1/{p}) / omega (omega = {omega:.4g}, the "
                   f"largest |Im| of the eigenvalues of df/dx at mean0, T = {horizon:.4g}, weak order {p} of "
-                  f"scheme {scheme!r})"] = (_PHASE / (omega * horizon)) ** (1.0 / p) / omega
+                  f"scheme {scheme!r})"] = (phase / (omega * horizon)) ** (1.0 / p) / omega
         rule = min(cands, key=cands.get)
         target = cands[rule]
         steps = np.maximum(1, np.ceil(gaps / target * (1 - 1e-12))).astype(np.int64)
