@@ -190,6 +190,21 @@ def test_linear_sde_with_default_options_never_splits():
     assert np.allclose(sol.mean, mean, atol=1e-8) and np.allclose(sol.cov, cov, atol=1e-8)
 
 
+def test_lookahead_never_exceeds_the_run_where_the_rates_are_tiny():
+    """A mean-motion shear, da = -eps a dt + 0.01 dB, dl = a^(-3/2) dt (the two-body problem in
+    elements in miniature): the Jacobian [[-eps, 0], [-1.5 a^(-5/2), 0]] has eigenvalues -eps
+    and 0, so beta / rho = 0.5 / eps = 500 time units; the look-ahead is capped at the run's
+    span (1), where each test once integrated the flow for 500 units."""
+    x = ca.SX.sym("x", 2)
+    eps = 1e-3
+    sde = casmom.SDE(x, ca.vertcat(-eps * x[0], x[0] ** -1.5), ca.vertcat(1, 0), noise_cov=ca.SX(1e-4),
+                     name="mean-motion shear")
+    sol = casmom.propagate(sde, np.linspace(0.0, 1.0, 5), mean0=[1.0, 0.0], cov0=np.diag([1e-3, 1e-4]),
+                           closure="mixture", error_estimate=False)
+    assert sol.success and 0 < sol.meta["mixture"]["longest_lookahead"] <= 1.0
+    assert sol.meta["mixture"]["tests"] >= 1
+
+
 def test_user_mixture_initial_state_on_linear_sde():
     """A non-Gaussian initial state (two components): exact moments from the mixture's mean and
     covariance (law of total covariance), tests/exact.py; components keep their weights."""

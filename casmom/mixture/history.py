@@ -90,6 +90,7 @@ def mixture_run(mix, status, message, seconds) -> Run:
             "merges": mix.merges,
             "tests": mix.tests,
             "largest_index": mix.max_index,
+            "longest_lookahead": mix.max_lookahead,
             "components_kept_at": ("none (a budgeted solve: the error estimate's)" if not K else
                                    "every output time" if kept.size == nt else
                                    f"every {stride_used}th output time and the last "

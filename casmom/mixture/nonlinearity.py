@@ -232,6 +232,20 @@ def expm(M: np.ndarray) -> np.ndarray:
     return np.where(finite[..., None, None], E, np.nan)
 
 
+def chunk_count(points: int, chunk: int) -> int:
+    r"""The chunks of `chunk` points a probe is called on for `points` points: exactly as many
+    as hold them up to 4 (a few components' probe points: a [`bucket`][casmom.mixture.nonlinearity.bucket]
+    would pad one component's 13 points of a 6-state model to 128), else a bucket.
+
+    Examples
+    --------
+    >>> [chunk_count(k, 32) for k in (13, 33, 129, 1000)]
+    [1, 2, 8, 32]
+    """
+    k = -(-max(int(points), 1) // chunk)
+    return k if k <= 4 else bucket(k)
+
+
 class LinearProbe:
     r"""The local rates $\rho$ and the noise $W$ a component gathers over a look-ahead (module
     docstring), from the drift's Jacobian and the diffusion at the components' points.
@@ -267,7 +281,7 @@ class LinearProbe:
         function mapped over a bucket of chunks."""
         K, n = points.shape
         c = self.CHUNK
-        chunks = bucket(-(-K // c))
+        chunks = chunk_count(K, c)
         if chunks not in self._mapped:
             self._mapped[chunks] = self.chunk.map(chunks)
         X = _padded(points.T, chunks * c)
@@ -308,7 +322,7 @@ class FlowProbe:
 
     One CVODES call for all points: the drift of `CHUNK` points is one expanded SX function
     (compiled with the solver's `compiled`), mapped over the chunks; the chunk count is
-    rounded up to a [`bucket`][casmom.mixture.nonlinearity.bucket] (the extra points repeat the
+    rounded up by [`chunk_count`][casmom.mixture.nonlinearity.chunk_count] (the extra points repeat the
     first) so that a handful of integrators serves every component count, kept in one entry
     of `system.cache`.
 
@@ -344,7 +358,7 @@ class FlowProbe:
     def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
         r"""The flow map $\phi_{t_0 \to t_0 + h}$ at `points`, shape `(npts, n)`; same shape out."""
         K, n = points.shape
-        columns = bucket(-(-K // self.CHUNK))
+        columns = chunk_count(K, self.CHUNK)
         cols = _padded(points.T, columns * self.CHUNK)
         F = self._integrator(columns)
         x = F(x0=cols.ravel(order="F"), p=np.concatenate([pvec, [t0, h]]))["xf"]

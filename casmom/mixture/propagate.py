@@ -71,7 +71,7 @@ from ..solver import integrator
 from ..status import Status
 from .history import mixture_run
 from .merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
-from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket, principal_directions
+from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket, chunk_count, principal_directions
 from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov
 
@@ -175,6 +175,7 @@ class _Mixture:
         self.merge_times: list[float] = []
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
         self.max_index = 0.0
+        self.max_lookahead = 0.0
         self.tests = 0
         self.deadline: float | None = None
         self.keep_components = True
@@ -261,7 +262,7 @@ class _Mixture:
         """Integrate every component from `self.now` to `t1` in one CVODES call; a message on failure."""
         t0 = self.now
         N = len(self.ids)
-        K = bucket(N)
+        K = chunk_count(N, 1)  # one column per component up to 4, else a bucket
         F = self._stacked(K)
         try:
             out = F(x0=_padded(self.M, K).ravel(order="F"), p=np.concatenate([self.pvec, [t0, t1 - t0]]))["xf"]
@@ -310,9 +311,14 @@ class _Mixture:
         there). The interval is $\min(H / m,\ c / \bar r)$, $\bar r = \sum_i w_i r_i$ with the
         components' own rates $r_i = \|P_i^{-1/2} \dot P_i P_i^{-1/2}\|_2$ (linearized:
         $\dot P = AP + PA^\top + D$): a component that the noise grows fast relative to its size
-        is tested again soon. The rest of the grid when nothing moves at all."""
+        is tested again soon. The rest of the grid when nothing moves at all, and never more
+        than the whole run's span $T$: where the rates are tiny but not zero (the two-body
+        problem in equinoctial elements, whose drift's Jacobian is nilpotent: $\beta/\rho$ = 156
+        time units in a 10-unit run) a longer look-ahead only integrates, at every test, a
+        flow nothing asks for. Below $T$ (every oscillator, the rigid body) nothing changes."""
         cfg = self.cfg
         rest = max(float(self.t[-1]) - t0, 1e-12)
+        span = float(self.t[-1] - self.t[0])
         wn = w / w.sum()
         A, D = self.linear.at(t0, mean, self.pvec)
 
@@ -325,7 +331,7 @@ class _Mixture:
                                        f"a component reaches outside the model's domain")
                 return H / 4  # the spread of this look-ahead leaves the model's domain: look less far
             r = float(rho.max())
-            return cfg.lookahead / r if r > 0 else rest
+            return min(cfg.lookahead / r, span) if r > 0 else rest
 
         if self.H is None:
             H = rate(None)
@@ -345,6 +351,7 @@ class _Mixture:
         r = np.abs(np.linalg.eigvalsh(Ph @ Pdot @ Ph)).max(axis=1)
         own = float(wn @ r) if np.all(np.isfinite(r)) else 0.0
         self.H = H
+        self.max_lookahead = max(self.max_lookahead, float(H))
         step = H / cfg.tests_per_lookahead
         if own > 0:
             step = min(step, cfg.growth / own)
