@@ -395,6 +395,27 @@ def test_auto_gives_every_try_after_the_first_the_search_deadline():
     assert SOLVE_DEADLINE.get() is None
 
 
+def test_the_sampled_check_honours_the_solve_deadline():
+    """closure='auto' gives each try a deadline (casmom.checks.SOLVE_DEADLINE); the sample, whose
+    size is fixed by the model, is skipped when its pilot shows it would end past it, and says so
+    (a mixture's sample of up to 10^6 paths would otherwise overrun the search by tens of seconds)."""
+    import time
+
+    from casmom.checks import SOLVE_DEADLINE
+
+    t = np.linspace(0, 10, 51)
+    token = SOLVE_DEADLINE.set(time.perf_counter() + 0.02)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = casmom.propagate(duffing(), t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2))
+    finally:
+        SOLVE_DEADLINE.reset(token)
+    assert "past the solve's deadline" in sol.meta["error_estimate"]["sampled"]["note"]
+    free = casmom.propagate(duffing(), t, mean0=[2.0, 0.0], cov0=0.05 * np.eye(2), error_estimate="sampled")
+    assert free.error.sampled["paths"] > 256  # without a deadline the same sample runs
+
+
 def test_a_mixture_stops_at_the_solve_deadline():
     """The deadline a solve is given (here one already past) stops the mixture after its first
     output time with status integrator_failed and a message ending in ': budget', the moments up

@@ -99,6 +99,8 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
         worst = err.worst_relative_variance if err is not None else math.inf
         tried.append({"closure": system.closure.spec, "status": str(sol.status), "estimate": worst,
                       "decided_by": err.decided_by if err is not None else None, "seconds": time.perf_counter() - s0})
+        if not sol.success and sol.message:  # why it failed (a try cut at the search's limit says "budget")
+            tried[-1]["note"] = sol.message[:300]
         ok = sol.success and err is not None and worst <= tol
         if ok and not system.closure.certified_by_refinement and not system.exact:
             # the sample is the only independent check: its upper confidence bound must meet tol

@@ -11,7 +11,7 @@ from ..solution import ErrorEstimate, InvariantError, Run
 
 __all__ = [
     "ESTIMATE_BUDGET_FACTOR", "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS",
-    "SAMPLED_PHASE", "SAMPLED_SOLE_SCALE",
+    "SAMPLED_SOLE_SCALE", "SAMPLED_SOLE_PATHS",
     "SAMPLED_ALPHA", "SAMPLED_SEED", "JUMP_FSP_MEMORY", "SAMPLED_SSA_PATHS", "SAMPLED_SSA_EVENTS", "MODES", "Budget",
     "combine",
 ]
@@ -35,17 +35,13 @@ SAMPLED_PATH_STEPS = 2e7
 #: a closure's error can be sharp in time (the mixture on Duffing: 13 % at t = 2.6, 1.2 % at
 #: t = 2 and 0.7 % at t = 3), and the statistics at an output cost little beside the steps.
 SAMPLED_CHECKPOINTS = 500
-#: The sample's step: the Monte Carlo's default rule with its oscillation rule's phase target
-#: at this (`casmom.montecarlo.automatic_steps`; 1e-3 by default): the sample's bias need only
-#: stay well below the errors it can resolve (a few %).  On Duffing this is dt = 0.0073 against
-#: the default's 0.00104; Heun at dt = 0.01 is within 1.9 s.e. of dt = 0.0025 at every output
-#: with 2e5 paths (at most 0.8 % in a variance).
-SAMPLED_PHASE = 0.05
 #: A closure whose refinement shares its error (``Closure.certified_by_refinement`` False: the
-#: mixture, a solve of seconds) has the sample as its only independent check: it gets this
-#: many times the path-steps, and no cap on the paths but theirs (4e8 path-steps, 6-20 s at
-#: 15-50 ns a path-step; on the pendulum 10^6 paths of 400 steps resolve 2.5 % at t = 20).
-SAMPLED_SOLE_SCALE = 20.0
+#: mixture, a solve of tens of seconds) has the sample as its only independent check: it gets
+#: this many times the path-steps (2e9), within this many paths.  On Duffing (its default step
+#: 0.00104) that is 10^5 paths, the size that resolves its 13 % error at t = 2.6; on the
+#: pendulum and the rigid body the cap.
+SAMPLED_SOLE_SCALE = 100.0
+SAMPLED_SOLE_PATHS = 1_000_000
 #: The family-wise probability that an exact closure gets a positive sampled lower bound.
 SAMPLED_ALPHA = 0.01
 #: The sampled check's seed: the estimate is reproducible.

@@ -10,7 +10,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from ..checks import MemoryBudgetError
+from ..checks import SOLVE_DEADLINE, MemoryBudgetError
 from ..moments import MomentSystem
 from ..montecarlo import automatic_steps, monte_carlo
 from ..montecarlo.lower import lower
@@ -24,8 +24,8 @@ from .budget import (
     SAMPLED_CHECKPOINTS,
     SAMPLED_PATH_STEPS,
     SAMPLED_PATHS,
-    SAMPLED_PHASE,
     SAMPLED_SEED,
+    SAMPLED_SOLE_PATHS,
     SAMPLED_SOLE_SCALE,
     SAMPLED_SSA_EVENTS,
     SAMPLED_SSA_PATHS,
@@ -68,20 +68,19 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
     path_steps = SAMPLED_PATH_STEPS
     if not system.closure.certified_by_refinement:
         # the sample is the only independent check of such a closure (the mixture), whose solve
-        # costs seconds: more path-steps, and the paths bounded by them alone
-        hi, path_steps = np.inf, SAMPLED_PATH_STEPS * SAMPLED_SOLE_SCALE
+        # costs seconds: a larger sample
+        hi, path_steps = SAMPLED_SOLE_PATHS, SAMPLED_PATH_STEPS * SAMPLED_SOLE_SCALE
     kw = dict(mean0=inputs.mean0, cov0=inputs.cov0, params=inputs.values, seed=SAMPLED_SEED, progress=False)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the step rule's notes: the step is recorded in the meta
-            # the default step rule at the sample's own phase target (its bias need only stay well
-            # below what the sample can resolve); a uniform step is passed on, else one per interval
-            steps, _ = automatic_steps(sde, run.t, inputs.mean0, inputs.values, phase=SAMPLED_PHASE)
+            # the Monte Carlo's default step (a coarser one biased the two-body problem's Var rx by
+            # 2.5 % at t = 9.8: its rule's error model is no bound); a uniform step is passed on
+            # so that the sample can run on the checkpoints alone
+            steps, _ = automatic_steps(sde, run.t, inputs.mean0, inputs.values)
             h = np.diff(run.t) / steps
             if np.all(np.abs(h - h[0]) <= 1e-9 * h[0]):
                 kw["dt"] = float(h[0])
-            else:  # monte_carlo's own steps, one per interval
-                steps, _ = automatic_steps(sde, run.t, inputs.mean0, inputs.values)
             steps_per_path = float(np.sum(steps))
             grid = run.t[np.r_[0, idx]]
             k = np.diff(grid) / kw["dt"] if "dt" in kw else np.zeros(0)
@@ -110,6 +109,11 @@ def sampled_check(system: MomentSystem, run: Run, inputs, budget, *, force: bool
                 return None, {"note": f"sampled check skipped: {paths} paths would take about {paths * per_path:.3g} s, "
                                       f"beyond the estimate's budget ({budget.seconds:.3g} s; "
                                       f"error_estimate='sampled' forces it)", "seconds_per_path": per_path}
+            outer = SOLVE_DEADLINE.get()  # closure='auto' gives each try a deadline
+            if outer is not None and time.perf_counter() + paths * per_path > outer and not force:
+                return None, {"note": f"sampled check skipped: {paths} paths would take about "
+                                      f"{paths * per_path:.3g} s, past the solve's deadline",
+                              "seconds_per_path": per_path}
             if paths > lo:
                 started = time.perf_counter()
                 mc = monte_carlo(sde, grid, samples=paths, **kw)
