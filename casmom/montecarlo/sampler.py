@@ -264,9 +264,11 @@ _STIFF, _PHASE = 0.05, 1e-3
 def automatic_steps(sde: SDE, t, mean0, params=None, scheme: str = "auto", *,
                     phase: float = _PHASE) -> tuple[np.ndarray, str]:
     """The steps per output interval ``(nt-1,)`` that `monte_carlo` takes with ``dt=None`` (its
-    docstring gives the rules), and the rule that set them; ``phase`` is the oscillation rule's
-    error target ``omega T (omega dt)^p`` (`monte_carlo` uses 1e-3; a caller that only needs the
-    sample's bias well below a coarser resolution passes a larger one)."""
+    docstring gives the rules), and the rule that set them, without running it (the error
+    estimate sizes its sample by them); ``phase`` is the oscillation rule's error target
+    ``omega T (omega dt)^p`` (`monte_carlo` uses 1e-3). The target is a heuristic, not a bound:
+    at 0.05 the two-body problem's step gives a 2.5 % bias in a variance at t = 9.8
+    (docs/error_estimate.md)."""
     t = check_time_grid(t)
     values = sde.resolve_params(params)
     mean0, _ = sde.initial_state(mean0, 0.0)
