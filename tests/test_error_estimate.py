@@ -395,6 +395,38 @@ def test_auto_gives_every_try_after_the_first_the_search_deadline():
     assert SOLVE_DEADLINE.get() is None
 
 
+def test_a_closure_its_refinement_cannot_check_gets_the_larger_sample():
+    """Closure.certified_by_refinement False (the mixture: its refinement shares its error) makes
+    the sample its only independent check, sized 100 times larger within 10^6 paths
+    (SAMPLED_SOLE_SCALE, SAMPLED_SOLE_PATHS); the same closure without the flag gets the
+    ordinary sample (2e7 path-steps within 20,000 paths). A cheap stand-in: the Gaussian
+    closure with the flag off, on a scalar model of 20 steps a path (dx = -sin x dt + 0.3 dB,
+    t = 0..1: the stiffness rule 0.05 / rho, rho = cos(1) = 0.54 at the mean, gives dt = 0.05
+    at outputs every 0.1), so that 2e9 path-steps would be 10^8 paths: the cap decides."""
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from casmom.estimate import SAMPLED_PATHS
+    from casmom.estimate.budget import SAMPLED_SOLE_PATHS
+    from casmom.moments import make_system
+
+    @dataclass(frozen=True)
+    class Unchecked(GaussianClosure):
+        certified_by_refinement: ClassVar[bool] = False
+
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -ca.sin(x), 0.3, name="scalar pendulum")
+    t = np.linspace(0.0, 1.0, 11)
+    kw = dict(mean0=[1.0], cov0=0.1, error_estimate="sampled")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = casmom.propagate(make_system(sde, GaussianClosure()), t, **kw)
+        sole = casmom.propagate(make_system(sde, Unchecked()), t, **kw)
+    assert plain.error.sampled["paths"] == SAMPLED_PATHS[1] == 20_000
+    assert sole.error.sampled["paths"] == SAMPLED_SOLE_PATHS == 1_000_000
+    assert sole.error.sampled["detectable"] < plain.error.sampled["detectable"] / 5  # sqrt(50) = 7.1
+
+
 def test_the_sampled_check_honours_the_solve_deadline():
     """closure='auto' gives each try a deadline (casmom.checks.SOLVE_DEADLINE); the sample, whose
     size is fixed by the model, is skipped when its pilot shows it would end past it, and says so
