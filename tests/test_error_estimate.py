@@ -406,8 +406,7 @@ def test_a_closure_its_refinement_cannot_check_gets_the_larger_sample():
     from dataclasses import dataclass
     from typing import ClassVar
 
-    from casmom.estimate import SAMPLED_PATHS
-    from casmom.estimate.budget import SAMPLED_SOLE_PATHS
+    from casmom.estimate import SAMPLED_PATHS, SAMPLED_SOLE_PATHS
     from casmom.moments import make_system
 
     @dataclass(frozen=True)

@@ -7,8 +7,8 @@ r"""The certified error estimate of a closure's solve: two independent legs, com
    moment by moment: $|m_{\text{refined}} - m_{\text{closure}}|$.  Fine-scaled, and blind to
    what the family shares (a bistable law seen by every unimodal closure).
 2. **The sampled check** ([`sampled_check`][casmom.estimate.sampled_check]): a small seeded Monte
-   Carlo of the SDE itself on the same grid, compared at up to `SAMPLED_CHECKPOINTS` output
-   times: the lower confidence bound $\max(|m_{\text{closure}} - m_{\text{sample}}| - z\,
+   Carlo of the SDE itself on the same grid, compared at every output time (up to
+   `SAMPLED_CHECKPOINTS`, else that many spread evenly): the lower confidence bound $\max(|m_{\text{closure}} - m_{\text{sample}}| - z\,
    \mathrm{s.e.}, 0)$ with $z$ Bonferroni-corrected over every comparison (family-wise false
    alarm rate `SAMPLED_ALPHA`), blind to nothing the closure family shares, but coarse: it
    cannot see errors below its detection floor $z\,\mathrm{s.e.}$.
@@ -28,6 +28,9 @@ when its right-hand side costs more than `ESTIMATE_BUDGET_FACTOR` times the solv
 stepped output by output against a wall-clock deadline (a safety net, reported as "stopped:
 budget") when it costs more than a quarter of that; the sample has `SAMPLED_PATH_STEPS` divided
 by the steps of a path (within `SAMPLED_PATHS`), skipped when a pilot shows it would not fit.
+A closure whose refinement shares its error (`Closure.certified_by_refinement` False: the
+mixture) has the sample as its only independent check: `SAMPLED_SOLE_SCALE` times the
+path-steps, within `SAMPLED_SOLE_PATHS`.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ from .budget import SAMPLED_CHECKPOINTS as SAMPLED_CHECKPOINTS
 from .budget import SAMPLED_PATH_STEPS as SAMPLED_PATH_STEPS
 from .budget import SAMPLED_PATHS as SAMPLED_PATHS
 from .budget import SAMPLED_SEED as SAMPLED_SEED
+from .budget import SAMPLED_SOLE_PATHS as SAMPLED_SOLE_PATHS
+from .budget import SAMPLED_SOLE_SCALE as SAMPLED_SOLE_SCALE
 from .budget import Budget as Budget
 from .budget import combine as combine
 from .budget import sampled_leg as sampled_leg
@@ -63,7 +68,7 @@ __all__ = [
     "error_estimate", "sampled_check", "refined_system", "compare", "combine", "exact_estimate", "estimator_of",
     "worst_relative_variance", "auto", "auto_candidates", "Budget", "MODES", "ESTIMATE_BUDGET_FACTOR",
     "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
-    "SAMPLED_SEED", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "sampled_leg",
+    "SAMPLED_SEED", "SAMPLED_SOLE_SCALE", "SAMPLED_SOLE_PATHS", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "sampled_leg",
 ]
 
 

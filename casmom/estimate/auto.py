@@ -174,7 +174,7 @@ def _monte_carlo_answer(sde, t, kw, paths: int, tol: float, template, tried):
     certified = worst <= tol
     message = (f"closure='auto' certified no closure to tol = {tol:g} and returned the Monte Carlo moments of "
                f"{mc.samples} paths (seed {SAMPLED_SEED}, {seconds:.3g} s): {AUTO_MC_Z:g} standard errors are at most "
-               f"{worst:.2%} of a variance ({where})" + ("" if certified else f", above tol: more paths needed"))
+               f"{worst:.2%} of a variance ({where})" + ("" if certified else ", above tol: more paths needed"))
     if not certified:
         warnings.warn(message, ClosureErrorWarning, stacklevel=3)
     meta = {**template.meta, "closure": {"name": "monte_carlo"},
