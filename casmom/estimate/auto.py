@@ -31,8 +31,12 @@ def auto_candidates(sde) -> list[str]:
 
 
 #: closure='auto' keeps trying closures while it has spent less than what a Monte Carlo meeting
-#: the tolerance would cost, within these bounds (seconds).
-AUTO_MIN_SECONDS, AUTO_MAX_SECONDS = 10.0, 120.0
+#: the tolerance would cost, within these bounds (seconds).  The minimum is what the cumulant
+#: ladder needs on the shipped models (cumulant:6 certified at 2.0 s on the paper's case, at
+#: tol 0.01); it was 10 s, which bought nothing measured: on every row where no closure was
+#: certified (benchmarks/results/auto.json) the mixture was cut at the limit, and the search was
+#: 7-9 times slower than the Monte Carlo it then returned.
+AUTO_MIN_SECONDS, AUTO_MAX_SECONDS = 3.0, 120.0
 
 
 def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, raise_on_failure: bool = True,
