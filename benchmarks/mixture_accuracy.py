@@ -28,6 +28,10 @@ timed). Machine load (1-minute average) is recorded before and after each case.
     python benchmarks/mixture_accuracy.py duffing pendulum vanderpol
     python benchmarks/mixture_accuracy.py pendulum-lownoise vanderpol-lownoise duffing-softening
     python benchmarks/mixture_accuracy.py rigid-body-q10 two-body
+    python benchmarks/mixture_accuracy.py duffing vanderpol --default-solver --tag default-solver
+
+The mixture's solver is ``SOLVER`` (compiled, rtol 1e-7); ``--default-solver`` runs it with
+``propagate``'s own default, ``Cvodes()``, as a user who passes no solver gets it.
 """
 
 from __future__ import annotations
@@ -125,7 +129,7 @@ def load() -> float:
     return float(os.getloadavg()[0])
 
 
-def run_case(name, spec, samples, seed, mixture):
+def run_case(name, spec, samples, seed, mixture, solver=SOLVER):
     sde = spec["sde"]()
     t = spec["t"]
     kw = dict(mean0=spec["mean0"], cov0=spec["cov0"])
@@ -133,9 +137,9 @@ def run_case(name, spec, samples, seed, mixture):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         g = casmom.propagate(sde, t, **kw, error_estimate=False)
-        casmom.propagate(sde, t[:2], **kw, closure=mixture, solver=SOLVER, error_estimate=False)  # compile
+        casmom.propagate(sde, t[:2], **kw, closure=mixture, solver=solver, error_estimate=False)  # compile
         t0 = time.perf_counter()
-        m = casmom.propagate(sde, t, **kw, closure=mixture, solver=SOLVER, error_estimate=False)
+        m = casmom.propagate(sde, t, **kw, closure=mixture, solver=solver, error_estimate=False)
         t_mix = time.perf_counter() - t0
         t0 = time.perf_counter()
         mc = casmom.monte_carlo(sde, t, **kw, samples=samples, seed=seed, dt=spec["dt"])
@@ -155,7 +159,7 @@ def run_case(name, spec, samples, seed, mixture):
                          components=int(m.components.count[k])))
     mx = m.meta["mixture"]
     return dict(case=name, samples=samples, mixture=mixture.describe(), settings=mx.get("settings"),
-                solver=str(SOLVER), status=str(m.status), mixture_seconds=t_mix, mc_seconds=t_mc,
+                solver=str(solver if solver is not None else casmom.Cvodes()), status=str(m.status), mixture_seconds=t_mix, mc_seconds=t_mc,
                 splits=mx["splits"], merges=mx.get("merges"), tests=mx.get("tests"),
                 components_recorded=int(m.components.weight.size), load=[load0, load()], rows=rows)
 
@@ -168,12 +172,16 @@ def main(argv=None):
     ap.add_argument("--max-components", type=int, default=None,
                     help="the one knob at another value (default: casmom.Mixture()'s)")
     ap.add_argument("--tag", default="", help="appended to the result file's name")
+    ap.add_argument("--default-solver", action="store_true",
+                    help="the mixture with propagate's default solver, Cvodes() (virtual machine, rtol 1e-10), "
+                         "instead of the compiled SOLVER")
     a = ap.parse_args(argv)
+    solver = None if a.default_solver else SOLVER
     mixture = casmom.Mixture() if a.max_components is None else casmom.Mixture(max_components=a.max_components)
     specs = cases()
     results = []
     for name in a.cases:
-        r = run_case(name, specs[name], a.samples, a.seed, mixture)
+        r = run_case(name, specs[name], a.samples, a.seed, mixture, solver)
         results.append(r)
         print(
             f"\n{name}: {mixture.spec} {r['mixture_seconds']:.2f} s ({r['tests']} tests, {r['splits']} split times, "

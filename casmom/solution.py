@@ -140,7 +140,13 @@ class MixtureComponents:
     ``weight (k,)`` (constant in time), ``mean (k, nt, n)``, ``cov (k, nt, n, n)`` (NaN at
     the output times before a component exists and after it was split or merged),
     ``born (k,)`` the time each appeared, ``parent (k,)`` the component it was split from
-    (-1: an initial one; -2: a merge), ``split_times`` the times at which splits happened.
+    (-1: an initial one; -2: a merge), ``split_times`` the times at which splits happened,
+    ``live (nt,)`` the number of components alive at each output time.
+
+    A long mixture keeps the components' moments only at some output times
+    (``meta["mixture"]["components_kept_at"]``: every 2^j-th and the last, when the dense
+    history would exceed `casmom.mixture.history.COMPONENT_HISTORY_BYTES`); elsewhere ``mean``
+    and ``cov`` are NaN and `alive` is False, but ``live`` and `count` still hold the true count.
     """
 
     weight: np.ndarray
@@ -149,22 +155,26 @@ class MixtureComponents:
     born: np.ndarray
     parent: np.ndarray
     split_times: np.ndarray
+    live: np.ndarray | None = None
 
     @property
     def alive(self) -> np.ndarray:
-        """``(k, nt)`` True where component exists at an output time."""
+        """``(k, nt)`` True where a component exists at an output time whose moments are kept."""
         return np.isfinite(self.mean[:, :, 0])
 
     @property
     def count(self) -> np.ndarray:
-        """Number of components at each output time ``(nt,)``."""
-        return self.alive.sum(axis=0)
+        """Number of components at each output time ``(nt,)``, kept or not (``live``)."""
+        return self.alive.sum(axis=0) if self.live is None else np.asarray(self.live)
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "weight": self.weight.tolist(), "mean": self.mean.tolist(), "cov": self.cov.tolist(),
             "born": self.born.tolist(), "parent": self.parent.tolist(), "split_times": self.split_times.tolist(),
         }
+        if self.live is not None:
+            d["live"] = np.asarray(self.live).tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping, *, source: str = "MixtureComponents.from_dict", nt: int | None = None,
@@ -190,6 +200,9 @@ class MixtureComponents:
         parent = f.array(d, "parent", f"{field}.parent", (("k", k),))
         if not np.all(parent == np.round(parent)):
             raise ValueError(f"{source}: field {field + '.parent'!r} must hold component indices (integers)")
+        live = None if d.get("live") is None else f.array(d, "live", f"{field}.live", (("nt", nt),))
+        if live is not None and not np.all(np.isfinite(live) & (live >= 0) & (live == np.round(live))):
+            raise ValueError(f"{source}: field {field + '.live'!r} must hold component counts (integers >= 0)")
         return cls(
             weight=weight,
             mean=mean,
@@ -197,6 +210,7 @@ class MixtureComponents:
             born=f.array(d, "born", f"{field}.born", (("k", k),)),
             parent=parent.astype(int),
             split_times=f.array(d, "split_times", f"{field}.split_times", (("splits", None),)),
+            live=None if live is None else live.astype(int),
         )
 
 
@@ -232,7 +246,8 @@ class Run:
         comps = self.components
         if comps is not None:
             comps = MixtureComponents(comps.weight, comps.mean[:, :k], comps.cov[:, :k], comps.born, comps.parent,
-                                      comps.split_times[comps.split_times <= self.t[k - 1]])
+                                      comps.split_times[comps.split_times <= self.t[k - 1]],
+                                      None if comps.live is None else comps.live[:k])
         M = None if self.M is None else self.M[:, :k]
         return Run(self.t[:k], self.mean[:k], self.cov[:k], inv, self.status, self.message, M, self.warning,
                    comps, self.meta)
@@ -531,7 +546,8 @@ class Solution(MomentHistory):
                 k: {"mean": v.mean, "var": v.var} for k, v in e.invariants.items()}}}))
             meta["error"] = {k: v for k, v in d["error"].items() if k not in ("mean", "cov", "invariants")}
         if self.components is not None:
-            arrays.update(npz_arrays({"components": dict(self.components.__dict__)}))
+            arrays.update(npz_arrays({"components": {k: v for k, v in self.components.__dict__.items()
+                                                     if v is not None}}))
         write_npz(path, arrays, meta)
 
     @classmethod

@@ -357,6 +357,8 @@ def test_json_and_npz_round_trip(tmp_path):
     sol.to_npz(tmp_path / "s.npz")
     z = np.load(tmp_path / "s.npz")
     assert np.array_equal(z["components:mean"], c.mean, equal_nan=True)
+    np.testing.assert_array_equal(back.components.count, c.count)
+    np.testing.assert_array_equal(Solution.from_npz(tmp_path / "s.npz").components.count, c.count)
     # the mixture's moments are the law of total covariance over the live components
     k = -1
     alive = c.alive[:, k]
@@ -468,3 +470,8 @@ def test_long_component_history_is_thinned_not_the_moments(monkeypatch):
     a, b = thin.components, full.components
     assert np.allclose(np.sort(a.mean[a.alive[:, -1], -1, 0]), np.sort(b.mean[b.alive[:, -1], -1, 0]))
     assert a.mean.nbytes < b.mean.nbytes
+    # the count is the true one at every output time, kept or not (it once read 0 where the
+    # components' moments were dropped: the rigid body at 10x Q "had 0 components" at t = 25)
+    np.testing.assert_array_equal(a.count, b.count)
+    np.testing.assert_array_equal(b.count, b.alive.sum(axis=0))
+    assert (a.count[~kept] > 0).all()

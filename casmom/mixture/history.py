@@ -79,7 +79,7 @@ def mixture_run(mix, status, message, seconds) -> Run:
     parent = np.where(parent >= 0, slot[np.maximum(parent, 0)], parent)[seen]
     comps = MixtureComponents(
         weight=w_all[seen], mean=cmean, cov=ccov, born=mix.born[seen], parent=parent,
-        split_times=np.asarray(sorted(set(mix.split_times)), float),
+        split_times=np.asarray(sorted(set(mix.split_times)), float), live=counts,
     ) if K else None
     cfg = mix.cfg
     meta = {

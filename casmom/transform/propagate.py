@@ -217,7 +217,7 @@ def _in_x(transformed: Transformed, system, bm, sol_y: Solution, mean0, params, 
         ccov = np.full(comp.cov.shape[:2] + (n, n), np.nan)
         cmean[kk, tt], ccov[kk, tt] = mx, cx
         comps_x = MixtureComponents(weight=comp.weight, mean=cmean, cov=ccov, born=comp.born, parent=comp.parent,
-                                    split_times=comp.split_times)
+                                    split_times=comp.split_times, live=comp.live)
         meta["coordinates"]["components"] = comp.to_dict()
     return Solution(sol_y.t, mean, cov, inv_out, transformed.original.state_names, sol_y.status,
                     sol_y.message, meta, components=comps_x)
