@@ -70,6 +70,19 @@ class InvariantError:
     var: np.ndarray
 
 
+def leg_label(decided_by: str | None, sampled: Mapping | None = None) -> str:
+    """How a report names the leg of an error estimate that decided it (`ErrorEstimate.decided_by`):
+    ``'refinement'``, ``'sampled check'``, ``'exact master equation (FSP)'`` for a network's
+    sampled leg, ``"Monte Carlo answer's standard errors"`` for ``closure='auto'``'s Monte Carlo
+    answer (``sampled['role'] == 'answer'``), or ``decided_by`` itself."""
+    s = sampled or {}
+    if decided_by == "sampled":
+        if s.get("role") == "answer":
+            return "Monte Carlo answer's standard errors"
+        return "exact master equation (FSP)" if s.get("method") == "fsp" else "sampled check"
+    return str(decided_by)
+
+
 @dataclass(frozen=True)
 class ErrorEstimate:
     """An estimate of a closure's error: ``mean (nt, n)``, ``cov (nt, n, n)``, per invariant
@@ -86,7 +99,9 @@ class ErrorEstimate:
     largest relative error of a state variance or a ``Var U`` over both legs, and
     ``decided_by`` the leg that gave it (``'refinement'``, ``'sampled'``, ``'exact'``);
     ``sampled`` summarizes the sampled check (paths, seed, ``z``, its own worst lower bound,
-    and ``detectable``: the smallest relative variance error it could detect) or is None."""
+    and ``detectable``: the smallest relative variance error it could detect) or is None; for
+    ``closure='auto'``'s Monte Carlo answer it has ``role='answer'`` and its entries are
+    ``z`` standard errors, an upper scale of the sampling error, not a lower bound."""
 
     mean: np.ndarray
     cov: np.ndarray

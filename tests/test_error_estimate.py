@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import casmom
+from casmom.cli.common import error_line
 from casmom.closures import CumulantClosure, GaussianClosure, LinearizedClosure
 from casmom.models import ornstein_uhlenbeck, rigid_body
 from casmom.models.rigid_body import PAPER_CASE
@@ -486,3 +487,8 @@ def test_auto_returns_the_monte_carlo_moments_when_no_closure_is_certified_and_i
     for i in range(2):
         gap = np.abs(sol.cov[1:, i, i] - ref.cov[1:, i, i])
         assert np.all(gap <= sol.error.cov[1:, i, i] * 1.5 + 3 * ref.cov_se[1:, i, i])
+    # its estimate is an upper scale of sampling error, not a sampled check's lower bound: the
+    # CLI's line once read "sampled check: at least 4.46 %" for a 2-s.e. bound of 4.46 %
+    line = error_line(sol)
+    assert line.startswith("estimated error of the Monte Carlo answer: at most") and "at least" not in line
+    assert f"{sol.meta['monte_carlo']['samples']} paths" in line

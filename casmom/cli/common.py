@@ -29,6 +29,7 @@ from ..files import atomic_path, check_writable
 from ..models import get_case
 from ..moments import check_build_budget, make_system
 from ..montecarlo.schemes import SCHEMES, pick_scheme
+from ..solution import leg_label
 from ..validate import check_validation_samples
 
 __all__ = ["ArgumentParser", "HelpFormatter", "CliError", "finite_float", "positive_float", "count", "closure_spec",
@@ -391,13 +392,17 @@ def error_line(sol) -> str:
         return f"estimated closure error: not estimated{' (' + note + ')' if note else ''}"
     if err.estimator == "exact":
         return "estimated closure error: 0 (every moment is propagated exactly)"
+    s = err.sampled
+    if s and s.get("role") == "answer":  # closure='auto' returned a Monte Carlo: its error is sampling error
+        return (f"estimated error of the Monte Carlo answer: at most {100 * err.worst_relative_variance:.3g} % of a "
+                f"variance ({s.get('z', 2):g} standard errors of {s['paths']} paths, seed {s.get('seed')}; "
+                f"sampling error only, not the bias of the step)")
     legs = []
     if err.refinement is not None and info.get("refinement_worst") is not None:
         kind = "heuristic scale" if err.estimator == "heuristic" else "refinement"
         legs.append(f"{kind} against {err.refinement}: {100 * info['refinement_worst']:.3g} %")
     elif err.refinement is not None:
         legs.append(f"against {err.refinement}")
-    s = err.sampled
     if s:
         if s.get("method") == "fsp":
             legs.append(f"exact master-equation reference (FSP): {100 * s['worst_relative_variance']:.3g} %")
@@ -407,7 +412,7 @@ def error_line(sol) -> str:
     elif (info.get("sampled") or {}).get("note"):
         legs.append(info["sampled"]["note"])
     return (f"estimated closure error: worst relative variance error {100 * err.worst_relative_variance:.3g} % "
-            f"(decided by the {err.decided_by}; {'; '.join(legs)})")
+            f"(decided by the {leg_label(err.decided_by, s)}; {'; '.join(legs)})")
 
 
 def case_inputs(args):

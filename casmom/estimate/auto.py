@@ -170,7 +170,7 @@ def _monte_carlo_answer(sde, t, kw, paths: int, tol: float, template, tried):
         AUTO_MC_Z * mc.mean_se, AUTO_MC_Z * mc.cov_se,
         {u: InvariantError(AUTO_MC_Z * s.mean_se, AUTO_MC_Z * s.var_se) for u, s in mc.invariants.items()},
         "sampled", None, float(t[-1]), worst, "sampled",
-        {"method": "monte_carlo", "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": AUTO_MC_Z,
+        {"method": "monte_carlo", "role": "answer", "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": AUTO_MC_Z,
          "worst_relative_variance": worst, "where": where, "detectable": worst},
     )
     tried.append({"closure": "monte_carlo", "status": "success", "estimate": worst, "decided_by": "sampled",

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-
+from ..solution import leg_label
 from .report import Report, validation_table
 
 __all__ = ["rigid_body_report", "two_body_report", "paper_report", "closure_name"]
@@ -43,7 +43,7 @@ def _estimate_cell(est: Mapping) -> str:
         return "none" + (f" ({est['note']})" if est.get("note") else "")
     how = []
     if est.get("decided_by"):
-        how.append(f"decided by the {est['decided_by']}")
+        how.append(f"decided by the {leg_label(est['decided_by'], est.get('sampled'))}")
     if est.get("refinement"):
         ref = est.get("refinement_worst")
         how.append(f"{est.get('estimator') or 'refinement'} against `{est['refinement']}`"

@@ -22,7 +22,7 @@ from ..montecarlo.sampler import monte_carlo
 from ..plot import plot_invariant, plot_states, state_units, time_label
 from ..progress import Progress
 from ..propagate import propagate
-from ..solution import jsonable
+from ..solution import jsonable, leg_label
 from ..validate import check_validation_samples, validate
 from .pages import closure_name, rigid_body_report
 
@@ -128,7 +128,7 @@ def estimate_words(e: Mapping) -> str:
         what = "the exact master equation" if s.get("method") == "fsp" else f"a {s['paths']}-path sample"
         legs.append(f"{what} >= {100 * s['worst_relative_variance']:.1f} %"
                     + (f", detects above {100 * s['detectable']:.1f} %" if s.get("method") != "fsp" else ""))
-    decided = f"decided by the {e['decided_by']}; " if e.get("decided_by") else ""
+    decided = f"decided by the {leg_label(e['decided_by'], s)}; " if e.get("decided_by") else ""
     return f"{100 * est:.1f} % ({decided}{'; '.join(legs)})"
 
 
