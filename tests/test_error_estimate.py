@@ -2,6 +2,7 @@
 
 import json
 import warnings
+from math import gamma, sqrt
 
 import casadi as ca
 import numpy as np
@@ -492,3 +493,31 @@ def test_auto_returns_the_monte_carlo_moments_when_no_closure_is_certified_and_i
     line = error_line(sol)
     assert line.startswith("estimated error of the Monte Carlo answer: at most") and "at least" not in line
     assert f"{sol.meta['monte_carlo']['samples']} paths" in line
+
+
+def test_a_refinement_the_sample_contradicts_is_no_certificate():
+    """dx = -x^3 dt + dB: its stationary law is p ~ exp(-x^4 / 2), so Var x -> 2^(1/2) G(3/4) /
+    G(1/4) = 0.4780 (closed form).  cumulant:4 ends 6.4 % below it at t = 40, while its refinement
+    cumulant:5 differs from it by about 1.5 % (the odd cumulant it adds is near zero, so it
+    changes almost nothing): the refinement alone would certify a 6 % error as under 5 %.  The
+    sample finds more error than the refinement does, so the estimate is not certified by it
+    (meta 'certificate': 'sample'), the solve warns that the sample cannot rule out more than
+    error_threshold, and closure='auto' at tol 0.05 does not return cumulant:4."""
+    x = ca.SX.sym("x")
+    sde = casmom.SDE(x, -x**3, 1.0, name="cubic drift")
+    t = np.linspace(0.0, 40.0, 201)
+    kw = dict(mean0=[0.5], cov0=0.01)
+    exact = sqrt(2.0) * gamma(0.75) / gamma(0.25)
+    with pytest.warns(ClosureErrorWarning, match="refinement underestimates"):
+        sol = casmom.propagate(sde, t, **kw, closure="cumulant:4")
+    assert abs(sol.cov[-1, 0, 0] / exact - 1) > 0.05  # the premise: cumulant:4 is more than 5 % off
+    info = sol.meta["error_estimate"]
+    assert info["refinement_contradicted"] and info["certificate"] == "sample"
+    assert sol.error.decided_by == "sampled" and sol.error.sampled["upper"] > 0.05
+    auto = casmom.propagate(sde, t, **kw, closure="auto", tol=0.05)
+    assert auto.meta["auto"]["chosen"] != "cumulant:4"
+    assert abs(auto.cov[-1, 0, 0] / exact - 1) <= 0.08  # what it returns instead (MC: 2 s.e. ~ 5 %)
+    # the paper's case is unchanged: its refinement decides and certifies
+    rb_sol = casmom.propagate(rigid_body(), np.linspace(0, 100, 201), mean0=PAPER_CASE["mean0"],
+                              cov0=PAPER_CASE["cov0"], closure="cumulant:4")
+    assert rb_sol.meta["error_estimate"]["certificate"] == "refinement"

@@ -106,13 +106,18 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
         if not sol.success and sol.message:  # why it failed (a try cut at the search's limit says "budget")
             tried[-1]["note"] = sol.message[:300]
         ok = sol.success and err is not None and worst <= tol
-        if ok and not system.closure.certified_by_refinement and not system.exact:
-            # the sample is the only independent check: its upper confidence bound must meet tol
+        info = sol.meta.get("error_estimate") or {}
+        if ok and not system.exact and info.get("certificate", "sample") == "sample":
+            # no refinement certifies it (one that shares its error, a heuristic one, none, or one the
+            # sample contradicts): the sample's upper confidence bound must meet tol
             up = sampled.get("upper")
             if not (isinstance(up, (int, float)) and up <= tol):
                 ok = False
-                tried[-1]["note"] = (f"not certified: its refinement shares its error (Closure.certified_by_refinement) "
-                                     f"and the sampled check bounds its error only by "
+                scale = "a heuristic scale" if info.get("estimator") == "heuristic" else "the sample"
+                why = ("the sampled check finds more error than its refinement" if info.get("refinement_contradicted")
+                       else "its refinement shares its error (Closure.certified_by_refinement)"
+                       if not system.closure.certified_by_refinement else f"its estimate is {scale}")
+                tried[-1]["note"] = (f"not certified: {why}, and the sampled check bounds its error only by "
                                      f"{'?' if up is None else f'{up:.1%}'} (|closure - sample| + z s.e., "
                                      f"{sampled.get('upper_where', '')})")
         if sol.success and err is not None and (best is None or worst < best[1]):

@@ -109,9 +109,24 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
     err = ErrorEstimate(mean, cov, inv, estimator, err_ref.refinement if err_ref is not None else None,
                         until, worst, decided,
                         sample["summary"] if sample is not None else None)
+    # What certifies the estimate as an upper scale of the error: a refinement of a higher order
+    # that the sample does not contradict, or an exact reference; otherwise only the sample's
+    # upper confidence bound |closure - sample| + z s.e. can (a refinement that shares the error,
+    # a heuristic one, none, or one the sample shows to underestimate: the 1-D cubic drift's
+    # cumulant:4 is 6.4 % off at t = 40 where |cumulant:5 - cumulant:4| is about 1.5 %)
+    contradicted = (err_ref is not None and estimator == "refinement" and decided == "sampled"
+                    and not exact_everywhere)
+    if exact_everywhere:
+        certificate = "exact reference"
+    elif err_ref is not None and estimator == "refinement" and system.closure.certified_by_refinement \
+            and not contradicted:
+        certificate = "refinement"
+    else:
+        certificate = "sample"
     info.update(estimator=estimator, worst_relative_variance=worst, decided_by=decided, where=where,
                 refinement_worst=w_ref if err_ref is not None else None,
-                sampled_worst=w_s if sample is not None else None)
+                sampled_worst=w_s if sample is not None else None,
+                certificate=certificate, refinement_contradicted=contradicted)
     parts = []
     if worst > threshold:
         how = (sampled_leg(sample["summary"]) if decided == "sampled" else f"|{err.refinement} - {spec}|"
@@ -122,6 +137,15 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
             f"the estimated error of the {spec!r} closure reaches {worst:.1%} in {where} ({how}), above "
             f"error_threshold = {threshold:g}: the closure is likely inadequate here; {nxt}closure='auto' "
             f"(with tol=...) returns the cheapest method certified to a tolerance"
+        )
+    elif contradicted and sample["summary"].get("upper", 0.0) > threshold:
+        summ = sample["summary"]
+        parts.append(
+            f"the {summ['paths']}-path sampled check finds more error in the {spec!r} closure than its "
+            f"refinement {err.refinement!r} does (at least {w_s:.1%} in {where} against {w_ref:.1%}), so the "
+            f"refinement underestimates it here, and the sample cannot rule out {summ['upper']:.1%} "
+            f"({summ.get('upper_where', '')}), above error_threshold = {threshold:g}; closure='auto' (with tol=...) "
+            f"returns a method certified to a tolerance"
         )
     if info.get("refinement_stopped") and not exact_everywhere:
         parts.append(info["refinement_stopped"])
