@@ -359,6 +359,10 @@ def test_json_and_npz_round_trip(tmp_path):
     assert np.array_equal(z["components:mean"], c.mean, equal_nan=True)
     np.testing.assert_array_equal(back.components.count, c.count)
     np.testing.assert_array_equal(Solution.from_npz(tmp_path / "s.npz").components.count, c.count)
+    bad = json.loads(sol.to_json())
+    bad["components"]["live"][1] = -1
+    with pytest.raises(ValueError, match="components.live"):
+        Solution.from_json(json.dumps(bad))
     # the mixture's moments are the law of total covariance over the live components
     k = -1
     alive = c.alive[:, k]
