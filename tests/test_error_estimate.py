@@ -307,6 +307,11 @@ def test_auto_returns_the_cheapest_certified_closure(rb):
         casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], closure="auto", tol=2)
     with pytest.raises(ValueError, match="closure='auto'"):
         casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], tol=0.01)
+    # a tol at the integrator's own error level (default rtol 1e-10) would be "certified" by a
+    # refinement difference that is the integrator's noise
+    with pytest.raises(ValueError, match="rtol"):
+        casmom.propagate(rigid_body(), t, mean0=PAPER_CASE["mean0"], cov0=PAPER_CASE["cov0"], closure="auto",
+                         tol=1e-9)
 
 
 def test_jump_process_exact_leg_sees_every_output_time():

@@ -42,6 +42,7 @@ from ..moments import MomentSystem
 from ..solution import Run
 from .auto import AUTO_MAX_SECONDS as AUTO_MAX_SECONDS
 from .auto import AUTO_MIN_SECONDS as AUTO_MIN_SECONDS
+from .auto import AUTO_TOL_PER_RTOL as AUTO_TOL_PER_RTOL
 from .auto import auto as auto
 from .auto import auto_candidates as auto_candidates
 from .budget import ESTIMATE_BUDGET_FACTOR as ESTIMATE_BUDGET_FACTOR
@@ -68,7 +69,8 @@ __all__ = [
     "error_estimate", "sampled_check", "refined_system", "compare", "combine", "exact_estimate", "estimator_of",
     "worst_relative_variance", "auto", "auto_candidates", "Budget", "MODES", "ESTIMATE_BUDGET_FACTOR",
     "ESTIMATE_BUDGET_FLOOR", "SAMPLED_PATHS", "SAMPLED_PATH_STEPS", "SAMPLED_CHECKPOINTS", "SAMPLED_ALPHA",
-    "SAMPLED_SEED", "SAMPLED_SOLE_SCALE", "SAMPLED_SOLE_PATHS", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "sampled_leg",
+    "SAMPLED_SEED", "SAMPLED_SOLE_SCALE", "SAMPLED_SOLE_PATHS", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS",
+    "AUTO_TOL_PER_RTOL", "sampled_leg",
 ]
 
 

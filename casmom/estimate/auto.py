@@ -14,10 +14,11 @@ from ..closures.base import is_polynomial_model
 from ..moments import MomentSystem, make_system
 from ..montecarlo import monte_carlo
 from ..solution import ErrorEstimate, InvariantError, InvariantMoments
+from ..solver import Cvodes
 from ..status import ClosureErrorWarning, Status
 from .budget import SAMPLED_SEED
 
-__all__ = ["auto", "auto_candidates", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS"]
+__all__ = ["auto", "auto_candidates", "AUTO_MIN_SECONDS", "AUTO_MAX_SECONDS", "AUTO_TOL_PER_RTOL"]
 
 
 def auto_candidates(sde) -> list[str]:
@@ -37,6 +38,9 @@ def auto_candidates(sde) -> list[str]:
 #: certified (benchmarks/results/auto.json) the mixture was cut at the limit, and the search was
 #: 7-9 times slower than the Monte Carlo it then returned.
 AUTO_MIN_SECONDS, AUTO_MAX_SECONDS = 3.0, 120.0
+
+#: closure='auto' refuses a tol below this multiple of the solver's rtol.
+AUTO_TOL_PER_RTOL = 100.0
 
 
 def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, raise_on_failure: bool = True,
@@ -69,6 +73,12 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
         raise ValueError(f"closure='auto' needs tol, a relative error in (0, 1) such as 0.01, got {tol!r}")
     if isinstance(sde, MomentSystem):
         raise ValueError("closure='auto' chooses the closure: pass the SDE, not a MomentSystem built with one")
+    rtol = float((solver if solver is not None else Cvodes()).rtol)
+    if tol < AUTO_TOL_PER_RTOL * rtol:
+        # a refinement's difference at the integrator's own error level certifies nothing
+        raise ValueError(f"closure='auto' with tol={tol:g} asks for less than {AUTO_TOL_PER_RTOL:g} times the "
+                         f"integrator's rtol = {rtol:g}, where the closures' differences are the integrator's own "
+                         f"error: pass tol >= {AUTO_TOL_PER_RTOL * rtol:g}, or solver=casmom.Cvodes(rtol=...) tighter")
     started = time.perf_counter()
     tried, best = [], None
     kw = dict(mean0=mean0, cov0=cov0, params=params, solver=solver)
