@@ -158,21 +158,25 @@ AUTO_MC_Z = 2.0
 def _monte_carlo_answer(sde, t, kw, paths: int, tol: float, template, tried):
     """``closure='auto'``'s answer when no closure is certified and a Monte Carlo of ``paths =
     8/tol^2`` paths (the s.e. of a variance, ``sqrt(2/N)``, times ``AUTO_MC_Z`` within ``tol``)
-    costs at most `AUTO_MAX_SECONDS`: that run sizes a second one (the paths its worst relative
-    s.e. says ``tol`` needs, when affordable; heavy tails and the troughs of an oscillating
-    variance need more than ``8/tol^2``), whose moments are returned, labelled ``meta['auto']['chosen'] =
+    costs at most `AUTO_MAX_SECONDS`: that run sizes a second one (1.2 times the paths its worst
+    relative s.e. says ``tol`` needs, when affordable; heavy tails and the troughs of an
+    oscillating variance need more than ``8/tol^2``), and the second a third if it still misses
+    ``tol``; the last one's moments are returned, labelled ``meta['auto']['chosen'] =
     'monte_carlo'``, with ``AUTO_MC_Z`` standard errors as the error estimate (``estimator
     'sampled'``) and the standard errors themselves in ``meta['monte_carlo']`` and each
     invariant's ``extra``.  ``status='success'`` when that estimate is within ``tol``, else
     ``'not_certified'`` (heavy tails make a variance's s.e. larger than ``sqrt(2/N)``)."""
     started = time.perf_counter()
     names = template.state_names
-    for _ in range(2):  # the first run sizes the second: its worst s.e. sets the paths tol needs
+    # the first run sizes the next: its worst s.e. sets the paths tol needs; a third when the
+    # second's worst (a maximum over every output, noisy itself) still misses tol by a little
+    # (the rigid body at J = (5, 12, 30), tol 0.05: 19,893 paths gave 5.09 %)
+    for _ in range(3):
         run_started = time.perf_counter()
         mc = monte_carlo(sde, t, mean0=kw["mean0"], cov0=kw["cov0"], params=kw["params"], samples=paths,
                          seed=SAMPLED_SEED, progress=False)
         worst = _worst_relative_se(mc, names, t)[0]
-        need = int(math.ceil(paths * (worst / tol) ** 2 * 1.1))
+        need = int(math.ceil(paths * (worst / tol) ** 2 * 1.2))
         per_path = (time.perf_counter() - run_started) / paths
         if worst <= tol or need * per_path > AUTO_MAX_SECONDS:
             break
@@ -188,9 +192,9 @@ def _monte_carlo_answer(sde, t, kw, paths: int, tol: float, template, tried):
         {"method": "monte_carlo", "role": "answer", "paths": int(mc.samples), "seed": SAMPLED_SEED, "z": AUTO_MC_Z,
          "worst_relative_variance": worst, "where": where, "detectable": worst},
     )
-    tried.append({"closure": "monte_carlo", "status": "success", "estimate": worst, "decided_by": "sampled",
-                  "seconds": seconds, "paths": int(mc.samples)})
     certified = worst <= tol
+    tried.append({"closure": "monte_carlo", "status": "success" if certified else "not_certified", "estimate": worst,
+                  "decided_by": "sampled", "seconds": seconds, "paths": int(mc.samples)})
     message = (f"closure='auto' certified no closure to tol = {tol:g} and returned the Monte Carlo moments of "
                f"{mc.samples} paths (seed {SAMPLED_SEED}, {seconds:.3g} s): {AUTO_MC_Z:g} standard errors are at most "
                f"{worst:.2%} of a variance ({where})" + ("" if certified else ", above tol: more paths needed"))
