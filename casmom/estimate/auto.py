@@ -51,11 +51,14 @@ def auto(sde, t, *, mean0, cov0, params=None, solver=None, tol: float = 0.05, ra
     An exact system is solved once.  Otherwise the closures of `auto_candidates` are
     solved in turn, each with the full estimate (refinement and sampled check) at
     ``error_threshold=tol``, and the first whose ``Solution.error.worst_relative_variance`` is
-    at most ``tol`` is returned (for a closure whose refinement shares its error,
-    ``Closure.certified_by_refinement`` False -- the mixture --, only when the sampled check's
-    upper confidence bound ``|closure - sample| + z s.e.`` relative to the variance is at most
-    ``tol`` at every checkpoint too: with the refinement blind, the lower bound is no certificate).  Trying stops when the time spent exceeds what a Monte Carlo
-    meeting ``tol`` would cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
+    at most ``tol`` is returned -- when no refinement or exact reference certifies the estimate
+    (``meta['error_estimate']['certificate'] == 'sample'``: a refinement that shares the error,
+    ``Closure.certified_by_refinement`` False as for the mixture, a heuristic one, none, or one
+    the sample contradicts), only when the sampled check's upper confidence bound ``|closure -
+    sample| + z s.e.`` relative to the variance is at most ``tol`` at every checkpoint too: the
+    lower bound is no certificate.  A ``tol`` below `AUTO_TOL_PER_RTOL` times the solver's rtol is
+    refused.  Trying stops when the time spent exceeds what a Monte Carlo meeting ``tol`` would
+    cost (``N = 8 / tol^2`` paths, the s.e. of a variance at ``z = 2``,
     at the cost per path the sampled checks measured), and at least `AUTO_MIN_SECONDS`, at most
     `AUTO_MAX_SECONDS`; a try after the first is stopped at that limit
     (`casmom.checks.SOLVE_DEADLINE`: the mixture honours it, as its estimate's refinement does).
