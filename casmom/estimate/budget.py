@@ -113,7 +113,8 @@ def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, in
     # that the sample does not contradict, or an exact reference; otherwise only the sample's
     # upper confidence bound |closure - sample| + z s.e. can (a refinement that shares the error,
     # a heuristic one, none, or one the sample shows to underestimate: the 1-D cubic drift's
-    # cumulant:4 is 6.4 % off at t = 40 where |cumulant:5 - cumulant:4| is about 1.5 %)
+    # cumulant:4 is 6.4 % off at t = 40 where |cumulant:5 - cumulant:4| is 1.8 %,
+    # benchmarks/stationary_1d.py)
     contradicted = (err_ref is not None and estimator == "refinement" and decided == "sampled"
                     and not exact_everywhere)
     if exact_everywhere:
