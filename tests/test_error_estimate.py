@@ -505,7 +505,8 @@ def test_a_refinement_the_sample_contradicts_is_no_certificate():
     G(1/4) = 0.4780 (closed form).  cumulant:4 ends 6.4 % below it at t = 40, while its refinement
     cumulant:5 differs from it by at most 1.8 % (benchmarks/stationary_1d.py; the odd cumulant
     it adds is near zero, so it changes almost nothing): the refinement alone would certify a
-    6 % error as under 5 %.  The sample finds more error than the refinement does, so the estimate is not certified by it
+    6 % error as under 5 %.  The sample finds more error than the refinement does, so the
+    estimate is not certified by it
     (meta 'certificate': 'sample'), the solve warns that the sample cannot rule out more than
     error_threshold, and closure='auto' at tol 0.05 does not return cumulant:4."""
     x = ca.SX.sym("x")
