@@ -182,7 +182,9 @@ def calibrate(samples: int, only, md, skip=()) -> dict:
                          f"{'yes' if r['flagged'] else 'no'} | {ok} | {r['seconds']:.2g} s |")
         Path(md).write_text("\n".join(lines) + "\n")
         print(f"wrote {md}")
-    path = write_result("calibrate_error", result)
+    # a partial run (--only, --skip) is written beside the full table, never over it
+    part = [*(only or ()), *(f"no-{c}" for c in skip)]
+    path = write_result("_".join(["calibrate_error", *part]), result)
     print(f"wrote {path}; every >5% case flagged: {result['all_flagged']}; none below a third: "
           f"{result['none_below_a_third']}; none above 10x: {result['none_above_10x']}")
     return result

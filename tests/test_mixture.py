@@ -15,7 +15,7 @@ from exact import linear_moments
 import casmom
 from casmom.checks import MemoryBudgetError
 from casmom.closures import resolve_closure
-from casmom.mixture import SPLITS, GaussianMixture, split_gaussian
+from casmom.mixture import SPLITS, GaussianMixture, UnivariateSplit, split_gaussian
 from casmom.mixture.merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
 from casmom.mixture.nonlinearity import EntropyProbe, LinearProbe, expm, spectral_radius
 from casmom.models import ornstein_uhlenbeck, rigid_body
@@ -50,12 +50,40 @@ def vanderpol(mu=0.5, q=0.05):
 # -- the split library -------------------------------------------------------------------------
 @pytest.mark.parametrize("pieces", sorted(SPLITS))
 def test_univariate_split_reproduces_standard_normal_moments(pieces):
-    """sum a = 1, sum a m = 0, sum a (m^2 + s^2) = 1: the conditions that define the library."""
+    """sum a = 1, sum a m = 0, sum a (m^2 + s^2) = 1, sum a (m^4 + 6 m^2 s^2 + 3 s^4) = 3: the
+    conditions that define the library (N(0, 1)'s moments through the fifth), checked also by
+    quadrature of the pieces' density; the odd moments vanish by symmetry."""
     s = SPLITS[pieces]
     assert s.weights.size == pieces and np.all(s.weights > 0)
+    assert np.allclose(s.weights, s.weights[::-1], rtol=0, atol=0) and np.allclose(s.means, -s.means[::-1])
     assert abs(s.weights.sum() - 1) < 1e-14
     assert abs(s.weights @ s.means) < 1e-14
     assert abs(s.weights @ (s.means**2 + s.spread**2) - 1) < 1e-13
+    assert abs(s.weights @ (s.means**4 + 6 * s.means**2 * s.spread**2 + 3 * s.spread**4) - 3) < 1e-12
+    x = np.linspace(-12, 12, 240001)
+    dens = sum(a * np.exp(-0.5 * ((x - m) / s.spread) ** 2) / (s.spread * np.sqrt(2 * np.pi))
+               for a, m in zip(s.weights, s.means, strict=True))
+    moments = [np.trapezoid(x**k * dens, x) for k in range(6)]
+    assert np.allclose(moments, [1, 0, 1, 0, 3, 0], rtol=0, atol=1e-9)
+
+
+def test_three_piece_split_is_one_sixth_and_gauss_hermite_at_zero_spread():
+    """The derivation of casmom.mixture.splits: three symmetric pieces with the variance and the
+    fourth moment of N(0, 1) have outer weight 1/6 for every spread and means
+    +-sqrt(3 (1 - s^2)); at s -> 0 that is the 3-point Gauss-Hermite rule (nodes +-sqrt 3,
+    weights 1/6, 2/3, 1/6, exact for every polynomial of degree <= 5)."""
+    for spread in (0.1, 0.5, SPLITS[3].spread, 0.9):
+        s = UnivariateSplit.symmetric([], [], spread)
+        assert np.allclose(s.weights, [1 / 6, 2 / 3, 1 / 6], rtol=0, atol=1e-15)
+        assert np.isclose(s.means[-1], np.sqrt(3 * (1 - spread**2)), rtol=1e-14)
+    gh_nodes, gh_weights = np.polynomial.hermite_e.hermegauss(3)
+    tiny = UnivariateSplit.symmetric([], [], 1e-8)
+    assert np.allclose(tiny.means, gh_nodes, atol=1e-8)
+    assert np.allclose(tiny.weights, gh_weights / gh_weights.sum(), atol=1e-15)
+    with pytest.raises(ValueError, match="no four-moment split"):
+        UnivariateSplit.symmetric([], [], 1.0)
+    with pytest.raises(ValueError, match="no four-moment split"):
+        UnivariateSplit.symmetric([0.6], [0.9], 0.44)  # the inner pieces alone hold more than the variance
 
 
 @pytest.mark.parametrize("pieces", sorted(SPLITS))
@@ -110,12 +138,15 @@ def test_merge_preserves_moments_and_runnalls_cost_is_its_kl_bound_in_one_dimens
 
 
 def test_sibling_cost_and_disjoint_cheapest_pairs():
-    """Two neighbours of a 3-piece split cost 0.22 per unit weight (the number quoted in
-    casmom.mixture.merges: room_cost = 0.2 never merges fresh siblings back); the matching is
-    the greedy cheapest-first one."""
+    """Two neighbours of a 3-piece split cost b = 0.230 per unit weight (the number quoted in
+    casmom.mixture.merges: room_cost = 0.2 never merges fresh siblings back): by hand, the
+    pair (1/6 at -m, 2/3 at 0), m^2 = 3 (1 - s^2), merges to the variance s^2 + 0.2 * 0.8 * m^2
+    and b = 1/2 log(1 + 0.16 m^2 / s^2) = 0.2301; the matching is the greedy cheapest-first one."""
     a, means, covs = split_gaussian(np.zeros(1), np.eye(1), np.ones(1), 3)
     b = runnalls_cost(a[:1], means[:1], covs[:1], a[1:2], means[1:2], covs[1:2])[0]
-    assert 0.2 < b < 0.23
+    s2 = SPLITS[3].spread ** 2
+    assert np.isclose(b, 0.5 * np.log(1 + 0.16 * 3 * (1 - s2) / s2), rtol=1e-12)
+    assert 0.2 < b < 0.231
     i, j = np.array([0, 0, 1, 2]), np.array([1, 2, 2, 3])
     # greedy: (2, 3) at 0.05 first, which blocks (0, 2) and (1, 2); then (0, 1) at 0.3
     pick = disjoint_cheapest(i, j, np.array([0.3, 0.1, 0.2, 0.05]), 10)

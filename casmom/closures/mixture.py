@@ -50,14 +50,17 @@ class MixtureSettings:
         The look-ahead $H = \beta/\rho$ in units of the fastest local time scale $1/\rho$ of the
         components' flow ($\rho$ the largest $|\lambda(\partial f/\partial x)|$ at their points):
         $\beta = 1/2$, half a radian of the fastest rotation. A longer look-ahead sees slow
-        bends earlier (Van der Pol at low noise: 2.4 % at t = 5 with $\beta = 1$, 4.6 % with
-        1/2) but lets the noise of the look-ahead block the splits a noisy case needs (the
-        pendulum at Q = 0.05: 13 % against 7 %).
+        bends earlier (Van der Pol at low noise: 1.0 % at t = 5 with $\beta = 1$, 3.0 % with
+        1/2) but lets the noise of the look-ahead block splits that a slow, noisy case needs
+        (the rigid body at ten times the paper's noise: 3.7 % at t = 100 against 1.9 %, where
+        issue 22 asks for 2 %). Measured with `Cvodes()` against the 10^5-path Monte Carlo of
+        `benchmarks/mixture_accuracy.py`.
     tests_per_lookahead : int
         The test interval is at most $H/8$: under noise the components are re-meshed (merged
         where the noise blurred them, split where the flow bends them) more often than they
-        are cleared for. Measured: on the rigid body at ten times the paper's noise, tests every
-        $H/4$ leave 3.6 % in a variance at t = 100, every $H/8$ 2.1 %.
+        are cleared for. Measured as above: on the pendulum at Q = 0.05, tests every $H/4$
+        leave 7.6 % in Var x1 at t = 20, every $H/8$ 4.0 % (the rigid body at ten times the
+        paper's noise: 1.3 % and 1.9 %, a difference its Monte Carlo does not resolve).
     growth : float
         ...and at most $0.1 / \bar r$, $\bar r$ the components' mean relative growth rate
         ($\|P^{-1/2}\dot P P^{-1/2}\|$): a test before the noise or the flow has grown a
@@ -77,7 +80,7 @@ class MixtureSettings:
         the weight merged, and no Fokker-Planck evolution increases it).
     room_cost : float
         While splits wait for room, pairs below this cost may merge to pay for them: 0.2 (less
-        than the 0.22 of two fresh siblings of a 3-piece split: what was just split is not
+        than the 0.23 of two fresh siblings of a 3-piece split: what was just split is not
         merged back).
     neighbours : int
         Merge candidates per component (its nearest others): 8.

@@ -17,7 +17,7 @@ $$
 
 Here the cost per unit of merged weight, $b_{ij} = B_{ij} / w_{ij}$, ranks the pairs: it does
 not depend on how finely the rest of the mixture is split, so one threshold serves every
-component count. Two siblings of a 3-piece split have $b = 0.22$; the noise drives it to 0
+component count. Two siblings of a 3-piece split have $b = 0.23$; the noise drives it to 0
 as it grows both covariances over their mean separation, which is what makes a region's
 components redundant.
 """
