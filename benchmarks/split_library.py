@@ -55,7 +55,8 @@ def moment(w, m, s, k):
 
 def tail_ratio(w, m, s, c):
     """P(X > c) of the split over that of N(0, 1)."""
-    return sum(wj * 0.5 * erfc((c - mj) / (s * sqrt(2))) for wj, mj in zip(w, m, strict=True)) / (0.5 * erfc(c / sqrt(2)))
+    tail = sum(wj * 0.5 * erfc((c - mj) / (s * sqrt(2))) for wj, mj in zip(w, m, strict=True))
+    return tail / (0.5 * erfc(c / sqrt(2)))
 
 
 def three(a, s):
