@@ -107,14 +107,15 @@ class UnivariateSplit:
         s2 = float(spread) ** 2
         X = 1.0 - s2 - 2.0 * float(np.sum(a * inner**2))
         Y = 3.0 * (1.0 - s2) ** 2 - 2.0 * float(np.sum(a * inner**4))
-        if not (0.0 < s2 < 1.0 and X > 0.0 and Y > 0.0):
-            raise ValueError(f"no four-moment split with spread {spread!r} and inner pieces {a.tolist()} at {inner.tolist()}")
-        m_out, a_out = np.sqrt(Y / X), X**2 / (2.0 * Y)
+        solvable = 0.0 < s2 < 1.0 and X > 0.0 and Y > 0.0
+        m_out, a_out = (np.sqrt(Y / X), X**2 / (2.0 * Y)) if solvable else (np.nan, np.nan)
         half_w = np.concatenate([[a_out], a])
         half_m = np.concatenate([[m_out], inner])
         centre = 1.0 - 2.0 * half_w.sum()
-        if centre < 0.0 or np.any(half_w <= 0.0) or (inner.size and m_out <= inner.max()):
-            raise ValueError(f"no four-moment split with spread {spread!r} and inner pieces {a.tolist()} at {inner.tolist()}")
+        # NaN (not solvable) fails every comparison below
+        if not (centre >= 0.0 and np.all(half_w > 0.0) and np.all(m_out > inner)):
+            raise ValueError(f"no four-moment split with spread {spread!r} and inner pieces {a.tolist()} at "
+                             f"{inner.tolist()}: the weights would not be positive or the outermost mean not outermost")
         weights = np.concatenate([half_w, [centre], half_w[::-1]])
         means = np.concatenate([-half_m, [0.0], half_m[::-1]])
         return cls(weights, means, float(spread))
