@@ -33,13 +33,14 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import casadi as ca
+import numpy as np
 
 from .codegen.compiler import CompileError, CompilerNotFoundError, UnsafeCacheError, compiled_rhs
 from .moments import MomentSystem, make_system
 from .sde import SDE
 
 __all__ = [
-    "Cvodes", "integrator", "captured_printout", "system_and_solver", "compiled_when_it_pays",
+    "Cvodes", "integrator", "captured_printout", "system_and_solver", "compiled_when_it_pays", "BufferedCall",
     "JACOBIAN_FREE_MIN_INSTRUCTIONS", "REUSE_COMPILED_MIN_INSTRUCTIONS",
 ]
 
@@ -290,6 +291,81 @@ def integrator(
     grid = [float(v) for v in grid]
     opts = {**solver.options(), **(options or {})}
     return ca.integrator(name, "cvodes", dae, float(grid[0] if t0 is None else t0), grid, opts)
+
+
+class BufferedCall:
+    r"""Numeric calls of one CasADi Function through its buffer (`Function.buffer()`): the
+    inputs are copied into numpy arrays the buffer reads and the outputs read from arrays it
+    writes, with no conversion to and from `DM` (a `DM` goes to numpy through a Python list:
+    about 0.25 ms per 3000 numbers, and a numpy input costs as much again on the way in -- more
+    than a small probe's whole evaluation, `benchmarks/mixture_speed.py`).
+
+    The numbers are those of an ordinary call (the same evaluation on the same memory layout).
+    The buffer holds one checked-out memory of the Function: one instance per caller and
+    thread (a propagation keeps its own; a Function shared between threads is not).
+
+    Parameters
+    ----------
+    f : casadi.Function
+        The Function; its inputs must be dense.
+    inputs : sequence of str or int
+        The inputs a call passes, by name or index, in the order of the call's arguments; the
+        others are zero (CasADi's null argument).
+    outputs : sequence of str or int
+        The outputs a call returns, in that order; the others are not computed.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> x = ca.SX.sym("x", 2)
+    >>> call = BufferedCall(ca.Function("f", [x], [ca.diag(x)]), [0], [0])
+    >>> call([1.0, 2.0])[0].tolist()
+    [[1.0, 0.0], [0.0, 2.0]]
+    """
+
+    def __init__(self, f: ca.Function, inputs: Sequence[str | int], outputs: Sequence[str | int]):
+        self.function = f
+        self.buffer, self._run = f.buffer()
+        self._args = []
+        for name in inputs:
+            i = f.index_in(name) if isinstance(name, str) else int(name)
+            sp = f.sparsity_in(i)
+            if not sp.is_dense():
+                raise ValueError(f"BufferedCall needs dense inputs; input {f.name_in(i)!r} of {f.name()!r} is sparse")
+            a = np.zeros(sp.nnz())
+            self.buffer.set_arg(i, memoryview(a))
+            self._args.append(a)
+        self._res = []
+        for name in outputs:
+            i = f.index_out(name) if isinstance(name, str) else int(name)
+            sp = f.sparsity_out(i)
+            r = np.zeros(sp.nnz())
+            self.buffer.set_res(i, memoryview(r))
+            # where each nonzero sits in the dense column-major matrix (None: dense already)
+            where = None if sp.is_dense() else np.array(sp.find(), dtype=np.intp)
+            self._res.append((r, sp.shape, where))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        """Evaluate at `args` (arrays of each input's shape, or its column-major vector);
+        the outputs as new dense arrays of their shapes. Raises `RuntimeError` where CasADi
+        fails (as an ordinary call does)."""
+        if len(args) != len(self._args):
+            raise TypeError(f"{self.function.name()!r} takes {len(self._args)} inputs here, got {len(args)}")
+        for a, v in zip(self._args, args, strict=True):
+            v = np.asarray(v, dtype=float)
+            a[:] = v.ravel(order="F") if v.ndim > 1 else v
+        self._run()
+        if self.buffer.ret():
+            raise RuntimeError(f"{self.function.name()!r} returned status {self.buffer.ret()}")
+        out = []
+        for r, shape, where in self._res:
+            if where is None:
+                out.append(r.reshape(shape, order="F").copy())
+            else:
+                dense = np.zeros(shape[0] * shape[1])
+                dense[where] = r
+                out.append(dense.reshape(shape, order="F"))
+        return out
 
 
 #: The process-wide ``sys.stdout``/``sys.stderr`` are swapped under this lock only, so that

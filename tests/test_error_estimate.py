@@ -189,6 +189,37 @@ def test_mixture_as_the_refinement_of_a_non_polynomial_gaussian_closure():
     assert true / 1.5 < sol.error.worst_relative_variance < 1.5 * true
 
 
+def test_a_mixtures_one_off_build_is_not_charged_to_the_budget(monkeypatch):
+    """A mixture's compilation of its probes and components (its one-off build, cached on disk)
+    counts against no budget, or a first solve in an empty cache would get less done than every
+    later one. A stand-in build of 2 s (a sleep in components_solver), four times the 0.5 s this
+    cheap Gaussian solve's estimate may spend (a short arc, which the refinement finishes in
+    that budget): the mixture refinement still reaches the last output time, and gives the
+    estimate it gives without the sleep."""
+    import time
+
+    from casmom.mixture import propagate as mixture_propagate
+
+    sde = pendulum()
+    t = np.linspace(0, 2, 11)
+    kw = dict(mean0=[2.5, 0.0], cov0=0.05 * np.eye(2), error_estimate="mixture:max_components=16")
+    with pytest.warns(ClosureErrorWarning) as seen:
+        fast = casmom.propagate(sde, t, **kw)
+    assert not any("stopped there (budget)" in str(w.message) for w in seen)
+    real = mixture_propagate.components_solver
+
+    def slow(system, solver):
+        time.sleep(2.0)
+        return real(system, solver)
+
+    monkeypatch.setattr(mixture_propagate, "components_solver", slow)
+    with pytest.warns(ClosureErrorWarning) as seen:
+        sol = casmom.propagate(sde, t, **kw)
+    assert not any("stopped there (budget)" in str(w.message) for w in seen)
+    assert np.all(np.isfinite(sol.error.cov[-1])) and sol.error.estimator == "refinement"
+    assert np.array_equal(sol.error.cov, fast.error.cov)
+
+
 def test_refinement_system_is_built_once_per_system(rb):
     """The refined system (cumulant:4 for the rigid body's Gaussian closure) is built on the first
     estimate and reused by every later solve on that system, whatever the grid or parameters."""

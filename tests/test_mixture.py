@@ -317,6 +317,83 @@ def test_answer_does_not_depend_on_output_grid_mixture_runs():
         assert np.allclose(runs[dt][0], ref[0], rtol=1e-7, atol=1e-10)
 
 
+def test_compiled_probes_and_components_give_the_virtual_machines_numbers(monkeypatch):
+    """Where a C compiler is found the mixture compiles its probes and (below
+    COMPONENTS_COMPILED_MAX_INSTRUCTIONS) its components' right-hand side; with none it runs
+    them in CasADi's virtual machine. The same operations either way: the same tests, splits
+    and merges, and moments equal to rounding (1e-12 relative; measured: identical digits on the
+    benchmark's Duffing, benchmarks/mixture_speed.py)."""
+    from casmom.codegen.compiler import CompilerNotFoundError, find_compiler
+    from casmom.mixture import nonlinearity
+    from casmom.mixture.propagate import COMPONENTS_COMPILED_MAX_INSTRUCTIONS, components_solver
+    from casmom.moments import make_system
+
+    try:
+        find_compiler()
+    except CompilerNotFoundError:
+        pytest.skip("no C compiler here: the compiled half cannot run")
+    t = np.linspace(0, 3, 7)
+    kw = dict(mean0=[2.0, 0.0], cov0=0.1 * np.eye(2), closure=casmom.Mixture(max_components=16),
+              error_estimate=False)
+    compiled = casmom.propagate(duffing(), t, **kw)
+    system = make_system(duffing(), casmom.Mixture(max_components=16))
+    assert system.rhs.n_instructions() <= COMPONENTS_COMPILED_MAX_INSTRUCTIONS
+    assert components_solver(system, casmom.Cvodes()).compiled  # it was compiled, not just allowed
+
+    def none():
+        raise CompilerNotFoundError("no compiler in this test")
+
+    monkeypatch.setattr(nonlinearity, "find_compiler", none)
+    assert not nonlinearity.worth_compiling(system.rhs, casmom.Cvodes(), 10**9)
+    assert not components_solver(system, casmom.Cvodes()).compiled
+    vm = casmom.propagate(duffing(), t, **kw)
+    a, b = compiled.meta["mixture"], vm.meta["mixture"]
+    assert a["splits"] > 0 and (a["splits"], a["merges"], a["tests"]) == (b["splits"], b["merges"], b["tests"])
+    assert np.allclose(compiled.cov, vm.cov, rtol=1e-12, atol=0)
+    assert np.allclose(compiled.mean, vm.mean, rtol=1e-12, atol=1e-15)
+
+
+def test_two_mixture_solves_in_threads_give_the_serial_answer():
+    """The probes' integrators are shared through the system's cache, each solve calls them
+    through buffers of its own (LinearProbe's per thread): two solves of one model in two
+    threads at once give exactly the serial answer."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    sde = duffing()
+    t = np.linspace(0, 2, 5)
+
+    def solve(q0):
+        return casmom.propagate(sde, t, mean0=[q0, 0.0], cov0=0.1 * np.eye(2),
+                                closure=casmom.Mixture(max_components=16), error_estimate=False)
+
+    serial = [solve(q0) for q0 in (2.0, 1.5)]
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(solve, (2.0, 1.5)))
+    for a, b in zip(serial, threaded, strict=True):
+        assert a.meta["mixture"]["splits"] > 0
+        assert np.array_equal(a.cov, b.cov) and np.array_equal(a.mean, b.mean)
+
+
+def test_functions_above_the_size_bounds_follow_the_solver(monkeypatch):
+    """A components' right-hand side above COMPONENTS_COMPILED_MAX_INSTRUCTIONS, a probe's
+    function above PROBES_COMPILED_MAX_INSTRUCTIONS, is not compiled unless
+    Cvodes(compiled=True) asks (the two-body problem's components, 36251 instructions, take
+    minutes; its Jacobian chunk in equinoctial elements, 1489800, is a 34 MB C file): the bounds
+    lowered below Duffing's sizes (73 and 1029 instructions) show the rule."""
+    from casmom.mixture import nonlinearity
+    from casmom.mixture import propagate as mixture_propagate
+    from casmom.moments import make_system
+
+    system = make_system(duffing(), casmom.Mixture(max_components=16))
+    monkeypatch.setattr(mixture_propagate, "COMPONENTS_COMPILED_MAX_INSTRUCTIONS", 10)
+    monkeypatch.setattr(nonlinearity, "PROBES_COMPILED_MAX_INSTRUCTIONS", 10)
+    assert not mixture_propagate.components_solver(system, casmom.Cvodes()).compiled
+    asked = casmom.Cvodes(compiled=True)
+    assert mixture_propagate.components_solver(system, asked) is asked
+    assert nonlinearity.LinearProbe(system, casmom.Cvodes()).chunk.is_a("SXFunction")  # not compiled
+    assert not nonlinearity.FlowProbe(system, casmom.Cvodes()).solver.compiled
+
+
 def test_refinement_is_twice_the_budget_and_gives_the_error_estimate():
     """Mixture.refinement doubles the one knob; propagate's refinement leg is |refined - mixture|,
     checked against a second, separate solve of the refinement (the default estimate also takes

@@ -455,3 +455,29 @@ def test_the_growth_guard_stops_the_j2_linearized_escape():
     msg = str(ei.value)
     assert "growth guard" in msg and "max_num_steps" not in msg
     assert 8.0 <= ei.value.solution.t[-1] < 9.0
+
+
+def test_buffered_call_gives_an_ordinary_calls_numbers_and_raises_as_it_does():
+    """BufferedCall (the mixture's probes and components): dense and sparse outputs equal to an
+    ordinary call's, outputs that do not alias between calls, a CVODES failure raised as
+    RuntimeError (as the ordinary call raises it), a wrong argument count named."""
+    from casmom.solver import BufferedCall
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    f = ca.Function("f", [x, p], [p * x, ca.jacobian(ca.vertcat(x[1], x[0] ** 2), x)])  # a sparse Jacobian
+    call = BufferedCall(f, [0, 1], [0, 1])
+    y, J = call(np.array([3.0, 1.0]), [2.0])
+    assert np.array_equal(y, np.asarray(f(ca.DM([3.0, 1.0]), 2.0)[0]))
+    assert np.array_equal(J, np.array([[0.0, 1.0], [6.0, 0.0]]))
+    y2, _ = call(np.array([1.0, 1.0]), [1.0])
+    assert y.ravel().tolist() == [6.0, 2.0] and y2.ravel().tolist() == [1.0, 1.0]
+    with pytest.raises(TypeError, match="takes 2 inputs"):
+        call(np.zeros(2))
+    m = ca.SX.sym("m")
+    cv = ca.integrator("decay", "cvodes", {"x": m, "p": p, "ode": -p * m}, 0.0, 1.0,
+                       {"regularity_check": True, "disable_internal_warnings": True})
+    step = BufferedCall(cv, ["x0", "p"], ["xf"])
+    out = step([1.0], [1.0])[0][0, 0]
+    assert out == float(cv(x0=1.0, p=1.0)["xf"]) and np.isclose(out, np.exp(-1.0), rtol=1e-4)
+    with casmom.solver.captured_printout(), pytest.raises(RuntimeError):
+        step([1.0], [float("nan")])

@@ -116,12 +116,14 @@ def _refinement(system, run, inputs, solver, threshold, refinement, solve, budge
     started = time.perf_counter()
     try:
         # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
-        # right-hand side costs seconds, many times the solve it would speed up
+        # right-hand side costs seconds, many times the solve it would speed up (a mixture still
+        # compiles its small probes and components, casmom.mixture.nonlinearity.worth_compiling)
         r = solve(refined, inputs.on(run.t, deadline=budget.deadline(), stepped=stepped),
                   replace(solver, compiled=False))
     except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start
+        budget.charge(started)
         return None, {"estimator": "none", "refinement": refined.closure.spec,
                       "note": f"the refinement could not start: {exc}"}
-    finally:
-        budget.charge(started)
+    # a one-off build is not charged (Budget): a mixture's compilation, cached on disk
+    budget.charge(started, r.meta.get("mixture", {}).get("build_seconds", 0.0))
     return compare(system, run, refined, r, threshold, refinement)

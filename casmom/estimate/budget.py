@@ -53,8 +53,9 @@ MODES = ("both", "refinement", "sampled")
 
 class Budget:
     """The estimate's time budget: what its legs' solves have spent (the one-time builds -- the
-    refined system, the Monte Carlo's compiled kernel -- are not charged: a system builds them
-    once) and what is left."""
+    refined system, the Monte Carlo's compiled kernel, a mixture's compiled probes and
+    components -- are not charged: a system builds them once, and a disk cache keeps the
+    compiled ones) and what is left."""
 
     def __init__(self, seconds: float):
         self.seconds, self.spent = float(seconds), 0.0
@@ -70,8 +71,9 @@ class Budget:
         mine = time.perf_counter() + self.left
         return mine if outer is None else min(mine, outer)
 
-    def charge(self, started: float) -> None:
-        self.spent += time.perf_counter() - started
+    def charge(self, started: float, one_off: float = 0.0) -> None:
+        """Charge the time since `started`, less `one_off` seconds of a build within it."""
+        self.spent += max(time.perf_counter() - started - one_off, 0.0)
 
 
 def combine(system, run: Run, ref: ErrorEstimate | None, sample: dict | None, info: dict, threshold: float):

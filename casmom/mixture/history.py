@@ -100,6 +100,8 @@ def mixture_run(mix, status, message, seconds) -> Run:
             "settings": {f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
             "derived_outputs": "not computed for a mixture" if system.sde.derived else "none",
             "seconds": seconds,
+            # of which the one-off build (the probes' and components' compilation): no budget pays it
+            "build_seconds": mix.build_seconds,
         },
     }
     run = Run(t, mean, cov, invariants, status, message, components=comps, meta=meta)

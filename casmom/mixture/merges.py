@@ -99,9 +99,10 @@ def runnalls_cost(wi, mi, Pi, wj, mj, Pj, logdet_i=None, logdet_j=None) -> np.nd
 
 
 def candidate_pairs(mean: np.ndarray, cov: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
-    r"""Index pairs `(i, j)`, `i < j`, of each component and its `neighbours` nearest others in
-    the metric of the mixture's mean component covariance $\bar P^{-1}$ (one $N \times N$
-    distance table, no Python loop): the pairs whose merge can be cheap.
+    r"""Index pairs `(i, j)`, `i < j`, of each component and its `neighbours` nearest others (and
+    any tied with the last of them) in the metric of the mixture's mean component covariance
+    $\bar P^{-1}$ (one $N \times N$ distance table, no Python loop): the pairs whose merge can
+    be cheap.
 
     Parameters
     ----------
@@ -128,12 +129,13 @@ def candidate_pairs(mean: np.ndarray, cov: np.ndarray, neighbours: int) -> tuple
     d2 = sq[:, None] + sq[None, :] - 2.0 * (z @ z.T)
     np.fill_diagonal(d2, np.inf)
     k = min(neighbours, N - 1)
-    near = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < N - 1 else np.argsort(d2, axis=1)[:, :k]
-    i = np.repeat(np.arange(N), k)
-    j = near.ravel()
-    lo, hi = np.minimum(i, j), np.maximum(i, j)
-    pairs = np.unique(lo * N + hi)
-    return pairs // N, pairs % N
+    # each row's k-th smallest distance, then every other within it: the k nearest (and any
+    # tied with the k-th); a partition of the values costs a third of an argpartition's
+    kth = np.partition(d2, k - 1, axis=1)[:, k - 1 : k]
+    near = d2 <= kth
+    near |= near.T  # a pair once, as (i, j) with i < j, in row-major order
+    i, j = np.nonzero(np.triu(near, 1))
+    return i, j
 
 
 def disjoint_cheapest(i: np.ndarray, j: np.ndarray, cost: np.ndarray, limit: int) -> np.ndarray:

@@ -67,22 +67,75 @@ first), so that a handful of integrators serves every component count.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 
 import casadi as ca
 import numpy as np
 
-from ..codegen.compiler import compiled_function
-from ..solver import integrator
+from ..codegen.compiler import (
+    CompileError,
+    CompilerNotFoundError,
+    UnsafeCacheError,
+    compiled_function,
+    compiled_rhs,
+    find_compiler,
+)
+from ..solver import BufferedCall, integrator
 
 __all__ = [
     "principal_directions", "curvature_index", "entropy_index", "bucket", "expm", "spectral_radius",
-    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL",
+    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL", "worth_compiling", "compile_quietly",
+    "PROBES_COMPILED_MAX_INSTRUCTIONS",
 ]
 
 #: The probes' relative tolerance at the loosest: an index is compared with a threshold, and
 #: a few significant digits decide as well as ten.
 PROBE_RTOL = 1e-6
+
+
+#: The probes' functions -- the drift of `FlowProbe.CHUNK` points (compiled with its Jacobian)
+#: and the Jacobians of `LinearProbe.CHUNK` points -- are compiled without
+#: `Cvodes(compiled=True)`, where a C compiler is found, up to this many instructions
+#: ([`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]). Measured compile times
+#: (benchmarks/mixture_speed.py's machine): the Jacobian chunk 0.4 s at 1029 instructions
+#: (Duffing's), 0.8 s at 4293 (the two-body problem's), 2.0 s at 5641, 4.2 s at 26153, 48 s at
+#: 256913; the drift chunk 0.3 s at 354, 1.0 s at 1416, 2.3 s at 6568, 13 s at 25888. The
+#: two-body problem in equinoctial elements has a Jacobian chunk of 1489800 instructions (a
+#: 34 MB C file): it stays in the virtual machine.
+PROBES_COMPILED_MAX_INSTRUCTIONS = 10_000
+
+
+def worth_compiling(fn: ca.Function, solver, limit: int) -> bool:
+    r"""Whether the mixture runs `fn` (a probe's function or its components' right-hand side)
+    compiled: always with `Cvodes(compiled=True)` (the user asked), and without it where a C
+    compiler is found and `fn` has at most `limit` instructions, as the Monte Carlo compiles
+    its kernel. A mixture calls these functions tens of thousands of times (Duffing: 1212
+    tests of about 40 drift evaluations each), and compiled they cost about half
+    (`benchmarks/mixture_speed.py`); the limit keeps the one-off compilation, cached on disk,
+    to a second or two (`PROBES_COMPILED_MAX_INSTRUCTIONS` here, `COMPONENTS_COMPILED_MAX_INSTRUCTIONS`
+    in [`casmom.mixture.propagate`][casmom.mixture.propagate]).
+    The numbers are the same either way: the same operations in C."""
+    if solver.compiled:
+        return True
+    if fn.n_instructions() > limit:
+        return False
+    try:
+        find_compiler()
+    except CompilerNotFoundError:
+        return False
+    return True
+
+
+def compile_quietly(rhs: ca.Function, cache: dict) -> bool:
+    """Compile `rhs` into `cache` (`casmom.codegen.compiler.compiled_rhs`, cached on disk) and
+    say whether it worked: where it cannot be compiled, the caller stays in the virtual
+    machine without a word (the user asked for nothing; `worth_compiling`)."""
+    try:
+        compiled_rhs(rhs, cache)
+    except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError):
+        return False
+    return True
 
 
 def bucket(k: int) -> int:
@@ -207,7 +260,10 @@ def spectral_radius(A: np.ndarray) -> np.ndarray:
 def expm(M: np.ndarray) -> np.ndarray:
     r"""The matrix exponential of each of a stack of matrices `(..., k, k)`: scaling and squaring
     of the Taylor series (degree 12 after scaling to $\|M\|_1 \le 1/2$: the truncation error is
-    below $2^{-13}/13! \approx 2 \cdot 10^{-14}$ relative), all matrices at once.
+    below $2^{-13}/13! \approx 2 \cdot 10^{-14}$ relative), all matrices at once. The degree-12
+    polynomial is evaluated by Paterson and Stockmeyer's scheme, $\sum_k c_k X^k = B_0 + X^4(B_1
+    + X^4 B_2)$ with $B_j = \sum_{i<4} c_{4j+i} X^i$ (and $c_{12} X^4$ in $B_2$): five matrix
+    products instead of twelve.
 
     Examples
     --------
@@ -222,10 +278,12 @@ def expm(M: np.ndarray) -> np.ndarray:
     smax = int(s.max()) if s.size else 0
     X = M / (2.0 ** s)[..., None, None]
     eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
-    E, term = eye.copy(), eye.copy()
-    for k in range(1, 13):
-        term = term @ X / k
-        E = E + term
+    X2 = X @ X
+    X3 = X2 @ X
+    X4 = X2 @ X2
+    c = 1.0 / np.cumprod(np.r_[1.0, np.arange(1.0, 13.0)])  # c_k = 1/k!, k = 0..12
+    B = [c[4 * j] * eye + c[4 * j + 1] * X + c[4 * j + 2] * X2 + c[4 * j + 3] * X3 for j in range(3)]
+    E = B[0] + X4 @ (B[1] + X4 @ (B[2] + c[12] * X4))
     for r in range(smax):
         sq = E @ E
         E = np.where((s > r)[..., None, None], sq, E)
@@ -251,20 +309,21 @@ class LinearProbe:
     docstring), from the drift's Jacobian and the diffusion at the components' points.
 
     The Jacobian and $D$ of `CHUNK` points at a time are one expanded SX function (compiled C
-    when `compiled`: no virtual-machine dispatch per point), called on chunks of points.
+    where [`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]: no virtual-machine
+    dispatch per point), called on chunks of points.
 
     Parameters
     ----------
     system : MomentSystem
         The component moment system; its SDE gives $A = \partial f/\partial x$ and $D$.
-    compiled : bool
-        Compile the chunk function (the solver's `compiled`); the virtual machine where it
-        cannot be compiled.
+    solver : Cvodes
+        The solver's settings: whether the chunk function is compiled (`worth_compiling`); the
+        virtual machine where it cannot be.
     """
 
     CHUNK = 64
 
-    def __init__(self, system, compiled: bool = False):
+    def __init__(self, system, solver):
         sde = system.sde
         self.n = n = system.n
         t, x, p = sde.time, sde.state, sde.param_vector
@@ -273,22 +332,32 @@ class LinearProbe:
         ts, ps = ca.SX.sym("t"), ca.SX.sym("p", p.shape[0])
         J, D = point.map(self.CHUNK)(ts, X, ca.repmat(ps, 1, self.CHUNK))
         chunk = ca.Function("mixture_jacobians", [ts, X, ps], [J, D]).expand()
+        compiled = worth_compiling(chunk, solver, PROBES_COMPILED_MAX_INSTRUCTIONS)
         self.chunk = compiled_function(chunk, "casmom_mixture_jacobians") if compiled else chunk
         self._mapped: dict = {}
+        # the probe is shared through the system's cache; a buffered call holds one memory of
+        # its Function: each thread keeps its own
+        self._local = threading.local()
 
     def at(self, t: float, points: np.ndarray, pvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r"""$A$ and $D$ at `points (K, n)`, shape `(K, n, n)` each: one call of the chunk
         function mapped over a bucket of chunks."""
         K, n = points.shape
+        if K == 0:
+            return np.zeros((0, n, n)), np.zeros((0, n, n))
         c = self.CHUNK
         chunks = chunk_count(K, c)
-        if chunks not in self._mapped:
-            self._mapped[chunks] = self.chunk.map(chunks)
+        calls = self._local.__dict__.setdefault("calls", {})
+        if chunks not in calls:
+            if chunks not in self._mapped:
+                # t and p shared by every chunk (not repeated inputs)
+                self._mapped[chunks] = self.chunk.map(chunks, [True, False, True], [False, False])
+            calls[chunks] = BufferedCall(self._mapped[chunks], [0, 1, 2], [0, 1])
         X = _padded(points.T, chunks * c)
-        J, G = self._mapped[chunks](t, X, pvec)
+        J, G = calls[chunks]([t], X, pvec)
         # J = [A_1 ... A_K] (n x nK): point k's block in columns k n .. k n + n
-        A = np.asarray(J, float).reshape(n, -1, n).transpose(1, 0, 2)[:K]
-        D = np.asarray(G, float).reshape(n, -1, n).transpose(1, 0, 2)[:K]
+        A = J.reshape(n, -1, n).transpose(1, 0, 2)[:K]
+        D = G.reshape(n, -1, n).transpose(1, 0, 2)[:K]
         return A, D
 
     def linearize(self, t: float, mean: np.ndarray, cov: np.ndarray, pvec: np.ndarray):
@@ -321,7 +390,8 @@ class FlowProbe:
     r"""The noise-free flow $\dot x = f(t, x, p)$ of many points at once over $[t_0, t_0 + H]$.
 
     One CVODES call for all points: the drift of `CHUNK` points is one expanded SX function
-    (compiled with the solver's `compiled`), mapped over the chunks; the chunk count is
+    (compiled where [`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]), mapped
+    over the chunks; the chunk count is
     rounded up by [`chunk_count`][casmom.mixture.nonlinearity.chunk_count] (the extra points repeat the
     first) so that a handful of integrators serves every component count, kept in one entry
     of `system.cache`.
@@ -339,30 +409,38 @@ class FlowProbe:
     def __init__(self, system, solver):
         sde = system.sde
         self.n = n = system.n
-        self.solver = replace(solver, rtol=max(solver.rtol, PROBE_RTOL))
+        solver = replace(solver, rtol=max(solver.rtol, PROBE_RTOL))
         f = ca.Function("drift", [sde.time, sde.state, sde.param_vector], [sde.drift])
         t, p = ca.SX.sym("t"), ca.SX.sym("p", sde.param_vector.shape[0])
         x = ca.SX.sym("x", n * self.CHUNK)
         X = ca.reshape(x, n, self.CHUNK)
         out = ca.vec(f.map(self.CHUNK)(t, X, ca.repmat(p, 1, self.CHUNK)))
         self.rhs = ca.Function("mixture_flow", [t, x, p], [out]).expand()
-        self._built = system.cache.integrator(("mixture_flow", self.solver), dict)
+        self._compiled = system.cache.integrator(("mixture_flow", "compiled"), dict)
+        if (not solver.compiled and worth_compiling(self.rhs, solver, PROBES_COMPILED_MAX_INSTRUCTIONS)
+                and compile_quietly(self.rhs, self._compiled)):
+            solver = replace(solver, compiled=True)
+        self.solver = solver
+        self._built = system.cache.integrator(("mixture_flow", solver), dict)
+        self._calls: dict = {}  # this probe's buffered calls of the shared integrators
 
-    def _integrator(self, columns: int) -> ca.Function:
-        if columns not in self._built:
-            compiled = self._built.setdefault("compiled", {})
-            self._built[columns] = integrator("mixture_flow", self.rhs, self.solver, [1.0], t0=0.0, scaled=True,
-                                              columns=columns, cache=compiled, fallback=True)
-        return self._built[columns]
+    def _integrator(self, columns: int) -> BufferedCall:
+        """`(x0, p) -> xf` for `columns` chunks: the integrator is the system's (shared), its
+        buffered call this probe's (one probe per propagation)."""
+        if columns not in self._calls:
+            if columns not in self._built:
+                self._built[columns] = integrator("mixture_flow", self.rhs, self.solver, [1.0], t0=0.0, scaled=True,
+                                                  columns=columns, cache=self._compiled, fallback=True)
+            self._calls[columns] = BufferedCall(self._built[columns], ["x0", "p"], ["xf"])
+        return self._calls[columns]
 
     def images(self, points: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
         r"""The flow map $\phi_{t_0 \to t_0 + h}$ at `points`, shape `(npts, n)`; same shape out."""
         K, n = points.shape
         columns = chunk_count(K, self.CHUNK)
         cols = _padded(points.T, columns * self.CHUNK)
-        F = self._integrator(columns)
-        x = F(x0=cols.ravel(order="F"), p=np.concatenate([pvec, [t0, h]]))["xf"]
-        return np.asarray(x, float).reshape(n, -1, order="F")[:, :K].T
+        x, = self._integrator(columns)(cols, np.concatenate([pvec, [t0, h]]))
+        return x.reshape(n, -1, order="F")[:, :K].T
 
     def curvature(self, mean: np.ndarray, S: np.ndarray, t0: float, h: float, pvec: np.ndarray) -> np.ndarray:
         r"""The curvature index of each component along each of its directions over $[t_0, t_0 + h]$.

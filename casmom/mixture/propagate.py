@@ -59,6 +59,7 @@ mixture's are exact for any splits and merges.
 from __future__ import annotations
 
 import time as _time
+from dataclasses import replace
 
 import numpy as np
 
@@ -67,15 +68,33 @@ from ..closures.mixture import Mixture
 from ..moments.system import triu_indices
 from ..progress import Progress
 from ..solution import Run
-from ..solver import integrator
+from ..solver import BufferedCall, integrator
 from ..status import Status
 from .history import mixture_run
 from .merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
-from .nonlinearity import EntropyProbe, FlowProbe, LinearProbe, _padded, bucket, chunk_count, principal_directions
+from .nonlinearity import (
+    EntropyProbe,
+    FlowProbe,
+    LinearProbe,
+    _padded,
+    bucket,
+    chunk_count,
+    compile_quietly,
+    principal_directions,
+    worth_compiling,
+)
 from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov
 
-__all__ = ["propagate_mixture"]
+__all__ = ["propagate_mixture", "components_solver", "COMPONENTS_COMPILED_MAX_INSTRUCTIONS"]
+
+#: The components' right-hand side is compiled without `Cvodes(compiled=True)` up to this
+#: many instructions, where a C compiler is found (`components_solver`). Compiling it with its
+#: Jacobian took 0.15 s at 73 instructions (Duffing's), 0.3 s at 230 (the rigid body's), 1.5 s
+#: at 970, 2.1 s at 1721, 12.5 s at 3341 and 257 s at 36251 (the two-body problem's); a
+#: mixture evaluates it about 5·10⁴ times (Duffing: 1411 intervals of 36 evaluations), which
+#: compiled cost about half (`benchmarks/mixture_speed.py`).
+COMPONENTS_COMPILED_MAX_INSTRUCTIONS = 2000
 
 #: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
 #: side keep per integrator: the memory check's per-component cost.
@@ -119,9 +138,14 @@ def propagate_mixture(system, inputs, solver) -> Run:
     sde.check_noise_cov(inputs.values, float(t[0]))
     init = inputs.mixture(sde)
     run = _Mixture(system, opts, solver, inputs.pvec, t)
+    # the one-off build (the probes' and components' compilation, worth_compiling; cached on
+    # disk) is not the method's cost: a budget does not pay for it, or a first solve in an empty
+    # cache would get less done than every later one
+    run.build_seconds = _time.perf_counter() - started
     # a budgeted solve (the error estimate's refinement, a try of closure='auto') stops at its
     # deadline; the refinement needs only the moments, not the component history
-    run.deadline, run.keep_components = inputs.deadline, inputs.history
+    run.deadline = None if inputs.deadline is None else inputs.deadline + run.build_seconds
+    run.keep_components = inputs.history
     run.check_budget(len(init.weights))
     # a mixture can take minutes: a bar on a terminal once it has run half a second (casmom.progress)
     with Progress(float(t[-1] - t[0]), desc=f"mixture ({opts.max_components})", unit="s") as bar:
@@ -136,6 +160,19 @@ def propagate_mixture(system, inputs, solver) -> Run:
         except _ProbeFailed as exc:
             status, message = Status.INTEGRATOR_FAILED, str(exc)
     return run.result(status, message, _time.perf_counter() - started)
+
+
+def components_solver(system, solver):
+    r"""The settings the components are integrated with: `solver`, or `solver` with
+    `compiled=True` where a C compiler is found and the components' right-hand side has at
+    most `COMPONENTS_COMPILED_MAX_INSTRUCTIONS` instructions
+    ([`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]: compiled in a second or
+    two once per model, cached on disk, and called some $10^4$ times a solve). The same
+    numbers: the same operations in C. Where the compilation fails, the virtual machine,
+    silently: the user asked for nothing."""
+    if solver.compiled or not worth_compiling(system.rhs, solver, COMPONENTS_COMPILED_MAX_INSTRUCTIONS):
+        return solver
+    return replace(solver, compiled=True) if compile_quietly(system.rhs, system.cache.compiled) else solver
 
 
 def _inverse_form(P: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -163,11 +200,14 @@ class _Mixture:
         self.testing = opts.test != "none"
         cache = system.cache
         linear = ("mixture_linear", solver.compiled)
-        self.linear = cache.integrator(linear, lambda: LinearProbe(system, solver.compiled)) if self.testing else None
+        self.linear = cache.integrator(linear, lambda: LinearProbe(system, solver)) if self.testing else None
         self.flow = FlowProbe(system, solver) if self.testing else None
         self.H = None  # the look-ahead of the last test
         self.entropy = EntropyProbe(system) if opts.test == "entropy" else None
-        self._stack = system.cache.integrator(("mixture_stacked", solver), dict)
+        self.stack_solver = components_solver(system, solver)
+        self._stack = system.cache.integrator(("mixture_stacked", self.stack_solver), dict)
+        self._calls: dict = {}  # this run's buffered calls of the shared integrators, per column count
+        self._initial_calls: dict = {}  # and of the initial map
         self.weight = np.zeros(0)
         self.born = np.zeros(0)
         self.parent = np.zeros(0, int)
@@ -178,6 +218,7 @@ class _Mixture:
         self.max_lookahead = 0.0
         self.tests = 0
         self.deadline: float | None = None
+        self.build_seconds = 0.0
         self.keep_components = True
         self.merges = 0
         self.now = float(t[0])
@@ -214,9 +255,19 @@ class _Mixture:
         return np.arange(first, first + w.size)
 
     def _initial_moments(self, means, covs) -> np.ndarray:
+        """Packed moments `(size, k)` of the Gaussians `means (k, n)`, `covs (k, n, n)`: the
+        system's initial map over a bucket of columns (the extra ones repeat the first)."""
         k = means.shape[0]
-        f = self.system.initial.map(k)
-        return np.asarray(f(means.T, np.hstack(list(covs)), np.repeat(self.pvec[:, None], k, axis=1)), float)
+        if k == 0:
+            return np.zeros((self.system.size, 0))
+        K = chunk_count(k, 1)
+        if K not in self._initial_calls:
+            mapped = self.system.initial.map(K, [False, False, True], [False])  # p shared by every column
+            self._initial_calls[K] = BufferedCall(mapped, [0, 1, 2], [0])
+        pad = np.zeros(K, int)
+        pad[:k] = np.arange(k)
+        out, = self._initial_calls[K](means[pad].T, np.hstack(list(covs[pad])), self.pvec)
+        return out[:, :k]
 
     def start(self, init) -> None:
         t0 = float(self.t[0])
@@ -265,7 +316,7 @@ class _Mixture:
         K = chunk_count(N, 1)  # one column per component up to 4, else a bucket
         F = self._stacked(K)
         try:
-            out = F(x0=_padded(self.M, K).ravel(order="F"), p=np.concatenate([self.pvec, [t0, t1 - t0]]))["xf"]
+            out, = F(_padded(self.M, K), np.concatenate([self.pvec, [t0, t1 - t0]]))
         except RuntimeError as exc:
             last = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
             return (
@@ -274,19 +325,22 @@ class _Mixture:
                 f"points reached a singularity of the model or its covariance lost definiteness (try a larger "
                 f"Mixture(max_components=...)). CasADi said: {last}"
             )
-        M = np.asarray(out, float).reshape(-1, K, order="F")[:, :N]
+        M = out.reshape(-1, K, order="F")[:, :N]
         if not np.all(np.isfinite(M)):
             return f"the component moments became non-finite between t = {t0:g} and t = {t1:g}"
         self.M, self.now = M, t1
         return None
 
-    def _stacked(self, K: int):
+    def _stacked(self, K: int) -> BufferedCall:
         r"""CVODES over $\tau \in [0, 1]$ ($t = t_0 + h\tau$) for `K` stacked components, kept
-        per bucket of component counts."""
-        if K not in self._stack:
-            self._stack[K] = integrator("mixture", self.system.rhs, self.solver, [1.0], t0=0.0, scaled=True,
-                                        columns=K, cache=self.system.cache.compiled)
-        return self._stack[K]
+        per bucket of component counts, `(x0, p) -> xf`: the integrators are the system's
+        (shared), their buffered calls this run's."""
+        if K not in self._calls:
+            if K not in self._stack:
+                self._stack[K] = integrator("mixture", self.system.rhs, self.stack_solver, [1.0], t0=0.0, scaled=True,
+                                            columns=K, cache=self.system.cache.compiled)
+            self._calls[K] = BufferedCall(self._stack[K], ["x0", "p"], ["xf"])
+        return self._calls[K]
 
     # -- the probes ----------------------------------------------------------------------
     def _probe(self, what: str, fn, *args):
