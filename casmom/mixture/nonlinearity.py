@@ -98,11 +98,12 @@ PROBE_RTOL = 1e-6
 #: and the Jacobians of `LinearProbe.CHUNK` points -- are compiled without
 #: `Cvodes(compiled=True)`, where a C compiler is found, up to this many instructions
 #: ([`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]). Measured compile times
-#: (benchmarks/mixture_speed.py's machine): the Jacobian chunk 0.4 s at 1029 instructions
-#: (Duffing's), 0.8 s at 4293 (the two-body problem's), 2.0 s at 5641, 4.2 s at 26153, 48 s at
-#: 256913; the drift chunk 0.3 s at 354, 1.0 s at 1416, 2.3 s at 6568, 13 s at 25888. The
-#: two-body problem in equinoctial elements has a Jacobian chunk of 1489800 instructions (a
-#: 34 MB C file): it stays in the virtual machine.
+#: (benchmarks/mixture_speed.py's machine): a Jacobian chunk 0.4 s at 1029 instructions, 0.8 s
+#: at 4293, 2.0 s at 5641, 4.2 s at 26153, 48 s at 256913; a drift chunk (with its Jacobian)
+#: 0.3 s at 354, 1.0 s at 1416, 2.3 s at 6568, 13 s at 25888. At 16 points a chunk, Duffing's
+#: are 178 (drift) and about 260 (Jacobians) instructions, the two-body problem's 449 and about
+#: 1070; in equinoctial elements its drift chunk has 29143 and its Jacobian chunk 372456 (at 64
+#: points, a 34 MB C file): those stay in the virtual machine.
 PROBES_COMPILED_MAX_INSTRUCTIONS = 10_000
 
 
@@ -321,7 +322,11 @@ class LinearProbe:
         virtual machine where it cannot be.
     """
 
-    CHUNK = 64
+    #: Points per chunk: small, because the last chunk is padded (one component's 13 points
+    #: of a 6-state model in 16, not 64: the two-body problem in elements, t = 0..1, 16.4 ->
+    #: 11.1 s), and large enough that the map's dispatch per chunk is nothing (Duffing's 1285
+    #: points: the same time at 16 as at 64, benchmarks/mixture_speed.py's machine).
+    CHUNK = 16
 
     def __init__(self, system, solver):
         sde = system.sde
@@ -404,7 +409,7 @@ class FlowProbe:
         The CVODES settings (the relative tolerance at most `PROBE_RTOL`).
     """
 
-    CHUNK = 32
+    CHUNK = 16  #: points per chunk (as LinearProbe's, for the same reasons)
 
     def __init__(self, system, solver):
         sde = system.sde
