@@ -8,8 +8,8 @@ and loading, timed and reported apart), then the timed solve over the whole grid
 
 * ``default``: ``closure=casmom.Mixture()`` with ``propagate``'s default ``Cvodes()``: the
   probes compiled where a C compiler is found, the components' right-hand side too up to
-  ``COMPONENTS_COMPILED_MAX_INSTRUCTIONS`` (``casmom.mixture.nonlinearity.probes_compiled``,
-  ``casmom.mixture.propagate.components_solver``);
+  ``COMPONENTS_COMPILED_MAX_INSTRUCTIONS`` (``casmom.mixture.compiled``: ``worth_compiling``,
+  ``components_solver``);
 * ``vm``: the same with no compiler visible to the mixture (everything in CasADi's virtual
   machine, what a machine without a compiler gets).
 
@@ -114,7 +114,7 @@ class _mode:
             def none():
                 raise CompilerNotFoundError("benchmark: the virtual-machine mode")
 
-            self.patch = mock.patch("casmom.mixture.nonlinearity.find_compiler", none)
+            self.patch = mock.patch("casmom.mixture.compiled.find_compiler", none)
 
     def __enter__(self):
         if self.patch is not None:

@@ -324,8 +324,8 @@ def test_compiled_probes_and_components_give_the_virtual_machines_numbers(monkey
     and merges, and moments equal to rounding (1e-12 relative; measured: identical digits on the
     benchmark's Duffing, benchmarks/mixture_speed.py)."""
     from casmom.codegen.compiler import CompilerNotFoundError, find_compiler
-    from casmom.mixture import nonlinearity
-    from casmom.mixture.propagate import COMPONENTS_COMPILED_MAX_INSTRUCTIONS, components_solver
+    from casmom.mixture import compiled as policy
+    from casmom.mixture.compiled import COMPONENTS_COMPILED_MAX_INSTRUCTIONS, components_solver
     from casmom.moments import make_system
 
     try:
@@ -343,8 +343,8 @@ def test_compiled_probes_and_components_give_the_virtual_machines_numbers(monkey
     def none():
         raise CompilerNotFoundError("no compiler in this test")
 
-    monkeypatch.setattr(nonlinearity, "find_compiler", none)
-    assert not nonlinearity.worth_compiling(system.rhs, casmom.Cvodes(), 10**9)
+    monkeypatch.setattr(policy, "find_compiler", none)
+    assert not policy.worth_compiling(system.rhs, casmom.Cvodes(), 10**9)
     assert not components_solver(system, casmom.Cvodes()).compiled
     vm = casmom.propagate(duffing(), t, **kw)
     a, b = compiled.meta["mixture"], vm.meta["mixture"]
@@ -380,16 +380,16 @@ def test_functions_above_the_size_bounds_follow_the_solver(monkeypatch):
     Cvodes(compiled=True) asks (the two-body problem's components, 36251 instructions, take
     minutes; its Jacobian chunk in equinoctial elements, 1489800, is a 34 MB C file): the bounds
     lowered below Duffing's sizes (73 and 1029 instructions) show the rule."""
+    from casmom.mixture import compiled as policy
     from casmom.mixture import nonlinearity
-    from casmom.mixture import propagate as mixture_propagate
     from casmom.moments import make_system
 
     system = make_system(duffing(), casmom.Mixture(max_components=16))
-    monkeypatch.setattr(mixture_propagate, "COMPONENTS_COMPILED_MAX_INSTRUCTIONS", 10)
-    monkeypatch.setattr(nonlinearity, "PROBES_COMPILED_MAX_INSTRUCTIONS", 10)
-    assert not mixture_propagate.components_solver(system, casmom.Cvodes()).compiled
+    monkeypatch.setattr(policy, "COMPONENTS_COMPILED_MAX_INSTRUCTIONS", 10)
+    monkeypatch.setattr(policy, "PROBES_COMPILED_MAX_INSTRUCTIONS", 10)
+    assert not policy.components_solver(system, casmom.Cvodes()).compiled
     asked = casmom.Cvodes(compiled=True)
-    assert mixture_propagate.components_solver(system, asked) is asked
+    assert policy.components_solver(system, asked) is asked
     assert nonlinearity.LinearProbe(system, casmom.Cvodes()).chunk.is_a("SXFunction")  # not compiled
     assert not nonlinearity.FlowProbe(system, casmom.Cvodes()).solver.compiled
 

@@ -117,7 +117,7 @@ def _refinement(system, run, inputs, solver, threshold, refinement, solve, budge
     try:
         # in CasADi's virtual machine even for Cvodes(compiled=True): compiling the larger refined
         # right-hand side costs seconds, many times the solve it would speed up (a mixture still
-        # compiles its small probes and components, casmom.mixture.nonlinearity.worth_compiling)
+        # compiles its small probes and components, casmom.mixture.compiled.worth_compiling)
         r = solve(refined, inputs.on(run.t, deadline=budget.deadline(), stepped=stepped),
                   replace(solver, compiled=False))
     except ValueError as exc:  # e.g. the refinement's own moment rates are not finite at the start

@@ -73,70 +73,18 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 
-from ..codegen.compiler import (
-    CompileError,
-    CompilerNotFoundError,
-    UnsafeCacheError,
-    compiled_function,
-    compiled_rhs,
-    find_compiler,
-)
+from ..codegen.compiler import compiled_function
 from ..solver import BufferedCall, integrator
+from . import compiled as policy  # read at call time: the bounds can be changed (and are, in tests)
 
 __all__ = [
     "principal_directions", "curvature_index", "entropy_index", "bucket", "expm", "spectral_radius",
-    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL", "worth_compiling", "compile_quietly",
-    "PROBES_COMPILED_MAX_INSTRUCTIONS",
+    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL",
 ]
 
 #: The probes' relative tolerance at the loosest: an index is compared with a threshold, and
 #: a few significant digits decide as well as ten.
 PROBE_RTOL = 1e-6
-
-
-#: The probes' functions -- the drift of `FlowProbe.CHUNK` points (compiled with its Jacobian)
-#: and the Jacobians of `LinearProbe.CHUNK` points -- are compiled without
-#: `Cvodes(compiled=True)`, where a C compiler is found, up to this many instructions
-#: ([`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]). Measured compile times
-#: (benchmarks/mixture_speed.py's machine): a Jacobian chunk 0.4 s at 1029 instructions, 0.8 s
-#: at 4293, 2.0 s at 5641, 4.2 s at 26153, 48 s at 256913; a drift chunk (with its Jacobian)
-#: 0.3 s at 354, 1.0 s at 1416, 2.3 s at 6568, 13 s at 25888. At 16 points a chunk, Duffing's
-#: are 178 (drift) and about 260 (Jacobians) instructions, the two-body problem's 449 and about
-#: 1070; in equinoctial elements its drift chunk has 29143 and its Jacobian chunk 372456 (at 64
-#: points, a 34 MB C file): those stay in the virtual machine.
-PROBES_COMPILED_MAX_INSTRUCTIONS = 10_000
-
-
-def worth_compiling(fn: ca.Function, solver, limit: int) -> bool:
-    r"""Whether the mixture runs `fn` (a probe's function or its components' right-hand side)
-    compiled: always with `Cvodes(compiled=True)` (the user asked), and without it where a C
-    compiler is found and `fn` has at most `limit` instructions, as the Monte Carlo compiles
-    its kernel. A mixture calls these functions tens of thousands of times (Duffing: 1212
-    tests of about 40 drift evaluations each), and compiled they cost about half
-    (`benchmarks/mixture_speed.py`); the limit keeps the one-off compilation, cached on disk,
-    to a second or two (`PROBES_COMPILED_MAX_INSTRUCTIONS` here, `COMPONENTS_COMPILED_MAX_INSTRUCTIONS`
-    in [`casmom.mixture.propagate`][casmom.mixture.propagate]).
-    The numbers are the same either way: the same operations in C."""
-    if solver.compiled:
-        return True
-    if fn.n_instructions() > limit:
-        return False
-    try:
-        find_compiler()
-    except CompilerNotFoundError:
-        return False
-    return True
-
-
-def compile_quietly(rhs: ca.Function, cache: dict) -> bool:
-    """Compile `rhs` into `cache` (`casmom.codegen.compiler.compiled_rhs`, cached on disk) and
-    say whether it worked: where it cannot be compiled, the caller stays in the virtual
-    machine without a word (the user asked for nothing; `worth_compiling`)."""
-    try:
-        compiled_rhs(rhs, cache)
-    except (CompileError, CompilerNotFoundError, UnsafeCacheError, OSError):
-        return False
-    return True
 
 
 def bucket(k: int) -> int:
@@ -310,7 +258,7 @@ class LinearProbe:
     docstring), from the drift's Jacobian and the diffusion at the components' points.
 
     The Jacobian and $D$ of `CHUNK` points at a time are one expanded SX function (compiled C
-    where [`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]: no virtual-machine
+    where [`worth_compiling`][casmom.mixture.compiled.worth_compiling]: no virtual-machine
     dispatch per point), called on chunks of points.
 
     Parameters
@@ -337,7 +285,7 @@ class LinearProbe:
         ts, ps = ca.SX.sym("t"), ca.SX.sym("p", p.shape[0])
         J, D = point.map(self.CHUNK)(ts, X, ca.repmat(ps, 1, self.CHUNK))
         chunk = ca.Function("mixture_jacobians", [ts, X, ps], [J, D]).expand()
-        compiled = worth_compiling(chunk, solver, PROBES_COMPILED_MAX_INSTRUCTIONS)
+        compiled = policy.worth_compiling(chunk, solver, policy.PROBES_COMPILED_MAX_INSTRUCTIONS)
         self.chunk = compiled_function(chunk, "casmom_mixture_jacobians") if compiled else chunk
         self._mapped: dict = {}
         # the probe is shared through the system's cache; a buffered call holds one memory of
@@ -395,7 +343,7 @@ class FlowProbe:
     r"""The noise-free flow $\dot x = f(t, x, p)$ of many points at once over $[t_0, t_0 + H]$.
 
     One CVODES call for all points: the drift of `CHUNK` points is one expanded SX function
-    (compiled where [`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]), mapped
+    (compiled where [`worth_compiling`][casmom.mixture.compiled.worth_compiling]), mapped
     over the chunks; the chunk count is
     rounded up by [`chunk_count`][casmom.mixture.nonlinearity.chunk_count] (the extra points repeat the
     first) so that a handful of integrators serves every component count, kept in one entry
@@ -422,8 +370,8 @@ class FlowProbe:
         out = ca.vec(f.map(self.CHUNK)(t, X, ca.repmat(p, 1, self.CHUNK)))
         self.rhs = ca.Function("mixture_flow", [t, x, p], [out]).expand()
         self._compiled = system.cache.integrator(("mixture_flow", "compiled"), dict)
-        if (not solver.compiled and worth_compiling(self.rhs, solver, PROBES_COMPILED_MAX_INSTRUCTIONS)
-                and compile_quietly(self.rhs, self._compiled)):
+        if (not solver.compiled and policy.worth_compiling(self.rhs, solver, policy.PROBES_COMPILED_MAX_INSTRUCTIONS)
+                and policy.compile_quietly(self.rhs, self._compiled)):
             solver = replace(solver, compiled=True)
         self.solver = solver
         self._built = system.cache.integrator(("mixture_flow", solver), dict)

@@ -59,7 +59,6 @@ mixture's are exact for any splits and merges.
 from __future__ import annotations
 
 import time as _time
-from dataclasses import replace
 
 import numpy as np
 
@@ -70,6 +69,7 @@ from ..progress import Progress
 from ..solution import Run
 from ..solver import BufferedCall, integrator
 from ..status import Status
+from .compiled import components_solver
 from .history import mixture_run
 from .merges import candidate_pairs, disjoint_cheapest, merged, runnalls_cost
 from .nonlinearity import (
@@ -79,22 +79,12 @@ from .nonlinearity import (
     _padded,
     bucket,
     chunk_count,
-    compile_quietly,
     principal_directions,
-    worth_compiling,
 )
 from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov
 
-__all__ = ["propagate_mixture", "components_solver", "COMPONENTS_COMPILED_MAX_INSTRUCTIONS"]
-
-#: The components' right-hand side is compiled without `Cvodes(compiled=True)` up to this
-#: many instructions, where a C compiler is found (`components_solver`). Compiling it with its
-#: Jacobian took 0.15 s at 73 instructions (Duffing's), 0.3 s at 230 (the rigid body's), 1.5 s
-#: at 970, 2.1 s at 1721, 12.5 s at 3341 and 257 s at 36251 (the two-body problem's); a
-#: mixture evaluates it about 5·10⁴ times (Duffing: 1411 intervals of 36 evaluations), which
-#: compiled cost about half (`benchmarks/mixture_speed.py`).
-COMPONENTS_COMPILED_MAX_INSTRUCTIONS = 2000
+__all__ = ["propagate_mixture"]
 
 #: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
 #: side keep per integrator: the memory check's per-component cost.
@@ -160,19 +150,6 @@ def propagate_mixture(system, inputs, solver) -> Run:
         except _ProbeFailed as exc:
             status, message = Status.INTEGRATOR_FAILED, str(exc)
     return run.result(status, message, _time.perf_counter() - started)
-
-
-def components_solver(system, solver):
-    r"""The settings the components are integrated with: `solver`, or `solver` with
-    `compiled=True` where a C compiler is found and the components' right-hand side has at
-    most `COMPONENTS_COMPILED_MAX_INSTRUCTIONS` instructions
-    ([`worth_compiling`][casmom.mixture.nonlinearity.worth_compiling]: compiled in a second or
-    two once per model, cached on disk, and called some $10^4$ times a solve). The same
-    numbers: the same operations in C. Where the compilation fails, the virtual machine,
-    silently: the user asked for nothing."""
-    if solver.compiled or not worth_compiling(system.rhs, solver, COMPONENTS_COMPILED_MAX_INSTRUCTIONS):
-        return solver
-    return replace(solver, compiled=True) if compile_quietly(system.rhs, system.cache.compiled) else solver
 
 
 def _inverse_form(P: np.ndarray, u: np.ndarray) -> np.ndarray:
