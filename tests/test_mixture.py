@@ -295,6 +295,26 @@ def test_duffing_mixture_beats_gaussian_against_monte_carlo():
     assert m.error is not None and m.error.refinement == "mixture:max_components=64"
 
 
+def test_a_component_at_a_symmetry_point_of_the_flow_is_split():
+    """Duffing from N(0, I): the drift is odd about the origin, so the flow's even bend at a
+    component centred there is zero and an index of it alone never split (issue 22: one
+    component, the Gaussian closure's answer). The index's odd part sees it: the mixture (a
+    budget of 64) splits and lands within 4 standard errors of an independent Monte Carlo
+    (8000 paths) plus 3 % (the closure and the Monte Carlo step) at every output time, where
+    the Gaussian closure is more than 6 standard errors off."""
+    sde = duffing()
+    t = np.linspace(0, 3, 7)
+    mean0, cov0 = [0.0, 0.0], np.eye(2)
+    g = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, error_estimate=False)
+    m = casmom.propagate(sde, t, mean0=mean0, cov0=cov0, closure=casmom.Mixture(max_components=64),
+                         error_estimate=False)
+    mc = casmom.monte_carlo(sde, t, mean0=mean0, cov0=cov0, samples=8000, seed=5, dt=0.005)
+    assert m.meta["mixture"]["splits"] >= 1 and m.components.count[-1] > 1
+    v_mc, se = np.diagonal(mc.cov, axis1=1, axis2=2)[1:], np.diagonal(mc.cov_se, axis1=1, axis2=2)[1:]
+    assert np.max(np.abs(np.diagonal(g.cov, axis1=1, axis2=2)[1:] - v_mc) / se) > 6
+    assert np.all(np.abs(np.diagonal(m.cov, axis1=1, axis2=2)[1:] - v_mc) < 4 * se + 0.03 * v_mc)
+
+
 def test_answer_does_not_depend_on_output_grid_mixture_runs():
     """Test times come from the model: output grids of 0.05, 0.1 and 1.0 give the same splits,
     merges and tests, and the same moments at the common times to the integration tolerance
@@ -420,6 +440,18 @@ def test_budget_that_does_not_fit_is_refused_before_any_work():
         casmom.propagate(duffing(), np.linspace(0, 1, 11), mean0=[2.0, 0.0], cov0=0.1 * np.eye(2),
                          closure=casmom.Mixture(max_components=10**8))
     assert time.perf_counter() - t0 < 5.0  # not minutes: refused before any integration
+
+
+def test_a_run_of_hours_says_so_early():
+    """Duffing from N((2, 0), 10^6 I): the spread reaches |x1| ~ 3000, where the drift's rate is
+    ~10^4, and the tests come some 10^-7 time units apart (a run of millions of tests). The
+    mixture warns after its first 100 tests instead of running silently for hours (the warning
+    made an error here, to stop the run)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(RuntimeWarning, match="at this pace the run takes about .* tests, hours"):
+            casmom.propagate(duffing(), np.linspace(0, 5, 3), mean0=[2.0, 0.0], cov0=1e6 * np.eye(2),
+                             closure=casmom.Mixture(max_components=16), error_estimate=False)
 
 
 def test_probe_failure_is_a_status_not_a_runtime_error():

@@ -25,22 +25,37 @@ region is seen before the noise makes it wide.
 nonlinearity index measures the flow's departure from its linearization along
 directions of the covariance). For $N(m, P_{\text{eff}})$ with
 $P_{\text{eff}} = \sum_k s_k s_k^\top$, $s_k = \sqrt{\lambda_k}\,u_k$ (eigenpairs), propagate the
-$2n + 1$ points $m$ and $m \pm s_k$ through the noise-free flow $\phi$ over $H$ and form
+$4n + 1$ points $m$, $m \pm s_k$ and $m \pm s_k/2$ through the noise-free flow $\phi$ over $H$
+and form
 
 $$
 \begin{aligned}
 l_k &= \tfrac12\big(\phi(m + s_k) - \phi(m - s_k)\big),\\
 d_k &= \tfrac12\big(\phi(m + s_k) + \phi(m - s_k) - 2\,\phi(m)\big)
-     = \tfrac12\,\phi''[s_k, s_k] + O(|s|^4)
+     = \tfrac12\,\phi''[s_k, s_k] + O(|s|^4),\\
+c_k &= \tfrac43\Big(l_k - \big(\phi(m + \tfrac12 s_k) - \phi(m - \tfrac12 s_k)\big)\Big)
+     = \tfrac16\,\phi'''[s_k, s_k, s_k] + O(|s|^5)
 \end{aligned}
 $$
 
-($l_k$ is the linear push of $s_k$) and $\nu_k = \|L^+ d_k\|$ with $L = [l_1 \cdots l_n]$: the
-shift of the mean that the curvature along $s_k$ causes over $H$, in units of the
-component's linearly propagated standard deviations. A Gaussian fit is good while every
-$\nu_k$ is small; the split direction is the $s_k$ of the largest $\nu_k$. In one dimension,
-$\phi(x) = a x + b x^2$ gives $\nu = (b/a)\,\sigma$: the index is linear in the spread along
-its own direction and quadratic where the bend is across it, so a split that leaves the
+($l_k$ is the push of $s_k$, $d_k$ and $c_k$ the even and odd parts of the departure of
+$\phi(m \pm s_k)$ from the linearization $\phi(m) \pm \phi'[s_k]$) and
+
+$$
+\nu_k = \max\big(\|L^+ (d_k + c_k)\|,\ \|L^+ (d_k - c_k)\|\big), \qquad L = [l_1 \cdots l_n]:
+$$
+
+the departure of the flow from its linearization at the one-sigma points, in units of the
+component's propagated standard deviations. A Gaussian fit is good while every $\nu_k$ is
+small; the split direction is the $s_k$ of the largest $\nu_k$. In one dimension,
+$\phi(x) = a x + b x^2$ gives $\nu = (b/a)\,\sigma$ (the mean shift the bend causes) and
+$\phi(x) = a x + c x^3$ gives $\nu = c\sigma^2 / (a + c\sigma^2)$ (the tails the odd bend
+stretches or squeezes). The odd part is what a component at a symmetry point of the flow has
+alone -- Duffing's or the pendulum's at rest at the origin, a double well at its barrier --
+where $d_k$ vanishes however strongly the flow bends the distribution (issue 22: before the
+odd part was measured, the mixture left Duffing from $N(0, I)$ as one component, the Gaussian
+closure's 49 % off). The index is linear in the spread along its own direction for the even
+part, quadratic for the odd part and for a bend across it, so a split that leaves the
 fraction $s^2$ of the variance along $s_k$ scales $\nu_k$ by $s$ to $s^2$.
 
 **Entropy test** (`test='entropy'`, DeMars, Bishop & Jah, J. Guid. Control Dyn. 36(4),
@@ -79,12 +94,17 @@ from . import compiled as policy  # read at call time: the bounds can be changed
 
 __all__ = [
     "principal_directions", "curvature_index", "entropy_index", "bucket", "expm", "spectral_radius",
-    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL",
+    "LinearProbe", "FlowProbe", "EntropyProbe", "PROBE_RTOL", "flow_points",
 ]
 
 #: The probes' relative tolerance at the loosest: an index is compared with a threshold, and
 #: a few significant digits decide as well as ten.
 PROBE_RTOL = 1e-6
+
+
+def flow_points(n: int) -> int:
+    """The flow probe's points per component of an `n`-state model: the mean, $\\pm s_k$ and $\\pm s_k/2$."""
+    return 4 * n + 1
 
 
 def bucket(k: int) -> int:
@@ -136,8 +156,9 @@ def principal_directions(cov: np.ndarray) -> np.ndarray:
     return U[:, :, ::-1] * np.sqrt(lam)[:, None, :]
 
 
-def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
-    r"""The curvature index $\nu_k = \|L^+ d_k\|$ of the module docstring.
+def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray, half_plus: np.ndarray,
+                    half_minus: np.ndarray) -> np.ndarray:
+    r"""The curvature index $\nu_k = \max_\pm \|L^+ (d_k \pm c_k)\|$ of the module docstring.
 
     Parameters
     ----------
@@ -145,15 +166,28 @@ def curvature_index(phi0: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np
         Flow images $\phi(m)$ of the means, shape `(N, n)`.
     plus, minus : numpy.ndarray
         Flow images $\phi(m \pm s_k)$, shape `(N, n, n)` (column `k` for $s_k$).
+    half_plus, half_minus : numpy.ndarray
+        Flow images $\phi(m \pm s_k / 2)$, shape `(N, n, n)`.
 
     Returns
     -------
     numpy.ndarray
         $\nu$, shape `(N, n)`: one index per component and principal direction.
+
+    Examples
+    --------
+    The odd map $\phi(x) = x + 0.1 x^3$ at $m = 0$, $s = 1$: no even part, $\nu = 0.1 / 1.1$.
+
+    >>> import numpy as np
+    >>> phi = lambda x: np.array([[[x + 0.1 * x**3]]])
+    >>> round(float(curvature_index(np.zeros((1, 1)), phi(1.0), phi(-1.0), phi(0.5), phi(-0.5))[0, 0]), 12)
+    0.090909090909
     """
     lin = 0.5 * (plus - minus)
     d = 0.5 * (plus + minus) - phi0[:, :, None]
-    return np.linalg.norm(np.linalg.pinv(lin, rcond=1e-10) @ d, axis=1)
+    c = (4.0 / 3.0) * (lin - (half_plus - half_minus))
+    Li = np.linalg.pinv(lin, rcond=1e-10)
+    return np.maximum(np.linalg.norm(Li @ (d + c), axis=1), np.linalg.norm(Li @ (d - c), axis=1))
 
 
 def entropy_index(rate_closed: np.ndarray, rate_linear: np.ndarray, horizon: float) -> np.ndarray:
@@ -178,6 +212,12 @@ def _sigma_points(mean: np.ndarray, S: np.ndarray) -> np.ndarray:
     """`(N, 2n+1, n)`: each mean, then mean + s_k, then mean - s_k (columns of `S (N, n, n)`)."""
     St = np.swapaxes(S, 1, 2)
     return np.concatenate([mean[:, None, :], mean[:, None, :] + St, mean[:, None, :] - St], axis=1)
+
+
+def _probe_points(mean: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """`(N, 4n+1, n)`: the `_sigma_points`, then mean + s_k/2, then mean - s_k/2: the flow probe's points."""
+    St = 0.5 * np.swapaxes(S, 1, 2)
+    return np.concatenate([_sigma_points(mean, S), mean[:, None, :] + St, mean[:, None, :] - St], axis=1)
 
 
 def spectral_radius(A: np.ndarray) -> np.ndarray:
@@ -416,11 +456,10 @@ class FlowProbe:
             $\nu$, shape `(N, n)` ([`curvature_index`][casmom.mixture.nonlinearity.curvature_index]).
         """
         N, n = mean.shape
-        pts = _sigma_points(mean, S)
-        img = self.images(pts.reshape(-1, n), t0, h, pvec).reshape(N, 2 * n + 1, n)
-        plus = np.swapaxes(img[:, 1 : n + 1], 1, 2)
-        minus = np.swapaxes(img[:, n + 1 :], 1, 2)
-        return curvature_index(img[:, 0], plus, minus)
+        pts = _probe_points(mean, S)
+        img = self.images(pts.reshape(-1, n), t0, h, pvec).reshape(N, flow_points(n), n)
+        plus, minus, half_plus, half_minus = (np.swapaxes(img[:, 1 + j * n : 1 + (j + 1) * n], 1, 2) for j in range(4))
+        return curvature_index(img[:, 0], plus, minus, half_plus, half_minus)
 
 
 class EntropyProbe:

@@ -59,6 +59,7 @@ mixture's are exact for any splits and merges.
 from __future__ import annotations
 
 import time as _time
+import warnings
 
 import numpy as np
 
@@ -79,12 +80,20 @@ from .nonlinearity import (
     _padded,
     bucket,
     chunk_count,
+    flow_points,
     principal_directions,
 )
 from .splits import SPLITS, split_gaussian
 from .state import total_mean_cov
 
 __all__ = ["propagate_mixture"]
+
+#: A run whose pace projects more tests than this over its span is warned about once
+#: (`_Mixture.check_pace`, every `PACE_EVERY` tests): the benchmark's Duffing takes about 1200
+#: tests in some 15 s, so this is an hour or more. Seen on an initial spread that reaches where
+#: the drift is fast: Duffing from N((2, 0), 10^6 I) tests every 2·10^-7 time units.
+MANY_TESTS = 200_000
+PACE_EVERY = 100
 
 #: Vectors of its state size that CVODES (Adams, order up to 12) and the mapped right-hand
 #: side keep per integrator: the memory check's per-component cost.
@@ -198,6 +207,7 @@ class _Mixture:
         self.build_seconds = 0.0
         self.keep_components = True
         self.merges = 0
+        self.warned_slow = False  # check_pace warns once
         self.now = float(t[0])
         #: Called with the time reached after each output time is recorded (a progress bar's
         #: update: `progress(t_reached)`); None: nothing is reported.
@@ -213,7 +223,7 @@ class _Mixture:
         check_memory(
             {
                 "CVODES state of the components": 8 * _CVODES_VECTORS * size * bucket(N),
-                "probes": 8 * _CVODES_VECTORS * (2 * n + 1) * n * bucket(N) if self.testing else 0,
+                "probes": 8 * _CVODES_VECTORS * flow_points(n) * n * bucket(N) if self.testing else 0,
                 "history at the output times": 8 * nt * N * (size + n + n * n),
             },
             None,
@@ -284,7 +294,28 @@ class _Mixture:
                     return Status.INTEGRATOR_FAILED, failed
             if k < len(t) and self.testing:
                 self.step = self._test(self.now)
+                if self.tests % PACE_EVERY == 0:
+                    self.check_pace()
         return Status.SUCCESS, ""
+
+    def check_pace(self) -> None:
+        """Warn once when the tests so far, over the share of the span they covered, project more
+        than `MANY_TESTS`: a run of hours should say so at its start, not only on a terminal's
+        progress bar."""
+        t0, span = float(self.t[0]), float(self.t[-1] - self.t[0])
+        done = (self.now - t0) / span
+        if self.warned_slow or self.tests < done * MANY_TESTS:
+            return
+        self.warned_slow = True
+        projected = self.tests / max(done, 1e-300)
+        warnings.warn(
+            f"the Gaussian mixture of {self.system.sde.name!r} has made {self.tests} tests in {self.now - t0:.3g} of "
+            f"the run's {span:g} time units (the latest {self.step:.3g} apart, after a look-ahead of {self.H:.3g}: "
+            f"the flow's fastest rate at the components' points); at this pace the run takes about {projected:.2g} "
+            f"tests, hours. The components reach where the drift is fast: a narrower initial state or a shorter "
+            f"span gives an answer sooner",
+            RuntimeWarning, stacklevel=2,
+        )
 
     def _advance(self, t1: float) -> str | None:
         """Integrate every component from `self.now` to `t1` in one CVODES call; a message on failure."""
