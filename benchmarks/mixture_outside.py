@@ -24,6 +24,11 @@ Cases (none of them in ``mixture_accuracy.py`` or the calibration):
                      multiplicative), X0 ~ N((1.5, 0), 0.05 I), t = 0..20
 * ``lorenz``         Lorenz-63 (sigma = 10, rho = 28, beta = 8/3) with additive noise Q = 0.5 I,
                      X0 ~ N((1, 1, 20), 0.1 I), t = 0..1
+* ``duffing-origin`` Duffing eps = 1, c = 0.1, Q = 0.05 from X0 ~ N(0, I), t = 0..20: a start at a
+                     symmetry point of the flow (its drift is odd), where the flow's bend is odd
+* ``pendulum-origin`` the pendulum with c = 0.1, Q = 0.05 from X0 ~ N(0, I), t = 0..20 (likewise)
+* ``doublewell-barrier`` dx2 = x1 - x1^3 - 0.3 x2 + dB, Q = 0.1, from X0 ~ N(0, 0.05 I), t = 0..20:
+                     on the barrier, the paths fall into either well
 
 Writes ``results/mixture_outside.json``.
 """
@@ -68,6 +73,10 @@ def cases() -> dict:
                          0.05 * np.eye(2), 0.005),
         "parametric": (parametric, t20, [1.5, 0.0], 0.05 * np.eye(2), 0.005),
         "lorenz": (lorenz, np.linspace(0, 1, 101), [1.0, 1.0, 20.0], 0.1 * np.eye(3), 0.0005),
+        "duffing-origin": (lambda: oscillator("duffing"), t20, [0.0, 0.0], np.eye(2), 0.005),
+        "pendulum-origin": (lambda: oscillator("pendulum"), t20, [0.0, 0.0], np.eye(2), 0.005),
+        "doublewell-barrier": (lambda: oscillator("doublewell", q0=0.1, c0=0.3), t20, [0.0, 0.0], 0.05 * np.eye(2),
+                               0.005),
     }
 
 

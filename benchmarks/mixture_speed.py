@@ -16,7 +16,9 @@ and loading, timed and reported apart), then the timed solve over the whole grid
 The baseline is ``casmom.monte_carlo`` with 10^5 paths at the case's ``dt`` (its own compiled
 kernel: the fastest way this library offers to get the same moments), timed in the same
 run. Each mode records its tests, split times and merges and its variances at the report
-times, so that the modes can be compared: the same operations in C give the same numbers.
+times, so that the modes can be compared: the same operations in C give the same numbers. It
+also records the seconds spent inside CVODES (the components' integration between tests and
+the flow probe of each test): the mixture's floor with the tests' Python and numpy at no cost.
 
     python benchmarks/mixture_speed.py
     python benchmarks/mixture_speed.py duffing --modes default
@@ -80,15 +82,16 @@ def main(argv=None):
                 casmom.propagate(sde, t[:2], **kw, closure=casmom.Mixture(), error_estimate=False)
                 warm = time.perf_counter() - t0
                 load0 = os.getloadavg()[0]
-                t0 = time.perf_counter()
-                m = casmom.propagate(sde, t, **kw, closure=casmom.Mixture(), error_estimate=False)
-                seconds = time.perf_counter() - t0
+                with _Split() as split:
+                    t0 = time.perf_counter()
+                    m = casmom.propagate(sde, t, **kw, closure=casmom.Mixture(), error_estimate=False)
+                    seconds = time.perf_counter() - t0
             mx = m.meta["mixture"]
             ks = [int(np.argmin(np.abs(t - tr))) for tr in spec["report"]]
             row["modes"][mode] = dict(
                 seconds=seconds, warm_up_seconds=warm, tests=mx.get("tests"), splits=mx["splits"],
                 merges=mx.get("merges"), variances=[np.diag(m.cov[k]).tolist() for k in ks],
-                load=[load0, os.getloadavg()[0]],
+                load=[load0, os.getloadavg()[0]], cvodes_seconds=split.seconds,
             )
         sde = spec["sde"]()
         with warnings.catch_warnings():
@@ -101,6 +104,46 @@ def main(argv=None):
         results.append(row)
     tag = "_".join(a.cases) + (f"_{a.tag}" if a.tag else "")
     write_result("mixture_speed_" + tag, {"results": results, "samples": a.samples, "machine": machine_info()})
+
+
+class _Split:
+    """The timed solve's seconds inside its CVODES calls: the components' (``_Mixture._advance``,
+    one call per interval between tests and output times) and the flow probe's
+    (``FlowProbe.images``, one call per test): the part of the mixture's time that stays however
+    fast its Python and numpy become. Wrapped where a checkout has them (a wrapper costs about a
+    microsecond a call)."""
+
+    def __init__(self):
+        self.seconds = {}
+        self.patches = []
+
+    def _timed(self, key, fn):
+        seconds = self.seconds
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[key] = seconds.get(key, 0.0) + time.perf_counter() - t0
+
+        return timed
+
+    def __enter__(self):
+        import casmom.mixture.nonlinearity as nl
+        import casmom.mixture.propagate as mp
+
+        for key, owner, name in (("components", getattr(mp, "_Mixture", None), "_advance"),
+                                 ("flow_probe", getattr(nl, "FlowProbe", None), "images")):
+            if owner is not None and hasattr(owner, name):
+                p = mock.patch.object(owner, name, self._timed(key, getattr(owner, name)))
+                p.start()
+                self.patches.append(p)
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.patches:
+            p.stop()
 
 
 class _mode:
@@ -138,6 +181,11 @@ def _report(row):
             diff = float(np.max(np.abs(v1 / v0 - 1)))
             counts = (r["tests"], r["splits"], r["merges"]) == (base["tests"], base["splits"], base["merges"])
             same = f"; same tests/splits/merges as the first mode: {counts}, variances within {diff:.1e}"
+        cv = r.get("cvodes_seconds", {})
+        if cv:
+            inside = sum(cv.values())
+            print(f"  {mode:8s} inside CVODES: components {cv.get('components', 0):.2f} s, flow probe "
+                  f"{cv.get('flow_probe', 0):.2f} s: {inside / mc:.1f}x the Monte Carlo with nothing else")
         print(f"  {mode:8s} {r['seconds']:6.2f} s  ({r['seconds'] / mc:5.1f}x the Monte Carlo; warm-up "
               f"{r['warm_up_seconds']:.2f} s; {r['tests']} tests, {r['splits']} split times, {r['merges']} merges; "
               f"load {r['load'][0]:.2f} -> {r['load'][1]:.2f}){same}")

@@ -84,7 +84,7 @@ from .nonlinearity import (
     principal_directions,
 )
 from .splits import SPLITS, split_gaussian
-from .state import total_mean_cov
+from .state import inverse_form, leverage
 
 __all__ = ["propagate_mixture"]
 
@@ -159,15 +159,6 @@ def propagate_mixture(system, inputs, solver) -> Run:
         except _ProbeFailed as exc:
             status, message = Status.INTEGRATOR_FAILED, str(exc)
     return run.result(status, message, _time.perf_counter() - started)
-
-
-def _inverse_form(P: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """$u_k^\top P_k^+ u_k$ for stacks `P (k, n, n)`, `u (k, n)` (the pseudo-inverse on the range of P)."""
-    lam, U = np.linalg.eigh(P)
-    big = lam > lam.max(axis=1, keepdims=True) * 1e-12 + 1e-300
-    inv = np.where(big, 1.0 / np.where(big, lam, 1.0), 0.0)
-    c = np.einsum("kji,kj->ki", U, u)
-    return np.einsum("ki,ki->k", c * inv, c)
 
 
 class _ProbeFailed(RuntimeError):
@@ -439,8 +430,8 @@ class _Mixture:
             pick = np.argmax(nu_k, axis=1)
             nu = nu_k[np.arange(len(nu_k)), pick]
         u = S[np.arange(len(nu)), :, pick]  # (k, n), scaled to P + W(H)
-        q_own = _inverse_form(cov, u)  # u^T P^+ u
-        q_next = _inverse_form(cov + W, u)
+        q_own = inverse_form(cov, u)  # u^T P^+ u
+        q_next = inverse_form(cov + W, u)
         share = np.where(q_own > 0, q_next / np.where(q_own > 0, q_own, 1.0), 0.0)
         v = u / np.sqrt(np.where(q_own > 0, q_own, 1.0))[:, None]
         return nu, v, share
@@ -467,7 +458,7 @@ class _Mixture:
         nu = m[0]
         if nu.size:
             self.max_index = max(self.max_index, float(np.max(nu)))
-        lev = self._leverage(mean, cov, w, np.concatenate([mean, mm]), np.concatenate([cov, Pm]))
+        lev = leverage(mean, cov, w, np.concatenate([mean, mm]), np.concatenate([cov, Pm]))
         err = w * lev[:N] * nu**2  # each component's share of the closure error
         want = np.flatnonzero((nu > cfg.threshold) & (m[2] >= cfg.own_share))
         want = want[np.argsort(-err[want], kind="stable")]
@@ -508,27 +499,11 @@ class _Mixture:
             nu = m[0]
             w = self.weight[self.ids]
             mean, cov, _ = self.system.unpack(self.M)
-            lev = self._leverage(mean, cov, w, mean, cov)
+            lev = leverage(mean, cov, w, mean, cov)
             want = np.flatnonzero((nu > cfg.threshold) & (m[2] >= cfg.own_share))
             room = cfg.max_components - len(self.ids)
             chosen = want[np.argsort(-(w * lev * nu**2)[want], kind="stable")][: room // slots]
         return step
-
-    @staticmethod
-    def _leverage(mean, cov, w, means, covs):
-        r"""$L_k = \frac1n\big(\operatorname{tr}(\Sigma^{-1} P_k) + d_k^\top \Sigma^{-1} d_k\big)$,
-        $d_k = \mu_k - \mathbb{E}X$, of Gaussians `means`, `covs` in the mixture `(w, mean,
-        cov)` of covariance $\Sigma$: a component's share of the mixture's second moments per
-        unit weight ($\sum_i w_i L_i = 1$ over the mixture's own components)."""
-        n = mean.shape[1]
-        m, S = total_mean_cov(w, mean[None], cov[None])
-        lam, U = np.linalg.eigh(S[0])
-        lam = np.maximum(lam, lam.max() * 1e-12 + 1e-300)
-        Si = (U / lam) @ U.T
-        def lev(mu, P):
-            d = mu - m[0]
-            return (np.einsum("ij,kji->k", Si, P) + np.einsum("ki,ij,kj->k", d, Si, d)) / n
-        return lev(means, covs)
 
     def _pairs(self, mean, cov):
         """Candidate merge pairs `(i, j)` (neighbours) and their Runnalls costs per unit weight."""

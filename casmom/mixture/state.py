@@ -24,7 +24,7 @@ import numpy as np
 
 from ..realizability import not_psd
 
-__all__ = ["GaussianMixture", "total_mean_cov", "total_mean_var"]
+__all__ = ["GaussianMixture", "total_mean_cov", "total_mean_var", "leverage", "inverse_form"]
 
 
 @dataclass(frozen=True)
@@ -149,3 +149,28 @@ def total_mean_var(w: np.ndarray, e: np.ndarray, v: np.ndarray) -> tuple[np.ndar
     """
     mean = e @ w
     return mean, v @ w + ((e - mean[:, None]) ** 2) @ w
+
+
+def leverage(mean, cov, w, means, covs):
+    r"""$L_k = \frac1n\big(\operatorname{tr}(\Sigma^{-1} P_k) + d_k^\top \Sigma^{-1} d_k\big)$,
+    $d_k = \mu_k - \mathbb{E}X$, of Gaussians `means`, `covs` in the mixture `(w, mean,
+    cov)` of covariance $\Sigma$: a component's share of the mixture's second moments per
+    unit weight ($\sum_i w_i L_i = 1$ over the mixture's own components)."""
+    n = mean.shape[1]
+    m, S = total_mean_cov(w, mean[None], cov[None])
+    lam, U = np.linalg.eigh(S[0])
+    lam = np.maximum(lam, lam.max() * 1e-12 + 1e-300)
+    Si = (U / lam) @ U.T
+    def lev(mu, P):
+        d = mu - m[0]
+        return (np.einsum("ij,kji->k", Si, P) + np.einsum("ki,ij,kj->k", d, Si, d)) / n
+    return lev(means, covs)
+
+
+def inverse_form(P: np.ndarray, u: np.ndarray) -> np.ndarray:
+    r"""$u_k^\top P_k^+ u_k$ for stacks `P (k, n, n)`, `u (k, n)` (the pseudo-inverse on the range of P)."""
+    lam, U = np.linalg.eigh(P)
+    big = lam > lam.max(axis=1, keepdims=True) * 1e-12 + 1e-300
+    inv = np.where(big, 1.0 / np.where(big, lam, 1.0), 0.0)
+    c = np.einsum("kji,kj->ki", U, u)
+    return np.einsum("ki,ki->k", c * inv, c)
